@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Installs everything the test suite needs on a fresh machine, then runs it.
+# Debian packages (mosquitto) via apt-get when missing and we are root.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto >/dev/null
+  else
+    echo "test.sh: mosquitto is not installed and we are not root (apt-get install mosquitto)" >&2
+    exit 1
+  fi
+fi
+
+# torch first, pinned: the local CPU wheel. Any other torch requirement pulls a CUDA build.
+python -m pip install -q torch==2.13.0
+python -m pip install -q -e '.[test]'
+
+set +e
+python -m pytest -q "$@"
+rc=$?
+set -e
+if [ "$rc" = 5 ]; then
+  echo "test.sh: pytest collected no tests; that is a failure" >&2
+  exit 1
+fi
+exit "$rc"
