@@ -1,0 +1,159 @@
+"""Per-agent observations of paper IV-B: a precise local window and a global map, both
+centred on the agent and zero-padded past the grid edge.
+
+Channel layout (the same for both maps, float32, shape (C, H, W)):
+
+  0 ``others``     number of *other* agents in the cell (the observer itself is not drawn;
+                   it is always at the centre)
+  1 ``unvisited``  number of not yet visited interest points in the cell
+  2 ``blocked``    1 where the cell is off the grid or a no-go cell, else 0
+  3 ``pending``    (only with ``turn_channel=True``) other agents that have not yet moved
+                   in the current time step
+
+Global map: the centred view of extent E x E' where E = 2 * rows - 1 and E' = 2 * cols - 1
+(or 2 * extent - 1 for a fixed ``extent``, so one network serves every grid up to that
+size), which shows the whole grid from any cell. With ``downsample=k > 1`` it is averaged
+over k x k blocks with stride k (paper: 2 x 2); it is first padded on the far side to a
+multiple of k, as blocked cells. The observer sits at index (E - 1) // 2 before pooling.
+
+Local window: the central ``local_size`` x ``local_size`` crop of the full-resolution
+global map (``local_size`` odd).
+
+This module is the only observation code: training, evaluation and the live planner
+call :func:`observe` (or :meth:`ObservationSpec.build`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from companion.world.core import CoverageBatch, WorldError
+
+CHANNELS: tuple[str, ...] = ("others", "unvisited", "blocked")
+TURN_CHANNEL = "pending"
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    local_size: int = 5
+    downsample: int = 1
+    extent: int | None = None
+    turn_channel: bool = False
+
+    def __post_init__(self) -> None:
+        if self.local_size < 1 or self.local_size % 2 == 0:
+            raise WorldError(f"local_size must be a positive odd number, got {self.local_size}")
+        if self.downsample < 1:
+            raise WorldError(f"downsample must be >= 1, got {self.downsample}")
+        if self.extent is not None and self.extent < 1:
+            raise WorldError(f"extent must be >= 1, got {self.extent}")
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return CHANNELS + ((TURN_CHANNEL,) if self.turn_channel else ())
+
+    def window(self, rows: int, cols: int) -> tuple[int, int]:
+        """Full-resolution size of the centred global map for a rows x cols grid."""
+        if self.extent is not None:
+            if rows > self.extent or cols > self.extent:
+                raise WorldError(f"grid {rows} x {cols} exceeds the observation extent {self.extent}")
+            return 2 * self.extent - 1, 2 * self.extent - 1
+        return 2 * rows - 1, 2 * cols - 1
+
+    def shapes(self, rows: int, cols: int) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+        """((C, L, L), (C, Hg, Wg)) of the local and global maps."""
+        h, w = self.window(rows, cols)
+        k = self.downsample
+        c = len(self.channels)
+        return (c, self.local_size, self.local_size), (c, -(-h // k), -(-w // k))
+
+    def build(
+        self,
+        rows: int,
+        cols: int,
+        agents: np.ndarray,
+        points: np.ndarray,
+        visited: np.ndarray,
+        observer: int | np.ndarray,
+        blocked: np.ndarray | None = None,
+        moved: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Observations of one agent per episode.
+
+        agents (B, A, 2), points (B, P, 2), visited (B, P), observer: agent index (int or
+        (B,)), blocked (rows, cols) or None, moved (A,) or (B, A) bool (turn channel).
+        Returns local (B, C, L, L) and global (B, C, Hg, Wg), float32.
+        """
+        agents = np.asarray(agents, dtype=np.int64)
+        points = np.asarray(points, dtype=np.int64)
+        b, n_agents = agents.shape[:2]
+        obs_idx = np.broadcast_to(np.asarray(observer, dtype=np.int64), (b,))
+        h, w = self.window(rows, cols)
+        off_r, off_c = (h - 1) // 2, (w - 1) // 2  # the grid's offset on the canvas
+        n_ch = len(self.channels)
+        canvas = np.zeros((b, n_ch, rows + 2 * off_r, cols + 2 * off_c), dtype=np.float32)
+        bi = np.arange(b)
+
+        # others: all agents, minus the observer itself
+        np.add.at(canvas, (bi[:, None], 0, agents[..., 0] + off_r, agents[..., 1] + off_c), 1.0)
+        me = agents[bi, obs_idx]
+        canvas[bi, 0, me[:, 0] + off_r, me[:, 1] + off_c] -= 1.0
+        # unvisited points
+        pb, pp = np.nonzero(~np.asarray(visited, dtype=bool))
+        np.add.at(canvas, (pb, 1, points[pb, pp, 0] + off_r, points[pb, pp, 1] + off_c), 1.0)
+        # blocked: everything off the grid, plus no-go cells
+        canvas[:, 2] = 1.0
+        canvas[:, 2, off_r : off_r + rows, off_c : off_c + cols] = 0.0 if blocked is None else blocked
+        if self.turn_channel:
+            pending = ~np.broadcast_to(
+                np.zeros(n_agents, bool) if moved is None else np.asarray(moved, bool), (b, n_agents)
+            )
+            pending = pending & (np.arange(n_agents)[None, :] != obs_idx[:, None])
+            ab, aa = np.nonzero(pending)
+            np.add.at(canvas, (ab, 3, agents[ab, aa, 0] + off_r, agents[ab, aa, 1] + off_c), 1.0)
+
+        views = sliding_window_view(canvas, (h, w), axis=(2, 3))  # (B, C, rows, cols, h, w)
+        full = views[bi, :, me[:, 0], me[:, 1]]  # (B, C, h, w), centred on the observer
+        half = self.local_size // 2
+        cr, cc = (h - 1) // 2, (w - 1) // 2
+        local = _crop(full, cr - half, cc - half, self.local_size)
+        return local, self._downsample(full)
+
+    def _downsample(self, full: np.ndarray) -> np.ndarray:
+        k = self.downsample
+        if k == 1:
+            return np.ascontiguousarray(full)
+        b, c, h, w = full.shape
+        hp, wp = -(-h // k) * k, -(-w // k) * k
+        padded = np.ones((b, c, hp, wp), dtype=np.float32) * (np.arange(c) == 2)[None, :, None, None]
+        padded[:, :, :h, :w] = full
+        return padded.reshape(b, c, hp // k, k, wp // k, k).mean(axis=(3, 5))
+
+
+def _crop(full: np.ndarray, r0: int, c0: int, size: int) -> np.ndarray:
+    """A size x size crop starting at (r0, c0); parts past the map are blocked padding."""
+    b, c, h, w = full.shape
+    out = np.zeros((b, c, size, size), dtype=np.float32)
+    out[:, 2] = 1.0
+    rs, cs = max(r0, 0), max(c0, 0)
+    re, ce = min(r0 + size, h), min(c0 + size, w)
+    out[:, :, rs - r0 : re - r0, cs - c0 : ce - c0] = full[:, :, rs:re, cs:ce]
+    return out
+
+
+def observe(batch: CoverageBatch, spec: ObservationSpec, observer: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Observations of ``observer`` (default: the agent whose turn it is) in every episode."""
+    who = batch.turn if observer is None else observer
+    return spec.build(
+        batch.spec.rows,
+        batch.spec.cols,
+        batch.agents,
+        batch.points,
+        batch.visited,
+        who,
+        batch.blocked,
+        batch.moved_mask(),
+    )
