@@ -1,0 +1,234 @@
+"""Building detector: a small CenterNet-style CNN with a healthy/damaged class.
+
+The network sees the frame resized to ``input_size`` (default 320 x 240, half of a
+640 x 480 camera frame). A light backbone yields feature maps at strides 4, 8 and 16 of
+the network input; a small top-down neck merges them at stride 4, where three heads
+predict
+
+* ``heatmap``: one centre heatmap per class (``CLASSES``); confidence = peak height,
+* ``size``: box width/height (log of the size in heatmap cells),
+* ``offset``: sub-cell offset of the centre.
+
+The backbone's multi-scale feature maps are also what the Deep Affinity Network
+(models/dan.py) samples at object centres, so detection and appearance features come
+from one forward pass.
+
+Boxes are (x, y, w, h) in frame pixels, (x, y) the top-left corner (MOT-challenge style).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+CLASSES: tuple[str, str] = ("healthy", "damaged")
+STRIDE = 4  # heatmap stride relative to the network input
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
+    )
+
+
+class Backbone(nn.Module):
+    """Four small conv stages; returns the feature maps at strides 4, 8 and 16."""
+
+    def __init__(self, widths: tuple[int, int, int, int] = (16, 32, 64, 64)) -> None:
+        super().__init__()
+        w1, w2, w3, w4 = widths
+        self.stage1 = nn.Sequential(_conv(3, w1, 2))                       # /2
+        self.stage2 = nn.Sequential(_conv(w1, w2, 2), _conv(w2, w2))        # /4
+        self.stage3 = nn.Sequential(_conv(w2, w3, 2), _conv(w3, w3))        # /8
+        self.stage4 = nn.Sequential(_conv(w3, w4, 2), _conv(w4, w4))        # /16
+        self.channels = (w2, w3, w4)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        c2 = self.stage2(self.stage1(x))
+        c3 = self.stage3(c2)
+        c4 = self.stage4(c3)
+        return [c2, c3, c4]
+
+
+class Detector(nn.Module):
+    """CenterNet-style detector on :class:`Backbone`.
+
+    ``forward(x)`` takes a float tensor (B, 3, H, W) from :func:`preprocess` and returns a
+    dict with ``heatmap`` (B, C, H/4, W/4) logits, ``size`` (B, 2, ...), ``offset``
+    (B, 2, ...) and ``features``: the backbone maps at strides 4, 8, 16.
+    """
+
+    def __init__(self, widths: tuple[int, int, int, int] = (16, 32, 64, 64), neck: int = 32) -> None:
+        super().__init__()
+        self.widths = tuple(widths)
+        self.backbone = Backbone(self.widths)
+        c2, c3, c4 = self.backbone.channels
+        self.lat4, self.lat3, self.lat2 = (nn.Conv2d(c, neck, 1) for c in (c4, c3, c2))
+        self.smooth = _conv(neck, neck)
+
+        def head(cout: int) -> nn.Sequential:
+            return nn.Sequential(_conv(neck, neck), nn.Conv2d(neck, cout, 1))
+
+        self.heatmap = head(len(CLASSES))
+        self.size = head(2)
+        self.offset = head(2)
+        self.heatmap[-1].bias.data.fill_(-2.19)  # prior 0.1, as in CenterNet
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+        feats = self.backbone(x)
+        c2, c3, c4 = feats
+        p = self.lat4(c4)
+        p = F.interpolate(p, size=c3.shape[-2:], mode="nearest") + self.lat3(c3)
+        p = F.interpolate(p, size=c2.shape[-2:], mode="nearest") + self.lat2(c2)
+        p = self.smooth(p)
+        return {"heatmap": self.heatmap(p), "size": self.size(p), "offset": self.offset(p),
+                "features": feats}
+
+
+@dataclass
+class Detections:
+    """Detections of one frame, in frame pixels. ``boxes``: (N, 4) x, y, w, h (top-left)."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    classes: np.ndarray  # int index into CLASSES
+    class_probs: np.ndarray  # (N, len(CLASSES)) per-class peak heights
+    centres: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # (N, 2) u, v
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+def preprocess(images: list[np.ndarray] | np.ndarray, input_size: tuple[int, int]) -> torch.Tensor:
+    """BGR uint8 frames (H, W, 3) -> float tensor (B, 3, h, w) at ``input_size`` = (w, h)."""
+    if isinstance(images, np.ndarray) and images.ndim == 3:
+        images = [images]
+    w, h = input_size
+    batch = np.stack([
+        img if img.shape[1] == w and img.shape[0] == h
+        else _resize(img, (w, h)) for img in images
+    ])
+    t = torch.from_numpy(batch).permute(0, 3, 1, 2).float()
+    return t.div_(255.0).sub_(0.5)
+
+
+def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def decode(out: dict, frame_sizes: list[tuple[int, int]], input_size: tuple[int, int],
+           threshold: float = 0.3, max_objects: int = 64) -> list[Detections]:
+    """Heatmap peaks -> :class:`Detections` per image, boxes scaled to each frame's (w, h)."""
+    heat = torch.sigmoid(out["heatmap"])
+    obj, _ = heat.max(dim=1)  # (B, h, w): one detection per location, class = argmax
+    peaks = obj == F.max_pool2d(obj[:, None], 3, 1, 1)[:, 0]
+    results = []
+    b, hh, ww = obj.shape
+    for i in range(b):
+        score_map = torch.where(peaks[i], obj[i], torch.zeros_like(obj[i])).flatten()
+        k = min(max_objects, score_map.numel())
+        scores, idx = score_map.topk(k)
+        keep = scores > threshold
+        scores, idx = scores[keep], idx[keep]
+        ys, xs = (idx // ww).float(), (idx % ww).float()
+        off = out["offset"][i].flatten(1)[:, idx]
+        size = out["size"][i].flatten(1)[:, idx].clamp(-4.0, 6.0).exp() * STRIDE
+        cx = (xs + off[0]) * STRIDE
+        cy = (ys + off[1]) * STRIDE
+        fw, fh = frame_sizes[i]
+        sx, sy = fw / input_size[0], fh / input_size[1]
+        bw, bh = size[0] * sx, size[1] * sy
+        cxf, cyf = cx * sx, cy * sy
+        boxes = torch.stack([cxf - bw / 2, cyf - bh / 2, bw, bh], dim=1)
+        probs = heat[i].flatten(1)[:, idx].T
+        results.append(Detections(
+            boxes=boxes.numpy().astype(np.float32), scores=scores.numpy().astype(np.float32),
+            classes=probs.argmax(1).numpy().astype(np.int64), class_probs=probs.numpy().astype(np.float32),
+            centres=torch.stack([cxf, cyf], 1).numpy().astype(np.float32)))
+    return results
+
+
+# ---------------------------------------------------------------- training targets / loss
+
+def gaussian_sigma(w: float, h: float) -> float:
+    """Heatmap gaussian sigma (in heatmap cells) for a box of w x h heatmap cells."""
+    return max(0.8, 0.15 * math.sqrt(w * h))
+
+
+def make_targets(boxes: np.ndarray, classes: np.ndarray, input_size: tuple[int, int],
+                 frame_size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """Training targets for one image from frame-pixel boxes (N, 4) and class indices (N,)."""
+    w_in, h_in = input_size
+    hw, hh = w_in // STRIDE, h_in // STRIDE
+    sx, sy = w_in / frame_size[0] / STRIDE, h_in / frame_size[1] / STRIDE
+    heat = np.zeros((len(CLASSES), hh, hw), np.float32)
+    size = np.zeros((2, hh, hw), np.float32)
+    offset = np.zeros((2, hh, hw), np.float32)
+    mask = np.zeros((hh, hw), np.float32)
+    yy, xx = np.mgrid[0:hh, 0:hw]
+    for (x, y, w, h), c in zip(boxes, classes, strict=True):
+        cx, cy, bw, bh = (x + w / 2) * sx, (y + h / 2) * sy, w * sx, h * sy
+        ix, iy = int(cx), int(cy)
+        if not (0 <= ix < hw and 0 <= iy < hh) or bw <= 0 or bh <= 0:
+            continue
+        s = gaussian_sigma(bw, bh)
+        g = np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / (2 * s * s))
+        np.maximum(heat[int(c)], g, out=heat[int(c)])
+        heat[int(c), iy, ix] = 1.0
+        size[:, iy, ix] = np.log([bw, bh])
+        offset[:, iy, ix] = (cx - ix, cy - iy)
+        mask[iy, ix] = 1.0
+    return {"heatmap": heat, "size": size, "offset": offset, "mask": mask}
+
+
+def detection_loss(out: dict, targets: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    """CenterNet loss: penalty-reduced focal loss on the heatmap + L1 on size and offset."""
+    pred = torch.sigmoid(out["heatmap"]).clamp(1e-4, 1 - 1e-4)
+    gt = targets["heatmap"]
+    pos = gt.eq(1).float()
+    neg_w = (1 - gt).pow(4)
+    pos_loss = (torch.log(pred) * (1 - pred).pow(2) * pos).sum()
+    neg_loss = (torch.log(1 - pred) * pred.pow(2) * neg_w * (1 - pos)).sum()
+    npos = pos.sum().clamp(min=1.0)
+    focal = -(pos_loss + neg_loss) / npos
+    mask = targets["mask"][:, None]
+    nm = mask.sum().clamp(min=1.0)
+    size = (F.l1_loss(out["size"], targets["size"], reduction="none") * mask).sum() / nm
+    offset = (F.l1_loss(out["offset"], targets["offset"], reduction="none") * mask).sum() / nm
+    total = focal + 0.5 * size + offset
+    return total, {"focal": focal.item(), "size": size.item(), "offset": offset.item()}
+
+
+# ---------------------------------------------------------------- weights
+
+def save(model: nn.Module, path: str | Path, meta: dict) -> None:
+    """Save ``state_dict`` to ``path`` and ``meta`` (plus the architecture) beside it as .json."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), path)
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+
+
+def load_meta(path: str | Path) -> dict:
+    """The JSON metadata beside a weights file."""
+    return json.loads(Path(path).with_suffix(".json").read_text())
+
+
+def load_detector(path: str | Path | None = None) -> tuple[Detector, dict]:
+    """Load a detector (default: the shipped models/weights/detector.pt) in eval mode."""
+    path = Path(path) if path else WEIGHTS_DIR / "detector.pt"
+    meta = load_meta(path)
+    model = Detector(tuple(meta["arch"]["widths"]), meta["arch"]["neck"])
+    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    model.eval()
+    return model, meta
