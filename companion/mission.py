@@ -1,0 +1,97 @@
+"""The mission state machine of one drone.
+
+::
+
+    idle --start--> preflight --ready--> takeoff --airborne--> cover --complete--> returning --landed--> landed
+                        |                                        |
+                        +--fail--> failed                        +--low_battery--> returning
+
+    abort (from any state): -> returning (rtl), landing (land) or holding (hold)
+    landing --landed--> landed
+
+The machine only decides what state the drone is in; the service performs the actions
+(arm, take off, goto, RTL ...) on entering a state. Every transition is logged.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+log = logging.getLogger("companion.mission")
+
+
+class State(StrEnum):
+    IDLE = "idle"
+    PREFLIGHT = "preflight"
+    TAKEOFF = "takeoff"
+    COVER = "cover"
+    RETURNING = "returning"
+    LANDING = "landing"
+    HOLDING = "holding"
+    LANDED = "landed"
+    FAILED = "failed"
+
+
+ABORT_TARGETS = {"rtl": State.RETURNING, "land": State.LANDING, "hold": State.HOLDING}
+
+# (state, event) -> next state
+TRANSITIONS: dict[tuple[State, str], State] = {
+    (State.IDLE, "start"): State.PREFLIGHT,
+    (State.LANDED, "start"): State.PREFLIGHT,
+    (State.FAILED, "start"): State.PREFLIGHT,
+    (State.PREFLIGHT, "ready"): State.TAKEOFF,
+    (State.PREFLIGHT, "fail"): State.FAILED,
+    (State.TAKEOFF, "airborne"): State.COVER,
+    (State.TAKEOFF, "fail"): State.FAILED,
+    (State.COVER, "complete"): State.RETURNING,
+    (State.COVER, "low_battery"): State.RETURNING,
+    (State.TAKEOFF, "low_battery"): State.RETURNING,
+    (State.HOLDING, "low_battery"): State.RETURNING,
+    (State.RETURNING, "landed"): State.LANDED,
+    (State.LANDING, "landed"): State.LANDED,
+}
+
+AIRBORNE = {State.TAKEOFF, State.COVER, State.RETURNING, State.LANDING, State.HOLDING}
+
+
+class TransitionError(RuntimeError):
+    pass
+
+
+@dataclass
+class MissionStateMachine:
+    drone_id: str
+    state: State = State.IDLE
+    history: list[tuple[float, State, str]] = field(default_factory=list)
+    reason: str = ""
+
+    def can(self, event: str) -> bool:
+        return event.startswith("abort") or (self.state, event) in TRANSITIONS
+
+    def fire(self, event: str, reason: str = "") -> State:
+        """Apply ``event`` ("start", "ready", ..., or "abort:rtl|land|hold"); returns the new state."""
+        if event.startswith("abort"):
+            action = event.partition(":")[2] or "rtl"
+            if action not in ABORT_TARGETS:
+                raise TransitionError(f"unknown abort action {action!r} (rtl, land or hold)")
+            target = ABORT_TARGETS[action]
+            if self.state in (State.IDLE, State.LANDED, State.FAILED):
+                target = self.state  # nothing is flying: an abort changes nothing
+        else:
+            try:
+                target = TRANSITIONS[(self.state, event)]
+            except KeyError:
+                raise TransitionError(f"event {event!r} is not valid in state {self.state}") from None
+        if target != self.state:
+            log.info("mission state", extra={"drone": self.drone_id, "from": str(self.state),
+                                             "to": str(target), "event": event, "reason": reason})
+        self.state, self.reason = target, reason
+        self.history.append((time.time(), target, event))
+        return target
+
+    @property
+    def airborne(self) -> bool:
+        return self.state in AIRBORNE

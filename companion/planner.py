@@ -1,0 +1,176 @@
+"""One drone's planning step: shared map + own cell -> observation -> policy -> next cell
+-> waypoint.
+
+This is the live end of the same code that training and evaluation use: the state the
+drone knows is put into a one-episode :class:`~companion.world.core.CoverageBatch` (the
+drone itself as agent 0, whose turn it is), and the policy (a shipped DDQN or a baseline,
+see :func:`companion.world.policies.make_policy`) picks one of the four grid moves.
+
+Safety lives in :func:`waypoint_for`: whatever the policy says, no target outside the
+mission area ever leaves this module.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.world.core import ACTIONS, DELTAS, CoverageBatch, WorldSpec
+
+Cell = tuple[int, int]
+
+
+class UnsafeTarget(ValueError):
+    """A target outside the mission area (off the grid, a no-go cell, outside the polygon)."""
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    lat: float
+    lon: float
+    alt_rel: float
+    cell: Cell
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The next cell to fly to, and why: ``policy`` (an action), ``survey`` or ``hold``."""
+
+    cell: Cell
+    reason: str
+    action: int | None = None
+
+    @property
+    def action_name(self) -> str | None:
+        return None if self.action is None else ACTIONS[self.action]
+
+
+def waypoint_for(grid, cell: Cell, alt_rel: float) -> Waypoint:
+    """The waypoint at the centre of ``cell``, or UnsafeTarget if it lies outside the area.
+
+    ``grid`` is a geo.CoverageGrid. This check is the last line before the autopilot.
+    """
+    r, c = int(cell[0]), int(cell[1])
+    if not (0 <= r < grid.rows and 0 <= c < grid.cols):
+        raise UnsafeTarget(f"cell ({r}, {c}) is off the {grid.rows} x {grid.cols} grid")
+    if bool(grid.nogo[r, c]):
+        raise UnsafeTarget(f"cell ({r}, {c}) is a no-go cell")
+    lat, lon = grid.cell_center(r, c)
+    if not grid.contains(lat, lon):
+        raise UnsafeTarget(f"centre of cell ({r}, {c}) is outside the mission area")
+    if not (np.isfinite(alt_rel) and 0.0 < alt_rel < 1000.0):
+        raise UnsafeTarget(f"altitude {alt_rel!r} m is not a sane flight altitude")
+    return Waypoint(lat, lon, float(alt_rel), (r, c))
+
+
+class Planner:
+    """Chooses a drone's next cell from what it knows.
+
+    ``policy`` follows the Policy protocol of companion.world.policies. ``survey`` is the
+    drone's own survey route (cells, in order) flown while no unvisited point is known.
+    """
+
+    def __init__(self, rows: int, cols: int, nogo: np.ndarray | None, policy, survey: Sequence[Cell] = ()):
+        self.rows, self.cols = rows, cols
+        self.nogo = None if nogo is None or not np.any(nogo) else np.asarray(nogo, dtype=bool)
+        self.policy = policy
+        self.survey = list(survey)
+        self._survey_next = 0
+
+    @property
+    def survey_done(self) -> bool:
+        return self._survey_next >= len(self.survey)
+
+    def survey_step(self, own_cell: Cell) -> Cell | None:
+        """The next survey cell (skipping those already reached); None when the route is flown."""
+        while self._survey_next < len(self.survey) and tuple(self.survey[self._survey_next]) == tuple(own_cell):
+            self._survey_next += 1
+        return None if self.survey_done else tuple(self.survey[self._survey_next])
+
+    def decide(
+        self,
+        own_cell: Cell,
+        others: Iterable[Cell],
+        unvisited: Iterable[Cell],
+        allow_survey: bool = True,
+    ) -> Decision:
+        """The next cell for a drone at ``own_cell``.
+
+        With unvisited points known, the policy moves one cell towards them (one grid action);
+        otherwise the drone follows its survey route, and holds when that is flown.
+        """
+        own = (int(own_cell[0]), int(own_cell[1]))
+        points = sorted({(int(r), int(c)) for r, c in unvisited} - {own})
+        if points:
+            action = self.act(own, [tuple(map(int, o)) for o in others], points)
+            return Decision(self._apply(own, action), "policy", action)
+        nxt = self.survey_step(own) if allow_survey else None
+        if nxt is not None:
+            return Decision(nxt, "survey")
+        return Decision(own, "hold")
+
+    def act(self, own: Cell, others: list[Cell], points: list[Cell]) -> int:
+        """Ask the policy for one action, the drone being agent 0 whose turn it is."""
+        agents = np.array([[own, *others]], dtype=np.int64)
+        pts = np.array([points], dtype=np.int64)
+        spec = WorldSpec(self.rows, self.cols, agents.shape[1], pts.shape[1]) if self._fits(agents, pts) else None
+        if spec is None:  # more known points + agents than cells can only come from odd input
+            pts = pts[:, : max(1, self.rows * self.cols - agents.shape[1])]
+            spec = WorldSpec(self.rows, self.cols, agents.shape[1], pts.shape[1])
+        batch = CoverageBatch(spec, agents, pts, self.nogo)
+        self.policy.reset(batch)
+        return int(self.policy.act(batch)[0])
+
+    def _fits(self, agents: np.ndarray, pts: np.ndarray) -> bool:
+        return agents.shape[1] + pts.shape[1] <= self.rows * self.cols
+
+    def _apply(self, own: Cell, action: int) -> Cell:
+        r, c = own[0] + int(DELTAS[action][0]), own[1] + int(DELTAS[action][1])
+        if not (0 <= r < self.rows and 0 <= c < self.cols) or (self.nogo is not None and self.nogo[r, c]):
+            return own  # the rules: a move off the grid or into a no-go cell stays put
+        return (r, c)
+
+
+def survey_route(rows: int, cols: int, nogo: np.ndarray | None, index: int, count: int, swath: int) -> list[Cell]:
+    """Boustrophedon survey of this drone's band of columns.
+
+    The grid's columns are split into ``count`` contiguous bands; drone ``index`` flies
+    its band row by row every ``swath`` rows (the camera footprint height in cells),
+    alternating direction; no-go cells are skipped.
+    """
+    if count < 1 or not (0 <= index < count):
+        raise ValueError(f"drone index {index} out of range for {count} drones")
+    edges = np.linspace(0, cols, count + 1).round().astype(int)
+    c0, c1 = int(edges[index]), int(edges[index + 1])
+    if c1 <= c0:
+        return []
+    swath = max(1, int(swath))
+    rows_to_fly = list(range(min(swath // 2, rows - 1), rows, swath))
+    if rows_to_fly[-1] < rows - 1 - swath // 2:
+        rows_to_fly.append(rows - 1)
+    route: list[Cell] = []
+    for i, r in enumerate(rows_to_fly):
+        band = range(c0, c1) if i % 2 == 0 else range(c1 - 1, c0 - 1, -1)
+        ends = [c for c in band if nogo is None or not nogo[r, c]]
+        if ends:
+            route += [(r, ends[0]), (r, ends[-1])] if len(ends) > 1 else [(r, ends[0])]
+    return route
+
+
+def nearest_free_cell(rows: int, cols: int, nogo: np.ndarray | None, cell: Cell) -> Cell:
+    """``cell`` clamped onto the grid and moved to the nearest flyable cell."""
+    r = min(max(int(cell[0]), 0), rows - 1)
+    c = min(max(int(cell[1]), 0), cols - 1)
+    if nogo is None or not nogo[r, c]:
+        return (r, c)
+    free = np.argwhere(~np.asarray(nogo, dtype=bool))
+    if free.size == 0:
+        raise UnsafeTarget("the mission area has no flyable cell")
+    k = np.abs(free - np.array([r, c])).sum(1).argmin()
+    return (int(free[k][0]), int(free[k][1]))
+
+
+def others_cells(agents: Mapping[str, Cell], own_id: str) -> list[Cell]:
+    return [tuple(cell) for did, cell in sorted(agents.items()) if did != own_id and cell is not None]
