@@ -39,6 +39,7 @@ class DAN(nn.Module):
                  feat_dim: int = 64, hidden: int = 64) -> None:
         super().__init__()
         self.channels = tuple(channels)
+        self.feat_dim = feat_dim
         self.compress = nn.ModuleList(nn.Linear(c, part_dim) for c in self.channels)
         self.project = nn.Linear(part_dim * len(self.channels), feat_dim)
         self.estimator = nn.Sequential(

@@ -1,0 +1,306 @@
+"""Perception runtime: camera -> detector + DAN tracker -> geolocated interest points.
+
+```python
+p = Perception("http://127.0.0.1:8080/stream.mjpg", camera, grid, pose_at)
+async for ip in p.points():      # InterestPoint(lat, lon, cell, confidence, track_id, stamp)
+    ...
+p.stats                           # frames, dropped, fps, camera_errors, ...
+```
+
+* A reader thread owns the OpenCV ``VideoCapture`` (device index, file, RTSP, HTTP MJPEG)
+  and keeps only the latest frame: a frame the worker has not taken when the next one
+  arrives is dropped (counted), so nothing queues. Open/read failures and stalls (no
+  frame for ``stall_s``) are logged, counted and retried with exponential backoff. A
+  video file is read at its nominal frame rate like a camera and ends the stream at EOF.
+* Inference runs in a worker thread (``asyncio.to_thread``): the event loop never waits
+  on the network.
+* A confirmed track whose voted class is ``damaged`` and that has ``emit_hits`` hits is
+  geolocated with ``camera.pixel_to_ground`` at the pose ``pose_at(frame_stamp)`` (frame
+  stamps are ``time.monotonic()`` at capture, the clock of the autopilot telemetry). Its
+  position is the running mean of the per-frame estimates; it is emitted once, and
+  again (same ``track_id``) when the number of estimates behind it has quadrupled.
+
+:class:`Pipeline` is the frame -> tracks step alone (used by evaluation and benchmarks).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class InterestPoint:
+    """A confirmed damaged building. ``cell`` is (row, col) on the coverage grid, row 0 at
+    the grid origin, or None outside it; ``stamp`` is the monotonic time of the frame."""
+
+    lat: float
+    lon: float
+    cell: tuple[int, int] | None
+    confidence: float
+    track_id: int
+    stamp: float
+
+
+class Pipeline:
+    """Detector + DAN features + tracker on one frame at a time.
+
+    ``tracker``: "dan" (default) or "sort" (the baseline, same detections)."""
+
+    def __init__(self, detector_path: str | Path | None = None, dan_path: str | Path | None = None,
+                 tracker: str = "dan", threshold: float | None = None, threads: int | None = 2,
+                 **tracker_kw) -> None:
+        import torch
+
+        from models.dan import load_dan
+        from models.detector import load_detector
+        from models.sort import SortTracker
+        from models.tracker import DANTracker
+
+        if threads:
+            torch.set_num_threads(threads)
+        self.detector, self.detector_meta = load_detector(detector_path)
+        self.input_size = tuple(self.detector_meta["input_size"])
+        self.threshold = float(threshold if threshold is not None else self.detector_meta["threshold"])
+        self.dan, self.dan_meta = load_dan(dan_path)
+        if tracker == "dan":
+            kw = {**self.dan_meta.get("tracker", {}), **tracker_kw}
+            self.tracker = DANTracker(self.dan, **kw)
+        elif tracker == "sort":
+            self.tracker = SortTracker(**tracker_kw)
+        else:
+            raise ValueError(f"unknown tracker {tracker!r} (dan or sort)")
+
+    def detect(self, image: np.ndarray):
+        """(Detections, DAN features (N, D)) of one BGR frame."""
+        import torch
+
+        from models.dan import DAN
+        from models.detector import decode, preprocess
+
+        h, w = image.shape[:2]
+        with torch.inference_mode():
+            out = self.detector(preprocess(image, self.input_size))
+            dets = decode(out, [(w, h)], self.input_size, self.threshold)[0]
+            scale = np.array([self.input_size[0] / w, self.input_size[1] / h], np.float32)
+            centres = torch.from_numpy(dets.centres * scale)
+            feats = self.dan.embed(DAN.sample(out["features"], centres, self.input_size))
+        return dets, feats
+
+    def step(self, image: np.ndarray):
+        """Detect and track one frame; returns the confirmed tracks matched in it."""
+        dets, feats = self.detect(image)
+        return self.tracker.update(dets, feats)
+
+
+@dataclass
+class PerceptionStats:
+    """Counters of the runtime. ``fps``: processed frames per second (moving average)."""
+
+    frames: int = 0          # frames read from the camera
+    processed: int = 0       # frames run through detection + tracking
+    dropped: int = 0         # frames replaced before the worker took them
+    camera_errors: int = 0   # failed opens, failed reads and stalls
+    reconnects: int = 0
+    no_pose: int = 0         # geolocations skipped: pose_at returned None
+    points: int = 0          # interest points emitted (updates included)
+    fps: float = 0.0
+
+
+def _open(source: str | int, timeout_ms: int):
+    import cv2
+
+    params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, timeout_ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, timeout_ms]
+    cap = cv2.VideoCapture(source, cv2.CAP_ANY, params)
+    return cap if cap.isOpened() else None
+
+
+class FrameReader(threading.Thread):
+    """Reader thread keeping only the latest (frame, stamp). See the module docstring."""
+
+    def __init__(self, source: str, stats: PerceptionStats, stall_s: float = 5.0,
+                 backoff_s: tuple[float, float] = (0.5, 8.0)) -> None:
+        super().__init__(name=f"camera-{source}", daemon=True)
+        self.source: str | int = int(source) if str(source).isdigit() else source
+        self.is_file = isinstance(self.source, str) and Path(self.source).is_file()
+        self.stats = stats
+        self.stall_s = stall_s
+        self.backoff_s = backoff_s
+        self._cond = threading.Condition()
+        self._latest: tuple[np.ndarray, float] | None = None
+        self._stop = threading.Event()
+        self.ended = False
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+
+    def take(self, timeout: float) -> tuple[np.ndarray, float] | None:
+        """The latest frame (and forget it), waiting up to ``timeout``; None if none came."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._latest is not None or self.ended or self._stop.is_set(),
+                                timeout)
+            item, self._latest = self._latest, None
+            return item
+
+    def _put(self, frame: np.ndarray) -> None:
+        with self._cond:
+            if self._latest is not None:
+                self.stats.dropped += 1
+            self._latest = (frame, time.monotonic())
+            self.stats.frames += 1
+            self._cond.notify_all()
+
+    def _error(self, what: str, delay: float) -> float:
+        self.stats.camera_errors += 1
+        log.warning("camera error", extra={"source": self.source, "error": what, "retry_s": delay})
+        self._stop.wait(delay)
+        return min(delay * 2, self.backoff_s[1])
+
+    def run(self) -> None:
+        delay = self.backoff_s[0]
+        timeout_ms = int(self.stall_s * 1000)
+        while not self._stop.is_set():
+            cap = _open(self.source, timeout_ms)
+            if cap is None:
+                delay = self._error("open failed", delay)
+                continue
+            if self.stats.camera_errors:
+                self.stats.reconnects += 1
+            period = 1.0 / cap.get(5) if self.is_file and cap.get(5) > 0 else 0.0  # CAP_PROP_FPS
+            next_t = time.monotonic()
+            last_ok = time.monotonic()
+            try:
+                while not self._stop.is_set():
+                    ok, frame = cap.read()
+                    if ok and frame is not None:
+                        delay = self.backoff_s[0]
+                        last_ok = time.monotonic()
+                        self._put(frame)
+                        if period:
+                            next_t += period
+                            self._stop.wait(max(0.0, next_t - time.monotonic()))
+                        continue
+                    if self.is_file:
+                        self.ended = True
+                        with self._cond:
+                            self._cond.notify_all()
+                        return
+                    if time.monotonic() - last_ok >= self.stall_s or not cap.isOpened():
+                        break
+                    self._stop.wait(0.01)
+                if not self._stop.is_set():
+                    delay = self._error("stalled or closed", delay)
+            finally:
+                cap.release()
+
+
+@dataclass
+class _Geo:
+    lat_sum: float = 0.0
+    lon_sum: float = 0.0
+    n: int = 0
+    emitted_at: int = 0
+
+
+class Perception:
+    """Camera -> interest points. See the module docstring.
+
+    ``source``: device index ("0"), file path, RTSP or HTTP(S) URL. ``camera``: geo.Camera;
+    ``grid``: geo.CoverageGrid; ``pose_at(stamp)``: geo.Pose of the camera at a
+    ``time.monotonic()`` stamp, or None when unknown."""
+
+    def __init__(self, source: str, camera, grid, pose_at: Callable[[float], object | None],
+                 pipeline: Pipeline | None = None, emit_hits: int = 3, stall_s: float = 5.0,
+                 backoff_s: tuple[float, float] = (0.5, 8.0)) -> None:
+        self.source = str(source)
+        self.camera = camera
+        self.grid = grid
+        self.pose_at = pose_at
+        self.pipeline = pipeline
+        self.emit_hits = emit_hits
+        self.stats = PerceptionStats()
+        self._stall_s = stall_s
+        self._backoff_s = backoff_s
+        self._geo: dict[int, _Geo] = {}
+
+    async def points(self) -> AsyncIterator[InterestPoint]:
+        """Interest points as they are found; ends only when a file source ends."""
+        if self.pipeline is None:
+            self.pipeline = await asyncio.to_thread(Pipeline)
+        reader = FrameReader(self.source, self.stats, self._stall_s, self._backoff_s)
+        reader.start()
+        t_last = time.monotonic()
+        try:
+            while True:
+                result = await asyncio.to_thread(self._work, reader)
+                if result is None:
+                    if reader.ended:
+                        return
+                    continue
+                now = time.monotonic()
+                dt, t_last = now - t_last, now
+                inst = 1.0 / max(dt, 1e-6)
+                self.stats.fps = inst if not self.stats.fps else 0.9 * self.stats.fps + 0.1 * inst
+                for ip in result:
+                    self.stats.points += 1
+                    yield ip
+        finally:
+            reader.stop()
+            await asyncio.to_thread(reader.join, 5.0)
+
+    def _work(self, reader: FrameReader) -> list[InterestPoint] | None:
+        item = reader.take(timeout=0.5)
+        if item is None:
+            return None
+        frame, stamp = item
+        tracks = self.pipeline.step(frame)
+        self.stats.processed += 1
+        return self._geolocate(tracks, frame.shape[1], frame.shape[0], stamp)
+
+    def _geolocate(self, tracks, width: int, height: int, stamp: float) -> list[InterestPoint]:
+        """Update the per-track position estimates; the points to emit now."""
+        from models.detector import CLASSES
+
+        damaged = CLASSES.index("damaged")
+        todo = [t for t in tracks if t.cls == damaged and t.hits >= self.emit_hits]
+        if not todo:
+            return []
+        pose = self.pose_at(stamp)
+        if pose is None:
+            self.stats.no_pose += 1
+            return []
+        sx, sy = _camera_scale(self.camera, width, height)
+        out = []
+        for t in todo:
+            u, v = t.centre
+            ground = self.camera.pixel_to_ground(u * sx, v * sy, pose)
+            if ground is None:
+                continue
+            g = self._geo.setdefault(t.id, _Geo())
+            g.lat_sum += ground[0]
+            g.lon_sum += ground[1]
+            g.n += 1
+            if g.emitted_at == 0 or g.n >= 4 * g.emitted_at:
+                g.emitted_at = g.n
+                lat, lon = g.lat_sum / g.n, g.lon_sum / g.n
+                out.append(InterestPoint(lat, lon, self.grid.to_cell(lat, lon), round(t.confidence, 4),
+                                         t.id, stamp))
+        return out
+
+
+def _camera_scale(camera, width: int, height: int) -> tuple[float, float]:
+    """Frame pixels -> camera-model pixels (the stream may be scaled from the calibration)."""
+    cw = getattr(camera, "width", None) or getattr(camera, "width_px", None) or width
+    ch = getattr(camera, "height", None) or getattr(camera, "height_px", None) or height
+    return cw / width, ch / height

@@ -1,0 +1,235 @@
+"""Training loops for the detector and the DAN, on generated sequences.
+
+Data: ``sitl_harness.sequences.generate_sequence`` (frames + MOT ground truth). Any
+iterable of frames works here: a frame has ``image`` (BGR uint8, or None when dropped)
+and ``gt`` (boxes with ``id``, ``cls`` in CLASSES, ``x``, ``y``, ``w``, ``h``,
+``visibility``).
+
+* :func:`train_detector`: CenterNet loss, Adam with cosine decay, random flips.
+* :func:`train_dan`: backbone frozen; raw backbone features are sampled once at every
+  ground-truth centre (plus a few jittered centres, mimicking detection noise), then the
+  DAN head trains on frame pairs 1..``max_gap`` frames apart with the four DAN losses.
+* :func:`evaluate_detector`: precision / recall / class accuracy at IoU 0.5.
+
+Both loops show a tqdm bar on stderr; Ctrl-C propagates (the CLI exits 130 and saves
+nothing).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import time
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from models.dan import DAN, dan_loss, match_matrix
+from models.detector import (
+    CLASSES,
+    Detector,
+    decode,
+    detection_loss,
+    make_targets,
+    preprocess,
+)
+
+log = logging.getLogger(__name__)
+MIN_VISIBILITY = 0.5  # ground truth below this visibility is neither trained on nor scored
+
+
+def gt_arrays(frame, min_visibility: float = MIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes (N, 4) x, y, w, h; class indices (N,); ids (N,)) of a frame's ground truth."""
+    gts = [g for g in frame.gt if g.visibility >= min_visibility and g.w > 1 and g.h > 1]
+    boxes = np.array([[g.x, g.y, g.w, g.h] for g in gts], np.float32).reshape(-1, 4)
+    classes = np.array([CLASSES.index(g.cls) for g in gts], np.int64)
+    ids = np.array([g.id for g in gts], np.int64)
+    return boxes, classes, ids
+
+
+def _frames(sequences: Iterable) -> list:
+    out = []
+    for seq in sequences:
+        out.extend(f for f in getattr(seq, "frames", seq) if f.image is not None)
+    return out
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, dynamic_ncols=True, leave=False)
+
+
+def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
+                   input_size: tuple[int, int] = (320, 240), lr: float = 2e-3, seed: int = 0,
+                   model: Detector | None = None, progress: bool = True) -> tuple[Detector, dict]:
+    """Train a :class:`Detector` on the frames of ``sequences``; returns (model, stats)."""
+    rng = random.Random(seed)
+    torch.manual_seed(seed)
+    frames = _frames(sequences)
+    if not frames:
+        raise ValueError("no frames with images to train on")
+    data = []
+    for f in frames:
+        boxes, classes, _ = gt_arrays(f)
+        img = f.image
+        sx, sy = input_size[0] / img.shape[1], input_size[1] / img.shape[0]
+        small = preprocess(img, input_size)  # resize once; flips are applied to the tensor
+        data.append((small[0], boxes * np.array([sx, sy, sx, sy], np.float32), classes))
+    model = model or Detector()
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=1e-5)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / steps)))
+    t0 = time.perf_counter()
+    last: dict[str, float] = {}
+    with _progress(steps, "train detector", progress) as bar:
+        for step in range(steps):
+            xs, tg = [], []
+            for _ in range(batch):
+                x, boxes, classes = data[rng.randrange(len(data))]
+                b = boxes.copy()
+                if rng.random() < 0.5:
+                    x = x.flip(-1)
+                    b[:, 0] = input_size[0] - boxes[:, 0] - boxes[:, 2]
+                if rng.random() < 0.5:
+                    x = x.flip(-2)
+                    b[:, 1] = input_size[1] - b[:, 1] - b[:, 3]
+                xs.append(x)
+                tg.append(make_targets(b, classes, input_size, input_size))
+            targets = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
+            out = model(torch.stack(xs))
+            loss, last = detection_loss(out, targets)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            bar.update(1)
+            if step % 20 == 0:
+                bar.set_postfix(loss=f"{loss.item():.3f}")
+    model.eval()
+    stats = {"steps": steps, "batch": batch, "lr": lr, "frames": len(data),
+             "wall_s": round(time.perf_counter() - t0, 1), "final_loss": last}
+    log.info("detector trained", extra=stats)
+    return model, stats
+
+
+@torch.no_grad()
+def sample_gt_features(detector: Detector, sequences: Sequence, input_size: tuple[int, int],
+                       jitter: int = 4, seed: int = 0, progress: bool = True) -> list[list[tuple]]:
+    """Per sequence, per non-dropped frame: (frame index, ids, raw features (J, N, C)), with
+    J = 1 + ``jitter`` samples (exact centre first, then centres moved by up to 10% of the box)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    n_frames = sum(len(getattr(s, "frames", s)) for s in sequences)
+    with _progress(n_frames, "sample features", progress) as bar:
+        for seq in sequences:
+            rows = []
+            for idx, f in enumerate(getattr(seq, "frames", seq)):
+                bar.update(1)
+                if f.image is None:
+                    continue
+                boxes, _, ids = gt_arrays(f)
+                if len(ids) == 0:
+                    rows.append((idx, ids, torch.zeros(1 + jitter, 0, 1)))
+                    continue
+                sx, sy = input_size[0] / f.image.shape[1], input_size[1] / f.image.shape[0]
+                feats = detector(preprocess(f.image, input_size))["features"]
+                cx = (boxes[:, 0] + boxes[:, 2] / 2) * sx
+                cy = (boxes[:, 1] + boxes[:, 3] / 2) * sy
+                samples = []
+                for j in range(1 + jitter):
+                    dx = 0 if j == 0 else rng.uniform(-0.1, 0.1, len(ids)) * boxes[:, 2] * sx
+                    dy = 0 if j == 0 else rng.uniform(-0.1, 0.1, len(ids)) * boxes[:, 3] * sy
+                    c = torch.from_numpy(np.stack([cx + dx, cy + dy], 1).astype(np.float32))
+                    samples.append(DAN.sample(feats, c, input_size))
+                rows.append((idx, ids, torch.stack(samples)))
+            out.append(rows)
+    return out
+
+
+def train_dan(detector: Detector, sequences: Sequence, steps: int = 1500, pairs: int = 8,
+              max_gap: int = 6, input_size: tuple[int, int] = (320, 240), lr: float = 2e-3,
+              seed: int = 0, model: DAN | None = None, progress: bool = True) -> tuple[DAN, dict]:
+    """Train the DAN head on frame pairs 1..``max_gap`` frames apart (backbone frozen)."""
+    rng = random.Random(seed)
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    detector.eval()
+    table = [rows for rows in sample_gt_features(detector, sequences, input_size, seed=seed,
+                                                 progress=progress) if len(rows) > 1]
+    if not table:
+        raise ValueError("no sequence with two usable frames to train the DAN on")
+    model = model or DAN(detector.backbone.channels)
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / steps)))
+    last: dict[str, float] = {}
+    with _progress(steps, "train dan", progress) as bar:
+        for step in range(steps):
+            losses, parts = [], []
+            for _ in range(pairs):
+                rows = table[rng.randrange(len(table))]
+                i = rng.randrange(len(rows) - 1)
+                # pairs up to max_gap frames apart in the original sequence
+                js = [j for j in range(i + 1, len(rows)) if rows[j][0] - rows[i][0] <= max_gap]
+                if not js:
+                    continue
+                j = rng.choice(js)
+                (_, ids1, r1), (_, ids2, r2) = rows[i], rows[j]
+                if len(ids1) == 0 and len(ids2) == 0:
+                    continue
+                f1, f2 = (model.embed(r[rng.randrange(r.shape[0])]) if len(ids)
+                          else torch.zeros(0, model.feat_dim) for ids, r in ((ids1, r1), (ids2, r2)))
+                target = torch.from_numpy(match_matrix(ids1, ids2))
+                loss, part = dan_loss(model, f1, f2, target)
+                losses.append(loss)
+                parts.append(part)
+            if not losses:
+                continue
+            loss = torch.stack(losses).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            last = {k: float(np.mean([p[k] for p in parts])) for k in parts[0]}
+            bar.update(1)
+            if step % 50 == 0:
+                bar.set_postfix(loss=f"{loss.item():.3f}")
+    model.eval()
+    stats = {"steps": steps, "pairs_per_step": pairs, "max_gap": max_gap, "lr": lr,
+             "sequences": len(table), "wall_s": round(time.perf_counter() - t0, 1),
+             "final_loss": last}
+    log.info("dan trained", extra=stats)
+    return model, stats
+
+
+@torch.inference_mode()
+def evaluate_detector(detector: Detector, sequences: Sequence, input_size: tuple[int, int],
+                      threshold: float = 0.3, iou_threshold: float = 0.5) -> dict[str, float]:
+    """Greedy IoU matching of detections to ground truth: precision, recall, class accuracy
+    (over matched detections) and counts."""
+    from models.sort import iou
+
+    tp = fp = fn = correct = 0
+    for f in _frames(sequences):
+        boxes, classes, _ = gt_arrays(f)
+        det = decode(detector(preprocess(f.image, input_size)),
+                     [(f.image.shape[1], f.image.shape[0])], input_size, threshold)[0]
+        ov = iou(det.boxes, boxes)
+        used: set[int] = set()
+        for i in np.argsort(-det.scores):
+            cand = [k for k in np.argsort(-ov[i]) if k not in used and ov[i, k] >= iou_threshold]
+            if not cand:
+                fp += 1
+                continue
+            j = int(cand[0])
+            used.add(j)
+            tp += 1
+            correct += int(det.classes[i] == classes[j])
+        fn += len(boxes) - len(used)
+    return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
+            "class_accuracy": correct / max(tp, 1), "tp": tp, "fp": fp, "fn": fn}
