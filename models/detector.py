@@ -69,6 +69,7 @@ class Detector(nn.Module):
     def __init__(self, widths: tuple[int, int, int, int] = (16, 32, 64, 64), neck: int = 32) -> None:
         super().__init__()
         self.widths = tuple(widths)
+        self.neck = neck
         self.backbone = Backbone(self.widths)
         c2, c3, c4 = self.backbone.channels
         self.lat4, self.lat3, self.lat2 = (nn.Conv2d(c, neck, 1) for c in (c4, c3, c2))
