@@ -1,0 +1,231 @@
+"""The paper's Double-DQN coverage policy (section IV-B/C): network, shipped weights, Policy.
+
+Network (``QNet``): two convolutional branches, one for the agent's precise local window
+and one for its centred global map, flattened, concatenated and passed through fully
+connected layers to the four Q-values (up, down, left, right). The global branch comes in
+the paper's three variants, chosen by name:
+
+* ``avg``      the global map *input* is averaged over k x k blocks, stride k (the shared
+               observation builder does it: ``ObservationSpec(downsample=k)``);
+* ``maxpool``  full-resolution input, k x k max-pool (stride k) on the *output* of the first
+               global conv layer;
+* ``none``     full-resolution input, no downsampling.
+
+The observation comes only from :mod:`companion.world.observation`; ``NetConfig``
+says which ``ObservationSpec`` a network reads. A network built with ``extent=E``
+sees every grid up to E x E (the centred map is always 2E - 1 wide) and any number of
+agents and points, since the maps hold counts.
+
+``load_policy(name_or_path)`` returns a :class:`DDQNPolicy` (the shared Policy interface
+of the baselines): ``reset(batch)`` then ``act(batch)`` gives greedy actions for agent
+``batch.turn`` in every episode of a :class:`~companion.world.core.CoverageBatch`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from companion.errors import UsageError
+from companion.world.core import CoverageBatch
+from companion.world.observation import ObservationSpec, observe
+
+VARIANTS: tuple[str, ...] = ("avg", "maxpool", "none")
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Architecture and observation of one Q-network.
+
+    ``rows`` x ``cols`` is the grid the network was built for; with ``extent`` set it
+    serves every grid up to ``extent`` x ``extent`` instead.
+    """
+
+    rows: int
+    cols: int
+    variant: str = "avg"
+    k: int = 2
+    local_size: int = 5
+    extent: int | None = None
+    turn_channel: bool = False
+    width: int = 32
+    global_width: int = 16
+    hidden: int = 256
+    dueling: bool = True
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise UsageError(f"unknown network variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if self.k < 1:
+            raise UsageError(f"downsample factor k must be >= 1, got {self.k}")
+
+    @property
+    def obs_spec(self) -> ObservationSpec:
+        """The observation this network reads (only ``avg`` downsamples the input)."""
+        return ObservationSpec(
+            local_size=self.local_size,
+            downsample=self.k if self.variant == "avg" else 1,
+            extent=self.extent,
+            turn_channel=self.turn_channel,
+        )
+
+    @property
+    def canvas(self) -> tuple[int, int]:
+        """The grid size that fixes the input shapes (extent x extent when set)."""
+        return (self.extent, self.extent) if self.extent is not None else (self.rows, self.cols)
+
+    def serves(self, rows: int, cols: int) -> bool:
+        """Whether a rows x cols grid fits this network's input."""
+        if self.extent is not None:
+            return rows <= self.extent and cols <= self.extent
+        return (rows, cols) == (self.rows, self.cols)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NetConfig:
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def _conv(c_in: int, c_out: int) -> list[nn.Module]:
+    return [nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU()]
+
+
+class QNet(nn.Module):
+    """Local branch + global branch -> concatenation -> MLP -> 4 Q-values."""
+
+    def __init__(self, cfg: NetConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        (c, ls, _), (_, gh, gw) = cfg.obs_spec.shapes(*cfg.canvas)
+        w, gwd = cfg.width, cfg.global_width
+        self.local = nn.Sequential(*_conv(c, w), *_conv(w, w), nn.Flatten())
+        glob: list[nn.Module] = _conv(c, gwd)
+        if cfg.variant == "maxpool" and cfg.k > 1:
+            glob.append(nn.MaxPool2d(cfg.k, cfg.k, ceil_mode=True))
+            gh, gw = -(-gh // cfg.k), -(-gw // cfg.k)
+        glob += [*_conv(gwd, gwd), nn.Flatten()]
+        self.glob = nn.Sequential(*glob)
+        n_in = w * ls * ls + gwd * gh * gw
+        self.trunk = nn.Sequential(nn.Linear(n_in, cfg.hidden), nn.ReLU())
+        self.adv = nn.Linear(cfg.hidden, 4)
+        self.value = nn.Linear(cfg.hidden, 1) if cfg.dueling else None
+
+    def forward(self, local: torch.Tensor, glob: torch.Tensor) -> torch.Tensor:
+        h = self.trunk(torch.cat([self.local(local), self.glob(glob)], dim=1))
+        adv = self.adv(h)
+        if self.value is None:
+            return adv
+        return self.value(h) + adv - adv.mean(dim=1, keepdim=True)
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    """``auto`` = the GPU when one is present, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(name)
+    except RuntimeError as exc:
+        raise UsageError(f"unknown device {name!r}") from exc
+
+
+class DDQNPolicy:
+    """Greedy policy of a trained Q-network, for agent ``batch.turn`` in every episode.
+
+    Works on any state the rules allow (finished episodes get an arbitrary action), so the
+    live planner may call it on a one-episode batch built from the shared map.
+    """
+
+    def __init__(self, net: QNet, name: str = "ddqn", device: str | torch.device = "cpu") -> None:
+        self.name = name
+        self.cfg = net.cfg
+        self.obs_spec = net.cfg.obs_spec
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
+
+    def reset(self, batch: CoverageBatch) -> None:
+        """Check that the batch's grid fits the network (the policy keeps no episode state)."""
+        rows, cols = batch.spec.rows, batch.spec.cols
+        if not self.cfg.serves(rows, cols):
+            served = (
+                f"grids up to {self.cfg.extent} x {self.cfg.extent}"
+                if self.cfg.extent is not None
+                else f"{self.cfg.rows} x {self.cfg.cols} grids only"
+            )
+            raise UsageError(f"policy {self.name} serves {served}, not {rows} x {cols}")
+
+    def q_values(self, batch: CoverageBatch) -> np.ndarray:
+        """(B, 4) Q-values of the agent whose turn it is."""
+        local, glob = observe(batch, self.obs_spec)
+        with torch.inference_mode():
+            q = self.net(torch.from_numpy(local).to(self.device), torch.from_numpy(glob).to(self.device))
+        return q.float().cpu().numpy()
+
+    def act(self, batch: CoverageBatch) -> np.ndarray:
+        """(B,) greedy actions (0..3) for agent ``batch.turn`` in every episode."""
+        return self.q_values(batch).argmax(axis=1).astype(np.int64)
+
+
+# ------------------------------------------------------------------------ files
+def save_model(net: QNet, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
+    """Write ``path`` (.pt: config + weights) and, with metadata, ``path`` .json beside it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    torch.save({"config": asdict(net.cfg), "state_dict": state}, path)
+    if metadata is not None:
+        meta = {"config": asdict(net.cfg), **metadata}
+        path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
+    return path
+
+
+def resolve(name_or_path: str) -> Path:
+    """A model file: an existing path, or a shipped name (``10x10`` or ``ddqn_10x10``)."""
+    p = Path(name_or_path)
+    if p.suffix == ".pt" and p.is_file():
+        return p
+    for cand in (
+        p.with_suffix(".pt") if p.suffix != ".pt" else p,
+        WEIGHTS_DIR / f"{name_or_path}.pt",
+        WEIGHTS_DIR / f"ddqn_{name_or_path}.pt",
+    ):
+        if cand.is_file():
+            return cand
+    shipped = ", ".join(sorted(q.stem.removeprefix("ddqn_") for q in WEIGHTS_DIR.glob("ddqn_*.pt")))
+    raise UsageError(f"no DDQN model {name_or_path!r} (shipped: {shipped or 'none'})")
+
+
+def load_net(name_or_path: str, device: str | torch.device = "cpu") -> QNet:
+    """The Q-network stored in a model file (see :func:`resolve`)."""
+    path = resolve(name_or_path)
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        net = QNet(NetConfig.from_dict(blob["config"]))
+        net.load_state_dict(blob["state_dict"])
+    except (RuntimeError, KeyError, TypeError, ValueError, OSError) as exc:
+        raise UsageError(f"{path} is not a DDQN model file: {exc}") from exc
+    return net.to(device).eval()
+
+
+def load_metadata(name_or_path: str) -> dict[str, Any]:
+    """The JSON metadata beside a model file ({} when there is none)."""
+    meta = resolve(name_or_path).with_suffix(".json")
+    return json.loads(meta.read_text()) if meta.is_file() else {}
+
+
+def load_policy(name_or_path: str, device: str = "cpu") -> DDQNPolicy:
+    """A shipped model by name (``10x10``, ``ddqn_10x10``, ``any32``) or a .pt path, as a Policy."""
+    net = load_net(name_or_path, device)
+    stem = resolve(name_or_path).stem
+    return DDQNPolicy(net, name=f"ddqn:{stem.removeprefix('ddqn_')}", device=device)
+
+
+def shipped_models() -> list[str]:
+    """Names of the models in models/weights/."""
+    return sorted(p.stem.removeprefix("ddqn_") for p in WEIGHTS_DIR.glob("ddqn_*.pt"))

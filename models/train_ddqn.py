@@ -1,0 +1,698 @@
+"""Double-DQN training of the shared coverage policy (paper IV-B/C), CleanRL style, one file.
+
+* Batched episodes: ``num_envs`` episodes per world stepped together in numpy
+  (:class:`~companion.world.core.CoverageBatch`); agents move in turn order and every
+  agent's move is decided by the same network from its own observation.
+* Per-agent experiences (eq. 2): ``(s_d(t), a_d(t), r, s_d(t+1))``. Agent d's reward r is
+  the system reward of one full time step counted from its own move: the moves of agents
+  d .. A-1 in step t and 0 .. d-1 in step t+1 (for agent 0 exactly the paper's r(t)).
+  It is terminal when every point got visited in that window; a transition cut by the
+  step limit (truncation) is dropped rather than bootstrapped on a missing state.
+* Uniform experience replay; Double-DQN target (eq. 5): the online network picks
+  argmax a', the target network evaluates it; squared loss (eq. 4, ``--loss huber`` as an
+  option). The target is cloned every ``target_every`` gradient steps (``tau < 1``: soft
+  updates every step instead).
+* Exploration: epsilon-greedy (linear schedule) or softmax (linear temperature schedule).
+* Heuristic guidance (the paper's future work): ``--guide POLICY`` takes the guide's
+  action with probability ``guide_start`` annealed to 0 over ``guide_fraction`` of the
+  run; ``--demos N`` prefills a separate demonstration buffer with N guide episodes that
+  makes up ``demo_fraction`` of every batch, with an optional DQfD large-margin term
+  (``--margin``, 0 = plain Double DQN). Guides: the baselines (``greedy``, ``insertion``,
+  ``bottleneck``) and ``optimum`` (follows the exact optimum's routes).
+* Periodic evaluation on a fixed held-out instance set (greedy policy; ratio of mean
+  completion to the mean exact optimum, or to the best lower bound when the optimum is
+  out of reach), one JSON line per evaluation in ``<out>/evals.jsonl``.
+* ``<out>/checkpoint.pt`` holds everything (networks, optimiser, replay, episode state,
+  RNG states, counters): ``--resume`` continues exactly where it stopped. Ctrl-C (or
+  ``--time-limit``) saves a checkpoint and stops cleanly; the best evaluated network is
+  exported to ``--save`` with JSON metadata.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import math
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from companion.errors import UsageError
+from companion.world.core import DELTAS, CoverageBatch, WorldSpec, random_instances
+from companion.world.observation import ObservationSpec, observe
+from models.ddqn import DDQNPolicy, NetConfig, QNet, pick_device, save_model
+
+log = logging.getLogger("models.train_ddqn")
+
+OPTIMUM_MAX_POINTS = 8  # exact optimum as the reference / teacher up to this many points
+
+
+@dataclass
+class Args:
+    """Every option of a training run (the CLI exposes each as ``--name``)."""
+
+    world: list[str] = field(default_factory=lambda: ["10x10:5:5"])  # ROWSxCOLS:AGENTS:POINTS, repeatable
+    variant: str = "avg"  # global branch: avg | maxpool | none
+    k: int = 2  # downsampling filter size and stride
+    local_size: int = 5
+    extent: int | None = None  # fixed global map extent (one model for every grid up to extent)
+    turn_channel: bool = False  # add the "pending" channel (agents yet to move this step)
+    width: int = 32
+    global_width: int = 16
+    hidden: int = 256
+    dueling: bool = True
+    seed: int = 0
+    total_steps: int = 300_000  # per-agent experiences to collect
+    time_limit: float = 0.0  # seconds of wall time (0 = none); stops cleanly with a checkpoint
+    num_envs: int = 128  # episodes per world stepped together
+    buffer_size: int = 100_000
+    batch_size: int = 256
+    learning_starts: int = 5_000
+    train_every: int = 1  # gradient steps after every `train_every` batched moves
+    gamma: float = 0.95
+    lr: float = 5e-4
+    loss: str = "mse"  # mse (eq. 4) | huber
+    target_every: int = 250  # gradient steps between target clones (tau = 1)
+    tau: float = 1.0  # < 1: soft target update every gradient step
+    exploration: str = "epsilon"  # epsilon | softmax
+    eps_start: float = 1.0
+    eps_end: float = 0.02
+    eps_fraction: float = 0.3
+    temp_start: float = 1.0
+    temp_end: float = 0.01
+    guide: str | None = None  # greedy | insertion | bottleneck | optimum
+    guide_start: float = 0.0
+    guide_fraction: float = 0.3
+    demos: int = 0  # guide episodes prefilled into the demonstration buffer
+    demo_fraction: float = 0.25
+    margin: float = 0.0  # DQfD large-margin weight on demonstrations (0 = plain DDQN)
+    eval_every: int = 20_000  # experiences between evaluations
+    eval_instances: int = 200
+    eval_seed: int = 20261213
+    eval_world: str | None = None  # default: the first training world
+    out: str = "runs/ddqn"
+    save: str | None = None  # export the best network here (.pt + .json)
+    resume: bool = False
+    device: str = "auto"
+    threads: int = 1
+
+
+def parse_world(text: str) -> WorldSpec:
+    """``10x10:5:5`` -> WorldSpec(10, 10, 5 agents, 5 points)."""
+    try:
+        grid, a, p = text.split(":")
+        r, c = grid.lower().split("x")
+        return WorldSpec(int(r), int(c), int(a), int(p))
+    except ValueError as exc:
+        raise UsageError(f"bad world {text!r}: expected ROWSxCOLS:AGENTS:POINTS, e.g. 10x10:5:5 ({exc})") from exc
+
+
+def net_config(args: Args) -> NetConfig:
+    worlds = [parse_world(w) for w in args.world]
+    first = worlds[0]
+    if args.extent is None and len({(w.rows, w.cols) for w in worlds}) > 1:
+        raise UsageError("several grid sizes need a fixed --extent")
+    cfg = NetConfig(
+        first.rows, first.cols, args.variant, args.k, args.local_size, args.extent, args.turn_channel,
+        args.width, args.global_width, args.hidden, args.dueling,
+    )
+    for w in worlds:
+        if not cfg.serves(w.rows, w.cols):
+            raise UsageError(f"world {w.rows}x{w.cols} exceeds --extent {args.extent}")
+    return cfg
+
+
+# ------------------------------------------------------------------ references
+def references(agents: np.ndarray, points: np.ndarray, spec: WorldSpec) -> tuple[np.ndarray, np.ndarray, str]:
+    """Per-instance (reference, max-min bound, kind): the exact optimum when tractable
+    (at most OPTIMUM_MAX_POINTS points), else the best lower bound we can afford."""
+    from companion.world import bounds, optimum
+
+    maxmin = bounds.maxmin_bound(spec.rows, spec.cols, agents, points)
+    if spec.n_points <= OPTIMUM_MAX_POINTS:
+        return optimum.optimal_times(spec.rows, spec.cols, agents, points), maxmin, "optimum"
+    k = 3 if spec.n_points <= 20 else 2
+    return np.maximum(maxmin, bounds.subset_bound(spec.rows, spec.cols, agents, points, k=k)), maxmin, f"bound(k={k})"
+
+
+class OptimalTeacher:
+    """Guide that plays the exact optimum from the current state (small instances).
+
+    For agent d's turn it tries the four moves and keeps the one after which the optimal
+    completion of what is left is smallest: the agents still to move in this step get
+    one move of credit. Ties go to the move that leaves the least total distance from the
+    unvisited points to their nearest agents, then to the lowest action index.
+    """
+
+    name = "optimum"
+
+    def reset(self, batch: CoverageBatch) -> None:
+        if batch.spec.n_points > OPTIMUM_MAX_POINTS:
+            raise UsageError(f"the optimum guide handles at most {OPTIMUM_MAX_POINTS} points")
+
+    def act(self, batch: CoverageBatch) -> np.ndarray:
+        from companion.world.optimum import cell_distances, optimal_times_from_distances
+
+        s, d = batch.spec, batch.turn
+        n, a, p = batch.size, s.n_agents, s.n_points
+        cand = batch.agents[:, None, d] + DELTAS[None, :, :]  # (B, 4, 2)
+        off = (cand[..., 0] < 0) | (cand[..., 0] >= s.rows) | (cand[..., 1] < 0) | (cand[..., 1] >= s.cols)
+        cand = np.where(off[..., None], batch.agents[:, None, d], cand)
+        agents = np.repeat(batch.agents[:, None], 4, axis=1).copy()  # (B, 4, A, 2)
+        agents[:, :, d] = cand
+        pts = np.repeat(batch.points[:, None], 4, axis=1)
+        hit = (pts == cand[:, :, None, :]).all(-1)  # (B, 4, P)
+        left = ~(batch.visited[:, None] | hit)  # unvisited after the move
+        # a visited point is moved onto the mover: it then costs nothing on its route
+        pts = np.where(left[..., None], pts, cand[:, :, None, :]).reshape(n * 4, p, 2)
+        d0 = cell_distances(s.rows, s.cols, agents.reshape(n * 4, a, 2), pts)
+        d0 = np.maximum(d0 - (np.arange(a) > d)[None, :, None], 0)  # agents still to move this step
+        dpp = cell_distances(s.rows, s.cols, pts, pts)
+        big = 4 * (s.rows + s.cols) * p
+        lf = left.reshape(n * 4, p)
+        t = optimal_times_from_distances(d0, dpp).reshape(n, 4)
+        near = np.where(lf, np.abs(agents.reshape(n * 4, a, 1, 2) - pts[:, None]).sum(-1).min(1), 0)
+        score = t * big + near.sum(1).reshape(n, 4) + off * big * big
+        return score.argmin(1).astype(np.int64)
+
+
+def make_guide(name: str) -> Any:
+    """A guide policy (the shared Policy interface): ``optimum`` or a baseline name."""
+    if name == "optimum":
+        return OptimalTeacher()
+    from companion.world.policies import make_policy
+
+    return make_policy(name)
+
+
+# ---------------------------------------------------------------------- replay
+class Replay:
+    """Uniform experience replay in numpy (observations stored as float16: the maps hold
+    small counts and k x k averages, which float16 keeps exactly)."""
+
+    def __init__(self, capacity: int, local_shape: tuple[int, ...], global_shape: tuple[int, ...]) -> None:
+        self.capacity, self.pos, self.full = capacity, 0, False
+        self.data = {
+            "local": np.zeros((capacity, *local_shape), np.float16),
+            "glob": np.zeros((capacity, *global_shape), np.float16),
+            "next_local": np.zeros((capacity, *local_shape), np.float16),
+            "next_glob": np.zeros((capacity, *global_shape), np.float16),
+            "action": np.zeros(capacity, np.int64),
+            "reward": np.zeros(capacity, np.float32),
+            "done": np.zeros(capacity, np.float32),
+        }
+
+    def __len__(self) -> int:
+        return self.capacity if self.full else self.pos
+
+    def add(self, tr: dict[str, np.ndarray]) -> None:
+        n = len(tr["action"])
+        idx = (self.pos + np.arange(n)) % self.capacity
+        for k, v in tr.items():
+            self.data[k][idx] = v
+        self.full |= self.pos + n >= self.capacity
+        self.pos = int((self.pos + n) % self.capacity)
+
+    def sample(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        idx = rng.integers(0, len(self), n)
+        return {k: v[idx] for k, v in self.data.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"pos": self.pos, "full": self.full, "data": self.data}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.pos, self.full, self.data = s["pos"], s["full"], s["data"]
+
+
+# --------------------------------------------------------------------- rollout
+class Rollout:
+    """``n`` episodes of one world, turned into per-agent experiences as agents move."""
+
+    STATE = ("agents", "points", "visited", "t", "turn", "terminated", "truncated", "completion", "step_reward")
+
+    def __init__(self, spec: WorldSpec, n: int, obs_spec: ObservationSpec, rng: np.random.Generator) -> None:
+        self.spec, self.obs_spec = spec, obs_spec
+        self.batch = CoverageBatch.random(spec, n, rng)
+        (lc, *_), _ = obs_spec.shapes(spec.rows, spec.cols)
+        ls, gs = obs_spec.shapes(spec.rows, spec.cols)
+        a = spec.n_agents
+        self.p_local = np.zeros((a, n, *ls), np.float32)
+        self.p_glob = np.zeros((a, n, *gs), np.float32)
+        self.p_action = np.zeros((a, n), np.int64)
+        self.p_reward = np.zeros((a, n), np.float32)
+        self.p_valid = np.zeros((a, n), bool)
+        self.bound = self._maxmin()
+
+    def _maxmin(self, mask: np.ndarray | None = None) -> np.ndarray:
+        from companion.world.bounds import maxmin_bound
+
+        b = self.batch
+        agents, points = (b.agents, b.points) if mask is None else (b.agents[mask], b.points[mask])
+        return maxmin_bound(self.spec.rows, self.spec.cols, agents, points)
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        return observe(self.batch, self.obs_spec)
+
+    def advance(
+        self, local: np.ndarray, glob: np.ndarray, actions: np.ndarray, rng: np.random.Generator
+    ) -> tuple[list[dict[str, np.ndarray]], list[tuple[int, int]]]:
+        """Move the current agent; return finished experiences and finished episodes
+        as (completion or -1, max-min bound)."""
+        b, d = self.batch, self.batch.turn
+        active = ~b.done
+        out = []
+        m = self.p_valid[d] & active  # agent d's previous experience ends at its new state
+        if m.any():
+            out.append(self._experience(d, m, local[m], glob[m], 0.0))
+        reward = b.move(actions).astype(np.float32)
+        self.p_reward += reward[None, :]
+        self.p_local[d], self.p_glob[d] = local, glob
+        self.p_action[d], self.p_reward[d], self.p_valid[d] = actions, reward, active
+        ended = active & b.terminated
+        if ended.any():
+            for e in range(self.spec.n_agents):
+                me = self.p_valid[e] & ended
+                if me.any():
+                    out.append(self._experience(e, me, self.p_local[e][me], self.p_glob[e][me], 1.0))
+            self.p_valid[:, ended] = False
+        episodes: list[tuple[int, int]] = []
+        if b.turn == 0 and b.done.any():
+            done = b.done.copy()
+            self.p_valid[:, done] = False  # truncated: dropped
+            episodes = list(zip(b.completion[done].tolist(), self.bound[done].tolist(), strict=True))
+            b.reset(done, rng)
+            self.bound[done] = self._maxmin(done)
+        return out, episodes
+
+    def _experience(self, e: int, m: np.ndarray, nl: np.ndarray, ng: np.ndarray, done: float) -> dict[str, np.ndarray]:
+        return {
+            "local": self.p_local[e][m], "glob": self.p_glob[e][m], "next_local": nl, "next_glob": ng,
+            "action": self.p_action[e][m], "reward": self.p_reward[e][m],
+            "done": np.full(int(m.sum()), done, np.float32),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        s = {k: copy.deepcopy(getattr(self.batch, k)) for k in self.STATE}
+        s.update(p_local=self.p_local, p_glob=self.p_glob, p_action=self.p_action, p_reward=self.p_reward,
+                 p_valid=self.p_valid, bound=self.bound)
+        return s
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        for k in self.STATE:
+            setattr(self.batch, k, s[k])
+        for k in ("p_local", "p_glob", "p_action", "p_reward", "p_valid", "bound"):
+            setattr(self, k, s[k])
+
+
+# -------------------------------------------------------------------- evaluate
+@dataclass
+class EvalSet:
+    spec: WorldSpec
+    agents: np.ndarray
+    points: np.ndarray
+    reference: np.ndarray
+    maxmin: np.ndarray
+    kind: str  # "optimum" or "bound"
+
+    @classmethod
+    def make(cls, spec: WorldSpec, n: int, seed: int) -> EvalSet:
+        agents, points = random_instances(spec, n, np.random.default_rng(seed))
+        ref, maxmin, kind = references(agents, points, spec)
+        return cls(spec, agents, points, np.asarray(ref, float), np.asarray(maxmin, float), kind)
+
+
+def run_policy(policy: Any, ev: EvalSet) -> np.ndarray:
+    """Completion times of ``policy`` on the set (the step limit where unfinished)."""
+    batch = CoverageBatch(ev.spec, ev.agents, ev.points)
+    policy.reset(batch)
+    while not batch.done.all():
+        batch.move(policy.act(batch))
+    return np.where(batch.completion >= 0, batch.completion, ev.spec.step_limit)
+
+
+def evaluate_net(net: QNet, ev: EvalSet, device: torch.device) -> dict[str, float]:
+    """Greedy evaluation: mean completion, its ratio to the mean reference and to max-min."""
+    was_training = net.training
+    comp = run_policy(DDQNPolicy(net, device=device), ev)
+    net.train(was_training)
+    unfinished = float((comp >= ev.spec.step_limit).mean())
+    return {
+        "mean_completion": float(comp.mean()),
+        "mean_reference": float(ev.reference.mean()),
+        "ratio": float(comp.mean() / max(ev.reference.mean(), 1e-9)),
+        "ratio_maxmin": float(comp.mean() / max(ev.maxmin.mean(), 1e-9)),
+        "unfinished": unfinished,
+    }
+
+
+# ----------------------------------------------------------------------- train
+def linear(start: float, end: float, fraction: float, progress: float) -> float:
+    if fraction <= 0:
+        return end
+    return start + (end - start) * min(progress / fraction, 1.0)
+
+
+class Trainer:
+    """Owns every piece of a run's state, so a checkpoint is one ``state_dict``."""
+
+    def __init__(self, args: Args) -> None:
+        if args.variant not in ("avg", "maxpool", "none"):
+            raise UsageError(f"unknown variant {args.variant!r}")
+        if args.exploration not in ("epsilon", "softmax"):
+            raise UsageError(f"unknown exploration {args.exploration!r}: epsilon or softmax")
+        if args.loss not in ("mse", "huber"):
+            raise UsageError(f"unknown loss {args.loss!r}: mse or huber")
+        if (args.demos or args.guide_start > 0) and not args.guide:
+            raise UsageError("--demos and --guide-start need a --guide policy")
+        self.args = args
+        torch.set_num_threads(max(1, args.threads))
+        torch.manual_seed(args.seed)
+        self.rng = np.random.default_rng(args.seed)
+        self.device = pick_device(args.device)
+        self.cfg = net_config(args)
+        self.obs_spec = self.cfg.obs_spec
+        self.worlds = [parse_world(w) for w in args.world]
+        self.net = QNet(self.cfg).to(self.device)
+        self.target = copy.deepcopy(self.net)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=args.lr)
+        ls, gs = self.obs_spec.shapes(*self.cfg.canvas)
+        self.replay = Replay(args.buffer_size, ls, gs)
+        self.demo = Replay(max(1, args.demos * 64 * self.worlds[0].n_agents), ls, gs) if args.demos else None
+        self.rollouts = [Rollout(w, args.num_envs, self.obs_spec, self.rng) for w in self.worlds]
+        self.guide = make_guide(args.guide) if args.guide else None
+        self.eval_spec = parse_world(args.eval_world) if args.eval_world else self.worlds[0]
+        self.evalset = EvalSet.make(self.eval_spec, args.eval_instances, args.eval_seed)
+        self.out = Path(args.out)
+        self.steps = self.grad_steps = self.episodes = self.moves = 0
+        self.wall = 0.0
+        self.next_eval = 0
+        self.best: dict[str, Any] | None = None
+        self.recent: list[float] = []  # completion / max-min of recent training episodes
+        self._stop = False
+
+    # ---------------------------------------------------------------- acting
+    @property
+    def progress(self) -> float:
+        return self.steps / max(self.args.total_steps, 1)
+
+    def epsilon(self) -> float:
+        a = self.args
+        if a.exploration == "softmax":
+            return linear(a.temp_start, a.temp_end, a.eps_fraction, self.progress)
+        return linear(a.eps_start, a.eps_end, a.eps_fraction, self.progress)
+
+    def guide_prob(self) -> float:
+        return linear(self.args.guide_start, 0.0, self.args.guide_fraction, self.progress) if self.guide else 0.0
+
+    def select(self, ro: Rollout, local: np.ndarray, glob: np.ndarray, guide_p: float) -> np.ndarray:
+        n = len(local)
+        with torch.no_grad():
+            q = self.net(torch.from_numpy(local).to(self.device), torch.from_numpy(glob).to(self.device)).cpu().numpy()
+        if self.args.exploration == "softmax":
+            z = q / max(self.epsilon(), 1e-6)
+            p = np.exp(z - z.max(1, keepdims=True))
+            p /= p.sum(1, keepdims=True)
+            actions = (p.cumsum(1) > self.rng.random((n, 1))).argmax(1)
+        else:
+            explore = self.rng.random(n) < self.epsilon()
+            actions = np.where(explore, self.rng.integers(0, 4, n), q.argmax(1))
+        if guide_p > 0:
+            use = self.rng.random(n) < guide_p
+            if use.any():
+                actions = np.where(use, self.guide.act(ro.batch), actions)
+        return actions.astype(np.int64)
+
+    def prefill_demos(self) -> None:
+        """Run the guide alone for ``demos`` episodes per world into the demo buffer."""
+        assert self.demo is not None and self.guide is not None
+        rng = np.random.default_rng(self.args.seed + 1)
+        for w in self.worlds:
+            ro = Rollout(w, min(self.args.num_envs, self.args.demos), self.obs_spec, rng)
+            self.guide.reset(ro.batch)
+            done = 0
+            while done < self.args.demos:
+                local, glob = ro.observe()
+                exps, eps = ro.advance(local, glob, np.asarray(self.guide.act(ro.batch), np.int64), rng)
+                for e in exps:
+                    self.demo.add(e)
+                done += len(eps)
+                if eps:
+                    self.guide.reset(ro.batch)
+        log.info("demonstrations", extra={"guide": self.args.guide, "episodes": self.args.demos, "experiences": len(self.demo)})
+
+    # -------------------------------------------------------------- learning
+    def update(self) -> float:
+        a = self.args
+        n_demo = int(round(a.batch_size * a.demo_fraction)) if self.demo is not None else 0
+        parts = [self.replay.sample(a.batch_size - n_demo, self.rng)]
+        if n_demo:
+            parts.append(self.demo.sample(n_demo, self.rng))
+        b = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(self.device) for k in parts[0]}
+        is_demo = torch.zeros(a.batch_size, dtype=torch.bool, device=self.device)
+        is_demo[a.batch_size - n_demo :] = True
+        q_all = self.net(b["local"].float(), b["glob"].float())
+        q = q_all.gather(1, b["action"][:, None]).squeeze(1)
+        with torch.no_grad():
+            nl, ng = b["next_local"].float(), b["next_glob"].float()
+            a_next = self.net(nl, ng).argmax(1, keepdim=True)  # online picks (eq. 5)
+            q_next = self.target(nl, ng).gather(1, a_next).squeeze(1)  # target evaluates
+            y = b["reward"] + a.gamma * (1.0 - b["done"]) * q_next
+        loss = F.mse_loss(q, y) if a.loss == "mse" else F.smooth_l1_loss(q, y)
+        if a.margin > 0 and n_demo:
+            margins = a.margin * (1.0 - F.one_hot(b["action"], 4).float())
+            jm = ((q_all + margins).max(1).values - q)[is_demo]
+            loss = loss + jm.mean()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), 10.0)
+        self.opt.step()
+        self.grad_steps += 1
+        if a.tau < 1.0:
+            with torch.no_grad():
+                for pt, po in zip(self.target.parameters(), self.net.parameters(), strict=True):
+                    pt.lerp_(po, a.tau)
+        elif self.grad_steps % a.target_every == 0:
+            self.target.load_state_dict(self.net.state_dict())
+        return float(loss)
+
+    # ------------------------------------------------------------ bookkeeping
+    def evaluate(self) -> dict[str, Any]:
+        figs = evaluate_net(self.net, self.evalset, self.device)
+        rec = {
+            "steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
+            "wall_s": round(self.wall, 2), "epsilon": round(self.epsilon(), 4),
+            "reference": self.evalset.kind, **{k: round(v, 5) for k, v in figs.items()},
+        }
+        self.out.mkdir(parents=True, exist_ok=True)
+        with open(self.out / "evals.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if self.best is None or rec["ratio"] < self.best["eval"]["ratio"]:
+            self.best = {"eval": rec, "state": {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}}
+        log.info("evaluation", extra={k: rec[k] for k in ("steps", "episodes", "ratio", "ratio_maxmin")})
+        return rec
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "args": asdict(self.args), "net": self.net.state_dict(), "target": self.target.state_dict(),
+            "opt": self.opt.state_dict(), "replay": self.replay.state_dict(),
+            "demo": self.demo.state_dict() if self.demo is not None else None,
+            "rollouts": [r.state_dict() for r in self.rollouts], "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(), "guide": _guide_state(self.guide),
+            "counters": {"steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
+                         "moves": self.moves, "wall": self.wall, "next_eval": self.next_eval},
+            "best": self.best, "recent": self.recent,
+        }
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.net.load_state_dict(s["net"])
+        self.target.load_state_dict(s["target"])
+        self.opt.load_state_dict(s["opt"])
+        self.replay.load_state_dict(s["replay"])
+        if self.demo is not None and s["demo"] is not None:
+            self.demo.load_state_dict(s["demo"])
+        for r, rs in zip(self.rollouts, s["rollouts"], strict=True):
+            r.load_state_dict(rs)
+        self.rng.bit_generator.state = s["rng"]
+        torch.set_rng_state(s["torch_rng"])
+        if self.guide is not None and s.get("guide") is not None and hasattr(self.guide, "load_state_dict"):
+            self.guide.load_state_dict(s["guide"])
+        for k, v in s["counters"].items():
+            setattr(self, k, v)
+        self.best, self.recent = s["best"], s["recent"]
+
+    def save_checkpoint(self) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / "checkpoint.pt"
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state_dict(), tmp)
+        tmp.replace(path)
+        return path
+
+    def load_checkpoint(self) -> None:
+        path = self.out / "checkpoint.pt"
+        if not path.is_file():
+            raise UsageError(f"--resume: no checkpoint at {path}")
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+        if saved["args"]["world"] != self.args.world or saved["args"]["variant"] != self.args.variant:
+            raise UsageError(f"--resume: {path} belongs to another run (world/variant differ)")
+        self.load_state_dict(saved)
+
+    # ------------------------------------------------------------------ loop
+    def _on_sigint(self, *_: object) -> None:
+        self._stop = True
+
+    def run(self, progress: bool = True) -> dict[str, Any]:
+        """Train until total_steps / time_limit / Ctrl-C; returns a summary."""
+        a = self.args
+        if a.resume:
+            self.load_checkpoint()
+        else:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "evals.jsonl").write_text("")
+            if self.demo is not None:
+                self.prefill_demos()
+        if self.guide is not None:
+            for ro in self.rollouts:
+                self.guide.reset(ro.batch)
+        old = signal.signal(signal.SIGINT, self._on_sigint) if _main_thread() else None
+        bar = tqdm(total=a.total_steps, initial=self.steps, unit="exp", disable=not progress,
+                   file=sys.stderr, dynamic_ncols=True, desc="ddqn")
+        t_start, wall0, last_eval = time.monotonic(), self.wall, None
+        interrupted = False
+        try:
+            while self.steps < a.total_steps and not self._stop:
+                if a.time_limit and self.wall >= a.time_limit:
+                    break
+                if self.steps >= self.next_eval:
+                    last_eval = self.evaluate()
+                    self.next_eval += a.eval_every
+                g = self.guide_prob()
+                n_new = 0
+                for ro in self.rollouts:
+                    local, glob = ro.observe()
+                    actions = self.select(ro, local, glob, g)
+                    exps, eps = ro.advance(local, glob, actions, self.rng)
+                    for e in exps:
+                        self.replay.add(e)
+                        n_new += len(e["action"])
+                    if eps and self.guide is not None:
+                        self.guide.reset(ro.batch)
+                    for comp, bound in eps:
+                        self.episodes += 1
+                        if comp >= 0 and bound > 0:
+                            self.recent.append(comp / bound)
+                self.recent = self.recent[-500:]
+                self.steps += n_new
+                self.moves += 1
+                if self.steps >= a.learning_starts and len(self.replay) >= a.batch_size and self.moves % a.train_every == 0:
+                    self.update()
+                self.wall = wall0 + time.monotonic() - t_start
+                bar.update(n_new)
+                if self.moves % 20 == 0:
+                    bar.set_postfix(
+                        ep=self.episodes, sps=f"{(self.steps - bar.initial) / max(time.monotonic() - t_start, 1e-9):.0f}",
+                        vs_maxmin=f"{np.mean(self.recent):.2f}" if self.recent else "-",
+                        eval=f"{last_eval['ratio']:.3f}" if last_eval else "-", eps=f"{self.epsilon():.3f}",
+                        refresh=False,
+                    )
+        finally:
+            bar.close()
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
+        interrupted = self._stop
+        final = self.evaluate()
+        self.next_eval = self.steps + a.eval_every
+        ckpt = self.save_checkpoint()
+        summary = {"steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
+                   "wall_s": round(self.wall, 1), "final": final, "best": self.best["eval"] if self.best else None,
+                   "interrupted": interrupted, "checkpoint": str(ckpt)}
+        if a.save:
+            self.export(a.save)
+            summary["saved"] = a.save
+        return summary
+
+    def export(self, path: str) -> Path:
+        """Write the best evaluated network with its metadata (.json)."""
+        net = QNet(self.cfg)
+        net.load_state_dict(self.best["state"] if self.best else self.net.state_dict())
+        meta = {
+            "worlds": self.args.world, "variant": self.cfg.variant, "seed": self.args.seed,
+            "training": {"experiences": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
+                         "wall_s": round(self.wall, 1), "best_at": self.best["eval"] if self.best else None,
+                         "threads": self.args.threads, "device": str(self.device)},
+            "evaluation_during_training": {"world": self.eval_spec.__dict__, "instances": self.args.eval_instances,
+                                           "seed": self.args.eval_seed, "reference": self.evalset.kind},
+            "command": "swarm-companion train policy " + " ".join(sys.argv[3:]) if _cli_invoked() else " ".join(sys.argv),
+            "args": asdict(self.args),
+        }
+        return save_model(net, path, meta)
+
+
+def _guide_state(guide: Any) -> Any:
+    return guide.state_dict() if guide is not None and hasattr(guide, "state_dict") else None
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _cli_invoked() -> bool:
+    return len(sys.argv) >= 3 and sys.argv[1:3] == ["train", "policy"]
+
+
+# ------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """One ``--name`` per Args field (booleans as --name / --no-name)."""
+    defaults = Args()
+    for f in fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        default = getattr(defaults, f.name)
+        if f.name == "world":
+            parser.add_argument(flag, action="append", default=None, metavar="RxC:A:P",
+                                help="training world, repeatable (default 10x10:5:5)")
+        elif isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+        else:
+            kind = {"extent": int, "guide": str, "save": str, "eval_world": str}.get(f.name, type(default))
+            parser.add_argument(flag, type=kind, default=default, help=f"(default {default})")
+
+
+def args_from_namespace(ns: argparse.Namespace) -> Args:
+    values = {f.name: getattr(ns, f.name) for f in fields(Args) if hasattr(ns, f.name)}
+    if values.get("world") is None:
+        values.pop("world", None)
+    return Args(**values)
+
+
+def train(args: Args, progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) one training; returns its summary."""
+    for name in ("total_steps", "num_envs", "buffer_size", "batch_size", "eval_instances", "target_every", "train_every"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1")
+    if not math.isfinite(args.gamma) or not 0 <= args.gamma < 1:
+        raise UsageError("--gamma must be in [0, 1)")
+    return Trainer(args).run(progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    summary = train(args_from_namespace(parser.parse_args(argv)))
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
