@@ -1,0 +1,119 @@
+"""Operator side of the bus: mission commands out, drone status reports in.
+
+Commands (START with the mission TOML, up to 64 KiB; ABORT with rtl/land/hold) are signed
+with the operator key (keyring id ``operator``) and published with QoS 1 on
+``swarm/<mission>/ops/command``; drones accept them only with a valid operator MAC.
+Status reports are signed by each drone and verified here with the drones' keys.
+
+>>> async with OperatorClient(BusConfig(port=1883)) as op:      # doctest: +SKIP
+...     await op.start(open("mission.toml").read())
+...     async for report in op.status(): print(report)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import tomllib
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+from companion.bus.clock import HybridClock, to_s
+from companion.bus.codec import ABORT_ACTIONS, MAX_MISSION_BYTES, Command, Kind, Status
+from companion.bus.config import BusConfig
+from companion.bus.security import OPERATOR, Counters, Rejected, Sealer, Verifier
+from companion.bus.sync import Outgoing, command_topic, drone_topic, parse_topic
+from companion.bus.transport import Connection
+from companion.errors import MissionError, UsageError
+
+log = logging.getLogger("companion.bus")
+
+
+@dataclass(frozen=True)
+class StatusReport:
+    """A verified status report from one drone (stamp: the drone's clock, float seconds)."""
+
+    drone: str
+    stamp: float
+    status: Status
+
+
+def check_mission_text(text: str) -> None:
+    """UsageError unless `text` is TOML within the 64 KiB limit."""
+    size = len(text.encode())
+    if size > MAX_MISSION_BYTES:
+        raise UsageError(f"mission document is {size} bytes; the limit is {MAX_MISSION_BYTES}")
+    try:
+        tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"mission document is not valid TOML: {exc}") from exc
+
+
+class OperatorClient(Connection):
+    """Publishes operator commands and streams drone status reports."""
+
+    def __init__(self, cfg: BusConfig, ident: str = OPERATOR) -> None:
+        super().__init__(cfg, f"{cfg.mission}-{ident}-{int(time.time() * 1000) % 10**8}")
+        keys = cfg.keys()
+        self.clock = HybridClock(max_skew_s=cfg.max_skew_s)
+        self.sealer = Sealer(OPERATOR, keys, cfg.prefix, self.clock)
+        self.verifier = Verifier(keys, cfg.prefix, self.clock, cfg.max_payload)
+        self.online: dict[str, bool] = {}  # presence of every drone heard of
+        self.latest: dict[str, StatusReport] = {}
+        self._reports: asyncio.Queue[StatusReport] = asyncio.Queue()
+
+    @property
+    def counters(self) -> Counters:
+        """Incoming payload counters."""
+        return self.verifier.counters
+
+    def subscriptions(self) -> list[tuple[str, int]]:
+        p = self.cfg.prefix
+        return [(drone_topic(p, "+", "status"), 1), (drone_topic(p, "+", "presence"), 1)]
+
+    def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
+        where = parse_topic(self.cfg.prefix, topic)
+        if where is None or where[1] not in ("status", "presence") or where[0] == OPERATOR:
+            self.counters.received += 1
+            self.counters.reject("wrong_topic")
+            return
+        kinds = (Kind.STATUS,) if where[1] == "status" else (Kind.BIRTH, Kind.WILL)
+        try:
+            head, body = self.verifier.open(payload, where[0], kinds, retained)
+        except Rejected:
+            return
+        self.verifier.accept()
+        if head.kind == Kind.STATUS:
+            report = StatusReport(head.sender, to_s(head.stamp_us), body)
+            self.latest[head.sender] = report
+            self._reports.put_nowait(report)
+        else:
+            self.online[head.sender] = head.kind == Kind.BIRTH
+
+    async def _command(self, cmd: Command) -> None:
+        if not await self.wait_connected(self.cfg.connect_timeout_s):
+            raise MissionError(f"cannot reach the broker at {self.cfg.host}:{self.cfg.port}"
+                               f" ({self.last_error or 'timeout'})")
+        frame = self.sealer.seal(Kind.COMMAND, cmd)
+        out = Outgoing(command_topic(self.cfg.prefix), frame, 1, False, Kind.COMMAND)
+        if await self.publish([out]) != 1:
+            raise MissionError("the command could not be published (link lost)")
+        log.info("command sent", extra={"action": cmd.action, "target": cmd.target or "all"})
+
+    async def start(self, mission_toml: str, drones: str = "") -> None:
+        """Start the mission described by `mission_toml` on every drone (or drone `drones`)."""
+        check_mission_text(mission_toml)
+        await self._command(Command("start", mission=mission_toml, target=drones))
+
+    async def abort(self, action: str = "rtl", drones: str = "") -> None:
+        """Abort: return to launch (rtl), land, or hold position."""
+        if action not in ABORT_ACTIONS:
+            raise UsageError(f"abort action must be one of {', '.join(ABORT_ACTIONS)}, not {action!r}")
+        await self._command(Command("abort", abort_action=action, target=drones))
+
+    async def status(self) -> AsyncIterator[StatusReport]:
+        """Status reports as they arrive (retained ones first), until the client closes."""
+        while True:
+            yield await self._reports.get()
+

@@ -1,0 +1,369 @@
+"""Replicator: the peer-bus protocol of one drone, without any I/O ("sans-IO").
+
+It decides what to send (``tick``, ``resync``, ``poll``) and what to do with what arrives
+(``receive``); transport.py moves the bytes over MQTT, and the benchmark and the tests
+drive many replicators in-process through the very same code.
+
+Precise near, coarse far, deltas instead of maps (scheme "delta"):
+
+* each tick: the drone's own cell and target (STATE, ~46 bytes), plus the entries it
+  added since the last tick (EVENTS), if any;
+* every ``digest_period_s``: a DIGEST, one (found, visited, hash) triple per non-empty
+  k x k block. It is the downsampled global map (``SharedMap.summary``), retained by the
+  broker so a late joiner sees the coarse picture at once, and the anti-entropy check:
+  a peer whose blocks differ answers with a REPAIR of just those blocks (full
+  resolution), after a random delay, and stays quiet if somebody else's repair already
+  carried everything it would have sent;
+* after a (re)connect: BIRTH, STATE and a DIGEST that asks everybody for theirs.
+
+Scheme "naive" (the baseline of the benchmark): a SNAPSHOT of the whole map every tick.
+
+Topics, QoS and retain per kind (``ROUTES``):
+
+=========  ==============================  ===  ======  ===================================
+kind       topic under swarm/<mission>/    QoS  retain  why
+=========  ==============================  ===  ======  ===================================
+STATE      drones/<id>/state               0    yes     superseded each tick; the retained
+                                                        copy places peers for late joiners
+EVENTS     drones/<id>/events              1    no      every delta must arrive; duplicates
+                                                        are harmless (idempotent merge)
+DIGEST     drones/<id>/digest              0    yes     periodic; retained = coarse map for
+                                                        late joiners
+REPAIR     drones/<id>/repair              1    no      answers must arrive
+SNAPSHOT   drones/<id>/snapshot            0    no      naive scheme only
+BIRTH      drones/<id>/presence            1    yes     presence: retained birth...
+WILL       drones/<id>/presence            1    yes     ...replaced by the last will
+STATUS     drones/<id>/status              0    yes     for the operator; latest is enough
+COMMAND    ops/command                     1    no      must arrive; never replayed on boot
+=========  ==============================  ===  ======  ===================================
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from companion.bus.clock import to_s
+from companion.bus.codec import (
+    Body,
+    Digest,
+    Empty,
+    Kind,
+    Records,
+    Snapshot,
+    State,
+    Status,
+    cells_of,
+)
+from companion.bus.config import BusConfig
+from companion.bus.security import OPERATOR, Rejected, Sealer, Verifier
+from companion.bus.shared_map import AgentState, SharedMap
+
+log = logging.getLogger("companion.bus")
+
+ROUTES: dict[Kind, tuple[str, int, bool]] = {
+    Kind.STATE: ("state", 0, True),
+    Kind.EVENTS: ("events", 1, False),
+    Kind.DIGEST: ("digest", 0, True),
+    Kind.REPAIR: ("repair", 1, False),
+    Kind.SNAPSHOT: ("snapshot", 0, False),
+    Kind.BIRTH: ("presence", 1, True),
+    Kind.WILL: ("presence", 1, True),
+    Kind.STATUS: ("status", 0, True),
+}
+LEAF_KINDS: dict[str, tuple[Kind, ...]] = {}
+for _k, (_leaf, _, _) in ROUTES.items():
+    LEAF_KINDS.setdefault(_leaf, ())
+    LEAF_KINDS[_leaf] += (_k,)
+PEER_LEAVES = ("state", "events", "digest", "repair", "presence")
+MAX_RECORDS = 1500  # per frame: ~30 kB, well under max_payload
+
+
+@dataclass
+class Outgoing:
+    """One MQTT publish the transport should make."""
+
+    topic: str
+    payload: bytes
+    qos: int
+    retain: bool
+    kind: Kind
+    records: Records | None = None  # outbox entries to put back if the publish fails
+
+
+@dataclass
+class Inbound:
+    """A frame that passed every check."""
+
+    kind: Kind
+    sender: str
+    body: Body
+    stamp: float
+    changed: bool = False
+
+
+@dataclass
+class _Pending:
+    repair: dict[int, float] = field(default_factory=dict)  # block -> due time
+    digest_due: float | None = None
+
+
+def drone_topic(prefix: str, drone: str, leaf: str) -> str:
+    """swarm/<mission>/drones/<id>/<leaf>."""
+    return f"{prefix}/drones/{drone}/{leaf}"
+
+
+def command_topic(prefix: str) -> str:
+    """swarm/<mission>/ops/command."""
+    return f"{prefix}/ops/command"
+
+
+def parse_topic(prefix: str, topic: str) -> tuple[str | None, str] | None:
+    """(drone id or None for ops, leaf) of a topic under `prefix`, or None."""
+    if not topic.startswith(prefix + "/"):
+        return None
+    parts = topic[len(prefix) + 1 :].split("/")
+    if len(parts) == 3 and parts[0] == "drones":
+        return parts[1], parts[2]
+    if parts == ["ops", "command"]:
+        return OPERATOR, "command"
+    return None
+
+
+class Replicator:
+    """The protocol state machine of drone `me` over its SharedMap."""
+
+    def __init__(self, cfg: BusConfig, me: str, smap: SharedMap,
+                 rng: random.Random | None = None) -> None:
+        if me == OPERATOR:
+            raise ValueError("'operator' is reserved for the operator")
+        self.cfg, self.me, self.smap = cfg, me, smap
+        self.prefix = cfg.prefix
+        keys = cfg.keys()
+        self.sealer = Sealer(me, keys, self.prefix, smap.clock)
+        self.verifier = Verifier(keys, self.prefix, smap.clock, cfg.max_payload)
+        self.counters = self.verifier.counters
+        self.k = cfg.summary_k
+        self.n_blocks = -(-smap.rows // self.k) * -(-smap.cols // self.k)
+        if self.n_blocks > 0xFFFF:
+            raise ValueError("grid too large for the digest at this summary_k")
+        self._rng = rng or random.Random(me)
+        self._pending = _Pending()
+        self._last_digest = -math.inf
+        self._last_state = -math.inf
+        self._now = 0.0
+        self.peer_summaries: dict[str, Digest] = {}
+        self.on_merge: Callable[[Inbound], None] | None = None
+
+    # ---- outgoing -----------------------------------------------------------------------
+    def _out(self, kind: Kind, body: Body, records: Records | None = None,
+             stamp_us: int | None = None) -> Outgoing:
+        leaf, qos, retain = ROUTES[kind]
+        return Outgoing(drone_topic(self.prefix, self.me, leaf),
+                        self.sealer.seal(kind, body, stamp_us), qos, retain, kind, records)
+
+    def subscriptions(self) -> list[tuple[str, int]]:
+        """(topic filter, QoS) to subscribe to."""
+        leaves = PEER_LEAVES + (("snapshot",) if self.cfg.scheme == "naive" else ())
+        return ([(drone_topic(self.prefix, "+", leaf), ROUTES_QOS[leaf]) for leaf in leaves]
+                + [(command_topic(self.prefix), 1)])
+
+    def state(self) -> Outgoing:
+        """Own STATE, stamped now (the stamp also becomes the map entry's LWW stamp)."""
+        own = self.smap.agents.get(self.me)
+        if own is None:
+            raise RuntimeError("no own state yet: call set_agent for this drone first")
+        stamp = self.smap.clock.now_us()
+        self.smap.merge_agent(self.me, AgentState(own.cell, own.target, to_s(stamp)))
+        self._last_state = self._now
+        return self._out(Kind.STATE, State(own.cell, own.target), stamp_us=stamp)
+
+    def events(self) -> list[Outgoing]:
+        """Deltas: the outbox, in chunks. Empty when there is nothing new."""
+        found, visited = self.smap.take_outbox()
+        return self._records(Kind.EVENTS, Records(found, visited))
+
+    def _records(self, kind: Kind, rec: Records) -> list[Outgoing]:
+        out = []
+        items = [("f", x) for x in rec.found] + [("v", x) for x in rec.visited]
+        for i in range(0, len(items), MAX_RECORDS):
+            chunk = items[i : i + MAX_RECORDS]
+            r = Records([x for t, x in chunk if t == "f"], [x for t, x in chunk if t == "v"])
+            out.append(self._out(kind, r, r if kind == Kind.EVENTS else None))
+        return out
+
+    def digest(self, request: bool = False, now: float | None = None) -> Outgoing:
+        """Own DIGEST (request=True: peers, please send yours)."""
+        if now is not None:
+            self._last_digest = now
+        self._pending.digest_due = None
+        return self._out(Kind.DIGEST, Digest(self.k, self.smap.block_digest(self.k), request))
+
+    def snapshot(self) -> Outgoing:
+        """The whole map in one frame (naive scheme)."""
+        own = self.smap.agents.get(self.me)
+        if own is not None:
+            self.smap.merge_agent(self.me, AgentState(own.cell, own.target, self.smap.clock.now()))
+        self.smap.take_outbox()
+        return self._out(Kind.SNAPSHOT, Snapshot(
+            sorted(self.smap.agents.items()),
+            Records(sorted(self.smap.found.items()), sorted(self.smap.visited.items()))))
+
+    def birth(self) -> Outgoing:
+        """Retained 'online' presence."""
+        return self._out(Kind.BIRTH, Empty())
+
+    def will(self) -> Outgoing:
+        """The last will ('offline'); also sent on a clean goodbye."""
+        return self._out(Kind.WILL, Empty())
+
+    def status(self, status: Status) -> Outgoing:
+        """A status report for the operator."""
+        return self._out(Kind.STATUS, status)
+
+    def tick(self, now: float) -> list[Outgoing]:
+        """What to send this planner tick."""
+        if self.cfg.scheme == "naive":
+            return [self.snapshot()]
+        self._now = now
+        out = []
+        if self.me in self.smap.agents:
+            out.append(self.state())
+        return out + self.events() + self.poll(now)
+
+    def resync(self, now: float) -> list[Outgoing]:
+        """After a (re)connect: presence, own state, unsent deltas, and a digest request."""
+        self._now = now
+        out = [self.birth()]
+        if self.me in self.smap.agents:
+            out.append(self.state() if self.cfg.scheme == "delta" else self.snapshot())
+        out += self.events()
+        out.append(self.digest(request=True, now=now))
+        return out
+
+    def poll(self, now: float) -> list[Outgoing]:
+        """Due background traffic: repairs and digest answers whose random delay has
+        passed, the periodic digest, and a state heartbeat when the planner is idle."""
+        self._now = now
+        out: list[Outgoing] = []
+        if self.cfg.scheme == "naive":
+            return out
+        if (self.me in self.smap.agents
+                and now - self._last_state >= self.cfg.stale_timeout_s / 2.5):
+            out.append(self.state())
+        if now - self._last_digest >= self.cfg.digest_period_s:
+            self._pending.digest_due = now
+        due = {b for b, t in self._pending.repair.items() if t <= now}
+        if due:
+            for b in due:
+                del self._pending.repair[b]
+            found, visited = self.smap.block_entries(self.k, due)
+            out += self._records(Kind.REPAIR, Records(found, visited))
+        if self._pending.digest_due is not None and self._pending.digest_due <= now:
+            out.append(self.digest(now=now))
+        return out
+
+    def failed(self, out: Outgoing) -> None:
+        """A publish did not go through: keep its deltas for the next try."""
+        if out.records is not None:
+            self.smap.return_outbox(out.records.found, out.records.visited)
+
+    # ---- incoming -----------------------------------------------------------------------
+    def receive(self, topic: str, payload: bytes, retained: bool = False,
+                now: float = 0.0) -> Inbound | None:
+        """Verify, range-check and merge one MQTT message. None when dropped or our own."""
+        where = parse_topic(self.prefix, topic)
+        if where is None or where[1] not in LEAF_KINDS and where[1] != "command":
+            self.counters.received += 1
+            self.counters.reject("wrong_topic")
+            return None
+        sender, leaf = where
+        if sender == self.me:
+            self.counters.own += 1
+            return None
+        kinds = (Kind.COMMAND,) if leaf == "command" else LEAF_KINDS[leaf]
+        if sender == OPERATOR and leaf != "command":
+            kinds = ()
+        try:
+            head, body = self.verifier.open(payload, sender, kinds, retained)
+        except Rejected:
+            return None
+        if not all(self.smap.in_grid(c) for c in cells_of(body)) or (
+                isinstance(body, Digest) and (body.k != self.k or any(b >= self.n_blocks for b in body.blocks))):
+            self.counters.reject("out_of_range")
+            return None
+        self.verifier.accept()
+        inbound = Inbound(head.kind, head.sender, body, to_s(head.stamp_us))
+        inbound.changed = self._apply(inbound, now)
+        if inbound.changed and self.on_merge is not None:
+            self.on_merge(inbound)
+        return inbound
+
+    def _apply(self, m: Inbound, now: float) -> bool:
+        sm = self.smap
+        match m.body:
+            case State(cell, target):
+                return sm.merge_agent(m.sender, AgentState(cell, target, m.stamp), heard=now)
+            case Records(found, visited):
+                changed = False
+                for c, p in found:
+                    changed |= sm.merge_point(c, p)
+                for c, v in visited:
+                    changed |= sm.merge_visit(c, v)
+                if m.kind == Kind.REPAIR:
+                    self._suppress(m.body)
+                return changed
+            case Snapshot(agents, records):
+                changed = False
+                for d, s in agents:
+                    if d != self.me:
+                        changed |= sm.merge_agent(d, s, heard=now if d == m.sender else None)
+                return self._apply(Inbound(Kind.EVENTS, m.sender, records, m.stamp), now) or changed
+            case Digest():
+                self.peer_summaries[m.sender] = m.body
+                self._compare(m.body, now)
+                return False
+            case Empty():
+                if m.kind == Kind.WILL:
+                    sm.mark_offline(m.sender)
+                return False
+        return False
+
+    def _compare(self, theirs: Digest, now: float) -> None:
+        mine = self.smap.block_digest(self.k)
+        want = theirs.request
+        for b in mine.keys() | theirs.blocks.keys():
+            m, t = mine.get(b), theirs.blocks.get(b)
+            if m == t:
+                continue
+            if m is None:
+                want = True
+                continue
+            if t is not None and t[0] >= m[0] and t[1] >= m[1] and t[0] + t[1] > m[0] + m[1]:
+                want = True  # they look like a superset: let them repair us
+                continue
+            self._pending.repair.setdefault(b, now + self._rng.uniform(0, self.cfg.repair_jitter_s))
+            want = want or t is not None
+        if want and self._pending.digest_due is None:
+            self._pending.digest_due = now + self._rng.uniform(0, self.cfg.repair_jitter_s)
+
+    def _suppress(self, rec: Records) -> None:
+        """Drop pending repairs that another peer's repair has already covered."""
+        if not self._pending.repair:
+            return
+        carried = set(rec.found) | set(rec.visited)
+        for b in list(self._pending.repair):
+            found, visited = self.smap.block_entries(self.k, {b})
+            if all(x in carried for x in found) and all(x in carried for x in visited):
+                del self._pending.repair[b]
+
+    def summary(self) -> dict[str, Digest]:
+        """Latest digest heard from each peer (their coarse k x k view)."""
+        return dict(self.peer_summaries)
+
+
+ROUTES_QOS = {leaf: max(q for k, (lf, q, _) in ROUTES.items() if lf == leaf) for leaf in LEAF_KINDS}
+

@@ -1,0 +1,275 @@
+"""PeerBus: a drone's MQTT link to its peers (aiomqtt 2.x).
+
+aiomqtt does not reconnect by itself, so :class:`Connection` runs a supervisor task:
+connect (with a last will), subscribe, resynchronise, read messages; on any MQTT error
+wait with exponential backoff and full jitter (``reconnect_min_s * 2**n``, capped at
+``reconnect_max_s``, times a random factor in [0.5, 1)) and go again. Resynchronising after
+every (re)connect means: publish the retained birth message and own state, flush the
+unsent deltas, and publish a digest that asks every peer for theirs, so anything missed
+while disconnected (or lost with a restarted broker) is repaired.
+
+Sessions are clean (MQTT 3.1.1 clean_session): nothing is queued for a drone by the
+broker while it is away; the digest exchange after reconnecting does that job for
+every kind of gap, including a broker restart that loses all sessions.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import random
+import ssl
+import time
+from collections.abc import AsyncIterator, Iterable
+from typing import Any
+
+import aiomqtt
+
+from companion.bus.codec import Command, Status
+from companion.bus.config import BusConfig
+from companion.bus.security import Counters
+from companion.bus.shared_map import Cell, SharedMap
+from companion.bus.sync import Inbound, Outgoing, Replicator
+
+log = logging.getLogger("companion.bus")
+
+
+class Connection:
+    """Reconnecting aiomqtt client: subclasses say what to subscribe to and do on messages."""
+
+    ident: str
+
+    def __init__(self, cfg: BusConfig, client_id: str) -> None:
+        self.cfg = cfg
+        self.client_id = client_id
+        self.connected = asyncio.Event()
+        self.connects = 0  # successful connections so far
+        self.last_error: str | None = None
+        self._client: aiomqtt.Client | None = None
+        self._task: asyncio.Task | None = None
+        self._closing = False
+        self._rng = random.Random()
+
+    # ---- hooks ------------------------------------------------------------------------
+    def subscriptions(self) -> list[tuple[str, int]]:
+        return []
+
+    def will(self) -> aiomqtt.Will | None:
+        return None
+
+    async def on_connect(self) -> None:
+        """Called after every (re)connect, once subscribed."""
+
+    def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
+        """Called for every message (must not raise for bad input)."""
+
+    async def background(self) -> None:
+        """Runs while connected; cancelled on disconnect."""
+
+    # ---- lifecycle ----------------------------------------------------------------------
+    async def __aenter__(self) -> Connection:
+        self._closing = False
+        self._task = asyncio.create_task(self._supervise(), name=f"bus-{self.client_id}")
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def wait_connected(self, timeout: float | None = None) -> bool:
+        """True once connected (False after `timeout` seconds)."""
+        try:
+            await asyncio.wait_for(self.connected.wait(), timeout)
+        except TimeoutError:
+            return False
+        return True
+
+    async def goodbye(self) -> None:
+        """Last words before a clean disconnect."""
+
+    async def close(self) -> None:
+        """Say goodbye (if connected), disconnect and stop reconnecting."""
+        if self._task is None:
+            return
+        if self.connected.is_set():
+            try:
+                await asyncio.wait_for(self.goodbye(), self.cfg.connect_timeout_s)
+            except (aiomqtt.MqttError, TimeoutError) as exc:
+                log.info("goodbye not delivered", extra={"client": self.client_id, "error": str(exc)})
+        self._closing = True
+        self._task.cancel()
+        try:
+            await self._task
+        except asyncio.CancelledError:
+            pass
+        self._task = None
+
+    def _make_client(self) -> aiomqtt.Client:
+        cfg = self.cfg
+        tls = None
+        if cfg.tls_ca:
+            tls = aiomqtt.TLSParameters(ca_certs=cfg.tls_ca, certfile=cfg.tls_cert,
+                                        keyfile=cfg.tls_key, cert_reqs=ssl.CERT_REQUIRED)
+        return aiomqtt.Client(
+            cfg.host, cfg.port, identifier=self.client_id, username=cfg.username,
+            password=cfg.password, tls_params=tls, tls_insecure=cfg.tls_insecure if tls else None,
+            will=self.will(), keepalive=cfg.keepalive_s, timeout=cfg.connect_timeout_s,
+            clean_session=True, logger=logging.getLogger("companion.bus.mqtt"))
+
+    def backoff(self, attempt: int) -> float:
+        """Delay before reconnect attempt `attempt` (0-based): exponential, capped, jittered."""
+        base = min(self.cfg.reconnect_max_s, self.cfg.reconnect_min_s * 2 ** min(attempt, 30))
+        return base * self._rng.uniform(0.5, 1.0)
+
+    async def _supervise(self) -> None:
+        attempt = 0
+        while not self._closing:
+            try:
+                async with self._make_client() as client:
+                    self._client = client
+                    for topic, qos in self.subscriptions():
+                        await client.subscribe(topic, qos=qos)
+                    attempt = 0
+                    self.connects += 1
+                    self.connected.set()
+                    log.info("bus connected", extra={"client": self.client_id,
+                                                     "broker": f"{self.cfg.host}:{self.cfg.port}",
+                                                     "connects": self.connects})
+                    await self.on_connect()
+                    bg = asyncio.create_task(self.background())
+                    try:
+                        async for msg in client.messages:
+                            payload = msg.payload
+                            if not isinstance(payload, bytes | bytearray):
+                                payload = b"" if payload is None else str(payload).encode()
+                            self._dispatch(msg.topic.value, bytes(payload), bool(msg.retain))
+                    finally:
+                        bg.cancel()
+            except aiomqtt.MqttError as exc:
+                self.last_error = str(exc)
+                log.warning("bus disconnected", extra={"client": self.client_id, "error": str(exc)})
+            finally:
+                self._client = None
+                self.connected.clear()
+            if self._closing:
+                break
+            delay = self.backoff(attempt)
+            attempt += 1
+            await asyncio.sleep(delay)
+
+    def _dispatch(self, topic: str, payload: bytes, retained: bool) -> None:
+        try:
+            self.on_message(topic, payload, retained)
+        except Exception:  # a bug must not take the link down; hostile input is handled inside
+            log.exception("bus message handler failed", extra={"client": self.client_id,
+                                                               "topic": topic})
+
+    async def publish(self, outs: Iterable[Outgoing]) -> int:
+        """Publish frames; returns how many went out. Failures are handed to `failed`."""
+        sent = 0
+        for out in outs:
+            client = self._client
+            if client is None or not self.connected.is_set():
+                self.failed(out)
+                continue
+            try:
+                await client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain)
+                sent += 1
+            except aiomqtt.MqttError as exc:
+                log.info("publish failed", extra={"client": self.client_id, "topic": out.topic,
+                                                  "error": str(exc)})
+                self.failed(out)
+        return sent
+
+    def failed(self, out: Outgoing) -> None:
+        """A frame could not be published."""
+
+
+class PeerBus(Connection):
+    """One drone's peer bus over its SharedMap.
+
+    >>> async with PeerBus(BusConfig(port=1883), "d1", smap) as bus:   # doctest: +SKIP
+    ...     await bus.publish_state((3, 4), target=(5, 5))
+    ...     async for cmd in bus.commands(): ...
+    """
+
+    def __init__(self, cfg: BusConfig, drone_id: str, smap: SharedMap) -> None:
+        super().__init__(cfg, f"{cfg.mission}-{drone_id}")
+        if smap.owner is None:
+            smap.owner = drone_id
+        self.drone_id, self.smap = drone_id, smap
+        self.replicator = Replicator(cfg, drone_id, smap)
+        self.replicator.on_merge = self._merged
+        self.changed = asyncio.Event()  # set whenever a remote message changed the map
+        self._commands: asyncio.Queue[Command | None] = asyncio.Queue()
+
+    async def __aenter__(self) -> PeerBus:
+        await super().__aenter__()
+        return self
+
+    @property
+    def counters(self) -> Counters:
+        """Incoming payload counters (received, accepted, and one per reject reason)."""
+        return self.replicator.counters
+
+    # ---- hooks --------------------------------------------------------------------------
+    def subscriptions(self) -> list[tuple[str, int]]:
+        return self.replicator.subscriptions()
+
+    def will(self) -> aiomqtt.Will:
+        w = self.replicator.will()
+        return aiomqtt.Will(w.topic, w.payload, qos=w.qos, retain=w.retain)
+
+    async def on_connect(self) -> None:
+        await self.publish(self.replicator.resync(time.time()))
+
+    def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
+        m = self.replicator.receive(topic, payload, retained, time.time())
+        if m is not None and isinstance(m.body, Command) and m.body.target in ("", self.drone_id):
+            log.info("operator command", extra={"drone": self.drone_id, "action": m.body.action})
+            self._commands.put_nowait(m.body)
+
+    def _merged(self, m: Inbound) -> None:
+        self.changed.set()
+
+    async def background(self) -> None:
+        period = min(0.05, self.cfg.repair_jitter_s / 4 or 0.05)
+        while True:
+            await asyncio.sleep(period)
+            outs = self.replicator.poll(time.time())
+            if outs:
+                await self.publish(outs)
+
+    async def goodbye(self) -> None:
+        await self.publish([self.replicator.will()])
+
+    def failed(self, out: Outgoing) -> None:
+        self.replicator.failed(out)
+
+    # ---- the service's API ------------------------------------------------------------
+    async def publish_state(self, cell: Cell | None = None, target: Cell | None = None,
+                            stamp: float | None = None) -> int:
+        """One planner tick: record own cell/target (if given) and send state + deltas.
+
+        Without arguments the map's current own entry is re-sent. Returns the number of
+        frames published (0 while disconnected: deltas are kept and sent after reconnect).
+        """
+        if cell is not None:
+            self.smap.set_agent(self.drone_id, cell, target, stamp)
+        return await self.publish(self.replicator.tick(time.time()))
+
+    async def publish_status(self, status: Status | None = None, **fields: Any) -> int:
+        """Send a status report for the operator: a codec.Status or its fields as keywords."""
+        st = status if status is not None else Status(**fields)
+        return await self.publish([self.replicator.status(st)])
+
+    async def commands(self) -> AsyncIterator[Command]:
+        """Operator commands addressed to this drone (or to all), until the bus closes."""
+        while True:
+            cmd = await self._commands.get()
+            if cmd is None:
+                return
+            yield cmd
+
+    async def close(self) -> None:
+        await super().close()
+        self._commands.put_nowait(None)
