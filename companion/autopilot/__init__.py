@@ -1,0 +1,158 @@
+"""The companion's link to its autopilot (MAVLink), one module per capability.
+
+    from companion.autopilot import connect
+    ap = await connect("udpout:127.0.0.1:14550", flavour="ardupilot")
+    await ap.set_mode("GUIDED"); await ap.arm(); await ap.takeoff(20)
+    res = await ap.goto(lat, lon, 20)        # GotoResult: see its docstring
+    await ap.wait_reached(lat, lon, 20, radius_m=2)
+    await ap.rtl(); await ap.close()
+
+Modules: connection (connection strings), link (reader thread, heartbeat, link loss,
+hostile-input counters), telemetry (Telemetry snapshots, stream requests), commands
+(COMMAND_LONG/INT with ack, timeout, retry), mission (upload protocol), flavours
+(ArduPilot / PX4 modes and conventions), signing (MAVLink 2 signing), pymavlink_backend
+and mavsdk_backend (the same Autopilot interface over two MAVLink implementations).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from companion.autopilot.base import (
+    Autopilot,
+    AutopilotError,
+    CommandRejected,
+    CommandResult,
+    CommandTimeout,
+    GotoResult,
+    LinkLost,
+    LinkStats,
+    MissionItem,
+    MissionUploadError,
+    NotConnected,
+    Telemetry,
+    WrongMode,
+    check_target,
+    distance_m,
+)
+from companion.autopilot.flavours import get as get_flavour
+
+BACKENDS = ("pymavlink", "mavsdk")
+
+
+async def connect(
+    url: str,
+    flavour: str = "ardupilot",
+    backend: str = "pymavlink",
+    signing_key: bytes | str | None = None,
+    *,
+    accept_unsigned: bool = False,
+    target_system: int | None = None,
+    source_system: int | None = None,
+    heartbeat_timeout: float = 3.0,
+    connect_timeout: float = 10.0,
+    command_timeout: float = 1.0,
+    command_retries: int = 3,
+) -> Autopilot:
+    """Open ``url`` (see companion.autopilot.connection), wait for the vehicle's heartbeat,
+    request the telemetry streams, and return the Autopilot.
+
+    ``signing_key``: 32 bytes or 64 hex digits: sign what we send, check what we receive.
+    ``target_system``: the vehicle's system id (default: the first autopilot heard).
+    ``source_system``: our system id (default: the vehicle's, as a companion on board).
+    Raises ValueError for a bad argument, NotConnected when nothing answers in
+    ``connect_timeout`` seconds or the link cannot be opened.
+    """
+    fl = get_flavour(flavour)
+    if backend == "pymavlink":
+        from companion.autopilot.pymavlink_backend import PymavlinkAutopilot
+
+        return await PymavlinkAutopilot.open(
+            url, fl, signing_key=signing_key, accept_unsigned=accept_unsigned,
+            target_system=target_system, source_system=source_system,
+            heartbeat_timeout=heartbeat_timeout, connect_timeout=connect_timeout,
+            command_timeout=command_timeout, command_retries=command_retries)
+    if backend == "mavsdk":
+        from companion.autopilot.mavsdk_backend import MavsdkAutopilot
+
+        return await MavsdkAutopilot.open(
+            url, fl, signing_key=signing_key, target_system=target_system,
+            heartbeat_timeout=heartbeat_timeout, connect_timeout=connect_timeout)
+    raise ValueError(f"unknown autopilot backend {backend!r}; use {' or '.join(BACKENDS)}")
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """The ``[autopilot]`` table of the companion's TOML configuration.
+
+    Every key is optional; the defaults suit the mock harness::
+
+        [autopilot]
+        url = "udpout:127.0.0.1:14550"
+        flavour = "ardupilot"          # or "px4"
+        backend = "pymavlink"          # or "mavsdk"
+        signing_key = ""               # 64 hex digits to sign the link
+        accept_unsigned = false
+        heartbeat_timeout = 3.0
+        command_timeout = 1.0
+        command_retries = 3
+    """
+
+    url: str = "udpout:127.0.0.1:14550"
+    flavour: str = "ardupilot"
+    backend: str = "pymavlink"
+    signing_key: str = ""
+    accept_unsigned: bool = False
+    target_system: int | None = None
+    heartbeat_timeout: float = 3.0
+    connect_timeout: float = 10.0
+    command_timeout: float = 1.0
+    command_retries: int = 3
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any]) -> LinkConfig:
+        """Validate a parsed TOML table; companion.errors.UsageError (one line) if bad."""
+        from companion.autopilot import signing
+        from companion.autopilot.connection import parse
+        from companion.errors import UsageError
+
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(table) - set(fields)
+        if unknown:
+            raise UsageError(f"[autopilot]: unknown key(s) {', '.join(sorted(unknown))}")
+        cfg = cls(**dict(table))
+        try:
+            parse(cfg.url)
+            get_flavour(cfg.flavour)
+            if cfg.backend not in BACKENDS:
+                raise ValueError(f"backend must be one of {', '.join(BACKENDS)}")
+            if cfg.signing_key:
+                signing.parse_key(cfg.signing_key)
+            for name in ("heartbeat_timeout", "connect_timeout", "command_timeout"):
+                value = getattr(cfg, name)
+                if not isinstance(value, (int, float)) or not value > 0:
+                    raise ValueError(f"{name} must be a positive number of seconds")
+            if not isinstance(cfg.command_retries, int) or cfg.command_retries < 0:
+                raise ValueError("command_retries must be a non-negative integer")
+        except ValueError as exc:
+            raise UsageError(f"[autopilot]: {exc}") from None
+        return cfg
+
+    async def connect(self) -> Autopilot:
+        """connect() with these settings."""
+        return await connect(self.url, self.flavour, self.backend, self.signing_key or None,
+                             accept_unsigned=self.accept_unsigned, target_system=self.target_system,
+                             heartbeat_timeout=self.heartbeat_timeout,
+                             connect_timeout=self.connect_timeout,
+                             command_timeout=self.command_timeout,
+                             command_retries=self.command_retries)
+
+
+__all__ = [
+    "Autopilot", "AutopilotError", "CommandRejected", "CommandResult", "CommandTimeout",
+    "GotoResult", "LinkConfig", "LinkLost", "LinkStats", "MissionItem", "MissionUploadError",
+    "NotConnected", "Telemetry", "WrongMode", "check_target", "connect", "distance_m",
+]

@@ -1,0 +1,137 @@
+"""Telemetry: turning the vehicle's messages into Telemetry snapshots, and asking for them.
+
+TelemetryTracker.apply() folds one message into a new immutable snapshot (the previous
+one is never mutated, so a consumer holding it sees a consistent state). Values that
+fail basic sanity (non-finite, latitude beyond +-90...) are dropped and counted in
+``rejected`` rather than stored.
+
+STREAMS lists what the link asks for, and at what rate (SET_MESSAGE_INTERVAL, falling back
+to REQUEST_DATA_STREAM on autopilots that refuse it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+from collections.abc import AsyncIterator
+from typing import Any
+
+from companion.autopilot.base import Telemetry
+from companion.autopilot.flavours import Flavour
+
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+# message id -> rate in Hz
+STREAMS: dict[int, float] = {
+    33: 10.0,   # GLOBAL_POSITION_INT
+    30: 10.0,   # ATTITUDE
+    1: 2.0,     # SYS_STATUS
+    24: 2.0,    # GPS_RAW_INT
+    147: 1.0,   # BATTERY_STATUS
+    245: 1.0,   # EXTENDED_SYS_STATE
+    87: 2.0,    # POSITION_TARGET_GLOBAL_INT (goto confirmation)
+    242: 0.5,   # HOME_POSITION
+}
+# REQUEST_DATA_STREAM fallback: (MAV_DATA_STREAM, rate Hz)
+DATA_STREAMS: tuple[tuple[int, int], ...] = (
+    (2, 2),    # EXTENDED_STATUS: SYS_STATUS, GPS_RAW_INT, POSITION_TARGET_GLOBAL_INT
+    (6, 10),   # POSITION: GLOBAL_POSITION_INT
+    (10, 10),  # EXTRA1: ATTITUDE
+    (12, 1),   # EXTRA3: BATTERY_STATUS, EXTENDED_SYS_STATE
+)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class TelemetryTracker:
+    """Keeps the latest Telemetry and wakes consumers on every change."""
+
+    def __init__(self, flavour: Flavour):
+        self.flavour = flavour
+        self.current = Telemetry()
+        self.rejected = 0
+        self.position_target: Any | None = None  # the last POSITION_TARGET_GLOBAL_INT
+        self.position_target_seen = False
+        self._changed = asyncio.Event()
+
+    def apply(self, msg: Any, stamp: float) -> None:
+        """Fold one message of the vehicle into a new snapshot (link handler)."""
+        changes = self._changes(msg)
+        if changes is None:
+            return
+        if changes:
+            changes["stamp"] = stamp
+            if "lat" in changes:
+                changes["position_stamp"] = stamp
+            self.current = dataclasses.replace(self.current, **changes)
+            self._changed.set()
+            self._changed = asyncio.Event()
+
+    def _changes(self, msg: Any) -> dict[str, Any] | None:
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            return {"mode": self.flavour.mode_name(msg.custom_mode),
+                    "armed": bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+                    "system_status": int(msg.system_status)}
+        if mtype == "GLOBAL_POSITION_INT":
+            lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
+            if abs(lat) > 90 or abs(lon) > 180 or (msg.lat == 0 and msg.lon == 0):
+                return self._reject()
+            return {"lat": lat, "lon": lon, "alt_amsl": msg.alt * 1e-3, "alt_rel": msg.relative_alt * 1e-3,
+                    "vn": msg.vx * 0.01, "ve": msg.vy * 0.01, "vd": msg.vz * 0.01}
+        if mtype == "ATTITUDE":
+            if not _finite(msg.roll, msg.pitch, msg.yaw):
+                return self._reject()
+            return {"roll": float(msg.roll), "pitch": float(msg.pitch), "yaw": float(msg.yaw)}
+        if mtype == "SYS_STATUS":
+            out: dict[str, Any] = {}
+            if msg.voltage_battery not in (0, 0xFFFF):
+                out["battery_v"] = msg.voltage_battery * 1e-3
+            if 0 <= msg.battery_remaining <= 100:
+                out["battery_pct"] = float(msg.battery_remaining)
+            return out
+        if mtype == "BATTERY_STATUS":
+            out = {}
+            cells = [v for v in msg.voltages if v != 0xFFFF]
+            if cells:
+                out["battery_v"] = sum(cells) * 1e-3
+            if 0 <= msg.battery_remaining <= 100:
+                out["battery_pct"] = float(msg.battery_remaining)
+            return out
+        if mtype == "GPS_RAW_INT":
+            return {"gps_fix": int(msg.fix_type)}
+        if mtype == "HOME_POSITION":
+            lat, lon = msg.latitude * 1e-7, msg.longitude * 1e-7
+            if abs(lat) > 90 or abs(lon) > 180:
+                return self._reject()
+            return {"home": (lat, lon, msg.altitude * 1e-3)}
+        if mtype == "EXTENDED_SYS_STATE":
+            return {"landed_state": int(msg.landed_state)}
+        if mtype == "POSITION_TARGET_GLOBAL_INT":
+            self.position_target = msg
+            self.position_target_seen = True
+            return None
+        return None
+
+    def _reject(self) -> None:
+        self.rejected += 1
+        return None
+
+    async def wait_change(self) -> Telemetry:
+        """Wait for the next snapshot and return it."""
+        await self._changed.wait()
+        return self.current
+
+    async def updates(self) -> AsyncIterator[Telemetry]:
+        """Yield the current snapshot, then each newer one (latest only: a slow consumer
+        skips intermediate snapshots rather than queueing them)."""
+        last = None
+        while True:
+            snap = self.current
+            if snap is not last:
+                last = snap
+                yield snap
+            await self._changed.wait()
