@@ -1,0 +1,344 @@
+"""Flown sequences over a generated scene, with MOT-challenge ground truth.
+
+``generate_sequence(seed, n_frames, fps, altitude, speed, yaw_rate)`` flies a simulated
+multirotor over a scene (straight legs between random waypoints, turns at a bounded yaw
+rate, the nose following the course, bank in the turns, forward tilt with speed and small
+attitude noise), renders each frame with :class:`~sitl_harness.camera.SimCamera` and
+returns a :class:`Sequence`: frames (image + ground-truth boxes), poses and stamps.
+
+Modes (``mode=``) set the defaults of the flight: ``"normal"``; ``"low_fps"`` (2 frames/s:
+objects move far between frames); ``"fast_turn"`` (short legs, yaw rate 2 rad/s: the view
+rotates fast). Any argument given explicitly overrides the mode.
+
+``write_mot(seq, root)`` writes a MOT-challenge directory::
+
+    root/<name>/seqinfo.ini         [Sequence] name, imDir, frameRate, seqLength, imWidth, imHeight, imExt
+    root/<name>/img1/000001.jpg     one JPEG per delivered frame (dropped frames have none)
+    root/<name>/gt/gt.txt           frame,id,bb_left,bb_top,bb_width,bb_height,conf,class,visibility
+    root/<name>/poses.csv           frame,stamp,lat,lon,height,roll,pitch,yaw (radians)
+    root/<name>/buildings.json      scene ground truth: id, class, footprint and centre in lat/lon
+
+MOT conventions: frames and pixel coordinates are 1-based (bb_left = x + 1), conf is 1,
+class is 1 for healthy and 2 for damaged (``MOT_CLASSES``). ``read_mot`` reads it back.
+"""
+
+from __future__ import annotations
+
+import configparser
+import csv
+import json
+import logging
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from companion.errors import UsageError
+from geo import Pose
+from sitl_harness.camera import Frame, GtBox, SimCamera, camera_size, default_camera
+from sitl_harness.scene import Scene, generate_scene
+
+log = logging.getLogger(__name__)
+
+#: MOT class numbers of the building classes.
+MOT_CLASSES: dict[str, int] = {"healthy": 1, "damaged": 2}
+
+#: Flight defaults per mode (see the module docstring).
+MODES: dict[str, dict[str, Any]] = {
+    "normal": {"fps": 10.0, "yaw_rate": 0.6, "leg_m": (35.0, 90.0)},
+    "low_fps": {"fps": 2.0, "yaw_rate": 0.6, "leg_m": (35.0, 90.0)},
+    "fast_turn": {"fps": 10.0, "yaw_rate": 2.0, "leg_m": (8.0, 25.0)},
+}
+
+_G = 9.81
+
+
+@dataclass
+class Sequence:
+    """A flown sequence: ``frames[i]`` was taken at ``poses[i]`` at time ``frames[i].stamp``."""
+
+    name: str
+    frames: list[Frame]
+    fps: float
+    width: int
+    height: int
+    scene: Scene | None = None
+    camera: Any = None
+    seed: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def poses(self) -> list:
+        return [f.pose for f in self.frames]
+
+    @property
+    def gt(self) -> list[list[GtBox]]:
+        return [f.gt for f in self.frames]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __iter__(self) -> Iterator[Frame]:
+        return iter(self.frames)
+
+
+@dataclass
+class FlightState:
+    """The vehicle at one instant: scene-local position (m), attitude (rad), rates."""
+
+    t: float
+    east: float
+    north: float
+    height: float
+    roll: float
+    pitch: float
+    yaw: float
+    vn: float
+    ve: float
+    yaw_rate: float
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float], altitude: float,
+        speed: float, yaw_rate: float, leg_m: tuple[float, float], attitude_noise: float,
+        dt: float = 0.02, max_bank: float = math.radians(25)) -> Iterator[FlightState]:
+    """Simulate the flight at ``dt`` steps; yields a state every step.
+
+    Waypoints are drawn inside ``[-half_box, half_box]`` (east, north); each leg is
+    ``leg_m`` long (as far as the box allows); the nose turns towards the next waypoint at
+    most ``yaw_rate`` rad/s (and at most the rate a ``max_bank`` coordinated turn allows), and
+    the vehicle slows down while it turns.
+    """
+    hx, hy = half_box
+    pos = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
+
+    def next_waypoint(p: np.ndarray) -> np.ndarray:
+        for _ in range(50):
+            ang = rng.uniform(0, 2 * np.pi)
+            d = rng.uniform(*leg_m)
+            q = p + d * np.array([math.sin(ang), math.cos(ang)])
+            if abs(q[0]) <= hx and abs(q[1]) <= hy:
+                return q
+        return np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
+
+    wp = next_waypoint(pos)
+    yaw = math.atan2(wp[0] - pos[0], wp[1] - pos[1])
+    n_roll = n_pitch = 0.0
+    alpha = math.exp(-dt / 0.8)  # attitude noise correlation time 0.8 s
+    v = speed
+    t = 0.0
+    while t <= duration + dt:
+        to_wp = wp - pos
+        dist = float(np.linalg.norm(to_wp))
+        if dist < max(1.0, speed * dt * 2):
+            wp = next_waypoint(pos)
+            continue
+        want = math.atan2(to_wp[0], to_wp[1])
+        err = _wrap(want - yaw)
+        # the nose follows the course; the turn rate is bounded by yaw_rate and by the bank
+        # a coordinated turn needs (tan(bank) = v * omega / g), so sharp turns happen slowly
+        rate = min(yaw_rate, _G * math.tan(max_bank) / max(v, 0.1))
+        omega = float(np.clip(err / max(dt, 0.25), -rate, rate))
+        # slow down for sharp heading errors, accelerate back on the straight
+        v_target = speed * max(0.15, math.cos(min(abs(err), math.pi / 2)))
+        v += float(np.clip(v_target - v, -3.0 * dt, 2.0 * dt))
+        yaw = _wrap(yaw + omega * dt)
+        ve, vn = v * math.sin(yaw), v * math.cos(yaw)
+        s = math.sqrt(1 - alpha**2)
+        n_roll = alpha * n_roll + s * rng.normal(0, attitude_noise)
+        n_pitch = alpha * n_pitch + s * rng.normal(0, attitude_noise)
+        roll = math.atan(v * omega / _G) + n_roll
+        pitch = -0.012 * v + n_pitch
+        yield FlightState(t, float(pos[0]), float(pos[1]), altitude, roll, pitch, yaw, vn, ve, omega)
+        pos = pos + np.array([ve, vn]) * dt
+        t += dt
+
+
+def iter_frames(scene: Scene, sim: SimCamera, n_frames: int, fps: float, rng: np.random.Generator,
+                altitude: float, speed: float, yaw_rate: float, leg_m: tuple[float, float],
+                attitude_noise: float) -> Iterator[Frame]:
+    """Render ``n_frames`` frames at ``fps`` along a simulated flight over ``scene``."""
+    w_m, h_m = scene.size_m
+    w, h = sim.width, sim.height
+    # keep most of the camera footprint over the scene
+    half_fp = sim.metres_per_px(sim.image_from_local(0, 0, 0, 0, 0, altitude)) * max(w, h) / 2
+    margin = 0.6 * half_fp
+    half_box = (max(2.0, w_m / 2 - margin), max(2.0, h_m / 2 - margin))
+    duration = (n_frames - 1) / fps
+    states = fly(rng, duration, half_box, altitude, speed, yaw_rate, leg_m, attitude_noise,
+                 dt=min(0.02, 0.25 / fps))
+    k = 0
+    for st in states:
+        if k >= n_frames:
+            return
+        if st.t + 1e-9 < k / fps:
+            continue
+        lat, lon = scene.to_latlon(st.east, st.north)
+        pose = Pose(float(lat), float(lon), st.height, st.roll, st.pitch, st.yaw)
+        yield sim.render(pose, velocity=(st.vn, st.ve, 0.0), yaw_rate=st.yaw_rate, stamp=k / fps)
+        k += 1
+
+
+def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
+                      altitude: float = 40.0, speed: float = 8.0, yaw_rate: float | None = None, *,
+                      mode: str = "normal", scene: Scene | None = None, camera=None,
+                      leg_m: tuple[float, float] | None = None,
+                      attitude_noise: float = math.radians(1.5), drop_prob: float = 0.02,
+                      blur: bool = True, noise: bool = True, exposure: bool = True,
+                      jpeg_quality: int | None = 80, min_visibility: float = 0.5,
+                      scene_kwargs: dict[str, Any] | None = None,
+                      progress: bool = False) -> Sequence:
+    """Fly over a scene and render a sequence (see the module docstring).
+
+    Args:
+        seed: seeds the scene (when not given), the flight and the camera effects.
+        n_frames: number of frames (dropped ones included).
+        fps: frame rate; default from ``mode``.
+        altitude: height above ground in metres.
+        speed: cruise ground speed in m/s.
+        yaw_rate: maximum yaw rate in rad/s; default from ``mode``.
+        mode: "normal", "low_fps" or "fast_turn" (see MODES).
+        scene: fly over this scene instead of ``generate_scene(seed, **scene_kwargs)``.
+        camera: a geo.Camera; default 640x480 with a 70 degree horizontal field of view.
+        leg_m: (min, max) length of the straight legs in metres; default from ``mode``.
+        attitude_noise: standard deviation of the roll/pitch noise in radians.
+        drop_prob, blur, noise, exposure, jpeg_quality, min_visibility: see SimCamera.
+        progress: show a tqdm progress bar on stderr.
+    """
+    if mode not in MODES:
+        raise UsageError(f"sequence: unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    preset = MODES[mode]
+    fps = float(preset["fps"] if fps is None else fps)
+    yaw_rate = float(preset["yaw_rate"] if yaw_rate is None else yaw_rate)
+    leg_m = tuple(preset["leg_m"] if leg_m is None else leg_m)
+    if n_frames < 1 or fps <= 0 or altitude <= 0 or speed < 0 or yaw_rate <= 0:
+        raise UsageError("sequence: n_frames >= 1, fps > 0, altitude > 0, speed >= 0 and yaw_rate > 0 are required")
+    scene = scene if scene is not None else generate_scene(seed, **(scene_kwargs or {}))
+    camera = camera if camera is not None else default_camera()
+    sim = SimCamera(scene, camera, seed=seed + 1, blur=blur, noise=noise, exposure=exposure,
+                    jpeg_quality=jpeg_quality, drop_prob=drop_prob, min_visibility=min_visibility)
+    rng = np.random.default_rng([seed, 2])
+    frames_iter = iter_frames(scene, sim, n_frames, fps, rng, altitude, speed, yaw_rate, leg_m,
+                              attitude_noise)
+    if progress:
+        from tqdm import tqdm
+
+        frames_iter = tqdm(frames_iter, total=n_frames, desc=f"sequence {seed}", unit="frame")
+    frames = list(frames_iter)
+    w, h = camera_size(camera)
+    meta = {"mode": mode, "fps": fps, "altitude": altitude, "speed": speed, "yaw_rate": yaw_rate,
+            "leg_m": list(leg_m), "attitude_noise": attitude_noise, "drop_prob": drop_prob,
+            "scene_seed": scene.seed}
+    return Sequence(name=f"SYN-{seed:04d}-{mode}", frames=frames, fps=fps, width=w, height=h,
+                    scene=scene, camera=camera, seed=seed, meta=meta)
+
+
+# ------------------------------------------------------------------ MOT files
+
+
+def write_mot(seq: Sequence, root: str | Path, jpeg_quality: int = 90) -> Path:
+    """Write ``seq`` as a MOT-challenge directory under ``root``; returns its path."""
+    out = Path(root) / seq.name
+    (out / "img1").mkdir(parents=True, exist_ok=True)
+    (out / "gt").mkdir(exist_ok=True)
+    info = configparser.ConfigParser()
+    info.optionxform = str
+    info["Sequence"] = {"name": seq.name, "imDir": "img1", "frameRate": f"{seq.fps:g}",
+                        "seqLength": str(len(seq.frames)), "imWidth": str(seq.width),
+                        "imHeight": str(seq.height), "imExt": ".jpg"}
+    with open(out / "seqinfo.ini", "w") as fh:
+        info.write(fh, space_around_delimiters=False)
+    with open(out / "gt" / "gt.txt", "w") as gt, open(out / "poses.csv", "w", newline="") as pf:
+        poses = csv.writer(pf)
+        poses.writerow(["frame", "stamp", "lat", "lon", "height", "roll", "pitch", "yaw"])
+        for f in seq.frames:
+            n = f.index + 1
+            if f.pose is not None:
+                p = f.pose
+                poses.writerow([n, f"{f.stamp:.4f}", f"{p.lat:.9f}", f"{p.lon:.9f}", f"{p.height:.3f}",
+                                f"{p.roll:.6f}", f"{p.pitch:.6f}", f"{p.yaw:.6f}"])
+            if f.image is None:
+                continue
+            path = out / "img1" / f"{n:06d}.jpg"
+            if f.jpeg is not None:
+                path.write_bytes(f.jpeg)
+            else:
+                cv2.imwrite(str(path), f.image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+            for b in f.gt:
+                gt.write(f"{n},{b.id},{b.x + 1:.2f},{b.y + 1:.2f},{b.w:.2f},{b.h:.2f},1,"
+                         f"{MOT_CLASSES[b.cls]},{b.visibility:.4f}\n")
+    if seq.scene is not None:
+        sc = seq.scene
+        doc = {"centre": list(sc.centre), "gsd": sc.gsd, "seed": sc.seed, "buildings": []}
+        for b in sc.buildings:
+            lat, lon = sc.to_latlon(b.footprint[:, 0], b.footprint[:, 1])
+            clat, clon = sc.to_latlon(b.centre[0], b.centre[1])
+            doc["buildings"].append({"id": b.id, "class": b.cls, "centre": [float(clat), float(clon)],
+                                     "footprint": [[float(a), float(o)] for a, o in zip(lat, lon, strict=True)]})
+        (out / "buildings.json").write_text(json.dumps(doc, indent=1))
+    (out / "meta.json").write_text(json.dumps(seq.meta, indent=1))
+    return out
+
+
+def read_mot(path: str | Path, load_images: bool = True) -> Sequence:
+    """Read a MOT-challenge directory (as written by ``write_mot``) back into a Sequence.
+
+    Frames whose image file is missing come back as dropped (``image`` None). Poses are
+    read from poses.csv when present. Raises UsageError on a malformed directory.
+    """
+    path = Path(path)
+    info = configparser.ConfigParser()
+    info.optionxform = str
+    if not info.read(path / "seqinfo.ini") or "Sequence" not in info:
+        raise UsageError(f"mot: {path}: no seqinfo.ini with a [Sequence] section")
+    s = info["Sequence"]
+    try:
+        n, fps = int(s["seqLength"]), float(s["frameRate"])
+        width, height = int(s["imWidth"]), int(s["imHeight"])
+        im_dir, ext = s.get("imDir", "img1"), s.get("imExt", ".jpg")
+    except (KeyError, ValueError) as exc:
+        raise UsageError(f"mot: {path}/seqinfo.ini: missing or bad field ({exc})") from None
+    inv_cls = {v: k for k, v in MOT_CLASSES.items()}
+    boxes: dict[int, list[GtBox]] = {}
+    gt_file = path / "gt" / "gt.txt"
+    if gt_file.exists():
+        for lineno, line in enumerate(gt_file.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                v = line.split(",")
+                fr, tid = int(v[0]), int(v[1])
+                x, y, w, h = (float(a) for a in v[2:6])
+                cls = inv_cls[int(float(v[7]))]
+                vis = float(v[8])
+            except (ValueError, IndexError, KeyError):
+                raise UsageError(f"mot: {gt_file}:{lineno}: not a gt line: {line!r}") from None
+            boxes.setdefault(fr, []).append(GtBox(tid, cls, x - 1, y - 1, w, h, vis))
+    poses: dict[int, tuple[float, Any]] = {}
+    pose_file = path / "poses.csv"
+    if pose_file.exists():
+        with open(pose_file, newline="") as fh:
+            for row in csv.DictReader(fh):
+                poses[int(row["frame"])] = (float(row["stamp"]), Pose(
+                    float(row["lat"]), float(row["lon"]), float(row["height"]),
+                    float(row["roll"]), float(row["pitch"]), float(row["yaw"])))
+    frames = []
+    for k in range(1, n + 1):
+        img_path = path / im_dir / f"{k:06d}{ext}"
+        image = None
+        if img_path.exists():
+            image = cv2.imread(str(img_path), cv2.IMREAD_COLOR) if load_images else np.zeros((0, 0, 3), np.uint8)
+        stamp, pose = poses.get(k, ((k - 1) / fps, None))
+        frames.append(Frame(k - 1, image, boxes.get(k, []) if image is not None else [], pose, stamp))
+    meta = {}
+    if (path / "meta.json").exists():
+        meta = json.loads((path / "meta.json").read_text())
+    return Sequence(name=s.get("name", path.name), frames=frames, fps=fps, width=width,
+                    height=height, meta=meta)
