@@ -21,6 +21,9 @@ from companion.errors import MissionError, UsageError
 COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("eval", "coverage"): ("companion.commands.eval_coverage", "Monte Carlo evaluation of coverage policies"),
     ("plot", None): ("companion.commands.plot", "plot an episode (paper Fig. 2) or completion vs bounds"),
+    ("train", "detector"): ("companion.commands.train_detector", "train the building detector on generated sequences"),
+    ("train", "dan"): ("companion.commands.train_dan", "train the Deep Affinity Network tracker head"),
+    ("eval", "perception"): ("companion.commands.eval_perception", "MOT evaluation: detector + DAN tracker vs SORT"),
 }
 
 # `swarm-companion eval ...` means `eval coverage ...` unless a target is named.

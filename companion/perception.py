@@ -14,8 +14,8 @@ p.stats                           # frames, dropped, fps, camera_errors, ...
   video file is read at its nominal frame rate like a camera and ends the stream at EOF.
 * Inference runs in a worker thread (``asyncio.to_thread``): the event loop never waits
   on the network.
-* A confirmed track whose voted class is ``damaged`` and that has ``emit_hits`` hits is
-  geolocated with ``camera.pixel_to_ground`` at the pose ``pose_at(frame_stamp)`` (frame
+* A confirmed track whose voted class is ``damaged``, that has ``emit_hits`` hits and
+  whose box does not touch the frame edge is geolocated with ``camera.pixel_to_ground`` at the pose ``pose_at(frame_stamp)`` (frame
   stamps are ``time.monotonic()`` at capture, the clock of the autopilot telemetry). Its
   position is the running mean of the per-frame estimates; it is emitted once, and
   again (same ``track_id``) when the number of estimates behind it has quadrupled.
@@ -63,8 +63,6 @@ class Pipeline:
 
         from models.dan import load_dan
         from models.detector import load_detector
-        from models.sort import SortTracker
-        from models.tracker import DANTracker
 
         if threads:
             torch.set_num_threads(threads)
@@ -72,13 +70,18 @@ class Pipeline:
         self.input_size = tuple(self.detector_meta["input_size"])
         self.threshold = float(threshold if threshold is not None else self.detector_meta["threshold"])
         self.dan, self.dan_meta = load_dan(dan_path)
-        if tracker == "dan":
-            kw = {**self.dan_meta.get("tracker", {}), **tracker_kw}
-            self.tracker = DANTracker(self.dan, **kw)
-        elif tracker == "sort":
-            self.tracker = SortTracker(**tracker_kw)
-        else:
-            raise ValueError(f"unknown tracker {tracker!r} (dan or sort)")
+        self.tracker = self.make_tracker(tracker, **tracker_kw)
+
+    def make_tracker(self, kind: str = "dan", **kw):
+        """A fresh tracker: "dan" (settings from the DAN metadata, overridable) or "sort"."""
+        from models.sort import SortTracker
+        from models.tracker import DANTracker
+
+        if kind == "dan":
+            return DANTracker(self.dan, **{**self.dan_meta.get("tracker", {}), **kw})
+        if kind == "sort":
+            return SortTracker(**{**self.dan_meta.get("sort", {}), **kw})
+        raise ValueError(f"unknown tracker {kind!r} (dan or sort)")
 
     def detect(self, image: np.ndarray):
         """(Detections, DAN features (N, D)) of one BGR frame."""
@@ -273,7 +276,8 @@ class Perception:
         from models.detector import CLASSES
 
         damaged = CLASSES.index("damaged")
-        todo = [t for t in tracks if t.cls == damaged and t.hits >= self.emit_hits]
+        todo = [t for t in tracks if t.cls == damaged and t.hits >= self.emit_hits
+                and _inside(t.box, width, height)]
         if not todo:
             return []
         pose = self.pose_at(stamp)
@@ -299,8 +303,12 @@ class Perception:
         return out
 
 
+def _inside(box, width: int, height: int, margin: float = 2.0) -> bool:
+    """The box does not touch the frame edge (a cut box's centre is not the building's)."""
+    x, y, w, h = box
+    return x >= margin and y >= margin and x + w <= width - margin and y + h <= height - margin
+
+
 def _camera_scale(camera, width: int, height: int) -> tuple[float, float]:
     """Frame pixels -> camera-model pixels (the stream may be scaled from the calibration)."""
-    cw = getattr(camera, "width", None) or getattr(camera, "width_px", None) or width
-    ch = getattr(camera, "height", None) or getattr(camera, "height_px", None) or height
-    return cw / width, ch / height
+    return camera.width / width, camera.height / height

@@ -37,10 +37,31 @@ from models.detector import (
 )
 
 log = logging.getLogger(__name__)
-MIN_VISIBILITY = 0.5  # ground truth below this visibility is neither trained on nor scored
+MIN_VISIBILITY = 0.5    # ground truth scored by the evaluation (less visible: ignored)
+TRAIN_VISIBILITY = 0.25  # ground truth the detector and the DAN are trained on
 
 
-def gt_arrays(frame, min_visibility: float = MIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def make_sequences(seeds: Iterable[int], n_frames: int, modes: Sequence[str] = ("normal",),
+                   progress: bool = True, **kw) -> list:
+    """Generated sequences (sitl_harness.sequences), one per seed and mode; the modes of a
+    seed fly over the same scene. Ground truth down to visibility 0 is kept, so that
+    training and evaluation can choose their own cut."""
+    from sitl_harness.scene import generate_scene
+    from sitl_harness.sequences import generate_sequence
+
+    seeds = list(seeds)
+    out = []
+    with _progress(len(seeds) * len(modes), "generate sequences", progress) as bar:
+        for seed in seeds:
+            scene = generate_scene(seed)
+            for mode in modes:
+                out.append(generate_sequence(seed, n_frames, mode=mode, scene=scene,
+                                             min_visibility=0.0, **kw))
+                bar.update(1)
+    return out
+
+
+def gt_arrays(frame, min_visibility: float = TRAIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(boxes (N, 4) x, y, w, h; class indices (N,); ids (N,)) of a frame's ground truth."""
     gts = [g for g in frame.gt if g.visibility >= min_visibility and g.w > 1 and g.h > 1]
     boxes = np.array([[g.x, g.y, g.w, g.h] for g in gts], np.float32).reshape(-1, 4)
@@ -63,9 +84,14 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
-                   input_size: tuple[int, int] = (320, 240), lr: float = 2e-3, seed: int = 0,
-                   model: Detector | None = None, progress: bool = True) -> tuple[Detector, dict]:
-    """Train a :class:`Detector` on the frames of ``sequences``; returns (model, stats)."""
+                   input_size: tuple[int, int] = (320, 240), crop: tuple[int, int] | None = (192, 144),
+                   lr: float = 2e-3, seed: int = 0, model: Detector | None = None,
+                   progress: bool = True) -> tuple[Detector, dict]:
+    """Train a :class:`Detector` on the frames of ``sequences``; returns (model, stats).
+
+    Frames are resized to ``input_size`` once; each sample is a random ``crop`` (w, h) of
+    it (the network is fully convolutional; crops cost a fraction of whole frames on a CPU),
+    randomly flipped."""
     rng = random.Random(seed)
     torch.manual_seed(seed)
     frames = _frames(sequences)
@@ -91,14 +117,19 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
             for _ in range(batch):
                 x, boxes, classes = data[rng.randrange(len(data))]
                 b = boxes.copy()
+                cw, ch = crop or input_size
+                ox, oy = rng.randrange(input_size[0] - cw + 1), rng.randrange(input_size[1] - ch + 1)
+                x = x[:, oy:oy + ch, ox:ox + cw]
+                b[:, 0] -= ox
+                b[:, 1] -= oy
                 if rng.random() < 0.5:
                     x = x.flip(-1)
-                    b[:, 0] = input_size[0] - boxes[:, 0] - boxes[:, 2]
+                    b[:, 0] = cw - b[:, 0] - b[:, 2]
                 if rng.random() < 0.5:
                     x = x.flip(-2)
-                    b[:, 1] = input_size[1] - b[:, 1] - b[:, 3]
+                    b[:, 1] = ch - b[:, 1] - b[:, 3]
                 xs.append(x)
-                tg.append(make_targets(b, classes, input_size, input_size))
+                tg.append(make_targets(b, classes, (cw, ch), (cw, ch)))
             targets = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
             out = model(torch.stack(xs))
             loss, last = detection_loss(out, targets)
@@ -110,7 +141,8 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
             if step % 20 == 0:
                 bar.set_postfix(loss=f"{loss.item():.3f}")
     model.eval()
-    stats = {"steps": steps, "batch": batch, "lr": lr, "frames": len(data),
+    stats = {"steps": steps, "batch": batch, "crop": list(crop or input_size), "lr": lr,
+             "frames": len(data),
              "wall_s": round(time.perf_counter() - t0, 1), "final_loss": last}
     log.info("detector trained", extra=stats)
     return model, stats
@@ -207,6 +239,33 @@ def train_dan(detector: Detector, sequences: Sequence, steps: int = 1500, pairs:
     return model, stats
 
 
+def ignored_boxes(frame) -> np.ndarray:
+    """Boxes (N, 4) of ground truth too little visible to be scored (cut by the frame edge)."""
+    return np.array([[g.x, g.y, g.w, g.h] for g in frame.gt if g.visibility < MIN_VISIBILITY],
+                    np.float32).reshape(-1, 4)
+
+
+def ignore_mask(boxes: np.ndarray, scored: np.ndarray, ignored: np.ndarray) -> np.ndarray:
+    """True for hypothesis boxes to leave out of scoring: those that overlap an ignored
+    ground-truth box (IoU >= 0.3) more than any scored one (MOT17-style ignore regions)."""
+    from models.sort import iou
+
+    if len(ignored) == 0 or len(boxes) == 0:
+        return np.zeros(len(boxes), bool)
+    best_ign = iou(boxes, ignored).max(1)
+    best_scored = iou(boxes, scored).max(1) if len(scored) else np.zeros(len(boxes))
+    return (best_ign >= 0.3) & (best_ign > best_scored)
+
+
+def drop_ignored(det, scored: np.ndarray, ignored: np.ndarray):
+    """``det`` without the detections :func:`ignore_mask` leaves out."""
+    from dataclasses import replace
+
+    keep = ~ignore_mask(det.boxes, scored, ignored)
+    return replace(det, boxes=det.boxes[keep], scores=det.scores[keep], classes=det.classes[keep],
+                   class_probs=det.class_probs[keep], centres=det.centres[keep])
+
+
 @torch.inference_mode()
 def evaluate_detector(detector: Detector, sequences: Sequence, input_size: tuple[int, int],
                       threshold: float = 0.3, iou_threshold: float = 0.5) -> dict[str, float]:
@@ -216,9 +275,10 @@ def evaluate_detector(detector: Detector, sequences: Sequence, input_size: tuple
 
     tp = fp = fn = correct = 0
     for f in _frames(sequences):
-        boxes, classes, _ = gt_arrays(f)
+        boxes, classes, _ = gt_arrays(f, MIN_VISIBILITY)
         det = decode(detector(preprocess(f.image, input_size)),
                      [(f.image.shape[1], f.image.shape[0])], input_size, threshold)[0]
+        det = drop_ignored(det, boxes, ignored_boxes(f))
         ov = iou(det.boxes, boxes)
         used: set[int] = set()
         for i in np.argsort(-det.scores):
