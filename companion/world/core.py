@@ -148,6 +148,7 @@ class CoverageBatch:
         self.completion = np.full(b, -1, dtype=np.int64)
         self.step_reward = np.zeros(b, dtype=np.float64)
         self._mark_initial(np.ones(b, dtype=bool))
+        self._step_active = ~self.done
 
     # ----------------------------------------------------------------- construction
     @classmethod
@@ -226,6 +227,7 @@ class CoverageBatch:
         d = self.turn
         if d == 0:
             self.step_reward[:] = 0.0
+            self._step_active = ~self.done  # t advances for every episode live at the step's start
         active = ~self.done
         pos = self.agents[:, d]
         new = pos + DELTAS[actions]
@@ -243,7 +245,7 @@ class CoverageBatch:
         self.completion[finished] = self.t[finished] + 1
         self.turn = (d + 1) % self.spec.n_agents
         if self.turn == 0:
-            self._end_step(active)
+            self._end_step(self._step_active)
         return reward
 
     def _end_step(self, active: np.ndarray) -> None:

@@ -167,3 +167,6 @@ class CoverageAECEnv(AECEnv):
         if self.render_mode == "ansi" and self.batch is not None:
             return _render_text(self.batch)
         return None
+
+    def close(self) -> None:
+        """Nothing to release (text rendering only); PettingZoo's API test asks for it."""

@@ -1,0 +1,107 @@
+"""Observation channels, centring, zero/blocked padding, local crop and downsampling."""
+
+import numpy as np
+import pytest
+
+from companion.world.core import CoverageBatch, WorldError, WorldSpec
+from companion.world.observation import ObservationSpec, observe
+
+
+def batch(rows, cols, agents, points, blocked=None):
+    spec = WorldSpec(rows, cols, len(agents), len(points))
+    return CoverageBatch(spec, np.array([agents]), np.array([points]), blocked)
+
+
+def test_global_map_is_centred_and_padded():
+    b = batch(3, 4, [(0, 0), (1, 2)], [(2, 3)])
+    local, glob = observe(b, ObservationSpec(local_size=3), observer=0)
+    assert glob.shape == (1, 3, 5, 7) and glob.dtype == np.float32
+    centre = (2, 3)
+    others, unvisited, blocked = glob[0]
+    # the other agent at (+1, +2), the point at (+2, +3) from the observer at (0, 0)
+    assert others[centre[0] + 1, centre[1] + 2] == 1.0 and others.sum() == 1.0
+    assert unvisited[centre[0] + 2, centre[1] + 3] == 1.0 and unvisited.sum() == 1.0
+    # blocked: everything above row 0 and left of col 0 of the grid
+    grid = np.zeros((5, 7), bool)
+    grid[2:5, 3:7] = True
+    assert (blocked == ~grid).all()
+    # local window: the central 3 x 3 of the global map
+    assert (local[0] == glob[0, :, 1:4, 2:5]).all()
+
+
+def test_observer_is_not_drawn_but_coincident_agents_are():
+    b = batch(3, 3, [(1, 1), (1, 1), (0, 0)], [(2, 2)])
+    _, glob = observe(b, ObservationSpec(), observer=0)
+    assert glob[0, 0, 2, 2] == 1.0 and glob[0, 0, 1, 1] == 1.0 and glob[0, 0].sum() == 2.0
+
+
+def test_visited_points_vanish_and_no_go_cells_show():
+    blocked = np.zeros((3, 3), bool)
+    blocked[0, 2] = True
+    b = batch(3, 3, [(1, 1)], [(1, 2), (2, 0)], blocked)
+    b.move(np.array([3]))  # right: visits (1, 2)
+    _, glob = observe(b, ObservationSpec(), observer=0)
+    assert glob[0, 1].sum() == 1.0 and glob[0, 1, 2 + 1, 2 - 2] == 1.0
+    assert glob[0, 2, 2 - 1, 2 + 0] == 1.0  # the no-go cell (0, 2) seen from (1, 2)
+
+
+def test_local_window_past_the_map_is_blocked_padding():
+    b = batch(2, 2, [(0, 0)], [(1, 1)])
+    local, _ = observe(b, ObservationSpec(local_size=7))
+    assert local.shape == (1, 3, 7, 7)
+    assert local[0, 2, 0, 0] == 1.0 and local[0, 2, 3, 3] == 0.0
+    assert local[0, 1, 4, 4] == 1.0
+
+
+def test_downsampling_averages_k_by_k_blocks():
+    b = batch(4, 4, [(0, 0), (0, 1)], [(3, 3), (2, 2)])
+    spec1, spec2 = ObservationSpec(), ObservationSpec(downsample=2)
+    _, full = observe(b, spec1, observer=0)
+    _, down = observe(b, spec2, observer=0)
+    assert full.shape == (1, 3, 7, 7) and down.shape == (1, 3, 4, 4)
+    assert spec2.shapes(4, 4)[1] == (3, 4, 4)
+    padded = np.zeros((3, 8, 8), np.float32)
+    padded[2] = 1.0  # the far-side padding counts as blocked
+    padded[:, :7, :7] = full[0]
+    expected = padded.reshape(3, 4, 2, 4, 2).mean(axis=(2, 4))
+    assert np.allclose(down[0], expected)
+    # totals of agents and points are kept up to the 1/k^2 factor
+    assert down[0, 0].sum() * 4 == pytest.approx(full[0, 0].sum())
+    assert down[0, 1].sum() * 4 == pytest.approx(full[0, 1].sum())
+
+
+def test_turn_channel_marks_agents_yet_to_move():
+    b = batch(3, 3, [(0, 0), (1, 1), (2, 2)], [(0, 2)])
+    spec = ObservationSpec(turn_channel=True)
+    b.move(np.array([1]))  # agent 0 moved; now agent 1's turn
+    _, glob = observe(b, spec)
+    assert spec.channels[3] == "pending"
+    pending = glob[0, 3]
+    assert pending.sum() == 1.0 and pending[2 + 1, 2 + 1] == 1.0  # agent 2 at (+1, +1) of agent 1
+
+
+def test_fixed_extent_serves_smaller_grids():
+    spec = ObservationSpec(extent=6)
+    b = batch(4, 5, [(3, 4)], [(0, 0)])
+    _, glob = observe(b, spec)
+    assert glob.shape == (1, 3, 11, 11)
+    assert glob[0, 1, 5 - 3, 5 - 4] == 1.0
+    with pytest.raises(WorldError):
+        spec.window(7, 3)
+
+
+@pytest.mark.parametrize("kwargs", [dict(local_size=4), dict(local_size=0), dict(downsample=0), dict(extent=0)])
+def test_bad_observation_specs(kwargs):
+    with pytest.raises(WorldError):
+        ObservationSpec(**kwargs)
+
+
+def test_batched_observations_match_single_ones():
+    spec = WorldSpec(6, 5, 3, 4)
+    b = CoverageBatch.random(spec, 8, np.random.default_rng(2))
+    obs = ObservationSpec(local_size=3, downsample=2)
+    local, glob = observe(b, obs, observer=1)
+    for i in range(8):
+        single = CoverageBatch(spec, b.agents[i : i + 1], b.points[i : i + 1])
+        l1, g1 = observe(single, obs, observer=1)
+        assert (l1[0] == local[i]).all() and (g1[0] == glob[i]).all()
