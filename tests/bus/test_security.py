@@ -1,0 +1,91 @@
+"""Verifier: forged, altered, replayed, cross-mission, oversized or skewed frames are
+dropped and counted; the keyring loads and refuses bad files."""
+
+from __future__ import annotations
+
+import pytest
+
+from companion.bus import HybridClock, Keyring
+from companion.bus.codec import Kind, State
+from companion.bus.security import MAC_LEN, Rejected, Sealer, Verifier
+from companion.errors import UsageError
+
+KEYS = Keyring.generate(["d1", "d2"])
+
+
+def pair(context="swarm/m1", **kw):
+    clock = HybridClock()
+    return Sealer("d1", KEYS, context, clock), Verifier(KEYS, context, HybridClock(), **kw)
+
+
+def reason(verifier, payload, sender="d1", kinds=(Kind.STATE,), retained=False):
+    with pytest.raises(Rejected) as err:
+        verifier.open(payload, sender, kinds, retained)
+    assert verifier.counters.rejected[err.value.reason] >= 1
+    return err.value.reason
+
+
+def test_valid_frame_accepted_once():
+    s, v = pair()
+    frame = s.seal(Kind.STATE, State((1, 2)))
+    head, body = v.open(frame, "d1", (Kind.STATE,))
+    assert head.sender == "d1" and body == State((1, 2))
+    assert reason(v, frame) == "replayed"
+    assert reason(v, frame, retained=True) == "duplicates"  # a retained copy heard again
+    assert v.open(s.seal(Kind.STATE, State((1, 3))), "d1", (Kind.STATE,))[1].cell == (1, 3)
+
+
+def test_forgery_and_tampering():
+    s, v = pair()
+    frame = bytearray(s.seal(Kind.STATE, State((1, 2))))
+    frame[-MAC_LEN - 1] ^= 1  # flip a body bit
+    assert reason(v, bytes(frame)) == "unauthenticated"
+    wrong_key = Sealer("d1", Keyring.generate(["d1"]), "swarm/m1", HybridClock())
+    assert reason(v, wrong_key.seal(Kind.STATE, State((1, 2)))) == "unauthenticated"
+    stranger = Sealer("zz", Keyring.generate(["zz"]), "swarm/m1", HybridClock())
+    assert reason(v, stranger.seal(Kind.STATE, State((1, 2))), sender="zz") == "unauthenticated"
+
+
+def test_other_mission_topic_and_kind():
+    s_other, _ = pair(context="swarm/m2")
+    _, v = pair()
+    assert reason(v, s_other.seal(Kind.STATE, State((1, 2)))) == "unauthenticated"
+    s, v = pair()
+    assert reason(v, s.seal(Kind.STATE, State((1, 2))), sender="d2") == "wrong_topic"
+    assert reason(v, s.seal(Kind.STATE, State((1, 2))), kinds=(Kind.EVENTS,)) == "wrong_topic"
+
+
+def test_size_and_skew():
+    s, v = pair(max_payload=2000)
+    assert reason(v, b"\x01" * 2001) == "oversized"
+    assert reason(v, b"\x01\x01") == "truncated"
+    future = s.seal(Kind.STATE, State((1, 2)), stamp_us=HybridClock().now_us() + 3600 * 10**6)
+    assert reason(v, future) == "clock_skew"
+    # the skewed frame did not poison the replay window
+    assert v.open(s.seal(Kind.STATE, State((1, 2))), "d1", (Kind.STATE,))
+
+
+def test_hlc_is_monotonic_and_follows_remote():
+    t = [1000.0]
+    clock = HybridClock(wall=lambda: t[0])
+    a = clock.now_us()
+    t[0] = 999.0  # wall clock steps back
+    assert clock.now_us() > a
+    assert clock.update(a + 5_000_000)  # a peer 5 s ahead
+    assert clock.now_us() > a + 5_000_000
+    assert not clock.update(a + 3600 * 10**6)  # an hour ahead: refused
+
+
+def test_keyring_files(tmp_path):
+    p = tmp_path / "keys.toml"
+    p.write_text(KEYS.to_toml())
+    assert Keyring.from_toml(p).key("d1") == KEYS.key("d1")
+    assert Keyring.from_toml(p).key("nobody") is None
+    (tmp_path / "bad.toml").write_text("[keys]\nd1 = 'not hex'\n")
+    with pytest.raises(UsageError):
+        Keyring.from_toml(tmp_path / "bad.toml")
+    with pytest.raises(UsageError):
+        Keyring.from_toml(tmp_path / "missing.toml")
+    derived = Keyring.from_secret("a mission secret of 32 bytes...")
+    assert derived.key("d9") == Keyring.from_secret("a mission secret of 32 bytes...").key("d9")
+    assert derived.key("d9") != derived.key("d8")

@@ -1,0 +1,178 @@
+"""Replicator, in-process: swarms converge under loss, duplication and reordering, late
+joiners catch up, and hostile payloads are counted and never merged."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from companion.bus import BusConfig, Keyring, Replicator, SharedMap
+from companion.bus.codec import Kind, Records, State, encode
+from companion.bus.security import MAC_LEN, Sealer
+from companion.bus.shared_map import PointInfo
+
+KEYS = Keyring.generate([f"d{i}" for i in range(8)])
+
+
+class Net:
+    """Broadcast medium: QoS-0 frames may be lost, everything may be duplicated or reordered."""
+
+    def __init__(self, n: int, rows=12, cols=12, loss=0.0, seed=0, scheme="delta", **kw):
+        self.cfg = BusConfig(keyring=KEYS, scheme=scheme, digest_period_s=2.0, **kw)
+        self.rng = random.Random(seed)
+        self.loss = loss
+        self.ids = [f"d{i}" for i in range(n)]
+        self.maps = {d: SharedMap(rows, cols, owner=d) for d in self.ids}
+        self.reps = {d: Replicator(self.cfg, d, self.maps[d], random.Random(seed + i))
+                     for i, d in enumerate(self.ids)}
+        self.now = 1000.0
+        self.queue: list = []
+
+    def send(self, outs):
+        for o in outs:
+            if o.qos == 0 and self.rng.random() < self.loss:
+                continue
+            self.queue.append(o)
+            if self.rng.random() < 0.2:
+                self.queue.append(o)  # duplicate
+
+    def flush(self, reorder=True):
+        q, self.queue = self.queue, []
+        if reorder:
+            self.rng.shuffle(q)
+        for o in q:
+            for d in self.ids:
+                self.reps[d].receive(o.topic, o.payload, False, self.now)
+
+    def step(self, dt=0.5):
+        self.now += dt
+        for d in self.ids:
+            self.send(self.reps[d].tick(self.now))
+        self.flush()
+
+    def converged(self) -> bool:
+        ref = self.maps[self.ids[0]].content()[1:]
+        return all(m.content()[1:] == ref for m in self.maps.values())
+
+
+def test_swarm_converges_despite_loss_duplicates_and_reordering():
+    net = Net(5, loss=0.3, seed=1)
+    for i, d in enumerate(net.ids):
+        net.maps[d].set_agent(d, (i, i))
+    rng = random.Random(7)
+    for t in range(30):
+        d = net.ids[t % 5]
+        cell = (rng.randrange(12), rng.randrange(12))
+        net.maps[d].add_point(cell, rng.random(), d)
+        if t % 3 == 0:
+            net.maps[net.ids[(t + 1) % 5]].mark_visited(cell, net.ids[(t + 1) % 5])
+        net.step()
+    for _ in range(20):  # quiet period: digests and repairs heal what QoS-0 loss dropped
+        net.step()
+    assert net.converged()
+    assert len(net.maps["d0"].found) > 20
+    for d in net.ids:  # everybody knows where everybody is
+        assert set(net.maps[d].agents) == set(net.ids)
+
+
+def test_late_joiner_catches_up_through_digest_and_repairs():
+    net = Net(4, seed=2)
+    late = net.ids[-1]
+    net.ids.remove(late)
+    for d in net.ids:
+        net.maps[d].set_agent(d, (0, 0))
+        for c in range(6):
+            net.maps[d].add_point((c, int(d[1])), 0.8, d)
+    for _ in range(3):
+        net.step()
+    net.ids.append(late)
+    net.maps[late].set_agent(late, (5, 5))
+    net.send(net.reps[late].resync(net.now))
+    net.flush()
+    repairs_before = sum(r.counters.accepted for r in net.reps.values())
+    for _ in range(3):
+        net.step(0.3)
+    assert net.maps[late].content()[1:] == net.maps["d0"].content()[1:]
+    assert sum(r.counters.accepted for r in net.reps.values()) > repairs_before
+
+
+def test_repairs_are_suppressed_when_someone_else_answered():
+    net = Net(6, seed=3, repair_jitter_s=1.0)
+    for d in net.ids:
+        net.maps[d].set_agent(d, (0, 0))
+    net.maps["d0"].add_point((3, 3), 0.9, "d0")
+    for _ in range(2):
+        net.step()
+    newbie = SharedMap(12, 12, owner="d7")
+    rep = Replicator(net.cfg, "d7", newbie)
+    newbie.set_agent("d7", (1, 1))
+    net.ids.append("d7")
+    net.maps["d7"], net.reps["d7"] = newbie, rep
+    net.send(rep.resync(net.now))
+    net.flush()
+    sent = []
+    for _ in range(12):  # step time without ticks, collecting repairs
+        net.now += 0.1
+        for d in net.ids:
+            outs = net.reps[d].poll(net.now)
+            sent += [o for o in outs if o.kind == Kind.REPAIR]
+            net.send(outs)
+        net.flush(reorder=False)
+    assert (3, 3) in newbie.found
+    assert 1 <= len(sent) < 6  # not every one of the six peers answered
+
+
+def test_naive_scheme_also_converges():
+    net = Net(3, scheme="naive", seed=4)
+    for i, d in enumerate(net.ids):
+        net.maps[d].set_agent(d, (i, 0))
+        net.maps[d].add_point((i, 5), 0.7, d)
+    net.step()
+    assert net.converged() and all(len(m.agents) == 3 for m in net.maps.values())
+
+
+def _frames(net):
+    rep = net.reps["d0"]
+    sealer = Sealer("d1", KEYS, net.cfg.prefix, net.maps["d1"].clock)
+    good = sealer.seal(Kind.EVENTS, Records([((2, 2), PointInfo(0.5, "d1", 1.0))], []))
+    topic = f"{net.cfg.prefix}/drones/d1/events"
+    return rep, sealer, good, topic
+
+
+@pytest.mark.parametrize("mutate, reason", [
+    (lambda s, g: g[: len(g) // 2], "truncated"),
+    (lambda s, g: bytes([2]) + g[1:], "bad_version"),
+    (lambda s, g: g[:-1] + bytes([g[-1] ^ 0xFF]), "unauthenticated"),
+    (lambda s, g: encode(Kind.EVENTS, "d1", 10**15, Records([((2, 2), PointInfo(0.5, "d1", 1.0))]))
+     + b"\0" * MAC_LEN, "unauthenticated"),
+    (lambda s, g: b"\x01" * 80_000, "oversized"),
+    (lambda s, g: s.seal(Kind.EVENTS, Records([((99, 2), PointInfo(0.5, "d1", 1.0))])), "out_of_range"),
+    (lambda s, g: s.seal(Kind.STATE, State((1, 1))), "wrong_topic"),
+    (lambda s, g: g + b"x", "unauthenticated"),  # trailing garbage shifts the MAC
+])
+def test_hostile_payloads_are_counted_and_never_merged(mutate, reason):
+    net = Net(2)
+    rep, sealer, good, topic = _frames(net)
+    before = net.maps["d0"].content()
+    assert rep.receive(topic, mutate(sealer, good), False, net.now) is None
+    assert rep.counters.rejected[reason] == 1
+    assert net.maps["d0"].content() == before
+    assert rep.counters.accepted == 0
+
+
+def test_replayed_frame_is_dropped():
+    net = Net(2)
+    rep, _, good, topic = _frames(net)
+    assert rep.receive(topic, good, False, net.now) is not None
+    assert rep.receive(topic, good, False, net.now) is None
+    assert rep.counters.rejected["replayed"] == 1 and rep.counters.accepted == 1
+
+
+def test_operator_topic_only_carries_operator_commands():
+    net = Net(2)
+    rep, sealer, good, _ = _frames(net)
+    assert rep.receive(f"{net.cfg.prefix}/ops/command", good, False, net.now) is None
+    assert rep.counters.rejected["wrong_topic"] == 1
+    assert rep.receive("elsewhere/drones/d1/events", good, False, net.now) is None
+    assert rep.counters.rejected["wrong_topic"] == 2
