@@ -20,10 +20,13 @@ from companion.errors import MissionError, UsageError
 # (command, target) -> (module, one-line help). A target of None means a plain command.
 COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("eval", "coverage"): ("companion.commands.eval_coverage", "Monte Carlo evaluation of coverage policies"),
+    ("run", None): ("companion.commands.run", "run the companion service of one drone"),
+    ("mission", None): ("companion.commands.mission", "operator: mission start <file> | abort | status"),
     ("plot", None): ("companion.commands.plot", "plot an episode (paper Fig. 2) or completion vs bounds"),
     ("train", "detector"): ("companion.commands.train_detector", "train the building detector on generated sequences"),
     ("train", "dan"): ("companion.commands.train_dan", "train the Deep Affinity Network tracker head"),
     ("eval", "perception"): ("companion.commands.eval_perception", "MOT evaluation: detector + DAN tracker vs SORT"),
+    ("train", "policy"): ("companion.commands.train_policy", "train the Double-DQN coverage policy (paper IV-C)"),
 }
 
 # `swarm-companion eval ...` means `eval coverage ...` unless a target is named.

@@ -186,7 +186,9 @@ def save_model(net: QNet, path: str | Path, metadata: dict[str, Any] | None = No
 
 
 def resolve(name_or_path: str) -> Path:
-    """A model file: an existing path, or a shipped name (``10x10`` or ``ddqn_10x10``)."""
+    """A model file: an existing path, or a shipped name (``10x10``, ``ddqn_10x10`` or
+    ``ddqn:10x10``, the form the policy registry passes on)."""
+    name_or_path = name_or_path.removeprefix("ddqn:")
     p = Path(name_or_path)
     if p.suffix == ".pt" and p.is_file():
         return p

@@ -38,7 +38,7 @@ import math
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -48,73 +48,14 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from companion.errors import UsageError
-from companion.world.core import DELTAS, CoverageBatch, WorldSpec, random_instances
+from companion.world.core import DELTAS, CoverageBatch, WorldSpec
 from companion.world.observation import ObservationSpec, observe
 from models.ddqn import DDQNPolicy, NetConfig, QNet, pick_device, save_model
+from models.train_args import Args, add_arguments, args_from_namespace, parse_world
 
 log = logging.getLogger("models.train_ddqn")
 
-OPTIMUM_MAX_POINTS = 8  # exact optimum as the reference / teacher up to this many points
-
-
-@dataclass
-class Args:
-    """Every option of a training run (the CLI exposes each as ``--name``)."""
-
-    world: list[str] = field(default_factory=lambda: ["10x10:5:5"])  # ROWSxCOLS:AGENTS:POINTS, repeatable
-    variant: str = "avg"  # global branch: avg | maxpool | none
-    k: int = 2  # downsampling filter size and stride
-    local_size: int = 5
-    extent: int | None = None  # fixed global map extent (one model for every grid up to extent)
-    turn_channel: bool = False  # add the "pending" channel (agents yet to move this step)
-    width: int = 32
-    global_width: int = 16
-    hidden: int = 256
-    dueling: bool = True
-    seed: int = 0
-    total_steps: int = 300_000  # per-agent experiences to collect
-    time_limit: float = 0.0  # seconds of wall time (0 = none); stops cleanly with a checkpoint
-    num_envs: int = 128  # episodes per world stepped together
-    buffer_size: int = 100_000
-    batch_size: int = 256
-    learning_starts: int = 5_000
-    train_every: int = 1  # gradient steps after every `train_every` batched moves
-    gamma: float = 0.95
-    lr: float = 5e-4
-    loss: str = "mse"  # mse (eq. 4) | huber
-    target_every: int = 250  # gradient steps between target clones (tau = 1)
-    tau: float = 1.0  # < 1: soft target update every gradient step
-    exploration: str = "epsilon"  # epsilon | softmax
-    eps_start: float = 1.0
-    eps_end: float = 0.02
-    eps_fraction: float = 0.3
-    temp_start: float = 1.0
-    temp_end: float = 0.01
-    guide: str | None = None  # greedy | insertion | bottleneck | optimum
-    guide_start: float = 0.0
-    guide_fraction: float = 0.3
-    demos: int = 0  # guide episodes prefilled into the demonstration buffer
-    demo_fraction: float = 0.25
-    margin: float = 0.0  # DQfD large-margin weight on demonstrations (0 = plain DDQN)
-    eval_every: int = 20_000  # experiences between evaluations
-    eval_instances: int = 200
-    eval_seed: int = 20261213
-    eval_world: str | None = None  # default: the first training world
-    out: str = "runs/ddqn"
-    save: str | None = None  # export the best network here (.pt + .json)
-    resume: bool = False
-    device: str = "auto"
-    threads: int = 1
-
-
-def parse_world(text: str) -> WorldSpec:
-    """``10x10:5:5`` -> WorldSpec(10, 10, 5 agents, 5 points)."""
-    try:
-        grid, a, p = text.split(":")
-        r, c = grid.lower().split("x")
-        return WorldSpec(int(r), int(c), int(a), int(p))
-    except ValueError as exc:
-        raise UsageError(f"bad world {text!r}: expected ROWSxCOLS:AGENTS:POINTS, e.g. 10x10:5:5 ({exc})") from exc
+OPTIMUM_MAX_POINTS = 8  # the optimum teacher plays instances up to this many points
 
 
 def net_config(args: Args) -> NetConfig:
@@ -133,18 +74,6 @@ def net_config(args: Args) -> NetConfig:
 
 
 # ------------------------------------------------------------------ references
-def references(agents: np.ndarray, points: np.ndarray, spec: WorldSpec) -> tuple[np.ndarray, np.ndarray, str]:
-    """Per-instance (reference, max-min bound, kind): the exact optimum when tractable
-    (at most OPTIMUM_MAX_POINTS points), else the best lower bound we can afford."""
-    from companion.world import bounds, optimum
-
-    maxmin = bounds.maxmin_bound(spec.rows, spec.cols, agents, points)
-    if spec.n_points <= OPTIMUM_MAX_POINTS:
-        return optimum.optimal_times(spec.rows, spec.cols, agents, points), maxmin, "optimum"
-    k = 3 if spec.n_points <= 20 else 2
-    return np.maximum(maxmin, bounds.subset_bound(spec.rows, spec.cols, agents, points, k=k)), maxmin, f"bound(k={k})"
-
-
 class OptimalTeacher:
     """Guide that plays the exact optimum from the current state (small instances).
 
@@ -315,44 +244,20 @@ class Rollout:
 
 
 # -------------------------------------------------------------------- evaluate
-@dataclass
-class EvalSet:
-    spec: WorldSpec
-    agents: np.ndarray
-    points: np.ndarray
-    reference: np.ndarray
-    maxmin: np.ndarray
-    kind: str  # "optimum" or "bound"
+def evaluate_net(net: QNet, instances: Any, device: torch.device) -> dict[str, Any]:
+    """Greedy evaluation on an InstanceSet with the shared evaluator
+    (:func:`companion.world.evaluate.evaluate`); ``ratio`` is the mean per-instance ratio
+    to the exact optimum, or to the subset-3 bound where the optimum is out of reach."""
+    from companion.world.evaluate import evaluate
 
-    @classmethod
-    def make(cls, spec: WorldSpec, n: int, seed: int) -> EvalSet:
-        agents, points = random_instances(spec, n, np.random.default_rng(seed))
-        ref, maxmin, kind = references(agents, points, spec)
-        return cls(spec, agents, points, np.asarray(ref, float), np.asarray(maxmin, float), kind)
-
-
-def run_policy(policy: Any, ev: EvalSet) -> np.ndarray:
-    """Completion times of ``policy`` on the set (the step limit where unfinished)."""
-    batch = CoverageBatch(ev.spec, ev.agents, ev.points)
-    policy.reset(batch)
-    while not batch.done.all():
-        batch.move(policy.act(batch))
-    return np.where(batch.completion >= 0, batch.completion, ev.spec.step_limit)
-
-
-def evaluate_net(net: QNet, ev: EvalSet, device: torch.device) -> dict[str, float]:
-    """Greedy evaluation: mean completion, its ratio to the mean reference and to max-min."""
     was_training = net.training
-    comp = run_policy(DDQNPolicy(net, device=device), ev)
+    summary = evaluate(DDQNPolicy(net, device=device), instances).summary()
     net.train(was_training)
-    unfinished = float((comp >= ev.spec.step_limit).mean())
-    return {
-        "mean_completion": float(comp.mean()),
-        "mean_reference": float(ev.reference.mean()),
-        "ratio": float(comp.mean() / max(ev.reference.mean(), 1e-9)),
-        "ratio_maxmin": float(comp.mean() / max(ev.maxmin.mean(), 1e-9)),
-        "unfinished": unfinished,
-    }
+    exact = summary["ratio_optimum"] is not None
+    keep = ("mean", "ratio_optimum", "ratio_tight", "ratio_maxmin", "optimal_fraction", "finished_fraction",
+            "mean_optimum", "mean_tight", "mean_maxmin")
+    return {"ratio": summary["ratio_optimum"] if exact else summary["ratio_tight"],
+            "reference": "optimum" if exact else "subset-3 bound", **{k: summary[k] for k in keep}}
 
 
 # ----------------------------------------------------------------------- train
@@ -387,11 +292,13 @@ class Trainer:
         self.opt = torch.optim.Adam(self.net.parameters(), lr=args.lr)
         ls, gs = self.obs_spec.shapes(*self.cfg.canvas)
         self.replay = Replay(args.buffer_size, ls, gs)
-        self.demo = Replay(max(1, args.demos * 64 * self.worlds[0].n_agents), ls, gs) if args.demos else None
+        self.demo: Replay | None = None  # filled by prefill_demos()
         self.rollouts = [Rollout(w, args.num_envs, self.obs_spec, self.rng) for w in self.worlds]
         self.guide = make_guide(args.guide) if args.guide else None
         self.eval_spec = parse_world(args.eval_world) if args.eval_world else self.worlds[0]
-        self.evalset = EvalSet.make(self.eval_spec, args.eval_instances, args.eval_seed)
+        from companion.world.instances import InstanceSet
+
+        self.evalset = InstanceSet.random(self.eval_spec, args.eval_instances, args.eval_seed)
         self.out = Path(args.out)
         self.steps = self.grad_steps = self.episodes = self.moves = 0
         self.wall = 0.0
@@ -434,8 +341,9 @@ class Trainer:
 
     def prefill_demos(self) -> None:
         """Run the guide alone for ``demos`` episodes per world into the demo buffer."""
-        assert self.demo is not None and self.guide is not None
+        assert self.guide is not None
         rng = np.random.default_rng(self.args.seed + 1)
+        collected: list[dict[str, np.ndarray]] = []
         for w in self.worlds:
             ro = Rollout(w, min(self.args.num_envs, self.args.demos), self.obs_spec, rng)
             self.guide.reset(ro.batch)
@@ -443,21 +351,27 @@ class Trainer:
             while done < self.args.demos:
                 local, glob = ro.observe()
                 exps, eps = ro.advance(local, glob, np.asarray(self.guide.act(ro.batch), np.int64), rng)
-                for e in exps:
-                    self.demo.add(e)
+                collected += exps
                 done += len(eps)
                 if eps:
                     self.guide.reset(ro.batch)
+        ls, gs = self.obs_spec.shapes(*self.cfg.canvas)
+        self.demo = Replay(sum(len(e["action"]) for e in collected), ls, gs)
+        for e in collected:
+            self.demo.add(e)
         log.info("demonstrations", extra={"guide": self.args.guide, "episodes": self.args.demos, "experiences": len(self.demo)})
 
     # -------------------------------------------------------------- learning
-    def update(self) -> float:
+    def update(self, demo_only: bool = False) -> float:
+        """One Double-DQN gradient step (eq. 4-5) on a uniform batch, plus the margin term."""
         a = self.args
         n_demo = int(round(a.batch_size * a.demo_fraction)) if self.demo is not None else 0
-        parts = [self.replay.sample(a.batch_size - n_demo, self.rng)]
+        if demo_only:
+            n_demo = a.batch_size
+        parts = [self.replay.sample(a.batch_size - n_demo, self.rng)] if n_demo < a.batch_size else []
         if n_demo:
             parts.append(self.demo.sample(n_demo, self.rng))
-        b = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(self.device) for k in parts[0]}
+        b = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(self.device) for k in parts[-1]}
         is_demo = torch.zeros(a.batch_size, dtype=torch.bool, device=self.device)
         is_demo[a.batch_size - n_demo :] = True
         q_all = self.net(b["local"].float(), b["glob"].float())
@@ -483,7 +397,7 @@ class Trainer:
                     pt.lerp_(po, a.tau)
         elif self.grad_steps % a.target_every == 0:
             self.target.load_state_dict(self.net.state_dict())
-        return float(loss)
+        return float(loss.detach())
 
     # ------------------------------------------------------------ bookkeeping
     def evaluate(self) -> dict[str, Any]:
@@ -491,7 +405,7 @@ class Trainer:
         rec = {
             "steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
             "wall_s": round(self.wall, 2), "epsilon": round(self.epsilon(), 4),
-            "reference": self.evalset.kind, **{k: round(v, 5) for k, v in figs.items()},
+            **{k: round(v, 5) if isinstance(v, float) else v for k, v in figs.items()},
         }
         self.out.mkdir(parents=True, exist_ok=True)
         with open(self.out / "evals.jsonl", "a") as f:
@@ -518,7 +432,9 @@ class Trainer:
         self.target.load_state_dict(s["target"])
         self.opt.load_state_dict(s["opt"])
         self.replay.load_state_dict(s["replay"])
-        if self.demo is not None and s["demo"] is not None:
+        if s["demo"] is not None:
+            ls, gs = self.obs_spec.shapes(*self.cfg.canvas)
+            self.demo = Replay(1, ls, gs)
             self.demo.load_state_dict(s["demo"])
         for r, rs in zip(self.rollouts, s["rollouts"], strict=True):
             r.load_state_dict(rs)
@@ -554,17 +470,22 @@ class Trainer:
     def run(self, progress: bool = True) -> dict[str, Any]:
         """Train until total_steps / time_limit / Ctrl-C; returns a summary."""
         a = self.args
+        old = signal.signal(signal.SIGINT, self._on_sigint) if _main_thread() else None
         if a.resume:
             self.load_checkpoint()
         else:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "evals.jsonl").write_text("")
-            if self.demo is not None:
+            if a.demos:
                 self.prefill_demos()
+                for _ in tqdm(range(a.pretrain), desc="pretrain", disable=not progress or not a.pretrain,
+                              file=sys.stderr, dynamic_ncols=True):
+                    if self._stop:
+                        break
+                    self.update(demo_only=True)
         if self.guide is not None:
             for ro in self.rollouts:
                 self.guide.reset(ro.batch)
-        old = signal.signal(signal.SIGINT, self._on_sigint) if _main_thread() else None
         bar = tqdm(total=a.total_steps, initial=self.steps, unit="exp", disable=not progress,
                    file=sys.stderr, dynamic_ncols=True, desc="ddqn")
         t_start, wall0, last_eval = time.monotonic(), self.wall, None
@@ -595,7 +516,8 @@ class Trainer:
                 self.steps += n_new
                 self.moves += 1
                 if self.steps >= a.learning_starts and len(self.replay) >= a.batch_size and self.moves % a.train_every == 0:
-                    self.update()
+                    for _ in range(a.updates):
+                        self.update()
                 self.wall = wall0 + time.monotonic() - t_start
                 bar.update(n_new)
                 if self.moves % 20 == 0:
@@ -631,7 +553,7 @@ class Trainer:
                          "wall_s": round(self.wall, 1), "best_at": self.best["eval"] if self.best else None,
                          "threads": self.args.threads, "device": str(self.device)},
             "evaluation_during_training": {"world": self.eval_spec.__dict__, "instances": self.args.eval_instances,
-                                           "seed": self.args.eval_seed, "reference": self.evalset.kind},
+                                           "seed": self.args.eval_seed},
             "command": "swarm-companion train policy " + " ".join(sys.argv[3:]) if _cli_invoked() else " ".join(sys.argv),
             "args": asdict(self.args),
         }
@@ -652,33 +574,9 @@ def _cli_invoked() -> bool:
     return len(sys.argv) >= 3 and sys.argv[1:3] == ["train", "policy"]
 
 
-# ------------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """One ``--name`` per Args field (booleans as --name / --no-name)."""
-    defaults = Args()
-    for f in fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        default = getattr(defaults, f.name)
-        if f.name == "world":
-            parser.add_argument(flag, action="append", default=None, metavar="RxC:A:P",
-                                help="training world, repeatable (default 10x10:5:5)")
-        elif isinstance(default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
-        else:
-            kind = {"extent": int, "guide": str, "save": str, "eval_world": str}.get(f.name, type(default))
-            parser.add_argument(flag, type=kind, default=default, help=f"(default {default})")
-
-
-def args_from_namespace(ns: argparse.Namespace) -> Args:
-    values = {f.name: getattr(ns, f.name) for f in fields(Args) if hasattr(ns, f.name)}
-    if values.get("world") is None:
-        values.pop("world", None)
-    return Args(**values)
-
-
 def train(args: Args, progress: bool = True) -> dict[str, Any]:
     """Run (or resume) one training; returns its summary."""
-    for name in ("total_steps", "num_envs", "buffer_size", "batch_size", "eval_instances", "target_every", "train_every"):
+    for name in ("total_steps", "num_envs", "buffer_size", "batch_size", "eval_instances", "target_every", "train_every", "updates"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1")
     if not math.isfinite(args.gamma) or not 0 <= args.gamma < 1:
