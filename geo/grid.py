@@ -20,7 +20,7 @@ import numpy as np
 
 from geo.area import MissionArea
 from geo.errors import GeoError
-from geo.projection import LocalProjection
+from geo.projection import MAX_ABS_LAT_DEG, LocalProjection
 
 #: Largest number of cells a grid may have (the no-go mask is one byte per cell).
 MAX_CELLS = 10_000_000
@@ -78,6 +78,13 @@ class CoverageGrid:
             np.array([0.0, 0.0, self.rows, self.rows]) * self.cell_size,
         )
         projection.check_extent(ce, cn, "grid")
+        corner_lat, _ = projection.inverse(ce, cn)
+        if np.abs(corner_lat).max() > MAX_ABS_LAT_DEG:
+            raise GeoError(
+                f"grid: reaches latitude {corner_lat[np.abs(corner_lat).argmax()]:.3f}, within "
+                f"{90 - MAX_ABS_LAT_DEG:.0f} degrees of a pole (beyond +/-{MAX_ABS_LAT_DEG:.0f} "
+                "is not supported)"
+            )
         if area is None:
             nogo = np.zeros((self.rows, self.cols), dtype=bool)
         else:
@@ -109,16 +116,21 @@ class CoverageGrid:
     ) -> CoverageGrid:
         """Grid whose cell (0, 0) has its corner at (lat, lon); no cell is no-go.
 
-        The projection is centred on the grid's centre, found by walking half the grid
-        from the origin along the rotated axes."""
+        The projection is centred on the grid's centre (and ``rotation_deg`` measured from
+        true north there), found by walking half the grid from the origin along the rotated
+        axes, repeated until the centre moves less than 0.1 mm."""
         _check_size(rows, cols, cell_size_m, rotation_deg)
-        at_origin = LocalProjection(lat, lon)
         th = math.radians(rotation_deg)
         hx, hy = 0.5 * cols * cell_size_m, 0.5 * rows * cell_size_m
-        clat, clon = at_origin.inverse(
-            hx * math.cos(th) + hy * math.sin(th), -hx * math.sin(th) + hy * math.cos(th)
-        )
-        proj = LocalProjection(float(clat), float(clon))
+        proj = LocalProjection(lat, lon)
+        for _ in range(8):
+            e0, n0 = proj.forward(lat, lon)
+            ce = e0 + hx * math.cos(th) + hy * math.sin(th)
+            cn = n0 - hx * math.sin(th) + hy * math.cos(th)
+            if math.hypot(ce, cn) < 1e-4:
+                break
+            clat, clon = proj.inverse(ce, cn)
+            proj = LocalProjection(float(clat), float(clon))
         e0, n0 = proj.forward(lat, lon)
         return cls(proj, rows, cols, cell_size_m, rotation_deg, (float(e0), float(n0)))
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pyproj import CRS, Transformer
+from pyproj import Transformer
 
 from geo.errors import GeoError
 
@@ -36,7 +36,6 @@ MAX_RADIUS_M = 250_000.0
 #: Largest |latitude| (degrees) of any point of an area or grid.
 MAX_ABS_LAT_DEG = 84.0
 
-_WGS84 = CRS.from_epsg(4326)
 
 
 def normalize_lon(lon):
@@ -80,11 +79,14 @@ class LocalProjection:
         check_latlon(lat0, lon0, "projection centre")
         self.lat0 = float(lat0)
         self.lon0 = float(normalize_lon(lon0))
-        self.crs = CRS.from_proj4(
-            f"+proj=tmerc +lat_0={self.lat0!r} +lon_0={self.lon0!r} +k_0=1 "
-            "+x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
+        self.proj_string = (
+            f"+proj=tmerc +lat_0={self.lat0!r} +lon_0={self.lon0!r} +k_0=1 +x_0=0 +y_0=0 +ellps=WGS84"
         )
-        self._tr = Transformer.from_crs(_WGS84, self.crs, always_xy=True)
+        # A bare pipeline (degrees in, metres out; lon, lat order) builds in ~0.1 ms, where
+        # going through CRS objects costs ~25 ms of database look-ups per projection.
+        self._tr = Transformer.from_pipeline(
+            f"+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step {self.proj_string}"
+        )
 
     def __repr__(self) -> str:
         return f"LocalProjection(lat0={self.lat0}, lon0={self.lon0})"
