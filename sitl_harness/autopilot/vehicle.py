@@ -1,0 +1,878 @@
+"""One ArduCopter-like mock vehicle: modes, commands, failsafes and flight logic.
+
+What it does follows ArduCopter's documented behaviour where the issue asks for it:
+boots disarmed in STABILIZE with a 3D fix and home set; arming runs pre-arm checks
+(GPS fix, home, battery, a mode that allows arming); NAV_TAKEOFF needs GUIDED and
+armed; position targets are obeyed in GUIDED only; RTL climbs to RTL_ALT, returns,
+lands and disarms; AUTO flies the uploaded mission; a low battery takes
+BATT_FS_LOW_ACT; losing GPS while flying in a position mode lands (EKF failsafe).
+Every COMMAND_LONG / COMMAND_INT gets a COMMAND_ACK (UNSUPPORTED for unknown ones).
+All times are simulated seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl_harness.autopilot import telemetry
+from sitl_harness.autopilot.battery import Battery
+from sitl_harness.autopilot.faults import Faults
+from sitl_harness.autopilot.kinematics import GRAVITY, Limits, LocalFrame, PointMass
+from sitl_harness.autopilot.link import Counters, Link, Peer
+from sitl_harness.autopilot.mission import GLOBAL_FRAMES, MissionItem, MissionProtocol
+from sitl_harness.autopilot.params import Params
+
+M = mavlink
+log = logging.getLogger("sitl_harness.autopilot")
+
+# ArduCopter custom modes (the HEARTBEAT custom_mode field)
+COPTER_MODES: dict[str, int] = {
+    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
+    "CIRCLE": 7, "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15, "POSHOLD": 16,
+    "BRAKE": 17, "THROW": 18, "AVOID_ADSB": 19, "GUIDED_NOGPS": 20, "SMART_RTL": 21,
+}
+MODE_NAMES: dict[int, str] = {v: k for k, v in COPTER_MODES.items()}
+STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = (
+    COPTER_MODES[m] for m in ("STABILIZE", "ALT_HOLD", "AUTO", "GUIDED", "LOITER", "RTL", "LAND", "POSHOLD", "BRAKE"))
+FLOWN_MODES = {STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE}  # others: set-mode FAILED
+POSITION_MODES = {AUTO, GUIDED, LOITER, RTL, POSHOLD, BRAKE}  # need a position estimate (GPS)
+ARMABLE_MODES = {STABILIZE, ALT_HOLD, GUIDED, LOITER, POSHOLD}  # ArduCopter: not AUTO, RTL, LAND, BRAKE
+GUIDED_FLAG_MODES = {AUTO, GUIDED, LOITER, RTL, POSHOLD, BRAKE}
+
+FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that skips checks
+EKF_FAILSAFE_S = 1.0  # GPS lost this long while flying in a position mode -> LAND
+GUIDED_VELOCITY_TIMEOUT_S = 3.0
+MIN_REL_ALT_M = -10.0  # targets outside these are rejected as absurd
+MAX_REL_ALT_M = 5000.0
+MAX_RANGE_M = 100_000.0  # targets this far from home are rejected (the flat-earth frame is local)
+LAND_SLOW_BELOW_M = 10.0
+SUBSTEP_S = 0.05
+REACHED_ALT_M = 0.1
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """A snapshot of the simulated truth (not what MAVLink reports through faults)."""
+
+    sysid: int
+    lat: float
+    lon: float
+    alt_rel: float
+    alt_amsl: float
+    vn: float
+    ve: float
+    vd: float
+    roll: float
+    pitch: float
+    yaw: float
+    mode: str
+    armed: bool
+    landed: bool
+    battery_pct: float
+    battery_v: float
+    gps_fix: int
+    mission_current: int
+    sim_time: float
+
+
+@dataclass
+class _Cmd:
+    """A COMMAND_LONG or COMMAND_INT, normalised (lat/lon in degrees, frame for z)."""
+
+    command: int
+    p1: float
+    p2: float
+    p3: float
+    p4: float
+    lat: float
+    lon: float
+    z: float
+    frame: int
+
+    @classmethod
+    def from_msg(cls, msg: mavlink.MAVLink_message) -> _Cmd:
+        if msg.get_type() == "COMMAND_INT":
+            return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
+                       msg.x * 1e-7, msg.y * 1e-7, msg.z, msg.frame)
+        # COMMAND_LONG: params 5-7 are lat, lon (degrees) and an altitude relative to home
+        return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
+                   msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL_RELATIVE_ALT)
+
+
+def _finite(*xs: float) -> bool:
+    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
+
+
+class MockVehicle:
+    """A simulated ArduCopter with its own system id and MAVLink endpoint."""
+
+    def __init__(
+        self,
+        sysid: int,
+        home: tuple[float, float, float],
+        clock: Callable[[], float],
+        lock: threading.RLock,
+        host: str = "127.0.0.1",
+        udp_port: int = 0,
+        tcp_port: int = 0,
+        signing_key: bytes | None = None,
+        params: dict[str, float] | None = None,
+        seed: int = 0,
+    ) -> None:
+        lat, lon, alt = home
+        if not (_finite(lat, lon, alt) and -90 <= lat <= 90 and -180 <= lon <= 180):
+            raise ValueError(f"bad home position {home!r}")
+        self.sysid = sysid
+        self.home: tuple[float, float, float] = (float(lat), float(lon), float(alt))
+        self.frame = LocalFrame(*self.home)  # the ground is flat at the first home's altitude
+        self._clock = clock
+        self._lock = lock
+        self.now = clock()
+        self.boot = self.now
+        self.params = Params({"SYSID_THISMAV": sysid, **(params or {})})
+        self.counters = Counters()
+        self.faults = Faults(clock, lock)
+        self.link = Link(sysid, self.faults, self.counters, host, udp_port, tcp_port, signing_key,
+                         random.Random(seed * 1000 + sysid))
+        self.mav = self.link.mav
+        self.mission = MissionProtocol(sysid, self._send, lambda: self.home, self.counters, self._mission_changed)
+        self.streams = telemetry.Streams()
+        self.battery = Battery(capacity_mah=self.params["BATT_CAPACITY"])
+        self.pm = PointMass()
+        self.armed = False
+        self.landed = True
+        self.mode = STABILIZE
+        self._hold: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._guided_target: tuple[float, float, float] | None = None
+        self._guided_vel: tuple[float, float, float] | None = None
+        self._guided_vel_until = 0.0
+        self._takeoff_alt: float | None = None
+        self._rtl_stage: str | None = None
+        self._rtl_alt = 0.0
+        self._land_ne: tuple[float, float] = (0.0, 0.0)
+        self._auto_gen = -1  # mission.generation of the item being flown
+        self._auto_done = False
+        self._auto_reached = False
+        self._auto_hold_until = math.inf
+        self._speed_xy: float | None = None  # DO_CHANGE_SPEED overrides, m/s
+        self._speed_up: float | None = None
+        self._speed_down: float | None = None
+        self._landed_since = self.now
+        self._low_volt_since: float | None = None
+        self._batt_fs_taken = False
+        self._gps_lost_since: float | None = None
+        self._last_target: tuple[float, float, float] | None = None
+
+    # ------------------------------------------------------------------ derived state
+    @property
+    def udp_port(self) -> int:
+        return self.link.udp_port
+
+    @property
+    def tcp_port(self) -> int:
+        return self.link.tcp_port
+
+    @property
+    def mode_name(self) -> str:
+        return MODE_NAMES.get(self.mode, str(self.mode))
+
+    @property
+    def gps_fix(self) -> int:
+        return M.GPS_FIX_TYPE_NO_FIX if self.faults.gps_lost(self.now) else M.GPS_FIX_TYPE_3D_FIX
+
+    @property
+    def battery_low(self) -> bool:
+        return self.battery.voltage < self.params["BATT_LOW_VOLT"] or self._batt_fs_taken
+
+    def time_boot_ms(self) -> int:
+        return int((self.now - self.boot) * 1000) & 0xFFFFFFFF
+
+    def latlon(self) -> tuple[float, float]:
+        return self.frame.to_latlon(self.pm.n, self.pm.e)
+
+    def alt_amsl(self) -> float:
+        return self.frame.alt0 - self.pm.d
+
+    def alt_rel(self) -> float:
+        return self.alt_amsl() - self.home[2]
+
+    def home_ne(self) -> tuple[float, float]:
+        return self.frame.to_ne(self.home[0], self.home[1])
+
+    def _d_of(self, alt_rel: float) -> float:
+        """NED down coordinate of an altitude relative to home."""
+        return self.frame.alt0 - (self.home[2] + alt_rel)
+
+    def base_mode(self) -> int:
+        bm = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if self.mode in GUIDED_FLAG_MODES:
+            bm |= M.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.armed:
+            bm |= M.MAV_MODE_FLAG_SAFETY_ARMED
+        return bm
+
+    def system_status(self) -> int:
+        if self._batt_fs_taken or (self._gps_lost_since is not None and self.armed):
+            return M.MAV_STATE_CRITICAL
+        return M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
+
+    def landed_state(self) -> int:
+        if self.landed:
+            return M.MAV_LANDED_STATE_ON_GROUND
+        if self._takeoff_alt is not None:
+            return M.MAV_LANDED_STATE_TAKEOFF
+        if self._descending_to_land():
+            return M.MAV_LANDED_STATE_LANDING
+        return M.MAV_LANDED_STATE_IN_AIR
+
+    def target_ned(self) -> tuple[float, float, float] | None:
+        """The position set-point being flown to (None when landed)."""
+        return None if self.landed else self._last_target
+
+    def state(self) -> VehicleState:
+        """Snapshot of the simulated truth (thread-safe)."""
+        with self._lock:
+            lat, lon = self.latlon()
+            p = self.pm
+            return VehicleState(self.sysid, lat, lon, self.alt_rel(), self.alt_amsl(), p.vn, p.ve, p.vd,
+                                p.roll, p.pitch, p.yaw, self.mode_name, self.armed, self.landed,
+                                self.battery.remaining * 100.0, self.battery.voltage, self.gps_fix,
+                                self.mission.current, self.now - self.boot)
+
+    # ------------------------------------------------------------------ output
+    def _send(self, msg: mavlink.MAVLink_message, to: Peer | None = None) -> None:
+        self.link.send(msg, self.now, to)
+
+    def text(self, severity: int, text: str) -> None:
+        """STATUSTEXT to every peer (and the log)."""
+        log.info("statustext", extra={"sysid": self.sysid, "text": text})
+        self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
+
+    def _ack(self, cmd: int, result: int, msg: mavlink.MAVLink_message, peer: Peer) -> None:
+        if result in (M.MAV_RESULT_DENIED, M.MAV_RESULT_FAILED):
+            self.counters.denied_commands += 1
+        self._send(self.mav.command_ack_encode(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()), peer)
+
+    # ------------------------------------------------------------------ input
+    def process_input(self) -> None:
+        """Handle every received message whose injected latency has elapsed."""
+        for msg, peer in self.link.received(self.now):
+            try:
+                self.handle(msg, peer)
+            except Exception:  # a message that trips a bug must not stop the swarm
+                self.counters.bad_other += 1
+                log.exception("message handler failed", extra={"sysid": self.sysid, "type": msg.get_type()})
+
+    def handle(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
+        """Dispatch one valid, addressed-or-broadcast MAVLink message."""
+        c = self.counters
+        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
+            c.spoofed_source += 1
+            return
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.sysid) or tc not in (0, M.MAV_COMP_ID_AUTOPILOT1):
+            c.wrong_target += 1
+            return
+        kind = msg.get_type()
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            c.commands += 1
+            self._command(msg, peer)
+        elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
+            self._set_position_target(msg)
+        elif kind == "SET_MODE":
+            ok = bool(msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) and self.set_mode(msg.custom_mode)
+            self._ack(M.MAVLINK_MSG_ID_SET_MODE, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED, msg, peer)
+        elif kind == "REQUEST_DATA_STREAM":
+            self._request_data_stream(msg)
+        elif kind.startswith("PARAM_"):
+            self._param(msg, peer)
+        elif kind.startswith("MISSION_"):
+            self.mission.handle(msg, peer)
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:
+                self._send(self.mav.timesync_encode(int((self.now - self.boot) * 1e9), msg.ts1), peer)
+
+    def _request_data_stream(self, msg: mavlink.MAVLink_message) -> None:
+        group = telemetry.STREAM_GROUPS.get(msg.req_stream_id)
+        if group is None:
+            self.counters.invalid_values += 1
+            return
+        rate = msg.req_message_rate if msg.start_stop else 0
+        for msg_id in group:
+            self.streams.set_interval(msg_id, 1.0 / rate if rate > 0 else None)
+
+    def _param(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
+        kind = msg.get_type()
+        p = self.params
+        if kind == "PARAM_REQUEST_LIST":
+            for name in p.names():
+                self._send(self._param_value(name), peer)
+        elif kind == "PARAM_REQUEST_READ":
+            names = p.names()
+            name = msg.param_id if msg.param_index < 0 else (names[msg.param_index] if msg.param_index < len(names) else None)
+            if name in names:
+                self._send(self._param_value(name), peer)
+            else:
+                self.counters.invalid_values += 1
+        elif kind == "PARAM_SET":
+            if p.set(msg.param_id, msg.param_value):
+                self._param_changed(msg.param_id)
+                self._send(self._param_value(msg.param_id))  # ArduPilot announces changes to all
+            else:
+                self.counters.invalid_values += 1
+
+    def _param_value(self, name: str) -> mavlink.MAVLink_message:
+        p = self.params
+        return self.mav.param_value_encode(name.encode(), p[name], p.type_of(name), len(p), p.index(name))
+
+    def _param_changed(self, name: str) -> None:
+        if name == "BATT_CAPACITY":
+            self.battery.capacity_mah = self.params[name]
+
+    # ------------------------------------------------------------------ commands
+    def _command(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
+        cmd = _Cmd.from_msg(msg)
+        handler = self._COMMANDS.get(cmd.command)
+        if handler is None:
+            self.counters.unsupported_commands += 1
+            self._ack(cmd.command, M.MAV_RESULT_UNSUPPORTED, msg, peer)
+            return
+        result, after = handler(self, cmd)
+        self._ack(cmd.command, result, msg, peer)
+        if after is not None:  # a message that follows the ACK (REQUEST_MESSAGE and friends)
+            self._send(after, peer)
+
+    def _cmd_arm(self, cmd: _Cmd) -> tuple[int, None]:
+        force = int(cmd.p2) == FORCE_MAGIC if _finite(cmd.p2) else False
+        if cmd.p1 == 1.0:
+            ok, reason = self.arm(force)
+            if not ok:
+                self.text(M.MAV_SEVERITY_CRITICAL, f"PreArm: {reason}")
+            return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED), None
+        if cmd.p1 == 0.0:
+            if self.armed and not self.landed and not force:
+                return M.MAV_RESULT_FAILED, None
+            self.disarm("GCS")
+            return M.MAV_RESULT_ACCEPTED, None
+        self.counters.invalid_values += 1
+        return M.MAV_RESULT_DENIED, None
+
+    def _cmd_set_mode(self, cmd: _Cmd) -> tuple[int, None]:
+        if not _finite(cmd.p1, cmd.p2):
+            self.counters.invalid_values += 1
+            return M.MAV_RESULT_DENIED, None
+        if not int(cmd.p1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return M.MAV_RESULT_UNSUPPORTED, None
+        return (M.MAV_RESULT_ACCEPTED if self.set_mode(int(cmd.p2)) else M.MAV_RESULT_FAILED), None
+
+    def _cmd_takeoff(self, cmd: _Cmd) -> tuple[int, None]:
+        alt = cmd.z
+        if cmd.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
+            alt = alt - self.home[2]
+        if not _finite(alt) or not 0.0 < alt <= MAX_REL_ALT_M:
+            self.counters.invalid_values += 1
+            return M.MAV_RESULT_FAILED, None
+        if self.mode != GUIDED or not self.armed or not self.landed:
+            return M.MAV_RESULT_FAILED, None
+        self.takeoff(alt)
+        return M.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_rtl(self, cmd: _Cmd) -> tuple[int, None]:
+        return (M.MAV_RESULT_ACCEPTED if self.set_mode(RTL) else M.MAV_RESULT_FAILED), None
+
+    def _cmd_land(self, cmd: _Cmd) -> tuple[int, None]:
+        return (M.MAV_RESULT_ACCEPTED if self.set_mode(LAND) else M.MAV_RESULT_FAILED), None
+
+    def _cmd_reposition(self, cmd: _Cmd) -> tuple[int, None]:
+        alt_frame = cmd.frame
+        z = cmd.z
+        if not _finite(z):  # NaN altitude: keep the current one
+            z, alt_frame = self.alt_rel(), M.MAV_FRAME_GLOBAL_RELATIVE_ALT
+        target = self.target_from_global(cmd.lat, cmd.lon, z, alt_frame)
+        if target is None:
+            self.counters.invalid_values += 1
+            return M.MAV_RESULT_FAILED, None
+        change_mode = _finite(cmd.p2) and int(cmd.p2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        if self.mode != GUIDED and not change_mode:
+            return M.MAV_RESULT_DENIED, None
+        if not self.armed or self.landed:
+            return M.MAV_RESULT_FAILED, None
+        if self.mode != GUIDED and not self.set_mode(GUIDED):
+            return M.MAV_RESULT_FAILED, None
+        if _finite(cmd.p1) and cmd.p1 > 0:
+            self._speed_xy = min(cmd.p1, 50.0)
+        self._guided_target, self._guided_vel, self._takeoff_alt = target, None, None
+        return M.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_change_speed(self, cmd: _Cmd) -> tuple[int, None]:
+        kind, speed = cmd.p1, cmd.p2
+        if not _finite(kind, speed) or speed > 50.0 or int(kind) not in (0, 1, 2, 3):
+            self.counters.invalid_values += 1
+            return M.MAV_RESULT_FAILED, None
+        if speed > 0:
+            if int(kind) in (0, 1):
+                self._speed_xy = speed
+            elif int(kind) == 2:
+                self._speed_up = speed
+            else:
+                self._speed_down = speed
+        return M.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_set_message_interval(self, cmd: _Cmd) -> tuple[int, None]:
+        if not _finite(cmd.p1, cmd.p2) or int(cmd.p1) not in telemetry.BUILDERS:
+            return M.MAV_RESULT_FAILED, None
+        msg_id, us = int(cmd.p1), cmd.p2
+        if us < 0:
+            self.streams.set_interval(msg_id, None)
+        elif us == 0:
+            self.streams.set_interval(msg_id, telemetry.DEFAULT_INTERVAL_S.get(msg_id, 1.0 / telemetry.DEFAULT_RATE_HZ))
+        else:
+            self.streams.set_interval(msg_id, us * 1e-6)
+        return M.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_get_message_interval(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
+        if not _finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
+            return M.MAV_RESULT_FAILED, None
+        msg_id = int(cmd.p1)
+        return M.MAV_RESULT_ACCEPTED, self.mav.message_interval_encode(msg_id, self.streams.interval_us(msg_id))
+
+    def _cmd_request_message(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
+        if not _finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
+            return M.MAV_RESULT_FAILED, None
+        return M.MAV_RESULT_ACCEPTED, telemetry.BUILDERS[int(cmd.p1)](self)
+
+    def _cmd_capabilities(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
+        return M.MAV_RESULT_ACCEPTED, telemetry.autopilot_version(self)
+
+    def _cmd_set_current(self, cmd: _Cmd) -> tuple[int, None]:
+        ok = _finite(cmd.p1) and self.mission.set_current(int(cmd.p1))
+        return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED), None
+
+    def _cmd_mission_start(self, cmd: _Cmd) -> tuple[int, None]:
+        if not self.armed or not self.set_mode(AUTO):
+            return M.MAV_RESULT_FAILED, None
+        if _finite(cmd.p1) and cmd.p1 >= 1:
+            self.mission.set_current(int(cmd.p1))
+        return M.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_set_home(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
+        if cmd.p1 == 1.0:
+            lat, lon = self.latlon()
+            self.home = (lat, lon, self.alt_amsl())
+        else:
+            if not (_finite(cmd.lat, cmd.lon, cmd.z) and -90 <= cmd.lat <= 90 and -180 <= cmd.lon <= 180
+                    and abs(cmd.z) <= 20000 and math.hypot(*self.frame.to_ne(cmd.lat, cmd.lon)) <= MAX_RANGE_M):
+                self.counters.invalid_values += 1
+                return M.MAV_RESULT_FAILED, None
+            self.home = (cmd.lat, cmd.lon, cmd.z)  # DO_SET_HOME's altitude is AMSL
+        return M.MAV_RESULT_ACCEPTED, telemetry.home_position(self)
+
+    _COMMANDS: dict[int, Callable[[MockVehicle, _Cmd], tuple[int, mavlink.MAVLink_message | None]]] = {
+        M.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
+        M.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
+        M.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
+        M.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
+        M.MAV_CMD_NAV_LAND: _cmd_land,
+        M.MAV_CMD_DO_REPOSITION: _cmd_reposition,
+        M.MAV_CMD_DO_CHANGE_SPEED: _cmd_change_speed,
+        M.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_message_interval,
+        M.MAV_CMD_GET_MESSAGE_INTERVAL: _cmd_get_message_interval,
+        M.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
+        M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_capabilities,
+        M.MAV_CMD_DO_SET_MISSION_CURRENT: _cmd_set_current,
+        M.MAV_CMD_MISSION_START: _cmd_mission_start,
+        M.MAV_CMD_DO_SET_HOME: _cmd_set_home,
+    }
+
+    # ------------------------------------------------------------------ actions
+    def arm(self, force: bool = False) -> tuple[bool, str]:
+        """Arm after ArduCopter-like pre-arm checks; (ok, reason)."""
+        if self.armed:
+            return True, ""
+        if self.mode not in ARMABLE_MODES:
+            return False, f"Mode {self.mode_name} not armable"
+        if not force:
+            if self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
+                return False, "GPS 1: Bad fix"
+            if self.battery_low:
+                return False, "Battery 1 low voltage failsafe"
+        self.armed = True
+        self._landed_since = self.now
+        self._hold = (self.pm.n, self.pm.e, self.pm.d)
+        log.info("armed", extra={"sysid": self.sysid, "mode": self.mode_name})
+        return True, ""
+
+    def disarm(self, why: str) -> None:
+        if not self.armed:
+            return
+        self.armed = False
+        self._takeoff_alt = None
+        log.info("disarmed", extra={"sysid": self.sysid, "why": why})
+        self.text(M.MAV_SEVERITY_INFO, "Disarming motors")
+
+    def set_mode(self, mode: int) -> bool:
+        """Change flight mode as ArduCopter would; False when refused."""
+        if mode not in FLOWN_MODES:
+            return False
+        if mode == self.mode:
+            return True
+        if mode in POSITION_MODES and self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
+            return False
+        if mode == AUTO:
+            if self.mission.count <= 1:
+                return False
+            if self.armed and self.landed and not self._mission_starts_with_takeoff():
+                self.text(M.MAV_SEVERITY_CRITICAL, "Auto: Missing Takeoff Cmd")
+                return False
+        self.mode = mode
+        self._hold = (self.pm.n, self.pm.e, self.pm.d)
+        self._guided_target = self._guided_vel = None
+        if not self.landed:
+            self._takeoff_alt = None
+        self._rtl_stage = None
+        if mode == RTL:
+            self._start_rtl()
+        elif mode == LAND:
+            self._land_ne = (self.pm.n, self.pm.e)
+        elif mode == AUTO:
+            self._auto_gen = -1
+        log.info("mode", extra={"sysid": self.sysid, "mode": self.mode_name})
+        return True
+
+    def takeoff(self, alt_rel: float) -> None:
+        self.landed = False
+        self._takeoff_alt = alt_rel
+        self._hold = (self.pm.n, self.pm.e, self._d_of(alt_rel))
+        self._guided_target = self._guided_vel = None
+
+    def _start_rtl(self) -> None:
+        self._rtl_stage = "climb"
+        self._rtl_alt = max(self.params["RTL_ALT"] / 100.0, self.alt_rel())
+        self._hold = (self.pm.n, self.pm.e, self._d_of(self._rtl_alt))
+
+    def _mission_starts_with_takeoff(self) -> bool:
+        for item in self.mission.items[1:]:
+            if item.command == M.MAV_CMD_NAV_TAKEOFF:
+                return True
+            if item.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_LOITER_TIME,
+                                M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+                return False
+        return False
+
+    def _mission_changed(self) -> None:
+        self._auto_gen = -1
+
+    def target_from_global(self, lat: float, lon: float, alt: float, frame: int) -> tuple[float, float, float] | None:
+        """A global target -> local NED, or None if it is out of range or in an unknown frame."""
+        if not _finite(lat, lon, alt) or not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            return None
+        if frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
+            alt_rel = alt - self.home[2]
+        elif frame in GLOBAL_FRAMES:  # relative, and terrain frames over flat terrain
+            alt_rel = alt
+        else:
+            return None
+        if not MIN_REL_ALT_M <= alt_rel <= MAX_REL_ALT_M:
+            return None
+        n, e = self.frame.to_ne(lat, lon)
+        if math.hypot(n, e) > MAX_RANGE_M:
+            return None
+        return n, e, min(0.0, self._d_of(alt_rel))
+
+    def _set_position_target(self, msg: mavlink.MAVLink_message) -> None:
+        mask = msg.type_mask
+        use_pos = not mask & M.POSITION_TARGET_TYPEMASK_X_IGNORE
+        use_vel = not mask & M.POSITION_TARGET_TYPEMASK_VX_IGNORE
+        if use_pos:
+            target = self.target_from_global(msg.lat_int * 1e-7, msg.lon_int * 1e-7, msg.alt, msg.coordinate_frame)
+            if target is None:
+                self.counters.invalid_values += 1
+                return
+        elif use_vel:
+            if not _finite(msg.vx, msg.vy, msg.vz) or math.hypot(msg.vx, msg.vy, msg.vz) > 50.0:
+                self.counters.invalid_values += 1
+                return
+        else:
+            self.counters.invalid_values += 1  # acceleration-only targets are not simulated
+            return
+        if self.mode != GUIDED or not self.armed or self.landed:
+            self.counters.ignored_setpoints += 1
+            return
+        self._takeoff_alt = None
+        if use_pos:
+            self._guided_target, self._guided_vel = target, None
+        else:
+            self._guided_vel = (msg.vx, msg.vy, msg.vz)
+            self._guided_vel_until = self.now + GUIDED_VELOCITY_TIMEOUT_S
+            self._guided_target = None
+
+    # ------------------------------------------------------------------ simulation
+    def step(self, now: float) -> None:
+        """Advance the vehicle to simulated time `now`, then send what is due."""
+        dt = now - self.now
+        self.now = now
+        if self.faults.frozen(now) or dt <= 0:
+            self.link.poll(now)
+            return
+        self.process_input()
+        self._failsafes(dt)
+        n = max(1, math.ceil(dt / SUBSTEP_S))
+        for _ in range(n):
+            self._fly(dt / n)
+        self.battery.drain(dt, self.armed, not self.landed, math.hypot(self.pm.vn, self.pm.ve))
+        self._auto_disarm()
+        self.mission.poll()
+        for msg_id in self.streams.due(now):
+            self._send(telemetry.BUILDERS[msg_id](self))
+        self.link.poll(now)
+
+    def _limits(self) -> Limits:
+        p = self.params
+        down = self._speed_down or p["WPNAV_SPEED_DN"] / 100.0
+        if self._descending_to_land() and self.alt_rel() < LAND_SLOW_BELOW_M:
+            down = p["LAND_SPEED"] / 100.0
+        return Limits(
+            speed_xy=self._speed_xy or p["WPNAV_SPEED"] / 100.0,
+            speed_up=self._speed_up or p["WPNAV_SPEED_UP"] / 100.0,
+            speed_down=down,
+            accel_xy=p["WPNAV_ACCEL"] / 100.0,
+            accel_z=p["PILOT_ACCEL_Z"] / 100.0,
+        )
+
+    def _descending_to_land(self) -> bool:
+        return self.mode == LAND or self._rtl_stage == "land" or (
+            self.mode == AUTO and self._auto_item() is not None and self._auto_item().command == M.MAV_CMD_NAV_LAND
+            and self._auto_reached)
+
+    def _goal(self) -> tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]:
+        """(position target, velocity target) for the current mode and stage."""
+        ground = 0.0  # flat ground at d = 0
+        if self.mode == GUIDED:
+            if self._guided_vel is not None and self.now < self._guided_vel_until:
+                return None, self._guided_vel
+            if self._guided_vel is not None:  # velocity timed out: stop where we are
+                self._guided_vel = None
+                self._hold = (self.pm.n, self.pm.e, self.pm.d)
+            return (self._guided_target or self._hold), None
+        if self._rtl_stage is not None:
+            return self._rtl_goal(ground), None
+        if self.mode == LAND:
+            return (*self._land_ne, ground), None
+        if self.mode == AUTO:
+            return self._auto_goal(ground), None
+        return self._hold, None
+
+    def _rtl_goal(self, ground: float) -> tuple[float, float, float]:
+        hn, he = self.home_ne()
+        d_rtl = self._d_of(self._rtl_alt)
+        if self._rtl_stage == "climb":
+            return self._hold[0], self._hold[1], d_rtl
+        if self._rtl_stage == "return":
+            return hn, he, d_rtl
+        return hn, he, ground
+
+    def _advance_rtl(self) -> None:
+        p = self.pm
+        if self._rtl_stage == "climb" and abs(p.d - self._d_of(self._rtl_alt)) < 0.5:
+            self._rtl_stage = "return"
+        elif self._rtl_stage == "return":
+            hn, he = self.home_ne()
+            if p.distance_xy(hn, he) < 1.0 and math.hypot(p.vn, p.ve) < 0.5:
+                self._rtl_stage = "land"
+
+    def _auto_item(self) -> MissionItem | None:
+        if self._auto_done and self._auto_gen == self.mission.generation:
+            return None  # mission complete
+        seq = self.mission.current
+        return self.mission.items[seq] if 0 < seq < len(self.mission.items) else None
+
+    def _item_target(self, item: MissionItem) -> tuple[float, float, float]:
+        if item.x == 0 and item.y == 0:  # ArduPilot: 0,0 means "here"
+            lat, lon = self.latlon()
+        else:
+            lat, lon = item.lat, item.lon
+        alt = item.z
+        if item.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
+            alt -= self.home[2]
+        if item.command in (M.MAV_CMD_NAV_LAND,):
+            alt = self.alt_rel()
+        n, e = self.frame.to_ne(lat, lon)
+        return n, e, min(0.0, self._d_of(alt))
+
+    def _auto_goal(self, ground: float) -> tuple[float, float, float]:
+        if self.mission.current == 0 and self.mission.count > 1:
+            self.mission.set_current(1)
+        for _ in range(len(self.mission.items) + 1):  # skip the non-NAV commands
+            item = self._auto_item()
+            if item is None:
+                return self._hold  # mission complete: hold where we are
+            if self._auto_gen != self.mission.generation:
+                self._start_auto_item(item)
+            if item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+                return self._rtl_goal(ground)
+            if item.command == M.MAV_CMD_NAV_LAND and self._auto_reached:
+                return self._hold[0], self._hold[1], ground
+            if item.command in (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND,
+                                M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM):
+                return self._hold
+            if item.command == M.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0 and math.isfinite(item.param2):
+                self._speed_xy = min(item.param2, 50.0)
+            self._next_item()
+        return self._hold
+
+    def _start_auto_item(self, item: MissionItem) -> None:
+        self._auto_gen = self.mission.generation
+        self._auto_done = False
+        self._auto_reached = False
+        self._auto_hold_until = math.inf
+        self._rtl_stage = None
+        if item.command == M.MAV_CMD_NAV_TAKEOFF:
+            alt = item.z - (self.home[2] if item.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT) else 0.0)
+            alt = max(alt, self.alt_rel(), 1.0)
+            if self.landed and self.armed:
+                self.takeoff(alt)
+            else:
+                self._hold = (self.pm.n, self.pm.e, self._d_of(alt))
+        elif item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._start_rtl()
+        elif item.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_LOITER_TIME,
+                              M.MAV_CMD_NAV_LOITER_UNLIM):
+            self._hold = self._item_target(item)
+
+    def _next_item(self) -> None:
+        nxt = self.mission.current + 1
+        if nxt < self.mission.count:
+            self.mission.set_current(nxt)
+        else:  # mission complete: stay on the last item, holding position
+            self._auto_done = True
+            self._hold = (self.pm.n, self.pm.e, self.pm.d)
+
+    def _advance_auto(self) -> None:
+        item = self._auto_item()
+        if item is None:
+            return
+        p = self.pm
+        if item.command == M.MAV_CMD_NAV_TAKEOFF:
+            if self._takeoff_alt is None and abs(p.d - self._hold[2]) < 0.5:
+                self._reached(item)
+                self._next_item()
+        elif item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._advance_rtl()
+        elif item.command == M.MAV_CMD_NAV_LAND:
+            if not self._auto_reached and p.distance_xy(self._hold[0], self._hold[1]) < 1.0:
+                self._auto_reached = True
+        elif item.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM):
+            radius = max(self.params["WPNAV_RADIUS"] / 100.0, 0.5)
+            if not self._auto_reached:
+                h = self._hold
+                if math.dist((p.n, p.e, p.d), h) < radius:
+                    self._reached(item)
+                    hold_s = item.param1 if math.isfinite(item.param1) and item.param1 > 0 else 0.0
+                    self._auto_hold_until = math.inf if item.command == M.MAV_CMD_NAV_LOITER_UNLIM else self.now + hold_s
+            if self._auto_reached and self.now >= self._auto_hold_until:
+                self._next_item()
+
+    def _reached(self, item: MissionItem) -> None:
+        self._auto_reached = True
+        self._send(self.mav.mission_item_reached_encode(item.seq))
+
+    def _fly(self, dt: float) -> None:
+        lim = self._limits()
+        p = self.pm
+        if not self.armed:
+            if not self.landed:  # motors off in the air: it falls
+                p.step(dt, Limits(0.0, 0.0, 60.0, 0.0, GRAVITY), velocity=(0.0, 0.0, 60.0))
+                if p.d >= 0.0:
+                    self._touchdown()
+            return
+        if self.landed and self._takeoff_alt is None:
+            if self.mode == AUTO:
+                self._auto_goal(0.0)  # an AUTO mission starting with a takeoff lifts off here
+            if self.landed:
+                p.step(dt, lim, on_ground=True)
+                return
+        target, velocity = self._goal()
+        self._last_target = target
+        p.step(dt, lim, target=target, velocity=velocity)
+        if self._takeoff_alt is not None and p.d <= self._d_of(self._takeoff_alt) + REACHED_ALT_M:
+            self._takeoff_alt = None
+        if self._rtl_stage is not None and self.mode != AUTO:
+            self._advance_rtl()
+        if self.mode == AUTO:
+            self._advance_auto()
+        if self._takeoff_alt is None and p.d >= -0.02 and p.vd >= -0.01 and not self.landed:
+            self._touchdown()
+
+    def _touchdown(self) -> None:
+        self.landed = True
+        self._landed_since = self.now
+        self.pm.d = 0.0
+        self.pm.vn = self.pm.ve = self.pm.vd = 0.0
+        self.pm.roll = self.pm.pitch = 0.0
+        if self.armed and self._descending_to_land():
+            self.disarm("landed")
+            if self.mode == AUTO:
+                self._next_item()
+
+    def _auto_disarm(self) -> None:
+        delay = self.params["DISARM_DELAY"]
+        if not self.armed or not self.landed or self._takeoff_alt is not None:
+            self._landed_since = self.now
+        elif delay > 0 and self.now - self._landed_since >= delay:
+            self.disarm("auto-disarm")
+
+    def _failsafes(self, dt: float) -> None:
+        # GPS / EKF
+        if self.faults.gps_lost(self.now):
+            if self._gps_lost_since is None:
+                self._gps_lost_since = self.now
+                self.text(M.MAV_SEVERITY_CRITICAL, "GPS 1: lost fix")
+            if (self.armed and not self.landed and self.mode in POSITION_MODES
+                    and self.now - self._gps_lost_since >= EKF_FAILSAFE_S):
+                self.text(M.MAV_SEVERITY_CRITICAL, "EKF Failsafe: changed to LAND Mode")
+                self.mode = LAND  # bypasses the GPS check of set_mode
+                self._rtl_stage = None
+                self._land_ne = (self.pm.n, self.pm.e)
+        elif self._gps_lost_since is not None:
+            self._gps_lost_since = None
+            self.text(M.MAV_SEVERITY_INFO, "GPS 1: fix regained")
+        # battery
+        if self.faults.state.battery_failsafe:
+            self.faults.state.battery_failsafe = False
+            self.battery.consumed_mah = max(self.battery.consumed_mah, 0.9 * self.battery.capacity_mah)
+            self._battery_failsafe()
+            return
+        if self._batt_fs_taken:
+            return
+        if self.battery.voltage < self.params["BATT_LOW_VOLT"]:
+            if self._low_volt_since is None:
+                self._low_volt_since = self.now
+            if self.now - self._low_volt_since >= self.params["BATT_LOW_TIMER"]:
+                self._battery_failsafe()
+        else:
+            self._low_volt_since = None
+
+    def _battery_failsafe(self) -> None:
+        if self._batt_fs_taken:
+            return
+        self._batt_fs_taken = True
+        b = self.battery
+        self.text(M.MAV_SEVERITY_CRITICAL, f"Battery 1 is low {b.voltage:.2f}V used {b.consumed_mah:.0f} mAh")
+        if not self.armed:
+            return
+        if self.landed:
+            self.disarm("battery failsafe")
+            return
+        action = int(self.params["BATT_FS_LOW_ACT"])
+        if action in (2, 3, 4) and self.set_mode(RTL):
+            return
+        if action != 0:
+            self.set_mode(LAND)
