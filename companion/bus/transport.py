@@ -49,6 +49,7 @@ class Connection:
         self._task: asyncio.Task | None = None
         self._closing = False
         self._rng = random.Random()
+        self._send_lock = asyncio.Lock()
 
     # ---- hooks ------------------------------------------------------------------------
     def subscriptions(self) -> list[tuple[str, int]]:
@@ -130,11 +131,11 @@ class Connection:
                         await client.subscribe(topic, qos=qos)
                     attempt = 0
                     self.connects += 1
-                    self.connected.set()
                     log.info("bus connected", extra={"client": self.client_id,
                                                      "broker": f"{self.cfg.host}:{self.cfg.port}",
                                                      "connects": self.connects})
                     await self.on_connect()
+                    self.connected.set()
                     bg = asyncio.create_task(self.background())
                     try:
                         async for msg in client.messages:
@@ -166,18 +167,21 @@ class Connection:
     async def publish(self, outs: Iterable[Outgoing]) -> int:
         """Publish frames; returns how many went out. Failures are handed to `failed`."""
         sent = 0
-        for out in outs:
-            client = self._client
-            if client is None or not self.connected.is_set():
-                self.failed(out)
-                continue
-            try:
-                await client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain)
-                sent += 1
-            except aiomqtt.MqttError as exc:
-                log.info("publish failed", extra={"client": self.client_id, "topic": out.topic,
-                                                  "error": str(exc)})
-                self.failed(out)
+        # One batch at a time, in the order the batches were stamped: frames of one
+        # kind must reach the broker in stamp order or receivers take them for replays.
+        async with self._send_lock:
+            for out in outs:
+                client = self._client
+                if client is None:
+                    self.failed(out)
+                    continue
+                try:
+                    await client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain)
+                    sent += 1
+                except aiomqtt.MqttError as exc:
+                    log.info("publish failed", extra={"client": self.client_id, "topic": out.topic,
+                                                      "error": str(exc)})
+                    self.failed(out)
         return sent
 
     def failed(self, out: Outgoing) -> None:
