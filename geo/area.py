@@ -309,6 +309,8 @@ def _collect_geojson(doc: Any, include: list, exclude: list, what: str) -> None:
             _collect_geojson(g, include, exclude, f"{what} geometries[{i}]")
     elif kind in ("Polygon", "MultiPolygon"):
         coords = doc.get("coordinates")
+        if not isinstance(coords, list) or not coords:
+            raise GeoError(f"{what}: {kind} needs non-empty 'coordinates'")
         polys = [coords] if kind == "Polygon" else coords
         if not isinstance(polys, list) or not polys:
             raise GeoError(f"{what}: {kind} needs non-empty 'coordinates'")
