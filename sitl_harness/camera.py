@@ -213,8 +213,8 @@ class SimCamera:
             vis = min(1.0, _area(clipped) / full)
             if vis < self.min_visibility or len(clipped) < 3:
                 continue
-            x0, y0 = clipped.min(axis=0)
-            x1, y1 = clipped.max(axis=0)
+            x0, y0 = np.maximum(clipped.min(axis=0), 0.0)  # exact 0 despite rounding
+            x1, y1 = np.minimum(clipped.max(axis=0), (w, h))
             if x1 - x0 < 1 or y1 - y0 < 1:
                 continue
             out.append(GtBox(b.id, b.cls, float(x0), float(y0), float(x1 - x0), float(y1 - y0),
@@ -228,7 +228,8 @@ class SimCamera:
         c = np.array([self.width / 2, self.height / 2, 1.0])
         p0, pu, pv = (inv @ c), (inv @ (c + [1, 0, 0])), (inv @ (c + [0, 1, 0]))
         p0, pu, pv = p0[:2] / p0[2], pu[:2] / pu[2], pv[:2] / pv[2]
-        ratio = math.sqrt(abs(np.cross(pu - p0, pv - p0)))  # scene px per image px
+        a, b = pu - p0, pv - p0
+        ratio = math.sqrt(abs(a[0] * b[1] - a[1] * b[0]))  # scene px per image px
         level = max(0, int(math.floor(math.log2(ratio)))) if ratio > 1 else 0
         s = 2.0 ** level
         up = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])  # level -> level 0

@@ -522,7 +522,11 @@ def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
     sh = p.mask(_shadow_polys(p, outline, shadow_dir * height / tan_elev), roi)
     p.shadow[y0:y1, x0:x1] = np.maximum(p.shadow[y0:y1, x0:x1], sh.astype(np.float32) / 255.0)
 
-    roof_col, _ = _roof(p, b.footprint, theta, centre, b.roof, colour, roi, sun_dir)
+    # the roof is shaded in its own tight window, then placed in the building's window
+    tight = p.roi(b.footprint, 0.5)
+    tight_col, _ = _roof(p, b.footprint, theta, centre, b.roof, colour, tight, sun_dir)
+    roof_col = np.zeros((y1 - y0, x1 - x0, 3), np.float32)
+    roof_col[tight[1] - y0:tight[3] - y0, tight[0] - x0:tight[2] - x0] = tight_col
     roof_mask = p.mask([p.poly(outline)], roi)
     p._pending.append((roi, roof_col, roof_mask, b, outline, damaged))
 
@@ -570,7 +574,7 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
         corner = fp[rng.integers(len(fp))]
         # half the voids eat a corner (breaking the outline), half open up inside
         anchor = corner if rng.random() < 0.5 else centre + (corner - centre) * rng.uniform(0.1, 0.7)
-        blob = _blob(rng, anchor, scale * rng.uniform(0.2, 0.45))
+        blob = _blob(rng, anchor, scale * rng.uniform(0.3, 0.55))
         voids = cv2.bitwise_or(voids, p.mask([p.poly(blob)], roi))
     voids = cv2.bitwise_and(voids, fp_mask)
     void_col = np.array([52, 56, 62], np.float32) * rng.uniform(0.8, 1.2)
@@ -692,30 +696,50 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
     rng.shuffle(classes)
     buildings: list[Building] = []
     thetas: list[float] = []
-    attempts = 0
-    while len(buildings) < target and attempts < target * 60:
-        attempts += 1
+    dist = None
+    for _ in range(target * 40):
+        if len(buildings) >= target:
+            break
         cls = str(classes[len(buildings)])
-        c = np.array([rng.uniform(-w_m / 2 + 6, w_m / 2 - 6), rng.uniform(-h_m / 2 + 6, h_m / 2 - 6)])
-        r = rng.random()
-        theta = grid_theta + rng.integers(4) * np.pi / 2 + rng.normal(0, 0.03) if r < 0.75 \
-            else rng.uniform(0, np.pi)
-        fp, shape = _footprint(rng, c, float(theta), big=rng.random() < 0.12)
+        theta = float(grid_theta + rng.integers(4) * np.pi / 2 + rng.normal(0, 0.03)
+                      if rng.random() < 0.75 else rng.uniform(0, np.pi))
+        fp, shape = _footprint(rng, np.zeros(2), theta, big=rng.random() < 0.12)
         margin = 4.5 if cls == "damaged" else 2.5   # debris needs room
-        test = np.zeros_like(occupied)
-        cv2.fillPoly(test, [occ_px(fp)], 1)
-        test = cv2.dilate(test, np.ones((int(2 * margin / occ_scale) + 1,) * 2, np.uint8))
-        if (test & occupied).any():
+        edge = 1.0 + (2.0 if cls == "damaged" else 0.0)  # whole buildings only, debris too
+        # candidate centres: free cells at least the building's smaller half-size away from
+        # anything (distance transform), then the exact test on the footprint's window
+        if dist is None:
+            dist = cv2.distanceTransform((occupied == 0).astype(np.uint8), cv2.DIST_L2, 3) * occ_scale
+        loc = fp @ _rot(-theta).T
+        need = 0.5 * min(np.ptp(loc[:, 0]), np.ptp(loc[:, 1])) + margin
+        ys, xs = rng.integers(oh, size=64), rng.integers(ow, size=64)
+        ok = np.flatnonzero(dist[ys, xs] >= need)
+        if len(ok) == 0:
+            ys, xs = np.nonzero(dist >= need)
+            if len(xs) == 0:
+                continue
+            ok = rng.integers(len(xs), size=1)
+        j = ok[0]
+        c = np.array([(xs[j] + 0.5) * occ_scale - w_m / 2, h_m / 2 - (ys[j] + 0.5) * occ_scale])
+        fp = fp + c
+        if np.any(np.abs(fp[:, 0]) > w_m / 2 - edge) or np.any(np.abs(fp[:, 1]) > h_m / 2 - edge):
             continue
-        xs, ys = occ_px(fp).T
-        if xs.min() < 0 or ys.min() < 0 or xs.max() >= ow or ys.max() >= oh:
+        pts = occ_px(fp)
+        k = int(2 * margin / occ_scale) + 1
+        x0, y0 = np.maximum(pts.min(axis=0) - k, 0)
+        x1, y1 = np.minimum(pts.max(axis=0) + k + 1, [ow, oh])
+        test = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillPoly(test, [pts - [x0, y0]], 1)
+        test = cv2.dilate(test, np.ones((k, k), np.uint8))
+        if (test & occupied[y0:y1, x0:x1]).any():
             continue
-        occupied |= test
+        occupied[y0:y1, x0:x1] |= test
+        dist = None
         roof = "flat" if shape == "L" else str(rng.choice(["flat", "gable", "hip"], p=[0.45, 0.35, 0.2]))
         buildings.append(Building(
             id=len(buildings) + 1, cls=cls, footprint=fp, centre=tuple(fp.mean(axis=0)),
             height=float(rng.uniform(3.0, 11.0)), shape=shape, roof=roof))
-        thetas.append(float(theta))
+        thetas.append(theta)
     if len(buildings) < target:
         log.warning("scene: placed fewer buildings than asked", extra={"asked": target, "placed": len(buildings)})
 

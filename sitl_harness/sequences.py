@@ -7,8 +7,8 @@ attitude noise), renders each frame with :class:`~sitl_harness.camera.SimCamera`
 returns a :class:`Sequence`: frames (image + ground-truth boxes), poses and stamps.
 
 Modes (``mode=``) set the defaults of the flight: ``"normal"``; ``"low_fps"`` (2 frames/s:
-objects move far between frames); ``"fast_turn"`` (short legs, yaw rate 2 rad/s: the view
-rotates fast). Any argument given explicitly overrides the mode.
+objects move far between frames); ``"fast_turn"`` (short legs, and the nose swings to a new
+heading every 1-3 s at up to 2 rad/s: the view rotates fast). Any argument given explicitly overrides the mode.
 
 ``write_mot(seq, root)`` writes a MOT-challenge directory::
 
@@ -49,9 +49,9 @@ MOT_CLASSES: dict[str, int] = {"healthy": 1, "damaged": 2}
 
 #: Flight defaults per mode (see the module docstring).
 MODES: dict[str, dict[str, Any]] = {
-    "normal": {"fps": 10.0, "yaw_rate": 0.6, "leg_m": (35.0, 90.0)},
-    "low_fps": {"fps": 2.0, "yaw_rate": 0.6, "leg_m": (35.0, 90.0)},
-    "fast_turn": {"fps": 10.0, "yaw_rate": 2.0, "leg_m": (8.0, 25.0)},
+    "normal": {"fps": 10.0, "yaw_rate": 0.6, "leg_m": (35.0, 90.0), "free_yaw": False},
+    "low_fps": {"fps": 2.0, "yaw_rate": 0.6, "leg_m": (35.0, 90.0), "free_yaw": False},
+    "fast_turn": {"fps": 10.0, "yaw_rate": 2.0, "leg_m": (8.0, 25.0), "free_yaw": True},
 }
 
 _G = 9.81
@@ -108,13 +108,16 @@ def _wrap(a: float) -> float:
 
 def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float], altitude: float,
         speed: float, yaw_rate: float, leg_m: tuple[float, float], attitude_noise: float,
-        dt: float = 0.02, max_bank: float = math.radians(25)) -> Iterator[FlightState]:
-    """Simulate the flight at ``dt`` steps; yields a state every step.
+        free_yaw: bool = False, dt: float = 0.02,
+        max_bank: float = math.radians(25)) -> Iterator[FlightState]:
+    """Simulate a multirotor flight at ``dt`` steps; yields the state every step.
 
-    Waypoints are drawn inside ``[-half_box, half_box]`` (east, north); each leg is
-    ``leg_m`` long (as far as the box allows); the nose turns towards the next waypoint at
-    most ``yaw_rate`` rad/s (and at most the rate a ``max_bank`` coordinated turn allows), and
-    the vehicle slows down while it turns.
+    Waypoints are drawn inside ``[-half_box, half_box]`` (east, north) ``leg_m`` apart (as far
+    as the box allows). The course turns towards the next waypoint no faster than a
+    ``max_bank`` coordinated turn allows, and the vehicle slows down for sharp turns. The nose
+    follows the course, or with ``free_yaw`` swings to a new random heading every 1-3 s;
+    either way the yaw rate is at most ``yaw_rate``. Roll and pitch tilt the thrust towards
+    the horizontal acceleration (turns, drag), plus correlated noise of ``attitude_noise``.
     """
     hx, hy = half_box
     pos = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
@@ -122,40 +125,42 @@ def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float]
     def next_waypoint(p: np.ndarray) -> np.ndarray:
         for _ in range(50):
             ang = rng.uniform(0, 2 * np.pi)
-            d = rng.uniform(*leg_m)
-            q = p + d * np.array([math.sin(ang), math.cos(ang)])
+            q = p + rng.uniform(*leg_m) * np.array([math.sin(ang), math.cos(ang)])
             if abs(q[0]) <= hx and abs(q[1]) <= hy:
                 return q
         return np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
 
     wp = next_waypoint(pos)
-    yaw = math.atan2(wp[0] - pos[0], wp[1] - pos[1])
+    course = yaw = math.atan2(wp[0] - pos[0], wp[1] - pos[1])
+    yaw_goal, next_swing = yaw, rng.uniform(1.0, 3.0)
     n_roll = n_pitch = 0.0
     alpha = math.exp(-dt / 0.8)  # attitude noise correlation time 0.8 s
-    v = speed
-    t = 0.0
+    s_noise = math.sqrt(1 - alpha**2) * attitude_noise
+    v, t = speed, 0.0
     while t <= duration + dt:
         to_wp = wp - pos
-        dist = float(np.linalg.norm(to_wp))
-        if dist < max(1.0, speed * dt * 2):
+        if float(np.linalg.norm(to_wp)) < max(1.0, 2 * speed * dt):
             wp = next_waypoint(pos)
             continue
-        want = math.atan2(to_wp[0], to_wp[1])
-        err = _wrap(want - yaw)
-        # the nose follows the course; the turn rate is bounded by yaw_rate and by the bank
-        # a coordinated turn needs (tan(bank) = v * omega / g), so sharp turns happen slowly
-        rate = min(yaw_rate, _G * math.tan(max_bank) / max(v, 0.1))
-        omega = float(np.clip(err / max(dt, 0.25), -rate, rate))
-        # slow down for sharp heading errors, accelerate back on the straight
+        err = _wrap(math.atan2(to_wp[0], to_wp[1]) - course)
+        course_rate = float(np.clip(err / 0.25, -1, 1)) * _G * math.tan(max_bank) / max(v, 0.5)
         v_target = speed * max(0.15, math.cos(min(abs(err), math.pi / 2)))
         v += float(np.clip(v_target - v, -3.0 * dt, 2.0 * dt))
+        course = _wrap(course + course_rate * dt)
+        if free_yaw and t >= next_swing:
+            yaw_goal, next_swing = course + rng.uniform(-math.pi, math.pi), t + rng.uniform(1.0, 3.0)
+        elif not free_yaw:
+            yaw_goal = course
+        omega = float(np.clip(_wrap(yaw_goal - yaw) / 0.2, -yaw_rate, yaw_rate))
         yaw = _wrap(yaw + omega * dt)
-        ve, vn = v * math.sin(yaw), v * math.cos(yaw)
-        s = math.sqrt(1 - alpha**2)
-        n_roll = alpha * n_roll + s * rng.normal(0, attitude_noise)
-        n_pitch = alpha * n_pitch + s * rng.normal(0, attitude_noise)
-        roll = math.atan(v * omega / _G) + n_roll
-        pitch = -0.012 * v + n_pitch
+        d = np.array([math.sin(course), math.cos(course)])          # east, north
+        acc = v * course_rate * np.array([d[1], -d[0]]) + 0.012 * _G * v * d
+        fwd, right = np.array([math.sin(yaw), math.cos(yaw)]), np.array([math.cos(yaw), -math.sin(yaw)])
+        n_roll = alpha * n_roll + s_noise * rng.standard_normal()
+        n_pitch = alpha * n_pitch + s_noise * rng.standard_normal()
+        roll = math.atan(float(acc @ right) / _G) + n_roll
+        pitch = -math.atan(float(acc @ fwd) / _G) + n_pitch
+        ve, vn = v * d[0], v * d[1]
         yield FlightState(t, float(pos[0]), float(pos[1]), altitude, roll, pitch, yaw, vn, ve, omega)
         pos = pos + np.array([ve, vn]) * dt
         t += dt
@@ -163,17 +168,16 @@ def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float]
 
 def iter_frames(scene: Scene, sim: SimCamera, n_frames: int, fps: float, rng: np.random.Generator,
                 altitude: float, speed: float, yaw_rate: float, leg_m: tuple[float, float],
-                attitude_noise: float) -> Iterator[Frame]:
+                attitude_noise: float, free_yaw: bool = False) -> Iterator[Frame]:
     """Render ``n_frames`` frames at ``fps`` along a simulated flight over ``scene``."""
     w_m, h_m = scene.size_m
     w, h = sim.width, sim.height
-    # keep most of the camera footprint over the scene
-    half_fp = sim.metres_per_px(sim.image_from_local(0, 0, 0, 0, 0, altitude)) * max(w, h) / 2
-    margin = 0.6 * half_fp
+    # keep the camera footprint (whatever the yaw) mostly over the scene
+    margin = 0.85 * sim.metres_per_px(sim.image_from_local(0, 0, 0, 0, 0, altitude)) * math.hypot(w, h) / 2
     half_box = (max(2.0, w_m / 2 - margin), max(2.0, h_m / 2 - margin))
     duration = (n_frames - 1) / fps
     states = fly(rng, duration, half_box, altitude, speed, yaw_rate, leg_m, attitude_noise,
-                 dt=min(0.02, 0.25 / fps))
+                 free_yaw=free_yaw, dt=min(0.02, 0.25 / fps))
     k = 0
     for st in states:
         if k >= n_frames:
@@ -189,7 +193,7 @@ def iter_frames(scene: Scene, sim: SimCamera, n_frames: int, fps: float, rng: np
 def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
                       altitude: float = 40.0, speed: float = 8.0, yaw_rate: float | None = None, *,
                       mode: str = "normal", scene: Scene | None = None, camera=None,
-                      leg_m: tuple[float, float] | None = None,
+                      leg_m: tuple[float, float] | None = None, free_yaw: bool | None = None,
                       attitude_noise: float = math.radians(1.5), drop_prob: float = 0.02,
                       blur: bool = True, noise: bool = True, exposure: bool = True,
                       jpeg_quality: int | None = 80, min_visibility: float = 0.5,
@@ -208,6 +212,7 @@ def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
         scene: fly over this scene instead of ``generate_scene(seed, **scene_kwargs)``.
         camera: a geo.Camera; default 640x480 with a 70 degree horizontal field of view.
         leg_m: (min, max) length of the straight legs in metres; default from ``mode``.
+        free_yaw: swing the nose independently of the course; default from ``mode``.
         attitude_noise: standard deviation of the roll/pitch noise in radians.
         drop_prob, blur, noise, exposure, jpeg_quality, min_visibility: see SimCamera.
         progress: show a tqdm progress bar on stderr.
@@ -225,8 +230,9 @@ def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
     sim = SimCamera(scene, camera, seed=seed + 1, blur=blur, noise=noise, exposure=exposure,
                     jpeg_quality=jpeg_quality, drop_prob=drop_prob, min_visibility=min_visibility)
     rng = np.random.default_rng([seed, 2])
+    free_yaw = bool(preset["free_yaw"] if free_yaw is None else free_yaw)
     frames_iter = iter_frames(scene, sim, n_frames, fps, rng, altitude, speed, yaw_rate, leg_m,
-                              attitude_noise)
+                              attitude_noise, free_yaw)
     if progress:
         from tqdm import tqdm
 
@@ -234,7 +240,7 @@ def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
     frames = list(frames_iter)
     w, h = camera_size(camera)
     meta = {"mode": mode, "fps": fps, "altitude": altitude, "speed": speed, "yaw_rate": yaw_rate,
-            "leg_m": list(leg_m), "attitude_noise": attitude_noise, "drop_prob": drop_prob,
+            "leg_m": list(leg_m), "free_yaw": free_yaw, "attitude_noise": attitude_noise, "drop_prob": drop_prob,
             "scene_seed": scene.seed}
     return Sequence(name=f"SYN-{seed:04d}-{mode}", frames=frames, fps=fps, width=w, height=h,
                     scene=scene, camera=camera, seed=seed, meta=meta)
