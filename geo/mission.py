@@ -201,6 +201,8 @@ class _Reader:
         self.base_dir = base_dir
 
     def fail(self, path: str, problem: str) -> MissionFileError:
+        section = path.split(".")[0].split("[")[0]
+        problem = problem.removeprefix(f"{section}: ")  # "grid: grid: ..." reads badly
         return MissionFileError(self.source, path, problem)
 
     # primitive readers
