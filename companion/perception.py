@@ -140,18 +140,18 @@ class FrameReader(threading.Thread):
         self.backoff_s = backoff_s
         self._cond = threading.Condition()
         self._latest: tuple[np.ndarray, float] | None = None
-        self._stop = threading.Event()
+        self._halt = threading.Event()
         self.ended = False
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
         with self._cond:
             self._cond.notify_all()
 
     def take(self, timeout: float) -> tuple[np.ndarray, float] | None:
         """The latest frame (and forget it), waiting up to ``timeout``; None if none came."""
         with self._cond:
-            self._cond.wait_for(lambda: self._latest is not None or self.ended or self._stop.is_set(),
+            self._cond.wait_for(lambda: self._latest is not None or self.ended or self._halt.is_set(),
                                 timeout)
             item, self._latest = self._latest, None
             return item
@@ -167,13 +167,13 @@ class FrameReader(threading.Thread):
     def _error(self, what: str, delay: float) -> float:
         self.stats.camera_errors += 1
         log.warning("camera error", extra={"source": self.source, "error": what, "retry_s": delay})
-        self._stop.wait(delay)
+        self._halt.wait(delay)
         return min(delay * 2, self.backoff_s[1])
 
     def run(self) -> None:
         delay = self.backoff_s[0]
         timeout_ms = int(self.stall_s * 1000)
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             cap = _open(self.source, timeout_ms)
             if cap is None:
                 delay = self._error("open failed", delay)
@@ -184,7 +184,7 @@ class FrameReader(threading.Thread):
             next_t = time.monotonic()
             last_ok = time.monotonic()
             try:
-                while not self._stop.is_set():
+                while not self._halt.is_set():
                     ok, frame = cap.read()
                     if ok and frame is not None:
                         delay = self.backoff_s[0]
@@ -192,7 +192,7 @@ class FrameReader(threading.Thread):
                         self._put(frame)
                         if period:
                             next_t += period
-                            self._stop.wait(max(0.0, next_t - time.monotonic()))
+                            self._halt.wait(max(0.0, next_t - time.monotonic()))
                         continue
                     if self.is_file:
                         self.ended = True
@@ -201,8 +201,8 @@ class FrameReader(threading.Thread):
                         return
                     if time.monotonic() - last_ok >= self.stall_s or not cap.isOpened():
                         break
-                    self._stop.wait(0.01)
-                if not self._stop.is_set():
+                    self._halt.wait(0.01)
+                if not self._halt.is_set():
                     delay = self._error("stalled or closed", delay)
             finally:
                 cap.release()

@@ -21,7 +21,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=30, help="frames per sequence (default 30)")
     parser.add_argument("--modes", default="low_fps,fast_turn",
                         help="sequence modes flown per seed (default low_fps,fast_turn)")
-    parser.add_argument("--steps", type=int, default=900, help="optimiser steps (default 900)")
+    parser.add_argument("--steps", type=int, default=600, help="optimiser steps (default 600)")
+    parser.add_argument("--crop", default="160x128",
+                        help="training crop WxH of the 320x240 network input (default 160x128)")
     parser.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
     parser.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
     parser.add_argument("--threshold", type=float, default=0.3,
@@ -54,6 +56,12 @@ def run(args: argparse.Namespace) -> int:
     modes = check_modes(args.modes)
     if set(seeds) & set(eval_seeds):
         raise UsageError("--seeds and --eval-seeds overlap: the evaluation must be held out")
+    try:
+        crop = tuple(int(v) for v in args.crop.lower().split("x"))
+        if len(crop) != 2 or not (16 <= crop[0] <= 320 and 16 <= crop[1] <= 240):
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"--crop must be WxH within 320x240, got {args.crop!r}") from None
     if args.steps < 1 or args.batch < 1 or args.frames < 1 or not 0 < args.threshold < 1:
         raise UsageError("--steps, --batch, --frames must be >= 1 and --threshold in (0, 1)")
     import torch
@@ -65,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     input_size = (320, 240)
     train = make_sequences(seeds, args.frames, modes)
     model, stats = train_detector(train, steps=args.steps, batch=args.batch, input_size=input_size,
-                                  lr=args.lr, seed=args.seed)
+                                  crop=crop, lr=args.lr, seed=args.seed)
     del train
     held_out = make_sequences(eval_seeds, args.frames, ("normal",))
     evaluation = evaluate_detector(model, held_out, input_size, args.threshold)
