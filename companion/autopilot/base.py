@@ -238,11 +238,15 @@ def as_mission_items(items: Iterable[MissionItem | tuple[float, float, float]]) 
     """Normalise (lat, lon, alt_rel) tuples to MissionItem and validate every target."""
     out: list[MissionItem] = []
     for i, it in enumerate(items):
-        item = it if isinstance(it, MissionItem) else MissionItem(*map(float, it))
         try:
+            if isinstance(it, MissionItem):
+                item = it
+            else:
+                lat, lon, alt_rel = it
+                item = MissionItem(float(lat), float(lon), float(alt_rel))
             check_target(item.lat, item.lon, item.alt_rel)
-        except ValueError as exc:
-            raise ValueError(f"mission item {i}: {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"mission item {i}: expected (lat, lon, alt_rel) or MissionItem: {exc}") from None
         out.append(item)
     if not out:
         raise ValueError("a mission needs at least one item")

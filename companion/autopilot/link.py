@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import logging
 import select
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -70,7 +71,7 @@ class MavlinkLink:
         self.last_heartbeat = 0.0  # time.monotonic() of the vehicle's last HEARTBEAT
         self.link_ok = False
         self.closed = False
-        self.on_recovered: Callable[[], None] | None = None
+        self.on_state: Callable[[bool], None] | None = None  # called with link_ok on loss/recovery
         self._handlers: list[Handler] = []
         self._waiters: list[tuple[Callable[[Any], bool], asyncio.Queue]] = []
         self._lock = threading.Lock()
@@ -80,6 +81,10 @@ class MavlinkLink:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._heard = asyncio.Event()
         self._set_source(source_system or target_system or 1)
+        from pymavlink import mavutil
+
+        self._datagrams = isinstance(conn, mavutil.mavudp)
+        self._header_len = sys.modules[type(conn.mav).__module__].HEADER_LEN_V1 + 2
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -206,6 +211,8 @@ class MavlinkLink:
                     return
 
     def _drain(self) -> list[tuple[Any, float]]:
+        if self._datagrams:
+            return self._drain_datagrams()
         batch: list[tuple[Any, float]] = []
         for _ in range(1000):  # bounded: a flood cannot starve the loop hand-over
             with self._lock:
@@ -216,15 +223,44 @@ class MavlinkLink:
                 except Exception as exc:  # noqa: BLE001 - hostile bytes must never kill the reader
                     self.stats.parse_errors += 1
                     log.debug("parse error", extra={"error": repr(exc)})
-                    with contextlib.suppress(Exception):
-                        self.conn.mav.buf = bytearray()
-                        self.conn.mav.buf_index = 0
+                    self._reset_parser()
                     continue
             if msg is None:
                 break
             if self._accept(msg):
                 batch.append((msg, time.monotonic()))
         return batch
+
+    def _drain_datagrams(self) -> list[tuple[Any, float]]:
+        """UDP: parse each datagram on its own. A MAVLink frame never spans datagrams, so
+        bytes left over at the end of one are garbage, not the start of the next frame (a
+        stream parser would let a junk datagram swallow the good one after it)."""
+        batch: list[tuple[Any, float]] = []
+        mav = self.conn.mav
+        for _ in range(1000):
+            with self._lock:
+                data = self.conn.recv()
+                if not data:
+                    break
+                try:
+                    msgs = mav.parse_buffer(data) or []
+                except Exception as exc:  # noqa: BLE001 - hostile bytes must never kill the reader
+                    self.stats.parse_errors += 1
+                    log.debug("parse error", extra={"error": repr(exc)})
+                    msgs = []
+                if mav.buf_len() > 0:
+                    self.stats.bad_data += 1
+                    self._reset_parser()
+            stamp = time.monotonic()
+            batch.extend((m, stamp) for m in msgs if self._accept(m))
+        return batch
+
+    def _reset_parser(self) -> None:
+        mav = self.conn.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = self._header_len
+        mav.have_prefix_error = False
 
     def _accept(self, msg: Any) -> bool:
         """Classify one parsed frame (reader thread); True when it is the vehicle's."""
@@ -268,8 +304,8 @@ class MavlinkLink:
                 elif not self.link_ok and not self.closed:
                     self.link_ok = True
                     log.info("link recovered", extra={"sysid": self.target_system})
-                    if self.on_recovered is not None:
-                        self.on_recovered()
+                    if self.on_state is not None:
+                        self.on_state(True)
             for handler in self._handlers:
                 try:
                     handler(msg, stamp)
@@ -310,3 +346,5 @@ class MavlinkLink:
                                                 "heartbeat_age": round(self.heartbeat_age, 2)})
                 self._fail_waiters(LinkLost(f"no heartbeat from system {self.target_system} "
                                             f"for {self.heartbeat_age:.1f} s"))
+                if self.on_state is not None:
+                    self.on_state(False)

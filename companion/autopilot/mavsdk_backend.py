@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import json
 import logging
 import math
@@ -46,11 +45,11 @@ from companion.autopilot.base import (
     WrongMode,
     as_mission_items,
     check_target,
-    distance_m,
 )
 from companion.autopilot.commands import command_name, result_name
 from companion.autopilot.connection import parse
 from companion.autopilot.flavours import Flavour
+from companion.autopilot.telemetry import Snapshots
 
 log = logging.getLogger("companion.autopilot.mavsdk")
 
@@ -100,8 +99,8 @@ class MavsdkAutopilot:
         self.direct = MavlinkDirectAsync(system)
         self.stats = LinkStats()
         self._sysid = 0
-        self._snap = Telemetry()
-        self._changed = asyncio.Event()
+        self.snapshots = Snapshots()
+        self._was_ok = False
         self._last_heartbeat = 0.0
         self._heard = asyncio.Event()
         self._closed = False
@@ -176,6 +175,15 @@ class MavsdkAutopilot:
         self._tasks = [asyncio.create_task(self._follow(sub, conv)) for sub, conv in streams]
         self._tasks.append(asyncio.create_task(self._follow(
             lambda: self.direct.subscribe_message("HEARTBEAT"), self._heartbeat)))
+        self._tasks.append(asyncio.create_task(self._watch_link()))
+        # Autopilots stream only what is asked for (ArduPilot); MAVSDK asks on set_rate_*.
+        for set_rate, hz in ((tp.set_rate_position, 10.0), (tp.set_rate_attitude_euler, 10.0),
+                             (tp.set_rate_velocity_ned, 10.0), (tp.set_rate_battery, 1.0),
+                             (tp.set_rate_gps_info, 2.0), (tp.set_rate_home, 0.5)):
+            try:
+                await set_rate(hz)
+            except Exception as exc:  # noqa: BLE001 - a refused rate is not fatal
+                log.info("MAVSDK set_rate refused", extra={"call": set_rate.__name__, "error": str(exc)})
 
     async def _follow(self, subscribe: Callable[[], AsyncIterator[Any]],
                       convert: Callable[[Any], dict[str, Any] | None]) -> None:
@@ -207,15 +215,21 @@ class MavsdkAutopilot:
                 changes.pop(key)  # MAVSDK reports NaN for "unknown"
         if "home" in changes and not all(math.isfinite(v) for v in changes["home"]):
             changes.pop("home")
-        if not changes:
-            return
-        now = time.monotonic()
-        changes["stamp"] = now
-        if "lat" in changes:
-            changes["position_stamp"] = now
-        self._snap = dataclasses.replace(self._snap, **changes)
-        self._changed.set()
-        self._changed = asyncio.Event()
+        if changes:
+            self.snapshots.publish(changes, time.monotonic())
+
+    async def _watch_link(self) -> None:
+        """Wake wait_for() when link_ok flips (no message arrives when the link is lost)."""
+        while True:
+            await asyncio.sleep(0.1)
+            ok = self.link_ok
+            if ok != self._was_ok:
+                self._was_ok = ok
+                if not ok:
+                    self.stats.link_losses += 1
+                log.log(logging.INFO if ok else logging.WARNING,
+                        "link recovered" if ok else "link lost", extra={"sysid": self._sysid})
+                self.snapshots.poke()
 
     async def close(self) -> None:
         """Stop the subscriptions and destroy the MAVSDK instance (idempotent)."""
@@ -235,7 +249,7 @@ class MavsdkAutopilot:
 
     @property
     def telemetry(self) -> Telemetry:
-        return self._snap
+        return self.snapshots.current
 
     @property
     def heartbeat_age(self) -> float:
@@ -249,30 +263,16 @@ class MavsdkAutopilot:
     def sysid(self) -> int:
         return self._sysid
 
-    async def telemetry_updates(self) -> AsyncIterator[Telemetry]:
+    def telemetry_updates(self) -> AsyncIterator[Telemetry]:
         """The current snapshot, then each newer one (latest only)."""
-        last = None
-        while True:
-            snap = self._snap
-            if snap is not last:
-                last = snap
-                yield snap
-            await self._changed.wait()
+        return self.snapshots.updates()
 
     async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
-        async def first() -> Telemetry:
-            async for snap in self.telemetry_updates():
-                if predicate(snap):
-                    return snap
-            raise AssertionError("unreachable")
-
-        return await asyncio.wait_for(first(), timeout)
+        return await self.snapshots.wait_for(predicate, timeout)
 
     async def wait_reached(self, lat: float, lon: float, alt_rel: float, *, radius_m: float = 1.0,
                            timeout: float = 60.0) -> Telemetry:
-        return await self.wait_for(
-            lambda t: t.has_position and distance_m(t.lat, t.lon, lat, lon) <= radius_m
-            and abs(t.alt_rel - alt_rel) <= radius_m, timeout)
+        return await self.snapshots.wait_reached(lat, lon, alt_rel, radius_m=radius_m, timeout=timeout)
 
     def _check(self) -> None:
         if self._closed:

@@ -36,7 +36,6 @@ from companion.autopilot.base import (
     WrongMode,
     as_mission_items,
     check_target,
-    distance_m,
 )
 from companion.autopilot.commands import Commander, command_name
 from companion.autopilot.connection import open_mavfile, parse
@@ -83,7 +82,7 @@ class PymavlinkAutopilot:
         self._echo_supported: bool | None = None  # does the vehicle send POSITION_TARGET_GLOBAL_INT?
         self._background: set[asyncio.Task] = set()
         link.add_handler(self.tracker.apply)
-        link.on_recovered = self._on_recovered
+        link.on_state = self._on_link_state
 
     # ------------------------------------------------------------------ opening
 
@@ -136,10 +135,12 @@ class PymavlinkAutopilot:
         with contextlib.suppress(AutopilotError):
             await self.commander.long(MAV_CMD_REQUEST_MESSAGE, MSG_HOME_POSITION, timeout=0.5, retries=1)
 
-    def _on_recovered(self) -> None:
-        task = asyncio.get_running_loop().create_task(self.request_streams())
-        self._background.add(task)
-        task.add_done_callback(self._background.discard)
+    def _on_link_state(self, ok: bool) -> None:
+        self.tracker.poke()  # re-evaluate wait_for() predicates that look at link_ok
+        if ok:  # a rebooted vehicle forgets its stream rates: ask again
+            task = asyncio.get_running_loop().create_task(self.request_streams())
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
 
     async def close(self) -> None:
         """Stop the heartbeat and the reader thread and close the link (idempotent)."""
@@ -175,22 +176,14 @@ class PymavlinkAutopilot:
         return self.tracker.updates()
 
     async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
-        """The first snapshot satisfying ``predicate``; TimeoutError after ``timeout`` s."""
-        async def first() -> Telemetry:
-            async for snap in self.tracker.updates():
-                if predicate(snap):
-                    return snap
-            raise AssertionError("unreachable")
-
-        return await asyncio.wait_for(first(), timeout)
+        """The first snapshot satisfying ``predicate`` (re-checked on every update and on
+        link loss/recovery); TimeoutError after ``timeout`` seconds."""
+        return await self.tracker.wait_for(predicate, timeout)
 
     async def wait_reached(self, lat: float, lon: float, alt_rel: float, *, radius_m: float = 1.0,
                            timeout: float = 60.0) -> Telemetry:
-        """Wait until the vehicle is within ``radius_m`` of the target (horizontally and
-        vertically); TimeoutError after ``timeout`` seconds."""
-        return await self.wait_for(
-            lambda t: t.has_position and distance_m(t.lat, t.lon, lat, lon) <= radius_m
-            and abs(t.alt_rel - alt_rel) <= radius_m, timeout)
+        """Wait until within ``radius_m`` of the target (horizontally and vertically)."""
+        return await self.tracker.wait_reached(lat, lon, alt_rel, radius_m=radius_m, timeout=timeout)
 
     # ---------------------------------------------------------------- commands
 

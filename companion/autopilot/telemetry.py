@@ -14,10 +14,10 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
-from companion.autopilot.base import Telemetry
+from companion.autopilot.base import Telemetry, distance_m
 from companion.autopilot.flavours import Flavour
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
@@ -46,29 +46,74 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
-class TelemetryTracker:
-    """Keeps the latest Telemetry and wakes consumers on every change."""
+class Snapshots:
+    """The latest Telemetry, replaced (never mutated) on each change, and ways to wait on it.
+
+    ``poke()`` wakes waiters without a new snapshot (the link uses it when the link state
+    changes, so ``wait_for(lambda t: not ap.link_ok, ...)`` is re-evaluated).
+    """
+
+    def __init__(self) -> None:
+        self.current = Telemetry()
+        self._changed = asyncio.Event()
+
+    def publish(self, changes: dict[str, Any], stamp: float) -> None:
+        """A new snapshot with ``changes`` applied, stamped ``stamp`` (time.monotonic())."""
+        changes["stamp"] = stamp
+        if "lat" in changes:
+            changes["position_stamp"] = stamp
+        self.current = dataclasses.replace(self.current, **changes)
+        self.poke()
+
+    def poke(self) -> None:
+        self._changed.set()
+        self._changed = asyncio.Event()
+
+    async def updates(self) -> AsyncIterator[Telemetry]:
+        """Yield the current snapshot, then each newer one (latest only: a slow consumer
+        skips intermediate snapshots rather than queueing them)."""
+        last = None
+        while True:
+            snap = self.current
+            if snap is not last:
+                last = snap
+                yield snap
+            await self._changed.wait()
+
+    async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
+        """The first snapshot satisfying ``predicate`` (re-checked on every change or poke);
+        TimeoutError after ``timeout`` seconds."""
+        async def first() -> Telemetry:
+            while not predicate(self.current):
+                await self._changed.wait()
+            return self.current
+
+        return await asyncio.wait_for(first(), timeout)
+
+    async def wait_reached(self, lat: float, lon: float, alt_rel: float, *, radius_m: float = 1.0,
+                           timeout: float = 60.0) -> Telemetry:
+        """Wait until the vehicle is within ``radius_m`` of the target horizontally and
+        vertically; TimeoutError after ``timeout`` seconds."""
+        return await self.wait_for(
+            lambda t: t.has_position and distance_m(t.lat, t.lon, lat, lon) <= radius_m
+            and abs(t.alt_rel - alt_rel) <= radius_m, timeout)
+
+
+class TelemetryTracker(Snapshots):
+    """Folds the vehicle's MAVLink messages into Telemetry snapshots."""
 
     def __init__(self, flavour: Flavour):
+        super().__init__()
         self.flavour = flavour
-        self.current = Telemetry()
         self.rejected = 0
         self.position_target: Any | None = None  # the last POSITION_TARGET_GLOBAL_INT
         self.position_target_seen = False
-        self._changed = asyncio.Event()
 
     def apply(self, msg: Any, stamp: float) -> None:
         """Fold one message of the vehicle into a new snapshot (link handler)."""
         changes = self._changes(msg)
-        if changes is None:
-            return
         if changes:
-            changes["stamp"] = stamp
-            if "lat" in changes:
-                changes["position_stamp"] = stamp
-            self.current = dataclasses.replace(self.current, **changes)
-            self._changed.set()
-            self._changed = asyncio.Event()
+            self.publish(changes, stamp)
 
     def _changes(self, msg: Any) -> dict[str, Any] | None:
         mtype = msg.get_type()
@@ -119,19 +164,3 @@ class TelemetryTracker:
     def _reject(self) -> None:
         self.rejected += 1
         return None
-
-    async def wait_change(self) -> Telemetry:
-        """Wait for the next snapshot and return it."""
-        await self._changed.wait()
-        return self.current
-
-    async def updates(self) -> AsyncIterator[Telemetry]:
-        """Yield the current snapshot, then each newer one (latest only: a slow consumer
-        skips intermediate snapshots rather than queueing them)."""
-        last = None
-        while True:
-            snap = self.current
-            if snap is not last:
-                last = snap
-                yield snap
-            await self._changed.wait()
