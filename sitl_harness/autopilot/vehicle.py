@@ -342,6 +342,7 @@ class MockVehicle:
         cmd = _Cmd.from_msg(msg)
         handler = self._COMMANDS.get(cmd.command)
         if handler is None:
+            log.debug("unsupported command", extra={"sysid": self.sysid, "command": cmd.command})
             self.counters.unsupported_commands += 1
             self._ack(cmd.command, M.MAV_RESULT_UNSUPPORTED, msg, peer)
             return
