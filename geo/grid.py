@@ -194,13 +194,22 @@ class CoverageGrid:
         """Inverse of ``to_local``: (east, north) metres -> (lat, lon)."""
         return self.projection.inverse(east, north)
 
+    def to_grid_xy(self, lat, lon):
+        """(lat, lon) -> (x, y) metres from the origin corner along the grid's east (cols)
+        and north (rows) axes: cell (r, c) spans x in [c, c+1) and y in [r, r+1) cell sizes."""
+        e, n = self.projection.forward(np.asarray(lat, dtype=float), np.asarray(lon, dtype=float))
+        return self._plane_to_grid(np.asarray(e), np.asarray(n))
+
+    def from_grid_xy(self, x, y):
+        """Inverse of ``to_grid_xy``: grid-frame metres -> (lat, lon)."""
+        return self.projection.inverse(*self._grid_to_plane(np.asarray(x, float), np.asarray(y, float)))
+
     def to_cells(self, lats, lons) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised (lat, lon) -> (rows, cols, inside) int64/int64/bool arrays.
 
         ``inside`` is False for points off the grid (or non-finite); their row/col are the
         cell they would fall in, clipped to [-1, rows] / [-1, cols]."""
-        e, n = self.projection.forward(np.asarray(lats, dtype=float), np.asarray(lons, dtype=float))
-        x, y = self._plane_to_grid(np.asarray(e), np.asarray(n))
+        x, y = self.to_grid_xy(lats, lons)
         s = self.cell_size
         c = np.clip(np.nan_to_num(np.floor(x / s), nan=-1.0), -1, self.cols).astype(np.int64)
         r = np.clip(np.nan_to_num(np.floor(y / s), nan=-1.0), -1, self.rows).astype(np.int64)

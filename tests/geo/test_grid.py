@@ -294,3 +294,14 @@ def test_property_points_near_a_centre_map_to_its_cell(args, data, az, frac) -> 
     clat, clon = g.cell_center(r, c)
     plon, plat, _ = GEOD.fwd(clon, clat, az, frac * size)
     assert g.to_cell(plat, plon) == (r, c)
+
+
+def test_grid_xy_frame() -> None:
+    g = CoverageGrid.from_origin(35.0, 139.0, 8, 12, 25.0, rotation_deg=-35.0)
+    x, y = g.to_grid_xy(*g.cell_center(3, 7))
+    assert (float(x), float(y)) == pytest.approx((7.5 * 25.0, 3.5 * 25.0), abs=1e-6)
+    lat, lon = g.from_grid_xy(0.0, 0.0)
+    assert (float(lat), float(lon)) == pytest.approx(g.origin, abs=1e-12)
+    lat, lon = g.from_grid_xy(np.array([10.0, 290.0]), np.array([190.0, 5.0]))
+    r, c, inside = g.to_cells(lat, lon)
+    assert r.tolist() == [7, 0] and c.tolist() == [0, 11] and inside.all()
