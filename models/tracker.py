@@ -4,7 +4,9 @@ Each track keeps a memory of its appearance features in the last ``memory`` fram
 it was seen. For a new frame, the DAN compares every remembered feature with every
 detection; for each memory slot the forward (row) and backward (column) softmax
 probabilities, with the extra "leave"/"appear" column and row, are averaged, and the
-slots' probabilities are accumulated (mean) into one track x detection affinity. The
+slots' probabilities are accumulated (mean) into one track x detection affinity. A
+loose motion gate zeroes pairs whose centres are more than ``max_shift`` box sizes apart
+(appearance decides; the gate only rules out look-alikes across the frame). The
 Hungarian algorithm (scipy) assigns detections to tracks; a pair below
 ``match_threshold`` is no match.
 
@@ -121,11 +123,23 @@ class DANTracker(TrackerBase):
     DAN embeddings of ``dets``; returns the reported tracks."""
 
     def __init__(self, dan, memory: int = 5, match_threshold: float = 0.3, min_hits: int = 2,
-                 max_misses: int = 5, birth_score: float = 0.0) -> None:
+                 max_misses: int = 5, birth_score: float = 0.0, max_shift: float | None = 3.0) -> None:
         super().__init__(min_hits, max_misses, birth_score)
         self.dan = dan
         self.memory = memory
         self.match_threshold = match_threshold
+        self.max_shift = max_shift
+
+    def gate(self, boxes: np.ndarray) -> np.ndarray:
+        """(T, M) bool: detection centre within ``max_shift`` track box sizes of the track."""
+        t = np.array([tr.box for tr in self.tracks], np.float32).reshape(-1, 4)
+        if self.max_shift is None or len(t) == 0 or len(boxes) == 0:
+            return np.ones((len(t), len(boxes)), bool)
+        ct = t[:, :2] + t[:, 2:] / 2
+        cd = boxes[:, :2] + boxes[:, 2:] / 2
+        dist = np.linalg.norm(ct[:, None] - cd[None], axis=2)
+        size = np.sqrt(np.maximum(t[:, 2] * t[:, 3], 1.0))
+        return dist <= self.max_shift * size[:, None]
 
     @torch.inference_mode()
     def affinity(self, feats: torch.Tensor) -> np.ndarray:
@@ -146,7 +160,7 @@ class DANTracker(TrackerBase):
         return (total / count.clamp(min=1)).numpy()
 
     def update(self, dets: Detections, feats: torch.Tensor) -> list[Track]:
-        score = self.affinity(feats)
+        score = self.affinity(feats) * self.gate(dets.boxes)
         matches, un_tracks, un_dets = assign(score, self.match_threshold)
         for i, j in matches:
             tr = self.tracks[i]

@@ -13,7 +13,7 @@ import datetime as dt
 from companion.errors import UsageError
 
 DEFAULT_OUT = "models/weights/dan.pt"
-TRACKER = {"memory": 5, "match_threshold": 0.3, "min_hits": 2, "max_misses": 5}
+TRACKER = {"memory": 5, "match_threshold": 0.3, "min_hits": 2, "max_misses": 5, "max_shift": 3.0}
 SORT = {"iou_threshold": 0.3, "min_hits": 2, "max_misses": 5}
 
 

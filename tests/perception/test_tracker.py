@@ -39,7 +39,7 @@ def test_assign_respects_threshold():
 
 
 def test_ids_follow_appearance_not_position():
-    tr = DANTracker(CosineDAN(), memory=3, min_hits=2, max_misses=2)
+    tr = DANTracker(CosineDAN(), memory=3, min_hits=2, max_misses=2, max_shift=None)
     box = [[0, 0, 10, 10], [100, 0, 10, 10], [200, 0, 10, 10]]
     assert tr.update(dets(box), APPEAR[:3]) == []          # tentative after one hit
     first = {t.id: t.box[0] for t in tr.update(dets(box), APPEAR[:3])}
@@ -70,7 +70,7 @@ def test_birth_confirmation_and_death():
 
 
 def test_memory_bridges_an_occlusion():
-    tr = DANTracker(CosineDAN(), memory=3, min_hits=1, max_misses=3)
+    tr = DANTracker(CosineDAN(), memory=3, min_hits=1, max_misses=3, max_shift=None)
     tr.update(dets([[0, 0, 10, 10]]), APPEAR[:1])
     tr.update(dets(np.zeros((0, 4))), torch.zeros(0, 4))
     tr.update(dets(np.zeros((0, 4))), torch.zeros(0, 4))
@@ -92,3 +92,12 @@ def test_class_is_voted_over_the_track():
     t = out[0]
     assert t.cls == 1 and t.cls_name == "damaged" and t.hits == 4
     assert 0 < t.confidence < 0.9
+
+
+def test_motion_gate_rules_out_a_look_alike_across_the_frame():
+    tr = DANTracker(CosineDAN(), memory=3, min_hits=1, max_shift=3.0)
+    tr.update(dets([[0, 0, 10, 10]]), APPEAR[:1])
+    near = tr.update(dets([[25, 0, 10, 10]]), APPEAR[:1])       # 2.5 box sizes: same track
+    assert [t.id for t in near] == [1]
+    far = tr.update(dets([[200, 0, 10, 10]]), APPEAR[:1])       # 17.5 box sizes: a new one
+    assert [t.id for t in far] == [2]
