@@ -23,6 +23,7 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("run", None): ("companion.commands.run", "run the companion service of one drone"),
     ("mission", None): ("companion.commands.mission", "operator: mission start <file> | abort | status"),
     ("plot", None): ("companion.commands.plot", "plot an episode (paper Fig. 2) or completion vs bounds"),
+    ("mission-file", None): ("companion.commands.mission_file", "check a mission file, inline it, export routes to QGroundControl"),
     ("train", "detector"): ("companion.commands.train_detector", "train the building detector on generated sequences"),
     ("train", "dan"): ("companion.commands.train_dan", "train the Deep Affinity Network tracker head"),
     ("eval", "perception"): ("companion.commands.eval_perception", "MOT evaluation: detector + DAN tracker vs SORT"),

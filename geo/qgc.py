@@ -70,6 +70,17 @@ def route_from_cells(grid: CoverageGrid, cells: Iterable[tuple[int, int]], alt: 
     return [Waypoint(float(a), float(b), float(alt)) for a, b in zip(lats, lons, strict=True)]
 
 
+def sweep_cells(grid: CoverageGrid) -> list[tuple[int, int]]:
+    """A boustrophedon (lawn-mower) order over the grid's free cells: row 0 by increasing
+    col, row 1 by decreasing col, and so on; no-go cells are skipped. A planned route to
+    preview or fly when no policy is involved."""
+    out: list[tuple[int, int]] = []
+    for r in range(grid.rows):
+        cols = range(grid.cols) if r % 2 == 0 else range(grid.cols - 1, -1, -1)
+        out += [(r, c) for c in cols if not grid.nogo[r, c]]
+    return out
+
+
 def mission_items(
     route: Sequence[Waypoint],
     home: tuple[float, float, float],
