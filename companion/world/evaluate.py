@@ -134,6 +134,7 @@ def format_table(results: Sequence[EvalResult]) -> str:
     if not results:
         return ""
     head = results[0].summary()
+    w = max(14, 2 + max(len(r.policy) for r in results))
     opt = head["mean_optimum"]
     lines = [
         f"{head['rows']}x{head['cols']} grid, {head['agents']} agents, {head['points']} points, "
@@ -141,13 +142,13 @@ def format_table(results: Sequence[EvalResult]) -> str:
         f"mean max-min bound {head['mean_maxmin']:.2f}, subset-3 bound {head['mean_tight']:.2f}, "
         f"optimum {_fmt(opt)}",
         "",
-        f"{'policy':<14}{'mean':>8}{'median':>8}{'p90':>8}{'/maxmin':>9}{'/tight':>8}{'/opt':>8}"
+        f"{'policy':<{w}}{'mean':>8}{'median':>8}{'p90':>8}{'/maxmin':>9}{'/tight':>8}{'/opt':>8}"
         f"{'optimal':>9}{'done':>8}",
     ]
     for r in results:
         s = r.summary()
         lines.append(
-            f"{s['policy']:<14}{s['mean']:>8.2f}{s['median']:>8.1f}{s['p90']:>8.1f}"
+            f"{s['policy']:<{w}}{s['mean']:>8.2f}{s['median']:>8.1f}{s['p90']:>8.1f}"
             f"{s['ratio_maxmin']:>9.3f}{s['ratio_tight']:>8.3f}"
             f"{'-' if s['ratio_optimum'] is None else format(s['ratio_optimum'], '.3f'):>8}"
             f"{_fmt(s['optimal_fraction'], True):>9}{_fmt(s['finished_fraction'], True):>8}"

@@ -39,7 +39,7 @@ MAX_AGENTS = 64
 
 UNREACHABLE = 10**9  # one leg to an unreachable cell; any time >= UNREACHABLE means impossible
 _INF = 2**60  # dynamic-programme infinity (an empty state); never added to itself
-_CHUNK_ELEMENTS = 4_000_000  # work arrays per chunk of instances, to bound memory
+_CHUNK_ELEMENTS = 500_000  # work arrays per chunk of instances, to bound memory
 
 
 # ------------------------------------------------------------------------ distances

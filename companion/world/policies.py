@@ -164,6 +164,7 @@ class InsertionPolicy(_Replanning):
         if criterion not in ("finish", "increase"):
             raise WorldError(f"insertion criterion must be 'finish' or 'increase', got {criterion!r}")
         self.criterion = criterion
+        self.name = "insertion" if criterion == "finish" else f"insertion({criterion})"
         self.routes = np.zeros((0, 0, 0), dtype=np.int64)
 
     def _init(self, batch: CoverageBatch) -> None:

@@ -148,3 +148,14 @@ def test_random_policy_is_seeded():
     a1, a2 = make_policy("random", seed=3).act(b), make_policy("random", seed=3).act(b)
     assert (a1 == a2).all() and set(a1.tolist()) == {0, 1, 2, 3}
     assert (make_policy("random", seed=4).act(b) != a1).any()
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_baselines_on_a_grid_with_walls(name):
+    from companion.world.instances import InstanceSet
+
+    blocked = np.zeros((7, 7), bool)
+    blocked[1:7, 3] = True  # a wall with a gap in row 0
+    iset = InstanceSet.random(WorldSpec(7, 7, 3, 4), 30, seed=1, blocked=blocked)
+    res = run_episodes(make_policy(name), iset.batch())
+    assert (res >= 0).all() and (res >= iset.optimum).all()
