@@ -160,7 +160,7 @@ class MockSwarm:
     def set_param(self, i: int, name: str, value: float) -> None:
         """Set a parameter directly (as if from a GCS)."""
         with self._lock:
-            if not self.vehicles[i].params.set(name, value):
+            if not self.vehicles[i].set_param(name, value):
                 raise ValueError(f"cannot set {name}={value!r}")
 
     def start_tlog(self, i: int, path: str) -> None:

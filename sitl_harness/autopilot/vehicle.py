@@ -323,8 +323,7 @@ class MockVehicle:
             else:
                 self.counters.invalid_values += 1
         elif kind == "PARAM_SET":
-            if p.set(msg.param_id, msg.param_value):
-                self._param_changed(msg.param_id)
+            if self.set_param(msg.param_id, msg.param_value):
                 self._send(self._param_value(msg.param_id))  # ArduPilot announces changes to all
             else:
                 self.counters.invalid_values += 1
@@ -333,9 +332,13 @@ class MockVehicle:
         p = self.params
         return self.mav.param_value_encode(name.encode(), p[name], p.type_of(name), len(p), p.index(name))
 
-    def _param_changed(self, name: str) -> None:
+    def set_param(self, name: str, value: float) -> bool:
+        """Set a parameter and apply it; False for unknown names or bad values."""
+        if not self.params.set(name, value):
+            return False
         if name == "BATT_CAPACITY":
             self.battery.capacity_mah = self.params[name]
+        return True
 
     # ------------------------------------------------------------------ commands
     def _command(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:

@@ -69,20 +69,21 @@ class Client:
                 return msg
         return None
 
-    def command(self, cmd: int, *params: float, target: int | None = None):
+    def command(self, cmd: int, *params: float, timeout: float = 5.0):
         p = list(params) + [0.0] * (7 - len(params))
-        self.mav.command_long_send(self.target if target is None else target, 1, cmd, 0, *p)
-        return self.wait("COMMAND_ACK", lambda m: m.command == cmd, 5.0)
+        self.mav.command_long_send(self.target, 1, cmd, 0, *p)
+        return self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout)
 
-    def result(self, cmd: int, *params: float) -> int | None:
-        ack = self.command(cmd, *params)
+    def result(self, cmd: int, *params: float, timeout: float = 5.0) -> int | None:
+        ack = self.command(cmd, *params, timeout=timeout)
         return None if ack is None else ack.result
 
     def stream(self, msg_id: int, hz: float) -> None:
         assert self.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz) == M.MAV_RESULT_ACCEPTED
 
-    def set_mode(self, name: str) -> int | None:
-        return self.result(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[name])
+    def set_mode(self, name: str, timeout: float = 5.0) -> int | None:
+        return self.result(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[name],
+                           timeout=timeout)
 
     def goto(self, lat: float, lon: float, alt: float, frame: int = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT) -> None:
         self.mav.set_position_target_global_int_send(
@@ -462,8 +463,8 @@ def test_signing(swarm_signed):
     try:
         assert signed.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
         assert signed.conn.mav.signing.goodsig_count > 0  # telemetry is signed with the key
-        assert unsigned.set_mode("LOITER") is None  # rejected, no answer
-        assert wrong.set_mode("LOITER") is None
+        assert unsigned.set_mode("LOITER", timeout=1.0) is None  # rejected, no answer
+        assert wrong.set_mode("LOITER", timeout=1.0) is None
         assert swarm.state(0).mode == "GUIDED"
         assert swarm.counters(0).bad_signature >= 4  # their heartbeats and commands
         # the other vehicle has no key and answers anyone
