@@ -151,3 +151,38 @@ async def test_hovering_over_damage_yields_accurate_points(tmp_path):
         assert dist < 5.0
         assert ip.cell is not None and 0 < ip.confidence <= 1
     assert len({ip.track_id for ip in points}) <= len(damaged_in_view) + 1
+
+
+async def test_mjpeg_stream_survives_a_camera_outage():
+    """HTTP MJPEG (the harness's camera server): read, lose the server, get it back."""
+    from sitl_harness.mjpeg import MjpegServer
+
+    rng = np.random.default_rng(0)
+    server = MjpegServer(lambda: rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), fps=20).start()
+    p = Perception(server.url, Camera.from_fov(64, 48, 70.0), grid_around(37.0, 37.0),
+                   lambda s: None, pipeline=SlowPipeline(), stall_s=1.0, backoff_s=(0.1, 0.4))
+
+    async def consume():
+        async for _ in p.points():
+            pass
+
+    async def until(cond, timeout=30.0):
+        deadline = time.monotonic() + timeout
+        while not cond() and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        return cond()
+
+    task = asyncio.create_task(consume())
+    try:
+        assert await until(lambda: p.stats.processed >= 3)
+        server.stop()
+        assert await until(lambda: p.stats.camera_errors >= 1)
+        before = p.stats.frames
+        server.start()  # same port
+        assert await until(lambda: p.stats.reconnects >= 1 and p.stats.frames > before + 3)
+        assert not task.done()
+    finally:
+        task.cancel()
+        server.stop()
+    with pytest.raises(asyncio.CancelledError):
+        await task
