@@ -126,7 +126,8 @@ class _Replanning:
     """Keeps one target plan per episode; rebuilds it where the episode's state moved on.
 
     Stale: after reset(), a new batch size, points or visited flags that changed, and (with
-    ``per_step``) a new time step.
+    ``per_step``) a new time step or an agent that moved although its turn has not come
+    yet in this step (a batch rebuilt from live positions).
     """
 
     per_step = False
@@ -138,15 +139,16 @@ class _Replanning:
         self._seen = None
 
     def _stale(self, batch: CoverageBatch) -> np.ndarray:
-        now = (batch.points, batch.visited, batch.t)
-        if self._seen is None or self._seen[0].shape != batch.points.shape:
+        now = (batch.points, batch.visited, batch.t, batch.agents)
+        if self._seen is None or self._seen[0].shape != batch.points.shape or self._seen[3].shape != batch.agents.shape:
             stale = np.ones(batch.size, dtype=bool)
             self._init(batch)
         else:
-            old_p, old_v, old_t = self._seen
+            old_p, old_v, old_t, old_a = self._seen
             stale = (old_p != batch.points).any((1, 2)) | (old_v != batch.visited).any(1)
             if self.per_step:
-                stale |= old_t != batch.t
+                waiting = slice(batch.turn, None)  # agents that have not moved in this step
+                stale |= (old_t != batch.t) | (old_a[:, waiting] != batch.agents[:, waiting]).any((1, 2))
         self._seen = tuple(x.copy() for x in now)
         return stale & ~batch.done
 

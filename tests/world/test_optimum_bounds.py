@@ -4,7 +4,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from companion.world.bounds import maxmin_bound, subset_bound
@@ -136,23 +136,31 @@ def instances(draw):
                           max_size=n_agents + n_points, unique=True))
     flat = np.array(picks)
     c = np.stack(np.divmod(flat, cols), -1)
-    return rows, cols, c[:n_agents], c[n_agents:]
+    blocked = None
+    if draw(st.booleans()):  # some no-go cells among the free ones
+        free = sorted(set(range(cells)) - set(picks))
+        walls = draw(st.lists(st.sampled_from(free), unique=True, max_size=len(free))) if free else []
+        if walls:
+            blocked = np.zeros((rows, cols), bool)
+            blocked.flat[walls] = True
+    return rows, cols, c[:n_agents], c[n_agents:], blocked
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(instances())
 def test_bounds_below_optimum_below_baselines(case):
-    rows, cols, agents, points = case
+    rows, cols, agents, points, blocked = case
     a, p = agents[None], points[None]
-    lo1 = maxmin_bound(rows, cols, a, p)[0]
-    lo2 = subset_bound(rows, cols, a, p, k=2)[0]
-    lo3 = subset_bound(rows, cols, a, p, k=3)[0]
-    opt = optimal_times(rows, cols, a, p)[0]
+    lo1 = maxmin_bound(rows, cols, a, p, blocked)[0]
+    lo2 = subset_bound(rows, cols, a, p, k=2, blocked=blocked)[0]
+    lo3 = subset_bound(rows, cols, a, p, k=3, blocked=blocked)[0]
+    opt = optimal_times(rows, cols, a, p, blocked)[0]
     assert lo1 <= lo2 <= lo3 <= opt
-    limit = 4 * (rows + cols) * len(points)
+    assume(np.isfinite(opt))  # every point reachable by some agent
+    limit = 4 * rows * cols * len(points)
     spec = WorldSpec(rows, cols, len(agents), len(points), max_steps=limit)
     for name in BASELINES:
-        completion = run_episodes(make_policy(name), CoverageBatch(spec, a, p))[0]
+        completion = run_episodes(make_policy(name), CoverageBatch(spec, a, p, blocked))[0]
         if name == "random":
             assert completion == -1 or completion >= opt
         else:

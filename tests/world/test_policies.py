@@ -159,3 +159,14 @@ def test_baselines_on_a_grid_with_walls(name):
     iset = InstanceSet.random(WorldSpec(7, 7, 3, 4), 30, seed=1, blocked=blocked)
     res = run_episodes(make_policy(name), iset.batch())
     assert (res >= 0).all() and (res >= iset.optimum).all()
+
+
+def test_bottleneck_replans_when_a_live_batch_moved_its_agents():
+    """The live planner rebuilds a t = 0 batch each tick; moved agents must trigger a re-plan."""
+    policy = make_policy("bottleneck")
+    b = one(1, 9, [(0, 4), (0, 8)], [(0, 0), (0, 7)])
+    b.turn = 0
+    assert policy.act(b)[0] == LEFT  # agent 0 takes (0, 0), agent 1 takes (0, 7)
+    b2 = one(1, 9, [(0, 4), (0, 1)], [(0, 0), (0, 7)])  # next tick: agent 1 flew to (0, 1)
+    b2.turn = 0
+    assert policy.act(b2)[0] == RIGHT  # now agent 0 should go for (0, 7)
