@@ -47,6 +47,31 @@ def _shoelace(xy: np.ndarray) -> float:
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
+#: Rings with more vertices than this are not checked for self-intersection (O(n^2)).
+SELF_CROSSING_CHECK_MAX = 2000
+
+
+def _self_crossing(xy: np.ndarray) -> tuple[int, int] | None:
+    """First pair (i, j) of non-adjacent edges of a ring that properly cross, or None.
+    Edge i runs from vertex i to vertex i + 1 (mod n)."""
+    n = len(xy)
+    if n < 4 or n > SELF_CROSSING_CHECK_MAX:
+        return None
+    a, b = xy, np.roll(xy, -1, axis=0)
+
+    def orient(p, q, r):  # sign of the cross product (q - p) x (r - p), pairwise
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    A, B = a[:, None, :], b[:, None, :]
+    C, D = a[None, :, :], b[None, :, :]
+    cross = (orient(A, B, C) * orient(A, B, D) < 0) & (orient(C, D, A) * orient(C, D, B) < 0)
+    i, j = np.triu_indices(n, k=2)
+    adjacent = (i == 0) & (j == n - 1)
+    hits = np.flatnonzero(cross[i, j] & ~adjacent)
+    return (int(i[hits[0]]), int(j[hits[0]])) if hits.size else None
+
+
 def points_in_ring(x: np.ndarray, y: np.ndarray, ring_xy: np.ndarray) -> np.ndarray:
     """Even-odd (crossing number) test of plane points against one ring, vectorised."""
     x = np.asarray(x, dtype=float)
@@ -99,10 +124,17 @@ class MissionArea:
         self._exclude = tuple(holes)
         self._inc_xy = tuple(self._to_xy(r) for r in rings)
         self._exc_xy = tuple(self._to_xy(r) for r in holes)
-        for i, xy in enumerate(self._inc_xy):
-            self.projection.check_extent(xy[:, 0], xy[:, 1], f"area ring {i}")
-            if abs(_shoelace(xy)) < 1e-6:
-                raise GeoError(f"area ring {i}: has zero area")
+        for kind, rings in (("ring", self._inc_xy), ("exclusion", self._exc_xy)):
+            for i, xy in enumerate(rings):
+                self.projection.check_extent(xy[:, 0], xy[:, 1], f"area {kind} {i}")
+                crossing = _self_crossing(xy)
+                if crossing is not None:
+                    raise GeoError(
+                        f"area {kind} {i}: edges {crossing[0]} and {crossing[1]} cross "
+                        "(the polygon must not intersect itself)"
+                    )
+                if abs(_shoelace(xy)) < 1e-6:
+                    raise GeoError(f"area {kind} {i}: has zero area")
         self.area_m2 = sum(abs(_shoelace(xy)) for xy in self._inc_xy) - sum(
             abs(_shoelace(xy)) for xy in self._exc_xy
         )

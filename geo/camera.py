@@ -192,9 +192,9 @@ class Camera:
             dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
             dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
             xn, yn = (xd - dx) * icdist, (yd - dy) * icdist
-            done = np.nanmax(np.abs(np.concatenate([(xn - x).ravel(), (yn - y).ravel()]))) < 1e-14
+            moving = np.any(np.abs(xn - x) + np.abs(yn - y) > 1e-14)  # NaN compares False
             x, y = xn, yn
-            if done:
+            if not moving:
                 break
         return x, y
 

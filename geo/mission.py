@@ -9,6 +9,7 @@ be sent to the swarm and loaded anywhere.
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import re
@@ -172,7 +173,7 @@ def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission TOML file; paths inside it are relative to its folder."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")  # tolerate a byte-order mark
     except OSError as exc:
         raise MissionFileError(str(p), "", f"cannot read ({exc.strerror or exc})") from exc
     except UnicodeDecodeError as exc:
@@ -456,11 +457,11 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
-        if math.isnan(v) or math.isinf(v):
-            return {True: "inf", False: "-inf"}[v > 0] if math.isinf(v) else "nan"
-        return repr(v)
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
     if isinstance(v, str):
         return json.dumps(v, ensure_ascii=False)  # a JSON string is a valid TOML basic string
+    if isinstance(v, datetime.date | datetime.time):  # datetime is a date
+        return v.isoformat()
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):

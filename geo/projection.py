@@ -72,7 +72,8 @@ class LocalProjection:
 
     ``forward``/``inverse`` take scalars or arrays (numpy broadcasting) and are the only
     place geo converts between degrees and metres on a plane. One pyproj Transformer is
-    built per projection and reused.
+    built per projection and reused (thread-safe: pyproj >= 3.1 keeps a PROJ object per
+    thread).
     """
 
     def __init__(self, lat0: float, lon0: float) -> None:

@@ -191,3 +191,15 @@ def test_contains_points_is_vectorised_and_matches_scalar() -> None:
     near_edge |= (np.abs(np.abs(e) - 20) < 0.05) | (np.abs(np.abs(n) - 20) < 0.05)
     assert np.array_equal(vec[~near_edge], expected[~near_edge])
     assert [area.contains(a, b) for a, b in zip(lat[:50], lon[:50], strict=True)] == vec[:50].tolist()
+
+
+def test_self_intersecting_ring_is_refused() -> None:
+    bowtie = local_ring(PROJ, [(-100, -100), (100, 100), (100, -100), (-100, 100)])
+    with pytest.raises(GeoError, match="edges 0 and 2 cross"):
+        MissionArea([bowtie])
+    bad_hole = local_ring(PROJ, [(-20, -20), (20, 20), (20, -20), (-20, 20)])
+    with pytest.raises(GeoError, match="exclusion 0: edges 0 and 2 cross"):
+        MissionArea([SQUARE], [bad_hole])
+    # a concave (but simple) ring is fine, including touching-free spikes
+    comb = local_ring(PROJ, [(0, 0), (100, 0), (100, 50), (60, 50), (60, 10), (40, 10), (40, 50), (0, 50)])
+    assert MissionArea([comb]).area_m2 == pytest.approx(100 * 50 - 20 * 40, rel=1e-3)

@@ -202,3 +202,11 @@ def test_layers_keep_drones_apart_vertically() -> None:
     assert [d.cover_alt for d in m.drones] == [25.0, 32.5]
     assert [d.transit_alt for d in m.drones] == [50.0, 57.5]
     assert all(math.isfinite(d.cover_alt) for d in m.drones)
+
+
+def test_byte_order_mark_and_dates_in_extra_tables(tmp_path) -> None:
+    p = tmp_path / "bom.toml"
+    p.write_bytes(b"\xef\xbb\xbf" + (BASE + "\n[sim]\nstart = 2026-12-13T20:00:00Z\nday = 2026-12-13\n").encode())
+    m = load_mission(p)
+    assert str(m.extra["sim"]["day"]) == "2026-12-13"
+    assert loads_mission(m.to_toml()).extra == m.extra
