@@ -26,18 +26,31 @@ from itertools import combinations
 
 import numpy as np
 
+from companion.world.core import Instance
 from companion.world.optimum import UNREACHABLE, cell_distances, optimal_times_from_distances
 
 TIGHT_K = 3  # the subset size of the "tight" bound in the evaluation tables
 
 
+def _one(inst: Instance) -> tuple[int, int, np.ndarray, np.ndarray]:
+    agents = np.array(inst.agents, dtype=np.int64).reshape(1, -1, 2)
+    return inst.rows, inst.cols, agents, np.array(inst.points, dtype=np.int64).reshape(1, -1, 2)
+
+
 def maxmin_bound(
-    rows: int, cols: int, agents: np.ndarray, points: np.ndarray, blocked: np.ndarray | None = None
-) -> np.ndarray:
+    rows: int | Instance,
+    cols: int | None = None,
+    agents: np.ndarray | None = None,
+    points: np.ndarray | None = None,
+    blocked: np.ndarray | None = None,
+) -> np.ndarray | float:
     """Eq. (6) for N instances: agents (N, A, 2), points (N, P, 2) -> float64 (N,).
 
     0 for instances without points; ``inf`` where a point cannot be reached.
+    ``maxmin_bound(instance)`` gives one Instance's bound as a float.
     """
+    if isinstance(rows, Instance):
+        return float(maxmin_bound(*_one(rows), blocked=rows.blocked)[0])
     d0 = cell_distances(rows, cols, agents, points, blocked)  # (N, A, P)
     if d0.shape[-1] == 0:
         return np.zeros(d0.shape[0])
@@ -47,17 +60,21 @@ def maxmin_bound(
 
 
 def subset_bound(
-    rows: int,
-    cols: int,
-    agents: np.ndarray,
-    points: np.ndarray,
+    rows: int | Instance,
+    cols: int | None = None,
+    agents: np.ndarray | None = None,
+    points: np.ndarray | None = None,
     k: int = TIGHT_K,
     blocked: np.ndarray | None = None,
-) -> np.ndarray:
+) -> np.ndarray | float:
     """Max over all k-point subsets of their exact optimum: float64 (N,).
 
     With fewer than k points it is the exact optimum of all of them.
+    ``subset_bound(instance, k=3)`` gives one Instance's bound as a float.
     """
+    if isinstance(rows, Instance):
+        k = k if cols is None else cols  # subset_bound(instance, 3)
+        return float(subset_bound(*_one(rows), k=k, blocked=rows.blocked)[0])
     d0 = cell_distances(rows, cols, agents, points, blocked)  # (N, A, P)
     dpp = cell_distances(rows, cols, points, points, blocked)  # (N, P, P)
     n, a, p = d0.shape

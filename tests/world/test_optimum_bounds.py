@@ -165,3 +165,13 @@ def test_bounds_below_optimum_below_baselines(case):
             assert completion == -1 or completion >= opt
         else:
             assert opt <= completion < limit, name
+
+
+def test_bounds_of_one_instance():
+    blocked = np.zeros((4, 4), bool)
+    blocked[1, 0:3] = True
+    inst = Instance(4, 4, ((0, 0), (3, 3)), ((2, 0), (0, 3), (3, 0)), blocked)
+    a, p = np.array([inst.agents]), np.array([inst.points])
+    assert maxmin_bound(inst) == maxmin_bound(4, 4, a, p, blocked)[0] == 4
+    assert subset_bound(inst, 3) == subset_bound(inst, k=3) == optimal_times(4, 4, a, p, blocked)[0]
+    assert subset_bound(inst, 2) == subset_bound(4, 4, a, p, k=2, blocked=blocked)[0]
