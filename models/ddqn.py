@@ -24,6 +24,7 @@ of the baselines): ``reset(batch)`` then ``act(batch)`` gives greedy actions for
 from __future__ import annotations
 
 import json
+import pickle
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -210,7 +211,7 @@ def load_net(name_or_path: str, device: str | torch.device = "cpu") -> QNet:
         blob = torch.load(path, map_location="cpu", weights_only=True)
         net = QNet(NetConfig.from_dict(blob["config"]))
         net.load_state_dict(blob["state_dict"])
-    except (RuntimeError, KeyError, TypeError, ValueError, OSError) as exc:
+    except (pickle.UnpicklingError, RuntimeError, KeyError, TypeError, ValueError, OSError, EOFError) as exc:
         raise UsageError(f"{path} is not a DDQN model file: {exc}") from exc
     return net.to(device).eval()
 

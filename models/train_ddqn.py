@@ -161,6 +161,7 @@ class Replay:
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
         self.pos, self.full, self.data = s["pos"], s["full"], s["data"]
+        self.capacity = len(self.data["action"])
 
 
 # --------------------------------------------------------------------- rollout
@@ -488,7 +489,7 @@ class Trainer:
                 self.guide.reset(ro.batch)
         bar = tqdm(total=a.total_steps, initial=self.steps, unit="exp", disable=not progress,
                    file=sys.stderr, dynamic_ncols=True, desc="ddqn")
-        t_start, wall0, last_eval = time.monotonic(), self.wall, None
+        t_start, wall0, steps0, last_eval = time.monotonic(), self.wall, self.steps, None
         interrupted = False
         try:
             while self.steps < a.total_steps and not self._stop:
@@ -522,7 +523,7 @@ class Trainer:
                 bar.update(n_new)
                 if self.moves % 20 == 0:
                     bar.set_postfix(
-                        ep=self.episodes, sps=f"{(self.steps - bar.initial) / max(time.monotonic() - t_start, 1e-9):.0f}",
+                        ep=self.episodes, sps=f"{(self.steps - steps0) / max(time.monotonic() - t_start, 1e-9):.0f}",
                         vs_maxmin=f"{np.mean(self.recent):.2f}" if self.recent else "-",
                         eval=f"{last_eval['ratio']:.3f}" if last_eval else "-", eps=f"{self.epsilon():.3f}",
                         refresh=False,

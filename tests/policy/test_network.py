@@ -1,0 +1,86 @@
+"""The Q-network, its three global-branch variants, the Policy and model files."""
+
+import numpy as np
+import pytest
+import torch
+
+from companion.errors import UsageError
+from companion.world.core import CoverageBatch, WorldSpec
+from companion.world.observation import observe
+from companion.world.policies import make_policy
+from models.ddqn import VARIANTS, DDQNPolicy, NetConfig, QNet, load_net, load_policy, save_model
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_variants_give_four_q_values_per_episode(variant):
+    cfg = NetConfig(10, 10, variant=variant, k=2)
+    net = QNet(cfg)
+    batch = CoverageBatch.random(WorldSpec(10, 10, 5, 5), 7, np.random.default_rng(0))
+    local, glob = observe(batch, cfg.obs_spec)
+    assert glob.shape[-1] == (10 if variant == "avg" else 19)  # only avg downsamples the input
+    q = net(torch.from_numpy(local), torch.from_numpy(glob))
+    assert q.shape == (7, 4) and torch.isfinite(q).all()
+
+
+def test_maxpool_pools_the_conv_output_and_none_keeps_full_resolution():
+    mp, none = QNet(NetConfig(14, 14, variant="maxpool", k=2)), QNet(NetConfig(14, 14, variant="none"))
+    assert any(isinstance(m, torch.nn.MaxPool2d) for m in mp.glob)
+    assert not any(isinstance(m, torch.nn.MaxPool2d) for m in none.glob)
+    assert mp.trunk[0].in_features < none.trunk[0].in_features
+
+
+def test_unknown_variant_is_a_usage_error():
+    with pytest.raises(UsageError):
+        NetConfig(10, 10, variant="median")
+
+
+def test_extent_model_serves_any_grid_and_counts_up_to_its_extent():
+    policy = DDQNPolicy(QNet(NetConfig(10, 10, k=4, extent=32)))
+    rng = np.random.default_rng(1)
+    for spec in (WorldSpec(8, 12, 3, 4), WorldSpec(32, 32, 20, 40), WorldSpec(5, 5, 1, 1)):
+        batch = CoverageBatch.random(spec, 3, rng)
+        policy.reset(batch)
+        a = policy.act(batch)
+        assert a.shape == (3,) and a.dtype == np.int64 and ((0 <= a) & (a < 4)).all()
+    with pytest.raises(UsageError, match="33 x 33"):
+        policy.reset(CoverageBatch.random(WorldSpec(33, 33, 2, 2), 1, rng))
+
+
+def test_fixed_grid_model_refuses_other_grids():
+    policy = DDQNPolicy(QNet(NetConfig(10, 10)))
+    with pytest.raises(UsageError, match="10 x 10"):
+        policy.reset(CoverageBatch.random(WorldSpec(12, 12, 5, 5), 1, np.random.default_rng(0)))
+
+
+def test_act_works_mid_step_and_on_finished_episodes():
+    policy = DDQNPolicy(QNet(NetConfig(6, 6, turn_channel=True)))
+    batch = CoverageBatch.random(WorldSpec(6, 6, 3, 2), 16, np.random.default_rng(2))
+    policy.reset(batch)
+    for _ in range(3 * 40):  # plays well past the end of every episode
+        a = policy.act(batch)
+        assert a.shape == (16,) and ((0 <= a) & (a < 4)).all()
+        batch.move(a)
+    assert batch.done.all()
+
+
+def test_model_file_round_trip_and_registry(tmp_path):
+    net = QNet(NetConfig(10, 10, variant="maxpool"))
+    path = save_model(net, tmp_path / "m.pt", {"seed": 3})
+    batch = CoverageBatch.random(WorldSpec(10, 10, 5, 5), 5, np.random.default_rng(3))
+    before = DDQNPolicy(net).q_values(batch)
+    assert np.array_equal(DDQNPolicy(load_net(str(path))).q_values(batch), before)
+    assert (tmp_path / "m.json").is_file()
+    via_registry = make_policy(f"ddqn:{path}")  # what `eval` and the planner do
+    assert np.array_equal(via_registry.act(batch), before.argmax(1))
+    assert load_policy(str(path)).name == "ddqn:m"
+
+
+def test_missing_or_corrupt_model_is_a_usage_error(tmp_path):
+    with pytest.raises(UsageError, match="no DDQN model"):
+        load_policy("no-such-model")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(UsageError, match="not a DDQN model"):
+        load_policy(str(bad))

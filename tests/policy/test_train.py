@@ -1,0 +1,148 @@
+"""Double-DQN training: experiences, the target, the teacher, checkpoints that resume exactly."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from companion.cli import main as cli_main
+from companion.errors import UsageError
+from companion.world.core import CoverageBatch, WorldSpec
+from companion.world.instances import InstanceSet
+from companion.world.evaluate import evaluate
+from companion.world.observation import ObservationSpec
+from models.ddqn import load_metadata, load_policy
+from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, train
+
+torch.set_num_threads(1)
+
+TINY = dict(world=["5x5:2:2"], num_envs=16, batch_size=32, buffer_size=4000, learning_starts=100,
+            eval_every=400, eval_instances=20, hidden=32, width=8, global_width=4, threads=1)
+
+
+def test_experiences_follow_each_agent_one_time_step_with_the_system_reward():
+    spec = WorldSpec(5, 5, 3, 4)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(6):
+        ro = Rollout(spec, 1, ObservationSpec(), rng)
+        moves, got = [], []
+        while True:
+            local, glob = ro.observe()
+            d, before = ro.batch.turn, float(ro.batch.step_reward[0])
+            exps, episodes = ro.advance(local, glob, rng.integers(0, 4, 1), rng)
+            got += [(round(float(e["reward"][0]), 5), float(e["done"][0])) for e in exps]
+            moves.append(float(ro.batch.step_reward[0]) - (before if d else 0.0))
+            if episodes:
+                break
+        if episodes[0][0] < 0:
+            continue  # truncated: windows cut by the step limit are dropped
+        a, n = spec.n_agents, len(moves)
+        # agent d's experience from move m sums the system reward of moves m .. m + A - 1
+        want = sorted((round(sum(moves[m : m + a]), 5), float(m + a >= n)) for m in range(n))
+        assert sorted(got) == want
+        checked += 1
+    assert checked >= 3
+
+
+def test_terminal_experiences_end_the_episode():
+    spec = WorldSpec(4, 4, 2, 1)
+    rng = np.random.default_rng(5)
+    ro = Rollout(spec, 64, ObservationSpec(), rng)
+    dones = 0
+    for _ in range(2 * 30):
+        local, glob = ro.observe()
+        exps, _ = ro.advance(local, glob, rng.integers(0, 4, 64), rng)
+        for e in exps:
+            term = e["done"] == 1.0
+            dones += int(term.sum())
+            # the point's +r_p is in every terminal window (one point only)
+            assert (e["reward"][term] > 0).all()
+    assert dones > 0
+
+
+def test_optimal_teacher_plays_the_exact_optimum():
+    iset = InstanceSet.random(WorldSpec(8, 8, 3, 4), 60, seed=11)
+    res = evaluate(OptimalTeacher(), iset)
+    assert np.array_equal(res.completion, iset.optimum)
+
+
+def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path):
+    tr = Trainer(Args(out=str(tmp_path), **TINY))
+    ls, gs = tr.obs_spec.shapes(5, 5)
+    rng = np.random.default_rng(0)
+    n = 64
+    exp = {"local": rng.random((n, *ls)).astype(np.float32), "glob": rng.random((n, *gs)).astype(np.float32),
+           "next_local": rng.random((n, *ls)).astype(np.float32), "next_glob": rng.random((n, *gs)).astype(np.float32),
+           "action": rng.integers(0, 4, n), "reward": rng.random(n).astype(np.float32),
+           "done": (rng.random(n) < 0.3).astype(np.float32)}
+    tr.replay.add(exp)
+    torch.nn.init.normal_(tr.target.adv.weight)  # make online and target differ
+    d = {k: torch.from_numpy(v[:n].astype(np.float32)) for k, v in tr.replay.data.items() if k != "action"}
+    with torch.no_grad():
+        a_next = tr.net(d["next_local"], d["next_glob"]).argmax(1)
+        expect = d["reward"] + tr.args.gamma * (1 - d["done"]) * tr.target(d["next_local"], d["next_glob"])[torch.arange(n), a_next]
+        q = tr.net(d["local"], d["glob"])[torch.arange(n), torch.from_numpy(tr.replay.data["action"][:n])]
+    want = torch.mean((q - expect) ** 2)
+    tr.rng = np.random.default_rng(1)
+    idx = np.random.default_rng(1).integers(0, n, tr.args.batch_size)
+    want = torch.mean((q[idx] - expect[idx]) ** 2)
+    assert tr.update() == pytest.approx(float(want), rel=1e-5)
+
+
+def test_training_logs_evaluations_and_exports_a_model(tmp_path):
+    save = tmp_path / "ddqn_tiny.pt"
+    summary = train(Args(out=str(tmp_path / "run"), total_steps=1200, save=str(save), **TINY), progress=False)
+    lines = [json.loads(x) for x in (tmp_path / "run" / "evals.jsonl").read_text().splitlines()]
+    assert len(lines) >= 3 and lines[0]["steps"] == 0 and lines[-1]["steps"] >= 1200
+    assert all(0 < x["ratio"] for x in lines) and summary["grad_steps"] > 0
+    meta = load_metadata(str(save))
+    assert meta["worlds"] == ["5x5:2:2"] and meta["training"]["experiences"] == summary["steps"]
+    assert meta["training"]["best_at"]["ratio"] == min(x["ratio"] for x in lines)
+    assert load_policy(str(save)).cfg.rows == 5
+
+
+def test_checkpoint_resumes_exactly(tmp_path):
+    common = dict(TINY, guide="optimum", guide_start=0.5, demos=20, pretrain=5, margin=0.5)
+    train(Args(out=str(tmp_path / "a"), total_steps=1600, **common), progress=False)
+
+    class CtrlCHalfWay(Trainer):  # as if Ctrl-C came in the middle of the run
+        def update(self, demo_only=False):
+            if self.steps >= 800:
+                self._on_sigint()
+            return super().update(demo_only)
+
+    assert CtrlCHalfWay(Args(out=str(tmp_path / "b"), total_steps=1600, **common)).run(progress=False)["interrupted"]
+    train(Args(out=str(tmp_path / "b"), total_steps=1600, resume=True, **common), progress=False)
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert a["counters"]["steps"] == b["counters"]["steps"] and a["counters"]["grad_steps"] == b["counters"]["grad_steps"]
+    for k in a["net"]:
+        assert torch.equal(a["net"][k], b["net"][k]), k
+    assert np.array_equal(a["replay"]["data"]["action"], b["replay"]["data"]["action"])
+
+
+def test_interrupt_saves_a_checkpoint(tmp_path):
+    tr = Trainer(Args(out=str(tmp_path), total_steps=10_000, **TINY))
+    tr._stop = True  # what Ctrl-C does: the loop stops at the next move
+    summary = tr.run(progress=False)
+    assert summary["interrupted"] and (tmp_path / "checkpoint.pt").is_file()
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "policy", "--world", "10x10"],
+    ["train", "policy", "--variant", "median"],
+    ["train", "policy", "--world", "10x10:5:5", "--world", "12x12:5:5"],
+    ["train", "policy", "--demos", "10"],
+    ["train", "policy", "--gamma", "1.5"],
+])
+def test_bad_options_exit_2(argv, tmp_path, capsys):
+    assert cli_main([*argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("swarm-companion: error:") and "Traceback" not in err
+
+
+def test_resume_without_checkpoint_is_a_usage_error(tmp_path):
+    with pytest.raises(UsageError, match="no checkpoint"):
+        train(Args(out=str(tmp_path), resume=True, **TINY), progress=False)
