@@ -20,6 +20,7 @@ from companion.errors import MissionError, UsageError
 # (command, target) -> (module, one-line help). A target of None means a plain command.
 COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("eval", "coverage"): ("companion.commands.eval_coverage", "Monte Carlo evaluation of coverage policies"),
+    ("sim", None): ("sitl_harness.cmd_sim", "fly a whole simulated swarm mission (the default job)"),
     ("run", None): ("companion.commands.run", "run the companion service of one drone"),
     ("mission", None): ("companion.commands.mission", "operator: mission start <file> | abort | status"),
     ("plot", None): ("companion.commands.plot", "plot an episode (paper Fig. 2) or completion vs bounds"),

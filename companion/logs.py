@@ -35,11 +35,10 @@ class JsonFormatter(logging.Formatter):
             "logger": record.name,
             "msg": record.getMessage(),
         }
-        doc.update({k: v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
-                    for k, v in _extras(record).items()})
+        doc.update(_extras(record))
         if record.exc_info:
             doc["exc"] = self.formatException(record.exc_info)
-        return json.dumps(doc)
+        return json.dumps(doc, default=str)  # tuples -> lists, anything odd -> str
 
 
 def setup_logging(level: str = "INFO", fmt: str = "text", stream=None) -> None:

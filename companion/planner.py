@@ -91,35 +91,39 @@ class Planner:
 
     def decide(
         self,
-        own_cell: Cell,
-        others: Iterable[Cell],
+        agents: Sequence[Cell],
+        me: int,
         unvisited: Iterable[Cell],
         allow_survey: bool = True,
     ) -> Decision:
-        """The next cell for a drone at ``own_cell``.
+        """The next cell for drone ``agents[me]``.
 
-        With unvisited points known, the policy moves one cell towards them (one grid action);
-        otherwise the drone follows its survey route, and holds when that is flown.
+        ``agents`` are the cells of every live drone in the swarm's canonical order (sorted
+        drone ids), the same on every drone, so that every drone builds the same episode and
+        a planning policy computes the same joint plan everywhere; this drone is the agent
+        whose turn it is. With unvisited points known, the policy moves one cell (one grid
+        action); otherwise the drone follows its survey route, and holds when that is flown.
         """
-        own = (int(own_cell[0]), int(own_cell[1]))
+        cells = [(int(r), int(c)) for r, c in agents]
+        own = cells[me]
         points = sorted({(int(r), int(c)) for r, c in unvisited} - {own})
         if points:
-            action = self.act(own, [tuple(map(int, o)) for o in others], points)
+            action = self.act(cells, me, points)
             return Decision(self._apply(own, action), "policy", action)
         nxt = self.survey_step(own) if allow_survey else None
         if nxt is not None:
             return Decision(nxt, "survey")
         return Decision(own, "hold")
 
-    def act(self, own: Cell, others: list[Cell], points: list[Cell]) -> int:
-        """Ask the policy for one action, the drone being agent 0 whose turn it is."""
-        agents = np.array([[own, *others]], dtype=np.int64)
+    def act(self, agents: list[Cell], me: int, points: list[Cell]) -> int:
+        """Ask the policy for agent ``me``'s action in the episode (agents, unvisited points)."""
+        a = np.array([agents], dtype=np.int64)
         pts = np.array([points], dtype=np.int64)
-        spec = WorldSpec(self.rows, self.cols, agents.shape[1], pts.shape[1]) if self._fits(agents, pts) else None
-        if spec is None:  # more known points + agents than cells can only come from odd input
-            pts = pts[:, : max(1, self.rows * self.cols - agents.shape[1])]
-            spec = WorldSpec(self.rows, self.cols, agents.shape[1], pts.shape[1])
-        batch = CoverageBatch(spec, agents, pts, self.nogo)
+        if not self._fits(a, pts):  # more known points + agents than cells can only come from odd input
+            pts = pts[:, : max(1, self.rows * self.cols - a.shape[1])]
+        spec = WorldSpec(self.rows, self.cols, a.shape[1], pts.shape[1])
+        batch = CoverageBatch(spec, a, pts, self.nogo)
+        batch.turn = me
         self.policy.reset(batch)
         return int(self.policy.act(batch)[0])
 
@@ -172,5 +176,10 @@ def nearest_free_cell(rows: int, cols: int, nogo: np.ndarray | None, cell: Cell)
     return (int(free[k][0]), int(free[k][1]))
 
 
-def others_cells(agents: Mapping[str, Cell], own_id: str) -> list[Cell]:
-    return [tuple(cell) for did, cell in sorted(agents.items()) if did != own_id and cell is not None]
+def canonical_agents(cells: Mapping[str, Cell | None], own_id: str, own_cell: Cell) -> tuple[list[Cell], int]:
+    """Every known drone's cell in sorted-id order, with this drone's own (fresh) cell;
+    returns (cells, index of this drone)."""
+    merged = {d: tuple(c) for d, c in cells.items() if c is not None}
+    merged[own_id] = tuple(own_cell)
+    ids = sorted(merged)
+    return [merged[d] for d in ids], ids.index(own_id)

@@ -1,0 +1,121 @@
+"""`swarm-companion mission start|abort|status`: the operator's commands over the bus."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=["start", "abort", "status"])
+    p.add_argument("mission_file", nargs="?", help="mission file (TOML), for `start`")
+    p.add_argument("--config", "-c", help="a TOML file with a [bus] table (as in drone.toml)")
+    p.add_argument("--host", help="broker host (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="broker port (default 1883)")
+    p.add_argument("--mission-id", help="topic prefix swarm/<id>/ (default: the config's, or 'default')")
+    p.add_argument("--drone", default="", help="address one drone only (default: all)")
+    p.add_argument("--action", dest="abort_action", choices=["rtl", "land", "hold"], default="rtl",
+                   help="what `abort` makes the drones do (default rtl)")
+    p.add_argument("--watch", action="store_true", help="`status`: refresh until Ctrl-C")
+    p.add_argument("--wait", type=float, default=3.0, help="`status`: seconds to listen (default 3)")
+
+
+def bus_config(args: argparse.Namespace):
+    import tomllib
+
+    from companion.bus import BusConfig
+    from companion.errors import UsageError
+
+    table: dict = {}
+    if args.config:
+        try:
+            with open(args.config, "rb") as fh:
+                table = dict(tomllib.load(fh).get("bus", {}))
+        except OSError as exc:
+            raise UsageError(f"{args.config}: cannot read: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise UsageError(f"{args.config}: not valid TOML: {exc}") from None
+    for key, value in (("host", args.host), ("port", args.port), ("mission", args.mission_id)):
+        if value is not None:
+            table[key] = value
+    return BusConfig.from_dict(table)
+
+
+def render_table(reports: dict, now: float) -> str:
+    """The operator's status table and a coverage progress bar."""
+    head = f"{'drone':<10} {'state':<16} {'mode':<10} {'cell':<9} {'batt%':>6} {'link s':>7} {'found':>6} {'visited':>8} {'age s':>6}"
+    lines = [head, "-" * len(head)]
+    found = visited = 0
+    for drone, rep in sorted(reports.items()):
+        st = rep.status
+        cell = "-" if st.cell is None else f"{st.cell[0]},{st.cell[1]}"
+        batt = "-" if not math.isfinite(st.battery_pct) else f"{st.battery_pct:.0f}"
+        link = "-" if not math.isfinite(st.link_age_s) else f"{st.link_age_s:.1f}"
+        lines.append(f"{drone:<10} {st.state:<16} {st.mode:<10} {cell:<9} {batt:>6} {link:>7} "
+                     f"{st.found:>6} {st.visited:>8} {max(0.0, now - rep.stamp):>6.1f}")
+        found, visited = max(found, st.found), max(visited, st.visited)
+    width = 30
+    frac = visited / found if found else 0.0
+    bar = "#" * round(frac * width) + "." * (width - round(frac * width))
+    lines.append(f"coverage [{bar}] {visited}/{found} points visited")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from companion.bus import OperatorClient
+    from companion.bus.operator import check_mission_text
+    from companion.errors import UsageError
+
+    cfg = bus_config(args)
+    if args.action == "start":
+        if not args.mission_file:
+            raise UsageError("mission start needs a mission file")
+        try:
+            text = open(args.mission_file).read()
+        except OSError as exc:
+            raise UsageError(f"{args.mission_file}: cannot read: {exc.strerror}") from None
+        check_mission_text(text)
+        from geo.mission import loads_mission
+
+        try:
+            loads_mission(text, source=args.mission_file)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+
+    async def main() -> int:
+        async with OperatorClient(cfg) as op:
+            if not await op.wait_connected(cfg.connect_timeout_s):
+                raise UsageError(f"no broker at {cfg.host}:{cfg.port}")
+            if args.action == "start":
+                await op.start(text, drones=args.drone)
+                print(f"mission start sent to {args.drone or 'all drones'} on {cfg.prefix}")
+                return 0
+            if args.action == "abort":
+                await op.abort(args.abort_action, drones=args.drone)
+                print(f"abort ({args.abort_action}) sent to {args.drone or 'all drones'} on {cfg.prefix}")
+                return 0
+            reports: dict = {}
+            deadline = time.time() + args.wait
+
+            async def collect() -> None:
+                async for rep in op.status():
+                    reports[rep.drone] = rep
+
+            task = asyncio.create_task(collect())
+            try:
+                while args.watch or time.time() < deadline:
+                    await asyncio.sleep(min(1.0, max(0.0, deadline - time.time())) if not args.watch else 1.0)
+                    if args.watch:
+                        sys.stdout.write("\x1b[2J\x1b[H" + render_table(reports, time.time()) + "\n")
+                        sys.stdout.flush()
+            finally:
+                task.cancel()
+            if not args.watch:
+                print(render_table(reports, time.time()))
+            return 0 if reports else 1
+
+    return asyncio.run(main())

@@ -1,0 +1,55 @@
+"""`swarm-companion sim`: fly a whole simulated swarm mission on this machine."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--drones", type=int, default=5, help="number of drones (default 5)")
+    p.add_argument("--grid", type=int, default=10, help="grid size, cells a side (default 10)")
+    p.add_argument("--cell-size", type=float, default=20.0, help="metres (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="scene and simulation seed (default 0)")
+    p.add_argument("--policy", default="auto",
+                   help="coverage policy: a shipped DDQN (ddqn:10x10), a baseline (greedy, insertion, "
+                        "bottleneck) or auto (the DDQN for the grid if shipped, else insertion)")
+    p.add_argument("--speedup", type=float, default=4.0, help="simulated seconds per wall second (default 4)")
+    p.add_argument("--camera-fps", type=float, default=4.0, help="simulated camera frame rate (default 4)")
+    p.add_argument("--damaged", type=int, default=5, help="damaged buildings in the scene (default 5)")
+    p.add_argument("--broker", default="", metavar="HOST:PORT", help="use this MQTT broker instead of the embedded one")
+    p.add_argument("--autopilot", action="append", default=[], metavar="URL",
+                   help="fly these autopilots (one per drone, e.g. ArduPilot SITL tcp:127.0.0.1:5760) instead of the mock")
+    p.add_argument("--no-perception", action="store_true",
+                   help="give the drones the scene's damaged cells as known points instead of finding them")
+    p.add_argument("--out", default="", help="output folder (default runs/sim-<time>)")
+    p.add_argument("--timeout", type=float, default=900.0, help="wall seconds before giving up (default 900)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import asdict
+
+    from companion.errors import MissionError, UsageError
+    from sitl_harness.sim import SimOptions, run_simulation
+
+    if args.drones < 1 or args.drones > 50:
+        raise UsageError(f"--drones must be in 1..50, got {args.drones}")
+    if args.grid < 2 or args.grid > 64:
+        raise UsageError(f"--grid must be in 2..64, got {args.grid}")
+    if args.speedup <= 0 or args.camera_fps <= 0 or args.cell_size <= 0 or args.timeout <= 0:
+        raise UsageError("--speedup, --camera-fps, --cell-size and --timeout must be positive")
+    if args.broker and not args.broker.rpartition(":")[2].isdigit():
+        raise UsageError(f"--broker must be HOST:PORT, got {args.broker!r}")
+    if args.autopilot and len(args.autopilot) != args.drones:
+        raise UsageError(f"{len(args.autopilot)} --autopilot endpoints for {args.drones} drones")
+    opts = SimOptions(drones=args.drones, grid=args.grid, cell_size=args.cell_size, seed=args.seed,
+                      policy=args.policy, speedup=args.speedup, camera_fps=args.camera_fps,
+                      broker=args.broker, autopilots=args.autopilot, out=args.out, timeout_s=args.timeout,
+                      damaged=args.damaged, perception=not args.no_perception and not args.autopilot)
+    try:
+        report = run_simulation(opts)
+    except (RuntimeError, TimeoutError) as exc:
+        raise MissionError(str(exc)) from None
+    print(json.dumps(asdict(report), indent=2, default=list) if args.json else report.text())
+    return 0 if report.ok else 1
