@@ -29,6 +29,7 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("train", "dan"): ("companion.commands.train_dan", "train the Deep Affinity Network tracker head"),
     ("eval", "perception"): ("companion.commands.eval_perception", "MOT evaluation: detector + DAN tracker vs SORT"),
     ("train", "policy"): ("companion.commands.train_policy", "train the Double-DQN coverage policy (paper IV-C)"),
+    ("reproduce", None): ("companion.commands.reproduce", "regenerate the paper's Fig. 3 and Fig. 4 into docs/figures"),
     ("harness", "autopilots"): ("sitl_harness.cmd_autopilots", "run N mock ArduCopters (MAVLink 2, UDP+TCP) until Ctrl-C"),
 }
 

@@ -1,0 +1,55 @@
+"""`swarm-companion reproduce`: regenerate the paper's Fig. 3 and Fig. 4 (docs/figures/).
+
+    swarm-companion reproduce --figure 3 --budget 150000 --time-limit 600
+    swarm-companion reproduce --figure 4 --budget 60000 --time-limit 240
+    swarm-companion reproduce --figure all --plot-only      # re-plot finished runs
+
+Runs the trainings one after another (progress on stderr, Ctrl-C stops the current one
+with a checkpoint; running the command again resumes it), then writes the PNGs and a
+JSON file with every plotted number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from companion.errors import UsageError
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--figure", choices=["3", "4", "all"], default="all")
+    parser.add_argument("--runs", default="runs/reproduce", help="where the trainings live (default runs/reproduce)")
+    parser.add_argument("--out", default="docs/figures", help="PNG + JSON output folder (default docs/figures)")
+    parser.add_argument("--budget", type=int, default=150_000, help="experiences per training (default 150000)")
+    parser.add_argument("--time-limit", type=float, default=600.0, help="seconds per training (default 600)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-instances", type=int, default=200)
+    parser.add_argument("--threshold", type=float, default=1.5,
+                        help="Fig. 4 quality: mean ratio to the max-min bound at most this (default 1.5)")
+    parser.add_argument("--fresh", action="store_true", help="retrain even where a finished run exists")
+    parser.add_argument("--plot-only", action="store_true", help="plot existing runs, train nothing")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from models import reproduce
+
+    if args.budget < 1 or args.time_limit < 0 or args.eval_instances < 1:
+        raise UsageError("--budget and --eval-instances must be >= 1, --time-limit >= 0")
+    runs, out = Path(args.runs), Path(args.out)
+    base = reproduce.base_args(args.budget, args.time_limit, args.seed, args.eval_instances)
+    if args.plot_only:
+        base = replace(base, total_steps=0)
+        if not runs.is_dir():
+            raise UsageError(f"--plot-only: no runs under {runs}")
+    figs = {}
+    if args.figure in ("3", "all"):
+        figs["fig3"] = reproduce.figure3(runs, out, base, args.fresh, not args.quiet)
+    if args.figure in ("4", "all"):
+        figs["fig4"] = reproduce.figure4(runs, out, base, threshold=args.threshold, fresh=args.fresh,
+                                         progress=not args.quiet)
+    print(json.dumps({k: str(out / f"{k}.json") for k in figs}, indent=2))
+    return 0
