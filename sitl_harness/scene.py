@@ -291,20 +291,22 @@ class _Painter:
         """Paint ``colour`` (BGR, or an (h, w, 3) array) over the ROI where mask is set.
 
         ``texture`` (h, w) modulates the colour by ``1 + texture``. Only the masked pixels
-        are touched, so sparse masks over large ROIs stay cheap.
+        are touched (flat fancy indexing), so sparse masks over large ROIs stay cheap.
         """
-        x0, y0, x1, y1 = roi
-        sel = mask > 0
-        if not sel.any():
+        x0, y0 = roi[0], roi[1]
+        local = np.flatnonzero(mask)
+        if local.size == 0:
             return
-        a = (mask[sel].astype(np.float32) * (alpha / 255.0))[:, None]
+        ww = mask.shape[1]
+        full = (local // ww + y0) * self.w + (local % ww + x0)
+        a = (mask.reshape(-1)[local].astype(np.float32) * (alpha / 255.0))[:, None]
         col = np.asarray(colour, np.float32)
-        col = col[sel] if col.ndim == 3 else np.broadcast_to(col, (a.shape[0], 3))
+        col = col.reshape(-1, 3)[local] if col.ndim == 3 else col[None, :]
         if texture is not None:
-            col = col * (1.0 + texture[sel][:, None])
-        view = self.img[y0:y1, x0:x1]
-        px = view[sel]
-        view[sel] = px + a * (col - px)
+            col = col * (1.0 + texture.reshape(-1)[local][:, None])
+        flat = self.img.reshape(-1, 3)
+        px = flat[full]
+        flat[full] = px + a * (col - px)
 
 
 def _draw_ground(p: _Painter) -> None:
@@ -502,9 +504,11 @@ def _ragged(rng: np.random.Generator, pts: np.ndarray, step: float, depth: float
     return np.array(out)
 
 
-def _blob(rng: np.random.Generator, centre: np.ndarray, radius: float, k: int = 12) -> np.ndarray:
+def _blob(rng: np.random.Generator, centre: np.ndarray, radius: float, k: int = 12,
+          spread: tuple[float, float] = (0.5, 1.2)) -> np.ndarray:
+    """An irregular star-shaped polygon (k vertices) around ``centre``."""
     ang = np.sort(rng.uniform(0, 2 * np.pi, k))
-    rad = radius * rng.uniform(0.5, 1.2, k)
+    rad = radius * rng.uniform(*spread, k)
     return centre + np.stack([np.cos(ang) * rad, np.sin(ang) * rad], axis=1)
 
 
@@ -515,12 +519,15 @@ def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
     centre = np.array(b.centre)
     outline = _ragged(rng, b.footprint, 0.8, 0.45) if damaged else b.footprint
     height = b.height * (rng.uniform(0.35, 0.8) if damaged else 1.0)
-    roi = p.roi(b.footprint, 9.0 + height / tan_elev)
-    x0, y0, x1, y1 = roi
-
     # cast shadow (accumulated; applied to the ground before the roofs are drawn)
-    sh = p.mask(_shadow_polys(p, outline, shadow_dir * height / tan_elev), roi)
-    p.shadow[y0:y1, x0:x1] = np.maximum(p.shadow[y0:y1, x0:x1], sh.astype(np.float32) / 255.0)
+    shadow = _shadow_polys(p, outline, shadow_dir * height / tan_elev)
+    sx0, sy0, sx1, sy1 = sroi = p.roi(b.footprint, 1.0 + height / tan_elev)
+    sh = p.mask(shadow, sroi).astype(np.float32) / 255.0
+    np.maximum(p.shadow[sy0:sy1, sx0:sx1], sh, out=p.shadow[sy0:sy1, sx0:sx1])
+
+    # the building's window: room for debris (7 m) and dust (damaged), or the roof alone
+    roi = p.roi(b.footprint, 12.0 if damaged else 0.5)
+    x0, y0, x1, y1 = roi
 
     # the roof is shaded in its own tight window, then placed in the building's window
     tight = p.roi(b.footprint, 0.5)
@@ -548,8 +555,8 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     scale = math.sqrt(area)
     rubble_tex = _noise(rng, (hh, ww), 0.25 / g, 2)
     debris_cols = np.array([roof_col[roof_mask > 127].mean(axis=0) if (roof_mask > 127).any()
-                            else (120, 120, 120), (150, 150, 148), (170, 182, 190),
-                            (60, 62, 66), (110, 125, 140)], np.float32)
+                            else (120, 120, 120), (140, 140, 138), (150, 160, 168),
+                            (62, 64, 68), (100, 115, 130)], np.float32)
 
     # 1) debris apron: an irregular rubble field hugging the footprint, outside and under it
     apron_r = rng.uniform(1.0, 3.0)
@@ -618,21 +625,28 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     piece_img = np.zeros((hh, ww, 3), np.float32)
     for j in range(n_pieces):
         size = rng.uniform(0.15, 0.9) * (1.3 if dist[j] < 1 else 1.0)
-        shape = _blob(rng, pos[j], size, rng.integers(3, 7))
+        shape = _blob(rng, pos[j], size, rng.integers(4, 8), (0.6, 1.1))  # compact chunks
         poly = p.poly(shape) - np.array([x0, y0]) * _ONE
-        col = debris_cols[rng.integers(len(debris_cols))] * rng.uniform(0.7, 1.2)
+        col = debris_cols[rng.integers(len(debris_cols))] * rng.uniform(0.65, 1.05)
         cv2.fillPoly(piece_img, [poly], col.tolist(), cv2.LINE_AA, _SHIFT)
         cv2.fillPoly(pieces, [poly], 255, cv2.LINE_AA, _SHIFT)
-    a = (pieces.astype(np.float32) / 255.0)[..., None]
+    # every chunk casts a small shadow: the piece mask shifted along the sun's shadow
+    sd = p.shadow_dir * 0.15 / g
+    cast = cv2.warpAffine(pieces, np.float32([[1, 0, sd[0]], [0, 1, -sd[1]]]), (ww, hh))
+    cast = cv2.subtract(cast, pieces).astype(np.float32) / 255.0
     view = p.img[y0:y1, x0:x1]
+    view *= (1.0 - 0.45 * cast)[..., None]
+    a = (pieces.astype(np.float32) / 255.0)[..., None]
     view *= 1 - a
     view += a * piece_img * (1 + rubble_tex[..., None] * 0.15)
     lab[(pieces > 127) & (lab != LABELS["roof"]) & (lab != LABELS["collapse"])] = LABELS["rubble"]
 
     # 7) dust haze: a soft light veil over and around the building
-    haze = cv2.GaussianBlur(dil.astype(np.float32) / 255.0, (0, 0), rng.uniform(1.5, 3.5) / g)
-    haze *= rng.uniform(0.15, 0.35)
-    haze *= 0.7 + 0.3 * (_noise(rng, (hh, ww), 2.0 / g, 2) + 1)
+    # (blurred at quarter resolution: it is smooth, and a 3 m blur at full size is costly)
+    small = cv2.resize(dil, (max(1, ww // 4), max(1, hh // 4)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small.astype(np.float32) / 255.0, (0, 0), rng.uniform(1.5, 3.5) / g / 4)
+    small *= rng.uniform(0.15, 0.35) * (0.7 + 0.3 * (_noise(rng, small.shape, 0.5 / g, 2) + 1))
+    haze = cv2.resize(small, (ww, hh), interpolation=cv2.INTER_LINEAR)
     a = np.clip(haze, 0, 0.5)[..., None]
     view *= 1 - a
     view += a * np.array([172, 186, 198], np.float32)
@@ -671,6 +685,7 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
     sun_el = rng.uniform(math.radians(35), math.radians(65))
     sun_dir = np.array([math.sin(sun_az), math.cos(sun_az)])   # east, north towards the sun
     shadow_dir = -sun_dir
+    p.shadow_dir = shadow_dir
     tan_elev = math.tan(sun_el)
 
     grid_theta = rng.uniform(0, np.pi / 2)
