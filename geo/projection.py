@@ -92,6 +92,9 @@ class LocalProjection:
     def __repr__(self) -> str:
         return f"LocalProjection(lat0={self.lat0}, lon0={self.lon0})"
 
+    def __reduce__(self):
+        return LocalProjection, (self.lat0, self.lon0)  # picklable (e.g. to worker processes)
+
     def forward(self, lat, lon):
         """(lat, lon) degrees -> (east, north) metres from the centre (arrays or floats)."""
         e, n = self._tr.transform(lon, lat, errcheck=False)

@@ -210,3 +210,12 @@ def test_byte_order_mark_and_dates_in_extra_tables(tmp_path) -> None:
     m = load_mission(p)
     assert str(m.extra["sim"]["day"]) == "2026-12-13"
     assert loads_mission(m.to_toml()).extra == m.extra
+
+
+def test_mission_and_grid_pickle_for_worker_processes() -> None:
+    import pickle
+
+    m = load_mission(EXAMPLE)
+    m2 = pickle.loads(pickle.dumps(m))
+    assert m2.grid().cell_center(3, 4) == m.grid().cell_center(3, 4)
+    assert m2.grid().to_cell(*m.grid().cell_center(9, 9)) == (9, 9)
