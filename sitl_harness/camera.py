@@ -7,7 +7,8 @@ homography: the camera model maps a few image pixels to ground offsets
 (``pixel_to_offset``), ``cv2.findHomography`` fits the plane-to-image map, and
 ``cv2.warpPerspective`` resamples the orthophoto (from a pyramid level close to the frame's
 ground resolution, so high altitudes do not alias). Roll, pitch, yaw and height are all
-honoured through the camera model.
+honoured through the camera model; a camera with lens distortion (``Camera.from_calibration``)
+gets the ideal view bent by ``cv2.remap`` through its distortion model.
 
 Effects, each optional: motion blur (the exposure is integrated over sub-poses moved by the
 velocity and yaw rate), exposure drift and jumps with vignetting, shot + read noise, JPEG
@@ -15,7 +16,7 @@ compression (the frame keeps its JPEG bytes) and dropped frames (``image`` is No
 ``gt`` is empty: a frame that never arrived has nothing to score).
 
 Ground truth: for each building, its footprint polygon is projected with the same
-homography and clipped to the image; ``GtBox`` is the axis-aligned box of the clipped
+homography (and the lens distortion, for calibrated cameras) and clipped to the image; ``GtBox`` is the axis-aligned box of the clipped
 polygon in pixels, x right and y down from the image's top-left corner (pixel column i
 spans [i, i + 1), so x = u + 0.5 for geo.Camera's OpenCV u, and a box never leaves
 [0, width] x [0, height]); ``visibility`` is the fraction of the projected footprint's area
@@ -175,6 +176,33 @@ class SimCamera:
         self._vignette = (1.0 - 0.22 * r2)[..., None]
         self._px_from_local = scene.pixel_from_local_matrix()
         self._local_from_px = np.linalg.inv(self._px_from_local)
+        dist = getattr(camera, "dist", None)
+        self._lens = self._lens_maps() if dist is not None and np.any(dist) else None
+
+    def _lens_maps(self):
+        """For a camera with lens distortion: where each output pixel lies in the ideal
+        pinhole view (a canvas big enough for the whole distorted frame)."""
+        K = np.asarray(self.camera.K, float)
+        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
+        yd = (v - K[1, 2]) / K[1, 1]
+        xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        x, y = self.camera.undistort(xd, yd)
+        mu = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+        mv = K[1, 1] * y + K[1, 2]
+        lim = 3 * max(self.width, self.height)  # a wild fisheye must not explode the canvas
+        mu, mv = np.clip(mu, -lim, lim), np.clip(mv, -lim, lim)
+        ox, oy = math.floor(np.nanmin(mu)) - 1, math.floor(np.nanmin(mv)) - 1
+        size = (math.ceil(np.nanmax(mu)) - ox + 2, math.ceil(np.nanmax(mv)) - oy + 2)
+        return (mu - ox).astype(np.float32), (mv - oy).astype(np.float32), np.array(
+            [[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]]), size
+
+    def _distort_px(self, uv: np.ndarray) -> np.ndarray:
+        """Ideal pinhole pixels (N, 2) -> the camera's distorted pixels."""
+        K = np.asarray(self.camera.K, float)
+        y = (uv[:, 1] - K[1, 2]) / K[1, 1]
+        x = (uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        xd, yd = self.camera.distort(x, y)
+        return np.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)
 
     # -- geometry ----------------------------------------------------------------------
 
@@ -200,10 +228,17 @@ class SimCamera:
         w, h = self.width, self.height
         out: list[GtBox] = []
         for b in self.scene.buildings:
-            pts = np.c_[b.footprint, np.ones(len(b.footprint))] @ hom.T
+            fp = b.footprint
+            if self._lens is not None:  # straight walls bend: follow each edge
+                t = np.arange(8)[:, None, None] / 8
+                fp = (fp[None] + (np.roll(fp, -1, axis=0) - fp)[None] * t).transpose(1, 0, 2).reshape(-1, 2)
+            pts = np.c_[fp, np.ones(len(fp))] @ hom.T
             if (pts[:, 2] <= 1e-9).any():
                 continue
-            uv = pts[:, :2] / pts[:, 2:3] + 0.5  # pixel centres at +0.5: edges at 0 and w
+            uv = pts[:, :2] / pts[:, 2:3]
+            if self._lens is not None:
+                uv = self._distort_px(uv)
+            uv = uv + 0.5  # OpenCV pixel centres at integers -> box edges at 0 and w
             if uv[:, 0].max() < 0 or uv[:, 1].max() < 0 or uv[:, 0].min() > w or uv[:, 1].min() > h:
                 continue
             full = _area(uv)
@@ -234,8 +269,15 @@ class SimCamera:
         s = 2.0 ** level
         up = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])  # level -> level 0
         src = self.scene.level(level)
-        img = cv2.warpPerspective(src, hom_px @ up, (self.width, self.height), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=self._border)
+        if self._lens is None:
+            img = cv2.warpPerspective(src, hom_px @ up, (self.width, self.height), flags=cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=self._border)
+        else:  # the ideal pinhole view on a larger canvas, then bent by the lens
+            map_u, map_v, shift, size = self._lens
+            canvas = cv2.warpPerspective(src, shift @ hom_px @ up, size, flags=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=self._border)
+            img = cv2.remap(canvas, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=self._border)
         return img.astype(np.float32)
 
     # -- rendering ---------------------------------------------------------------------

@@ -183,3 +183,35 @@ def test_high_altitude_uses_a_downsampled_level(scene):
     frame = sim.render(pose_over_pixel(scene, x0 + (w * 8 - 1) / 2, y0 + (h * 8 - 1) / 2, 80.0))
     ref = cv2.resize(scene.image[y0:y0 + h * 8, x0:x0 + w * 8], (w, h), interpolation=cv2.INTER_AREA)
     assert np.abs(frame.image.astype(int) - ref.astype(int)).mean() < 3.0
+
+
+def test_lens_distortion_follows_the_calibration(scene):
+    """A calibrated camera with barrel distortion: pixels show the ground geo says they see
+    (geo undistorts), and ground-truth boxes enclose the distorted footprints."""
+    K = np.array([[150.0, 0, 99.5], [0, 150.0, 74.5], [0, 0, 1]])
+    cam = Camera.from_calibration(K, [-0.25, 0.06, 0.001, -0.001, 0.0], 200, 150)
+    sim = SimCamera(scene, cam, **CLEAN, min_visibility=0.3)
+    ideal = SimCamera(scene, Camera.from_calibration(K, np.zeros(5), 200, 150), **CLEAN)
+    rng = np.random.default_rng(3)
+    errs, moved = [], []
+    for _ in range(4):
+        pose = pose_over_pixel(scene, *rng.uniform(300, 500, 2), 25.0, roll=rng.uniform(-0.1, 0.1),
+                               yaw=rng.uniform(-math.pi, math.pi))
+        img = sim.render(pose).image.astype(np.float32)
+        moved.append(np.abs(img - ideal.render(pose).image.astype(np.float32)).mean())
+        for u, v in rng.uniform([5, 5], [195, 145], (40, 2)):
+            lat, lon = cam.pixel_to_ground(u, v, pose)
+            x, y = scene.local_to_pixel(*scene.to_local(lat, lon))
+            ref = cv2.getRectSubPix(scene.image, (1, 1), (float(x), float(y)))[0, 0].astype(np.float32)
+            errs.append(np.abs(ref - cv2.getRectSubPix(img, (1, 1), (float(u), float(v)))[0, 0]).mean())
+        for g in sim.ground_truth(pose):
+            b = scene.building(g.id)
+            e0, n0 = scene.to_local(pose.lat, pose.lon)
+            t = np.linspace(0, 1, 20)[:, None]
+            edge = np.concatenate([a + (c - a) * t for a, c in zip(b.footprint, np.roll(b.footprint, -1, 0), strict=True)])
+            u, v = cam.offsets_to_pixels(edge[:, 0] - e0, edge[:, 1] - n0, pose.roll, pose.pitch, pose.yaw, pose.height)
+            inside = (u >= -0.5) & (u <= 199.5) & (v >= -0.5) & (v <= 149.5)
+            assert np.all(u[inside] + 0.5 >= g.x - 0.05) and np.all(u[inside] + 0.5 <= g.x + g.w + 0.05)
+            assert np.all(v[inside] + 0.5 >= g.y - 0.05) and np.all(v[inside] + 0.5 <= g.y + g.h + 0.05)
+    assert np.median(errs) < 4.0
+    assert np.mean(moved) > 5.0  # the distortion really changes the picture
