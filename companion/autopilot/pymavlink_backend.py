@@ -61,6 +61,7 @@ MSG_POSITION_TARGET_GLOBAL_INT = 87
 MSG_HOME_POSITION = 242
 # SET_POSITION_TARGET type_mask: use position only (ignore velocity, acceleration, yaw, yaw rate).
 TYPE_MASK_POSITION = 0b0000_1101_1111_1000
+ECHO_REPOLL_S = 0.02  # re-ask for the echo at most this often while it shows an old target
 _RELATIVE_FRAMES = {3, 6}   # GLOBAL_RELATIVE_ALT(_INT)
 _ABSOLUTE_FRAMES = {0, 5}   # GLOBAL(_INT): AMSL
 
@@ -266,9 +267,7 @@ class PymavlinkAutopilot:
         lat_i, lon_i = round(lat * 1e7), round(lon * 1e7)
         home = self.telemetry.home
 
-        def echoes(m: Any) -> bool:
-            if m.get_type() != "POSITION_TARGET_GLOBAL_INT":
-                return False
+        def matches(m: Any) -> bool:
             if abs(m.lat_int - lat_i) > 2 or abs(m.lon_int - lon_i) > 2:
                 return False
             if m.coordinate_frame in _RELATIVE_FRAMES:
@@ -277,8 +276,12 @@ class PymavlinkAutopilot:
                 return abs(m.alt - (home[2] + alt_rel)) <= 0.5
             return True
 
+        def request_echo() -> None:  # ask for POSITION_TARGET_GLOBAL_INT now (ack ignored)
+            link.send("command_long", link.target_system, link.target_component,
+                      MAV_CMD_REQUEST_MESSAGE, 0, MSG_POSITION_TARGET_GLOBAL_INT, 0, 0, 0, 0, 0, 0)
+
         attempts = 1 + self.command_retries if self._echo_supported is not False else 1
-        with link.subscribe(echoes) as inbox:
+        with link.subscribe(lambda m: m.get_type() == "POSITION_TARGET_GLOBAL_INT") as inbox:
             for attempt in range(1, attempts + 1):
                 sent = time.monotonic()
                 link.send("set_position_target_global_int", int(sent * 1000) & 0xFFFFFFFF,
@@ -286,20 +289,28 @@ class PymavlinkAutopilot:
                           TYPE_MASK_POSITION, lat_i, lon_i, float(alt_rel), 0, 0, 0, 0, 0, 0, 0, 0)
                 if self._echo_supported is False and not self.tracker.position_target_seen:
                     return GotoResult(lat, lon, alt_rel, False, "sent", 1, None)
-                # Ask for the echo now rather than waiting for the stream (ack ignored).
-                link.send("command_long", link.target_system, link.target_component,
-                          MAV_CMD_REQUEST_MESSAGE, 0, MSG_POSITION_TARGET_GLOBAL_INT, 0, 0, 0, 0, 0, 0)
-                try:
-                    await link.next(inbox, self.command_timeout)
-                except TimeoutError:
-                    if self._echo_supported is None and not self.tracker.position_target_seen:
-                        self._echo_supported = False
-                        log.info("vehicle sends no POSITION_TARGET_GLOBAL_INT; gotos are unconfirmed")
-                        return GotoResult(lat, lon, alt_rel, False, "sent", attempt, None)
-                    continue
-                self._echo_supported = True
-                return GotoResult(lat, lon, alt_rel, True, "position_target_echo", attempt,
-                                  time.monotonic() - sent)
+                request_echo()
+                asked, heard = sent, False
+                deadline = sent + self.command_timeout
+                while (left := deadline - time.monotonic()) > 0:
+                    try:
+                        echo = await link.next(inbox, min(left, ECHO_REPOLL_S))
+                    except TimeoutError:
+                        echo = None
+                    if echo is not None:
+                        heard = True
+                        if matches(echo):
+                            self._echo_supported = True
+                            return GotoResult(lat, lon, alt_rel, True, "position_target_echo",
+                                              attempt, time.monotonic() - sent)
+                    # An old target (the vehicle had not applied ours yet): ask again, paced.
+                    if heard and time.monotonic() - asked >= ECHO_REPOLL_S:
+                        request_echo()
+                        asked = time.monotonic()
+                if not heard and self._echo_supported is None and not self.tracker.position_target_seen:
+                    self._echo_supported = False
+                    log.info("vehicle sends no POSITION_TARGET_GLOBAL_INT; gotos are unconfirmed")
+                    return GotoResult(lat, lon, alt_rel, False, "sent", attempt, None)
         raise CommandTimeout("goto (SET_POSITION_TARGET_GLOBAL_INT echo)", attempts, self.command_timeout)
 
     def _home_amsl(self, what: str) -> float:
