@@ -168,6 +168,7 @@ class MockVehicle:
         self._low_volt_since: float | None = None
         self._batt_fs_taken = False
         self._gps_lost_since: float | None = None
+        self._ekf_failsafe = False
         self._last_target: tuple[float, float, float] | None = None
 
     # ------------------------------------------------------------------ derived state
@@ -219,9 +220,10 @@ class MockVehicle:
         return bm
 
     def system_status(self) -> int:
-        if self._batt_fs_taken or (self._gps_lost_since is not None and self.armed):
+        """As ArduCopter: STANDBY on the ground, ACTIVE in the air, CRITICAL in a failsafe."""
+        if self._batt_fs_taken or self._ekf_failsafe:
             return M.MAV_STATE_CRITICAL
-        return M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
+        return M.MAV_STATE_STANDBY if self.landed else M.MAV_STATE_ACTIVE
 
     def landed_state(self) -> int:
         if self.landed:
@@ -842,11 +844,13 @@ class MockVehicle:
             if (self.armed and not self.landed and self.mode in POSITION_MODES
                     and self.now - self._gps_lost_since >= EKF_FAILSAFE_S):
                 self.text(M.MAV_SEVERITY_CRITICAL, "EKF Failsafe: changed to LAND Mode")
+                self._ekf_failsafe = True
                 self.mode = LAND  # bypasses the GPS check of set_mode
                 self._rtl_stage = None
                 self._land_ne = (self.pm.n, self.pm.e)
         elif self._gps_lost_since is not None:
             self._gps_lost_since = None
+            self._ekf_failsafe = False
             self.text(M.MAV_SEVERITY_INFO, "GPS 1: fix regained")
         # battery
         if self.faults.state.battery_failsafe:
