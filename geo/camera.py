@@ -127,8 +127,9 @@ class Camera:
         ``hfov_deg`` is the angle between the left and right image edges."""
         if not (isinstance(hfov_deg, int | float) and 0.0 < hfov_deg < 180.0):
             raise GeoError(f"camera: hfov_deg must be in (0, 180), got {hfov_deg!r}")
-        if isinstance(width_px, bool) or not isinstance(width_px, int | np.integer) or width_px < 1:
-            raise GeoError(f"camera: width must be an integer >= 1 pixels, got {width_px!r}")
+        for name, v in (("width", width_px), ("height", height_px)):
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+                raise GeoError(f"camera: {name} must be an integer >= 1 pixels, got {v!r}")
         f = 0.5 * width_px / math.tan(math.radians(hfov_deg) / 2.0)
         K = np.array([[f, 0.0, (width_px - 1) / 2.0], [0.0, f, (height_px - 1) / 2.0], [0, 0, 1]])
         return cls(K, np.zeros(0), width_px, height_px, mount_rpy, offset_m)

@@ -151,6 +151,8 @@ def test_bad_camera_parameters_are_refused() -> None:
         Camera.from_fov(640, 480, 180.0)
     with pytest.raises(GeoError, match="width"):
         Camera.from_fov(0, 480, 60.0)
+    with pytest.raises(GeoError, match="height"):
+        Camera.from_fov(640, "480", 60.0)
     with pytest.raises(GeoError, match="3x3"):
         Camera.from_calibration(np.eye(2), [], 640, 480)
     with pytest.raises(GeoError, match="fx, fy > 0"):
