@@ -280,26 +280,37 @@ def step_distances(
     """Fewest moves from each source cell to each target cell under the rules.
 
     Manhattan distance on an open grid; breadth-first search around blocked cells
-    (unreachable pairs get a large sentinel, ``rows * cols * 4``).
+    (scipy's csgraph, one search per distinct source; unreachable pairs get a large
+    sentinel, ``rows * cols * 4``).
     """
     sources = np.asarray(sources, dtype=np.int64).reshape(-1, 2)
     targets = np.asarray(targets, dtype=np.int64).reshape(-1, 2)
     if blocked is None or not blocked.any():
         return manhattan(sources, targets)
+    from scipy.sparse.csgraph import shortest_path
+
     unreachable = rows * cols * 4
-    out = np.empty((len(sources), len(targets)), dtype=np.int64)
-    for i, (r0, c0) in enumerate(sources):
-        dist = np.full((rows, cols), unreachable, dtype=np.int64)
-        dist[r0, c0] = 0
-        frontier = [(int(r0), int(c0))]
-        while frontier:
-            nxt = []
-            for r, c in frontier:
-                for dr, dc in DELTAS:
-                    rr, cc = r + dr, c + dc
-                    if 0 <= rr < rows and 0 <= cc < cols and not blocked[rr, cc] and dist[rr, cc] == unreachable:
-                        dist[rr, cc] = dist[r, c] + 1
-                        nxt.append((rr, cc))
-            frontier = nxt
-        out[i] = dist[targets[:, 0], targets[:, 1]]
-    return out
+    if len(sources) == 0 or len(targets) == 0:
+        return np.zeros((len(sources), len(targets)), dtype=np.int64)
+    starts, inverse = np.unique(sources[:, 0] * cols + sources[:, 1], return_inverse=True)
+    dist = shortest_path(_move_graph(rows, cols, blocked), method="D", unweighted=True, indices=starts)
+    dist = dist[:, targets[:, 0] * cols + targets[:, 1]][inverse.ravel()]
+    return np.where(np.isfinite(dist), dist, unreachable).astype(np.int64)
+
+
+def _move_graph(rows: int, cols: int, blocked: np.ndarray):
+    """Sparse directed graph of the legal moves: cell -> each in-grid, free neighbour."""
+    from scipy.sparse import csr_matrix
+
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    src, dst = [], []
+    for (dr, dc) in DELTAS:
+        r0, r1 = max(0, -dr), rows - max(0, dr)
+        c0, c1 = max(0, -dc), cols - max(0, dc)
+        u = idx[r0:r1, c0:c1]
+        v = idx[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+        ok = ~blocked[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+        src.append(u[ok])
+        dst.append(v[ok])
+    u, v = np.concatenate(src), np.concatenate(dst)
+    return csr_matrix((np.ones(len(u)), (u, v)), shape=(rows * cols, rows * cols))

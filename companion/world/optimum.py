@@ -43,14 +43,39 @@ _CHUNK_ELEMENTS = 500_000  # work arrays per chunk of instances, to bound memory
 
 
 # ------------------------------------------------------------------------ distances
+class _Fields:
+    """Distance fields (fewest moves from one cell to every cell) of one blocked grid,
+    computed on demand with :func:`companion.world.core.step_distances` and kept."""
+
+    def __init__(self, rows: int, cols: int, blocked: np.ndarray) -> None:
+        self.rows, self.cols, self.blocked = rows, cols, blocked
+        self.cells = np.stack(np.divmod(np.arange(rows * cols), cols), axis=-1)
+        self.known = np.zeros(rows * cols, dtype=bool)
+        self.table = np.zeros((rows * cols, rows * cols) if rows * cols <= 4096 else (0, 0), dtype=np.int64)
+        self.extra: dict[int, np.ndarray] = {}  # rows of a grid too large for a full table
+
+    def rows_for(self, flat: np.ndarray) -> np.ndarray:
+        """(n, rows * cols) fields of the cells ``flat`` (n,)."""
+        need = np.unique(flat[~self.known[flat]])
+        if len(need):
+            d = step_distances(self.rows, self.cols, self.cells[need], self.cells, self.blocked)
+            d[d >= self.rows * self.cols * 4] = UNREACHABLE
+            if self.table.size:
+                self.table[need] = d
+            else:
+                if len(self.extra) > 2048:
+                    self.extra.clear()
+                    self.known[:] = False
+                self.extra.update(zip(need.tolist(), d, strict=True))
+            self.known[need] = True
+        if self.table.size:
+            return self.table[flat]
+        return np.stack([self.extra[int(f)] for f in flat]) if len(flat) else np.zeros((0, self.rows * self.cols), np.int64)
+
+
 @lru_cache(maxsize=8)
-def _table(rows: int, cols: int, blocked_bytes: bytes) -> np.ndarray:
-    blocked = np.frombuffer(blocked_bytes, dtype=bool).reshape(rows, cols)
-    cells = np.stack(np.divmod(np.arange(rows * cols), cols), axis=-1)
-    table = step_distances(rows, cols, cells, cells, blocked)
-    table[table >= rows * cols * 4] = UNREACHABLE
-    table.setflags(write=False)
-    return table
+def _fields(rows: int, cols: int, blocked_bytes: bytes) -> _Fields:
+    return _Fields(rows, cols, np.frombuffer(blocked_bytes, dtype=bool).reshape(rows, cols))
 
 
 def cell_distances(
@@ -58,17 +83,21 @@ def cell_distances(
 ) -> np.ndarray:
     """Fewest moves from cells ``a`` (..., n, 2) to cells ``b`` (..., m, 2): (..., n, m).
 
-    Manhattan distance on an open grid; around blocked cells a cached all-pairs table from
-    :func:`companion.world.core.step_distances` (unreachable pairs get 10^9).
+    Manhattan distance on an open grid; around blocked cells breadth-first search by
+    :func:`companion.world.core.step_distances`, cached per grid and source cell
+    (unreachable pairs get 10^9).
     """
     a = np.asarray(a, dtype=np.int64)
     b = np.asarray(b, dtype=np.int64)
     if blocked is None or not blocked.any():
         return np.abs(a[..., :, None, :] - b[..., None, :, :]).sum(-1)
-    table = _table(rows, cols, np.ascontiguousarray(blocked, dtype=bool).tobytes())
-    fa = a[..., 0] * cols + a[..., 1]
-    fb = b[..., 0] * cols + b[..., 1]
-    return table[fa[..., :, None], fb[..., None, :]]
+    fields = _fields(rows, cols, np.ascontiguousarray(blocked, dtype=bool).tobytes())
+    fa = (a[..., 0] * cols + a[..., 1])[..., :, None]
+    fb = (b[..., 0] * cols + b[..., 1])[..., None, :]
+    fa, fb = np.broadcast_arrays(fa, fb)
+    uniq, inverse = np.unique(fa, return_inverse=True)
+    field = fields.rows_for(uniq)
+    return field[inverse.reshape(fa.shape), fb]
 
 
 # ------------------------------------------------------------------- subset tables

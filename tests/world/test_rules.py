@@ -147,3 +147,35 @@ def test_reset_replaces_only_masked_episodes():
     b.reset(np.array([True, False, True, False]), rng)
     assert b.t.tolist() == [0, 1, 0, 1]
     assert (b.agents[[1, 3]] == keep).all()
+
+
+def reference_bfs(rows, cols, source, blocked):
+    """Plain breadth-first search over the legal moves (the rules' definition)."""
+    far = rows * cols * 4
+    dist = np.full((rows, cols), far, dtype=np.int64)
+    dist[source] = 0
+    frontier = [source]
+    while frontier:
+        nxt = []
+        for r, c in frontier:
+            for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < rows and 0 <= cc < cols and not blocked[rr, cc] and dist[rr, cc] == far:
+                    dist[rr, cc] = dist[r, c] + 1
+                    nxt.append((rr, cc))
+        frontier = nxt
+    return dist
+
+
+def test_step_distances_match_breadth_first_search():
+    from companion.world.core import manhattan, step_distances
+
+    rng = np.random.default_rng(8)
+    for rows, cols in ((5, 7), (8, 3), (6, 6)):
+        blocked = rng.random((rows, cols)) < 0.3
+        cells = np.stack(np.divmod(np.arange(rows * cols), cols), -1)
+        got = step_distances(rows, cols, cells, cells, blocked)
+        for i, (r, c) in enumerate(cells.tolist()):
+            assert (got[i] == reference_bfs(rows, cols, (r, c), blocked).ravel()).all()
+        assert (step_distances(rows, cols, cells, cells) == manhattan(cells, cells)).all()
+        assert step_distances(rows, cols, cells[:0], cells, blocked).shape == (0, rows * cols)
