@@ -65,3 +65,9 @@ def test_pettingzoo_matches_the_batch():
 
 def test_pettingzoo_api():
     api_test(CoverageAECEnv(WorldSpec(5, 5, 2, 3), OBS), num_cycles=30)
+
+
+def test_gymnasium_env_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(CoverageEnv(WorldSpec(5, 5, 2, 3), OBS), skip_render_check=True)
