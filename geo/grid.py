@@ -265,6 +265,27 @@ class CoverageGrid:
         """True when (lat, lon) is on the grid and inside the mission area polygon."""
         return bool(self.contains_points(np.array([lat]), np.array([lon]))[0])
 
+    def to_geojson(self) -> dict[str, Any]:
+        """The cells as a GeoJSON FeatureCollection of polygons ([lon, lat], closed,
+        counter-clockwise) with ``row``, ``col`` and ``nogo`` properties: to look at the
+        grid in QGIS, geojson.io or Google Earth."""
+        r, c = np.indices(self.shape)
+        r, c = r.ravel(), c.ravel()
+        dx = np.array([0.0, 1.0, 1.0, 0.0, 0.0])
+        dy = np.array([0.0, 0.0, 1.0, 1.0, 0.0])
+        x = (c[:, None] + dx) * self.cell_size
+        y = (r[:, None] + dy) * self.cell_size
+        lat, lon = self.projection.inverse(*self._grid_to_plane(x, y))
+        feats = [
+            {
+                "type": "Feature",
+                "properties": {"row": int(r[k]), "col": int(c[k]), "nogo": bool(self.nogo[r[k], c[k]])},
+                "geometry": {"type": "Polygon", "coordinates": [np.column_stack([lon[k], lat[k]]).tolist()]},
+            }
+            for k in range(r.size)
+        ]
+        return {"type": "FeatureCollection", "features": feats}
+
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able description (for status messages and logs)."""
         lat, lon = self.origin

@@ -2,6 +2,7 @@
 
     swarm-companion mission-file check FILE
     swarm-companion mission-file inline FILE > self-contained.toml
+    swarm-companion mission-file grid FILE -o grid.geojson                   # the cells, no-go marked
     swarm-companion mission-file export FILE --drone uav1 -o uav1.plan        # lawn-mower sweep
     swarm-companion mission-file export FILE --drone uav1 --cells "0,0 0,1 1,1" -o r.waypoints
     swarm-companion mission-file export FILE --drone uav1 --track flown.csv -o flown.plan
@@ -26,6 +27,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     ck.add_argument("file", type=Path, help="mission TOML")
     il = sub.add_parser("inline", help="print a self-contained copy (area inlined) to stdout")
     il.add_argument("file", type=Path, help="mission TOML")
+    gr = sub.add_parser("grid", help="write the coverage grid's cells as GeoJSON (row, col, nogo)")
+    gr.add_argument("file", type=Path, help="mission TOML")
+    gr.add_argument("-o", "--out", type=Path, required=True, help="output .geojson")
     ex = sub.add_parser("export", help="write a drone's route as a QGC .plan or QGC WPL 110 file")
     ex.add_argument("file", type=Path, help="mission TOML")
     ex.add_argument("--drone", required=True, help="drone id from the mission (its altitude layer is used)")
@@ -96,6 +100,15 @@ def run(args: argparse.Namespace) -> int:
     grid = m.grid()
     if args.action == "inline":
         print(m.to_toml(), end="")
+        return 0
+    if args.action == "grid":
+        import json
+
+        try:
+            args.out.write_text(json.dumps(grid.to_geojson()) + "\n", encoding="utf-8")
+        except OSError as exc:
+            raise UsageError(f"{args.out}: cannot write ({exc.strerror})") from None
+        print(f"wrote {args.out}: {grid.rows} x {grid.cols} cells, {int(grid.nogo.sum())} no-go")
         return 0
     if args.action == "check":
         print(f"{args.file}: mission {m.id!r} is valid")

@@ -78,3 +78,10 @@ def test_bad_track_is_a_usage_error(tmp_path) -> None:
     track.write_text("42.629,13.289,31.5\n42.6291,x,32\n")
     with pytest.raises(UsageError, match="line 2"):
         run("export", str(EXAMPLE), "--drone", "uav1", "--track", str(track), "-o", str(tmp_path / "o.plan"))
+
+
+def test_grid_geojson(tmp_path) -> None:
+    out = tmp_path / "grid.geojson"
+    assert run("grid", str(EXAMPLE), "-o", str(out)) == 0
+    doc = json.loads(out.read_text())
+    assert len(doc["features"]) == 100 and not any(f["properties"]["nogo"] for f in doc["features"])

@@ -305,3 +305,18 @@ def test_grid_xy_frame() -> None:
     lat, lon = g.from_grid_xy(np.array([10.0, 290.0]), np.array([190.0, 5.0]))
     r, c, inside = g.to_cells(lat, lon)
     assert r.tolist() == [7, 0] and c.tolist() == [0, 11] and inside.all()
+
+
+def test_to_geojson_cells_match_cell_corners() -> None:
+    proj = LocalProjection(42.6294, 13.2893)
+    L = [(-100, -100), (100, -100), (100, 0), (0, 0), (0, 100), (-100, 100)]
+    g = CoverageGrid.from_area(square_area(proj, L), 20.0, 10.0)
+    doc = g.to_geojson()
+    assert len(doc["features"]) == g.rows * g.cols
+    f = next(f for f in doc["features"] if (f["properties"]["row"], f["properties"]["col"]) == (3, 4))
+    ring = f["geometry"]["coordinates"][0]
+    assert ring[0] == ring[-1] and len(ring) == 5
+    assert [(lat, lon) for lon, lat in ring[:4]] == pytest.approx(g.cell_corners(3, 4))
+    assert sum(f["properties"]["nogo"] for f in doc["features"]) == int(g.nogo.sum())
+    # the polygons are valid areas (counter-clockwise, the cell's size)
+    assert MissionArea.from_geojson(f["geometry"]).area_m2 == pytest.approx(400.0, rel=1e-4)
