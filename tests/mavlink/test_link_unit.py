@@ -274,6 +274,27 @@ async def test_rejection_and_timeout_errors():
             await ap.close()
 
 
+async def test_acks_from_another_system_or_for_another_target_do_not_count():
+    with Peer() as peer:
+        ap = await open_link(peer, command_retries=1)
+        other = mavlink.MAVLink(None, srcSystem=99, srcComponent=1)
+
+        def answer(m):
+            if m.command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+                peer.send(mavlink.MAVLink_command_ack_message(20, 0, 0, 0, 7, 191), mav=other)
+                peer.send(mavlink.MAVLink_command_ack_message(20, 0, 0, 0, 200, 190))  # not for us
+                return None
+            return 0
+
+        peer.on_command = answer
+        try:
+            with pytest.raises(CommandTimeout):
+                await ap.rtl()
+            assert ap.stats.foreign >= 2
+        finally:
+            await ap.close()
+
+
 async def test_in_progress_extends_the_wait():
     with Peer() as peer:
         ap = await open_link(peer)
