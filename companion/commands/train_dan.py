@@ -19,8 +19,8 @@ SORT = {"iou_threshold": 0.3, "min_hits": 2, "max_misses": 5}
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", default=None, help="detector weights (default: shipped)")
-    parser.add_argument("--seeds", default="0-11", help="training sequence seeds (default 0-11)")
-    parser.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60)")
+    parser.add_argument("--seeds", default="0-7", help="training sequence seeds (default 0-7)")
+    parser.add_argument("--frames", type=int, default=50, help="frames per sequence (default 50)")
     parser.add_argument("--modes", default="normal,low_fps,fast_turn",
                         help="sequence modes flown per seed (default normal,low_fps,fast_turn)")
     parser.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")

@@ -107,3 +107,13 @@ def test_shipped_weights_on_a_held_out_sequence(held_out, capsys):
     assert dan["mota"] > 0.7 and dan["idf1"] > 0.7
     assert dan["class_accuracy"] > 0.9
     assert dan["geo_error_median_m"] is not None and dan["geo_error_median_m"] < 10.0
+
+
+def test_hypotheses_on_barely_visible_buildings_are_ignored():
+    from models.perception_train import ignore_mask
+
+    scored = np.array([[0, 0, 10, 10]], np.float32)
+    ignored = np.array([[100, 0, 10, 20]], np.float32)        # cut by the frame edge
+    hyps = np.array([[0, 0, 10, 10], [100, 2, 10, 16], [50, 50, 10, 10]], np.float32)
+    assert ignore_mask(hyps, scored, ignored).tolist() == [False, True, False]
+    assert ignore_mask(hyps, scored, np.zeros((0, 4))).tolist() == [False, False, False]

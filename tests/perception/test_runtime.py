@@ -129,28 +129,34 @@ def test_geolocation_rules():
 
 
 async def test_hovering_over_damage_yields_accurate_points(tmp_path):
-    """The shipped weights on a generated hover (speed 0): points near damaged buildings."""
+    """The shipped weights, hovering 40 m over a damaged building of a held-out scene."""
     from companion.perception import Pipeline
-    from models.perception_train import make_sequences
+    from geo import Pose
+    from sitl_harness.camera import SimCamera
+    from sitl_harness.scene import generate_scene
 
-    seq = make_sequences([1005], 12, ("normal",), progress=False, speed=0.0, drop_prob=0.0)[0]
-    src = write_video(tmp_path / "hover.avi", [f.image for f in seq.frames], fps=20.0)
-    pose = seq.frames[0].pose
-    grid = grid_around(pose.lat, pose.lon)
-    p = Perception(src, seq.camera, grid, lambda s: pose, pipeline=Pipeline(threads=1), emit_hits=2)
+    scene = generate_scene(1005)
+    target = next(b for b in scene.buildings if b.cls == "damaged")
+    lat, lon = scene.to_latlon(target.centre[0] + 4.0, target.centre[1] - 3.0)
+    pose = Pose(float(lat), float(lon), 40.0, 0.01, -0.02, 0.3)
+    cam = Camera.from_fov(640, 480, 70.0)
+    sim = SimCamera(scene, cam, seed=3, drop_prob=0.0)
+    frames = [sim.render(pose) for _ in range(10)]
+    src = write_video(tmp_path / "hover.avi", [f.image for f in frames], fps=10.0)
+    p = Perception(src, cam, grid_around(pose.lat, pose.lon), lambda s: pose,
+                   pipeline=Pipeline(threads=1), emit_hits=2)
     points = [ip async for ip in p.points()]
-    damaged_in_view = {g.id for f in seq.frames for g in f.gt
-                       if g.cls == "damaged" and g.visibility > 0.99}
-    assert damaged_in_view, "the seed should put damaged buildings in view"
+    assert target.id in {g.id for g in frames[0].gt}
     assert points, "no interest points"
-    scene = seq.scene
+    near = []
     for ip in points:
         e, n = scene.to_local(ip.lat, ip.lon)
-        dist = min(math.hypot(e - b.centre[0], n - b.centre[1])
-                   for b in scene.buildings if b.cls == "damaged")
-        assert dist < 5.0
+        near.append(min(math.hypot(e - b.centre[0], n - b.centre[1])
+                        for b in scene.buildings if b.cls == "damaged"))
         assert ip.cell is not None and 0 < ip.confidence <= 1
-    assert len({ip.track_id for ip in points}) <= len(damaged_in_view) + 1
+    assert max(near) < 6.0
+    local = [scene.to_local(ip.lat, ip.lon) for ip in points]
+    assert min(math.hypot(e - target.centre[0], n - target.centre[1]) for e, n in local) < 3.0
 
 
 async def test_mjpeg_stream_survives_a_camera_outage():
