@@ -320,3 +320,17 @@ def test_to_geojson_cells_match_cell_corners() -> None:
     assert sum(f["properties"]["nogo"] for f in doc["features"]) == int(g.nogo.sum())
     # the polygons are valid areas (counter-clockwise, the cell's size)
     assert MissionArea.from_geojson(f["geometry"]).area_m2 == pytest.approx(400.0, rel=1e-4)
+
+
+def test_from_area_across_the_antimeridian() -> None:
+    ring = [(-16.80, 179.995), (-16.80, -179.995), (-16.79, -179.995), (-16.79, 179.995)]
+    g = CoverageGrid.from_area(MissionArea([ring]), 25.0, rotation_deg=20.0)
+    rows, cols = all_cells(g)
+    lats, lons = g.cell_centers(rows, cols)
+    free = ~g.nogo.ravel()
+    assert (lons[free] > 179).any() and (lons[free] < -179).any()
+    r2, c2, inside = g.to_cells(lats, lons)
+    assert inside.all() and np.array_equal(r2, rows) and np.array_equal(c2, cols)
+    _, _, w = GEOD.inv(179.995, -16.795, -179.995, -16.795)
+    _, _, h = GEOD.inv(180.0, -16.80, 180.0, -16.79)
+    assert free.sum() * 625.0 == pytest.approx(w * h, rel=0.08)
