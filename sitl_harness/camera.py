@@ -38,6 +38,8 @@ from sitl_harness.scene import Scene
 
 log = logging.getLogger(__name__)
 
+_NOISE_PAD = 64  # the noise field is this much larger than the frame: random windows
+
 
 @dataclass(frozen=True)
 class GtBox:
@@ -169,11 +171,12 @@ class SimCamera:
         self.max_blur_samples = max_blur_samples
         self._rng = np.random.default_rng(seed)
         self._log_gain = 0.0
+        self._noise: np.ndarray | None = None
         self._index = 0
         self._border = tuple(float(c) for c in scene.image.reshape(-1, 3)[::97].mean(axis=0))
         yy, xx = np.mgrid[0:self.height, 0:self.width].astype(np.float32)
         r2 = ((xx - self.width / 2) ** 2 + (yy - self.height / 2) ** 2) / ((self.width / 2) ** 2 + (self.height / 2) ** 2)
-        self._vignette = (1.0 - 0.22 * r2)[..., None]
+        self._vignette = cv2.merge([1.0 - 0.22 * r2] * 3)
         self._px_from_local = scene.pixel_from_local_matrix()
         self._local_from_px = np.linalg.inv(self._px_from_local)
         dist = getattr(camera, "dist", None)
@@ -305,11 +308,16 @@ class SimCamera:
             self._log_gain = 0.92 * self._log_gain + self._rng.normal(0, 0.03)
             if self._rng.random() < 0.03:
                 self._log_gain += self._rng.choice([-1, 1]) * self._rng.uniform(0.2, 0.45)
-            img *= self._vignette * math.exp(self._log_gain)
+            cv2.multiply(img, self._vignette, dst=img, scale=math.exp(self._log_gain))
         if self.noise:
-            sigma = np.sqrt(0.25 * np.clip(img, 0, 255) + 2.0)
-            img += sigma * self._rng.standard_normal(img.shape, dtype=np.float32)
-        out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+            # shot + read noise, sigma ~ 1.4 + 0.02 * level (about sqrt(0.25 * level + 2));
+            # the unit noise is a random window of a pre-drawn field: cheap and uncorrelated
+            # enough between frames
+            dy, dx = self._rng.integers(0, _NOISE_PAD, 2)
+            unit = self._noise_field()[dy:dy + self.height, dx:dx + self.width]
+            img += unit * (1.4 + 0.02 * img)
+        np.clip(img, 0, 255, out=img)
+        out = cv2.convertScaleAbs(img)  # rounds to uint8
         jpeg = None
         if self.jpeg_quality:
             q = int(np.clip(self.jpeg_quality + self._rng.integers(-5, 6), 5, 100))
@@ -340,6 +348,12 @@ class SimCamera:
                                         pose.yaw + yaw_rate * t, max(0.5, pose.height - vd * t))
             acc += self._warp(sub)
         return acc / k
+
+    def _noise_field(self) -> np.ndarray:
+        if self._noise is None:
+            shape = (self.height + _NOISE_PAD, self.width + _NOISE_PAD, 3)
+            self._noise = self._rng.standard_normal(shape, dtype=np.float32)
+        return self._noise
 
     def metres_per_px(self, hom: np.ndarray) -> float:
         """Ground metres covered by one pixel at the image centre."""
