@@ -56,6 +56,7 @@ async def connect(
     connect_timeout: float = 10.0,
     command_timeout: float = 1.0,
     command_retries: int = 3,
+    tlog: str | None = None,
 ) -> Autopilot:
     """Open ``url`` (see companion.autopilot.connection), wait for the vehicle's heartbeat,
     request the telemetry streams, and return the Autopilot.
@@ -63,6 +64,7 @@ async def connect(
     ``signing_key``: 32 bytes or 64 hex digits: sign what we send, check what we receive.
     ``target_system``: the vehicle's system id (default: the first autopilot heard).
     ``source_system``: our system id (default: the vehicle's, as a companion on board).
+    ``tlog``: record the link (both directions) to this .tlog file (pymavlink backend).
     Raises ValueError for a bad argument, NotConnected when nothing answers in
     ``connect_timeout`` seconds or the link cannot be opened.
     """
@@ -74,13 +76,13 @@ async def connect(
             url, fl, signing_key=signing_key, accept_unsigned=accept_unsigned,
             target_system=target_system, source_system=source_system,
             heartbeat_timeout=heartbeat_timeout, connect_timeout=connect_timeout,
-            command_timeout=command_timeout, command_retries=command_retries)
+            command_timeout=command_timeout, command_retries=command_retries, tlog=tlog)
     if backend == "mavsdk":
         from companion.autopilot.mavsdk_backend import MavsdkAutopilot
 
         return await MavsdkAutopilot.open(
             url, fl, signing_key=signing_key, target_system=target_system,
-            heartbeat_timeout=heartbeat_timeout, connect_timeout=connect_timeout)
+            heartbeat_timeout=heartbeat_timeout, connect_timeout=connect_timeout, tlog=tlog)
     raise ValueError(f"unknown autopilot backend {backend!r}; use {' or '.join(BACKENDS)}")
 
 
@@ -99,6 +101,7 @@ class LinkConfig:
         heartbeat_timeout = 3.0
         command_timeout = 1.0
         command_retries = 3
+        tlog = ""                      # record the link to this .tlog
     """
 
     url: str = "udpout:127.0.0.1:14550"
@@ -111,6 +114,7 @@ class LinkConfig:
     connect_timeout: float = 10.0
     command_timeout: float = 1.0
     command_retries: int = 3
+    tlog: str = ""
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any]) -> LinkConfig:
@@ -148,7 +152,7 @@ class LinkConfig:
                              heartbeat_timeout=self.heartbeat_timeout,
                              connect_timeout=self.connect_timeout,
                              command_timeout=self.command_timeout,
-                             command_retries=self.command_retries)
+                             command_retries=self.command_retries, tlog=self.tlog or None)
 
 
 __all__ = [

@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import logging
 import select
+import struct
 import sys
 import threading
 import time
@@ -75,6 +76,7 @@ class MavlinkLink:
         self._handlers: list[Handler] = []
         self._waiters: list[tuple[Callable[[Any], bool], asyncio.Queue]] = []
         self._lock = threading.Lock()
+        self._tlog: Any = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._tasks: list[asyncio.Task] = []
@@ -119,6 +121,7 @@ class MavlinkLink:
             await asyncio.get_running_loop().run_in_executor(None, self._thread.join, 2.0)
         self._fail_waiters(NotConnected("link closed"))
         with self._lock, contextlib.suppress(Exception):
+            self._close_tlog()
             self.conn.close()
 
     # ---------------------------------------------------------------- properties
@@ -148,8 +151,36 @@ class MavlinkLink:
         if self.closed:
             raise NotConnected("link closed")
         with self._lock:
-            getattr(self.conn.mav, f"{name}_send")(*args)
+            msg = getattr(self.conn.mav, f"{name}_encode")(*args)
+            self.conn.mav.send(msg)
+            if self._tlog is not None:
+                self._write_tlog(msg.get_msgbuf())
         self.stats.sent += 1
+
+    def start_tlog(self, path: str) -> None:
+        """Record both directions (what we send, what the vehicle sends us) to a .tlog:
+        8-byte big-endian microseconds since the epoch, then the raw frame (MAVProxy's format,
+        readable by pymavlink, MAVExplorer, QGroundControl)."""
+        with self._lock:
+            self._close_tlog()
+            self._tlog = open(path, "ab")  # noqa: SIM115 - closed in stop_tlog / close
+
+    def stop_tlog(self) -> None:
+        """Stop recording (idempotent)."""
+        with self._lock:
+            self._close_tlog()
+
+    def _close_tlog(self) -> None:
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+
+    def _write_tlog(self, frame: bytes) -> None:
+        try:
+            self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(frame))
+        except (OSError, ValueError) as exc:
+            log.warning("tlog write failed; tlog stopped", extra={"error": repr(exc)})
+            self._tlog = None
 
     def _set_source(self, sysid: int) -> None:
         self.conn.mav.srcSystem = sysid
@@ -229,6 +260,9 @@ class MavlinkLink:
                 break
             if self._accept(msg):
                 batch.append((msg, time.monotonic()))
+                if self._tlog is not None:
+                    with self._lock:
+                        self._write_tlog(msg.get_msgbuf())
         return batch
 
     def _drain_datagrams(self) -> list[tuple[Any, float]]:
@@ -252,7 +286,12 @@ class MavlinkLink:
                     self.stats.bad_data += 1
                     self._reset_parser()
             stamp = time.monotonic()
-            batch.extend((m, stamp) for m in msgs if self._accept(m))
+            for m in msgs:
+                if self._accept(m):
+                    batch.append((m, stamp))
+                    if self._tlog is not None:
+                        with self._lock:
+                            self._write_tlog(m.get_msgbuf())
         return batch
 
     def _reset_parser(self) -> None:

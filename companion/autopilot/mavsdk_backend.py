@@ -109,7 +109,9 @@ class MavsdkAutopilot:
     @classmethod
     async def open(cls, url: str, flavour: Flavour, *, signing_key: bytes | str | None = None,
                    target_system: int | None = None, heartbeat_timeout: float = 3.0,
-                   connect_timeout: float = 10.0) -> MavsdkAutopilot:
+                   connect_timeout: float = 10.0, tlog: str | None = None) -> MavsdkAutopilot:
+        if tlog:
+            raise ValueError("the mavsdk backend cannot record a tlog; use backend='pymavlink'")
         if signing_key is not None:
             raise ValueError("the mavsdk backend cannot sign MAVLink 2 (MAVSDK 4 has no signing API); "
                              "use backend='pymavlink'")

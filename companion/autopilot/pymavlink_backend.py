@@ -92,7 +92,8 @@ class PymavlinkAutopilot:
                    accept_unsigned: bool = False, target_system: int | None = None,
                    source_system: int | None = None, heartbeat_timeout: float = 3.0,
                    connect_timeout: float = 10.0, command_timeout: float = 1.0,
-                   command_retries: int = 3, request_streams: bool = True) -> PymavlinkAutopilot:
+                   command_retries: int = 3, request_streams: bool = True,
+                   tlog: str | None = None) -> PymavlinkAutopilot:
         spec = parse(url)
         key = signing_mod.parse_key(signing_key) if signing_key is not None else None
         loop = asyncio.get_running_loop()
@@ -105,6 +106,12 @@ class PymavlinkAutopilot:
         link = MavlinkLink(conn, target_system=target_system, source_system=source_system,
                            heartbeat_timeout=heartbeat_timeout)
         ap = cls(link, flavour, command_timeout=command_timeout, command_retries=command_retries)
+        if tlog:
+            try:
+                link.start_tlog(tlog)
+            except OSError as exc:
+                await ap.close()
+                raise ValueError(f"cannot write tlog {tlog}: {exc}") from None
         await link.start()
         try:
             await link.wait_vehicle(connect_timeout)

@@ -529,3 +529,22 @@ async def test_connect_timeout_and_closed_link():
         with pytest.raises(NotConnected):
             await ap.rtl()
         await ap.close()  # idempotent
+
+
+async def test_tlog_records_both_directions(tmp_path):
+    from pymavlink import mavutil
+
+    path = tmp_path / "link.tlog"
+    with Peer() as peer:
+        ap = await open_link(peer, tlog=str(path))
+        try:
+            await ap.rtl()
+            await ap.wait_for(lambda t: t.has_position, 2.0)
+        finally:
+            await ap.close()
+    log = mavutil.mavlink_connection(str(path))
+    seen = set()
+    while (msg := log.recv_match()) is not None:
+        seen.add((msg.get_srcComponent(), msg.get_type()))
+    assert (191, "HEARTBEAT") in seen and (191, "COMMAND_LONG") in seen
+    assert (1, "HEARTBEAT") in seen and (1, "COMMAND_ACK") in seen and (1, "GLOBAL_POSITION_INT") in seen
