@@ -36,7 +36,7 @@ def env_throughput(batch: int, seconds: float, rows: int = 10, agents: int = 5, 
     b = CoverageBatch.random(spec, batch, rng)
     actions = rng.integers(0, 4, (64, batch))
     moves = 0
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     i = 0
     while time.perf_counter() - start < seconds:
         for _ in range(agents):
@@ -44,8 +44,8 @@ def env_throughput(batch: int, seconds: float, rows: int = 10, agents: int = 5, 
             b.move(actions[i % 64])
             i += 1
         b.reset(b.done, rng)
-    elapsed = time.perf_counter() - start
-    return {"batch": batch, "agent_steps_per_s": moves / elapsed}
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
+    return {"batch": batch, "agent_steps_per_s": moves / elapsed, "agent_steps_per_cpu_s": moves / cpu}
 
 
 def gym_throughput(seconds: float) -> float:
@@ -107,7 +107,8 @@ def main() -> int:
     print("\n== environment throughput: 10x10, 5 agents, 5 points, random moves, auto-reset ==")
     figures["env"] = [env_throughput(b, secs) for b in (256, 4096, 16384)]
     for f in figures["env"]:
-        print(f"  batched B={f['batch']:>6}: {f['agent_steps_per_s']:>12,.0f} agent-steps/s")
+        print(f"  batched B={f['batch']:>6}: {f['agent_steps_per_s']:>12,.0f} agent-steps/s wall, "
+              f"{f['agent_steps_per_cpu_s']:>12,.0f} per CPU-second")
     figures["gym_agent_steps_per_s"] = gym_throughput(secs)
     print(f"  Gymnasium CoverageEnv (one episode, with observations): {figures['gym_agent_steps_per_s']:,.0f} agent-steps/s")
     figures["observations_per_s"] = observation_throughput(4096, 10 if args.quick else 50)

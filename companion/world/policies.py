@@ -8,7 +8,7 @@ assumes it saw an episode from t = 0: plans are rebuilt from whatever state they
 
 Baselines (the yardsticks the DDQN must beat):
 
-* ``random``     - uniform random moves (option ``seed``).
+* ``random``     - uniform random moves (option ``seed``, default 0).
 * ``greedy``     - head for the nearest unvisited point (ties: lowest point index).
 * ``insertion``  - sequential greedy insertion: starting from empty routes at the agents'
   current cells, repeatedly insert the unassigned point, agent and route position that
@@ -100,8 +100,8 @@ class RandomPolicy:
 
     name = "random"
 
-    def __init__(self, seed: int | None = None) -> None:
-        self.rng = np.random.default_rng(seed)
+    def __init__(self, seed: int | None = 0) -> None:
+        self.rng = np.random.default_rng(seed)  # seeded by default: evaluation tables repeat
 
     def reset(self, batch: CoverageBatch) -> None:
         pass
