@@ -13,8 +13,13 @@ import argparse
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from companion.errors import UsageError
+
+if TYPE_CHECKING:
+    from companion.world.instances import InstanceSet
+    from companion.world.policies import Policy
 
 log = logging.getLogger("companion.eval")
 
@@ -49,6 +54,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def grid_size(args: argparse.Namespace) -> tuple[int, int]:
+    """(rows, cols) from --grid or --rows/--cols (default 10 x 10)."""
     if args.grid is not None and (args.rows is not None or args.cols is not None):
         raise UsageError("give either --grid or --rows/--cols, not both")
     if (args.rows is None) != (args.cols is None):
@@ -59,7 +65,7 @@ def grid_size(args: argparse.Namespace) -> tuple[int, int]:
     return size, size
 
 
-def instance_set(args: argparse.Namespace):
+def instance_set(args: argparse.Namespace) -> InstanceSet:
     """The InstanceSet the instance options describe (UsageError on bad input)."""
     from companion.world.core import WorldError, WorldSpec
     from companion.world.instances import InstanceSet, load_instances
@@ -84,6 +90,7 @@ def instance_set(args: argparse.Namespace):
 
 
 def policy_names(values: list[str] | None) -> list[str]:
+    """Names from repeated / comma-separated --policy values (default: every baseline)."""
     from companion.world.policies import BASELINES
 
     names: list[str] = []
@@ -96,7 +103,8 @@ def policy_names(values: list[str] | None) -> list[str]:
     return names
 
 
-def make_policies(values: list[str] | None) -> list:
+def make_policies(values: list[str] | None) -> list[Policy]:
+    """The policies --policy names (UsageError for unknown names)."""
     from companion.world.core import WorldError
     from companion.world.policies import make_policy
 
@@ -124,5 +132,6 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise UsageError(f"cannot write {args.json}: {exc.strerror or exc}") from None
     for s in summaries:
-        log.info("evaluated", extra={k: s[k] for k in ("policy", "instances", "mean", "ratio_maxmin", "ratio_optimum")})
+        keys = ("policy", "instances", "mean", "ratio_maxmin", "ratio_optimum")
+        log.info("evaluated", extra={k: round(s[k], 4) if isinstance(s[k], float) else s[k] for k in keys})
     return 0

@@ -86,6 +86,7 @@ class InstanceSet:
         return len(self.agents)
 
     def instance(self, i: int) -> Instance:
+        """Instance i as an :class:`Instance`."""
         return Instance(
             self.spec.rows,
             self.spec.cols,
@@ -125,6 +126,7 @@ class InstanceSet:
 
     # ----------------------------------------------------------------- files
     def to_json(self) -> dict[str, Any]:
+        """The instance-file document (format in the module docstring)."""
         doc: dict[str, Any] = {"format": FORMAT, "version": 1, "rows": self.spec.rows, "cols": self.spec.cols}
         if self.blocked is not None and self.blocked.any():
             doc["blocked"] = np.argwhere(self.blocked).tolist()
