@@ -1,0 +1,42 @@
+"""End to end: whole simulated missions (mock autopilots over MAVLink, broker, one
+companion process per drone). Slow-ish (~30-60 s each) but the real thing."""
+
+import pytest
+
+from sitl_harness.sim import SimOptions, Simulation
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
+
+
+async def fly(tmp_path, **kw):
+    opts = SimOptions(out=str(tmp_path / "run"), timeout_s=240.0, plot=False, **kw)
+    return await Simulation(opts).run()
+
+
+async def test_mission_with_known_points_completes_and_visits_every_point(tmp_path):
+    rep = await fly(tmp_path, perception=False, policy="insertion", seed=3)
+    assert rep.ok, rep.text()
+    assert set(map(tuple, rep.truth_cells)) <= set(map(tuple, rep.visited_cells))
+    assert rep.optimum is not None and rep.cover_steps >= rep.optimum >= rep.maxmin_bound
+    assert rep.waypoint_violations == 0
+    assert (tmp_path / "run" / "tlogs").is_dir() and any((tmp_path / "run" / "tlogs").iterdir())
+    assert rep.bus_bytes > 0
+
+
+async def test_operator_abort_returns_every_drone(tmp_path):
+    rep = await fly(tmp_path, perception=False, policy="insertion", seed=4, abort_at=4.0)
+    assert set(rep.final_states.values()) == {"landed"}, rep.text()
+    assert not rep.ok
+    assert len(rep.visited_cells) < len(rep.truth_cells)  # it really was cut short
+
+
+async def test_killed_companion_its_points_are_taken_by_the_others(tmp_path):
+    rep = await fly(tmp_path, perception=False, policy="insertion", seed=5, kill_drone_at=2.0)
+    assert "d5" not in rep.final_states
+    assert set(rep.final_states.values()) == {"landed"}
+    assert set(map(tuple, rep.truth_cells)) <= set(map(tuple, rep.visited_cells)), rep.text()
+
+
+async def test_broker_restart_mid_mission_still_completes(tmp_path):
+    rep = await fly(tmp_path, perception=False, policy="insertion", seed=6, restart_broker_at=2.0)
+    assert rep.ok, rep.text()
