@@ -102,3 +102,21 @@ def test_console_entry_point_subprocess():
     bad = subprocess.run(cmd[:4] + ["--grid", "2", "--agents", "3"], cwd=ROOT, capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "do not fit" in bad.stderr
+
+
+def test_eval_ctrl_c_stops_cleanly(capsys, monkeypatch):
+    from companion.world import policies
+
+    class Interrupted(policies.GreedyPolicy):
+        name = "interrupted"
+        calls = 0
+
+        def act(self, batch):
+            Interrupted.calls += 1
+            if Interrupted.calls > 3:
+                raise KeyboardInterrupt
+            return super().act(batch)
+
+    monkeypatch.setitem(policies.POLICIES, "interrupted", Interrupted)
+    rc, out, err = run(capsys, "eval", "--policy", "interrupted", "--count", "5")
+    assert rc == 130 and "interrupted" in err and "Traceback" not in err
