@@ -45,6 +45,8 @@ MAV_STATE_ACTIVE = 4
 _NOT_VEHICLES = {MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER, 26, 27, 30, 31}  # GCS, gimbal, ADSB, camera...
 
 Handler = Callable[[Any, float], None]
+READ_SIZE = 65536
+TCP_RECONNECT_S = 1.0
 
 
 class MavlinkLink:
@@ -85,7 +87,9 @@ class MavlinkLink:
         self._set_source(source_system or target_system or 1)
         from pymavlink import mavutil
 
-        self._datagrams = isinstance(conn, mavutil.mavudp)
+        self._kind = ("udp" if isinstance(conn, mavutil.mavudp) else "tcp" if isinstance(conn, mavutil.mavtcp)
+                      else "tcpin" if isinstance(conn, mavutil.mavtcpin) else "serial")
+        self._eof = False
         self._header_len = sys.modules[type(conn.mav).__module__].HEADER_LEN_V1 + 2
 
     # ------------------------------------------------------------------ lifecycle
@@ -152,10 +156,17 @@ class MavlinkLink:
             raise NotConnected("link closed")
         with self._lock:
             msg = getattr(self.conn.mav, f"{name}_encode")(*args)
+            if self.conn_down:
+                return  # TCP reconnecting / no client yet: nothing to send on
             self.conn.mav.send(msg)
             if self._tlog is not None:
                 self._write_tlog(msg.get_msgbuf())
         self.stats.sent += 1
+
+    @property
+    def conn_down(self) -> bool:
+        """True while a TCP link has no open socket (reconnecting, or no client yet)."""
+        return self._kind in ("tcp", "tcpin") and self.conn.port is None
 
     def start_tlog(self, path: str) -> None:
         """Record both directions (what we send, what the vehicle sends us) to a .tlog:
@@ -220,6 +231,10 @@ class MavlinkLink:
     def _reader(self) -> None:
         """Reader thread: wait for bytes, parse them, pass good messages to the loop."""
         while not self._stop.is_set():
+            if self._eof:
+                self._stop.wait(TCP_RECONNECT_S)
+                self._reconnect()
+                continue
             fd = getattr(self.conn, "fd", None)
             try:
                 if fd is None:
@@ -235,45 +250,50 @@ class MavlinkLink:
                 log.debug("link read error", extra={"error": repr(exc)})
                 time.sleep(0.05)
                 continue
+            except Exception:  # the reader must outlive any bug or hostile input
+                self.stats.parse_errors += 1
+                log.exception("link reader error")
+                time.sleep(0.05)
+                continue
             if batch and self._loop is not None and not self._stop.is_set():
                 try:
                     self._loop.call_soon_threadsafe(self._dispatch, batch)
                 except RuntimeError:  # loop closed
                     return
 
-    def _drain(self) -> list[tuple[Any, float]]:
-        if self._datagrams:
-            return self._drain_datagrams()
-        batch: list[tuple[Any, float]] = []
-        for _ in range(1000):  # bounded: a flood cannot starve the loop hand-over
-            with self._lock:
-                try:
-                    msg = self.conn.recv_msg()
-                except OSError:
-                    raise
-                except Exception as exc:  # noqa: BLE001 - hostile bytes must never kill the reader
-                    self.stats.parse_errors += 1
-                    log.debug("parse error", extra={"error": repr(exc)})
-                    self._reset_parser()
-                    continue
-            if msg is None:
-                break
-            if self._accept(msg):
-                batch.append((msg, time.monotonic()))
-                if self._tlog is not None:
-                    with self._lock:
-                        self._write_tlog(msg.get_msgbuf())
-        return batch
+    def _read(self) -> bytes | None:
+        """What is waiting on the link (b"" for nothing yet); None at end of stream.
 
-    def _drain_datagrams(self) -> list[tuple[Any, float]]:
-        """UDP: parse each datagram on its own. A MAVLink frame never spans datagrams, so
-        bytes left over at the end of one are garbage, not the start of the next frame (a
-        stream parser would let a junk datagram swallow the good one after it)."""
+        pymavlink's own TCP recv prints to stdout and spins at EOF without autoreconnect,
+        so TCP sockets are read here directly."""
+        c = self.conn
+        if self._kind not in ("tcp", "tcpin"):
+            data = c.recv(READ_SIZE)  # pymavlink returns "" (a str) when there is nothing
+            return bytes(data) if data else b""
+        if c.port is None:  # tcpin with no client yet: mavtcpin.recv accepts one
+            c.recv(0)
+            return b""
+        try:
+            data = c.port.recv(READ_SIZE)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:
+            data = b""
+        return data or None
+
+    def _drain(self) -> list[tuple[Any, float]]:
+        """Parse what is waiting. UDP datagrams are parsed each on its own: a MAVLink frame
+        never spans datagrams, so bytes left at the end of one are garbage, not the start of
+        the next frame (a stream parser would let a junk datagram swallow the good one after
+        it). Streams (TCP, serial) keep partial frames for the next read."""
         batch: list[tuple[Any, float]] = []
         mav = self.conn.mav
-        for _ in range(1000):
+        for _ in range(256):  # bounded: a flood cannot starve the hand-over to the loop
             with self._lock:
-                data = self.conn.recv()
+                data = self._read()
+                if data is None:
+                    self._lost_stream()
+                    break
                 if not data:
                     break
                 try:
@@ -282,17 +302,43 @@ class MavlinkLink:
                     self.stats.parse_errors += 1
                     log.debug("parse error", extra={"error": repr(exc)})
                     msgs = []
-                if mav.buf_len() > 0:
+                    self._reset_parser()
+                if self._kind == "udp" and mav.buf_len() > 0:
                     self.stats.bad_data += 1
                     self._reset_parser()
-            stamp = time.monotonic()
-            for m in msgs:
-                if self._accept(m):
-                    batch.append((m, stamp))
-                    if self._tlog is not None:
-                        with self._lock:
+                stamp = time.monotonic()
+                for m in msgs:
+                    if self._accept(m):
+                        batch.append((m, stamp))
+                        if self._tlog is not None:
                             self._write_tlog(m.get_msgbuf())
         return batch
+
+    def _lost_stream(self) -> None:
+        """End of a TCP stream (lock held): tcpin listens again, tcp reconnects later."""
+        c = self.conn
+        with contextlib.suppress(OSError):
+            c.port.close()
+        c.port = None
+        self._reset_parser()
+        if self._kind == "tcpin":
+            c.fd = c.listen.fileno()
+            log.warning("tcp client gone; listening again")
+        else:
+            self._eof = True
+            log.warning("tcp connection closed by the vehicle; reconnecting")
+
+    def _reconnect(self) -> None:
+        c = self.conn
+        with self._lock:
+            try:
+                c.do_connect()
+            except OSError as exc:
+                log.debug("tcp reconnect failed", extra={"error": repr(exc)})
+                return
+            c.fd = c.port.fileno()
+            self._eof = False
+        log.info("tcp reconnected")
 
     def _reset_parser(self) -> None:
         mav = self.conn.mav

@@ -174,3 +174,53 @@ async def test_serial_device_with_baud():
         await asyncio.sleep(0)
         os.close(master)
         os.close(slave)
+
+
+async def test_tcp_reconnects_after_the_vehicle_closes():
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(2)
+    conn: list[socket.socket] = []
+    accepted = []
+
+    def recv() -> bytes:
+        if not conn:
+            ready, _, _ = select.select([server], [], [], 0.02)
+            if ready:
+                c, _ = server.accept()
+                c.settimeout(0.02)
+                conn.append(c)
+                accepted.append(c)
+            return b""
+        try:
+            return conn[0].recv(4096)
+        except TimeoutError:
+            return b""
+        except OSError:
+            return b""
+
+    def send(buf: bytes) -> None:
+        if conn:
+            conn[0].sendall(buf)
+
+    responder = Responder(recv, send)
+    responder.start()
+    try:
+        ap = await connect(f"tcp:127.0.0.1:{server.getsockname()[1]}", connect_timeout=5.0,
+                           command_timeout=0.5, heartbeat_timeout=0.8)
+        try:
+            await ap.rtl()
+            old = conn.pop()  # the vehicle drops the connection
+            old.close()
+            await ap.wait_for(lambda t: not ap.link_ok, 3.0)
+            await ap.wait_for(lambda t: ap.link_ok, 5.0)  # we reconnected; it accepted again
+            assert len(accepted) == 2
+            assert (await ap.rtl()).attempts == 1
+        finally:
+            await ap.close()
+    finally:
+        responder.stop.set()
+        responder.join(2)
+        for c in conn:
+            c.close()
+        server.close()
