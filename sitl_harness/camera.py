@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -171,6 +172,7 @@ class SimCamera:
         self.max_blur_samples = max_blur_samples
         self._rng = np.random.default_rng(seed)
         self._log_gain = 0.0
+        self._lock = threading.Lock()
         self._noise: np.ndarray | None = None
         self._index = 0
         self._border = tuple(float(c) for c in scene.image.reshape(-1, 3)[::97].mean(axis=0))
@@ -295,6 +297,10 @@ class SimCamera:
             yaw_rate: rad/s during the exposure (motion blur).
             stamp: the frame's time in seconds (kept on the Frame; defaults to the index).
         """
+        with self._lock:  # several threads (MJPEG clients) may share one camera
+            return self._render(pose, velocity, yaw_rate, stamp)
+
+    def _render(self, pose, velocity, yaw_rate: float, stamp: float | None) -> Frame:
         index = self._index
         self._index += 1
         stamp = float(index) if stamp is None else float(stamp)

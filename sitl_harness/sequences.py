@@ -166,15 +166,20 @@ def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float]
         t += dt
 
 
+def flight_box(scene: Scene, sim: SimCamera, altitude: float) -> tuple[float, float]:
+    """Half extents (east, north) of the box waypoints are drawn in: the camera footprint,
+    whatever the yaw, stays mostly over the scene."""
+    w_m, h_m = scene.size_m
+    mpp = sim.metres_per_px(sim.image_from_local(0, 0, 0, 0, 0, altitude))
+    margin = 0.85 * mpp * math.hypot(sim.width, sim.height) / 2
+    return max(2.0, w_m / 2 - margin), max(2.0, h_m / 2 - margin)
+
+
 def iter_frames(scene: Scene, sim: SimCamera, n_frames: int, fps: float, rng: np.random.Generator,
                 altitude: float, speed: float, yaw_rate: float, leg_m: tuple[float, float],
                 attitude_noise: float, free_yaw: bool = False) -> Iterator[Frame]:
     """Render ``n_frames`` frames at ``fps`` along a simulated flight over ``scene``."""
-    w_m, h_m = scene.size_m
-    w, h = sim.width, sim.height
-    # keep the camera footprint (whatever the yaw) mostly over the scene
-    margin = 0.85 * sim.metres_per_px(sim.image_from_local(0, 0, 0, 0, 0, altitude)) * math.hypot(w, h) / 2
-    half_box = (max(2.0, w_m / 2 - margin), max(2.0, h_m / 2 - margin))
+    half_box = flight_box(scene, sim, altitude)
     duration = (n_frames - 1) / fps
     states = fly(rng, duration, half_box, altitude, speed, yaw_rate, leg_m, attitude_noise,
                  free_yaw=free_yaw, dt=min(0.02, 0.25 / fps))
