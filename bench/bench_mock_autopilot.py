@@ -24,6 +24,7 @@ import math
 import os
 import platform
 import re
+import resource
 import selectors
 import socket
 import statistics
@@ -128,6 +129,7 @@ def run(count: int, seconds: float, warmup: float) -> dict:
             if not measuring and now >= t_measure:
                 measuring = True
                 cpu0 = cpu_seconds(proc.pid)
+                self0 = resource.getrusage(resource.RUSAGE_SELF)
                 wall0 = now
                 counts = {sysid: {} for sysid, _ in endpoints}
             if now >= next_hb:
@@ -165,6 +167,8 @@ def run(count: int, seconds: float, warmup: float) -> dict:
                             alt_mm[key.data] = max(alt_mm.get(key.data, 0), int.from_bytes(payload[16:20], "little", signed=True))
         wall = time.monotonic() - wall0
         cpu = cpu_seconds(proc.pid) - cpu0
+        self1 = resource.getrusage(resource.RUSAGE_SELF)
+        client_cpu = self1.ru_utime + self1.ru_stime - self0.ru_utime - self0.ru_stime
     finally:
         for s in socks:
             s.close()
@@ -181,6 +185,7 @@ def run(count: int, seconds: float, warmup: float) -> dict:
         "mean_fast_hz": statistics.fmean(fast_rates),
         "packets_per_s": total,
         "mock_cpu_pct": 100.0 * cpu / wall,
+        "client_cpu_pct": 100.0 * client_cpu / wall,
         "rtt_p50_ms": 1e3 * pct(rtts, 0.5),
         "rtt_p99_ms": 1e3 * pct(rtts, 0.99),
         "rtt_n": len(rtts),
@@ -206,11 +211,11 @@ def main() -> int:
     except KeyboardInterrupt:
         print("interrupted; figures so far:", file=sys.stderr)
     print("| vehicles | flying | min GPI/ATT rate (Hz) | packets/s received | mock CPU (% of a core) | "
-          "cmd->ack p50 / p99 (ms) | sustained |")
-    print("|---|---|---|---|---|---|---|")
+          "client CPU | cmd->ack p50 / p99 (ms) | sustained |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['vehicles']} | {r['airborne']} | {r['min_fast_hz']:.2f} | {r['packets_per_s']:.0f} | {r['mock_cpu_pct']:.0f} | "
-              f"{r['rtt_p50_ms']:.2f} / {r['rtt_p99_ms']:.2f} (n={r['rtt_n']}) | {'yes' if r['sustained'] else 'no'} |")
+              f"{r['client_cpu_pct']:.0f} | {r['rtt_p50_ms']:.2f} / {r['rtt_p99_ms']:.2f} (n={r['rtt_n']}) | {'yes' if r['sustained'] else 'no'} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
