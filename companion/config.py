@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from companion.bus.config import BusConfig
 from companion.errors import UsageError
 
 
@@ -21,7 +22,6 @@ from companion.errors import UsageError
 class DroneSection:
     id: str = "d1"
     mission: str = ""  # mission file; empty: wait for `mission start` over the bus
-    index: int = -1  # position in the mission's drone list; -1: look the id up there
 
 
 @dataclass(frozen=True)
@@ -36,21 +36,6 @@ class AutopilotSection:
 
 
 @dataclass(frozen=True)
-class BusSection:
-    host: str = "127.0.0.1"
-    port: int = 1883
-    mission: str = "default"  # topic prefix: swarm/<mission>/...
-    username: str = ""
-    password: str = ""
-    tls: bool = False
-    ca_file: str = ""
-    key: str = ""  # this drone's payload-authentication key (hex)
-    peer_keys: dict[str, str] = field(default_factory=dict)  # drone id -> hex key
-    operator_key: str = ""
-    tick_s: float = 0.5
-
-
-@dataclass(frozen=True)
 class CameraSection:
     source: str = ""  # OpenCV VideoCapture source: device index, file, rtsp://, http://...mjpg; empty: none
     width: int = 640
@@ -61,7 +46,7 @@ class CameraSection:
 
 @dataclass(frozen=True)
 class PlannerSection:
-    policy: str = "insertion"  # a shipped DDQN ("ddqn:10x10") or a baseline name
+    policy: str = "bottleneck"  # a shipped DDQN ("ddqn:10x10") or a baseline name
     tick_s: float = 0.2
     survey: bool = True  # fly a survey of the drone's band while no point is known
 
@@ -80,7 +65,7 @@ class SafetySection:
 class ServiceConfig:
     drone: DroneSection = field(default_factory=DroneSection)
     autopilot: AutopilotSection = field(default_factory=AutopilotSection)
-    bus: BusSection = field(default_factory=BusSection)
+    bus: BusConfig = field(default_factory=BusConfig)  # the [bus] table: see companion.bus.config
     camera: CameraSection = field(default_factory=CameraSection)
     planner: PlannerSection = field(default_factory=PlannerSection)
     safety: SafetySection = field(default_factory=SafetySection)
@@ -145,6 +130,14 @@ def parse_config(text: str, label: str = "config", base_dir: str = ".") -> Servi
     for name, table in doc.items():
         if name not in sections:
             raise UsageError(f"{label}: unknown section [{name}] (known: {', '.join(sections)})")
+        if name == "bus":
+            if not isinstance(table, dict):
+                raise UsageError(f"{label}: [bus] must be a table")
+            try:
+                kwargs[name] = BusConfig.from_dict(table)
+            except UsageError as exc:
+                raise UsageError(f"{label}: {exc}") from None
+            continue
         kwargs[name] = _section(name, hints[name], table, label)
     cfg = ServiceConfig(**kwargs, base_dir=base_dir)
     key = cfg.autopilot.signing_key

@@ -402,6 +402,10 @@ class Companion:
                 if decision.reason == "policy":
                     self.cover.moves += 1
                 self.target = decision.cell
+                # decision latency: from the telemetry that showed the target reached to the goto sent
+                latency = time.monotonic() - (tel.position_stamp or tel.stamp)
+                log.info("waypoint", extra={"drone": self.me, "cell": decision.cell, "reason": decision.reason,
+                                            "action": decision.action_name, "latency_ms": round(latency * 1e3, 2)})
 
     def _decide(self):
         assert self.planner is not None

@@ -12,7 +12,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="scene and simulation seed (default 0)")
     p.add_argument("--policy", default="auto",
                    help="coverage policy: a shipped DDQN (ddqn:10x10), a baseline (greedy, insertion, "
-                        "bottleneck) or auto (the DDQN for the grid if shipped, else insertion)")
+                        "bottleneck) or auto (the DDQN for the grid if shipped, else bottleneck)")
     p.add_argument("--speedup", type=float, default=4.0, help="simulated seconds per wall second (default 4)")
     p.add_argument("--camera-fps", type=float, default=4.0, help="simulated camera frame rate (default 4)")
     p.add_argument("--damaged", type=int, default=5, help="damaged buildings in the scene (default 5)")

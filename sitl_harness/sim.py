@@ -48,7 +48,7 @@ class SimOptions:
     grid: int = 10
     cell_size: float = 20.0
     seed: int = 0
-    policy: str = "auto"  # "auto": the shipped DDQN for the grid if there is one, else insertion
+    policy: str = "auto"  # "auto": the shipped DDQN for the grid if there is one, else bottleneck
     speedup: float = 4.0
     camera_fps: float = 4.0
     broker: str = ""  # host:port of an external broker; "" = embedded
@@ -89,6 +89,8 @@ class SimReport:
     bus_bytes_per_s_per_drone: float
     final_states: dict
     waypoint_violations: int
+    decision_latency_ms: dict  # per drone: p50, p99 (telemetry showing the target reached -> goto sent)
+    cpu_s: dict  # per companion process: CPU seconds (user + system) over the run
     out: str
 
     def text(self) -> str:
@@ -123,12 +125,12 @@ def free_port() -> int:
 
 
 def default_policy(rows: int, cols: int) -> str:
-    """The shipped DDQN for this grid size if there is one, else sequential greedy insertion."""
+    """The shipped DDQN for this grid size if there is one, else bottleneck assignment (the best baseline)."""
     weights = Path(__file__).resolve().parent.parent / "models" / "weights"
     for name in (f"ddqn_{rows}x{cols}.pt", "ddqn_universal.pt"):
         if (weights / name).exists():
             return "ddqn:" + name.removeprefix("ddqn_").removesuffix(".pt")
-    return "insertion"
+    return "bottleneck"
 
 
 class Simulation:
@@ -144,6 +146,7 @@ class Simulation:
         self.bus_bytes = 0
         self.bus_messages = 0
         self.statuses: dict = {}
+        self.cpu: dict[str, float] = {}
 
     # ------------------------------------------------------------------ scenario
     def build(self) -> None:
@@ -392,7 +395,17 @@ class Simulation:
                 log.warning("operator abort")
                 await op.abort("rtl")
 
+    def _cpu_seconds(self) -> dict[str, float]:
+        ticks = os.sysconf("SC_CLK_TCK")
+        out = {}
+        for d, p in self.procs.items():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[d] = (int(fields[11]) + int(fields[12])) / ticks
+        return out
+
     async def stop(self) -> None:
+        self.cpu = self._cpu_seconds()
         for p in self.procs.values():
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
@@ -452,6 +465,14 @@ class Simulation:
             with contextlib.suppress(ValueError):
                 opt = int(optimal_plan(inst).time)
         final = {d: r.status.state for d, r in self.statuses.items()}
+        latency: dict[str, dict[str, float]] = {}
+        for e in ev:
+            if e.get("msg") == "waypoint" and "latency_ms" in e:
+                latency.setdefault(e["drone"], []).append(e["latency_ms"])
+        import numpy as np
+
+        latency = {d: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
+                   for d, v in sorted(latency.items())}
         return SimReport(
             ok=ok and (not truth or tp == len(truth)) and set(found) <= set(visited),
             reason=reason if not ok or set(found) <= set(visited) else "some found points were not visited",
@@ -462,7 +483,8 @@ class Simulation:
             maxmin_bound=bound, tight_bound=tight, optimum=opt, bus_bytes=self.bus_bytes,
             bus_messages=self.bus_messages,
             bus_bytes_per_s_per_drone=self.bus_bytes / max(wall, 1e-9) / self.o.drones,
-            final_states=final, waypoint_violations=violations, out=str(self.out))
+            final_states=final, waypoint_violations=violations, decision_latency_ms=latency,
+            cpu_s=dict(self.cpu), out=str(self.out))
 
     def plot(self, report: SimReport) -> None:
         import matplotlib
