@@ -4,11 +4,13 @@
                                  [--policy greedy] [--panels 4] [--out episode.png]
     swarm-companion plot bounds  [--grids 10,12,14 --agents 5 --points 5 --count 200]
                                  [--policy greedy,insertion,bottleneck] [--out bounds.png]
+    swarm-companion plot bounds  --from figures.json [--from more.json] [--out bounds.png]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from companion.commands.eval_coverage import add_instance_arguments, instance_set, make_policies
@@ -33,6 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     bd.add_argument("--count", type=int, default=200, help="instances per grid (default 200)")
     bd.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     bd.add_argument("--policy", action="append", help=f"policies, repeatable or comma-separated (default {PLOT_POLICIES})")
+    bd.add_argument("--from", dest="sources", type=Path, action="append", metavar="JSON",
+                    help="plot figures from `eval --json` (or bench_world --json) files instead of "
+                    "evaluating (--policy then filters them)")
     bd.add_argument("--out", type=Path, default=Path("bounds.png"), help="PNG to write (default bounds.png)")
     bd.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -56,12 +61,48 @@ def _episode(args: argparse.Namespace) -> int:
     return 0
 
 
+_NEEDED = ("policy", "rows", "cols", "agents", "points", "instances", "mean", "mean_maxmin", "mean_tight",
+           "mean_optimum")
+
+
+def _read_summaries(paths: list[Path]) -> list[dict]:
+    """Summaries from `eval --json` files ({"results": [...]}) or bench JSON ({"eval": [...]})."""
+    out: list[dict] = []
+    for path in paths:
+        try:
+            doc = json.loads(path.read_text())
+        except OSError as exc:
+            raise UsageError(f"cannot read {path}: {exc.strerror or exc}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise UsageError(f"{path}: not valid JSON: {exc}") from None
+        rows = doc.get("results", doc.get("eval")) if isinstance(doc, dict) else None
+        if not isinstance(rows, list) or not rows:
+            raise UsageError(f"{path}: expected a 'results' (eval --json) or 'eval' (bench) list")
+        for i, row in enumerate(rows):
+            missing = [k for k in _NEEDED if not isinstance(row, dict) or k not in row]
+            if missing:
+                raise UsageError(f"{path}: entry {i} lacks {', '.join(missing)}")
+        out += rows
+    return out
+
+
 def _bounds(args: argparse.Namespace) -> int:
     from companion.world.core import WorldError, WorldSpec
     from companion.world.evaluate import evaluate
     from companion.world.instances import InstanceSet
     from companion.world.plots import plot_completion_vs_bounds
 
+    if args.sources:
+        summaries = _read_summaries(args.sources)
+        if args.policy:
+            from companion.commands.eval_coverage import policy_names
+
+            keep = set(policy_names(args.policy))
+            summaries = [s for s in summaries if s["policy"] in keep]
+            if not summaries:
+                raise UsageError(f"no figures for {', '.join(sorted(keep))} in the --from files")
+        print(f"wrote {plot_completion_vs_bounds(summaries, args.out)}")
+        return 0
     try:
         grids = [int(g) for g in args.grids.split(",") if g.strip()]
     except ValueError:

@@ -147,6 +147,9 @@ def plot_completion_vs_bounds(summaries: Sequence[dict], path: str | Path) -> Pa
                               ("mean_maxmin", "max-min bound (eq. 6)", "k:")):
         values = [first[g][key] if first[g][key] is not None else np.nan for g in grids]
         ax.plot(x, values, style, linewidth=2, label=label)
+    means = [s["mean"] for s in summaries] + [s["mean_maxmin"] for s in summaries]
+    if max(means) > 5 * max(min(means), 1e-9):  # e.g. random next to the planners
+        ax.set_yscale("log")
     ax.set_xticks(x, labels)
     ax.set_xlabel("grid")
     ax.set_ylabel("mean completion time (steps)")

@@ -120,3 +120,19 @@ def test_eval_ctrl_c_stops_cleanly(capsys, monkeypatch):
     monkeypatch.setitem(policies.POLICIES, "interrupted", Interrupted)
     rc, out, err = run(capsys, "eval", "--policy", "interrupted", "--count", "5")
     assert rc == 130 and "interrupted" in err and "Traceback" not in err
+
+
+def test_plot_bounds_from_json(capsys, tmp_path):
+    figs = []
+    for g in (5, 6):
+        path = tmp_path / f"e{g}.json"
+        assert run(capsys, "eval", "--grid", str(g), "--count", "10", "--policy", "greedy",
+                   "--json", str(path), "--no-progress")[0] == 0
+        figs += ["--from", str(path)]
+    out_png = tmp_path / "b.png"
+    rc, _, _ = run(capsys, "plot", "bounds", *figs, "--out", str(out_png))
+    assert rc == 0 and out_png.read_bytes()[:4] == b"\x89PNG"
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"results": [{"policy": "x"}]}')
+    rc, _, err = run(capsys, "plot", "bounds", "--from", str(bad))
+    assert rc == 2 and "lacks" in err
