@@ -105,7 +105,7 @@ def plot_episode(
             route = np.array([inst.agents[a], *plan.cells[a]], dtype=np.int64)
             ax.plot(route[:, 1], route[:, 0], "--", color=colour, linewidth=1.5)
             ax.scatter(route[0, 1], route[0, 0], marker="o", s=70, color=colour, edgecolor="k", zorder=4)
-        ax.set_title(f"an optimal plan: {plan.time} steps", fontsize=9)
+        ax.set_title(f"optimal visiting order: {plan.time} steps", fontsize=9)
     done = f"completed in {trajectory.completion} steps" if trajectory.completion >= 0 else "step limit reached"
     fig.suptitle(f"{title} {done}".strip(), fontsize=10)
     fig.tight_layout()
