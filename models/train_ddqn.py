@@ -478,12 +478,14 @@ class Trainer:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "evals.jsonl").write_text("")
             if a.demos:
+                t_demo = time.monotonic()
                 self.prefill_demos()
                 for _ in tqdm(range(a.pretrain), desc="pretrain", disable=not progress or not a.pretrain,
                               file=sys.stderr, dynamic_ncols=True):
                     if self._stop:
                         break
                     self.update(demo_only=True)
+                self.wall += time.monotonic() - t_demo  # demonstrations and pretraining count too
         if self.guide is not None:
             for ro in self.rollouts:
                 self.guide.reset(ro.batch)
@@ -552,6 +554,7 @@ class Trainer:
             "worlds": self.args.world, "variant": self.cfg.variant, "seed": self.args.seed,
             "training": {"experiences": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
                          "wall_s": round(self.wall, 1), "best_at": self.best["eval"] if self.best else None,
+                         "evals": _read_evals(self.out / "evals.jsonl"),
                          "threads": self.args.threads, "device": str(self.device)},
             "evaluation_during_training": {"world": self.eval_spec.__dict__, "instances": self.args.eval_instances,
                                            "seed": self.args.eval_seed},
@@ -559,6 +562,10 @@ class Trainer:
             "args": asdict(self.args),
         }
         return save_model(net, path, meta)
+
+
+def _read_evals(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
 
 
 def _guide_state(guide: Any) -> Any:
