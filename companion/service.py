@@ -508,7 +508,9 @@ class Companion:
         if not self.sm.airborne and self.sm.state != State.HOLDING:
             return
         await self._release()
-        await self._command({"rtl": "rtl", "land": "land", "hold": "hold"}[action])
+        ok = await self._command({"rtl": "rtl", "land": "land", "hold": "hold"}[action])
+        log.info("abort commanded", extra={"drone": self.me, "action": action, "acknowledged": ok,
+                                           "reason": reason})
 
     async def _command(self, name: str, *args) -> bool:
         """Send one autopilot command; errors are logged, not raised (the loops go on)."""

@@ -91,6 +91,7 @@ class SimReport:
     waypoint_violations: int
     decision_latency_ms: dict  # per drone: p50, p99 (telemetry showing the target reached -> goto sent)
     cpu_s: dict  # per companion process: CPU seconds (user + system) over the run
+    abort_latency_s: dict  # per drone: operator abort sent -> autopilot acknowledged the abort command
     out: str
 
     def text(self) -> str:
@@ -147,6 +148,7 @@ class Simulation:
         self.bus_messages = 0
         self.statuses: dict = {}
         self.cpu: dict[str, float] = {}
+        self.abort_sent: float | None = None
 
     # ------------------------------------------------------------------ scenario
     def build(self) -> None:
@@ -364,9 +366,11 @@ class Simulation:
                 await asyncio.sleep(0.5)
 
     async def _track(self) -> None:
-        if self.swarm is None:
-            return
         while True:
+            self.cpu.update(self._cpu_seconds())  # sampled: companions exit once landed
+            if self.swarm is None:
+                await asyncio.sleep(0.25)
+                continue
             for i in range(self.o.drones):
                 st = self.swarm.state(i)
                 self.tracks.setdefault(f"d{i + 1}", []).append((time.time(), st.lat, st.lon))
@@ -393,6 +397,7 @@ class Simulation:
                 self.broker = await EmbeddedBroker("127.0.0.1", port).start()
             elif kind == "abort":
                 log.warning("operator abort")
+                self.abort_sent = time.time()
                 await op.abort("rtl")
 
     def _cpu_seconds(self) -> dict[str, float]:
@@ -405,7 +410,7 @@ class Simulation:
         return out
 
     async def stop(self) -> None:
-        self.cpu = self._cpu_seconds()
+        self.cpu.update(self._cpu_seconds())
         for p in self.procs.values():
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
@@ -465,6 +470,10 @@ class Simulation:
             with contextlib.suppress(ValueError):
                 opt = int(optimal_plan(inst).time)
         final = {d: r.status.state for d, r in self.statuses.items()}
+        abort = {}
+        if self.abort_sent is not None:
+            abort = {e["drone"]: round(e["ts"] - self.abort_sent, 4) for e in ev
+                     if e.get("msg") == "abort commanded" and e.get("reason") == "operator abort"}
         latency: dict[str, dict[str, float]] = {}
         for e in ev:
             if e.get("msg") == "waypoint" and "latency_ms" in e:
@@ -484,7 +493,7 @@ class Simulation:
             bus_messages=self.bus_messages,
             bus_bytes_per_s_per_drone=self.bus_bytes / max(wall, 1e-9) / self.o.drones,
             final_states=final, waypoint_violations=violations, decision_latency_ms=latency,
-            cpu_s=dict(self.cpu), out=str(self.out))
+            cpu_s=dict(self.cpu), abort_latency_s=abort, out=str(self.out))
 
     def plot(self, report: SimReport) -> None:
         import matplotlib
