@@ -31,6 +31,7 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("train", "policy"): ("companion.commands.train_policy", "train the Double-DQN coverage policy (paper IV-C)"),
     ("reproduce", None): ("companion.commands.reproduce", "regenerate the paper's Fig. 3 and Fig. 4 into docs/figures"),
     ("harness", "autopilots"): ("sitl_harness.cmd_autopilots", "run N mock ArduCopters (MAVLink 2, UDP+TCP) until Ctrl-C"),
+    ("link", None): ("companion.commands.link", "connect to an autopilot and show its telemetry and link counters"),
     ("harness", "scene"): ("sitl_harness.cmd_scene", "draw a synthetic disaster scene (PNG + ground-truth JSON)"),
     ("harness", "sequence"): ("sitl_harness.cmd_sequence", "write flown camera sequences as MOT-challenge folders"),
     ("harness", "camera"): ("sitl_harness.cmd_camera", "serve a simulated drone camera as MJPEG over HTTP until Ctrl-C"),
