@@ -226,3 +226,19 @@ async def test_mavsdk_backend_same_interface(swarm):
     with pytest.raises(ValueError):
         await connect(swarm.endpoint(0), backend="mavsdk", signing_key=KEY)
     await asyncio.sleep(0)
+
+
+async def test_mavsdk_backend_link_loss_and_recovery(swarm):
+    ap = await connect(swarm.endpoint(0), backend="mavsdk", connect_timeout=10.0,
+                       heartbeat_timeout=1.0)
+    try:
+        await ready(ap)
+        swarm.faults(0).link_drop(3.0 * SPEEDUP)
+        await ap.wait_for(lambda t: not ap.link_ok, 3.0)
+        with pytest.raises(LinkLost):
+            await ap.rtl()
+        await ap.wait_for(lambda t: ap.link_ok, 8.0)
+        await ap.set_mode("LOITER")
+        assert swarm.state(0).mode == "LOITER" and ap.stats.link_losses == 1
+    finally:
+        await ap.close()
