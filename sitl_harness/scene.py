@@ -166,18 +166,25 @@ class Scene:
 
 def _noise(rng: np.random.Generator, shape: tuple[int, int], cell_px: float,
            octaves: int = 3) -> np.ndarray:
-    """Smooth value noise in about [-1, 1]: random grids upsampled with bicubic filtering."""
+    """Smooth value noise in about [-1, 1] with cells of ``cell_px`` pixels and finer octaves.
+
+    Summed coarse to fine on the grids themselves (each level upsampled onto the next,
+    finer grid), so only the last, finest grid is resized to the full size.
+    """
     h, w = shape
-    out = np.zeros((h, w), np.float32)
+    acc = None
     amp, total = 1.0, 0.0
     for _ in range(octaves):
         gh, gw = max(2, int(h / cell_px) + 2), max(2, int(w / cell_px) + 2)
-        grid = rng.standard_normal((gh, gw)).astype(np.float32)
-        out += amp * cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
+        grid = rng.standard_normal((gh, gw), dtype=np.float32) * np.float32(amp)
+        if acc is not None:
+            grid += cv2.resize(acc, (gw, gh), interpolation=cv2.INTER_CUBIC)
+        acc = grid
         total += amp
         amp *= 0.5
         cell_px = max(1.0, cell_px / 2)
-    return out / (total * 1.2)
+    acc *= np.float32(1.0 / (total * 1.2))
+    return cv2.resize(acc, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
 def _poly_px(scene_px, pts_local: np.ndarray) -> np.ndarray:
@@ -767,13 +774,17 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
         _draw_building(p, b, theta, colour, shadow_dir, tan_elev, sun_dir)
     _draw_cars(p, roads, occupied, occ_scale)
     # shadows darken everything drawn so far (ground, roads, trees); roofs come after
-    soft = cv2.GaussianBlur(p.shadow, (0, 0), max(0.5, 0.12 / gsd))
-    p.img *= (1.0 - 0.55 * soft)[..., None]
-    p.img[..., 0] *= 1.0 + 0.12 * soft   # blue-ish skylight in the shade
+    soft = cv2.GaussianBlur(p.shadow, (0, 0), max(0.5, 0.12 / gsd)).reshape(-1)
+    shaded = np.flatnonzero(soft > 1e-3)  # only the shaded pixels: a fraction of the scene
+    s = soft[shaded][:, None]
+    flat = p.img.reshape(-1, 3)
+    # darker, and blue-ish from the skylight, in the shade
+    flat[shaded] *= (1.0 - 0.55 * s) * np.array([1.0 + 0.12, 1.0, 1.0], np.float32) ** s
     for item in p._pending:
         _finish_building(p, *item)
 
-    image = np.clip(p.img, 0, 255).astype(np.uint8)
+    np.maximum(p.img, 0.0, out=p.img)
+    image = cv2.convertScaleAbs(p.img)  # round and saturate to uint8
     return Scene(image=image, gsd=gsd, centre=(float(centre[0]), float(centre[1])),
                  buildings=buildings, labels=p.labels, seed=seed,
                  sun_azimuth=float(sun_az), sun_elevation=float(sun_el))
