@@ -100,8 +100,9 @@ class Mosquitto:
     """One mosquitto process; `stop`/`start` keep the port (for broker-restart tests)."""
 
     def __init__(self, workdir: Path, passwords: dict[str, str] | None = None,
-                 acl: str | None = None, tls: TlsFiles | None = None) -> None:
+                 acl: str | None = None, tls: TlsFiles | None = None, nodelay: bool = True) -> None:
         self.dir = Path(workdir)
+        self.nodelay = nodelay  # Mosquitto's default is false: Nagle adds ~40 ms to small frames
         self.passwords, self.acl, self.tls = passwords, acl, tls
         self.port = free_port()
         self.tls_port = free_port() if tls else None
@@ -111,6 +112,7 @@ class Mosquitto:
 
     def _write_config(self) -> None:
         lines = ["per_listener_settings false", "persistence false", "user root",
+                 f"set_tcp_nodelay {'true' if self.nodelay else 'false'}",
                  f"log_dest file {self.dir / 'mosquitto.log'}", "log_type error",
                  "log_type warning", "log_type notice",
                  f"listener {self.port} 127.0.0.1"]

@@ -38,7 +38,8 @@ class BusConfig:
     keyring: Keyring | None = field(default=None, repr=False)
     scheme: str = "delta"  # "delta" (ours) or "naive" (full map every tick; for comparison)
     summary_k: int = 4  # block size of the downsampled digest
-    digest_period_s: float = 5.0
+    digest_period_s: float = 5.0  # at most this often, when the points changed
+    digest_idle_s: float = 30.0  # at least this often
     stale_timeout_s: float = 5.0
     repair_jitter_s: float = 0.2
     max_payload: int = 70_000
@@ -57,7 +58,7 @@ class BusConfig:
             raise UsageError("bus: summary_k must be 1..64")
         if not 0 < self.port < 65536:
             raise UsageError(f"bus: port {self.port} out of range")
-        for name in ("digest_period_s", "stale_timeout_s", "reconnect_min_s", "reconnect_max_s",
+        for name in ("digest_period_s", "digest_idle_s", "stale_timeout_s", "reconnect_min_s", "reconnect_max_s",
                      "connect_timeout_s", "max_skew_s"):
             if not getattr(self, name) > 0:
                 raise UsageError(f"bus: {name} must be > 0")

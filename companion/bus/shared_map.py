@@ -112,6 +112,8 @@ class SharedMap:
         self.version = 0  # bumped on every change, local or merged
         self._out_found: dict[Cell, PointInfo] = {}
         self._out_visited: dict[Cell, VisitInfo] = {}
+        self.points_version = 0
+        self._digest_cache: dict[int, tuple[int, dict[int, tuple[int, int, int]]]] = {}
 
     # ---- checks -------------------------------------------------------------------
     def in_grid(self, cell: Cell | None) -> bool:
@@ -175,6 +177,7 @@ class SharedMap:
             return False
         self.found[cell] = info
         self.version += 1
+        self.points_version += 1
         return True
 
     def merge_visit(self, cell: Cell, info: VisitInfo) -> bool:
@@ -184,6 +187,7 @@ class SharedMap:
             return False
         self.visited[cell] = info
         self.version += 1
+        self.points_version += 1
         return True
 
     def merge_map(self, other: SharedMap) -> bool:
@@ -288,8 +292,11 @@ class SharedMap:
         """Per non-empty k x k block: (points found, points visited, 32-bit content hash).
 
         The hash covers every field of every entry (as the codec carries it), so two
-        blocks with equal digests hold equal entries.
+        blocks with equal digests hold equal entries. Cached until the map changes.
         """
+        cached = self._digest_cache.get(k)
+        if cached is not None and cached[0] == self.points_version:
+            return cached[1]
         parts: dict[int, list[bytes]] = {}
         counts: dict[int, list[int]] = {}
         for cell, p in sorted(self.found.items()):
@@ -307,6 +314,7 @@ class SharedMap:
         for b, chunks in parts.items():
             h = hashlib.blake2b(b"\0".join(chunks), digest_size=4).digest()
             out[b] = (counts[b][0], counts[b][1], int.from_bytes(h, "little"))
+        self._digest_cache[k] = (self.points_version, out)
         return out
 
     def block_entries(self, k: int, blocks: set[int]

@@ -8,8 +8,9 @@ Precise near, coarse far, deltas instead of maps (scheme "delta"):
 
 * each tick: the drone's own cell and target (STATE, ~46 bytes), plus the entries it
   added since the last tick (EVENTS), if any;
-* every ``digest_period_s``: a DIGEST, one (found, visited, hash) triple per non-empty
-  k x k block. It is the downsampled global map (``SharedMap.summary``), retained by the
+* every ``digest_period_s`` if the drone's points changed since its last digest, and
+  every ``digest_idle_s`` regardless: a DIGEST, one (found, visited, hash) triple per
+  non-empty k x k block. It is the downsampled global map (``SharedMap.summary``), retained by the
   broker so a late joiner sees the coarse picture at once, and the anti-entropy check:
   a peer whose blocks differ answers with a REPAIR of just those blocks (full
   resolution), after a random delay, and stays quiet if somebody else's repair already
@@ -154,6 +155,7 @@ class Replicator:
         self._pending = _Pending()
         self._last_digest = -math.inf
         self._last_state = -math.inf
+        self._digest_version = -1
         self._now = 0.0
         self.peer_summaries: dict[str, Digest] = {}
         self.on_merge: Callable[[Inbound], None] | None = None
@@ -199,6 +201,7 @@ class Replicator:
         """Own DIGEST (request=True: peers, please send yours)."""
         if now is not None:
             self._last_digest = now
+        self._digest_version = self.smap.points_version
         self._pending.digest_due = None
         return self._out(Kind.DIGEST, Digest(self.k, self.smap.block_digest(self.k), request))
 
@@ -254,7 +257,9 @@ class Replicator:
         if (self.me in self.smap.agents
                 and now - self._last_state >= self.cfg.stale_timeout_s / 2.5):
             out.append(self.state())
-        if now - self._last_digest >= self.cfg.digest_period_s:
+        since = now - self._last_digest
+        if since >= self.cfg.digest_period_s and (
+                self.smap.points_version != self._digest_version or since >= self.cfg.digest_idle_s):
             self._pending.digest_due = now
         due = {b for b, t in self._pending.repair.items() if t <= now}
         if due:

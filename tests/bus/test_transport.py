@@ -134,8 +134,9 @@ async def test_last_will_marks_peer_stale_and_releases_target(make_cfg, until):
         await buses["d3"].publish_state((4, 4), target=(8, 8))
         await until(lambda: maps["d1"].claimed_targets().get("d3") == (8, 8), 5, "claim seen")
         # kill d3's socket without a goodbye: the broker publishes its will
-        buses["d3"]._closing = True
-        buses["d3"]._client._client.socket().close()
+        import socket
+        buses["d3"]._closing = True  # and do not come back
+        buses["d3"]._client._client.socket().shutdown(socket.SHUT_RDWR)
         await until(lambda: "d3" not in maps["d1"].claimed_targets(), 10, "target released")
         assert "d3" in maps["d1"].stale_ids
     finally:
