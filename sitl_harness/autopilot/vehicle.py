@@ -23,35 +23,36 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl_harness.autopilot import telemetry
 from sitl_harness.autopilot.battery import Battery
+from sitl_harness.autopilot.commands import (
+    MAX_RANGE_M,
+    MAX_REL_ALT_M,
+    MIN_REL_ALT_M,
+    CommandHandlers,
+    finite,
+)
 from sitl_harness.autopilot.faults import Faults
 from sitl_harness.autopilot.kinematics import GRAVITY, Limits, LocalFrame, PointMass
 from sitl_harness.autopilot.link import Counters, Link, Peer
 from sitl_harness.autopilot.mission import GLOBAL_FRAMES, MissionItem, MissionProtocol
+from sitl_harness.autopilot.modes import (
+    ARMABLE_MODES,
+    AUTO,
+    FLOWN_MODES,
+    GUIDED,
+    GUIDED_FLAG_MODES,
+    LAND,
+    MODE_NAMES,
+    POSITION_MODES,
+    RTL,
+    STABILIZE,
+)
 from sitl_harness.autopilot.params import Params
 
 M = mavlink
 log = logging.getLogger("sitl_harness.autopilot")
 
-# ArduCopter custom modes (the HEARTBEAT custom_mode field)
-COPTER_MODES: dict[str, int] = {
-    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
-    "CIRCLE": 7, "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15, "POSHOLD": 16,
-    "BRAKE": 17, "THROW": 18, "AVOID_ADSB": 19, "GUIDED_NOGPS": 20, "SMART_RTL": 21,
-}
-MODE_NAMES: dict[int, str] = {v: k for k, v in COPTER_MODES.items()}
-STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = (
-    COPTER_MODES[m] for m in ("STABILIZE", "ALT_HOLD", "AUTO", "GUIDED", "LOITER", "RTL", "LAND", "POSHOLD", "BRAKE"))
-FLOWN_MODES = {STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE}  # others: set-mode FAILED
-POSITION_MODES = {AUTO, GUIDED, LOITER, RTL, POSHOLD, BRAKE}  # need a position estimate (GPS)
-ARMABLE_MODES = {STABILIZE, ALT_HOLD, GUIDED, LOITER, POSHOLD}  # ArduCopter: not AUTO, RTL, LAND, BRAKE
-GUIDED_FLAG_MODES = {AUTO, GUIDED, LOITER, RTL, POSHOLD, BRAKE}
-
-FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that skips checks
 EKF_FAILSAFE_S = 1.0  # GPS lost this long while flying in a position mode -> LAND
 GUIDED_VELOCITY_TIMEOUT_S = 3.0
-MIN_REL_ALT_M = -10.0  # targets outside these are rejected as absurd
-MAX_REL_ALT_M = 5000.0
-MAX_RANGE_M = 100_000.0  # targets this far from home are rejected (the flat-earth frame is local)
 LAND_SLOW_BELOW_M = 10.0
 SUBSTEP_S = 0.05
 REACHED_ALT_M = 0.1
@@ -82,35 +83,7 @@ class VehicleState:
     sim_time: float
 
 
-@dataclass
-class _Cmd:
-    """A COMMAND_LONG or COMMAND_INT, normalised (lat/lon in degrees, frame for z)."""
-
-    command: int
-    p1: float
-    p2: float
-    p3: float
-    p4: float
-    lat: float
-    lon: float
-    z: float
-    frame: int
-
-    @classmethod
-    def from_msg(cls, msg: mavlink.MAVLink_message) -> _Cmd:
-        if msg.get_type() == "COMMAND_INT":
-            return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
-                       msg.x * 1e-7, msg.y * 1e-7, msg.z, msg.frame)
-        # COMMAND_LONG: params 5-7 are lat, lon (degrees) and an altitude relative to home
-        return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
-                   msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL_RELATIVE_ALT)
-
-
-def _finite(*xs: float) -> bool:
-    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
-
-
-class MockVehicle:
+class MockVehicle(CommandHandlers):
     """A simulated ArduCopter with its own system id and MAVLink endpoint."""
 
     def __init__(
@@ -127,7 +100,7 @@ class MockVehicle:
         seed: int = 0,
     ) -> None:
         lat, lon, alt = home
-        if not (_finite(lat, lon, alt) and -90 <= lat <= 90 and -180 <= lon <= 180):
+        if not (finite(lat, lon, alt) and -90 <= lat <= 90 and -180 <= lon <= 180):
             raise ValueError(f"bad home position {home!r}")
         self.sysid = sysid
         self.home: tuple[float, float, float] = (float(lat), float(lon), float(alt))
@@ -342,162 +315,6 @@ class MockVehicle:
             self.battery.capacity_mah = self.params[name]
         return True
 
-    # ------------------------------------------------------------------ commands
-    def _command(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
-        cmd = _Cmd.from_msg(msg)
-        handler = self._COMMANDS.get(cmd.command)
-        if handler is None:
-            log.debug("unsupported command", extra={"sysid": self.sysid, "command": cmd.command})
-            self.counters.unsupported_commands += 1
-            self._ack(cmd.command, M.MAV_RESULT_UNSUPPORTED, msg, peer)
-            return
-        result, after = handler(self, cmd)
-        self._ack(cmd.command, result, msg, peer)
-        if after is not None:  # a message that follows the ACK (REQUEST_MESSAGE and friends)
-            self._send(after, peer)
-
-    def _cmd_arm(self, cmd: _Cmd) -> tuple[int, None]:
-        force = int(cmd.p2) == FORCE_MAGIC if _finite(cmd.p2) else False
-        if cmd.p1 == 1.0:
-            ok, reason = self.arm(force)
-            if not ok:
-                self.text(M.MAV_SEVERITY_CRITICAL, f"PreArm: {reason}")
-            return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED), None
-        if cmd.p1 == 0.0:
-            if self.armed and not self.landed and not force:
-                return M.MAV_RESULT_FAILED, None
-            self.disarm("GCS")
-            return M.MAV_RESULT_ACCEPTED, None
-        self.counters.invalid_values += 1
-        return M.MAV_RESULT_DENIED, None
-
-    def _cmd_set_mode(self, cmd: _Cmd) -> tuple[int, None]:
-        if not _finite(cmd.p1, cmd.p2):
-            self.counters.invalid_values += 1
-            return M.MAV_RESULT_DENIED, None
-        if not int(cmd.p1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return M.MAV_RESULT_UNSUPPORTED, None
-        return (M.MAV_RESULT_ACCEPTED if self.set_mode(int(cmd.p2)) else M.MAV_RESULT_FAILED), None
-
-    def _cmd_takeoff(self, cmd: _Cmd) -> tuple[int, None]:
-        alt = cmd.z
-        if cmd.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
-            alt = alt - self.home[2]
-        if not _finite(alt) or not 0.0 < alt <= MAX_REL_ALT_M:
-            self.counters.invalid_values += 1
-            return M.MAV_RESULT_FAILED, None
-        if self.mode != GUIDED or not self.armed or not self.landed:
-            return M.MAV_RESULT_FAILED, None
-        self.takeoff(alt)
-        return M.MAV_RESULT_ACCEPTED, None
-
-    def _cmd_rtl(self, cmd: _Cmd) -> tuple[int, None]:
-        return (M.MAV_RESULT_ACCEPTED if self.set_mode(RTL) else M.MAV_RESULT_FAILED), None
-
-    def _cmd_land(self, cmd: _Cmd) -> tuple[int, None]:
-        return (M.MAV_RESULT_ACCEPTED if self.set_mode(LAND) else M.MAV_RESULT_FAILED), None
-
-    def _cmd_reposition(self, cmd: _Cmd) -> tuple[int, None]:
-        alt_frame = cmd.frame
-        z = cmd.z
-        if not _finite(z):  # NaN altitude: keep the current one
-            z, alt_frame = self.alt_rel(), M.MAV_FRAME_GLOBAL_RELATIVE_ALT
-        target = self.target_from_global(cmd.lat, cmd.lon, z, alt_frame)
-        if target is None:
-            self.counters.invalid_values += 1
-            return M.MAV_RESULT_FAILED, None
-        change_mode = _finite(cmd.p2) and int(cmd.p2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
-        if self.mode != GUIDED and not change_mode:
-            return M.MAV_RESULT_DENIED, None
-        if not self.armed or self.landed:
-            return M.MAV_RESULT_FAILED, None
-        if self.mode != GUIDED and not self.set_mode(GUIDED):
-            return M.MAV_RESULT_FAILED, None
-        if _finite(cmd.p1) and cmd.p1 > 0:
-            self._speed_xy = min(cmd.p1, 50.0)
-        self._guided_target, self._guided_vel, self._takeoff_alt = target, None, None
-        return M.MAV_RESULT_ACCEPTED, None
-
-    def _cmd_change_speed(self, cmd: _Cmd) -> tuple[int, None]:
-        kind, speed = cmd.p1, cmd.p2
-        if not _finite(kind, speed) or speed > 50.0 or int(kind) not in (0, 1, 2, 3):
-            self.counters.invalid_values += 1
-            return M.MAV_RESULT_FAILED, None
-        if speed > 0:
-            if int(kind) in (0, 1):
-                self._speed_xy = speed
-            elif int(kind) == 2:
-                self._speed_up = speed
-            else:
-                self._speed_down = speed
-        return M.MAV_RESULT_ACCEPTED, None
-
-    def _cmd_set_message_interval(self, cmd: _Cmd) -> tuple[int, None]:
-        if not _finite(cmd.p1, cmd.p2) or int(cmd.p1) not in telemetry.BUILDERS:
-            return M.MAV_RESULT_FAILED, None
-        msg_id, us = int(cmd.p1), cmd.p2
-        if us < 0:
-            self.streams.set_interval(msg_id, None)
-        elif us == 0:
-            self.streams.set_interval(msg_id, telemetry.DEFAULT_INTERVAL_S.get(msg_id, 1.0 / telemetry.DEFAULT_RATE_HZ))
-        else:
-            self.streams.set_interval(msg_id, us * 1e-6)
-        return M.MAV_RESULT_ACCEPTED, None
-
-    def _cmd_get_message_interval(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
-        if not _finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
-            return M.MAV_RESULT_FAILED, None
-        msg_id = int(cmd.p1)
-        return M.MAV_RESULT_ACCEPTED, self.mav.message_interval_encode(msg_id, self.streams.interval_us(msg_id))
-
-    def _cmd_request_message(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
-        if not _finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
-            return M.MAV_RESULT_FAILED, None
-        return M.MAV_RESULT_ACCEPTED, telemetry.BUILDERS[int(cmd.p1)](self)
-
-    def _cmd_capabilities(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
-        return M.MAV_RESULT_ACCEPTED, telemetry.autopilot_version(self)
-
-    def _cmd_set_current(self, cmd: _Cmd) -> tuple[int, None]:
-        ok = _finite(cmd.p1) and self.mission.set_current(int(cmd.p1))
-        return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED), None
-
-    def _cmd_mission_start(self, cmd: _Cmd) -> tuple[int, None]:
-        if not self.armed or not self.set_mode(AUTO):
-            return M.MAV_RESULT_FAILED, None
-        if _finite(cmd.p1) and cmd.p1 >= 1:
-            self.mission.set_current(int(cmd.p1))
-        return M.MAV_RESULT_ACCEPTED, None
-
-    def _cmd_set_home(self, cmd: _Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
-        if cmd.p1 == 1.0:
-            lat, lon = self.latlon()
-            self.home = (lat, lon, self.alt_amsl())
-        else:
-            if not (_finite(cmd.lat, cmd.lon, cmd.z) and -90 <= cmd.lat <= 90 and -180 <= cmd.lon <= 180
-                    and abs(cmd.z) <= 20000 and math.hypot(*self.frame.to_ne(cmd.lat, cmd.lon)) <= MAX_RANGE_M):
-                self.counters.invalid_values += 1
-                return M.MAV_RESULT_FAILED, None
-            self.home = (cmd.lat, cmd.lon, cmd.z)  # DO_SET_HOME's altitude is AMSL
-        return M.MAV_RESULT_ACCEPTED, telemetry.home_position(self)
-
-    _COMMANDS: dict[int, Callable[[MockVehicle, _Cmd], tuple[int, mavlink.MAVLink_message | None]]] = {
-        M.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
-        M.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
-        M.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
-        M.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
-        M.MAV_CMD_NAV_LAND: _cmd_land,
-        M.MAV_CMD_DO_REPOSITION: _cmd_reposition,
-        M.MAV_CMD_DO_CHANGE_SPEED: _cmd_change_speed,
-        M.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_message_interval,
-        M.MAV_CMD_GET_MESSAGE_INTERVAL: _cmd_get_message_interval,
-        M.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
-        M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_capabilities,
-        M.MAV_CMD_DO_SET_MISSION_CURRENT: _cmd_set_current,
-        M.MAV_CMD_MISSION_START: _cmd_mission_start,
-        M.MAV_CMD_DO_SET_HOME: _cmd_set_home,
-    }
-
     # ------------------------------------------------------------------ actions
     def arm(self, force: bool = False) -> tuple[bool, str]:
         """Arm after ArduCopter-like pre-arm checks; (ok, reason)."""
@@ -578,7 +395,7 @@ class MockVehicle:
 
     def target_from_global(self, lat: float, lon: float, alt: float, frame: int) -> tuple[float, float, float] | None:
         """A global target -> local NED, or None if it is out of range or in an unknown frame."""
-        if not _finite(lat, lon, alt) or not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        if not finite(lat, lon, alt) or not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
             return None
         if frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
             alt_rel = alt - self.home[2]
@@ -603,7 +420,7 @@ class MockVehicle:
                 self.counters.invalid_values += 1
                 return
         elif use_vel:
-            if not _finite(msg.vx, msg.vy, msg.vz) or math.hypot(msg.vx, msg.vy, msg.vz) > 50.0:
+            if not finite(msg.vx, msg.vy, msg.vz) or math.hypot(msg.vx, msg.vy, msg.vz) > 50.0:
                 self.counters.invalid_values += 1
                 return
         else:
