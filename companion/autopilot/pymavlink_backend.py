@@ -131,11 +131,14 @@ class PymavlinkAutopilot:
             try:
                 await self.commander.long(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz,
                                           timeout=0.5, retries=1)
-            except (AutopilotError, TimeoutError) as exc:
-                log.info("SET_MESSAGE_INTERVAL refused", extra={"msg_id": msg_id, "error": str(exc)})
-                fallback = True
+            except AutopilotError as exc:
+                log.info("SET_MESSAGE_INTERVAL refused; using REQUEST_DATA_STREAM too",
+                         extra={"msg_id": msg_id, "error": str(exc)})
                 if not self.link_ok:
                     return
+                fallback = True
+                if isinstance(exc, CommandTimeout) or getattr(exc, "result", None) == 3:
+                    break  # unanswered or UNSUPPORTED: the command itself is not there
         if fallback:
             for stream, hz in DATA_STREAMS:
                 self.link.send("request_data_stream", self.link.target_system,

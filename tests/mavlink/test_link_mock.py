@@ -14,6 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.autopilot import (
+    Autopilot,
     CommandTimeout,
     LinkLost,
     MissionItem,
@@ -65,6 +66,7 @@ async def test_arm_takeoff_gotos_rtl(swarm, kind):
     try:
         await ready(ap)
         t = ap.telemetry
+        assert isinstance(ap, Autopilot)
         assert ap.sysid == swarm.vehicles[0].sysid and t.mode != "UNKNOWN"
         assert t.home[0] == pytest.approx(HOME[0], abs=1e-6) and t.home[2] == pytest.approx(HOME[2], abs=0.1)
         await take_off(ap, 10.0)
@@ -209,6 +211,7 @@ async def test_signing_off_accepts_unsigned(swarm):
 async def test_mavsdk_backend_same_interface(swarm):
     ap = await connect(swarm.endpoint(0), backend="mavsdk", connect_timeout=10.0)
     try:
+        assert isinstance(ap, Autopilot)
         assert ap.backend == "mavsdk" and ap.sysid == swarm.vehicles[0].sysid
         await ready(ap)
         await take_off(ap, 10.0)
