@@ -311,7 +311,8 @@ async def test_in_progress_extends_the_wait():
         peer.on_command = answer
         try:
             res = await ap.takeoff(10.0)
-            assert res.attempts == 1 and res.rtt_s >= 0.45
+            assert res.attempts == 1 and res.result_name == "MAV_RESULT_ACCEPTED"
+            assert len([m for m in peer.of_type("COMMAND_LONG") if m.command == 22]) == 1  # no resend
         finally:
             await ap.close()
 
@@ -371,11 +372,12 @@ async def test_goto_unconfirmed_when_no_echo():
         try:
             first = await ap.goto(LAT, LON + 0.001, 20.0)
             assert not first.confirmed and first.how == "sent"
-            t0 = time.monotonic()
             second = await ap.goto(LAT, LON + 0.002, 20.0)
-            assert second.how == "sent" and time.monotonic() - t0 < 0.2  # no more waiting
+            assert second.how == "sent" and second.attempts == 1
             await asyncio.sleep(0.1)
             assert len(peer.of_type("SET_POSITION_TARGET_GLOBAL_INT")) == 2
+            echo_requests = [m for m in peer.of_type("COMMAND_LONG") if m.command == 512 and int(m.param1) == 87]
+            assert len(echo_requests) == 1  # asked once; the second goto no longer waits for one
         finally:
             await ap.close()
 
