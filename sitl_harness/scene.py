@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import cv2
@@ -669,8 +669,9 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
         size_m: (east extent, north extent) of the scene in metres.
         gsd: ground sampling distance, metres per pixel.
         centre: (lat, lon) of the scene centre in degrees.
-        n_buildings: how many buildings to place; None picks a town-like density
-            (one per ~1100 m^2). Fewer are placed (with a warning) when they do not fit.
+        n_buildings: how many buildings to place; None aims at a town-like density
+            (one per ~1100 m^2). Fewer are placed when they do not fit (with a warning
+            when ``n_buildings`` was given).
         damaged_fraction: share of buildings that are damaged (rounded to a count).
     """
     w_m, h_m = float(size_m[0]), float(size_m[1])
@@ -714,15 +715,16 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
 
     target = n_buildings if n_buildings is not None else int(w_m * h_m / 1100)
     n_damaged = int(round(target * damaged_fraction))
-    classes = np.array(["damaged"] * n_damaged + ["healthy"] * (target - n_damaged))
-    rng.shuffle(classes)
+    # damaged buildings (they need more room) are placed first, so their count holds
+    # whenever they fit; ids are shuffled afterwards
+    classes = ["damaged"] * n_damaged + ["healthy"] * (target - n_damaged)
     buildings: list[Building] = []
     thetas: list[float] = []
     dist = None
     for _ in range(target * 40):
         if len(buildings) >= target:
             break
-        cls = str(classes[len(buildings)])
+        cls = classes[len(buildings)]
         theta = float(grid_theta + rng.integers(4) * np.pi / 2 + rng.normal(0, 0.03)
                       if rng.random() < 0.75 else rng.uniform(0, np.pi))
         fp, shape = _footprint(rng, np.zeros(2), theta, big=rng.random() < 0.12)
@@ -762,8 +764,11 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
             id=len(buildings) + 1, cls=cls, footprint=fp, centre=tuple(fp.mean(axis=0)),
             height=float(rng.uniform(3.0, 11.0)), shape=shape, roof=roof))
         thetas.append(theta)
-    if len(buildings) < target:
+    if len(buildings) < target and n_buildings is not None:  # the default density is an aim
         log.warning("scene: placed fewer buildings than asked", extra={"asked": target, "placed": len(buildings)})
+    order = rng.permutation(len(buildings))
+    buildings = [replace(buildings[k], id=i + 1) for i, k in enumerate(order)]
+    thetas = [thetas[k] for k in order]
 
     _draw_ground(p)
     _draw_roads(p, roads)

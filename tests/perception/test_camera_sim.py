@@ -163,7 +163,7 @@ def test_exposure_noise_and_jpeg(scene):
     levels = [sim.render(pose).image.mean() for _ in range(150)]
     assert np.std(levels) > 1.0  # exposure drifts and jumps
     fixed = SimCamera(scene, cam, **CLEAN)
-    assert np.std([fixed.render(pose).image.mean() for _ in range(5)]) == 0.0
+    assert len({float(fixed.render(pose).image.mean()) for _ in range(5)}) == 1
     clean = fixed.render(pose).image.astype(float)
     noisy = SimCamera(scene, cam, **dict(CLEAN, noise=True)).render(pose).image.astype(float)
     assert 1.0 < np.abs(noisy - clean).mean() < 12.0
