@@ -53,6 +53,9 @@ ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
     (78, 110, 140),   # brown
 )
 
+#: Bumped whenever the same seed draws a different scene (recorded in sequence metadata).
+GENERATOR_VERSION = 4
+
 DEFAULT_CENTRE = (37.1700, 37.0300)  # somewhere plausible for earthquake damage
 _SHIFT = 3                            # cv2 fixed-point bits: sub-pixel polygon drawing
 _ONE = 1 << _SHIFT

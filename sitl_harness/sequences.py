@@ -40,7 +40,7 @@ import numpy as np
 from companion.errors import UsageError
 from geo import Pose
 from sitl_harness.camera import Frame, GtBox, SimCamera, camera_size, default_camera
-from sitl_harness.scene import Scene, generate_scene
+from sitl_harness.scene import GENERATOR_VERSION, Scene, generate_scene
 
 log = logging.getLogger(__name__)
 
@@ -246,7 +246,7 @@ def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
     w, h = camera_size(camera)
     meta = {"mode": mode, "fps": fps, "altitude": altitude, "speed": speed, "yaw_rate": yaw_rate,
             "leg_m": list(leg_m), "free_yaw": free_yaw, "attitude_noise": attitude_noise, "drop_prob": drop_prob,
-            "scene_seed": scene.seed}
+            "scene_seed": scene.seed, "generator_version": GENERATOR_VERSION}
     return Sequence(name=f"SYN-{seed:04d}-{mode}", frames=frames, fps=fps, width=w, height=h,
                     scene=scene, camera=camera, seed=seed, meta=meta)
 
