@@ -54,7 +54,7 @@ ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
 )
 
 #: Bumped whenever the same seed draws a different scene (recorded in sequence metadata).
-GENERATOR_VERSION = 4
+GENERATOR_VERSION = 5
 
 DEFAULT_CENTRE = (37.1700, 37.0300)  # somewhere plausible for earthquake damage
 _SHIFT = 3                            # cv2 fixed-point bits: sub-pixel polygon drawing
@@ -522,11 +522,48 @@ def _blob(rng: np.random.Generator, centre: np.ndarray, radius: float, k: int = 
     return centre + np.stack([np.cos(ang) * rad, np.sin(ang) * rad], axis=1)
 
 
+def _draw_yard(p: _Painter, b: Building, theta: float) -> None:
+    """A paved or gravel yard along one side of the building, with pallets, bins, a car."""
+    rng, g = p.rng, p.gsd
+    loc = (b.footprint - np.array(b.centre)) @ _rot(-theta).T
+    (u0, v0), (u1, v1) = loc.min(axis=0), loc.max(axis=0)
+    depth = rng.uniform(2.0, 3.8)
+    side = rng.integers(4)
+    box = {0: (u0, v1, u1, v1 + depth), 1: (u0, v0 - depth, u1, v0),
+           2: (u1, v0, u1 + depth, v1), 3: (u0 - depth, v0, u0, v1)}[int(side)]
+    ua, va, ub, vb = box
+
+    def to_local(pts):
+        return np.asarray(pts, float) @ _rot(theta).T + np.array(b.centre)
+
+    yard = to_local([[ua, va], [ub, va], [ub, vb], [ua, vb]])
+    roi = p.roi(yard, 0.5)
+    m = p.mask([p.poly(yard)], roi)
+    hh, ww = m.shape
+    gravel = rng.random() < 0.5
+    colour = (150, 158, 164) if gravel else (128, 128, 126)
+    tex = _noise(rng, (hh, ww), (0.2 if gravel else 1.5) / g, 2) * (0.25 if gravel else 0.08)
+    p.blend(roi, m, np.array(colour) * rng.uniform(0.85, 1.1), 0.95, tex)
+    for _ in range(rng.integers(0, 5)):
+        kind = rng.integers(3)
+        size = {0: (1.2, 1.0), 1: (0.6, 0.6), 2: (4.4, 1.8)}[int(kind)]
+        if size[0] > ub - ua or size[1] > vb - va:
+            continue
+        cu = rng.uniform(ua + size[0] / 2, ub - size[0] / 2)
+        cv = rng.uniform(va + size[1] / 2, vb - size[1] / 2)
+        obj = to_local([[cu - size[0] / 2, cv - size[1] / 2], [cu + size[0] / 2, cv - size[1] / 2],
+                        [cu + size[0] / 2, cv + size[1] / 2], [cu - size[0] / 2, cv + size[1] / 2]])
+        col = {0: (60, 100, 140), 1: (60, 90, 50), 2: (200, 200, 205)}[int(kind)]
+        p.blend(roi, p.mask([p.poly(obj)], roi), np.array(col) * rng.uniform(0.6, 1.2))
+
+
 def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
                    shadow_dir: np.ndarray, tan_elev: float, sun_dir: np.ndarray) -> None:
     rng = p.rng
     damaged = b.cls == "damaged"
     centre = np.array(b.centre)
+    if rng.random() < 0.35:  # as likely for either class: clutter is not a damage cue
+        _draw_yard(p, b, theta)
     outline = _ragged(rng, b.footprint, 0.8, 0.45) if damaged else b.footprint
     height = b.height * (rng.uniform(0.35, 0.8) if damaged else 1.0)
     # cast shadow (accumulated; applied to the ground before the roofs are drawn)
