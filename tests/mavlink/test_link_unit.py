@@ -15,6 +15,8 @@ import threading
 import time
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.autopilot import (
@@ -550,3 +552,29 @@ async def test_tlog_records_both_directions(tmp_path):
         seen.add((msg.get_srcComponent(), msg.get_type()))
     assert (191, "HEARTBEAT") in seen and (191, "COMMAND_LONG") in seen
     assert (1, "HEARTBEAT") in seen and (1, "COMMAND_ACK") in seen and (1, "GLOBAL_POSITION_INT") in seen
+
+
+@given(lat=st.integers(-2**31, 2**31 - 1), lon=st.integers(-2**31, 2**31 - 1),
+       alt=st.integers(-2**31, 2**31 - 1),
+       att=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=3, max_size=3),
+       custom_mode=st.integers(0, 2**32 - 1), base_mode=st.integers(0, 255))
+@settings(max_examples=200, deadline=None)
+def test_tracker_keeps_sane_values_for_any_field_values(lat, lon, alt, att, custom_mode, base_mode):
+    from companion.autopilot.telemetry import TelemetryTracker
+
+    tracker = TelemetryTracker(flavours.ARDUPILOT)
+    mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    msgs = [mavlink.MAVLink_global_position_int_message(0, lat, lon, alt, alt, 0, 0, 0, 0),
+            mavlink.MAVLink_attitude_message(0, *att, 0, 0, 0),
+            mavlink.MAVLink_heartbeat_message(2, 3, base_mode, custom_mode, 4, 3),
+            mavlink.MAVLink_home_position_message(lat, lon, alt, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)]
+    rx = mavlink.MAVLink(None)
+    for m in msgs:  # through the wire format, as the link sees them
+        (decoded,) = rx.parse_buffer(m.pack(mav))
+        tracker.apply(decoded, 1.0)
+    t = tracker.current
+    assert math.isnan(t.lat) or (abs(t.lat) <= 90 and abs(t.lon) <= 180)
+    assert all(math.isnan(a) or math.isfinite(a) for a in (t.roll, t.pitch, t.yaw))
+    assert not (math.isnan(t.roll) ^ math.isnan(t.yaw))  # attitude is all-or-nothing
+    assert t.home is None or abs(t.home[0]) <= 90
+    assert isinstance(t.mode, str) and t.armed == bool(base_mode & 128)
