@@ -92,6 +92,7 @@ class OperatorClient(Connection):
             self.online[head.sender] = head.kind == Kind.BIRTH
 
     async def _command(self, cmd: Command) -> None:
+        self.ensure_started()
         if not await self.wait_connected(self.cfg.connect_timeout_s):
             raise MissionError(f"cannot reach the broker at {self.cfg.host}:{self.cfg.port}"
                                f" ({self.last_error or 'timeout'})")
@@ -114,6 +115,7 @@ class OperatorClient(Connection):
 
     async def status(self) -> AsyncIterator[StatusReport]:
         """Status reports as they arrive (retained ones first), until the client closes."""
+        self.ensure_started()
         while True:
             yield await self._reports.get()
 

@@ -69,9 +69,14 @@ class Connection:
 
     # ---- lifecycle ----------------------------------------------------------------------
     async def __aenter__(self) -> Connection:
-        self._closing = False
-        self._task = asyncio.create_task(self._supervise(), name=f"bus-{self.client_id}")
+        self.ensure_started()
         return self
+
+    def ensure_started(self) -> None:
+        """Start the connection supervisor if it is not running (``async with`` does this)."""
+        if self._task is None:
+            self._closing = False
+            self._task = asyncio.create_task(self._supervise(), name=f"bus-{self.client_id}")
 
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
@@ -237,11 +242,18 @@ class PeerBus(Connection):
 
     async def background(self) -> None:
         period = min(0.05, self.cfg.repair_jitter_s / 4 or 0.05)
+        next_stale_check = 0.0
         while True:
             await asyncio.sleep(period)
-            outs = self.replicator.poll(time.time())
+            now = time.time()
+            outs = self.replicator.poll(now)
             if outs:
                 await self.publish(outs)
+            if now >= next_stale_check:  # release the targets of peers gone silent
+                next_stale_check = now + 1.0
+                before = set(self.smap.stale_ids)
+                for peer in self.smap.stale(now, self.cfg.stale_timeout_s) - before:
+                    log.info("peer stale", extra={"drone": self.drone_id, "peer": peer})
 
     async def goodbye(self) -> None:
         await self.publish([self.replicator.will()])

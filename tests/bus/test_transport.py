@@ -144,14 +144,16 @@ async def test_last_will_marks_peer_stale_and_releases_target(make_cfg, until):
 
 
 async def test_silent_peer_goes_stale_by_timeout(make_cfg, until):
-    import time
-    cfg, maps, buses = await start_swarm(make_cfg)
+    cfg, maps, buses = await start_swarm(make_cfg, stale_timeout_s=1.0)
     try:
         await buses["d2"].publish_state((2, 2), target=(3, 3))
         await until(lambda: "d2" in maps["d1"].claimed_targets(), 5, "claim")
-        await buses["d2"].close()  # stops its heartbeats (and says goodbye)
-        assert "d2" in maps["d1"].stale(time.time() + cfg.stale_timeout_s + 1, cfg.stale_timeout_s)
+        # d2 falls silent: no goodbye, and a clean MQTT disconnect, so no last will either
+        buses["d2"]._closing = True
+        buses["d2"]._task.cancel()
+        await until(lambda: "d2" in maps["d1"].stale_ids, 5, "stale by timeout")
         assert "d2" not in maps["d1"].claimed_targets()
+        assert "d3" not in maps["d1"].stale_ids  # the live peer keeps heart-beating
     finally:
         await stop_swarm(buses)
 
