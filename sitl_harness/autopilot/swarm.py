@@ -86,6 +86,7 @@ class MockSwarm:
         self._selector = selectors.DefaultSelector()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._closed = False
         self.vehicles: list[MockVehicle] = []
         try:
             for i in range(count):
@@ -110,6 +111,8 @@ class MockSwarm:
 
     def start(self) -> MockSwarm:
         """Start the background thread (idempotent); returns self."""
+        if self._closed:
+            raise RuntimeError("this MockSwarm was stopped; make a new one")
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="mock-autopilots", daemon=True)
@@ -210,6 +213,7 @@ class MockSwarm:
 
     def _close_all(self) -> None:
         with self._lock:
+            self._closed = True
             for v in self.vehicles:
                 v.link.close()
             try:
