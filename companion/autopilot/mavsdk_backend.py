@@ -244,7 +244,7 @@ class MavsdkAutopilot:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
         with contextlib.suppress(Exception):
-            self.direct._plugin.destroy()
+            self.direct.destroy()
         self._mavsdk.destroy()
 
     # ------------------------------------------------------------------- state
