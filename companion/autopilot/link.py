@@ -419,6 +419,8 @@ class MavlinkLink:
                 return
             except OSError as exc:
                 log.debug("heartbeat send failed", extra={"error": repr(exc)})
+            except Exception:  # keep beating: a silent companion would look dead to the vehicle
+                log.exception("heartbeat send failed")
             await asyncio.sleep(self.heartbeat_period)
 
     async def _watch_loop(self) -> None:
