@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     scene = generate_scene(args.seed, size_m=pair(args.scene_size, "--scene-size"))
     sim = SimCamera(scene, default_camera(), seed=args.seed + 1)
     preset = MODES[args.mode]
-    flight = fly(np.random.default_rng([args.seed, 2]), 1e9, flight_box(scene, sim, args.altitude),
+    flight = fly(np.random.default_rng([args.seed, 2]), None, flight_box(scene, sim, args.altitude),
                  args.altitude, args.speed, preset["yaw_rate"], preset["leg_m"], math.radians(1.5),
                  free_yaw=preset["free_yaw"])
     t0 = time.monotonic()

@@ -106,11 +106,12 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float], altitude: float,
+def fly(rng: np.random.Generator, duration: float | None, half_box: tuple[float, float], altitude: float,
         speed: float, yaw_rate: float, leg_m: tuple[float, float], attitude_noise: float,
         free_yaw: bool = False, dt: float = 0.02,
         max_bank: float = math.radians(25)) -> Iterator[FlightState]:
-    """Simulate a multirotor flight at ``dt`` steps; yields the state every step.
+    """Simulate a multirotor flight at ``dt`` steps; yields the state every step, for
+    ``duration`` seconds or, with None, for ever.
 
     Waypoints are drawn inside ``[-half_box, half_box]`` (east, north) ``leg_m`` apart (as far
     as the box allows). The course turns towards the next waypoint no faster than a
@@ -137,7 +138,8 @@ def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float]
     alpha = math.exp(-dt / 0.8)  # attitude noise correlation time 0.8 s
     s_noise = math.sqrt(1 - alpha**2) * attitude_noise
     v, t = speed, 0.0
-    while t <= duration + dt:
+    step = 0
+    while duration is None or t <= duration + dt / 2:
         to_wp = wp - pos
         if float(np.linalg.norm(to_wp)) < max(1.0, 2 * speed * dt):
             wp = next_waypoint(pos)
@@ -163,7 +165,8 @@ def fly(rng: np.random.Generator, duration: float, half_box: tuple[float, float]
         ve, vn = v * d[0], v * d[1]
         yield FlightState(t, float(pos[0]), float(pos[1]), altitude, roll, pitch, yaw, vn, ve, omega)
         pos = pos + np.array([ve, vn]) * dt
-        t += dt
+        step += 1
+        t = step * dt  # no drift from summing dt
 
 
 def flight_box(scene: Scene, sim: SimCamera, altitude: float) -> tuple[float, float]:
@@ -180,19 +183,20 @@ def iter_frames(scene: Scene, sim: SimCamera, n_frames: int, fps: float, rng: np
                 attitude_noise: float, free_yaw: bool = False) -> Iterator[Frame]:
     """Render ``n_frames`` frames at ``fps`` along a simulated flight over ``scene``."""
     half_box = flight_box(scene, sim, altitude)
-    duration = (n_frames - 1) / fps
-    states = fly(rng, duration, half_box, altitude, speed, yaw_rate, leg_m, attitude_noise,
-                 free_yaw=free_yaw, dt=min(0.02, 0.25 / fps))
-    k = 0
-    for st in states:
+    # the flight is simulated at ~50 Hz, in whole steps per frame: a frame is exactly on a
+    # step (and 2 frames/s sees every fifth frame of the same flight at 10 frames/s)
+    per_frame = max(1, math.ceil(1.0 / fps / 0.02))
+    states = fly(rng, None, half_box, altitude, speed, yaw_rate, leg_m, attitude_noise,
+                 free_yaw=free_yaw, dt=1.0 / fps / per_frame)
+    for i, st in enumerate(states):
+        k, r = divmod(i, per_frame)
         if k >= n_frames:
             return
-        if st.t + 1e-9 < k / fps:
+        if r:
             continue
         lat, lon = scene.to_latlon(st.east, st.north)
         pose = Pose(float(lat), float(lon), st.height, st.roll, st.pitch, st.yaw)
         yield sim.render(pose, velocity=(st.vn, st.ve, 0.0), yaw_rate=st.yaw_rate, stamp=k / fps)
-        k += 1
 
 
 def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
@@ -298,7 +302,7 @@ def write_mot(seq: Sequence, root: str | Path, jpeg_quality: int = 90) -> Path:
     return out
 
 
-def read_mot(path: str | Path, load_images: bool = True) -> Sequence:
+def read_mot(path: str | Path) -> Sequence:
     """Read a MOT-challenge directory (as written by ``write_mot``) back into a Sequence.
 
     Frames whose image file is missing come back as dropped (``image`` None). Poses are
@@ -345,7 +349,9 @@ def read_mot(path: str | Path, load_images: bool = True) -> Sequence:
         img_path = path / im_dir / f"{k:06d}{ext}"
         image = None
         if img_path.exists():
-            image = cv2.imread(str(img_path), cv2.IMREAD_COLOR) if load_images else np.zeros((0, 0, 3), np.uint8)
+            image = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
+            if image is None:
+                raise UsageError(f"mot: cannot read image {img_path}")
         stamp, pose = poses.get(k, ((k - 1) / fps, None))
         frames.append(Frame(k - 1, image, boxes.get(k, []) if image is not None else [], pose, stamp))
     meta = {}
