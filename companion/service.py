@@ -233,6 +233,8 @@ class Companion:
         if task.cancelled() or task.exception() is None:
             return
         log.error("task failed", extra={"drone": self.me, "task": task.get_name()}, exc_info=task.exception())
+        if task.get_name() == "perception":
+            return  # flying on: the drone still covers the points its peers find
         self.exit_code = 1
         self.stop.set()
 

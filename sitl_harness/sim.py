@@ -316,12 +316,13 @@ class Simulation:
                     await asyncio.sleep(0.5)
                     alive = [d for d, p in self.procs.items() if p.poll() is None]
                     states = {d: self.statuses[d].status.state for d in self.statuses}
-                    if all(states.get(d) in ("landed", "failed") for d in alive) and states:
+                    if not alive:
+                        ok = all(s == "landed" for s in states.values())
+                        reason = "every drone landed" if ok else "every companion exited"
+                        break
+                    if all(states.get(d) in ("landed", "failed") for d in alive):
                         ok = all(states.get(d) == "landed" for d in alive)
                         reason = "every drone landed" if ok else "a drone failed"
-                        break
-                    if not alive:
-                        reason = "every companion exited"
                         break
                 faults.cancel()
                 collect.cancel()
