@@ -319,28 +319,35 @@ class MavsdkAutopilot:
         await self._confirm(lambda t: not t.armed, "disarm")
         return res
 
-    async def set_mode(self, mode: str) -> CommandResult:
-        """DO_SET_MODE through MavlinkDirect (MAVSDK retransmits until the final ack)."""
+    async def command_long(self, command: int, *params: float) -> CommandResult:
+        """Any COMMAND_LONG through MavlinkDirect.send_command (MAVSDK retransmits it and
+        waits for the final COMMAND_ACK, IN_PROGRESS included)."""
         from mavsdk.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
 
-        name = self.flavour.resolve(mode)
-        p1, p2, p3 = self.flavour.set_mode_params(name)
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        if len(p) != 7:
+            raise ValueError("COMMAND_LONG takes at most 7 params")
         self._check()
-        fields = {"target_system": self._sysid, "target_component": 1, "command": MAV_CMD_DO_SET_MODE,
-                  "confirmation": 0, "param1": p1, "param2": p2, "param3": p3, "param4": 0,
-                  "param5": 0, "param6": 0, "param7": 0}
-        cmd = MavlinkMessage("COMMAND_LONG", 0, 0, self._sysid, 1, json.dumps(fields))
+        fields = {"target_system": self._sysid, "target_component": 1, "command": int(command),
+                  "confirmation": 0, **{f"param{i + 1}": v for i, v in enumerate(p)}}
+        what = command_name(command)
         sent = time.monotonic()
-        what = command_name(MAV_CMD_DO_SET_MODE)
         try:
-            ack = await self.direct.send_command(cmd)
+            ack = await self.direct.send_command(
+                MavlinkMessage("COMMAND_LONG", 0, 0, self._sysid, 1, json.dumps(fields)))
         except MavlinkDirectError as exc:
             raise CommandTimeout(what, 1, 0.0) from exc
         result = int(json.loads(ack.fields_json).get("result", -1))
         if result != 0:
             raise CommandRejected(what, result, result_name(result))
+        return CommandResult(int(command), what, 0, result_name(0), 1, time.monotonic() - sent)
+
+    async def set_mode(self, mode: str) -> CommandResult:
+        """DO_SET_MODE (MAVSDK has no generic set-mode), then the heartbeat must show it."""
+        name = self.flavour.resolve(mode)
+        res = await self.command_long(MAV_CMD_DO_SET_MODE, *self.flavour.set_mode_params(name))
         await self._confirm(lambda t: t.mode == name, f"set_mode {name}")
-        return CommandResult(MAV_CMD_DO_SET_MODE, what, 0, result_name(0), 1, time.monotonic() - sent)
+        return res
 
     async def takeoff(self, alt_rel: float) -> CommandResult:
         check_target(0.0, 0.0, alt_rel)

@@ -243,5 +243,10 @@ async def test_mavsdk_backend_link_loss_and_recovery(swarm):
         await ap.wait_for(lambda t: ap.link_ok, 8.0)
         await ap.set_mode("LOITER")
         assert swarm.state(0).mode == "LOITER" and ap.stats.link_losses == 1
+        from companion.autopilot import CommandRejected
+
+        with pytest.raises(CommandRejected) as info:
+            await ap.command_long(31337)
+        assert info.value.result_name == "MAV_RESULT_UNSUPPORTED"
     finally:
         await ap.close()
