@@ -176,3 +176,22 @@ def test_operator_topic_only_carries_operator_commands():
     assert rep.counters.rejected["wrong_topic"] == 1
     assert rep.receive("elsewhere/drones/d1/events", good, False, net.now) is None
     assert rep.counters.rejected["wrong_topic"] == 2
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_FUZZ = Net(2)
+_LEAVES = ["state", "events", "digest", "repair", "presence", "snapshot", "status", "x"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(_LEAVES), st.sampled_from(["d1", "d0", "operator", "zz"]),
+       st.binary(max_size=200), st.booleans())
+def test_receive_never_raises_and_never_merges_garbage(leaf, sender, payload, retained):
+    rep = _FUZZ.reps["d0"]
+    before = _FUZZ.maps["d0"].content()
+    topic = (f"{_FUZZ.cfg.prefix}/ops/command" if sender == "operator" and leaf == "x"
+             else f"{_FUZZ.cfg.prefix}/drones/{sender}/{leaf}")
+    assert rep.receive(topic, payload, retained, _FUZZ.now) is None
+    assert _FUZZ.maps["d0"].content() == before

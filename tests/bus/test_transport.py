@@ -190,3 +190,31 @@ def test_backoff_grows_and_is_capped(make_cfg):
     assert 0.05 <= delays[0] <= 0.1
     assert all(d <= 2.0 for d in delays) and delays[-1] >= 1.0
     assert len({round(c.backoff(3), 6) for _ in range(10)}) > 1  # jittered
+
+
+async def test_late_joiner_gets_positions_and_points(make_cfg, until):
+    cfg = make_cfg()
+    maps = {d: SharedMap(16, 16, owner=d) for d in DRONES}
+    early = {d: PeerBus(cfg, d, maps[d]) for d in ("d1", "d2")}
+    for i, (d, b) in enumerate(early.items()):
+        maps[d].set_agent(d, (i, 0), target=(9, 9) if d == "d1" else None)
+        for c in range(4):
+            maps[d].add_point((c, 8 + i), 0.6, d)
+        await b.__aenter__()
+        assert await b.wait_connected(5)
+    maps["d2"].mark_visited((0, 8), "d2")
+    for b in early.values():
+        await b.publish_state()
+    await until(lambda: maps["d1"].content()[1:] == maps["d2"].content()[1:], 5, "early pair")
+    late = PeerBus(cfg, "d3", maps["d3"])
+    maps["d3"].set_agent("d3", (15, 15))
+    await late.__aenter__()
+    try:
+        # positions from the retained states, points and visits from the repairs
+        await until(lambda: {"d1", "d2"} <= set(maps["d3"].agents)
+                    and maps["d3"].content()[1:] == maps["d1"].content()[1:], 5, "late joiner")
+        assert maps["d3"].claimed_targets() == {"d1": (9, 9)}
+        assert late.counters.dropped == late.counters.rejected["duplicates"]
+    finally:
+        for b in [late, *early.values()]:
+            await b.close()
