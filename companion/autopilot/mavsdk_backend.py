@@ -8,7 +8,7 @@ handed to the event loop. What comes from where:
   mode, armed, heartbeat age                         HEARTBEAT via MavlinkDirect, decoded
                                                      with the same flavour table as pymavlink
   arm, disarm, takeoff, rtl, land, goto              MAVSDK Action
-  set_mode / hold                                    MAV_CMD_DO_SET_MODE via MavlinkDirect
+  set_mode / hold, command_long                      COMMAND_LONG via MavlinkDirect
                                                      (MAVSDK has no generic set-mode)
   upload_mission                                     MAVSDK MissionRaw
 
