@@ -227,6 +227,26 @@ async def test_identity_heartbeat_and_telemetry():
             await ap.close()
 
 
+async def test_telemetry_updates_yields_fresh_immutable_snapshots():
+    import dataclasses
+
+    with Peer() as peer:
+        ap = await open_link(peer)
+        try:
+            seen = []
+            async for snap in ap.telemetry_updates():
+                seen.append(snap)
+                if len(seen) == 4:
+                    break
+            stamps = [s.stamp for s in seen]
+            assert stamps == sorted(stamps) and len(set(map(id, seen))) == 4
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                seen[0].lat = 0.0
+            assert ap.telemetry.stamp >= seen[-1].stamp
+        finally:
+            await ap.close()
+
+
 async def test_stream_fallback_to_request_data_stream():
     with Peer() as peer:
         peer.on_command = lambda m: 3 if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL else 0
