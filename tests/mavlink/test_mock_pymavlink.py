@@ -26,7 +26,7 @@ pytestmark = pytest.mark.timeout(60)
 
 M = mavlink
 HOME = (47.397742, 8.545594, 488.0)
-SPEEDUP = 10.0
+SPEEDUP = 20.0
 
 
 def offset(north_m: float, east_m: float, home: tuple[float, float, float] = HOME) -> tuple[float, float]:
@@ -356,7 +356,7 @@ def test_params(gcs, swarm):
     assert gcs.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 4900, 15.0) is not None
     gcs.goto(*offset(50.0, 0.0), 5.0)
     top = []
-    gcs.wait("GLOBAL_POSITION_INT", lambda m: top.append(math.hypot(m.vx, m.vy)) and False, 4.0)
+    gcs.wait("GLOBAL_POSITION_INT", lambda m: top.append(math.hypot(m.vx, m.vy)) and False, 2.0)
     assert 250 < max(top) <= 300
 
 
