@@ -264,11 +264,14 @@ def _roads(rng: np.random.Generator, w_m: float, h_m: float, theta: float) -> li
 class _Painter:
     """Holds the float32 canvas, the label map and the pixel mapping while drawing."""
 
-    def __init__(self, rng: np.random.Generator, h: int, w: int, gsd: float):
+    def __init__(self, rng: np.random.Generator, h: int, w: int, gsd: float,
+                 shadow_dir: np.ndarray):
         self.rng, self.h, self.w, self.gsd = rng, h, w, gsd
+        self.shadow_dir = shadow_dir          # unit (east, north) vector away from the sun
         self.img = np.zeros((h, w, 3), np.float32)
         self.labels = np.zeros((h, w), np.uint8)
         self.shadow = np.zeros((h, w), np.float32)
+        self.pending: list[tuple] = []        # roofs and damage, drawn after the shadows
         w_m, h_m = w * gsd, h * gsd
 
         def px(east, north):
@@ -582,7 +585,7 @@ def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
     roof_col = np.zeros((y1 - y0, x1 - x0, 3), np.float32)
     roof_col[tight[1] - y0:tight[3] - y0, tight[0] - x0:tight[2] - x0] = tight_col
     roof_mask = p.mask([p.poly(outline)], roi)
-    p._pending.append((roi, roof_col, roof_mask, b, outline, damaged))
+    p.pending.append((roi, roof_col, roof_mask, b, outline, damaged))
 
 
 def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline, damaged) -> None:
@@ -726,14 +729,12 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
         raise UsageError(f"scene: {w}x{h} pixels is too large; raise gsd or shrink size_m")
     w_m, h_m = w * gsd, h * gsd
     rng = np.random.default_rng(seed)
-    p = _Painter(rng, h, w, gsd)
-    p._pending = []
 
     sun_az = rng.uniform(0, 2 * np.pi)
     sun_el = rng.uniform(math.radians(35), math.radians(65))
     sun_dir = np.array([math.sin(sun_az), math.cos(sun_az)])   # east, north towards the sun
     shadow_dir = -sun_dir
-    p.shadow_dir = shadow_dir
+    p = _Painter(rng, h, w, gsd, shadow_dir)
     tan_elev = math.tan(sun_el)
 
     grid_theta = rng.uniform(0, np.pi / 2)
@@ -825,7 +826,7 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
     flat = p.img.reshape(-1, 3)
     # darker, and blue-ish from the skylight, in the shade
     flat[shaded] *= (1.0 - 0.55 * s) * np.array([1.0 + 0.12, 1.0, 1.0], np.float32) ** s
-    for item in p._pending:
+    for item in p.pending:
         _finish_building(p, *item)
 
     np.maximum(p.img, 0.0, out=p.img)
