@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from collections import defaultdict
 from typing import Any
@@ -115,8 +114,3 @@ class Commander:
                         return CommandResult(command, name, result, result_name(result), attempt,
                                              time.monotonic() - sent)
             raise CommandTimeout(name, attempts_max, timeout)
-
-
-def nan_or(value: float | None) -> float:
-    """NaN for None (MAVLink's "use the default / unchanged")."""
-    return math.nan if value is None else float(value)
