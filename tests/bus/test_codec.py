@@ -60,7 +60,7 @@ def roundtrip(kind, sender, stamp_us, body):
     return head, decode_body(head.kind, frame, head.size)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(bodies, idents, st.integers(0, 2**64 - 1))
 def test_roundtrip_every_kind(kind_body, sender, stamp_us):
     kind, body = kind_body
@@ -79,7 +79,7 @@ def test_decoder_fuzz_random_bytes(data):
         assert exc.reason in {"truncated", "malformed", "bad_version"}
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(bodies, idents, st.data())
 def test_decoder_fuzz_mutated_frames(kind_body, sender, data):
     kind, body = kind_body

@@ -89,3 +89,24 @@ def test_keyring_files(tmp_path):
     derived = Keyring.from_secret("a mission secret of 32 bytes...")
     assert derived.key("d9") == Keyring.from_secret("a mission secret of 32 bytes...").key("d9")
     assert derived.key("d9") != derived.key("d8")
+
+
+def test_bus_config_rejects_bad_options():
+    from companion.bus import BusConfig
+
+    cfg = BusConfig.from_dict({"host": "broker.local", "port": 8883, "mission": "quake1"})
+    assert cfg.prefix == "swarm/quake1"
+    for bad in ({"colour": "red"}, {"scheme": "gossip"}, {"mission": "a/b"}, {"port": 0},
+                {"digest_period_s": 0}, {"summary_k": 0}):
+        with pytest.raises(UsageError):
+            BusConfig.from_dict(bad)
+
+
+def test_keyring_file_is_used_by_the_config(tmp_path):
+    from companion.bus import BusConfig
+
+    p = tmp_path / "keys.toml"
+    p.write_text(KEYS.to_toml())
+    assert BusConfig(keyring_file=str(p)).keys().key("d2") == KEYS.key("d2")
+    with pytest.raises(UsageError):
+        BusConfig(keyring_file=str(tmp_path / "nope.toml")).keys()
