@@ -54,7 +54,7 @@ ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
 )
 
 #: Bumped whenever the same seed draws a different scene (recorded in sequence metadata).
-GENERATOR_VERSION = 5
+GENERATOR_VERSION = 6
 
 DEFAULT_CENTRE = (37.1700, 37.0300)  # somewhere plausible for earthquake damage
 _SHIFT = 3                            # cv2 fixed-point bits: sub-pixel polygon drawing
@@ -271,6 +271,7 @@ class _Painter:
         self.img = np.zeros((h, w, 3), np.float32)
         self.labels = np.zeros((h, w), np.uint8)
         self.shadow = np.zeros((h, w), np.float32)
+        self.soft_shadow = self.shadow        # the blurred shadow, once the shadows are cast
         self.pending: list[tuple] = []        # roofs and damage, drawn after the shadows
         w_m, h_m = w * gsd, h * gsd
 
@@ -615,6 +616,8 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     irregular = (_noise(rng, (hh, ww), 1.2 / g, 2) > rng.uniform(-0.25, 0.05)).astype(np.uint8) * 255
     apron = cv2.bitwise_and(dil, irregular)
     apron = cv2.GaussianBlur(apron, (0, 0), 0.15 / g)
+    under_trees = lab == LABELS["vegetation"]  # debris lies under the crowns, unseen
+    apron[under_trees] = 0
     apron_col = (debris_cols[1] * 0.5 + debris_cols[4] * 0.5)
     p.blend(roi, apron, apron_col, 0.85, rubble_tex * 0.35)
     lab[apron > 127] = LABELS["rubble"]
@@ -686,10 +689,15 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     cast = cv2.subtract(cast, pieces).astype(np.float32) / 255.0
     view = p.img[y0:y1, x0:x1]
     view *= (1.0 - 0.45 * cast)[..., None]
+    pieces[under_trees] = 0
     a = (pieces.astype(np.float32) / 255.0)[..., None]
     view *= 1 - a
     view += a * piece_img * (1 + rubble_tex[..., None] * 0.15)
     lab[(pieces > 127) & (lab != LABELS["roof"]) & (lab != LABELS["collapse"])] = LABELS["rubble"]
+    # debris on the ground lies in the shadows cast there (the ground got them already)
+    on_ground = ((apron > 0) | (pieces > 0)) & (roof_mask == 0) & (fp_mask == 0)
+    shade = p.soft_shadow[y0:y1, x0:x1][on_ground]
+    view[on_ground] *= (1.0 - 0.55 * shade)[:, None]
 
     # 7) dust haze: a soft light veil over and around the building
     # (blurred at quarter resolution: it is smooth, and a 3 m blur at full size is costly)
@@ -820,7 +828,8 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
         _draw_building(p, b, theta, colour, shadow_dir, tan_elev, sun_dir)
     _draw_cars(p, roads, occupied, occ_scale)
     # shadows darken everything drawn so far (ground, roads, trees); roofs come after
-    soft = cv2.GaussianBlur(p.shadow, (0, 0), max(0.5, 0.12 / gsd)).reshape(-1)
+    p.soft_shadow = cv2.GaussianBlur(p.shadow, (0, 0), max(0.5, 0.12 / gsd))
+    soft = p.soft_shadow.reshape(-1)
     shaded = np.flatnonzero(soft > 1e-3)  # only the shaded pixels: a fraction of the scene
     s = soft[shaded][:, None]
     flat = p.img.reshape(-1, 3)
