@@ -55,6 +55,8 @@ class Args:
     eval_instances: int = 200
     eval_seed: int = 20261213
     eval_world: str | None = None  # default: the first training world
+    max_steps: int | None = None  # step limit of training episodes (default rows * cols)
+    eval_max_steps: int | None = None  # step limit of evaluation episodes (default rows * cols)
     out: str = "runs/ddqn"
     save: str | None = None  # export the best network here (.pt + .json)
     resume: bool = False
@@ -62,12 +64,12 @@ class Args:
     threads: int = 1
 
 
-def parse_world(text: str) -> WorldSpec:
-    """``10x10:5:5`` -> WorldSpec(10, 10, 5 agents, 5 points)."""
+def parse_world(text: str, max_steps: int | None = None) -> WorldSpec:
+    """``10x10:5:5`` -> WorldSpec(10, 10, 5 agents, 5 points[, max_steps])."""
     try:
         grid, a, p = text.split(":")
         r, c = grid.lower().split("x")
-        return WorldSpec(int(r), int(c), int(a), int(p))
+        return WorldSpec(int(r), int(c), int(a), int(p), max_steps=max_steps)
     except ValueError as exc:
         raise UsageError(f"bad world {text!r}: expected ROWSxCOLS:AGENTS:POINTS, e.g. 10x10:5:5 ({exc})") from exc
 
@@ -85,7 +87,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         elif isinstance(default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         else:
-            kind = {"extent": int, "guide": str, "save": str, "eval_world": str}.get(f.name, type(default))
+            kind = {"extent": int, "guide": str, "save": str, "eval_world": str, "max_steps": int,
+                    "eval_max_steps": int}.get(f.name, type(default))
             parser.add_argument(flag, type=kind, default=default, help=f"(default {default})")
 
 

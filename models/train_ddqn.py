@@ -287,7 +287,7 @@ class Trainer:
         self.device = pick_device(args.device)
         self.cfg = net_config(args)
         self.obs_spec = self.cfg.obs_spec
-        self.worlds = [parse_world(w) for w in args.world]
+        self.worlds = [parse_world(w, args.max_steps) for w in args.world]
         self.net = QNet(self.cfg).to(self.device)
         self.target = copy.deepcopy(self.net)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=args.lr)
@@ -296,7 +296,7 @@ class Trainer:
         self.demo: Replay | None = None  # filled by prefill_demos()
         self.rollouts = [Rollout(w, args.num_envs, self.obs_spec, self.rng) for w in self.worlds]
         self.guide = make_guide(args.guide) if args.guide else None
-        self.eval_spec = parse_world(args.eval_world) if args.eval_world else self.worlds[0]
+        self.eval_spec = parse_world(args.eval_world or args.world[0], args.eval_max_steps)
         from companion.world.instances import InstanceSet
 
         self.evalset = InstanceSet.random(self.eval_spec, args.eval_instances, args.eval_seed)
