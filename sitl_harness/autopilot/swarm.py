@@ -87,6 +87,7 @@ class MockSwarm:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
+        self.errors = 0  # internal errors caught and logged by the loop (0 unless there is a bug)
         self.vehicles: list[MockVehicle] = []
         try:
             for i in range(count):
@@ -181,7 +182,11 @@ class MockSwarm:
         with self._lock:
             self._sim_time += min(wall_dt, MAX_TICK_S) * self.speedup
             for v in self.vehicles:
-                v.step(self._sim_time)
+                try:
+                    v.step(self._sim_time)
+                except Exception:  # a bug in one vehicle must not stop the others
+                    self.errors += 1
+                    log.exception("vehicle step failed", extra={"sysid": v.sysid})
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
@@ -198,7 +203,11 @@ class MockSwarm:
                     touched = set()
                     for key, _ in events:
                         link, what = key.data
-                        link.on_event(what, key.fileobj if what == "tcp" else None, self._sim_time)
+                        try:
+                            link.on_event(what, key.fileobj if what == "tcp" else None, self._sim_time)
+                        except Exception:  # never let one socket stop the loop
+                            self.errors += 1
+                            log.exception("socket event failed", extra={"sysid": link.sysid})
                         touched.add(link.sysid)
                     for v in self.vehicles:
                         if v.sysid in touched and not v.faults.frozen(self._sim_time):

@@ -28,6 +28,7 @@ def swarm():
     s = MockSwarm(count=1, home=HOME, speedup=SPEEDUP).start()
     yield s
     s.stop()
+    assert s.errors == 0  # nothing raised inside the mock's loop
 
 
 @pytest.fixture

@@ -97,11 +97,14 @@ async def test_arm_takeoff_goto_rtl(drone, swarm):
     await action.goto_location(lat, lon, HOME[2] + 15.0, 0.0)  # DO_REPOSITION, AMSL altitude
     assert await until(lambda: ground_m(swarm.state(0).lat, swarm.state(0).lon, lat, lon) < 0.5
                        and abs(swarm.state(0).alt_rel - 15.0) < 0.2)
+    await action.hold()  # MAVSDK's Hold on ArduCopter: a position-holding mode
+    assert await until(lambda: swarm.state(0).mode in ("LOITER", "BRAKE"), 5)
     await action.return_to_launch()
     assert await until(lambda: swarm.state(0).mode == "RTL", 5)
     assert await until(lambda: not swarm.state(0).armed, 40)
     st = swarm.state(0)
     assert st.landed and ground_m(st.lat, st.lon, HOME[0], HOME[1]) < 1.0
+    assert swarm.errors == 0
 
 
 async def test_refusals_reach_mavsdk_as_errors(drone, swarm):

@@ -101,6 +101,7 @@ def swarm():
     s = MockSwarm(count=2, home=HOME, speedup=SPEEDUP).start()
     yield s
     s.stop()
+    assert s.errors == 0  # nothing raised inside the mock's loop
 
 
 @pytest.fixture
@@ -379,6 +380,7 @@ def test_hostile_input_is_counted_and_survived(gcs, swarm):
     c = swarm.counters(0)
     assert c.bad_prefix >= 1 and c.bad_crc == 1 and c.bad_length >= 1
     assert c.wrong_target == 1 and c.spoofed_source == 1
+    assert c.bad_other == 0  # every bad input had a proper name
     assert not swarm.state(0).armed  # none of those armed it
     # absurd targets are rejected, not flown
     gcs.takeoff(5.0)
@@ -482,6 +484,7 @@ def swarm_signed():
     s = MockSwarm(count=2, home=HOME, speedup=SPEEDUP, signing_keys=[key, None]).start()
     yield s, key
     s.stop()
+    assert s.errors == 0
 
 
 def test_auto_disarm_on_the_ground(gcs, swarm):
