@@ -128,8 +128,8 @@ def free_port() -> int:
 def default_policy(rows: int, cols: int) -> str:
     """The shipped DDQN for this grid size if there is one, else bottleneck assignment (the best baseline)."""
     weights = Path(__file__).resolve().parent.parent / "models" / "weights"
-    for name in (f"ddqn_{rows}x{cols}.pt", "ddqn_any32.pt"):
-        if (weights / name).exists():
+    for name in (f"ddqn_{rows}x{cols}.pt", "ddqn_any32.pt" if max(rows, cols) <= 32 else ""):
+        if name and (weights / name).exists():
             return "ddqn:" + name.removeprefix("ddqn_").removesuffix(".pt")
     return "bottleneck"
 
