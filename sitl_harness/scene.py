@@ -54,7 +54,7 @@ ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
 )
 
 #: Bumped whenever the same seed draws a different scene (recorded in sequence metadata).
-GENERATOR_VERSION = 6
+GENERATOR_VERSION = 7
 
 DEFAULT_CENTRE = (37.1700, 37.0300)  # somewhere plausible for earthquake damage
 _SHIFT = 3                            # cv2 fixed-point bits: sub-pixel polygon drawing
@@ -577,7 +577,7 @@ def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
     np.maximum(p.shadow[sy0:sy1, sx0:sx1], sh, out=p.shadow[sy0:sy1, sx0:sx1])
 
     # the building's window: room for debris (7 m) and dust (damaged), or the roof alone
-    roi = p.roi(b.footprint, 12.0 if damaged else 0.5)
+    roi = p.roi(b.footprint, 10.0 if damaged else 0.5)
     x0, y0, x1, y1 = roi
 
     # the roof is shaded in its own tight window, then placed in the building's window
@@ -610,6 +610,7 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
                             (62, 64, 68), (100, 115, 130)], np.float32)
 
     # 1) debris apron: an irregular rubble field hugging the footprint, outside and under it
+    # (the window reaches 10 m out: debris up to 7 m, the dust veil's tail)
     apron_r = rng.uniform(1.0, 3.0)
     k = max(1, int(round(apron_r / g)))
     dil = cv2.dilate(p.mask([p.poly(fp)], roi), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
@@ -676,27 +677,27 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     pos = on_edge + outward * dist[:, None] + rng.normal(0, 0.4, (n_pieces, 2))
     pieces = np.zeros((hh, ww), np.uint8)
     piece_img = np.zeros((hh, ww, 3), np.float32)
-    for j in range(n_pieces):
-        size = rng.uniform(0.15, 0.9) * (1.3 if dist[j] < 1 else 1.0)
-        shape = _blob(rng, pos[j], size, rng.integers(4, 8), (0.6, 1.1))  # compact chunks
-        poly = p.poly(shape) - np.array([x0, y0]) * _ONE
-        col = debris_cols[rng.integers(len(debris_cols))] * rng.uniform(0.65, 1.05)
-        cv2.fillPoly(piece_img, [poly], col.tolist(), cv2.LINE_AA, _SHIFT)
+    # compact six-sided chunks, all drawn from the generator at once
+    size = rng.uniform(0.15, 0.9, n_pieces) * np.where(dist < 1, 1.3, 1.0)
+    ang = np.sort(rng.uniform(0, 2 * np.pi, (n_pieces, 6)), axis=1)
+    rad = size[:, None] * rng.uniform(0.6, 1.1, (n_pieces, 6))
+    pts = pos[:, None, :] + np.stack([np.cos(ang) * rad, np.sin(ang) * rad], axis=2)
+    polys = p.poly(pts.reshape(-1, 2)).reshape(n_pieces, 6, 2) - np.array([x0, y0]) * _ONE
+    cols = debris_cols[rng.integers(len(debris_cols), size=n_pieces)] * rng.uniform(0.65, 1.05, (n_pieces, 1))
+    for poly, col in zip(polys, cols.tolist(), strict=True):
+        cv2.fillPoly(piece_img, [poly], col, cv2.LINE_AA, _SHIFT)
         cv2.fillPoly(pieces, [poly], 255, cv2.LINE_AA, _SHIFT)
     # every chunk casts a small shadow: the piece mask shifted along the sun's shadow
     sd = p.shadow_dir * 0.15 / g
     cast = cv2.warpAffine(pieces, np.float32([[1, 0, sd[0]], [0, 1, -sd[1]]]), (ww, hh))
-    cast = cv2.subtract(cast, pieces).astype(np.float32) / 255.0
-    view = p.img[y0:y1, x0:x1]
-    view *= (1.0 - 0.45 * cast)[..., None]
+    p.blend(roi, cv2.subtract(cast, pieces), (0, 0, 0), 0.45)  # darken by up to 45 %
     pieces[under_trees] = 0
-    a = (pieces.astype(np.float32) / 255.0)[..., None]
-    view *= 1 - a
-    view += a * piece_img * (1 + rubble_tex[..., None] * 0.15)
+    p.blend(roi, pieces, piece_img, 1.0, rubble_tex * 0.15)
     lab[(pieces > 127) & (lab != LABELS["roof"]) & (lab != LABELS["collapse"])] = LABELS["rubble"]
     # debris on the ground lies in the shadows cast there (the ground got them already)
     on_ground = ((apron > 0) | (pieces > 0)) & (roof_mask == 0) & (fp_mask == 0)
     shade = p.soft_shadow[y0:y1, x0:x1][on_ground]
+    view = p.img[y0:y1, x0:x1]
     view[on_ground] *= (1.0 - 0.55 * shade)[:, None]
 
     # 7) dust haze: a soft light veil over and around the building
@@ -704,10 +705,8 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     small = cv2.resize(dil, (max(1, ww // 4), max(1, hh // 4)), interpolation=cv2.INTER_AREA)
     small = cv2.GaussianBlur(small.astype(np.float32) / 255.0, (0, 0), rng.uniform(1.5, 3.5) / g / 4)
     small *= rng.uniform(0.15, 0.35) * (0.7 + 0.3 * (_noise(rng, small.shape, 0.5 / g, 2) + 1))
-    haze = cv2.resize(small, (ww, hh), interpolation=cv2.INTER_LINEAR)
-    a = np.clip(haze, 0, 0.5)[..., None]
-    view *= 1 - a
-    view += a * np.array([172, 186, 198], np.float32)
+    haze = cv2.resize(np.clip(small, 0, 0.5) * 255, (ww, hh), interpolation=cv2.INTER_LINEAR)
+    p.blend(roi, haze.astype(np.uint8), (172, 186, 198))
 
 
 def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd: float = 0.1,
