@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from companion.autopilot import LinkConfig
 from companion.bus.config import BusConfig
 from companion.errors import UsageError
 
@@ -22,17 +23,6 @@ from companion.errors import UsageError
 class DroneSection:
     id: str = "d1"
     mission: str = ""  # mission file; empty: wait for `mission start` over the bus
-
-
-@dataclass(frozen=True)
-class AutopilotSection:
-    url: str = "udpout:127.0.0.1:14550"
-    flavour: str = "ardupilot"  # ardupilot | px4
-    backend: str = "pymavlink"  # pymavlink | mavsdk
-    signing_key: str = ""  # 64 hex characters (32 bytes); empty: unsigned
-    connect_timeout_s: float = 30.0
-    link_timeout_s: float = 3.0
-    tlog: str = ""  # write the link's traffic to this .tlog
 
 
 @dataclass(frozen=True)
@@ -64,7 +54,7 @@ class SafetySection:
 @dataclass(frozen=True)
 class ServiceConfig:
     drone: DroneSection = field(default_factory=DroneSection)
-    autopilot: AutopilotSection = field(default_factory=AutopilotSection)
+    autopilot: LinkConfig = field(default_factory=LinkConfig)  # the [autopilot] table: see companion.autopilot
     bus: BusConfig = field(default_factory=BusConfig)  # the [bus] table: see companion.bus.config
     camera: CameraSection = field(default_factory=CameraSection)
     planner: PlannerSection = field(default_factory=PlannerSection)
@@ -78,12 +68,10 @@ class ServiceConfig:
 
 
 CHOICES = {
-    ("autopilot", "flavour"): ("ardupilot", "px4"),
-    ("autopilot", "backend"): ("pymavlink", "mavsdk"),
     ("safety", "abort_action"): ("rtl", "land", "hold"),
     ("safety", "bus_lost_action"): ("continue", "rtl"),
 }
-POSITIVE = {"connect_timeout_s", "link_timeout_s", "tick_s", "bus_timeout_s", "autopilot_timeout_s",
+POSITIVE = {"tick_s", "bus_timeout_s", "autopilot_timeout_s",
             "peer_stale_s", "width", "height", "hfov_deg"}
 
 
@@ -130,19 +118,16 @@ def parse_config(text: str, label: str = "config", base_dir: str = ".") -> Servi
     for name, table in doc.items():
         if name not in sections:
             raise UsageError(f"{label}: unknown section [{name}] (known: {', '.join(sections)})")
-        if name == "bus":
+        if name in ("bus", "autopilot"):  # validated by their own packages: one set of rules
             if not isinstance(table, dict):
-                raise UsageError(f"{label}: [bus] must be a table")
+                raise UsageError(f"{label}: [{name}] must be a table")
             try:
-                kwargs[name] = BusConfig.from_dict(table)
+                kwargs[name] = BusConfig.from_dict(table) if name == "bus" else LinkConfig.from_mapping(table)
             except UsageError as exc:
                 raise UsageError(f"{label}: {exc}") from None
             continue
         kwargs[name] = _section(name, hints[name], table, label)
     cfg = ServiceConfig(**kwargs, base_dir=base_dir)
-    key = cfg.autopilot.signing_key
-    if key and (len(key) != 64 or any(ch not in "0123456789abcdefABCDEF" for ch in key)):
-        raise UsageError(f"{label}: autopilot.signing_key: must be 64 hex characters (32 bytes)")
     if not 0 <= cfg.safety.low_battery_pct < 100:
         raise UsageError(f"{label}: safety.low_battery_pct: must be in [0, 100)")
     return cfg

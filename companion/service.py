@@ -161,8 +161,6 @@ class Companion:
     # ------------------------------------------------------------------ running
     async def run(self) -> int:
         """Run until stopped (signal, or the mission's end with exit_when_done). Exit status."""
-        from companion.autopilot import connect
-
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):
@@ -179,13 +177,10 @@ class Companion:
         a = self.cfg.autopilot
         while not self.stop.is_set():
             try:
-                self.ap = await connect(a.url, flavour=a.flavour, backend=a.backend,
-                                        signing_key=a.signing_key or None,
-                                        heartbeat_timeout=a.link_timeout_s,
-                                        connect_timeout=a.connect_timeout_s)
+                self.ap = await a.connect()
                 break
             except ValueError as exc:
-                raise UsageError(f"autopilot.url: {exc}") from None
+                raise UsageError(f"autopilot: {exc}") from None
             except Exception as exc:  # noqa: BLE001 - keep trying: the autopilot may boot later
                 log.warning("autopilot not reachable, retrying", extra={"url": a.url, "error": str(exc)})
                 with contextlib.suppress(asyncio.TimeoutError):

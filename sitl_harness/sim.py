@@ -269,7 +269,7 @@ class Simulation:
             p = self.out / f"d{i + 1}.toml"
             p.write_text("\n".join([
                 "[drone]", f'id = "d{i + 1}"', 'mission = "mission.toml"', "",
-                "[autopilot]", f'url = "{endpoints[i]}"', "connect_timeout_s = 30.0", "",
+                "[autopilot]", f'url = "{endpoints[i]}"', "connect_timeout = 30.0", "",
                 "[bus]", f'host = "{host}"', f"port = {port}", f'mission = "sim-{self.o.seed}"', "",
                 "[planner]", f'policy = "{self.policy}"', f"tick_s = {max(0.05, 0.5 / self.o.speedup):.3f}", "",
                 "[safety]", "peer_stale_s = 10.0", "",

@@ -14,13 +14,13 @@ def test_full_file(tmp_path):
     p = tmp_path / "drone.toml"
     p.write_text(
         '[drone]\nid = "d7"\nmission = "m.toml"\n'
-        '[autopilot]\nurl = "tcp:127.0.0.1:5760"\nbackend = "mavsdk"\nlink_timeout_s = 2\n'
+        '[autopilot]\nurl = "tcp:127.0.0.1:5760"\nbackend = "mavsdk"\nheartbeat_timeout = 2.0\n'
         '[bus]\nport = 1884\nmission = "m1"\n'
         '[safety]\nabort_action = "land"\n'
     )
     cfg = load_config(p)
     assert cfg.drone.id == "d7"
-    assert cfg.autopilot.link_timeout_s == 2.0 and isinstance(cfg.autopilot.link_timeout_s, float)
+    assert cfg.autopilot.heartbeat_timeout == 2.0 and cfg.autopilot.backend == "mavsdk"
     assert cfg.bus.port == 1884 and cfg.bus.prefix == "swarm/m1"
     assert cfg.path(cfg.drone.mission) == tmp_path / "m.toml"
 
@@ -33,7 +33,8 @@ def test_full_file(tmp_path):
         ("[planner]\ntick_s = -1\n", "planner.tick_s: must be > 0"),
         ("[nonsense]\n", "unknown section [nonsense]"),
         ("[bus]\nhots = \"x\"\n", "bus: unknown option(s) hots"),
-        ("[autopilot]\nsigning_key = \"abc\"\n", "autopilot.signing_key: must be 64 hex"),
+        ("[autopilot]\nsigning_key = \"abc\"\n", "[autopilot]: "),
+        ("[autopilot]\nurl = \"carrier-pigeon:1\"\n", "[autopilot]: "),
         ("[drone\n", "not valid TOML"),
         ("[camera]\nwidth = true\n", "camera.width: must be int"),
     ],
