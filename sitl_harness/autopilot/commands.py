@@ -41,15 +41,16 @@ class Cmd:
     lon: float
     z: float
     frame: int
+    peer: Peer  # who sent it (stream commands act on that peer's rates)
 
     @classmethod
-    def from_msg(cls, msg: mavlink.MAVLink_message) -> Cmd:
+    def from_msg(cls, msg: mavlink.MAVLink_message, peer: Peer) -> Cmd:
         if msg.get_type() == "COMMAND_INT":
             return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
-                       msg.x * 1e-7, msg.y * 1e-7, msg.z, msg.frame)
+                       msg.x * 1e-7, msg.y * 1e-7, msg.z, msg.frame, peer)
         # COMMAND_LONG: params 5-7 are lat, lon (degrees) and an altitude relative to home
         return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
-                   msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL_RELATIVE_ALT)
+                   msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, peer)
 
 
 def finite(*xs: float) -> bool:
@@ -60,7 +61,7 @@ class CommandHandlers:
     """The command table of MockVehicle; the handlers use its state and actions."""
 
     def _command(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
-        cmd = Cmd.from_msg(msg)
+        cmd = Cmd.from_msg(msg, peer)
         handler = self._COMMANDS.get(cmd.command)
         if handler is None:
             log.debug("unsupported command", extra={"sysid": self.sysid, "command": cmd.command})
@@ -153,18 +154,18 @@ class CommandHandlers:
             return M.MAV_RESULT_FAILED, None
         msg_id, us = int(cmd.p1), cmd.p2
         if us < 0:
-            self.streams.set_interval(msg_id, None)
+            cmd.peer.streams.set_interval(msg_id, None)
         elif us == 0:
-            self.streams.set_interval(msg_id, telemetry.DEFAULT_INTERVAL_S.get(msg_id, 1.0 / telemetry.DEFAULT_RATE_HZ))
+            cmd.peer.streams.set_interval(msg_id, telemetry.DEFAULT_INTERVAL_S.get(msg_id, 1.0 / telemetry.DEFAULT_RATE_HZ))
         else:
-            self.streams.set_interval(msg_id, us * 1e-6)
+            cmd.peer.streams.set_interval(msg_id, us * 1e-6)
         return M.MAV_RESULT_ACCEPTED, None
 
     def _cmd_get_message_interval(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
         if not finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
             return M.MAV_RESULT_FAILED, None
         msg_id = int(cmd.p1)
-        return M.MAV_RESULT_ACCEPTED, self.mav.message_interval_encode(msg_id, self.streams.interval_us(msg_id))
+        return M.MAV_RESULT_ACCEPTED, self.mav.message_interval_encode(msg_id, cmd.peer.streams.interval_us(msg_id))
 
     def _cmd_request_message(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
         if not finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:

@@ -29,12 +29,12 @@ from typing import BinaryIO
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl_harness.autopilot.faults import Faults
+from sitl_harness.autopilot.telemetry import Streams
 
 log = logging.getLogger("sitl_harness.autopilot")
 
 SIGNING_EPOCH = 1420070400  # 2015-01-01T00:00:00Z, the MAVLink signing epoch
-UDP_PEER_TIMEOUT_S = 30.0  # wall seconds of silence after which a UDP peer is forgotten
-MAX_UDP_PEERS = 16
+MAX_UDP_PEERS = 16  # beyond this the UDP peer heard from least recently is forgotten
 TCP_MAX_BACKLOG = 1 << 20  # bytes queued for a slow TCP reader before it is dropped
 
 
@@ -77,7 +77,11 @@ class Counters:
 
 @dataclass(eq=False)
 class Peer:
-    """One client of the link: a UDP address or a TCP connection."""
+    """One client of the link: a UDP address or a TCP connection.
+
+    Like one ArduPilot MAVLink channel, each peer has its own stream rates: what one
+    client asks for does not change what another gets.
+    """
 
     kind: str  # "udp" or "tcp"
     addr: tuple[str, int]
@@ -85,6 +89,7 @@ class Peer:
     sock: socket.socket | None = None  # the TCP connection
     outbuf: bytearray = field(default_factory=bytearray)
     last_rx: float = field(default_factory=time.monotonic)
+    streams: Streams = field(default_factory=Streams)
 
 
 class _Capture:
@@ -297,11 +302,11 @@ class Link:
         self.mav.send(msg)
         return self._capture.data
 
-    def send(self, msg: mavlink.MAVLink_message, now: float, to: Peer | None = None) -> None:
-        """Send to one peer (a reply) or, with ``to=None``, to every peer (telemetry)."""
+    def send(self, msg: mavlink.MAVLink_message, now: float, to: Peer | list[Peer] | None = None) -> None:
+        """Send to one peer (a reply), to a list of peers (a stream), or to every peer."""
         if self.faults.frozen(now):
             return
-        peers = [to] if to is not None else list(self.peers.values())
+        peers = list(self.peers.values()) if to is None else ([to] if isinstance(to, Peer) else to)
         if not peers and self._tlog is None:
             return
         buf = self.pack(msg)
@@ -348,17 +353,14 @@ class Link:
         del peer.outbuf[:n]
 
     def poll(self, now: float) -> None:
-        """Release delayed packets, flush TCP backlogs, forget silent UDP peers."""
+        """Release delayed packets and flush TCP backlogs."""
         while self._outbox and self._outbox[0][0] <= now:
             _, _, buf, peer = heapq.heappop(self._outbox)
             if peer.kind == "udp" or peer.sock in self.peers:
                 self._transmit(peer, buf)
-        wall = time.monotonic()
         for peer in list(self.peers.values()):
             if peer.kind == "tcp":
                 self._flush_tcp(peer)
-            elif wall - peer.last_rx > UDP_PEER_TIMEOUT_S:
-                self._drop_peer(peer)
 
     # ------------------------------------------------------------------ tlog
     def start_tlog(self, path: str) -> None:

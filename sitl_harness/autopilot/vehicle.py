@@ -116,7 +116,6 @@ class MockVehicle(CommandHandlers):
                          random.Random(seed * 1000 + sysid))
         self.mav = self.link.mav
         self.mission = MissionProtocol(sysid, self._send, lambda: self.home, self.counters, self._mission_changed)
-        self.streams = telemetry.Streams()
         self.battery = Battery(capacity_mah=self.params["BATT_CAPACITY"])
         self.pm = PointMass()
         self.armed = False
@@ -266,7 +265,7 @@ class MockVehicle(CommandHandlers):
             ok = bool(msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) and self.set_mode(msg.custom_mode)
             self._ack(M.MAVLINK_MSG_ID_SET_MODE, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED, msg, peer)
         elif kind == "REQUEST_DATA_STREAM":
-            self._request_data_stream(msg)
+            self._request_data_stream(msg, peer)
         elif kind.startswith("PARAM_"):
             self._param(msg, peer)
         elif kind.startswith("MISSION_"):
@@ -275,14 +274,14 @@ class MockVehicle(CommandHandlers):
             if msg.tc1 == 0:
                 self._send(self.mav.timesync_encode(int((self.now - self.boot) * 1e9), msg.ts1), peer)
 
-    def _request_data_stream(self, msg: mavlink.MAVLink_message) -> None:
+    def _request_data_stream(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
         group = telemetry.STREAM_GROUPS.get(msg.req_stream_id)
         if group is None:
             self.counters.invalid_values += 1
             return
         rate = msg.req_message_rate if msg.start_stop else 0
         for msg_id in group:
-            self.streams.set_interval(msg_id, 1.0 / rate if rate > 0 else None)
+            peer.streams.set_interval(msg_id, 1.0 / rate if rate > 0 else None)
 
     def _param(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
         kind = msg.get_type()
@@ -453,8 +452,12 @@ class MockVehicle(CommandHandlers):
         self.battery.drain(dt, self.armed, not self.landed, math.hypot(self.pm.vn, self.pm.ve))
         self._auto_disarm()
         self.mission.poll()
-        for msg_id in self.streams.due(now):
-            self._send(telemetry.BUILDERS[msg_id](self))
+        due: dict[int, list[Peer]] = {}
+        for peer in list(self.link.peers.values()):  # each peer has its own rates
+            for msg_id in peer.streams.due(now):
+                due.setdefault(msg_id, []).append(peer)
+        for msg_id, peers in due.items():  # each message built and packed once
+            self.link.send(telemetry.BUILDERS[msg_id](self), now, peers)
         self.link.poll(now)
 
     def _limits(self) -> Limits:

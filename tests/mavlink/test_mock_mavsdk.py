@@ -73,8 +73,9 @@ async def test_connect_identifies_an_ardupilot_copter(drone, swarm):
     assert await drone.vehicle_type() == mavsdk_asyncio.Vehicle.MULTICOPTER
     tel = TelemetryAsync(drone)
     await tel.set_rate_position(10.0)
-    interval = swarm.vehicles[0].streams.intervals.get
-    assert await until(lambda: interval(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) == pytest.approx(0.1), 10)
+    peers = swarm.vehicles[0].link.peers.values
+    assert await until(lambda: [p.streams.intervals.get(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) for p in peers()]
+                       == [pytest.approx(0.1)], 10)
     pos = None
     for _ in range(100):
         pos = await tel.position()

@@ -420,6 +420,10 @@ def test_several_clients_and_vehicles(swarm):
         for c in (a, t):
             assert c.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["GUIDED"]) is not None
         assert other.wait("HEARTBEAT").custom_mode == COPTER_MODES["STABILIZE"]
+        # stream rates are per client (one MAVLink channel each): a's request is a's alone
+        a.stream(M.MAVLINK_MSG_ID_ATTITUDE, 10)
+        assert a.wait("ATTITUDE") is not None
+        assert t.wait("ATTITUDE", timeout=1.0) is None and b.wait("ATTITUDE", timeout=0.5) is None
         assert {v.sysid for v in swarm.vehicles} == {1, 2}
         assert len({v.udp_port for v in swarm.vehicles} | {v.tcp_port for v in swarm.vehicles}) == 4
         # commands for vehicle 2 sent to vehicle 1's port are not obeyed there
