@@ -54,7 +54,7 @@ ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
 )
 
 #: Bumped whenever the same seed draws a different scene (recorded in sequence metadata).
-GENERATOR_VERSION = 7
+GENERATOR_VERSION = 8
 
 DEFAULT_CENTRE = (37.1700, 37.0300)  # somewhere plausible for earthquake damage
 _SHIFT = 3                            # cv2 fixed-point bits: sub-pixel polygon drawing
@@ -833,7 +833,9 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
     s = soft[shaded][:, None]
     flat = p.img.reshape(-1, 3)
     # darker, and blue-ish from the skylight, in the shade
-    flat[shaded] *= (1.0 - 0.55 * s) * np.array([1.0 + 0.12, 1.0, 1.0], np.float32) ** s
+    factor = np.repeat(1.0 - 0.55 * s, 3, axis=1)
+    factor[:, 0] *= 1.0 + 0.12 * s[:, 0]
+    flat[shaded] *= factor
     for item in p.pending:
         _finish_building(p, *item)
 
