@@ -16,6 +16,7 @@ import logging
 import sys
 
 from companion.errors import MissionError, UsageError
+from geo.errors import GeoError
 
 # (command, target) -> (module, one-line help). A target of None means a plain command.
 COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
@@ -101,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"swarm-companion: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except GeoError as exc:  # a bad area, mission file or camera: the user's input
+        print(f"swarm-companion: error: {exc}", file=sys.stderr)
+        return 2
     except MissionError as exc:
         print(f"swarm-companion: mission failed: {exc}", file=sys.stderr)
         return exc.exit_code
