@@ -21,7 +21,6 @@ import argparse
 import asyncio
 import os
 import random
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -30,7 +29,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
-from companion.bus import BusConfig, Keyring, PointInfo, Replicator, SharedMap, VisitInfo  # noqa: E402
+from companion.bus import (  # noqa: E402
+    BusConfig,
+    HybridClock,
+    Keyring,
+    PointInfo,
+    Replicator,
+    SharedMap,
+    VisitInfo,
+)
 from companion.bus.sync import Outgoing  # noqa: E402
 
 KEYS = Keyring.from_secret(b"bench-bus-secret-0123456789abcdef")
@@ -81,14 +88,26 @@ class Drone:
         self.smap.set_agent(self.id, cell, target if options else None)
 
 
-def make_mission(n: int, size: int, seed: int, scheme: str, mid_mission: bool, **cfg_kw):
+class SimTime:
+    """Simulated wall clock shared by the drones' HLCs (in-process runs)."""
+
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def make_mission(n: int, size: int, seed: int, scheme: str, mid_mission: bool,
+                 sim: SimTime | None = None, **cfg_kw):
     rng = random.Random(seed)
     n_points = max(5, size * size // 16)
     cells = [(r, c) for r in range(size) for c in range(size)]
     points = rng.sample(cells, n_points)
     cfg = BusConfig(keyring=KEYS, scheme=scheme, **cfg_kw)
     ids = [f"d{i:02d}" for i in range(n)]
-    maps = {d: SharedMap(size, size, owner=d) for d in ids}
+    maps = {d: SharedMap(size, size, owner=d, clock=HybridClock(wall=sim) if sim else None)
+            for d in ids}
     reps = {d: Replicator(cfg, d, maps[d], random.Random(seed + i)) for i, d in enumerate(ids)}
     drones = {d: Drone(d, maps[d], size, random.Random(seed * 1000 + i)) for i, d in enumerate(ids)}
     hidden = set(points)
@@ -121,12 +140,14 @@ def run_sizes(n: int, size: int, scheme: str, ticks: int, seed: int = 0) -> dict
     other drones get the same merged map via a CRDT join, which is what lossless delivery
     gives them, at a fraction of the CPU.
     """
-    cfg, ids, maps, reps, drones, hidden, _ = make_mission(n, size, seed, scheme, True)
-    now = 1.7e9 + 10
+    sim = SimTime(1.7e9 + 10)
+    cfg, ids, maps, reps, drones, hidden, _ = make_mission(n, size, seed, scheme, True, sim)
+    now = sim.t
     payload = wire = frames = 0
     kinds: dict[str, int] = {}
     for _ in range(ticks):
         now += 1.0
+        sim.t = now
         outs = []
         for d in ids:
             drones[d].step(hidden)
@@ -153,12 +174,14 @@ def run_completion(n: int, size: int, scheme: str, loss: float, seed: int = 0,
     Each point starts known to one random drone only, so the others learn it over the
     bus. QoS-0 frames are lost independently per receiver with probability `loss` (QoS 1
     is delivered, as a broker does)."""
-    cfg, ids, maps, reps, drones, hidden, points = make_mission(n, size, seed, scheme, False)
+    sim = SimTime(1.7e9 + 10)
+    cfg, ids, maps, reps, drones, hidden, points = make_mission(n, size, seed, scheme, False, sim)
     rng = random.Random(seed + 99)
-    now = 1.7e9 + 10
+    now = sim.t
     max_ticks = max_ticks or 10 * size
     for t in range(1, max_ticks + 1):
         now += 1.0
+        sim.t = now
         outs = []
         for d in ids:
             drones[d].step(hidden)
@@ -322,12 +345,19 @@ def main() -> int:
             print(f"| {loss:.0%} | {fmt(res['delta'])} | {fmt(res['naive'])} | {len(seeds)} |")
 
     if parts & {"broker", "latency"}:
-        from tests.brokers import Mosquitto, have_mosquitto
+        import subprocess
+
+        from tests.brokers import MOSQUITTO, Mosquitto, have_mosquitto
+
+        def mq_binary() -> str:
+            return MOSQUITTO
         if not have_mosquitto():
             print("\n(mosquitto not installed: broker measurements skipped)")
             return 0
         import tempfile
         with tempfile.TemporaryDirectory() as tmp, Mosquitto(Path(tmp)) as mq:
+            version = subprocess.run([mq_binary(), "-h"], capture_output=True, text=True).stdout.split("\n")[0]
+            print(f"\nbroker: {version}, set_tcp_nodelay true unless said otherwise")
             if "broker" in parts:
                 res = asyncio.run(broker_bandwidth(20, 32, args.broker_seconds, mq.port))
                 o, nv = res["delta"], res["naive"]
@@ -337,11 +367,16 @@ def main() -> int:
                 for name, r in (("ours (delta)", o), ("naive", nv)):
                     print(f"| {name} | {r['frames']:.0f} | {r['payload']:.0f} | {r['wire']:.0f} | {r['ticks']} |")
                 print(f"\nratio naive/ours: payload {nv['payload'] / o['payload']:.1f}x, wire {nv['wire'] / o['wire']:.1f}x")
-            if "latency" in parts:
-                lat = asyncio.run(visit_latency(10, args.trials, mq.port))
-                print(f"\n## visit -> every peer, 10 drones via Mosquitto on loopback ({len(lat)} of {args.trials} visits)")
-                print(f"p50 {pct(lat, 50) * 1e3:.2f} ms, p99 {pct(lat, 99) * 1e3:.2f} ms, "
-                      f"max {max(lat) * 1e3:.2f} ms, mean {statistics.mean(lat) * 1e3:.2f} ms")
+        if "latency" in parts:
+            print("\n## visit -> every peer, 10 drones in one process via Mosquitto on loopback")
+            print("| broker set_tcp_nodelay | visits | p50 ms | p99 ms | max ms |")
+            print("|---|---:|---:|---:|---:|")
+            for nodelay in (True, False):
+                with tempfile.TemporaryDirectory() as tmp, Mosquitto(Path(tmp), nodelay=nodelay) as mq:
+                    lat = asyncio.run(visit_latency(10, args.trials, mq.port))
+                print(f"| {str(nodelay).lower()}{'' if nodelay else ' (Mosquitto default)'} | "
+                      f"{len(lat)} of {args.trials} | {pct(lat, 50) * 1e3:.1f} | "
+                      f"{pct(lat, 99) * 1e3:.1f} | {max(lat) * 1e3:.1f} |")
     return 0
 
 

@@ -42,6 +42,7 @@ class BusConfig:
     digest_idle_s: float = 30.0  # at least this often
     stale_timeout_s: float = 5.0
     repair_jitter_s: float = 0.2
+    repair_grace_s: float = 2.0  # periodic digests: do not repair entries this young
     max_payload: int = 70_000
     max_skew_s: float = 60.0
     keepalive_s: int = 5

@@ -14,7 +14,9 @@ Precise near, coarse far, deltas instead of maps (scheme "delta"):
   broker so a late joiner sees the coarse picture at once, and the anti-entropy check:
   a peer whose blocks differ answers with a REPAIR of just those blocks (full
   resolution), after a random delay, and stays quiet if somebody else's repair already
-  carried everything it would have sent;
+  carried everything it would have sent; blocks with entries younger than
+  ``repair_grace_s`` before a periodic digest are left to the next round (those entries
+  are probably still in flight as EVENTS);
 * after a (re)connect: BIRTH, STATE and a DIGEST that asks everybody for theirs.
 
 Scheme "naive" (the baseline of the benchmark): a SNAPSHOT of the whole map every tick.
@@ -61,7 +63,7 @@ from companion.bus.codec import (
 )
 from companion.bus.config import BusConfig
 from companion.bus.security import OPERATOR, Rejected, Sealer, Verifier
-from companion.bus.shared_map import AgentState, SharedMap
+from companion.bus.shared_map import AgentState, SharedMap, block_of
 
 log = logging.getLogger("companion.bus")
 
@@ -329,7 +331,7 @@ class Replicator:
                 return self._apply(Inbound(Kind.EVENTS, m.sender, records, m.stamp), now) or changed
             case Digest():
                 self.peer_summaries[m.sender] = m.body
-                self._compare(m.body, now)
+                self._compare(m.body, now, m.stamp)
                 return False
             case Empty():
                 if m.kind == Kind.WILL:
@@ -337,9 +339,12 @@ class Replicator:
                 return False
         return False
 
-    def _compare(self, theirs: Digest, now: float) -> None:
+    def _compare(self, theirs: Digest, now: float, stamp: float) -> None:
         mine = self.smap.block_digest(self.k)
         want = theirs.request
+        # Entries made shortly before a periodic digest may still be in flight as EVENTS:
+        # leave such blocks to the next round instead of repairing what is on its way.
+        recent = set() if theirs.request else self._recent_blocks(stamp - self.cfg.repair_grace_s)
         for b in mine.keys() | theirs.blocks.keys():
             m, t = mine.get(b), theirs.blocks.get(b)
             if m == t:
@@ -350,10 +355,18 @@ class Replicator:
             if t is not None and t[0] >= m[0] and t[1] >= m[1] and t[0] + t[1] > m[0] + m[1]:
                 want = True  # they look like a superset: let them repair us
                 continue
-            self._pending.repair.setdefault(b, now + self._rng.uniform(0, self.cfg.repair_jitter_s))
             want = want or t is not None
+            if b in recent:
+                continue
+            self._pending.repair.setdefault(b, now + self._rng.uniform(0, self.cfg.repair_jitter_s))
         if want and self._pending.digest_due is None:
             self._pending.digest_due = now + self._rng.uniform(0, self.cfg.repair_jitter_s)
+
+    def _recent_blocks(self, since: float) -> set[int]:
+        """Blocks holding an entry stamped after `since`."""
+        k, cols = self.k, self.smap.cols
+        return ({block_of(c, k, cols) for c, p in self.smap.found.items() if p.stamp > since}
+                | {block_of(c, k, cols) for c, v in self.smap.visited.items() if v.stamp > since})
 
     def _suppress(self, rec: Records) -> None:
         """Drop pending repairs that another peer's repair has already covered."""

@@ -7,7 +7,7 @@ import random
 
 import pytest
 
-from companion.bus import BusConfig, Keyring, Replicator, SharedMap
+from companion.bus import BusConfig, HybridClock, Keyring, Replicator, SharedMap
 from companion.bus.codec import Kind, Records, State, encode
 from companion.bus.security import MAC_LEN, Sealer
 from companion.bus.shared_map import PointInfo
@@ -23,10 +23,12 @@ class Net:
         self.rng = random.Random(seed)
         self.loss = loss
         self.ids = [f"d{i}" for i in range(n)]
-        self.maps = {d: SharedMap(rows, cols, owner=d) for d in self.ids}
+        self.now = 1.7e9
+        # every drone's HLC follows the simulated time
+        self.maps = {d: SharedMap(rows, cols, owner=d, clock=HybridClock(wall=lambda: self.now))
+                     for d in self.ids}
         self.reps = {d: Replicator(self.cfg, d, self.maps[d], random.Random(seed + i))
                      for i, d in enumerate(self.ids)}
-        self.now = 1000.0
         self.queue: list = []
 
     def send(self, outs):
@@ -76,6 +78,28 @@ def test_swarm_converges_despite_loss_duplicates_and_reordering():
         assert set(net.maps[d].agents) == set(net.ids)
 
 
+def test_periodic_digests_heal_a_partition():
+    """d3 hears nothing (QoS 1 included) for a while and never reconnects: only the
+    periodic digests and repairs can bring it back, once the grace period has passed."""
+    net = Net(4, seed=5)
+    for d in net.ids:
+        net.maps[d].set_agent(d, (0, 0))
+    cut = net.ids.pop()  # d3 stops hearing; what it says still reaches the others
+    for t in range(6):
+        net.maps[net.ids[t % 3]].add_point((t, 1), 0.7, net.ids[t % 3])
+        net.now += 0.5
+        for d in [*net.ids, cut]:
+            net.send(net.reps[d].tick(net.now))
+        net.flush()
+    assert len(net.maps[cut].found) == 0
+    net.ids.append(cut)
+    for _ in range(16):  # 8 s: digest rounds every 2 s, grace 2 s
+        net.step()
+    assert net.converged()
+    assert sum(r.counters.accepted for r in net.reps.values()) > 0
+    assert len(net.maps[cut].found) == 6
+
+
 def test_late_joiner_catches_up_through_digest_and_repairs():
     net = Net(4, seed=2)
     late = net.ids[-1]
@@ -104,7 +128,7 @@ def test_repairs_are_suppressed_when_someone_else_answered():
     net.maps["d0"].add_point((3, 3), 0.9, "d0")
     for _ in range(2):
         net.step()
-    newbie = SharedMap(12, 12, owner="d7")
+    newbie = SharedMap(12, 12, owner="d7", clock=HybridClock(wall=lambda: net.now))
     rep = Replicator(net.cfg, "d7", newbie)
     newbie.set_agent("d7", (1, 1))
     net.ids.append("d7")
