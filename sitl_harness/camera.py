@@ -40,6 +40,7 @@ from sitl_harness.scene import Scene
 log = logging.getLogger(__name__)
 
 _NOISE_PAD = 64  # the noise field is this much larger than the frame: random windows
+_SKY = (228, 214, 196)  # BGR, a hazy sky above the horizon (steep attitudes only)
 
 
 @dataclass(frozen=True)
@@ -270,7 +271,7 @@ class SimCamera:
         p0, pu, pv = p0[:2] / p0[2], pu[:2] / pu[2], pv[:2] / pv[2]
         a, b = pu - p0, pv - p0
         ratio = math.sqrt(abs(a[0] * b[1] - a[1] * b[0]))  # scene px per image px
-        level = max(0, int(math.floor(math.log2(ratio)))) if ratio > 1 else 0
+        level = min(6, max(0, int(math.floor(math.log2(ratio))))) if ratio > 1 else 0
         s = 2.0 ** level
         up = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])  # level -> level 0
         src = self.scene.level(level)
@@ -306,10 +307,15 @@ class SimCamera:
         stamp = float(index) if stamp is None else float(stamp)
         if self.drop_prob > 0 and self._rng.random() < self.drop_prob:
             return Frame(index, None, [], pose, stamp)
+        if not pose.height > 0:
+            raise ValueError(f"SimCamera: the camera must be above the ground, got height {pose.height} m")
         e, n = self._pose_local(pose)
         hom = self.image_from_local(e, n, pose.roll, pose.pitch, pose.yaw, pose.height)
         gt = self._boxes(hom)
         img = self._expose(pose, e, n, velocity, yaw_rate, hom)
+        sky = self._sky(pose)
+        if sky is not None:
+            img[sky] = _SKY
         if self.exposure:
             self._log_gain = 0.92 * self._log_gain + self._rng.normal(0, 0.03)
             if self._rng.random() < 0.03:
@@ -354,6 +360,19 @@ class SimCamera:
                                         pose.yaw + yaw_rate * t, max(0.5, pose.height - vd * t))
             acc += self._warp(sub)
         return acc / k
+
+    def _sky(self, pose) -> np.ndarray | None:
+        """Mask of the pixels whose rays miss the ground (steep attitudes), else None."""
+        if not hasattr(self.camera, "pixels_to_offsets"):
+            return None
+        w, h = self.width - 0.5, self.height - 0.5
+        att = (pose.roll, pose.pitch, pose.yaw, pose.height)
+        e, _ = self.camera.pixels_to_offsets(np.array([-0.5, w, w, -0.5]), np.array([-0.5, -0.5, h, h]), *att)
+        if np.all(np.isfinite(e)):
+            return None  # for a pinhole the ground is convex in the image: corners suffice
+        v, u = np.mgrid[0:self.height, 0:self.width]
+        e, n = self.camera.pixels_to_offsets(u, v, *att)
+        return ~np.isfinite(e) | (np.hypot(e, n) > 1e4)
 
     def _noise_field(self) -> np.ndarray:
         if self._noise is None:

@@ -215,3 +215,16 @@ def test_lens_distortion_follows_the_calibration(scene):
             assert np.all(v[inside] + 0.5 >= g.y - 0.05) and np.all(v[inside] + 0.5 <= g.y + g.h + 0.05)
     assert np.median(errs) < 4.0
     assert np.mean(moved) > 5.0  # the distortion really changes the picture
+
+
+def test_horizon_and_bad_heights(scene):
+    cam = Camera.from_fov(160, 120, 70.0)
+    sim = SimCamera(scene, cam, **CLEAN)
+    lat, lon = scene.centre
+    img = sim.render(Pose(lat, lon, 20.0, pitch=1.2)).image  # tilted far back: the sky shows
+    top, bottom = img[:10].reshape(-1, 3), img[-10:].reshape(-1, 3)
+    assert np.all(top == (228, 214, 196))
+    assert not np.any(np.all(bottom == (228, 214, 196), axis=1))
+    for h in (0.0, -2.0, float("nan")):
+        with pytest.raises(ValueError, match="above the ground"):
+            sim.render(Pose(lat, lon, h))
