@@ -196,3 +196,75 @@ def test_cli_prints_endpoints_and_stops_on_ctrl_c():
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+_floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32),
+                    st.sampled_from([0.0, 1.0, -1.0, 4.0, 21196.0, 1e6, 33.0, 148.0]))
+_ints32 = st.integers(-2**31, 2**31 - 1)
+_u8, _u16 = st.integers(0, 255), st.integers(0, 65535)
+_commands = st.one_of(st.sampled_from([400, 176, 22, 20, 21, 192, 178, 511, 510, 512, 520, 224, 300, 179]), _u16)
+
+
+def _messages(mav: M.MAVLink):
+    target = st.sampled_from([0, 1])
+    return st.one_of(
+        st.builds(lambda c, *p: mav.command_long_encode(1, 1, c, 0, *p), _commands, *[_floats] * 7),
+        st.builds(lambda c, f, p1, p2, p3, p4, x, y, z: mav.command_int_encode(1, 1, f, c, 0, 0, p1, p2, p3, p4, x, y, z),
+                  _commands, _u8, _floats, _floats, _floats, _floats, _ints32, _ints32, _floats),
+        st.builds(lambda f, m, la, lo, a, vx, vy, vz: mav.set_position_target_global_int_encode(
+            0, 1, 1, f, m, la, lo, a, vx, vy, vz, 0, 0, 0, 0, 0), _u8, _u16, _ints32, _ints32, _floats, _floats, _floats, _floats),
+        st.builds(lambda b, c: mav.set_mode_encode(1, b, c), _u8, st.integers(0, 2**32 - 1)),
+        st.builds(lambda i, r, s: mav.request_data_stream_encode(1, 1, i, r, s), _u8, _u16, _u8),
+        st.builds(lambda n, v: mav.param_set_encode(1, 1, n, v, 9), st.sampled_from([b"WPNAV_SPEED", b"RTL_ALT", b"X", b"\xff\xfe"]), _floats),
+        st.builds(lambda n, i: mav.param_request_read_encode(1, 1, n, i), st.sampled_from([b"RTL_ALT", b"", b"NOPE"]), st.integers(-32768, 32767)),
+        st.builds(lambda t: mav.param_request_list_encode(1, t), target),
+        st.builds(lambda n, t: mav.mission_count_encode(1, 1, n, t), _u16, _u8),
+        st.builds(lambda s, f, c, p1, x, y, z: mav.mission_item_int_encode(1, 1, s, f, c, 0, 1, p1, 0, 0, 0, x, y, z, 0),
+                  st.integers(0, 5), _u8, _commands, _floats, _ints32, _ints32, _floats),
+        st.builds(lambda s, f, c, x, y, z: mav.mission_item_encode(1, 1, s, f, c, 0, 1, 0, 0, 0, 0, x, y, z, 0),
+                  st.integers(0, 5), _u8, _commands, _floats, _floats, _floats),
+        st.builds(lambda s, t: mav.mission_request_int_encode(1, 1, s, t), _u16, _u8),
+        st.builds(lambda s: mav.mission_request_encode(1, 1, s, 0), _u16),
+        st.builds(lambda s: mav.mission_set_current_encode(1, 1, s), _u16),
+        st.builds(lambda t: mav.mission_clear_all_encode(1, 1, t), _u8),
+        st.builds(lambda t: mav.mission_request_list_encode(1, 1, t), _u8),
+        st.builds(lambda a, b: mav.timesync_encode(a, b), st.integers(-2**63, 2**63 - 1), st.integers(-2**63, 2**63 - 1)),
+    )
+
+
+_GCS = M.MAVLink(None, srcSystem=255, srcComponent=190)
+
+
+@settings(max_examples=300, deadline=None)
+@given(msgs=st.lists(_messages(_GCS), min_size=1, max_size=25), flying=st.booleans())
+def test_any_sequence_of_wellformed_messages_never_breaks_a_vehicle(msgs, flying):
+    """Random field values in every message type the vehicle handles: no exception, ever."""
+    from sitl_harness.autopilot.link import Peer
+    from sitl_harness.autopilot.vehicle import MockVehicle
+
+    clock = _Clock()
+    v = MockVehicle(1, (47.397742, 8.545594, 488.0), clock, threading.RLock(), params={"DISARM_DELAY": 0})
+    try:
+        peer = Peer("udp", ("127.0.0.1", 9), v.link._new_parser())
+        if flying:  # half the cases start in the air, in GUIDED
+            assert v.set_mode(4) and v.arm()[0]
+            v.takeoff(10.0)
+            for k in range(1, 30):
+                v.step(k * 0.5)
+            clock.t = 15.0
+        for msg in msgs:
+            # over the wire and back, so field values are what a real packet can carry
+            wire = M.MAVLink(None)
+            wire.robust_parsing = True
+            (decoded,) = wire.parse_buffer(msg.pack(_GCS))
+            v.handle(decoded, peer)
+            clock.t += 0.5
+            v.step(clock.t)
+        for k in range(1, 200):  # and let it fly whatever it was told
+            v.step(clock.t + k * 0.5)
+        assert v.counters.bad_other == 0
+        st_ = v.state()
+        assert all(math.isfinite(x) for x in (st_.lat, st_.lon, st_.alt_rel, st_.vn, st_.ve, st_.vd, st_.yaw))
+        assert -90 <= st_.lat <= 90 and st_.alt_rel >= -0.01
+    finally:
+        v.link.close()
