@@ -202,9 +202,13 @@ def _evaluate_setting(pipeline, sequences, cell_size, bar) -> dict:
     result = {}
     for k in kinds:
         mh = mm.metrics.create()
-        summ = mh.compute_many(accs[k], metrics=["mota", "idf1", "num_switches", "precision", "recall",
-                                                  "num_false_positives", "num_misses", "num_objects"],
-                               generate_overall=True)
+        logging.disable(logging.INFO)  # motmetrics logs its timings on the root logger
+        try:
+            summ = mh.compute_many(accs[k], metrics=["mota", "idf1", "num_switches", "precision",
+                                                      "recall", "num_false_positives", "num_misses",
+                                                      "num_objects"], generate_overall=True)
+        finally:
+            logging.disable(logging.NOTSET)
         row = summ.loc["OVERALL"]
         errs = np.array(geo_err[k])
         result[k] = {

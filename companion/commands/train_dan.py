@@ -23,7 +23,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=50, help="frames per sequence (default 50)")
     parser.add_argument("--modes", default="normal,low_fps,fast_turn",
                         help="sequence modes flown per seed (default normal,low_fps,fast_turn)")
-    parser.add_argument("--steps", type=int, default=1500, help="optimiser steps (default 1500)")
+    parser.add_argument("--steps", type=int, default=1000, help="optimiser steps (default 1000)")
     parser.add_argument("--pairs", type=int, default=8, help="frame pairs per step (default 8)")
     parser.add_argument("--max-gap", type=int, default=8,
                         help="frame pairs are 1..N frames apart (default 8)")

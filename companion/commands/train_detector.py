@@ -26,8 +26,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="training crop WxH of the 320x240 network input (default 160x128)")
     parser.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
     parser.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
-    parser.add_argument("--threshold", type=float, default=0.3,
-                        help="detection threshold stored with the weights (default 0.3)")
+    parser.add_argument("--threshold", default="auto",
+                        help="detection threshold stored with the weights, or auto: the best F1 "
+                             "(IoU 0.5) on --val-seeds (default auto)")
+    parser.add_argument("--val-seeds", default="900-901",
+                        help="validation seeds for --threshold auto (default 900-901)")
+    parser.add_argument("--init", default=None,
+                        help="start from these detector weights (continue training) instead of scratch")
     parser.add_argument("--eval-seeds", default="1000-1001",
                         help="held-out seeds for the evaluation in the metadata (default 1000-1001)")
     parser.add_argument("--out", default=DEFAULT_OUT, help=f"weights file (default {DEFAULT_OUT})")
@@ -53,38 +58,64 @@ def run(args: argparse.Namespace) -> int:
     from companion.commands.eval_perception import parse_seeds
 
     seeds, eval_seeds = parse_seeds(args.seeds), parse_seeds(args.eval_seeds)
+    val_seeds = parse_seeds(args.val_seeds)
     modes = check_modes(args.modes)
-    if set(seeds) & set(eval_seeds):
-        raise UsageError("--seeds and --eval-seeds overlap: the evaluation must be held out")
+    if set(seeds) & set(eval_seeds) or set(val_seeds) & (set(seeds) | set(eval_seeds)):
+        raise UsageError("--seeds, --val-seeds and --eval-seeds must not overlap")
+    try:
+        threshold = None if args.threshold == "auto" else float(args.threshold)
+    except ValueError:
+        raise UsageError(f"--threshold must be a number or auto, got {args.threshold!r}") from None
     try:
         crop = tuple(int(v) for v in args.crop.lower().split("x"))
         if len(crop) != 2 or not (16 <= crop[0] <= 320 and 16 <= crop[1] <= 240):
             raise ValueError
     except ValueError:
         raise UsageError(f"--crop must be WxH within 320x240, got {args.crop!r}") from None
-    if args.steps < 1 or args.batch < 1 or args.frames < 1 or not 0 < args.threshold < 1:
+    if args.steps < 1 or args.batch < 1 or args.frames < 1 or not 0 < (threshold or 0.5) < 1:
         raise UsageError("--steps, --batch, --frames must be >= 1 and --threshold in (0, 1)")
+    import numpy as np
     import torch
 
-    from models.detector import save
+    from models.detector import load_detector, save
     from models.perception_train import evaluate_detector, make_sequences, train_detector
 
     torch.set_num_threads(args.threads)
     input_size = (320, 240)
+    init, init_meta = None, None
+    if args.init:
+        try:
+            init, init_meta = load_detector(args.init)
+        except FileNotFoundError as exc:
+            raise UsageError(f"--init weights not found: {exc.filename}") from None
+        init.train()
     train = make_sequences(seeds, args.frames, modes)
     model, stats = train_detector(train, steps=args.steps, batch=args.batch, input_size=input_size,
-                                  crop=crop, lr=args.lr, seed=args.seed)
+                                  crop=crop, lr=args.lr, seed=args.seed, model=init)
     del train
+    if threshold is None:
+        val = make_sequences(val_seeds, args.frames, ("normal",))
+        f1 = {}
+        for th in np.arange(0.1, 0.55, 0.05).round(2):
+            r = evaluate_detector(model, val, input_size, float(th))
+            f1[float(th)] = 2 * r["precision"] * r["recall"] / max(r["precision"] + r["recall"], 1e-9)
+        threshold = max(f1, key=f1.get)
+        del val
     held_out = make_sequences(eval_seeds, args.frames, ("normal",))
-    evaluation = evaluate_detector(model, held_out, input_size, args.threshold)
+    evaluation = evaluate_detector(model, held_out, input_size, threshold)
     meta = {
         "model": "CenterNet-style detector (models/detector.py)",
         "arch": {"widths": list(model.widths), "neck": model.neck},
         "classes": ["healthy", "damaged"], "input_size": list(input_size),
-        "threshold": args.threshold,
+        "threshold": threshold,
+        "threshold_from": "argument" if args.threshold != "auto" else
+                          {"rule": "best F1 at IoU 0.5", "val_seeds": val_seeds},
         "data": {"generator": "sitl_harness.sequences.generate_sequence", "seeds": seeds,
                  "modes": modes, "frames_per_sequence": args.frames},
         "budget": stats, "command": command_line(),
+        "continued_from": init_meta and {"budget": init_meta.get("budget"),
+                                         "command": init_meta.get("command"),
+                                         "continued_from": init_meta.get("continued_from")},
         "evaluation": {"seeds": eval_seeds, "mode": "normal", "frames_per_sequence": args.frames,
                        **{k: round(v, 4) if isinstance(v, float) else v for k, v in evaluation.items()}},
         "trained": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
