@@ -406,6 +406,25 @@ def test_hostile_input_is_counted_and_survived(gcs, swarm):
     assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
 
 
+def test_mavlink1_input_is_understood_and_answered_in_mavlink2(swarm):
+    from pymavlink.dialects.v10 import ardupilotmega as v1
+
+    old = v1.MAVLink(None, srcSystem=250, srcComponent=190)
+    host, port = swarm.endpoint(0).split(":")[1:]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(5.0)
+        s.sendto(old.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_HOME_POSITION,
+                                         0, 0, 0, 0, 0, 0).pack(old), (host, int(port)))
+        parser = mavlink.MAVLink(None)
+        deadline = time.monotonic() + 5.0
+        ack = None
+        while ack is None and time.monotonic() < deadline:
+            data = s.recv(2048)
+            assert data[0] == 0xFD  # MAVLink 2, like SERIALn_PROTOCOL = 2
+            ack = next((m for m in parser.parse_buffer(data) or [] if m.get_type() == "COMMAND_ACK"), None)
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED and ack.target_system == 250
+
+
 def test_several_clients_and_vehicles(swarm):
     a = Client(swarm.endpoint(0))
     b = Client(swarm.endpoint(0), sysid=254)
