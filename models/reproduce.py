@@ -49,16 +49,20 @@ def _train(args: Args, fresh: bool, progress: bool) -> list[dict[str, Any]]:
     return _read(run)
 
 
-def base_args(budget: int, time_limit: float, seed: int, eval_instances: int) -> Args:
-    """The paper's method as we train it: plain Double DQN, epsilon-greedy, avg 2x2."""
+def base_args(budget: int, time_limit: float, seed: int, eval_instances: int, eval_every: int = 25_000,
+              eval_max_steps: int | None = None) -> Args:
+    """The paper's method as we train it (the recipe of the shipped 5-agent models):
+    plain Double DQN, epsilon-greedy, 2x2 average filter, soft target updates."""
     return Args(total_steps=budget, time_limit=time_limit, seed=seed, eval_instances=eval_instances,
-                eval_every=max(budget // 15, 1000), updates=2, num_envs=64, learning_starts=2000)
+                eval_every=eval_every, eval_max_steps=eval_max_steps, updates=2, num_envs=64,
+                learning_starts=2000, tau=0.01)
 
 
-def figure3(runs: Path, out: Path, base: Args, fresh: bool = False, progress: bool = True) -> dict[str, Any]:
+def figure3(runs: Path, out: Path, base: Args, fresh: bool = False, progress: bool = True,
+            grids: tuple[int, ...] = GRIDS) -> dict[str, Any]:
     """Train one policy per grid and plot completion vs training episodes."""
     curves = {}
-    for n in GRIDS:
+    for n in grids:
         args = replace(base, world=[f"{n}x{n}:5:5"], out=str(runs / "fig3" / f"{n}x{n}"))
         curves[f"{n}x{n}"] = [
             {k: e[k] for k in ("episodes", "steps", "grad_steps", "wall_s", "mean", "mean_maxmin", "mean_optimum",
@@ -79,11 +83,11 @@ def steps_to_quality(evals: list[dict[str, Any]], key: str, threshold: float) ->
 
 def figure4(
     runs: Path, out: Path, base: Args, key: str = "ratio_maxmin", threshold: float = 1.5,
-    fresh: bool = False, progress: bool = True,
+    fresh: bool = False, progress: bool = True, grids: tuple[int, ...] = GRIDS,
 ) -> dict[str, Any]:
     """Train every (grid, variant) pair and plot the steps each needed to reach the quality."""
     table: dict[str, dict[str, Any]] = {}
-    for n in GRIDS:
+    for n in grids:
         for v in VARIANTS:
             args = replace(base, world=[f"{n}x{n}:5:5"], variant=v, out=str(runs / "fig4" / f"{n}x{n}_{v}"))
             evals = _train(args, fresh, progress)

@@ -1,7 +1,7 @@
 """`swarm-companion reproduce`: regenerate the paper's Fig. 3 and Fig. 4 (docs/figures/).
 
     swarm-companion reproduce --figure 3 --budget 150000 --time-limit 600
-    swarm-companion reproduce --figure 4 --budget 60000 --time-limit 240
+    swarm-companion reproduce --figure 4 --budget 80000 --threshold 2.0 --eval-every 5000 --eval-max-steps 60
     swarm-companion reproduce --figure all --plot-only      # re-plot finished runs
 
 Runs the trainings one after another (progress on stderr, Ctrl-C stops the current one
@@ -27,6 +27,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-limit", type=float, default=600.0, help="seconds per training (default 600)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-instances", type=int, default=200)
+    parser.add_argument("--eval-every", type=int, default=25_000, help="experiences between evaluations")
+    parser.add_argument("--eval-max-steps", type=int, default=None,
+                        help="step limit of evaluation episodes (default rows * cols)")
+    parser.add_argument("--grids", type=int, nargs="+", default=[10, 12, 14], choices=[10, 12, 14],
+                        help="grid sizes to train and plot (default 10 12 14)")
     parser.add_argument("--threshold", type=float, default=1.5,
                         help="Fig. 4 quality: mean ratio to the max-min bound at most this (default 1.5)")
     parser.add_argument("--fresh", action="store_true", help="retrain even where a finished run exists")
@@ -40,16 +45,20 @@ def run(args: argparse.Namespace) -> int:
     if args.budget < 1 or args.time_limit < 0 or args.eval_instances < 1:
         raise UsageError("--budget and --eval-instances must be >= 1, --time-limit >= 0")
     runs, out = Path(args.runs), Path(args.out)
-    base = reproduce.base_args(args.budget, args.time_limit, args.seed, args.eval_instances)
+    if args.eval_every < 1:
+        raise UsageError("--eval-every must be >= 1")
+    base = reproduce.base_args(args.budget, args.time_limit, args.seed, args.eval_instances, args.eval_every,
+                               args.eval_max_steps)
+    grids = tuple(args.grids)
     if args.plot_only:
         base = replace(base, total_steps=0)
         if not runs.is_dir():
             raise UsageError(f"--plot-only: no runs under {runs}")
     figs = {}
     if args.figure in ("3", "all"):
-        figs["fig3"] = reproduce.figure3(runs, out, base, args.fresh, not args.quiet)
+        figs["fig3"] = reproduce.figure3(runs, out, base, args.fresh, not args.quiet, grids)
     if args.figure in ("4", "all"):
         figs["fig4"] = reproduce.figure4(runs, out, base, threshold=args.threshold, fresh=args.fresh,
-                                         progress=not args.quiet)
+                                         progress=not args.quiet, grids=grids)
     print(json.dumps({k: str(out / f"{k}.json") for k in figs}, indent=2))
     return 0
