@@ -132,3 +132,19 @@ def test_bad_arguments_are_usage_errors():
         generate_scene(0, gsd=-1.0)
     with pytest.raises(UsageError):
         generate_scene(0, damaged_fraction=1.5)
+
+
+def test_buildings_vary_in_shape_size_roof_and_orientation(scenes):
+    bs = [b for s in scenes for b in s.buildings]
+    assert {b.shape for b in bs} == {"rect", "L"} and {b.roof for b in bs} == {"flat", "gable", "hip"}
+    def area(p):
+        x, y = p[:, 0], p[:, 1]
+        return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+    areas = [area(b.footprint) for b in bs]
+    assert max(areas) > 3 * min(areas)
+    edge = [b.footprint[1] - b.footprint[0] for b in bs]
+    angles = {round(float(np.degrees(np.arctan2(d[1], d[0]))) % 90) for d in edge}
+    assert len(angles) >= 4  # street-aligned in several grids, and some at any angle
+    for cls in ("healthy", "damaged"):  # both classes draw from the same shapes
+        assert {b.shape for b in bs if b.cls == cls} == {"rect", "L"}
