@@ -22,7 +22,8 @@ from sitl_harness.autopilot.modes import AUTO, GUIDED, LAND, RTL
 M = mavlink
 log = logging.getLogger("sitl_harness.autopilot")
 
-FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that skips checks
+FORCE_ARM = 2989.0  # COMPONENT_ARM_DISARM param2 that skips the arming checks (ArduPilot's value)
+FORCE_DISARM = 21196.0  # ... and that disarms even in the air
 MIN_REL_ALT_M = -10.0  # targets outside these are rejected as absurd
 MAX_REL_ALT_M = 5000.0
 MAX_RANGE_M = 100_000.0  # targets this far from home are rejected (the flat-earth frame is local)
@@ -74,19 +75,18 @@ class CommandHandlers:
             self._send(after, peer)
 
     def _cmd_arm(self, cmd: Cmd) -> tuple[int, None]:
-        force = int(cmd.p2) == FORCE_MAGIC if finite(cmd.p2) else False
         if cmd.p1 == 1.0:
-            ok, reason = self.arm(force)
+            ok, reason = self.arm(force=cmd.p2 == FORCE_ARM)
             if not ok:
                 self.text(M.MAV_SEVERITY_CRITICAL, f"PreArm: {reason}")
             return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED), None
         if cmd.p1 == 0.0:
-            if self.armed and not self.landed and not force:
-                return M.MAV_RESULT_FAILED, None
+            if self.armed and not self.landed and cmd.p2 != FORCE_DISARM:
+                return M.MAV_RESULT_FAILED, None  # ArduCopter's disarm check: not in the air
             self.disarm("GCS")
             return M.MAV_RESULT_ACCEPTED, None
         self.counters.invalid_values += 1
-        return M.MAV_RESULT_DENIED, None
+        return M.MAV_RESULT_UNSUPPORTED, None  # as ArduPilot answers a param1 other than 0 or 1
 
     def _cmd_set_mode(self, cmd: Cmd) -> tuple[int, None]:
         if not finite(cmd.p1, cmd.p2):

@@ -155,3 +155,12 @@ def test_stopped_swarm_cannot_restart():
     s.stop()  # idempotent
     with pytest.raises(RuntimeError):
         s.start()
+
+
+def test_force_arm_uses_ardupilots_magic(gcs, swarm):
+    swarm.faults(0).gps_loss(60.0 * SPEEDUP)
+    assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196) == M.MAV_RESULT_FAILED  # PX4's; ArduPilot checks anyway
+    assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 2989) == M.MAV_RESULT_ACCEPTED
+    assert swarm.state(0).armed
+    assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED  # on the ground: fine
+    assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 7) == M.MAV_RESULT_UNSUPPORTED

@@ -199,7 +199,7 @@ def test_cli_prints_endpoints_and_stops_on_ctrl_c():
 
 
 _floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32),
-                    st.sampled_from([0.0, 1.0, -1.0, 4.0, 21196.0, 1e6, 33.0, 148.0]))
+                    st.sampled_from([0.0, 1.0, -1.0, 4.0, 2989.0, 21196.0, 1e6, 33.0, 148.0]))
 _ints32 = st.integers(-2**31, 2**31 - 1)
 _u8, _u16 = st.integers(0, 255), st.integers(0, 65535)
 _commands = st.one_of(st.sampled_from([400, 176, 22, 20, 21, 192, 178, 511, 510, 512, 520, 224, 300, 179]), _u16)
