@@ -24,7 +24,9 @@ class, no class or an unsupported shape (point, line) are skipped and counted in
 :class:`companion.errors.UsageError` with one line saying what and where.
 
 ``load_via(path)`` parses; iterating the project yields ``(image, boxes, classes)`` with
-the image read by OpenCV (BGR uint8) from ``image_dir`` (default: the JSON file's folder).
+the image read by OpenCV (BGR uint8) from ``image_dir`` (default: the JSON file's folder);
+``project.frames()`` yields the same as frames with ``gt`` boxes, the shape of the
+generated sequences' frames, for the detector's training.
 """
 
 from __future__ import annotations
@@ -66,6 +68,28 @@ class ViaImage:
     polygons: list[np.ndarray] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class ViaBox:
+    """One labelled region as a box (the fields of a generated frame's ground truth)."""
+
+    id: int
+    cls: str
+    x: float
+    y: float
+    w: float
+    h: float
+    visibility: float = 1.0
+
+
+@dataclass
+class ViaFrame:
+    """A labelled photo: ``image`` BGR uint8 and its ``gt`` boxes."""
+
+    index: int
+    image: np.ndarray
+    gt: list[ViaBox]
+
+
 @dataclass
 class ViaProject:
     """A parsed VIA project; iterate it for ``(image, boxes, classes)``."""
@@ -91,6 +115,16 @@ class ViaProject:
             if image is None:
                 raise UsageError(f"via: {self.path.name}: cannot read image {path}")
             yield image, item.boxes, item.classes
+
+    def frames(self) -> Iterator[ViaFrame]:
+        """The images as frames with ground truth, shaped like the generated sequences'
+        (``image``, ``gt`` boxes with id, cls, x, y, w, h, visibility), so the detector's
+        training takes labelled photos and generated sequences alike. Ids number the
+        regions of each image from 1 (photos are not tracks)."""
+        for index, (image, boxes, classes) in enumerate(self):
+            gt = [ViaBox(i + 1, c, *(float(v) for v in box), 1.0)
+                  for i, (box, c) in enumerate(zip(boxes, classes, strict=True))]
+            yield ViaFrame(index, image, gt)
 
 
 def _fail(path: Path, msg: str) -> UsageError:

@@ -61,6 +61,10 @@ def test_loader_yields_images_boxes_classes(tmp_path):
     assert [g[0].shape for g in got] == [(60, 100, 3), (50, 80, 3)]
     assert [g[2] for g in got] == [["damaged", "healthy"], ["healthy"]]
     assert got[1][1].tolist() == [[0.5, 1.5, 60.25, 40.0]]
+    frames = list(load_via(tmp_path / "project.json").frames())
+    assert [f.index for f in frames] == [0, 1] and frames[0].image.shape == (60, 100, 3)
+    g = frames[0].gt[1]
+    assert (g.id, g.cls, g.x, g.y, g.w, g.h, g.visibility) == (2, "healthy", 50.0, 10.0, 40.0, 34.0, 1.0)
     (tmp_path / "site_b.jpg").unlink()
     with pytest.raises(UsageError, match="cannot read image .*site_b.jpg"):
         list(iter_via(tmp_path / "project.json"))
