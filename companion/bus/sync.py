@@ -143,16 +143,16 @@ class Replicator:
                  rng: random.Random | None = None) -> None:
         if me == OPERATOR:
             raise ValueError("'operator' is reserved for the operator")
-        self.cfg, self.me, self.smap = cfg, me, smap
+        self.cfg, self.me = cfg, me
         self.prefix = cfg.prefix
+        self.k = cfg.summary_k
+        self._smap: SharedMap | None = None
+        self._want_request = False
+        self.smap = smap
         keys = cfg.keys()
         self.sealer = Sealer(me, keys, self.prefix, smap.clock)
         self.verifier = Verifier(keys, self.prefix, smap.clock, cfg.max_payload)
         self.counters = self.verifier.counters
-        self.k = cfg.summary_k
-        self.n_blocks = -(-smap.rows // self.k) * -(-smap.cols // self.k)
-        if self.n_blocks > 0xFFFF:
-            raise ValueError("grid too large for the digest at this summary_k")
         self._rng = rng or random.Random(me)
         self._pending = _Pending()
         self._last_digest = -math.inf
@@ -161,6 +161,34 @@ class Replicator:
         self._now = 0.0
         self.peer_summaries: dict[str, Digest] = {}
         self.on_merge: Callable[[Inbound], None] | None = None
+
+    @property
+    def smap(self) -> SharedMap:
+        """The map this replicator shares."""
+        return self._smap
+
+    @smap.setter
+    def smap(self, new: SharedMap) -> None:
+        """Switch to another map (e.g. the mission's grid arrived).
+
+        The new map takes over the replicator's clock (so stamps keep increasing and the
+        replay windows stay valid), pending repairs are dropped, and the next poll asks
+        every peer for its digest, to recover whatever the old map could not hold.
+        """
+        n_blocks = -(-new.rows // self.k) * -(-new.cols // self.k)
+        if n_blocks > 0xFFFF:
+            raise ValueError("grid too large for the digest at this summary_k")
+        old = self._smap
+        if new.owner is None:
+            new.owner = self.me
+        if old is not None and new is not old:
+            clock = old.clock
+            clock.last_us = max(clock.last_us, new.clock.last_us)
+            new.clock = clock
+            self._pending = _Pending()
+            self._digest_version = -1
+            self._want_request = True
+        self._smap, self.n_blocks = new, n_blocks
 
     # ---- outgoing -----------------------------------------------------------------------
     def _out(self, kind: Kind, body: Body, records: Records | None = None,
@@ -254,6 +282,9 @@ class Replicator:
         passed, the periodic digest, and a state heartbeat when the planner is idle."""
         self._now = now
         out: list[Outgoing] = []
+        if self._want_request:
+            self._want_request = False
+            out.append(self.digest(request=True, now=now))
         if self.cfg.scheme == "naive":
             return out
         if (self.me in self.smap.agents

@@ -203,9 +203,7 @@ class PeerBus(Connection):
 
     def __init__(self, cfg: BusConfig, drone_id: str, smap: SharedMap) -> None:
         super().__init__(cfg, f"{cfg.mission}-{drone_id}")
-        if smap.owner is None:
-            smap.owner = drone_id
-        self.drone_id, self.smap = drone_id, smap
+        self.drone_id = drone_id
         self.replicator = Replicator(cfg, drone_id, smap)
         self.replicator.on_merge = self._merged
         self.changed = asyncio.Event()  # set whenever a remote message changed the map
@@ -214,6 +212,16 @@ class PeerBus(Connection):
     async def __aenter__(self) -> PeerBus:
         await super().__aenter__()
         return self
+
+    @property
+    def smap(self) -> SharedMap:
+        """The shared map."""
+        return self.replicator.smap
+
+    @smap.setter
+    def smap(self, new: SharedMap) -> None:
+        """Swap in another map (e.g. once the mission's grid is known); see Replicator.smap."""
+        self.replicator.smap = new
 
     @property
     def counters(self) -> Counters:

@@ -219,3 +219,24 @@ def test_receive_never_raises_and_never_merges_garbage(leaf, sender, payload, re
              else f"{_FUZZ.cfg.prefix}/drones/{sender}/{leaf}")
     assert rep.receive(topic, payload, retained, _FUZZ.now) is None
     assert _FUZZ.maps["d0"].content() == before
+
+
+def test_swapping_in_the_mission_map_recovers_what_the_placeholder_dropped():
+    """The service starts with a 1 x 1 placeholder map and swaps in the mission's grid."""
+    net = Net(3, seed=6)
+    for d in net.ids:
+        net.maps[d].set_agent(d, (0, 0))
+    small = SharedMap(1, 1, owner="d2", clock=HybridClock(wall=lambda: net.now))
+    net.reps["d2"].smap = small
+    net.maps["d2"] = small
+    net.maps["d0"].add_point((5, 5), 0.8, "d0")
+    net.step()
+    assert net.reps["d2"].counters.rejected["out_of_range"] >= 1  # did not fit the placeholder
+    big = SharedMap(12, 12, clock=HybridClock(wall=lambda: net.now))
+    net.reps["d2"].smap = big
+    net.maps["d2"] = big
+    assert big.owner == "d2" and big.clock is small.clock  # the stamps keep increasing
+    big.set_agent("d2", (1, 1))
+    for _ in range(3):
+        net.step(0.3)
+    assert (5, 5) in big.found
