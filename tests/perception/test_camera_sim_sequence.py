@@ -96,6 +96,7 @@ def test_mot_directory_round_trip(seq, tmp_path):
         assert (a.pose.lat, a.pose.lon, a.pose.yaw) == pytest.approx((b.pose.lat, b.pose.lon, b.pose.yaw), abs=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore:Operation with tuple is deprecated")  # motmetrics vs pandas 3
 def test_gt_is_readable_by_motmetrics(seq, tmp_path):
     mm = pytest.importorskip("motmetrics")
     out = write_mot(seq, tmp_path)
