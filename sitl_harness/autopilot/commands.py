@@ -115,23 +115,22 @@ class CommandHandlers:
         return (M.MAV_RESULT_ACCEPTED if self.set_mode(LAND) else M.MAV_RESULT_FAILED), None
 
     def _cmd_reposition(self, cmd: Cmd) -> tuple[int, None]:
-        alt_frame = cmd.frame
-        z = cmd.z
-        if not finite(z):  # NaN altitude: keep the current one
-            z, alt_frame = self.alt_rel(), M.MAV_FRAME_GLOBAL_RELATIVE_ALT
-        target = self.target_from_global(cmd.lat, cmd.lon, z, alt_frame)
-        if target is None:
-            self.counters.invalid_values += 1
-            return M.MAV_RESULT_FAILED, None
+        """ArduCopter's order: mode rule (DENIED), location sanity (DENIED), GUIDED, target."""
         change_mode = finite(cmd.p2) and int(cmd.p2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
         if self.mode != GUIDED and not change_mode:
             return M.MAV_RESULT_DENIED, None
-        if not self.armed or self.landed:
-            return M.MAV_RESULT_FAILED, None
+        alt_frame, z = cmd.frame, cmd.z
+        if not finite(z):  # NaN altitude: keep the current one
+            alt_frame, z = M.MAV_FRAME_GLOBAL_RELATIVE_ALT, self.alt_rel()
+        target = self.target_from_global(cmd.lat, cmd.lon, z, alt_frame)
+        if target is None:
+            self.counters.invalid_values += 1
+            return M.MAV_RESULT_DENIED, None
         if self.mode != GUIDED and not self.set_mode(GUIDED):
             return M.MAV_RESULT_FAILED, None
         if finite(cmd.p1) and cmd.p1 > 0:
             self._speed_xy = min(cmd.p1, 50.0)
+        # accepted on the ground too, as ArduPilot does; it is flown once airborne (a takeoff replaces it)
         self._guided_target, self._guided_vel, self._takeoff_alt = target, None, None
         return M.MAV_RESULT_ACCEPTED, None
 

@@ -395,7 +395,7 @@ def test_hostile_input_is_counted_and_survived(gcs, swarm):
     gcs.goto(HOME[0] + 5.0, HOME[1], 10.0)  # 550 km away
     gcs.mav.set_position_target_global_int_send(0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111000111,
                                                 0, 0, 0, math.nan, 0, 0, 0, 0, 0, 0, 0)
-    assert gcs.result(M.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 123.0, 8.5, 10) == M.MAV_RESULT_FAILED
+    assert gcs.result(M.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 123.0, 8.5, 10) == M.MAV_RESULT_DENIED
     deadline = time.monotonic() + 5
     while swarm.counters(0).invalid_values < before + 7 and time.monotonic() < deadline:
         time.sleep(0.05)
