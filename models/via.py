@@ -292,7 +292,10 @@ def _parse_v3(path: Path, doc: dict, class_attr: str, aliases: Mapping[str, str]
     for fid, f in doc["file"].items():
         if not isinstance(f, dict) or not isinstance(f.get("fname"), str):
             raise _fail(path, f"file '{fid}': expected an object with an 'fname'")
-        files[str(fid)] = f["fname"]
+        # loc 3 (a file URI or path) names the file in src; local (1), http (2) and inline
+        # (4) files are looked up by name in image_dir (nothing is downloaded)
+        src = f.get("src")
+        files[str(fid)] = src if f.get("loc") == 3 and isinstance(src, str) and src else f["fname"]
     view_file = {}
     for vid, v in doc["view"].items():
         fids = v.get("fid_list") if isinstance(v, dict) else None

@@ -53,6 +53,14 @@ def test_via3_project_file():
     assert p.skipped == {"shape:point": 1, "no class": 1}
 
 
+def test_via3_file_paths(tmp_path):
+    doc = json.loads((DATA / "via3_project.json").read_text())
+    doc["file"]["1"].update(loc=3, src="photos/a.jpg")
+    doc["file"]["2"].update(loc=2, src="http://example.org/b.jpg")
+    (tmp_path / "p.json").write_text(json.dumps(doc))
+    assert sorted(i.filename for i in load_via(tmp_path / "p.json").images) == ["photos/a.jpg", "site_b.jpg"]
+
+
 def test_loader_yields_images_boxes_classes(tmp_path):
     shutil.copy(DATA / "via3_project.json", tmp_path / "project.json")
     for name, shape in (("site_a.jpg", (60, 100, 3)), ("site_b.jpg", (50, 80, 3))):
