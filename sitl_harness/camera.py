@@ -3,9 +3,8 @@
 ``SimCamera(scene, camera).render(pose)`` returns a :class:`Frame`: what ``camera`` (a
 ``geo.Camera``) sees from ``pose`` (a ``geo.Pose``), plus the ground-truth box of every
 building in view. The view is the ground plane seen through the camera, so it is a
-homography: the camera model maps a few image pixels to ground offsets
-(``pixel_to_offset``), ``cv2.findHomography`` fits the plane-to-image map, and
-``cv2.warpPerspective`` resamples the orthophoto (from a pyramid level close to the frame's
+homography: geo's ``Camera.ground_homography`` (ground offsets -> pixels), composed with
+the scene's pixel <-> metre map, and ``cv2.warpPerspective`` resamples the orthophoto (from a pyramid level close to the frame's
 ground resolution, so high altitudes do not alias). Roll, pitch, yaw and height are all
 honoured through the camera model; a camera with lens distortion (``Camera.from_calibration``)
 gets the ideal view bent by ``cv2.remap`` through its distortion model.
@@ -77,39 +76,16 @@ def default_camera(width: int = 640, height: int = 480, hfov_deg: float = 70.0) 
     return Camera.from_fov(width, height, hfov_deg)
 
 
-def camera_size(camera) -> tuple[int, int]:
+def camera_size(camera: Camera) -> tuple[int, int]:
     """(width, height) in pixels of a camera model."""
-    for wn, hn in (("width", "height"), ("width_px", "height_px"), ("w", "h")):
-        if hasattr(camera, wn) and hasattr(camera, hn):
-            return int(getattr(camera, wn)), int(getattr(camera, hn))
-    raise TypeError(f"camera {camera!r} has no width/height")
-
-
-# ------------------------------------------------------------------ geometry helpers
+    return int(camera.width), int(camera.height)
 
 
 def offset_homography(camera: Camera, roll: float, pitch: float, yaw: float,
                       height: float) -> np.ndarray:
-    """3x3 homography mapping ground offsets (east, north, 1) in metres to pixels (u, v, 1),
-    lens distortion aside. Uses ``camera.ground_homography`` when the model has it, else
-    fits one to ``pixel_to_offset`` on a 3x3 grid of image points (exact for a pinhole)."""
-    if hasattr(camera, "ground_homography"):
-        return np.asarray(camera.ground_homography(roll, pitch, yaw, height), float)
-    w, h = camera_size(camera)
-    src, dst = [], []
-    for fu in (0.1, 0.5, 0.9):
-        for fv in (0.1, 0.5, 0.9):
-            u, v = fu * w, fv * h
-            off = camera.pixel_to_offset(u, v, roll, pitch, yaw, height)
-            if off is not None:
-                src.append(off)
-                dst.append((u, v))
-    if len(src) < 4:
-        raise ValueError("camera: the image does not see enough of the ground (attitude too steep)")
-    hom, _ = cv2.findHomography(np.array(src, np.float64), np.array(dst, np.float64), 0)
-    if hom is None:
-        raise ValueError("camera: degenerate ground homography")
-    return hom
+    """3x3 homography mapping ground offsets (east, north, 1) in metres to pixels (u, v, 1)
+    (OpenCV pixel centres), lens distortion aside: geo's ``ground_homography``."""
+    return np.asarray(camera.ground_homography(roll, pitch, yaw, height), float)
 
 
 def _clip_polygon(poly: np.ndarray, w: float, h: float) -> np.ndarray:
@@ -150,7 +126,7 @@ class SimCamera:
 
     Args:
         scene: the generated scene.
-        camera: a geo.Camera (anything with the contract's pixel_to_offset, width, height).
+        camera: a geo.Camera.
         seed: seeds the effects (noise, exposure, drops); same calls -> same frames.
         blur, noise, exposure: switch the effects on or off.
         jpeg_quality: JPEG quality 1..100 of the emitted frames; 0 or None: no compression.
@@ -159,7 +135,7 @@ class SimCamera:
         min_visibility: buildings less visible than this are left out of the ground truth.
     """
 
-    def __init__(self, scene: Scene, camera, seed: int = 0, blur: bool = True, noise: bool = True,
+    def __init__(self, scene: Scene, camera: Camera, seed: int = 0, blur: bool = True, noise: bool = True,
                  exposure: bool = True, jpeg_quality: int | None = 80, drop_prob: float = 0.02,
                  exposure_time: float = 1 / 100, min_visibility: float = 0.5,
                  max_blur_samples: int = 8):
@@ -363,8 +339,6 @@ class SimCamera:
 
     def _sky(self, pose) -> np.ndarray | None:
         """Mask of the pixels whose rays miss the ground (steep attitudes), else None."""
-        if not hasattr(self.camera, "pixels_to_offsets"):
-            return None
         w, h = self.width - 0.5, self.height - 0.5
         att = (pose.roll, pose.pitch, pose.yaw, pose.height)
         e, _ = self.camera.pixels_to_offsets(np.array([-0.5, w, w, -0.5]), np.array([-0.5, -0.5, h, h]), *att)
