@@ -373,7 +373,8 @@ def _draw_roads(p: _Painter, roads: list[_Road]) -> None:
     p.blend(full, marks, (200, 205, 210), 0.8)
 
 
-def _draw_cars(p: _Painter, roads: list[_Road], occupied: np.ndarray, occ_scale: float) -> None:
+def _draw_cars(p: _Painter, roads: list[_Road]) -> None:
+    """Cars along the paved roads, in their lanes."""
     rng = p.rng
     colours = [(40, 40, 40), (200, 200, 200), (220, 220, 225), (40, 40, 160), (150, 90, 40),
                (120, 120, 120), (60, 120, 190)]
@@ -450,8 +451,9 @@ def _shadow_polys(p: _Painter, outline: np.ndarray, offset: np.ndarray) -> list[
 
 
 def _roof(p: _Painter, b_pts: np.ndarray, theta: float, centre: np.ndarray, roof: str,
-          colour: np.ndarray, roi, sun_dir: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Roof colour image and roof mask over the ROI (before any damage)."""
+          colour: np.ndarray, roi, sun_dir: np.ndarray) -> np.ndarray:
+    """Roof colour image over the ROI (before any damage): sun-shaded faces, tiles or
+    sheets, parapets and rooftop units."""
     rng, g = p.rng, p.gsd
     x0, y0, x1, y1 = roi
     mask = p.mask([p.poly(b_pts)], roi)
@@ -500,7 +502,7 @@ def _roof(p: _Painter, b_pts: np.ndarray, theta: float, centre: np.ndarray, roof
             m = p.mask([p.poly(box @ _rot(theta).T + pos)], roi)
             val = rng.uniform(0.6, 1.4)
             col = np.where(m[..., None] > 127, np.clip(colour * val, 0, 255), col)
-    return col.astype(np.float32), mask
+    return col.astype(np.float32)
 
 
 def _ragged(rng: np.random.Generator, pts: np.ndarray, step: float, depth: float) -> np.ndarray:
@@ -582,7 +584,7 @@ def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
 
     # the roof is shaded in its own tight window, then placed in the building's window
     tight = p.roi(b.footprint, 0.5)
-    tight_col, _ = _roof(p, b.footprint, theta, centre, b.roof, colour, tight, sun_dir)
+    tight_col = _roof(p, b.footprint, theta, centre, b.roof, colour, tight, sun_dir)
     roof_col = np.zeros((y1 - y0, x1 - x0, 3), np.float32)
     roof_col[tight[1] - y0:tight[3] - y0, tight[0] - x0:tight[2] - x0] = tight_col
     roof_mask = p.mask([p.poly(outline)], roi)
@@ -825,7 +827,7 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
     for b, theta in zip(buildings, thetas, strict=True):
         colour = palette[rng.integers(len(palette))] * rng.uniform(0.85, 1.15)
         _draw_building(p, b, theta, colour, shadow_dir, tan_elev, sun_dir)
-    _draw_cars(p, roads, occupied, occ_scale)
+    _draw_cars(p, roads)
     # shadows darken everything drawn so far (ground, roads, trees); roofs come after
     p.soft_shadow = cv2.GaussianBlur(p.shadow, (0, 0), max(0.5, 0.12 / gsd))
     soft = p.soft_shadow.reshape(-1)
