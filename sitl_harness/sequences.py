@@ -320,6 +320,8 @@ def read_mot(path: str | Path) -> Sequence:
         im_dir, ext = s.get("imDir", "img1"), s.get("imExt", ".jpg")
     except (KeyError, ValueError) as exc:
         raise UsageError(f"mot: {path}/seqinfo.ini: missing or bad field ({exc})") from None
+    if not (0 <= n <= 1_000_000 and fps > 0 and width > 0 and height > 0):
+        raise UsageError(f"mot: {path}/seqinfo.ini: implausible seqLength/frameRate/imWidth/imHeight")
     inv_cls = {v: k for k, v in MOT_CLASSES.items()}
     boxes: dict[int, list[GtBox]] = {}
     gt_file = path / "gt" / "gt.txt"

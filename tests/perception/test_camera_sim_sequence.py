@@ -116,6 +116,9 @@ def test_malformed_mot_and_bad_arguments(tmp_path, scene):
     (tmp_path / "gt" / "gt.txt").write_text("1,2,3\n")
     with pytest.raises(UsageError, match="gt.txt:1"):
         read_mot(tmp_path)
+    (tmp_path / "seqinfo.ini").write_text("[Sequence]\nseqLength=1000000000\nframeRate=5\nimWidth=4\nimHeight=4\n")
+    with pytest.raises(UsageError, match="implausible"):
+        read_mot(tmp_path)
     with pytest.raises(UsageError, match="mode"):
         generate_sequence(0, 5, mode="sideways", scene=scene)
     with pytest.raises(UsageError):
