@@ -53,6 +53,7 @@ class Args:
     pretrain: int = 0  # gradient steps on the demonstrations alone before acting (DQfD)
     eval_every: int = 20_000  # experiences between evaluations
     eval_instances: int = 200
+    eval_first: bool = True  # evaluate the untrained network too (the curve's first point)
     eval_seed: int = 20261213
     eval_world: str | None = None  # default: the first training world
     max_steps: int | None = None  # step limit of training episodes (default rows * cols)

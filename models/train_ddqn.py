@@ -477,6 +477,7 @@ class Trainer:
         else:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "evals.jsonl").write_text("")
+            self.next_eval = 0 if a.eval_first else a.eval_every
             if a.demos:
                 t_demo = time.monotonic()
                 self.prefill_demos()
