@@ -97,9 +97,9 @@ class CommandHandlers:
         return (M.MAV_RESULT_ACCEPTED if self.set_mode(int(cmd.p2)) else M.MAV_RESULT_FAILED), None
 
     def _cmd_takeoff(self, cmd: Cmd) -> tuple[int, None]:
+        if cmd.frame not in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            return M.MAV_RESULT_DENIED, None  # ArduCopter takes a takeoff altitude above home only
         alt = cmd.z
-        if cmd.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
-            alt = alt - self.home[2]
         if not finite(alt) or not 0.0 < alt <= MAX_REL_ALT_M:
             self.counters.invalid_values += 1
             return M.MAV_RESULT_FAILED, None

@@ -164,3 +164,13 @@ def test_force_arm_uses_ardupilots_magic(gcs, swarm):
     assert swarm.state(0).armed
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED  # on the ground: fine
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 7) == M.MAV_RESULT_UNSUPPORTED
+
+
+def test_takeoff_frames(gcs, swarm):
+    assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+    assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 500.0)
+    assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF).result == M.MAV_RESULT_DENIED
+    gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 4.0)
+    assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF).result == M.MAV_RESULT_ACCEPTED
+    assert until(lambda: swarm.state(0).alt_rel > 3.9)
