@@ -92,9 +92,13 @@ class CommandHandlers:
         if not finite(cmd.p1, cmd.p2):
             self.counters.invalid_values += 1
             return M.MAV_RESULT_DENIED, None
-        if not int(cmd.p1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return M.MAV_RESULT_UNSUPPORTED, None
-        return (M.MAV_RESULT_ACCEPTED if self.set_mode(int(cmd.p2)) else M.MAV_RESULT_FAILED), None
+        return self.set_mode_result(int(cmd.p1), int(cmd.p2)), None
+
+    def set_mode_result(self, base_mode: int, custom_mode: int) -> int:
+        """DO_SET_MODE and SET_MODE as ArduPilot's _set_mode_common answers them."""
+        if not base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return M.MAV_RESULT_DENIED  # only custom modes are supported
+        return M.MAV_RESULT_ACCEPTED if self.set_mode(custom_mode) else M.MAV_RESULT_FAILED
 
     def _cmd_takeoff(self, cmd: Cmd) -> tuple[int, None]:
         if cmd.frame not in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):

@@ -262,8 +262,8 @@ class MockVehicle(CommandHandlers):
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
             self._set_position_target(msg)
         elif kind == "SET_MODE":
-            ok = bool(msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) and self.set_mode(msg.custom_mode)
-            self._ack(M.MAVLINK_MSG_ID_SET_MODE, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED, msg, peer)
+            # acknowledged with the message id in the command field, as ArduPilot does
+            self._ack(M.MAVLINK_MSG_ID_SET_MODE, self.set_mode_result(msg.base_mode, msg.custom_mode), msg, peer)
         elif kind == "REQUEST_DATA_STREAM":
             self._request_data_stream(msg, peer)
         elif kind.startswith("PARAM_"):

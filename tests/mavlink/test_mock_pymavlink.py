@@ -164,6 +164,7 @@ def test_every_command_is_acknowledged(gcs, swarm):
     assert ack.result == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["LOITER"]) is not None
     assert gcs.set_mode("FLIP") == M.MAV_RESULT_FAILED  # a mode the mock does not fly
+    assert gcs.result(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_SAFETY_ARMED, 4) == M.MAV_RESULT_DENIED  # no custom flag
 
 
 def test_prearm_checks_and_takeoff_rules(gcs, swarm):
