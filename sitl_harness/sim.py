@@ -234,22 +234,22 @@ class Simulation:
             return []
         from geo import Camera, Pose
         from sitl_harness.camera import SimCamera
-        from sitl_harness.mjpeg import MjpegServer
+        from sitl_harness.mjpeg import CameraFeed, MjpegServer
 
         cam = Camera.from_fov(640, 480, 90.0)
         urls = []
         for i in range(self.o.drones):
             sim = SimCamera(self.scene, cam, seed=self.o.seed * 100 + i, drop_prob=0.01)
 
-            def frame(i=i, sim=sim):
+            def pose_at(i=i):
                 st = self.swarm.state(i)
                 if st.alt_rel < 3.0:
-                    return None
-                pose = Pose(st.lat, st.lon, st.alt_rel, st.roll, st.pitch, st.yaw)
-                return sim.render(pose, velocity=(st.vn, st.ve, st.vd)).image
+                    return None  # on the ground: nothing to see
+                return Pose(st.lat, st.lon, st.alt_rel, st.roll, st.pitch, st.yaw), (st.vn, st.ve, st.vd), 0.0
 
-            server = MjpegServer(frame, port=0, fps=self.o.camera_fps).start()
-            self.cameras.append(server)
+            feed = CameraFeed(sim, pose_at, fps=self.o.camera_fps).start()
+            server = MjpegServer(feed.latest, port=0, fps=self.o.camera_fps).start()
+            self.cameras += [feed, server]
             urls.append(server.url)
         return urls
 
