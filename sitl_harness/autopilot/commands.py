@@ -153,9 +153,13 @@ class CommandHandlers:
         return M.MAV_RESULT_ACCEPTED, None
 
     def _cmd_set_message_interval(self, cmd: Cmd) -> tuple[int, None]:
-        if not finite(cmd.p1, cmd.p2) or int(cmd.p1) not in telemetry.BUILDERS:
-            return M.MAV_RESULT_FAILED, None
+        if not finite(cmd.p1, cmd.p2):
+            self.counters.invalid_values += 1
+            return M.MAV_RESULT_DENIED, None
         msg_id, us = int(cmd.p1), cmd.p2
+        if msg_id not in telemetry.BUILDERS:  # ArduPilot's words and result for a message it cannot stream
+            self.text(M.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({msg_id})")
+            return M.MAV_RESULT_DENIED, None
         if us < 0:
             cmd.peer.streams.set_interval(msg_id, None)
         elif us == 0:

@@ -147,6 +147,9 @@ def test_heartbeat_identity_and_only_requested_streams(swarm, gcs):
     assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("HOME_POSITION").altitude == 488000
     assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, 9999) == M.MAV_RESULT_FAILED
+    assert gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 100000) == M.MAV_RESULT_DENIED
+    assert "No ap_message for mavlink id (9999)" in gcs.texts or gcs.wait(
+        "STATUSTEXT", lambda m: m.text == "No ap_message for mavlink id (9999)", 2.0) is not None
 
 
 def test_every_command_is_acknowledged(gcs, swarm):
