@@ -3,7 +3,7 @@ every tick), from real encoded frames; the same through a real Mosquitto; missio
 completion under both schemes; and the time for a visit to reach every peer (p50/p99).
 
     python bench/bench_bus.py                 # everything (needs /usr/sbin/mosquitto)
-    python bench/bench_bus.py --only sizes    # sizes | completion | broker | latency
+    python bench/bench_bus.py --only sizes    # sizes | completion | embedded | broker | latency
 
 Scenario (sizes): a mission in progress on an S x S grid with N drones and
 P = max(5, S*S/16) interest points; at the start half of them are known and half of those
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import os
 import random
 import sys
@@ -296,6 +297,41 @@ async def visit_latency(n: int, trials: int, port: int) -> list[float]:
     return lat
 
 
+async def embedded_convergence(n: int, ticks: int, grace: float, timeout: float = 30.0) -> float:
+    """Seconds from the start of the last of `ticks` busy ticks (every drone finds a point
+    each tick and publishes) to every map being equal, over the embedded amqtt broker in
+    this same process."""
+    from companion.bus import EmbeddedBroker, PeerBus
+
+    async with EmbeddedBroker() as broker:
+        cfg = BusConfig(keyring=KEYS, port=broker.port, mission="bench-emb", repair_grace_s=grace)
+        ids = [f"d{i:02d}" for i in range(n)]
+        maps = {d: SharedMap(32, 32, owner=d) for d in ids}
+        buses = {d: PeerBus(cfg, d, maps[d]) for d in ids}
+        for i, d in enumerate(ids):
+            maps[d].set_agent(d, (i % 32, 0))
+            await buses[d].__aenter__()
+        for b in buses.values():
+            await b.wait_connected(10)
+        for t in range(ticks):
+            if t:
+                await asyncio.sleep(1.0)
+            for i, d in enumerate(ids):
+                maps[d].add_point((t, i % 32), 0.5, d)
+            t0 = time.perf_counter()
+            await asyncio.gather(*(b.publish_state() for b in buses.values()))
+        ref = maps[ids[0]]
+        while time.perf_counter() - t0 < timeout:
+            if all(m.content()[1:] == ref.content()[1:] for m in maps.values()) and \
+                    len(ref.found) == ticks * min(n, 32):
+                break
+            await asyncio.sleep(0.05)
+        took = time.perf_counter() - t0
+        for b in buses.values():
+            await b.close()
+    return took
+
+
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(round(q / 100 * (len(xs) - 1))))]
@@ -303,13 +339,14 @@ def pct(xs: list[float], q: float) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["sizes", "completion", "broker", "latency"], action="append")
+    ap.add_argument("--only", choices=["sizes", "completion", "embedded", "broker", "latency"],
+                    action="append")
     ap.add_argument("--ticks", type=int, default=30, help="measured ticks (1 s each) for sizes")
     ap.add_argument("--seeds", type=int, default=3, help="missions per completion figure")
     ap.add_argument("--broker-seconds", type=float, default=10.0)
     ap.add_argument("--trials", type=int, default=200, help="visits timed for the latency")
     args = ap.parse_args()
-    parts = set(args.only or ["sizes", "completion", "broker", "latency"])
+    parts = set(args.only or ["sizes", "completion", "embedded", "broker", "latency"])
     print(f"# bench_bus  host={os.uname().nodename} cpus={os.cpu_count()}  python={sys.version.split()[0]}")
 
     if "sizes" in parts:
@@ -343,6 +380,16 @@ def main() -> int:
             def fmt(rs):
                 return " / ".join(f"{t}{'' if ok else '(unfinished)'}" for t, ok in rs)
             print(f"| {loss:.0%} | {fmt(res['delta'])} | {fmt(res['naive'])} | {len(seeds)} |")
+
+    if "embedded" in parts:
+        logging.getLogger("amqtt").setLevel(logging.CRITICAL)
+        print("\n## embedded amqtt broker, 20 drones in one process: 5 busy ticks (every drone finds a"
+              " point each tick), seconds from the last tick's publish until every map is equal")
+        print("| repair_grace_s | seconds to converge |")
+        print("|---:|---:|")
+        for grace in (2.0, 0.0):
+            took = asyncio.run(embedded_convergence(20, 5, grace))
+            print(f"| {grace:g}{' (default)' if grace else ' (repair at once)'} | {took:.1f} |")
 
     if parts & {"broker", "latency"}:
         import subprocess
