@@ -177,6 +177,8 @@ class CommandHandlers:
     def _cmd_request_message(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
         if not finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
             return M.MAV_RESULT_FAILED, None
+        if int(cmd.p1) == M.MAVLINK_MSG_ID_HOME_POSITION and not self.home_set:
+            return M.MAV_RESULT_ACCEPTED, None  # ArduPilot accepts, and has nothing to send yet
         return M.MAV_RESULT_ACCEPTED, telemetry.BUILDERS[int(cmd.p1)](self)
 
     def _cmd_capabilities(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
@@ -195,6 +197,8 @@ class CommandHandlers:
 
     def _cmd_set_home(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
         if cmd.p1 == 1.0:
+            if self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
+                return M.MAV_RESULT_FAILED, None  # no position to take
             lat, lon = self.latlon()
             self.home = (lat, lon, self.alt_amsl())
         else:
@@ -203,6 +207,7 @@ class CommandHandlers:
                 self.counters.invalid_values += 1
                 return M.MAV_RESULT_FAILED, None
             self.home = (cmd.lat, cmd.lon, cmd.z)  # DO_SET_HOME's altitude is AMSL
+        self.home_set = True
         return M.MAV_RESULT_ACCEPTED, telemetry.home_position(self)
 
     _COMMANDS: dict[int, Callable[[CommandHandlers, Cmd], tuple[int, mavlink.MAVLink_message | None]]] = {

@@ -41,6 +41,8 @@ class MockSwarm:
     `signing_keys` is one 32-byte key for all, or one key (or None) per vehicle.
     `params` overrides ArduCopter parameters on every vehicle (e.g. ``{"DISARM_DELAY": 0}``).
     `tlog_dir`, when given, gets one ``vehicle_<sysid>.tlog`` per vehicle.
+    `gps_lock_s` > 0 boots without a fix for that long (simulated s), home being set at the
+    first fix as ArduPilot does; until then arming is refused. Default 0: ready at once.
     """
 
     def __init__(
@@ -59,6 +61,7 @@ class MockSwarm:
         params: dict[str, float] | None = None,
         tlog_dir: str | None = None,
         seed: int = 0,
+        gps_lock_s: float = 0.0,
     ) -> None:
         if not isinstance(count, int) or not 1 <= count <= 250:
             raise ValueError(f"count must be an integer in 1..250, got {count!r}")
@@ -94,7 +97,7 @@ class MockSwarm:
                 vhome = homes[i] if homes is not None else _spaced_home(home, spacing_m * i)
                 udp, tcp = (0, 0) if base_port is None else (base_port + 10 * i, base_port + 10 * i + 1)
                 v = MockVehicle(sysid_base + i, vhome, self.sim_time, self._lock, host, udp, tcp,
-                                keys[i], params, seed)
+                                keys[i], params, seed, gps_lock_s)
                 v.link.register(self._selector)
                 self.vehicles.append(v)
         except Exception:

@@ -98,6 +98,7 @@ class MockVehicle(CommandHandlers):
         signing_key: bytes | None = None,
         params: dict[str, float] | None = None,
         seed: int = 0,
+        gps_lock_s: float = 0.0,
     ) -> None:
         lat, lon, alt = home
         if not (finite(lat, lon, alt) and -90 <= lat <= 90 and -180 <= lon <= 180):
@@ -109,6 +110,8 @@ class MockVehicle(CommandHandlers):
         self._lock = lock
         self.now = clock()
         self.boot = self.now
+        self._gps_lock_at = self.now + max(0.0, gps_lock_s)  # first 3D fix; home is set then
+        self.home_set = gps_lock_s <= 0.0
         self.params = Params({"SYSID_THISMAV": sysid, **(params or {})})
         self.counters = Counters()
         self.faults = Faults(clock, lock)
@@ -158,7 +161,9 @@ class MockVehicle(CommandHandlers):
 
     @property
     def gps_fix(self) -> int:
-        return M.GPS_FIX_TYPE_NO_FIX if self.faults.gps_lost(self.now) else M.GPS_FIX_TYPE_3D_FIX
+        if self.now < self._gps_lock_at or self.faults.gps_lost(self.now):
+            return M.GPS_FIX_TYPE_NO_FIX
+        return M.GPS_FIX_TYPE_3D_FIX
 
     @property
     def battery_low(self) -> bool:
@@ -324,6 +329,8 @@ class MockVehicle(CommandHandlers):
         if not force:
             if self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
                 return False, "GPS 1: Bad fix"
+            if not self.home_set:
+                return False, "AHRS: waiting for home"
             if self.battery_low:
                 return False, "Battery 1 low voltage failsafe"
         self.armed = True
@@ -347,6 +354,8 @@ class MockVehicle(CommandHandlers):
         if mode == self.mode:
             return True
         if mode in POSITION_MODES and self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
+            return False
+        if mode == RTL and not self.home_set:
             return False
         if mode == AUTO:
             if self.mission.count <= 1:
@@ -455,7 +464,8 @@ class MockVehicle(CommandHandlers):
         due: dict[int, list[Peer]] = {}
         for peer in list(self.link.peers.values()):  # each peer has its own rates
             for msg_id in peer.streams.due(now):
-                due.setdefault(msg_id, []).append(peer)
+                if msg_id != M.MAVLINK_MSG_ID_HOME_POSITION or self.home_set:  # no home, no HOME_POSITION
+                    due.setdefault(msg_id, []).append(peer)
         for msg_id, peers in due.items():  # each message built and packed once
             self.link.send(telemetry.BUILDERS[msg_id](self), now, peers)
         self.link.poll(now)
@@ -656,6 +666,10 @@ class MockVehicle(CommandHandlers):
             self.disarm("auto-disarm")
 
     def _failsafes(self, dt: float) -> None:
+        if not self.home_set and self.gps_fix >= M.GPS_FIX_TYPE_3D_FIX:  # home at the first fix
+            lat, lon = self.latlon()
+            self.home, self.home_set = (lat, lon, self.alt_amsl()), True
+            self._send(telemetry.home_position(self))
         # GPS / EKF
         if self.faults.gps_lost(self.now):
             if self._gps_lost_since is None:

@@ -174,3 +174,22 @@ def test_takeoff_frames(gcs, swarm):
     gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 4.0)
     assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF).result == M.MAV_RESULT_ACCEPTED
     assert until(lambda: swarm.state(0).alt_rel > 3.9)
+
+
+def test_boot_without_fix_sets_home_at_first_fix():
+    with MockSwarm(count=1, home=HOME, speedup=SPEEDUP, gps_lock_s=3.0 * SPEEDUP) as swarm:
+        gcs = Client(swarm.endpoint(0))
+        try:
+            assert gcs.set_mode("GUIDED") == M.MAV_RESULT_FAILED  # no position yet
+            assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED
+            assert any(t.startswith("PreArm: GPS") for t in gcs.texts)
+            assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+            assert gcs.wait("HOME_POSITION", timeout=0.5) is None  # nothing to send yet
+            assert gcs.result(M.MAV_CMD_DO_SET_HOME, 1) == M.MAV_RESULT_FAILED  # no current position either
+            home = gcs.wait("HOME_POSITION", timeout=10.0)  # announced at the first fix
+            assert home is not None and swarm.sim_time() >= 3.0 * SPEEDUP
+            assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+            assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+        finally:
+            gcs.close()
+        assert swarm.errors == 0
