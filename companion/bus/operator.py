@@ -61,7 +61,7 @@ class OperatorClient(Connection):
         self.verifier = Verifier(keys, cfg.prefix, self.clock, cfg.max_payload)
         self.online: dict[str, bool] = {}  # presence of every drone heard of
         self.latest: dict[str, StatusReport] = {}
-        self._reports: asyncio.Queue[StatusReport] = asyncio.Queue()
+        self._reports: asyncio.Queue[StatusReport | None] = asyncio.Queue()
 
     @property
     def counters(self) -> Counters:
@@ -117,5 +117,12 @@ class OperatorClient(Connection):
         """Status reports as they arrive (retained ones first), until the client closes."""
         self.ensure_started()
         while True:
-            yield await self._reports.get()
+            report = await self._reports.get()
+            if report is None:
+                return
+            yield report
+
+    async def close(self) -> None:
+        await super().close()
+        self._reports.put_nowait(None)
 

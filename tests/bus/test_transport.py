@@ -218,3 +218,19 @@ async def test_late_joiner_gets_positions_and_points(make_cfg, until):
     finally:
         for b in [late, *early.values()]:
             await b.close()
+
+
+async def test_status_stream_ends_when_the_operator_closes(make_cfg):
+    import asyncio
+    op = OperatorClient(make_cfg())
+    reports = []
+
+    async def read():
+        async for r in op.status():
+            reports.append(r)
+
+    task = asyncio.create_task(read())
+    assert await op.wait_connected(5)
+    await op.close()
+    await asyncio.wait_for(task, 5)
+    assert reports == []
