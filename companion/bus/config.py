@@ -45,6 +45,7 @@ class BusConfig:
     repair_grace_s: float = 2.0  # periodic digests: do not repair entries this young
     max_payload: int = 70_000
     max_skew_s: float = 60.0
+    replay_window_s: float = 5.0  # frames reordered by less than this are still accepted
     keepalive_s: int = 5
     connect_timeout_s: float = 5.0
     reconnect_min_s: float = 0.1
@@ -60,7 +61,7 @@ class BusConfig:
         if not 0 < self.port < 65536:
             raise UsageError(f"bus: port {self.port} out of range")
         for name in ("digest_period_s", "digest_idle_s", "stale_timeout_s", "reconnect_min_s", "reconnect_max_s",
-                     "connect_timeout_s", "max_skew_s"):
+                     "connect_timeout_s", "max_skew_s", "replay_window_s"):
             if not getattr(self, name) > 0:
                 raise UsageError(f"bus: {name} must be > 0")
         if self.max_payload < 1024:

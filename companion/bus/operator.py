@@ -58,7 +58,8 @@ class OperatorClient(Connection):
         keys = cfg.keys()
         self.clock = HybridClock(max_skew_s=cfg.max_skew_s)
         self.sealer = Sealer(OPERATOR, keys, cfg.prefix, self.clock)
-        self.verifier = Verifier(keys, cfg.prefix, self.clock, cfg.max_payload)
+        self.verifier = Verifier(keys, cfg.prefix, self.clock, cfg.max_payload,
+                                 window_s=cfg.replay_window_s)
         self.online: dict[str, bool] = {}  # presence of every drone heard of
         self.latest: dict[str, StatusReport] = {}
         self._reports: asyncio.Queue[StatusReport | None] = asyncio.Queue()

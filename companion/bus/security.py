@@ -8,9 +8,11 @@ an open broker. Keys are per drone (plus one operator key, id ``operator``); a
 or derived from one mission secret (single-machine simulations).
 
 Replay protection: stamps come from each sender's hybrid logical clock, so they strictly
-increase per sender; the receiver keeps the highest accepted stamp per (sender, kind) and
-drops anything not above it. Kinds are tracked separately because MQTT orders messages
-per topic only. Stamps more than ``max_skew_s`` ahead of the receiver's clock are refused
+increase per sender and identify a frame. Per (sender, kind) the receiver keeps the
+highest accepted stamp and the stamps accepted within ``window_s`` below it: a frame is
+dropped if its stamp was seen or is older than the window. Frames reordered by less than
+the window are still accepted (MQTT keeps order only per topic and QoS; the merge does
+not care about order). Kinds are tracked separately. Stamps more than ``max_skew_s`` ahead of the receiver's clock are refused
 (a broken clock would otherwise lock out a sender's later messages).
 
 Why HMAC and not Ed25519: 16 bytes per frame instead of 64 (state frames are ~40 bytes,
@@ -159,11 +161,14 @@ class Verifier:
     """
 
     def __init__(self, keyring: Keyring, context: str, clock: HybridClock,
-                 max_payload: int = 70_000, counters: Counters | None = None) -> None:
+                 max_payload: int = 70_000, counters: Counters | None = None,
+                 window_s: float = 5.0) -> None:
         self.keyring, self._context, self.clock = keyring, context.encode(), clock
         self.max_payload = max_payload
         self.counters = counters or Counters()
+        self.window_us = int(window_s * 1e6)
         self._last: dict[tuple[str, Kind], int] = {}
+        self._seen: dict[tuple[str, Kind], set[int]] = {}
 
     def open(self, payload: bytes, sender: str | None, kinds: Iterable[Kind],
              retained: bool = False) -> tuple[Header, Body]:
@@ -196,9 +201,14 @@ class Verifier:
         if not self.clock.acceptable(head.stamp_us):
             raise Rejected("clock_skew")
         slot = (head.sender, head.kind)
-        if head.stamp_us <= self._last.get(slot, -1):
+        last = self._last.get(slot, -1)
+        seen = self._seen.setdefault(slot, set())
+        if head.stamp_us <= last - self.window_us or head.stamp_us in seen:
             raise Rejected("duplicates" if retained else "replayed")
-        self._last[slot] = head.stamp_us
+        seen.add(head.stamp_us)
+        if head.stamp_us > last:
+            self._last[slot] = last = head.stamp_us
+            seen.difference_update([s for s in seen if s <= last - self.window_us])
         self.clock.update(head.stamp_us)
         return head, decode_body(head.kind, payload, head.size, end)
 

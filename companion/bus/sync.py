@@ -151,7 +151,8 @@ class Replicator:
         self.smap = smap
         keys = cfg.keys()
         self.sealer = Sealer(me, keys, self.prefix, smap.clock)
-        self.verifier = Verifier(keys, self.prefix, smap.clock, cfg.max_payload)
+        self.verifier = Verifier(keys, self.prefix, smap.clock, cfg.max_payload,
+                                 window_s=cfg.replay_window_s)
         self.counters = self.verifier.counters
         self._rng = rng or random.Random(me)
         self._pending = _Pending()

@@ -110,3 +110,16 @@ def test_keyring_file_is_used_by_the_config(tmp_path):
     assert BusConfig(keyring_file=str(p)).keys().key("d2") == KEYS.key("d2")
     with pytest.raises(UsageError):
         BusConfig(keyring_file=str(tmp_path / "nope.toml")).keys()
+
+
+def test_replay_window_accepts_reordering_but_not_copies():
+    s, v = pair(window_s=5.0)
+    base = HybridClock().now_us()
+    frames = [s.seal(Kind.STATE, State((1, i)), stamp_us=base + i * 1_000_000) for i in range(8)]
+    for f in (frames[3], frames[1], frames[2], frames[0]):  # reordered within 5 s: accepted
+        v.open(f, "d1", (Kind.STATE,))
+    assert reason(v, frames[2]) == "replayed"  # a copy
+    v.open(frames[7], "d1", (Kind.STATE,))
+    assert reason(v, frames[1]) == "replayed"  # 6 s behind the newest: outside the window
+    v.open(frames[4], "d1", (Kind.STATE,))  # 3 s behind: still fine
+    assert v.counters.rejected["replayed"] == 2
