@@ -68,9 +68,11 @@ async def test_forged_and_replayed_payloads_rejected_on_open_broker(make_cfg, un
             await attacker.publish(topic, real, qos=1)
             await attacker.publish(topic, real, qos=1)  # replay
             await attacker.publish(topic, b"\x01\x02garbage", qos=1)
+            await attacker.publish(topic, b"\x01" * 100_000, qos=1)
         c = buses["d1"].counters
         await until(lambda: c.rejected["unauthenticated"] >= 1 and c.rejected["replayed"] >= 1
-                    and c.rejected["malformed"] + c.rejected["truncated"] >= 1, 5, "rejections")
+                    and c.rejected["malformed"] + c.rejected["truncated"] >= 1
+                    and c.rejected["oversized"] >= 1, 5, "rejections")
         assert maps["d1"].agents["d2"].cell != (15, 15)  # the forgery never merged
     finally:
         await stop_swarm(buses)
