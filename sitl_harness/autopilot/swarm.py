@@ -164,6 +164,11 @@ class MockSwarm:
         """Simulated truth of vehicle `i`."""
         return self.vehicles[i].state()
 
+    def stream_intervals(self, i: int) -> list[dict[int, float]]:
+        """Vehicle `i`'s stream intervals (message id -> simulated seconds), one dict per peer."""
+        with self._lock:
+            return [dict(p.streams.intervals) for p in self.vehicles[i].link.peers.values()]
+
     def set_param(self, i: int, name: str, value: float) -> None:
         """Set a parameter directly (as if from a GCS)."""
         with self._lock:

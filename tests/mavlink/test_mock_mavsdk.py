@@ -73,8 +73,7 @@ async def test_connect_identifies_an_ardupilot_copter(drone, swarm):
     assert await drone.vehicle_type() == mavsdk_asyncio.Vehicle.MULTICOPTER
     tel = TelemetryAsync(drone)
     await tel.set_rate_position(10.0)
-    peers = swarm.vehicles[0].link.peers.values
-    assert await until(lambda: [p.streams.intervals.get(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) for p in peers()]
+    assert await until(lambda: [p.get(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) for p in swarm.stream_intervals(0)]
                        == [pytest.approx(0.1)], 10)
     pos = None
     for _ in range(100):
