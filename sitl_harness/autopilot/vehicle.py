@@ -366,6 +366,7 @@ class MockVehicle(CommandHandlers):
         self.mode = mode
         self._hold = (self.pm.n, self.pm.e, self.pm.d)
         self._guided_target = self._guided_vel = None
+        self._speed_xy = self._speed_up = self._speed_down = None  # a new mode starts at WPNAV_* speeds
         if not self.landed:
             self._takeoff_alt = None
         self._rtl_stage = None

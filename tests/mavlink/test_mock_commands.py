@@ -77,6 +77,10 @@ def test_change_speed_and_velocity_targets(gcs, swarm):
     assert until(lambda: swarm.state(0).ve > 1.4, 5)
     t0 = swarm.sim_time()
     assert until(lambda: swarm.sim_time() - t0 > 5.0 and abs(swarm.state(0).ve) < 0.05, 10)
+    # a mode change drops the override (ArduCopter re-initialises its waypoint controller)
+    assert gcs.set_mode("LOITER") == M.MAV_RESULT_ACCEPTED and gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+    gcs.goto(*offset(-60.0, 0.0), 5.0)
+    assert until(lambda: math.hypot(swarm.state(0).vn, swarm.state(0).ve) > 4.5, 5)
 
 
 def test_heading_and_velocity_telemetry_follow_the_motion(gcs, swarm):
