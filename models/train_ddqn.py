@@ -306,6 +306,7 @@ class Trainer:
         self.next_eval = 0
         self.best: dict[str, Any] | None = None
         self.recent: list[float] = []  # completion / max-min of recent training episodes
+        self.commands: list[str] = []  # every invocation of this run (the first one, then resumes)
         self._stop = False
 
     # ---------------------------------------------------------------- acting
@@ -425,7 +426,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(), "guide": _guide_state(self.guide),
             "counters": {"steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
                          "moves": self.moves, "wall": self.wall, "next_eval": self.next_eval},
-            "best": self.best, "recent": self.recent,
+            "best": self.best, "recent": self.recent, "commands": self.commands,
         }
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
@@ -446,6 +447,7 @@ class Trainer:
         for k, v in s["counters"].items():
             setattr(self, k, v)
         self.best, self.recent = s["best"], s["recent"]
+        self.commands = s.get("commands", [])
 
     def save_checkpoint(self) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -487,6 +489,7 @@ class Trainer:
                         break
                     self.update(demo_only=True)
                 self.wall += time.monotonic() - t_demo  # demonstrations and pretraining count too
+        self.commands.append(_command_line())
         if self.guide is not None:
             for ro in self.rollouts:
                 self.guide.reset(ro.batch)
@@ -559,7 +562,8 @@ class Trainer:
                          "threads": self.args.threads, "device": str(self.device)},
             "evaluation_during_training": {"world": self.eval_spec.__dict__, "instances": self.args.eval_instances,
                                            "seed": self.args.eval_seed},
-            "command": "swarm-companion train policy " + " ".join(sys.argv[3:]) if _cli_invoked() else " ".join(sys.argv),
+            "command": self.commands[0] if self.commands else _command_line(),
+            "commands": self.commands,
             "args": asdict(self.args),
         }
         return save_model(net, path, meta)
@@ -579,8 +583,16 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def _cli_invoked() -> bool:
-    return len(sys.argv) >= 3 and sys.argv[1:3] == ["train", "policy"]
+def _command_line() -> str:
+    """This process's command line, as the user would type it."""
+    import shlex
+
+    argv = list(sys.argv)
+    if argv and (argv[0].endswith("train_ddqn.py") or argv[0] == "-m"):
+        argv[0] = "python -m models.train_ddqn"
+    elif argv and argv[0].endswith(("cli.py", "swarm-companion")):
+        argv[0] = "swarm-companion"
+    return " ".join([argv[0], *map(shlex.quote, argv[1:])])
 
 
 def train(args: Args, progress: bool = True) -> dict[str, Any]:
