@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--speedup", type=float, default=4.0)
     ap.add_argument("--no-perception", action="store_true")
     ap.add_argument("--abort-at", type=float, default=None)
+    ap.add_argument("--bus-scheme", choices=["delta", "naive"], default="delta")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default="runs/bench-sim")
     ap.add_argument("--json", help="write the report here too")
@@ -41,7 +42,7 @@ def main() -> None:
     t0 = time.time()
     rep = run_simulation(SimOptions(drones=a.drones, grid=a.grid, seed=a.seed, policy=a.policy,
                                     speedup=a.speedup, perception=not a.no_perception,
-                                    abort_at=a.abort_at, timeout_s=a.timeout, out=a.out))
+                                    abort_at=a.abort_at, bus_scheme=a.bus_scheme, timeout_s=a.timeout, out=a.out))
     wall = time.time() - t0
     print(rep.text())
     print(f"\nmachine: {platform.machine()}, {platform.python_version()}, wall {wall:.1f} s")

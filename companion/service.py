@@ -307,8 +307,7 @@ class Companion:
                 if self.sm.airborne:
                     raise UsageError("a new mission cannot replace the one in flight")
                 self._use_mission(mission)
-                self.bus.smap = self.smap
-                self.bus.replicator.smap = self.smap
+                self.bus.smap = self.smap  # the bus resizes its digests and asks peers to resync
         if self.mission is None:
             raise UsageError("no mission: give one in the config or with `mission start`")
         if not self.sm.can("start"):

@@ -17,6 +17,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-fps", type=float, default=4.0, help="simulated camera frame rate (default 4)")
     p.add_argument("--damaged", type=int, default=5, help="damaged buildings in the scene (default 5)")
     p.add_argument("--broker", default="", metavar="HOST:PORT", help="use this MQTT broker instead of the embedded one")
+    p.add_argument("--bus-scheme", choices=["delta", "naive"], default="delta",
+                   help="peer-bus scheme: delta (ours, default) or naive (full map every tick, for comparison)")
     p.add_argument("--autopilot", action="append", default=[], metavar="URL",
                    help="fly these autopilots (one per drone, e.g. ArduPilot SITL tcp:127.0.0.1:5760) instead of the mock")
     p.add_argument("--no-perception", action="store_true",
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{len(args.autopilot)} --autopilot endpoints for {args.drones} drones")
     opts = SimOptions(drones=args.drones, grid=args.grid, cell_size=args.cell_size, seed=args.seed,
                       policy=args.policy, speedup=args.speedup, camera_fps=args.camera_fps,
-                      broker=args.broker, autopilots=args.autopilot, out=args.out, timeout_s=args.timeout,
+                      broker=args.broker, bus_scheme=args.bus_scheme, autopilots=args.autopilot, out=args.out, timeout_s=args.timeout,
                       damaged=args.damaged, perception=not args.no_perception and not args.autopilot)
     try:
         report = run_simulation(opts)

@@ -52,6 +52,7 @@ class SimOptions:
     speedup: float = 4.0
     camera_fps: float = 4.0
     broker: str = ""  # host:port of an external broker; "" = embedded
+    bus_scheme: str = "delta"  # "delta" (ours) or "naive" (every drone sends its full map every tick)
     autopilots: list[str] = field(default_factory=list)  # external endpoints (no mock)
     out: str = ""
     timeout_s: float = 900.0
@@ -86,6 +87,7 @@ class SimReport:
     optimum: int | None
     bus_bytes: int
     bus_messages: int
+    bus_by_kind: dict  # topic kind -> (messages, payload bytes)
     bus_bytes_per_s_per_drone: float
     final_states: dict
     waypoint_violations: int
@@ -146,6 +148,7 @@ class Simulation:
         self.tracks: dict[str, list[tuple[float, float, float]]] = {}
         self.bus_bytes = 0
         self.bus_messages = 0
+        self.bus_by_kind: dict[str, tuple[int, int]] = {}
         self.statuses: dict = {}
         self.cpu: dict[str, float] = {}
         self.abort_sent: float | None = None
@@ -270,7 +273,7 @@ class Simulation:
             p.write_text("\n".join([
                 "[drone]", f'id = "d{i + 1}"', 'mission = "mission.toml"', "",
                 "[autopilot]", f'url = "{endpoints[i]}"', "connect_timeout = 30.0", "",
-                "[bus]", f'host = "{host}"', f"port = {port}", f'mission = "sim-{self.o.seed}"', "",
+                "[bus]", f'host = "{host}"', f"port = {port}", f'mission = "sim-{self.o.seed}"', f'scheme = "{self.o.bus_scheme}"', "",
                 "[planner]", f'policy = "{self.policy}"', f"tick_s = {max(0.05, 0.5 / self.o.speedup):.3f}", "",
                 "[safety]", "peer_stale_s = 10.0", "",
             ]) + "\n")
@@ -361,10 +364,20 @@ class Simulation:
                 async with aiomqtt.Client(host, port, identifier=f"sim-tap-{os.getpid()}") as client:
                     await client.subscribe(f"{prefix}/#", qos=0)
                     async for msg in client.messages:
+                        size = len(msg.payload) if isinstance(msg.payload, (bytes, bytearray)) else 0
                         self.bus_messages += 1
-                        self.bus_bytes += len(msg.payload) if isinstance(msg.payload, (bytes, bytearray)) else 0
+                        self.bus_bytes += size
+                        kind = self._topic_kind(str(msg.topic), prefix)
+                        n, b = self.bus_by_kind.get(kind, (0, 0))
+                        self.bus_by_kind[kind] = (n + 1, b + size)
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.5)
+
+    @staticmethod
+    def _topic_kind(topic: str, prefix: str) -> str:
+        """swarm/<mission>/<a>/<drone>/<kind> -> "<a>/<kind>" (the drone id folded away)."""
+        parts = topic.removeprefix(prefix + "/").split("/")
+        return "/".join(parts[:1] + parts[2:]) if len(parts) > 2 else "/".join(parts)
 
     async def _track(self) -> None:
         while True:
@@ -491,7 +504,7 @@ class Simulation:
             true_positives=tp, false_positives=len(set(found) - truth), missed=len(truth - set(found)),
             cover_steps=cover_steps, cover_seconds=cover_seconds, mission_seconds=mission_seconds,
             maxmin_bound=bound, tight_bound=tight, optimum=opt, bus_bytes=self.bus_bytes,
-            bus_messages=self.bus_messages,
+            bus_messages=self.bus_messages, bus_by_kind=dict(sorted(self.bus_by_kind.items())),
             bus_bytes_per_s_per_drone=self.bus_bytes / max(wall, 1e-9) / self.o.drones,
             final_states=final, waypoint_violations=violations, decision_latency_ms=latency,
             cpu_s=dict(self.cpu), abort_latency_s=abort, out=str(self.out))
