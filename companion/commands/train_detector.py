@@ -21,7 +21,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=30, help="frames per sequence (default 30)")
     parser.add_argument("--modes", default="low_fps,fast_turn",
                         help="sequence modes flown per seed (default low_fps,fast_turn)")
-    parser.add_argument("--steps", type=int, default=600, help="optimiser steps (default 600)")
+    parser.add_argument("--steps", type=int, default=600,
+                        help="optimiser steps (default 600; 0 with --init: only re-pick the "
+                             "threshold and re-evaluate)")
     parser.add_argument("--crop", default="160x128",
                         help="training crop WxH of the 320x240 network input (default 160x128)")
     parser.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
@@ -72,8 +74,10 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError
     except ValueError:
         raise UsageError(f"--crop must be WxH within 320x240, got {args.crop!r}") from None
-    if args.steps < 1 or args.batch < 1 or args.frames < 1 or not 0 < (threshold or 0.5) < 1:
-        raise UsageError("--steps, --batch, --frames must be >= 1 and --threshold in (0, 1)")
+    if args.steps < (0 if args.init else 1) or args.batch < 1 or args.frames < 1 \
+            or not 0 < (threshold or 0.5) < 1:
+        raise UsageError("--steps (0 only with --init), --batch, --frames must be >= 1 "
+                         "and --threshold in (0, 1)")
     import numpy as np
     import torch
 
@@ -89,10 +93,14 @@ def run(args: argparse.Namespace) -> int:
         except FileNotFoundError as exc:
             raise UsageError(f"--init weights not found: {exc.filename}") from None
         init.train()
-    train = make_sequences(seeds, args.frames, modes)
-    model, stats = train_detector(train, steps=args.steps, batch=args.batch, input_size=input_size,
-                                  crop=crop, lr=args.lr, seed=args.seed, model=init)
-    del train
+    if args.steps == 0:  # --init --steps 0: keep the weights, re-pick the threshold, re-evaluate
+        model, stats = init.eval(), {"steps": 0, "wall_s": 0.0}
+    else:
+        train = make_sequences(seeds, args.frames, modes)
+        model, stats = train_detector(train, steps=args.steps, batch=args.batch,
+                                      input_size=input_size, crop=crop, lr=args.lr, seed=args.seed,
+                                      model=init)
+        del train
     if threshold is None:
         val = make_sequences(val_seeds, args.frames, ("normal",))
         f1 = {}
