@@ -36,6 +36,7 @@ SPECS: dict[str, ParamSpec] = {
     "WPNAV_RADIUS": ParamSpec(200, REAL32, 5, 1000, "waypoint radius, cm"),
     "PILOT_ACCEL_Z": ParamSpec(250, INT16, 50, 500, "vertical acceleration, cm/s/s"),
     "RTL_ALT": ParamSpec(1500, INT32, 200, 300000, "RTL return altitude above home, cm"),
+    "RTL_LOIT_TIME": ParamSpec(5000, INT32, 0, 60000, "RTL: loiter above home before descending, ms"),
     "LAND_SPEED": ParamSpec(50, INT16, 30, 200, "final descent speed below 10 m, cm/s"),
     "DISARM_DELAY": ParamSpec(10, INT8, 0, 127, "auto-disarm after landed for this long, s (0: never)"),
     "BATT_CAPACITY": ParamSpec(5000, INT32, 100, 100000, "battery capacity, mAh"),

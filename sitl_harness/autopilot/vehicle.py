@@ -131,6 +131,7 @@ class MockVehicle(CommandHandlers):
         self._takeoff_alt: float | None = None
         self._rtl_stage: str | None = None
         self._rtl_alt = 0.0
+        self._rtl_loiter_until = 0.0
         self._land_ne: tuple[float, float] = (0.0, 0.0)
         self._auto_gen = -1  # mission.generation of the item being flown
         self._auto_done = False
@@ -512,7 +513,7 @@ class MockVehicle(CommandHandlers):
         d_rtl = self._d_of(self._rtl_alt)
         if self._rtl_stage == "climb":
             return self._hold[0], self._hold[1], d_rtl
-        if self._rtl_stage == "return":
+        if self._rtl_stage in ("return", "loiter"):
             return hn, he, d_rtl
         return hn, he, ground
 
@@ -523,7 +524,10 @@ class MockVehicle(CommandHandlers):
         elif self._rtl_stage == "return":
             hn, he = self.home_ne()
             if p.distance_xy(hn, he) < 1.0 and math.hypot(p.vn, p.ve) < 0.5:
-                self._rtl_stage = "land"
+                self._rtl_stage = "loiter"  # RTL_LOIT_TIME above home, then the final descent
+                self._rtl_loiter_until = self.now + self.params["RTL_LOIT_TIME"] / 1000.0
+        elif self._rtl_stage == "loiter" and self.now >= self._rtl_loiter_until:
+            self._rtl_stage = "land"
 
     def _auto_item(self) -> MissionItem | None:
         if self._auto_done and self._auto_gen == self.mission.generation:

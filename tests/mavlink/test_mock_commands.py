@@ -58,6 +58,10 @@ def test_set_home_then_rtl_goes_to_the_new_home(gcs, swarm):
     assert gcs.result(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 91.0, 0, 0) == M.MAV_RESULT_FAILED
     airborne(gcs, swarm)
     assert gcs.result(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
+    assert until(lambda: ground_m(swarm.state(0).lat, swarm.state(0).lon, *new_home) < 1.0, 20)
+    t_home = swarm.sim_time()
+    assert until(lambda: swarm.state(0).alt_rel < 14.5, 20)  # the final descent from RTL_ALT 15 m
+    assert swarm.sim_time() - t_home >= 5.0 - 1.0  # after RTL_LOIT_TIME (5 s) above home
     assert until(lambda: not swarm.state(0).armed, 30)
     st = swarm.state(0)
     assert ground_m(st.lat, st.lon, *new_home) < 1.0
