@@ -117,7 +117,7 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
             for _ in range(batch):
                 x, boxes, classes = data[rng.randrange(len(data))]
                 b = boxes.copy()
-                cw, ch = crop or input_size
+                cw, ch = (min(crop[0], input_size[0]), min(crop[1], input_size[1])) if crop else input_size
                 ox, oy = rng.randrange(input_size[0] - cw + 1), rng.randrange(input_size[1] - ch + 1)
                 x = x[:, oy:oy + ch, ox:ox + cw]
                 b[:, 0] -= ox

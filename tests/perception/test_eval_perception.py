@@ -89,9 +89,9 @@ def test_cli_rejects_bad_input(capsys):
 
 
 def test_cli_refuses_training_seeds(capsys):
-    from models.detector import load_meta
+    from models.detector import WEIGHTS_DIR, load_meta
 
-    seed = load_meta("models/weights/dan.pt")["data"]["seeds"][0]
+    seed = load_meta(WEIGHTS_DIR / "dan.pt")["data"]["seeds"][0]
     assert main(["eval", "perception", "--seeds", str(seed), "--frames", "2"]) == 2
     assert "used in training" in capsys.readouterr().err
 
