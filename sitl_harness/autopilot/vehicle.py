@@ -145,6 +145,8 @@ class MockVehicle(CommandHandlers):
         self._batt_fs_taken = False
         self._gps_lost_since: float | None = None
         self._ekf_failsafe = False
+        self._gcs_seen: float | None = None  # last message from SYSID_MYGCS (None: never)
+        self._gcs_failsafe = False
         self._last_target: tuple[float, float, float] | None = None
 
     # ------------------------------------------------------------------ derived state
@@ -199,7 +201,7 @@ class MockVehicle(CommandHandlers):
 
     def system_status(self) -> int:
         """As ArduCopter: STANDBY on the ground, ACTIVE in the air, CRITICAL in a failsafe."""
-        if self._batt_fs_taken or self._ekf_failsafe:
+        if self._batt_fs_taken or self._ekf_failsafe or self._gcs_failsafe:
             return M.MAV_STATE_CRITICAL
         return M.MAV_STATE_STANDBY if self.landed else M.MAV_STATE_ACTIVE
 
@@ -256,6 +258,8 @@ class MockVehicle(CommandHandlers):
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
             c.spoofed_source += 1
             return
+        if msg.get_srcSystem() == self.params["SYSID_MYGCS"]:
+            self._gcs_seen = self.now
         ts = getattr(msg, "target_system", 0)
         tc = getattr(msg, "target_component", 0)
         if ts not in (0, self.sysid) or tc not in (0, M.MAV_COMP_ID_AUTOPILOT1):
@@ -691,6 +695,7 @@ class MockVehicle(CommandHandlers):
             self._gps_lost_since = None
             self._ekf_failsafe = False
             self.text(M.MAV_SEVERITY_INFO, "GPS 1: fix regained")
+        self._gcs_check()
         # battery
         if self.faults.state.battery_failsafe:
             self.faults.state.battery_failsafe = False
@@ -706,6 +711,31 @@ class MockVehicle(CommandHandlers):
                 self._battery_failsafe()
         else:
             self._low_volt_since = None
+
+    def _gcs_check(self) -> None:
+        """ArduCopter's GCS failsafe: FS_GCS_ENABLE, once the GCS has been heard from."""
+        action = int(self.params["FS_GCS_ENABLE"])
+        if action == 0 or self._gcs_seen is None:
+            return
+        lost = self.now - self._gcs_seen > self.params["FS_GCS_TIMEOUT"]
+        if not lost:
+            if self._gcs_failsafe:
+                self._gcs_failsafe = False
+                self.text(M.MAV_SEVERITY_INFO, "GCS Failsafe Cleared")
+            return
+        if self._gcs_failsafe or not self.armed:
+            return
+        self._gcs_failsafe = True
+        self.text(M.MAV_SEVERITY_CRITICAL, "GCS Failsafe")
+        if self.landed:
+            self.disarm("GCS failsafe")
+        elif action == 2 and self.mode == AUTO:
+            pass  # "continue the mission in AUTO"
+        elif action in (1, 2, 3, 6):
+            if not self.set_mode(RTL):
+                self.set_mode(LAND)
+        else:
+            self.set_mode(LAND)
 
     def _battery_failsafe(self) -> None:
         if self._batt_fs_taken:

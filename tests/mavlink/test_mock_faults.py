@@ -156,3 +156,25 @@ def test_freeze_stops_everything(gcs, swarm):
     assert swarm.state(0).lat == frozen_at.lat  # it does not move either
     assert gcs.wait("GLOBAL_POSITION_INT", timeout=10.0) is not None  # and then it is back
     assert _until(lambda: swarm.state(0).lat > frozen_at.lat, 5.0)
+
+
+def test_gcs_failsafe_when_enabled(swarm):
+    swarm.set_param(0, "FS_GCS_ENABLE", 1)
+    swarm.set_param(0, "FS_GCS_TIMEOUT", 3)
+    gcs = Client(swarm.endpoint(0))  # sysid 255 = SYSID_MYGCS
+    try:
+        _flying(gcs, swarm, 5.0)
+        t_end = time.monotonic() + 1.0  # 20 simulated s of 10 Hz heartbeats: no failsafe
+        while time.monotonic() < t_end:
+            gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            t_quiet = swarm.sim_time()  # (the last one, as the mock may have it already)
+            time.sleep(0.1)
+        assert swarm.state(0).mode == "GUIDED"
+        hb = gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["RTL"], 10.0)  # the GCS goes quiet
+        assert hb is not None and hb.system_status == M.MAV_STATE_CRITICAL
+        assert swarm.sim_time() - t_quiet >= 3.0 - 0.5  # FS_GCS_TIMEOUT after the last heartbeat
+        assert "GCS Failsafe" in gcs.texts
+        gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        assert gcs.wait("STATUSTEXT", lambda m: m.text == "GCS Failsafe Cleared", 5.0) is not None
+    finally:
+        gcs.close()
