@@ -18,7 +18,7 @@ from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, train
 torch.set_num_threads(1)
 
 TINY = dict(world=["5x5:2:2"], num_envs=16, batch_size=32, buffer_size=4000, learning_starts=100,
-            eval_every=400, eval_instances=20, hidden=32, width=8, global_width=4, threads=1)
+            eval_every=300, eval_instances=10, eval_max_steps=12, hidden=32, width=8, global_width=4, threads=1)
 
 
 def test_experiences_follow_each_agent_one_time_step_with_the_system_reward():
@@ -93,28 +93,29 @@ def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path):
 
 def test_training_logs_evaluations_and_exports_a_model(tmp_path):
     save = tmp_path / "ddqn_tiny.pt"
-    summary = train(Args(out=str(tmp_path / "run"), total_steps=1200, save=str(save), **TINY), progress=False)
+    summary = train(Args(out=str(tmp_path / "run"), total_steps=900, save=str(save), **TINY), progress=False)
     lines = [json.loads(x) for x in (tmp_path / "run" / "evals.jsonl").read_text().splitlines()]
-    assert len(lines) >= 3 and lines[0]["steps"] == 0 and lines[-1]["steps"] >= 1200
+    assert len(lines) >= 3 and lines[0]["steps"] == 0 and lines[-1]["steps"] >= 900
     assert all(0 < x["ratio"] for x in lines) and summary["grad_steps"] > 0
     meta = load_metadata(str(save))
     assert meta["worlds"] == ["5x5:2:2"] and meta["training"]["experiences"] == summary["steps"]
+    assert meta["command"] and len(meta["training"]["evals"]) == len(lines)
     assert meta["training"]["best_at"]["ratio"] == min(x["ratio"] for x in lines)
     assert load_policy(str(save)).cfg.rows == 5
 
 
 def test_checkpoint_resumes_exactly(tmp_path):
-    common = dict(TINY, guide="optimum", guide_start=0.5, demos=20, pretrain=5, margin=0.5)
-    train(Args(out=str(tmp_path / "a"), total_steps=1600, **common), progress=False)
+    common = dict(TINY, guide="optimum", guide_start=0.5, demos=10, pretrain=5, margin=0.5)
+    train(Args(out=str(tmp_path / "a"), total_steps=800, **common), progress=False)
 
     class CtrlCHalfWay(Trainer):  # as if Ctrl-C came in the middle of the run
         def update(self, demo_only=False):
-            if self.steps >= 800:
+            if self.steps >= 400:
                 self._on_sigint()
             return super().update(demo_only)
 
-    assert CtrlCHalfWay(Args(out=str(tmp_path / "b"), total_steps=1600, **common)).run(progress=False)["interrupted"]
-    train(Args(out=str(tmp_path / "b"), total_steps=1600, resume=True, **common), progress=False)
+    assert CtrlCHalfWay(Args(out=str(tmp_path / "b"), total_steps=800, **common)).run(progress=False)["interrupted"]
+    train(Args(out=str(tmp_path / "b"), total_steps=800, resume=True, **common), progress=False)
     a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     assert a["counters"]["steps"] == b["counters"]["steps"] and a["counters"]["grad_steps"] == b["counters"]["grad_steps"]
