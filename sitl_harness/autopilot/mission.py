@@ -1,7 +1,8 @@
 """The MAVLink mission protocol as ArduPilot speaks it (mission_type MISSION only).
 
 Upload: MISSION_COUNT -> the vehicle asks MISSION_REQUEST_INT for each seq -> the GCS
-answers MISSION_ITEM_INT (or the deprecated MISSION_ITEM, float degrees) -> MISSION_ACK.
+answers MISSION_ITEM_INT (or the deprecated MISSION_ITEM, float degrees, after which the
+vehicle falls back to asking with MISSION_REQUEST) -> MISSION_ACK.
 Download: MISSION_REQUEST_LIST -> MISSION_COUNT -> MISSION_REQUEST_INT / MISSION_REQUEST
 (the deprecated fallback, answered with MISSION_ITEM) -> items. Item 0 is home, as
 ArduPilot keeps it: whatever is uploaded at seq 0 is replaced by the home position on
@@ -97,6 +98,7 @@ class _Upload:
     items: list[MissionItem]
     last_request: float
     last_progress: float
+    float_items: bool = False  # the GCS answers with the deprecated MISSION_ITEM: ask it in kind
 
 
 class MissionProtocol:
@@ -179,7 +181,8 @@ class MissionProtocol:
 
     def _request(self, up: _Upload) -> None:
         seq = len(up.items)
-        self._send(self._mav.mission_request_int_encode(up.src[0], up.src[1], seq, 0), up.peer)
+        encode = self._mav.mission_request_encode if up.float_items else self._mav.mission_request_int_encode
+        self._send(encode(up.src[0], up.src[1], seq, 0), up.peer)
         up.last_request = time.monotonic()
 
     def _start_upload(self, msg: mavlink.MAVLink_message, peer: Peer, src: tuple[int, int]) -> None:
@@ -215,6 +218,7 @@ class MissionProtocol:
             self._ack(src, peer, result)
             return
         up.items.append(item)
+        up.float_items = msg.get_type() == "MISSION_ITEM"
         up.last_progress = time.monotonic()
         if len(up.items) < up.count:
             self._request(up)

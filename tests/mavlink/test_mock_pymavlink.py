@@ -252,13 +252,18 @@ def test_do_reposition_and_land(gcs, swarm):
     assert ground_m(swarm.state(0).lat, swarm.state(0).lon, lat, lon) < 0.5
 
 
-def _upload(gcs: Client, items: list[tuple[int, int, float, float, float, float]], use_int: bool = True) -> int | None:
-    """Upload (command, frame, param1, lat, lon, alt) items after a dummy home; returns the MISSION_ACK type."""
+def _upload(gcs: Client, items: list[tuple[int, int, float, float, float, float]], use_int: bool = True,
+            seen: list[str] | None = None) -> int | None:
+    """Upload (command, frame, param1, lat, lon, alt) items after a dummy home; returns the MISSION_ACK type.
+
+    `seen`, when given, collects the request types the vehicle used."""
     gcs.mav.mission_count_send(1, 1, len(items) + 1, 0)
     while True:
         req = gcs.wait(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], timeout=5.0)
         if req is None or req.get_type() == "MISSION_ACK":
             return None if req is None else req.type
+        if seen is not None:
+            seen.append(req.get_type())
         if req.seq == 0:
             item = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_FRAME_GLOBAL, 0, 0.0, 0.0, 0.0)
         else:
@@ -326,9 +331,12 @@ def test_mission_rejects_bad_items_and_float_items(gcs, swarm):
     assert _upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, 47.0, 8.5, math.nan)]) == M.MAV_MISSION_INVALID_PARAM7
     assert _upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, 99, 0, 47.0, 8.5, 10)]) == M.MAV_MISSION_UNSUPPORTED_FRAME
     assert swarm.counters(0).invalid_values == 3
-    assert _upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, *offset(5, 5), 10.0)], use_int=False) == M.MAV_MISSION_ACCEPTED
+    kinds: list[str] = []
+    assert _upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, *offset(5, 5), 10.0)] * 2, use_int=False,
+                   seen=kinds) == M.MAV_MISSION_ACCEPTED
+    assert kinds == ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_REQUEST"]  # falls back after a float item
     gcs.mav.mission_request_list_send(1, 1, 0)
-    assert gcs.wait("MISSION_COUNT").count == 2
+    assert gcs.wait("MISSION_COUNT").count == 3
     # MISSION_SET_CURRENT -> MISSION_CURRENT
     gcs.mav.mission_set_current_send(1, 1, 1)
     assert gcs.wait("MISSION_CURRENT", lambda m: m.seq == 1) is not None
