@@ -48,6 +48,7 @@ class BusConfig:
     replay_window_s: float = 5.0  # frames reordered by less than this are still accepted
     keepalive_s: int = 5
     connect_timeout_s: float = 5.0
+    flush_timeout_s: float = 2.0  # close(): wait this long at most for the broker to confirm the last frames
     reconnect_min_s: float = 0.1
     reconnect_max_s: float = 5.0
 
@@ -64,6 +65,8 @@ class BusConfig:
                      "connect_timeout_s", "max_skew_s", "replay_window_s"):
             if not getattr(self, name) > 0:
                 raise UsageError(f"bus: {name} must be > 0")
+        if not self.flush_timeout_s >= 0:
+            raise UsageError("bus: flush_timeout_s must be >= 0")
         if self.max_payload < 1024:
             raise UsageError("bus: max_payload must be >= 1024")
 

@@ -120,6 +120,23 @@ class Sealer:
         frame = encode(kind, self.sender, self.clock.now_us() if stamp_us is None else stamp_us, body)
         return frame + mac(self._key, self._context, frame)
 
+    def own_stamp(self, payload: bytes) -> int | None:
+        """The stamp (us) of `payload` if it is an authentic frame of this sender, else None.
+
+        Used on the frames the broker echoes back to their sender, to measure its lag.
+        """
+        end = len(payload) - MAC_LEN
+        if end < 2:
+            return None
+        try:
+            head = decode_header(payload, end)
+        except DecodeError:
+            return None
+        if head.sender != self.sender or not hmac.compare_digest(
+                mac(self._key, self._context, payload[:end]), payload[end:]):
+            return None
+        return head.stamp_us
+
 
 REJECT_REASONS = ("oversized", "truncated", "malformed", "bad_version", "wrong_topic",
                   "unauthenticated", "clock_skew", "replayed", "duplicates", "out_of_range")

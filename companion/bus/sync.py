@@ -13,11 +13,27 @@ Precise near, coarse far, deltas instead of maps (scheme "delta"):
   non-empty k x k block. It is the downsampled global map (``SharedMap.summary``), retained by the
   broker so a late joiner sees the coarse picture at once, and the anti-entropy check:
   a peer whose blocks differ answers with a REPAIR of just those blocks (full
-  resolution), after a random delay, and stays quiet if somebody else's repair already
-  carried everything it would have sent; blocks with entries younger than
-  ``repair_grace_s`` before a periodic digest are left to the next round (those entries
-  are probably still in flight as EVENTS);
+  resolution), and with its own digest if the other one seems to hold entries it lacks;
 * after a (re)connect: BIRTH, STATE and a DIGEST that asks everybody for theirs.
+
+Keeping the background traffic flat as the swarm grows and the broker slows down (a
+storm of digests and repairs loads the broker, which delays the deltas, which makes maps
+differ longer, which triggers more digests and repairs):
+
+* a digest identical to the drone's own map, heard from anyone, counts as its own (it
+  says everything the drone's would), so a converged swarm sends about one digest per
+  round instead of one per drone; a request digest identical to ours is not answered;
+* a periodic digest is compared only a moment after it arrived (``slot``), so that
+  deltas still in flight have landed; blocks with entries younger than ``grace`` before
+  its stamp are left to the next round (the sender cannot have had them yet);
+* answers (repairs, digests) go out in turns: the live drones are put in an order that
+  is fixed per block (per requester for digests), and each waits for its turn (``slot``)
+  plus a random delay below ``repair_jitter_s``; whoever hears a repair (or digest) that
+  says what it would have said stays quiet, so one drone usually answers, not all;
+* ``lag`` is how long the broker takes to hand a frame back to its own sender (every drone
+  hears its own frames), a decaying maximum; ``grace = max(repair_grace_s, 2 lag)`` and
+  ``slot = repair_jitter_s + 2 lag`` grow with it, so a slow broker gets fewer repairs,
+  not more.
 
 Scheme "naive" (the baseline of the benchmark): a SNAPSHOT of the whole map every tick.
 
@@ -43,6 +59,7 @@ COMMAND    ops/command                     1    no      must arrive; never repla
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import random
@@ -83,6 +100,8 @@ for _k, (_leaf, _, _) in ROUTES.items():
     LEAF_KINDS[_leaf] += (_k,)
 PEER_LEAVES = ("state", "events", "digest", "repair", "presence")
 MAX_RECORDS = 1500  # per frame: ~30 kB, well under max_payload
+LAG_HALF_LIFE_S = 10.0  # the lag estimate halves every 10 s without a slower echo
+LAG_CAP_S = 30.0
 
 
 @dataclass
@@ -112,6 +131,7 @@ class Inbound:
 class _Pending:
     repair: dict[int, float] = field(default_factory=dict)  # block -> due time
     digest_due: float | None = None
+    compare: dict[str, tuple[float, Digest, float]] = field(default_factory=dict)  # sender -> (due, digest, stamp)
 
 
 def drone_topic(prefix: str, drone: str, leaf: str) -> str:
@@ -160,6 +180,8 @@ class Replicator:
         self._last_state = -math.inf
         self._digest_version = -1
         self._now = 0.0
+        self.lag = 0.0  # broker lag seen on own frames, s (decaying maximum)
+        self._lag_at = -math.inf
         self.peer_summaries: dict[str, Digest] = {}
         self.on_merge: Callable[[Inbound], None] | None = None
 
@@ -283,6 +305,10 @@ class Replicator:
         passed, the periodic digest, and a state heartbeat when the planner is idle."""
         self._now = now
         out: list[Outgoing] = []
+        for sender, (due, theirs, stamp) in list(self._pending.compare.items()):
+            if due <= now:
+                del self._pending.compare[sender]
+                self._compare(theirs, sender, now, stamp)
         if self._want_request:
             self._want_request = False
             out.append(self.digest(request=True, now=now))
@@ -322,6 +348,8 @@ class Replicator:
         sender, leaf = where
         if sender == self.me:
             self.counters.own += 1
+            if not retained:
+                self._echo(payload, now)
             return None
         kinds = (Kind.COMMAND,) if leaf == "command" else LEAF_KINDS[leaf]
         if sender == OPERATOR and leaf != "command":
@@ -363,7 +391,15 @@ class Replicator:
                 return self._apply(Inbound(Kind.EVENTS, m.sender, records, m.stamp), now) or changed
             case Digest():
                 self.peer_summaries[m.sender] = m.body
-                self._compare(m.body, now, m.stamp)
+                if m.body.blocks == sm.block_digest(self.k):
+                    # they hold exactly what we hold: nothing to repair either way, and
+                    # their digest said everything ours would have
+                    self._pending.compare.pop(m.sender, None)
+                    self._quiet_digest(now)
+                elif m.body.request:
+                    self._compare(m.body, m.sender, now, m.stamp)
+                else:  # compare once the deltas in flight alongside it have landed
+                    self._pending.compare[m.sender] = (now + self.slot, m.body, m.stamp)
                 return False
             case Empty():
                 if m.kind == Kind.WILL:
@@ -371,12 +407,16 @@ class Replicator:
                 return False
         return False
 
-    def _compare(self, theirs: Digest, now: float, stamp: float) -> None:
+    def _compare(self, theirs: Digest, sender: str, now: float, stamp: float) -> None:
+        """Schedule repairs of the blocks where we hold more, and our digest if they seem
+        to hold entries we lack."""
         mine = self.smap.block_digest(self.k)
-        want = theirs.request
-        # Entries made shortly before a periodic digest may still be in flight as EVENTS:
+        if theirs.blocks == mine:
+            return
+        want = False
+        # Entries we made shortly before their digest may not have reached them yet:
         # leave such blocks to the next round instead of repairing what is on its way.
-        recent = set() if theirs.request else self._recent_blocks(stamp - self.cfg.repair_grace_s)
+        recent = set() if theirs.request else self._recent_blocks(stamp - self.grace)
         for b in mine.keys() | theirs.blocks.keys():
             m, t = mine.get(b), theirs.blocks.get(b)
             if m == t:
@@ -390,9 +430,46 @@ class Replicator:
             want = want or t is not None
             if b in recent:
                 continue
-            self._pending.repair.setdefault(b, now + self._rng.uniform(0, self.cfg.repair_jitter_s))
+            self._pending.repair.setdefault(b, now + self._turn(b"r%d" % b, sender))
         if want and self._pending.digest_due is None:
-            self._pending.digest_due = now + self._rng.uniform(0, self.cfg.repair_jitter_s)
+            self._pending.digest_due = now + self._turn(b"d" + sender.encode(), sender)
+
+    # ---- timing -------------------------------------------------------------------------
+    @property
+    def grace(self) -> float:
+        """Entries younger than this before a digest's stamp may not have reached its sender."""
+        return max(self.cfg.repair_grace_s, 2 * self.lag)
+
+    @property
+    def slot(self) -> float:
+        """One turn of the answer order; also how long a periodic digest waits to be compared."""
+        return self.cfg.repair_jitter_s + 2 * self.lag
+
+    def _turn(self, key: bytes, exclude: str) -> float:
+        """Delay of our answer: our place in an order of the live drones fixed by `key`
+        (the same at every drone), times `slot`, plus a random part below the jitter."""
+        def rank_key(d: str) -> bytes:
+            return hashlib.blake2b(key + b"/" + d.encode(), digest_size=8).digest()
+
+        mine = rank_key(self.me)
+        rank = sum(1 for d in self.smap.live_agents()
+                   if d not in (self.me, exclude) and rank_key(d) < mine)
+        return rank * self.slot + self._rng.uniform(0, self.cfg.repair_jitter_s)
+
+    def _echo(self, payload: bytes, now: float) -> None:
+        """One of our own frames came back from the broker: update `lag`."""
+        stamp = self.sealer.own_stamp(payload)
+        if stamp is None:
+            return
+        sample = min(LAG_CAP_S, max(0.0, now - to_s(stamp)))
+        decayed = self.lag * 0.5 ** (max(0.0, now - self._lag_at) / LAG_HALF_LIFE_S)
+        self.lag, self._lag_at = max(sample, decayed), now
+
+    def _quiet_digest(self, now: float) -> None:
+        """Somebody else just published the digest we would publish: count it as ours."""
+        self._digest_version = self.smap.points_version
+        self._last_digest = now
+        self._pending.digest_due = None
 
     def _recent_blocks(self, since: float) -> set[int]:
         """Blocks holding an entry stamped after `since`."""

@@ -50,6 +50,7 @@ class Connection:
         self._closing = False
         self._rng = random.Random()
         self._send_lock = asyncio.Lock()
+        self._echoes: dict[bytes, asyncio.Future[None]] = {}  # payload -> its echo arrived
 
     # ---- hooks ------------------------------------------------------------------------
     def subscriptions(self) -> list[tuple[str, int]]:
@@ -92,13 +93,17 @@ class Connection:
     async def goodbye(self) -> None:
         """Last words before a clean disconnect."""
 
+    async def last_words(self) -> None:
+        """What close() says before disconnecting (default: goodbye)."""
+        await self.goodbye()
+
     async def close(self) -> None:
-        """Say goodbye (if connected), disconnect and stop reconnecting."""
+        """Say the last words (if connected), disconnect and stop reconnecting."""
         if self._task is None:
             return
         if self.connected.is_set():
             try:
-                await asyncio.wait_for(self.goodbye(), self.cfg.connect_timeout_s)
+                await asyncio.wait_for(self.last_words(), self.cfg.connect_timeout_s + self.cfg.flush_timeout_s)
             except (aiomqtt.MqttError, TimeoutError) as exc:
                 log.info("goodbye not delivered", extra={"client": self.client_id, "error": str(exc)})
         self._closing = True
@@ -163,6 +168,9 @@ class Connection:
             await asyncio.sleep(delay)
 
     def _dispatch(self, topic: str, payload: bytes, retained: bool) -> None:
+        echo = self._echoes.pop(payload, None)
+        if echo is not None and not echo.done():
+            echo.set_result(None)
         try:
             self.on_message(topic, payload, retained)
         except Exception:  # a bug must not take the link down; hostile input is handled inside
@@ -188,6 +196,27 @@ class Connection:
                                                       "error": str(exc)})
                     self.failed(out)
         return sent
+
+    async def publish_confirmed(self, out: Outgoing, timeout: float) -> bool:
+        """Publish `out` (on a topic this client subscribes to) and wait up to `timeout`
+        seconds for the broker to hand it back.
+
+        True once it came back: the broker has then dealt with everything this client
+        published before it (a broker handles one client's publishes in order). This is the
+        flush before a disconnect: amqtt, for one, drops the publishes it has read but not
+        yet handled when the DISCONNECT arrives.
+        """
+        echo: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._echoes[out.payload] = echo
+        try:
+            if not await self.publish([out]):
+                return False
+            await asyncio.wait_for(echo, timeout)
+            return True
+        except TimeoutError:
+            return False
+        finally:
+            self._echoes.pop(out.payload, None)
 
     def failed(self, out: Outgoing) -> None:
         """A frame could not be published."""
@@ -264,7 +293,18 @@ class PeerBus(Connection):
                     log.info("peer stale", extra={"drone": self.drone_id, "peer": peer})
 
     async def goodbye(self) -> None:
+        """Publish the 'offline' presence now (peers release this drone's targets)."""
         await self.publish([self.replicator.will()])
+
+    async def last_words(self) -> None:
+        """The goodbye, confirmed: close() returns only once the broker has handed our
+        'offline' presence back (at most ``flush_timeout_s``), so every frame published
+        before close() has been dealt with by the broker, the last status included."""
+        t0 = time.monotonic()
+        ok = await self.publish_confirmed(self.replicator.will(), self.cfg.flush_timeout_s)
+        log.info("bus closing", extra={"drone": self.drone_id, "flushed": ok,
+                                       "flush_s": round(time.monotonic() - t0, 4),
+                                       "lag_s": round(self.replicator.lag, 4), **self.counters.as_dict()})
 
     def failed(self, out: Outgoing) -> None:
         self.replicator.failed(out)
