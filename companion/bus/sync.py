@@ -181,6 +181,8 @@ class Replicator:
         self._digest_version = -1
         self._now = 0.0
         self.lag = 0.0  # broker lag seen on own frames, s (decaying maximum)
+        self.offline = False  # said goodbye: no state heartbeat until the next tick
+        self._peers: dict[str, float] = {}  # drone -> when last heard (any frame), until its goodbye
         self._lag_at = -math.inf
         self.peer_summaries: dict[str, Digest] = {}
         self.on_merge: Callable[[Inbound], None] | None = None
@@ -273,8 +275,15 @@ class Replicator:
         return self._out(Kind.BIRTH, Empty())
 
     def will(self) -> Outgoing:
-        """The last will ('offline'); also sent on a clean goodbye."""
+        """The last will ('offline'), as registered with the broker."""
         return self._out(Kind.WILL, Empty())
+
+    def goodbye(self) -> Outgoing:
+        """'Offline' now: peers release our targets, and the state heartbeat stops (it
+        would bring us back to life at the peers, claiming our last target) until the next
+        `tick` says we are back."""
+        self.offline = True
+        return self.will()
 
     def status(self, status: Status) -> Outgoing:
         """A status report for the operator."""
@@ -282,10 +291,12 @@ class Replicator:
 
     def tick(self, now: float) -> list[Outgoing]:
         """What to send this planner tick."""
+        back = [self.birth()] if self.offline else []
+        self.offline = False
         if self.cfg.scheme == "naive":
-            return [self.snapshot()]
+            return back + [self.snapshot()]
         self._now = now
-        out = []
+        out = back
         if self.me in self.smap.agents:
             out.append(self.state())
         return out + self.events() + self.poll(now)
@@ -293,8 +304,11 @@ class Replicator:
     def resync(self, now: float) -> list[Outgoing]:
         """After a (re)connect: presence, own state, unsent deltas, and a digest request."""
         self._now = now
-        out = [self.birth()]
-        if self.me in self.smap.agents:
+        if self.offline:  # keep the retained presence 'offline'
+            out = [self.will()]
+        else:
+            out = [self.birth()]
+        if self.me in self.smap.agents and not self.offline:
             out.append(self.state() if self.cfg.scheme == "delta" else self.snapshot())
         out += self.events()
         out.append(self.digest(request=True, now=now))
@@ -314,7 +328,7 @@ class Replicator:
             out.append(self.digest(request=True, now=now))
         if self.cfg.scheme == "naive":
             return out
-        if (self.me in self.smap.agents
+        if (self.me in self.smap.agents and not self.offline
                 and now - self._last_state >= self.cfg.stale_timeout_s / 2.5):
             out.append(self.state())
         since = now - self._last_digest
@@ -363,6 +377,8 @@ class Replicator:
             self.counters.reject("out_of_range")
             return None
         self.verifier.accept()
+        if sender != OPERATOR:
+            self._peers[sender] = now
         inbound = Inbound(head.kind, head.sender, body, to_s(head.stamp_us))
         inbound.changed = self._apply(inbound, now)
         if inbound.changed and self.on_merge is not None:
@@ -404,6 +420,7 @@ class Replicator:
             case Empty():
                 if m.kind == Kind.WILL:
                     sm.mark_offline(m.sender)
+                    self._peers.pop(m.sender, None)
                 return False
         return False
 
@@ -430,9 +447,9 @@ class Replicator:
             want = want or t is not None
             if b in recent:
                 continue
-            self._pending.repair.setdefault(b, now + self._turn(b"r%d" % b, sender))
+            self._pending.repair.setdefault(b, now + self._turn(b"r%d" % b, sender, now))
         if want and self._pending.digest_due is None:
-            self._pending.digest_due = now + self._turn(b"d" + sender.encode(), sender)
+            self._pending.digest_due = now + self._turn(b"d" + sender.encode(), sender, now)
 
     # ---- timing -------------------------------------------------------------------------
     @property
@@ -445,15 +462,16 @@ class Replicator:
         """One turn of the answer order; also how long a periodic digest waits to be compared."""
         return self.cfg.repair_jitter_s + 2 * self.lag
 
-    def _turn(self, key: bytes, exclude: str) -> float:
-        """Delay of our answer: our place in an order of the live drones fixed by `key`
-        (the same at every drone), times `slot`, plus a random part below the jitter."""
+    def _turn(self, key: bytes, exclude: str, now: float) -> float:
+        """Delay of our answer: our place in an order of the peers fixed by `key` (the
+        same at every drone), times `slot`, plus a random part below the jitter. Peers are
+        the drones heard from in the last ``digest_idle_s`` that have not said goodbye."""
         def rank_key(d: str) -> bytes:
             return hashlib.blake2b(key + b"/" + d.encode(), digest_size=8).digest()
 
         mine = rank_key(self.me)
-        rank = sum(1 for d in self.smap.live_agents()
-                   if d not in (self.me, exclude) and rank_key(d) < mine)
+        rank = sum(1 for d, heard in self._peers.items()
+                   if d != exclude and now - heard <= self.cfg.digest_idle_s and rank_key(d) < mine)
         return rank * self.slot + self._rng.uniform(0, self.cfg.repair_jitter_s)
 
     def _echo(self, payload: bytes, now: float) -> None:

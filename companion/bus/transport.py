@@ -294,14 +294,14 @@ class PeerBus(Connection):
 
     async def goodbye(self) -> None:
         """Publish the 'offline' presence now (peers release this drone's targets)."""
-        await self.publish([self.replicator.will()])
+        await self.publish([self.replicator.goodbye()])
 
     async def last_words(self) -> None:
         """The goodbye, confirmed: close() returns only once the broker has handed our
         'offline' presence back (at most ``flush_timeout_s``), so every frame published
         before close() has been dealt with by the broker, the last status included."""
         t0 = time.monotonic()
-        ok = await self.publish_confirmed(self.replicator.will(), self.cfg.flush_timeout_s)
+        ok = await self.publish_confirmed(self.replicator.goodbye(), self.cfg.flush_timeout_s)
         log.info("bus closing", extra={"drone": self.drone_id, "flushed": ok,
                                        "flush_s": round(time.monotonic() - t0, 4),
                                        "lag_s": round(self.replicator.lag, 4), **self.counters.as_dict()})
