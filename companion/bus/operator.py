@@ -71,10 +71,15 @@ class OperatorClient(Connection):
 
     def subscriptions(self) -> list[tuple[str, int]]:
         p = self.cfg.prefix
-        return [(drone_topic(p, "+", "status"), 1), (drone_topic(p, "+", "presence"), 1)]
+        # its own commands too: their echo confirms that the broker has dealt with them
+        return [(drone_topic(p, "+", "status"), 1), (drone_topic(p, "+", "presence"), 1),
+                (command_topic(p), 1)]
 
     def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
         where = parse_topic(self.cfg.prefix, topic)
+        if where == (OPERATOR, "command"):
+            self.counters.own += 1  # our own command, handed back (see _command)
+            return
         if where is None or where[1] not in ("status", "presence") or where[0] == OPERATOR:
             self.counters.received += 1
             self.counters.reject("wrong_topic")
@@ -99,8 +104,15 @@ class OperatorClient(Connection):
                                f" ({self.last_error or 'timeout'})")
         frame = self.sealer.seal(Kind.COMMAND, cmd)
         out = Outgoing(command_topic(self.cfg.prefix), frame, 1, False, Kind.COMMAND)
-        if await self.publish([out]) != 1:
+        # Wait for the broker to hand the command back, so that a client that disconnects
+        # right after (the CLI) does not lose it: amqtt drops what it has acknowledged but
+        # not yet handled when a DISCONNECT arrives.
+        confirmed = await self.publish_confirmed(out, self.cfg.flush_timeout_s)
+        if confirmed is None:
             raise MissionError("the command could not be published (link lost)")
+        if not confirmed:
+            log.warning("command not confirmed by the broker", extra={"action": cmd.action,
+                                                                     "wait_s": self.cfg.flush_timeout_s})
         log.info("command sent", extra={"action": cmd.action, "target": cmd.target or "all"})
 
     async def start(self, mission_toml: str, drones: str = "") -> None:

@@ -197,20 +197,21 @@ class Connection:
                     self.failed(out)
         return sent
 
-    async def publish_confirmed(self, out: Outgoing, timeout: float) -> bool:
+    async def publish_confirmed(self, out: Outgoing, timeout: float) -> bool | None:
         """Publish `out` (on a topic this client subscribes to) and wait up to `timeout`
         seconds for the broker to hand it back.
 
         True once it came back: the broker has then dealt with everything this client
-        published before it (a broker handles one client's publishes in order). This is the
-        flush before a disconnect: amqtt, for one, drops the publishes it has read but not
-        yet handled when the DISCONNECT arrives.
+        published before it (a broker handles one client's publishes in order). False if
+        it was published but did not come back in time, None if it could not be published.
+        This is the flush before a disconnect: amqtt, for one, drops the publishes it has
+        read (and even acknowledged) but not yet handled when the DISCONNECT arrives.
         """
         echo: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._echoes[out.payload] = echo
         try:
             if not await self.publish([out]):
-                return False
+                return None
             await asyncio.wait_for(echo, timeout)
             return True
         except TimeoutError:
@@ -302,7 +303,7 @@ class PeerBus(Connection):
         before close() has been dealt with by the broker, the last status included."""
         t0 = time.monotonic()
         ok = await self.publish_confirmed(self.replicator.goodbye(), self.cfg.flush_timeout_s)
-        log.info("bus closing", extra={"drone": self.drone_id, "flushed": ok,
+        log.info("bus closing", extra={"drone": self.drone_id, "flushed": bool(ok),
                                        "flush_s": round(time.monotonic() - t0, 4),
                                        "lag_s": round(self.replicator.lag, 4), **self.counters.as_dict()})
 

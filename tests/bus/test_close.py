@@ -1,0 +1,114 @@
+"""Nothing published before close() (or before an operator command returns) is lost.
+
+amqtt reads a client's publishes into a queue and hands them on one at a time; when the
+client's DISCONNECT arrives, whatever is still queued is dropped (QoS 1 included: it was
+acknowledged when queued). A busy broker is simulated by making amqtt take 50 ms per
+publish it hands on. Mosquitto does not drop them; the same API is checked against it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+
+import pytest
+
+from companion.bus import BusConfig, EmbeddedBroker, Keyring, OperatorClient, PeerBus, SharedMap
+
+pytestmark = pytest.mark.timeout(60)
+KEYS = Keyring.generate(["d1", "operator"])
+
+
+@contextlib.asynccontextmanager
+async def slow_amqtt(per_message_s: float = 0.05):
+    async with EmbeddedBroker() as broker:
+        inner = broker._broker
+        handle = inner._handle_message_delivery
+
+        async def slowly(*args, **kwargs):
+            await asyncio.sleep(per_message_s)
+            return await handle(*args, **kwargs)
+
+        inner._handle_message_delivery = slowly
+        yield broker
+
+
+async def statuses_seen(cfg: BusConfig, n: int) -> list[str]:
+    """Publish n statuses and close at once; the states the operator received."""
+    seen: list[str] = []
+    async with OperatorClient(cfg) as op:
+        assert await op.wait_connected(5)
+
+        async def collect():
+            async for r in op.status():
+                seen.append(r.status.state)
+
+        task = asyncio.create_task(collect())
+        bus = PeerBus(cfg, "d1", SharedMap(8, 8, owner="d1"))
+        await bus.__aenter__()
+        assert await bus.wait_connected(5)
+        await asyncio.sleep(0.2)
+        for i in range(n):
+            await bus.publish_status(state=f"s{i}", mode="GUIDED", cell=(0, 0), battery_pct=50.0,
+                                     link_age_s=0.0, found=0, visited=0)
+        await bus.close()
+        await asyncio.sleep(0.5 + n * 0.05)  # everything the broker still has gets out
+        task.cancel()
+    return seen
+
+
+async def test_close_flushes_every_status_through_a_busy_amqtt():
+    async with slow_amqtt() as broker:
+        cfg = BusConfig(port=broker.port, mission="flush", keyring=KEYS)
+        assert await statuses_seen(cfg, 6) == [f"s{i}" for i in range(6)]
+        # the control: without waiting for the echo, the busy broker drops the tail
+        no_wait = BusConfig(port=broker.port, mission="noflush", keyring=KEYS, flush_timeout_s=0.0)
+        assert "s5" not in await statuses_seen(no_wait, 6)
+
+
+async def test_operator_command_survives_an_immediate_disconnect_from_a_busy_amqtt(until):
+    async with slow_amqtt() as broker:
+        cfg = BusConfig(port=broker.port, mission="cmd", keyring=KEYS)
+        async with PeerBus(cfg, "d1", SharedMap(8, 8, owner="d1")) as bus:
+            assert await bus.wait_connected(5)
+            async with OperatorClient(cfg) as op:
+                assert await op.wait_connected(5)
+                for _ in range(3):  # a queue in front of the command
+                    await op.abort("hold", drones="d9")
+                await op.start('name = "m"\n')
+            got = []
+
+            async def commands():
+                async for c in bus.commands():
+                    got.append(c.action)
+
+            task = asyncio.create_task(commands())
+            await until(lambda: "start" in got, 5, "the start command")
+            task.cancel()
+
+
+async def test_publish_confirmed_against_mosquitto(make_cfg):
+    cfg = make_cfg()
+    bus = PeerBus(cfg, "d1", SharedMap(8, 8, owner="d1"))
+    await bus.__aenter__()
+    try:
+        assert await bus.wait_connected(5)
+        assert await bus.publish_confirmed(bus.replicator.birth(), 3.0) is True
+        # a drone does not subscribe to status: published, but never handed back
+        st = bus.replicator.status(_status())
+        assert await bus.publish_confirmed(st, 0.3) is False
+    finally:
+        await bus.close()
+    assert await bus.publish_confirmed(bus.replicator.birth(), 0.3) is None  # not connected
+
+
+async def test_close_delivers_the_last_status_through_mosquitto(make_cfg):
+    cfg = make_cfg()
+    assert (await statuses_seen(cfg, 4))[-1] == "s3"
+
+
+def _status():
+    from companion.bus import Status
+
+    return Status(state="landed", mode="LAND", cell=(0, 0), battery_pct=40.0, link_age_s=0.1,
+                  found=0, visited=0)
