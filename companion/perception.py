@@ -54,10 +54,13 @@ class InterestPoint:
 class Pipeline:
     """Detector + DAN features + tracker on one frame at a time.
 
-    ``tracker``: "dan" (default) or "sort" (the baseline, same detections)."""
+    ``tracker``: "dan" (default) or "sort" (the baseline, same detections). ``threads``:
+    torch intra-op threads (process-wide); 1 by default: one frame at 320 x 240 is too small
+    a job to split, and on a busy CPU a second thread costs far more than it gains
+    (docs/BENCHMARKS.md, Perception). None leaves torch's setting alone."""
 
     def __init__(self, detector_path: str | Path | None = None, dan_path: str | Path | None = None,
-                 tracker: str = "dan", threshold: float | None = None, threads: int | None = 2,
+                 tracker: str = "dan", threshold: float | None = None, threads: int | None = 1,
                  **tracker_kw) -> None:
         import torch
 
