@@ -48,7 +48,7 @@ class BusConfig:
     replay_window_s: float = 5.0  # frames reordered by less than this are still accepted
     keepalive_s: int = 5
     connect_timeout_s: float = 5.0
-    flush_timeout_s: float = 2.0  # close(): wait this long at most for the broker to confirm the last frames
+    flush_timeout_s: float = 5.0  # close(), commands: wait this long at most for the broker to confirm them
     reconnect_min_s: float = 0.1
     reconnect_max_s: float = 5.0
 
