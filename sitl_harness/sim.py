@@ -246,9 +246,8 @@ class Simulation:
 
             def pose_at(i=i):
                 st = self.swarm.state(i)
-                if st.alt_rel < 3.0:
-                    return None  # on the ground: nothing to see
-                return Pose(st.lat, st.lon, st.alt_rel, st.roll, st.pitch, st.yaw), (st.vn, st.ve, st.vd), 0.0
+                height = max(st.alt_rel, 1.0)  # on the ground the camera sees the ground 1 m below it
+                return Pose(st.lat, st.lon, height, st.roll, st.pitch, st.yaw), (st.vn, st.ve, st.vd), 0.0
 
             feed = CameraFeed(sim, pose_at, fps=self.o.camera_fps).start()
             server = MjpegServer(feed.latest, port=0, fps=self.o.camera_fps).start()
@@ -314,6 +313,7 @@ class Simulation:
                 t_start = time.time()
                 log.info("mission started", extra={"drones": self.o.drones})
                 faults = asyncio.create_task(self._faults(op, t_start))
+                resend = asyncio.create_task(self._resend_start(op, mission_text))
                 deadline = t_start + self.o.timeout_s
                 while time.time() < deadline:
                     await asyncio.sleep(0.5)
@@ -328,6 +328,7 @@ class Simulation:
                         reason = "every drone landed" if ok else "a drone failed"
                         break
                 faults.cancel()
+                resend.cancel()
                 collect.cancel()
                 mission_seconds = time.time() - t_start
         finally:
@@ -350,6 +351,16 @@ class Simulation:
             if dead:
                 raise RuntimeError(f"companion {dead[0]} exited early (see {self.out}/logs/{dead[0]}.jsonl)")
             await asyncio.sleep(0.2)
+
+    async def _resend_start(self, op, mission_text: str) -> None:
+        """Commands are not retained: a drone whose subscription came up just after the start
+        missed it. Re-send it to each drone still reporting idle (to that drone only)."""
+        for _ in range(10):
+            await asyncio.sleep(2.0)
+            for drone, rep in list(self.statuses.items()):
+                if rep.status.state == "idle":
+                    log.info("start re-sent", extra={"drone": drone})
+                    await op.start(mission_text, drones=drone)
 
     async def _collect(self, op) -> None:
         async for rep in op.status():
