@@ -31,7 +31,7 @@ class CameraSection:
     width: int = 640
     height: int = 480
     hfov_deg: float = 70.0
-    min_confidence: float = 0.5
+    min_confidence: float = 0.0  # extra filter on top of the detector's calibrated threshold and track confirmation
 
 
 @dataclass(frozen=True)

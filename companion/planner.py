@@ -138,11 +138,12 @@ class Planner:
 
 
 def survey_route(rows: int, cols: int, nogo: np.ndarray | None, index: int, count: int, swath: int) -> list[Cell]:
-    """Boustrophedon survey of this drone's band of columns.
+    """Survey of this drone's band of columns, in lanes along the columns (north-south).
 
     The grid's columns are split into ``count`` contiguous bands; drone ``index`` flies
-    its band row by row every ``swath`` rows (the camera footprint height in cells),
-    alternating direction; no-go cells are skipped.
+    ceil(band width / ``swath``) lanes spread evenly over its band (``swath``: the columns
+    one pass of the camera sees, i.e. its cross-track footprint with some overlap),
+    alternating direction, each lane from its first to its last flyable cell.
     """
     if count < 1 or not (0 <= index < count):
         raise ValueError(f"drone index {index} out of range for {count} drones")
@@ -150,16 +151,16 @@ def survey_route(rows: int, cols: int, nogo: np.ndarray | None, index: int, coun
     c0, c1 = int(edges[index]), int(edges[index + 1])
     if c1 <= c0:
         return []
-    swath = max(1, int(swath))
-    rows_to_fly = list(range(min(swath // 2, rows - 1), rows, swath))
-    if rows_to_fly[-1] < rows - 1 - swath // 2:
-        rows_to_fly.append(rows - 1)
+    width = c1 - c0
+    lanes = -(-width // max(1, int(swath)))
     route: list[Cell] = []
-    for i, r in enumerate(rows_to_fly):
-        band = range(c0, c1) if i % 2 == 0 else range(c1 - 1, c0 - 1, -1)
-        ends = [c for c in band if nogo is None or not nogo[r, c]]
-        if ends:
-            route += [(r, ends[0]), (r, ends[-1])] if len(ends) > 1 else [(r, ends[0])]
+    for k in range(lanes):
+        c = min(c1 - 1, c0 + int((k + 0.5) * width / lanes))
+        free = [r for r in range(rows) if nogo is None or not nogo[r, c]]
+        if not free:
+            continue
+        ends = [(free[0], c), (free[-1], c)]
+        route += ends if k % 2 == 0 else ends[::-1]
     return route
 
 

@@ -140,11 +140,10 @@ class Companion:
                                           "policy": self.cfg.planner.policy, "phase": self.phase})
 
     def _swath_cells(self) -> int:
-        """Rows of cells one survey leg sees: the camera footprint's along-track depth."""
+        """Columns one survey lane sees: the camera's cross-track footprint, 75 % of it for overlap."""
         spec = self.mission.drone(self.me)
-        cam = self._camera()
-        depth = 2 * spec.cover_alt * math.tan(math.radians(cam.vfov_deg) / 2)
-        return max(1, int(depth // self.grid.cell_size))
+        width = 2 * spec.cover_alt * math.tan(math.radians(self._camera().hfov_deg) / 2)
+        return max(1, int(0.75 * width // self.grid.cell_size))
 
     def _camera(self):
         from geo import Camera
@@ -479,6 +478,8 @@ class Companion:
         async for ip in perception.points():
             if ip.cell is None or ip.confidence < self.cfg.camera.min_confidence:
                 continue
+            if self.sm.state != State.COVER:
+                continue  # taking off or returning home: not looking for points
             if self.grid.nogo[ip.cell]:
                 continue
             if self.smap.add_point(ip.cell, ip.confidence, self.me):

@@ -76,9 +76,9 @@ class SimReport:
     truth_cells: list
     found_cells: list
     visited_cells: list
-    true_positives: int
-    false_positives: int
-    missed: int
+    true_positives: int  # found cells a damaged building's footprint covers
+    false_positives: int  # found cells no damaged building covers
+    missed: int  # damaged buildings none of whose cells was found
     cover_steps: int | None
     cover_seconds: float | None
     mission_seconds: float
@@ -105,8 +105,8 @@ class SimReport:
         lines = [
             f"swarm simulation: {'OK' if self.ok else 'FAILED'} ({self.reason})",
             f"  drones {self.drones}, grid {self.grid[0]} x {self.grid[1]}, policy {self.policy}",
-            f"  interest points: truth {len(self.truth_cells)}, found {len(self.found_cells)} "
-            f"(true {self.true_positives}, false {self.false_positives}, missed {self.missed}), "
+            f"  interest points: damaged buildings {len(self.truth_cells)}, found {len(self.found_cells)} cells "
+            f"(true {self.true_positives}, false {self.false_positives}; buildings missed {self.missed}), "
             f"visited {len(self.visited_cells)}",
             f"  coverage phase: {f(self.cover_steps)} steps, {f(self.cover_seconds, '{:.1f}')} s "
             f"(max-min bound {f(self.maxmin_bound)}, tighter bound {f(self.tight_bound)}, "
@@ -179,15 +179,30 @@ class Simulation:
         self.grid = loads_mission(self.mission_toml([])).grid()
         if (self.grid.rows, self.grid.cols) != (o.grid, o.grid):
             raise RuntimeError(f"mission grid is {self.grid.rows} x {self.grid.cols}, expected {o.grid} x {o.grid}")
-        truth = set()
+        # truth: each damaged building's centre cell, and every cell its footprint covers (a
+        # point reported in any of those is a true find of that building)
+        self.damaged: list[tuple[tuple[int, int], set[tuple[int, int]]]] = []
         for b in self.scene.buildings:
             if b.cls == "damaged":
                 lat, lon = self.scene.to_latlon(*b.centre)
                 cell = self.grid.to_cell(float(lat), float(lon))
                 if cell is not None:
-                    truth.add(tuple(cell))
-        self.truth = sorted(truth)
+                    self.damaged.append((tuple(cell), self._footprint_cells(b.footprint)))
+        self.truth = sorted({c for c, _ in self.damaged})
         self.policy = default_policy(o.grid, o.grid) if o.policy == "auto" else o.policy
+
+    def _footprint_cells(self, footprint) -> set[tuple[int, int]]:
+        import numpy as np
+        from matplotlib.path import Path as PolyPath
+
+        fp = np.asarray(footprint, dtype=float)
+        (e0, n0), (e1, n1) = fp.min(0), fp.max(0)
+        ee, nn = np.meshgrid(np.arange(e0, e1 + 0.5, 0.5), np.arange(n0, n1 + 0.5, 0.5))
+        pts = np.stack([ee.ravel(), nn.ravel()], 1)
+        pts = pts[PolyPath(fp).contains_points(pts)]
+        lat, lon = self.scene.to_latlon(pts[:, 0], pts[:, 1])
+        rows, cols, inside = self.grid.to_cells(np.asarray(lat), np.asarray(lon))
+        return {(int(r), int(c)) for r, c, ok in zip(rows, cols, inside, strict=True) if ok}
 
     def mission_toml(self, videos: list[str]) -> str:
         o = self.o
@@ -237,7 +252,7 @@ class Simulation:
             return []
         from geo import Camera, Pose
         from sitl_harness.camera import SimCamera
-        from sitl_harness.mjpeg import CameraFeed, MjpegServer
+        from sitl_harness.mjpeg import MjpegServer
 
         cam = Camera.from_fov(640, 480, 90.0)
         urls = []
@@ -249,9 +264,15 @@ class Simulation:
                 height = max(st.alt_rel, 1.0)  # on the ground the camera sees the ground 1 m below it
                 return Pose(st.lat, st.lon, height, st.roll, st.pitch, st.yaw), (st.vn, st.ve, st.vd), 0.0
 
-            feed = CameraFeed(sim, pose_at, fps=self.o.camera_fps).start()
-            server = MjpegServer(feed.latest, port=0, fps=self.o.camera_fps).start()
-            self.cameras += [feed, server]
+            def frame(sim=sim, pose_at=pose_at):
+                # rendered when the client asks: the frame shows the vehicle's pose at send
+                # time, as a real camera's would (a render thread added up to a period of lag,
+                # which at speed-up 4 put interest points a cell behind)
+                pose, velocity, yaw_rate = pose_at()
+                return sim.render(pose, velocity=velocity, yaw_rate=yaw_rate).image
+
+            server = MjpegServer(frame, port=0, fps=self.o.camera_fps).start()
+            self.cameras.append(server)
             urls.append(server.url)
         return urls
 
@@ -478,7 +499,10 @@ class Simulation:
         completes = [e for e in ev if e.get("msg") == "coverage complete"]
         violations = sum(1 for e in ev if e.get("msg") == "unsafe target refused")
         truth = {tuple(c) for c in self.truth}
-        tp = len(truth & set(found))
+        covered = set().union(*(cells for _, cells in self.damaged)) | truth
+        tp = len(set(found) & covered)
+        missed = sum(1 for c, cells in self.damaged if not (cells | {c}) & set(found))
+        unvisited_buildings = sum(1 for c, cells in self.damaged if not (cells | {c}) & set(visited))
         cover_steps = max((e["moves"] for e in completes), default=None)
         cover_seconds = None
         if starts and completes:
@@ -508,11 +532,11 @@ class Simulation:
         latency = {d: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
                    for d, v in sorted(latency.items())}
         return SimReport(
-            ok=ok and (not truth or tp == len(truth)) and set(found) <= set(visited),
+            ok=ok and missed == 0 and unvisited_buildings == 0 and set(found) <= set(visited),
             reason=reason if not ok or set(found) <= set(visited) else "some found points were not visited",
             drones=self.o.drones, grid=(self.grid.rows, self.grid.cols), policy=self.policy,
             truth_cells=sorted(truth), found_cells=found, visited_cells=visited,
-            true_positives=tp, false_positives=len(set(found) - truth), missed=len(truth - set(found)),
+            true_positives=tp, false_positives=len(set(found) - covered), missed=missed,
             cover_steps=cover_steps, cover_seconds=cover_seconds, mission_seconds=mission_seconds,
             maxmin_bound=bound, tight_bound=tight, optimum=opt, bus_bytes=self.bus_bytes,
             bus_messages=self.bus_messages, bus_by_kind=dict(sorted(self.bus_by_kind.items())),

@@ -71,13 +71,23 @@ def test_survey_then_hold():
     assert planner.decide([(0, 3)], 0, set()).reason == "hold"
 
 
-def test_survey_routes_split_the_columns_into_bands():
-    routes = [survey_route(10, 10, None, i, 3, 2) for i in range(3)]
-    spans = [range(min(c for _, c in r), max(c for _, c in r) + 1) for r in routes]
-    assert sorted(c for span in spans for c in span) == list(range(10))  # every column, once
-    for route in routes:  # legs every 2 rows, from row 1 to the last row
-        rows = sorted({r for r, _ in route})
-        assert rows[0] == 1 and rows[-1] == 9 and all(b - a <= 2 for a, b in zip(rows, rows[1:], strict=False))
+def test_survey_lanes_cover_every_band():
+    for swath in (1, 2, 3):
+        routes = [survey_route(10, 10, None, i, 3, swath) for i in range(3)]
+        bands = [(0, 3), (3, 7), (7, 10)]
+        for route, (c0, c1) in zip(routes, bands, strict=True):
+            lanes = sorted({c for _, c in route})
+            assert all(c0 <= c < c1 for c in lanes)
+            assert len(lanes) == -(-(c1 - c0) // swath)  # enough lanes for the band
+            # every column of the band is within the swath of some lane
+            assert all(min(abs(c - lane) for lane in lanes) <= swath / 2 + 0.5 for c in range(c0, c1))
+            assert {r for r, _ in route} == {0, 9}  # each lane runs the whole length
+
+
+def test_survey_lane_skips_no_go_ends():
+    nogo = np.zeros((5, 2), bool)
+    nogo[0, :] = nogo[4, :] = True
+    assert survey_route(5, 2, nogo, 0, 1, 2) == [(1, 1), (3, 1)]
 
 
 def test_waypoint_refuses_cells_outside_the_area():

@@ -17,6 +17,7 @@ async def test_mission_with_known_points_completes_and_visits_every_point(tmp_pa
     rep = await fly(tmp_path, perception=False, policy="insertion", seed=3)
     assert rep.ok, rep.text()
     assert set(map(tuple, rep.truth_cells)) <= set(map(tuple, rep.visited_cells))
+    assert rep.missed == 0 and rep.false_positives == 0
     assert rep.optimum is not None and rep.cover_steps >= rep.optimum >= rep.maxmin_bound
     assert rep.waypoint_violations == 0
     assert (tmp_path / "run" / "tlogs").is_dir() and any((tmp_path / "run" / "tlogs").iterdir())
@@ -40,3 +41,12 @@ async def test_killed_companion_its_points_are_taken_by_the_others(tmp_path):
 async def test_broker_restart_mid_mission_still_completes(tmp_path):
     rep = await fly(tmp_path, perception=False, policy="insertion", seed=6, restart_broker_at=2.0)
     assert rep.ok, rep.text()
+
+
+async def test_default_mission_finds_points_with_perception_and_visits_them(tmp_path):
+    """The README's job: points discovered by detector + DAN in the rendered MJPEG frames."""
+    rep = await fly(tmp_path, seed=0)
+    assert rep.found_cells, rep.text()
+    assert rep.missed == 0, rep.text()  # every damaged building was found ...
+    assert rep.ok, rep.text()  # ... and visited, every drone landed
+    assert rep.true_positives >= rep.false_positives, rep.text()
