@@ -8,9 +8,9 @@ import torch
 
 from companion.cli import main as cli_main
 from companion.errors import UsageError
-from companion.world.core import CoverageBatch, WorldSpec
-from companion.world.instances import InstanceSet
+from companion.world.core import WorldSpec
 from companion.world.evaluate import evaluate
+from companion.world.instances import InstanceSet
 from companion.world.observation import ObservationSpec
 from models.ddqn import load_metadata, load_policy
 from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, train
@@ -84,8 +84,7 @@ def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path):
         a_next = tr.net(d["next_local"], d["next_glob"]).argmax(1)
         expect = d["reward"] + tr.args.gamma * (1 - d["done"]) * tr.target(d["next_local"], d["next_glob"])[torch.arange(n), a_next]
         q = tr.net(d["local"], d["glob"])[torch.arange(n), torch.from_numpy(tr.replay.data["action"][:n])]
-    want = torch.mean((q - expect) ** 2)
-    tr.rng = np.random.default_rng(1)
+    tr.rng = np.random.default_rng(1)  # update() samples its batch with the trainer's generator
     idx = np.random.default_rng(1).integers(0, n, tr.args.batch_size)
     want = torch.mean((q[idx] - expect[idx]) ** 2)
     assert tr.update() == pytest.approx(float(want), rel=1e-5)
