@@ -26,8 +26,8 @@ differ longer, which triggers more digests and repairs):
 * a periodic digest is compared only a moment after it arrived (``slot``), so that
   deltas still in flight have landed; blocks with entries younger than ``grace`` before
   its stamp are left to the next round (the sender cannot have had them yet);
-* answers (repairs, digests) go out in turns: the live drones are put in an order that
-  is fixed per block (per requester for digests), and each waits for its turn (``slot``)
+* answers (repairs, digests) go out in turns: the peers heard lately are put in an order
+  fixed per block (per requester for digests), and each waits for its turn (``slot``)
   plus a random delay below ``repair_jitter_s``; whoever hears a repair (or digest) that
   says what it would have said stays quiet, so one drone usually answers, not all;
 * ``lag`` is how long the broker takes to hand a frame back to its own sender (every drone

@@ -178,24 +178,42 @@ class Connection:
                                                                "topic": topic})
 
     async def publish(self, outs: Iterable[Outgoing]) -> int:
-        """Publish frames; returns how many went out. Failures are handed to `failed`."""
-        sent = 0
-        # One batch at a time, in the order the batches were stamped: frames of one
-        # kind must reach the broker in stamp order or receivers take them for replays.
+        """Publish frames; returns how many went out. Failures are handed to `failed`.
+
+        Frames of one kind must reach the broker in stamp order, or receivers take them for
+        replays: batches are handed to the MQTT client one at a time, in the order they were
+        stamped, under the send lock. The lock is not held while waiting for the broker's
+        acknowledgements (QoS 1 PUBACKs), so a slow broker does not hold back the frames
+        stamped after them (the next state, a visit).
+        """
+        outs = list(outs)
         async with self._send_lock:
+            client = self._client
+            if client is None:
+                for out in outs:
+                    self.failed(out)
+                return 0
+            tasks = []
             for out in outs:
-                client = self._client
-                if client is None:
-                    self.failed(out)
-                    continue
-                try:
-                    await client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain)
-                    sent += 1
-                except aiomqtt.MqttError as exc:
-                    log.info("publish failed", extra={"client": self.client_id, "topic": out.topic,
-                                                      "error": str(exc)})
-                    self.failed(out)
-        return sent
+                task = asyncio.ensure_future(
+                    client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain))
+                task.add_done_callback(lambda t, out=out: self._settle(out, t))
+                tasks.append(task)
+            # Each task hands its packet to the client (which queues it in order) in its
+            # first step; one turn of the loop runs them all, in this order.
+            await asyncio.sleep(0)
+        if not tasks:
+            return 0
+        await asyncio.wait(tasks)
+        return sum(1 for t in tasks if not t.cancelled() and t.exception() is None)
+
+    def _settle(self, out: Outgoing, task: asyncio.Future) -> None:
+        """A publish finished: hand a failure to `failed` (the exception is consumed)."""
+        exc = None if task.cancelled() else task.exception()
+        if task.cancelled() or exc is not None:
+            log.info("publish failed", extra={"client": self.client_id, "topic": out.topic,
+                                              "error": "cancelled" if exc is None else str(exc)})
+            self.failed(out)
 
     async def publish_confirmed(self, out: Outgoing, timeout: float) -> bool | None:
         """Publish `out` (on a topic this client subscribes to) and wait up to `timeout`

@@ -112,3 +112,43 @@ def _status():
 
     return Status(state="landed", mode="LAND", cell=(0, 0), battery_pct=40.0, link_age_s=0.1,
                   found=0, visited=0)
+
+
+class SlowAckClient:
+    """Stands in for aiomqtt.Client: records the order publishes are handed over (their
+    first step, as aiomqtt hands them to paho) and holds QoS 1 until `ack` is set."""
+
+    def __init__(self) -> None:
+        self.order: list[str] = []
+        self.ack = asyncio.Event()
+        self.fail_qos1 = False
+
+    async def publish(self, topic, payload, qos=0, retain=False):
+        import aiomqtt
+
+        self.order.append(topic.rsplit("/", 1)[-1])
+        if qos == 1:
+            await self.ack.wait()
+            if self.fail_qos1:
+                raise aiomqtt.MqttError("connection lost")
+
+
+async def test_a_slow_acknowledgement_does_not_hold_back_later_frames():
+    smap = SharedMap(8, 8, owner="d1")
+    bus = PeerBus(BusConfig(keyring=KEYS, mission="acks"), "d1", smap)
+    bus._client = fake = SlowAckClient()
+    smap.set_agent("d1", (1, 1))
+    smap.mark_visited((2, 2), "d1")
+    outs = bus.replicator.tick(0.0)  # state, events (QoS 1), a digest
+    assert [o.kind.name for o in outs[:2]] == ["STATE", "EVENTS"]
+    first = asyncio.create_task(bus.publish(outs))
+    await asyncio.sleep(0.01)
+    smap.set_agent("d1", (1, 2))
+    assert await asyncio.wait_for(bus.publish([bus.replicator.state()]), 1.0) == 1
+    assert not first.done()  # still waiting for its PUBACK
+    # handed over in stamp order
+    assert fake.order == [o.topic.rsplit("/", 1)[-1] for o in outs] + ["state"]
+    fake.fail_qos1 = True
+    fake.ack.set()
+    assert await first == len(outs) - 1  # all but the events went out...
+    assert smap.pending() == 1  # ...and are back in the outbox for the next tick
