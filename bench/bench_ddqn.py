@@ -10,7 +10,10 @@ Prints:
 * inference latency of one decision (observation + forward pass, batch of one) for each
   shipped model: median and p90 over ``--decisions`` calls;
 * wall time to reach 1.10x the exact optimum on 10x10: read from the shipped 10x10
-  model's training metadata / log (first held-out evaluation at or below 1.10).
+  model's training metadata / log (first held-out evaluation at or below 1.10);
+* with ``--quality``: every shipped model against the baselines on held-out random
+  instances (1000 per 5-agent grid, seed 2026; ``--count32`` at 32x32 with 20 agents and
+  40 points, where the reference is the subset-3 bound) - the tables of docs/policy.md.
 """
 
 from __future__ import annotations
@@ -91,17 +94,40 @@ def time_to_quality(name: str = "10x10", threshold: float = 1.10) -> dict[str, o
             "training_threads": meta.get("training", {}).get("threads")}
 
 
+def quality(count: int, count32: int) -> dict[str, object]:
+    from companion.world.evaluate import evaluate, format_table
+    from companion.world.instances import InstanceSet
+
+    out: dict[str, object] = {}
+    for name in shipped_models():
+        cfg = load_policy(name).cfg
+        if cfg.extent is None:
+            spec, n = WorldSpec(cfg.rows, cfg.cols, 5, 5), count
+        else:
+            spec, n = WorldSpec(32, 32, 20, 40), count32
+        iset = InstanceSet.random(spec, n, seed=2026)
+        results = [evaluate(f"ddqn:{name}", iset)] + [evaluate(b, iset) for b in ("greedy", "insertion", "bottleneck")]
+        print(f"## ddqn:{name}\n{format_table(results)}\n", file=sys.stderr)
+        out[name] = [r.summary() for r in results]
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--moves", type=int, default=150)
     ap.add_argument("--decisions", type=int, default=300)
+    ap.add_argument("--quality", action="store_true", help="also evaluate every shipped model vs the baselines")
+    ap.add_argument("--count", type=int, default=1000, help="instances per 5-agent grid for --quality")
+    ap.add_argument("--count32", type=int, default=100, help="instances at 32x32 / 20 / 40 for --quality")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     out = {"load_average": os.getloadavg(), "threads": a.threads, "training": throughput(a.moves, a.threads)}
     out["inference"] = {m: latency(m, a.decisions) for m in shipped_models()}
     if "10x10" in shipped_models():
         out["time_to_1.10x_on_10x10"] = time_to_quality()
+    if a.quality:
+        out["quality"] = quality(a.count, a.count32)
     print(json.dumps(out, indent=2))
     return 0
 
