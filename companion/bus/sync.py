@@ -6,8 +6,9 @@ drive many replicators in-process through the very same code.
 
 Precise near, coarse far, deltas instead of maps (scheme "delta"):
 
-* each tick: the drone's own cell and target (STATE, ~46 bytes), plus the entries it
-  added since the last tick (EVENTS), if any;
+* each tick: the drone's own cell and target (STATE, ~46 bytes); the entries it adds
+  (finds, visits) go out as EVENTS at the next poll (every 50 ms in PeerBus), not only
+  at the next tick;
 * every ``digest_period_s`` if the drone's points changed since its last digest, and
   every ``digest_idle_s`` regardless: a DIGEST, one (found, visited, hash) triple per
   non-empty k x k block. It is the downsampled global map (``SharedMap.summary``), retained by the
@@ -315,8 +316,10 @@ class Replicator:
         return out
 
     def poll(self, now: float) -> list[Outgoing]:
-        """Due background traffic: repairs and digest answers whose random delay has
-        passed, the periodic digest, and a state heartbeat when the planner is idle."""
+        """Due background traffic: new local entries (EVENTS; the transport polls every
+        50 ms, so a visit need not wait for the next tick), repairs and digest answers
+        whose turn has come, the periodic digest, and a state heartbeat when the planner
+        is idle."""
         self._now = now
         out: list[Outgoing] = []
         for sender, (due, theirs, stamp) in list(self._pending.compare.items()):
@@ -328,13 +331,16 @@ class Replicator:
             out.append(self.digest(request=True, now=now))
         if self.cfg.scheme == "naive":
             return out
+        out += self.events()  # new local entries go out at once, not at the next tick
         if (self.me in self.smap.agents and not self.offline
                 and now - self._last_state >= self.cfg.stale_timeout_s / 2.5):
             out.append(self.state())
         since = now - self._last_digest
-        if since >= self.cfg.digest_period_s and (
-                self.smap.points_version != self._digest_version or since >= self.cfg.digest_idle_s):
-            self._pending.digest_due = now
+        if (self._pending.digest_due is None and since >= self.cfg.digest_period_s and (
+                self.smap.points_version != self._digest_version or since >= self.cfg.digest_idle_s)):
+            # in turns too: the timers of a converged swarm run in step (each restarts when
+            # it hears the round's digest), and the first digest of the round quiets the rest
+            self._pending.digest_due = now + self._turn(b"periodic", self.me, now)
         due = {b for b, t in self._pending.repair.items() if t <= now}
         if due:
             for b in due:
