@@ -188,3 +188,18 @@ def test_goodbye_stops_the_state_heartbeat_until_the_next_tick():
     back = [o.kind for o in rep.tick(net.now + 12)]
     assert back[:2] == [Kind.BIRTH, Kind.STATE]
     assert Kind.STATE in [o.kind for o in rep.poll(net.now + 20)]
+
+
+def test_a_visit_goes_out_at_the_next_poll_not_the_next_tick():
+    net = LaggyNet(0.0, n=2)
+    rep, smap = net.reps["d0"], net.maps["d0"]
+    smap.set_agent("d0", (1, 1))
+    rep.tick(net.now)
+    smap.mark_visited((4, 4), "d0")
+    outs = rep.poll(net.now + 0.05)
+    events = [o for o in outs if o.kind == Kind.EVENTS]
+    assert len(events) == 1 and smap.pending() == 0
+    other = net.reps["d1"]
+    other.receive(events[0].topic, events[0].payload, False, net.now + 0.05)
+    assert (4, 4) in net.maps["d1"].visited
+
