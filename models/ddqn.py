@@ -223,7 +223,7 @@ def load_metadata(name_or_path: str) -> dict[str, Any]:
 
 
 def load_policy(name_or_path: str, device: str = "cpu") -> DDQNPolicy:
-    """A shipped model by name (``10x10``, ``ddqn_10x10``, ``any32``) or a .pt path, as a Policy."""
+    """A shipped model by name (``10x10``, ``ddqn_10x10``, ``ddqn:10x10``) or a .pt path, as a Policy."""
     net = load_net(name_or_path, device)
     stem = resolve(name_or_path).stem
     return DDQNPolicy(net, name=f"ddqn:{stem.removeprefix('ddqn_')}", device=device)
