@@ -471,9 +471,20 @@ class Trainer:
         self._stop = True
 
     def run(self, progress: bool = True) -> dict[str, Any]:
-        """Train until total_steps / time_limit / Ctrl-C; returns a summary."""
-        a = self.args
+        """Train until total_steps / time_limit / Ctrl-C; returns a summary.
+
+        Ctrl-C (SIGINT, in the main thread) only sets a flag: the run stops at the next
+        move (or pretraining step), evaluates, and saves a checkpoint.
+        """
         old = signal.signal(signal.SIGINT, self._on_sigint) if _main_thread() else None
+        try:
+            return self._run(progress)
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
+
+    def _run(self, progress: bool) -> dict[str, Any]:
+        a = self.args
         if a.resume:
             self.load_checkpoint()
         else:
@@ -536,8 +547,6 @@ class Trainer:
                     )
         finally:
             bar.close()
-            if old is not None:
-                signal.signal(signal.SIGINT, old)
         interrupted = self._stop
         final = self.evaluate()
         self.next_eval = self.steps + a.eval_every

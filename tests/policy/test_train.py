@@ -146,3 +146,34 @@ def test_bad_options_exit_2(argv, tmp_path, capsys):
 def test_resume_without_checkpoint_is_a_usage_error(tmp_path):
     with pytest.raises(UsageError, match="no checkpoint"):
         train(Args(out=str(tmp_path), resume=True, **TINY), progress=False)
+
+
+def test_ctrl_c_on_the_command_line_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "companion.cli", "train", "policy", "--world", "5x5:2:2", "--out", str(out),
+           "--total-steps", "100000000", "--num-envs", "8", "--eval-instances", "5", "--eval-every", "200",
+           "--hidden", "16", "--width", "4", "--global-width", "4", "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        for _ in range(600):  # wait (up to ~2 min) until training is under way
+            if (out / "evals.jsonl").is_file() and len((out / "evals.jsonl").read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert json.loads(stdout)["interrupted"] is True
+    assert (out / "checkpoint.pt").is_file()
