@@ -279,6 +279,13 @@ class Replicator:
         """The last will ('offline'), as registered with the broker."""
         return self._out(Kind.WILL, Empty())
 
+    def unsent(self) -> list[Outgoing]:
+        """Frames for the local entries not sent yet (send them before a goodbye: after it
+        the service stops ticking, and a drone's last visit must not stay behind)."""
+        if self.cfg.scheme == "naive":
+            return [self.snapshot()] if self.smap.pending() else []
+        return self.events()
+
     def goodbye(self) -> Outgoing:
         """'Offline' now: peers release our targets, and the state heartbeat stops (it
         would bring us back to life at the peers, claiming our last target) until the next

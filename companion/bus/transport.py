@@ -312,14 +312,16 @@ class PeerBus(Connection):
                     log.info("peer stale", extra={"drone": self.drone_id, "peer": peer})
 
     async def goodbye(self) -> None:
-        """Publish the 'offline' presence now (peers release this drone's targets)."""
-        await self.publish([self.replicator.goodbye()])
+        """Publish what is still unsent, then the 'offline' presence (peers release this
+        drone's targets)."""
+        await self.publish(self.replicator.unsent() + [self.replicator.goodbye()])
 
     async def last_words(self) -> None:
         """The goodbye, confirmed: close() returns only once the broker has handed our
         'offline' presence back (at most ``flush_timeout_s``), so every frame published
         before close() has been dealt with by the broker, the last status included."""
         t0 = time.monotonic()
+        await self.publish(self.replicator.unsent())
         ok = await self.publish_confirmed(self.replicator.goodbye(), self.cfg.flush_timeout_s)
         log.info("bus closing", extra={"drone": self.drone_id, "flushed": bool(ok),
                                        "flush_s": round(time.monotonic() - t0, 4),

@@ -152,3 +152,20 @@ async def test_a_slow_acknowledgement_does_not_hold_back_later_frames():
     fake.ack.set()
     assert await first == len(outs) - 1  # all but the events went out...
     assert smap.pending() == 1  # ...and are back in the outbox for the next tick
+
+
+@pytest.mark.parametrize("scheme, leaf", [("delta", "events"), ("naive", "snapshot")])
+async def test_goodbye_first_sends_what_is_unsent(scheme, leaf):
+    """The service stops ticking once it said goodbye: a visit made just before must go out
+    with the goodbye, or the peers never hear it (and fly to the point again)."""
+    smap = SharedMap(8, 8, owner="d1")
+    bus = PeerBus(BusConfig(keyring=KEYS, mission="bye", scheme=scheme), "d1", smap)
+    bus._client = fake = SlowAckClient()
+    fake.ack.set()
+    smap.set_agent("d1", (1, 1))
+    smap.mark_visited((2, 2), "d1")
+    await bus.goodbye()
+    assert fake.order == [leaf, "presence"]
+    assert smap.pending() == 0
+    await bus.goodbye()  # nothing left: just the presence
+    assert fake.order == [leaf, "presence", "presence"]
