@@ -43,6 +43,7 @@ from companion.planner import Planner, UnsafeTarget, canonical_agents, survey_ro
 log = logging.getLogger("companion.service")
 
 Cell = tuple[int, int]
+STATUS_PERIOD_S = 1.0  # own state to the peers, status report to the operator
 
 
 @dataclass
@@ -451,7 +452,7 @@ class Companion:
 
     async def _status_loop(self) -> None:
         while True:
-            await asyncio.sleep(self.cfg.bus.digest_period_s / 5 if self.cfg.bus.digest_period_s < 5 else 1.0)
+            await asyncio.sleep(STATUS_PERIOD_S)
             if self.grid is not None and self.cell is not None and not self._released:
                 await self.bus.publish_state(self.cell, self.target)
             await self._publish_status()
