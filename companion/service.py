@@ -134,8 +134,8 @@ class Companion:
         self.phase = "cover" if (known or not self.cfg.planner.survey) else "survey"
         if self.smap is None or (self.smap.rows, self.smap.cols) != (self.grid.rows, self.grid.cols):
             self.smap = SharedMap(self.grid.rows, self.grid.cols, owner=self.me)
-        for cell in known:
-            self.smap.add_point(cell, 1.0, "mission")
+        for cell in known:  # the same stamp on every drone: the entries are equal, nothing to repair
+            self.smap.add_point(cell, 1.0, "mission", stamp=0.0)
         log.info("mission loaded", extra={"drone": self.me, "mission": mission.id,
                                           "grid": f"{self.grid.rows}x{self.grid.cols}",
                                           "policy": self.cfg.planner.policy, "phase": self.phase})

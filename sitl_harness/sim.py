@@ -348,6 +348,7 @@ class Simulation:
                         ok = all(states.get(d) == "landed" for d in alive)
                         reason = "every drone landed" if ok else "a drone failed"
                         break
+                await asyncio.sleep(0.5)  # the last status reports still on their way
                 faults.cancel()
                 resend.cancel()
                 collect.cancel()
