@@ -4,37 +4,15 @@ DO_SET_MISSION_CURRENT, loiter items, forced disarm in the air, concurrent uploa
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import pathlib
 import time
 
 import pytest
 
-_spec = importlib.util.spec_from_file_location("mock_pymavlink", pathlib.Path(__file__).with_name("test_mock_pymavlink.py"))
-_h = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_h)
-Client, HOME, SPEEDUP, M, offset, ground_m, upload = _h.Client, _h.HOME, _h.SPEEDUP, _h.M, _h.offset, _h.ground_m, _h._upload
-
-from sitl_harness.mock_autopilot import MockSwarm  # noqa: E402
+from sitl_harness.mock_autopilot import MockSwarm
+from tests.mavlink.mockclient import HOME, SPEEDUP, Client, M, ground_m, offset, upload  # noqa: F401
 
 pytestmark = pytest.mark.timeout(60)
-
-
-@pytest.fixture
-def swarm():
-    s = MockSwarm(count=1, home=HOME, speedup=SPEEDUP).start()
-    yield s
-    s.stop()
-    assert s.errors == 0  # nothing raised inside the mock's loop
-
-
-@pytest.fixture
-def gcs(swarm):
-    c = Client(swarm.endpoint(0))
-    assert c.wait("HEARTBEAT") is not None
-    yield c
-    c.close()
 
 
 def until(pred, timeout: float = 15.0) -> bool:

@@ -5,38 +5,15 @@ Fault durations are simulated seconds; assertions compare simulated time, never 
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import pathlib
 import time
 
 import pytest
 
-_spec = importlib.util.spec_from_file_location("mock_pymavlink", pathlib.Path(__file__).with_name("test_mock_pymavlink.py"))
-_helpers = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_helpers)
-Client, HOME, SPEEDUP, M, offset = _helpers.Client, _helpers.HOME, _helpers.SPEEDUP, _helpers.M, _helpers.offset
-COPTER_MODES = _helpers.COPTER_MODES
-
-from sitl_harness.mock_autopilot import MockSwarm  # noqa: E402
+from sitl_harness.mock_autopilot import COPTER_MODES, MockSwarm
+from tests.mavlink.mockclient import HOME, SPEEDUP, Client, M, offset  # noqa: F401
 
 pytestmark = pytest.mark.timeout(60)
-
-
-@pytest.fixture
-def swarm():
-    s = MockSwarm(count=1, home=HOME, speedup=SPEEDUP).start()
-    yield s
-    s.stop()
-    assert s.errors == 0  # nothing raised inside the mock's loop
-
-
-@pytest.fixture
-def gcs(swarm):
-    c = Client(swarm.endpoint(0))
-    assert c.wait("HEARTBEAT") is not None
-    yield c
-    c.close()
 
 
 def _until(pred, timeout: float = 10.0) -> bool:
