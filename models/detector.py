@@ -30,6 +30,7 @@ from torch import nn
 
 CLASSES: tuple[str, str] = ("healthy", "damaged")
 STRIDE = 4  # heatmap stride relative to the network input
+NMS_OVERLAP = 0.5  # box NMS in decode: intersection / smaller box area above which a box goes
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 
 
@@ -113,23 +114,47 @@ def preprocess(images: list[np.ndarray] | np.ndarray, input_size: tuple[int, int
     if isinstance(images, np.ndarray) and images.ndim == 3:
         images = [images]
     w, h = input_size
-    batch = np.stack([
-        img if img.shape[1] == w and img.shape[0] == h
-        else _resize(img, (w, h)) for img in images
-    ])
+    batch = np.stack([resize_frame(img, (w, h)) for img in images])
     t = torch.from_numpy(batch).permute(0, 3, 1, 2).float()
     return t.div_(255.0).sub_(0.5)
 
 
-def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def resize_frame(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A BGR frame at ``size`` = (w, h) (INTER_AREA; unchanged when already that size)."""
+    if img.shape[1] == size[0] and img.shape[0] == size[1]:
+        return img
     import cv2
 
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
+def box_nms(boxes: np.ndarray, scores: np.ndarray, overlap: float = NMS_OVERLAP) -> np.ndarray:
+    """Indices of the boxes (N, 4) x, y, w, h kept by greedy NMS, best score first: a box is
+    dropped when its intersection with a kept box covers more than ``overlap`` of the
+    smaller of the two (a second peak on one large building, or a part of it)."""
+    order = np.argsort(-scores, kind="stable")
+    x0, y0 = boxes[:, 0], boxes[:, 1]
+    x1, y1 = x0 + boxes[:, 2], y0 + boxes[:, 3]
+    area = np.maximum(boxes[:, 2] * boxes[:, 3], 1e-6)
+    keep: list[int] = []
+    for i in order:
+        if keep:
+            k = np.array(keep)
+            iw = np.clip(np.minimum(x1[k], x1[i]) - np.maximum(x0[k], x0[i]), 0, None)
+            ih = np.clip(np.minimum(y1[k], y1[i]) - np.maximum(y0[k], y0[i]), 0, None)
+            if (iw * ih / np.minimum(area[k], area[i])).max() > overlap:
+                continue
+        keep.append(int(i))
+    return np.array(keep, np.int64)
+
+
 def decode(out: dict, frame_sizes: list[tuple[int, int]], input_size: tuple[int, int],
-           threshold: float = 0.3, max_objects: int = 64) -> list[Detections]:
-    """Heatmap peaks -> :class:`Detections` per image, boxes scaled to each frame's (w, h)."""
+           threshold: float = 0.3, max_objects: int = 64,
+           nms_overlap: float | None = NMS_OVERLAP) -> list[Detections]:
+    """Heatmap peaks -> :class:`Detections` per image, boxes scaled to each frame's (w, h).
+
+    Peaks are local maxima (3 x 3) above ``threshold``; then :func:`box_nms` with
+    ``nms_overlap`` (None: no box NMS)."""
     heat = torch.sigmoid(out["heatmap"])
     obj, _ = heat.max(dim=1)  # (B, h, w): one detection per location, class = argmax
     peaks = obj == F.max_pool2d(obj[:, None], 3, 1, 1)[:, 0]
@@ -151,11 +176,15 @@ def decode(out: dict, frame_sizes: list[tuple[int, int]], input_size: tuple[int,
         bw, bh = size[0] * sx, size[1] * sy
         cxf, cyf = cx * sx, cy * sy
         boxes = torch.stack([cxf - bw / 2, cyf - bh / 2, bw, bh], dim=1)
-        probs = heat[i].flatten(1)[:, idx].T
+        probs = heat[i].flatten(1)[:, idx].T.numpy().astype(np.float32)
+        boxes_np, scores_np = boxes.numpy().astype(np.float32), scores.numpy().astype(np.float32)
+        centres = torch.stack([cxf, cyf], 1).numpy().astype(np.float32)
+        if nms_overlap is not None and len(scores_np) > 1:
+            keep = box_nms(boxes_np, scores_np, nms_overlap)
+            boxes_np, scores_np, probs, centres = boxes_np[keep], scores_np[keep], probs[keep], centres[keep]
         results.append(Detections(
-            boxes=boxes.numpy().astype(np.float32), scores=scores.numpy().astype(np.float32),
-            classes=probs.argmax(1).numpy().astype(np.int64), class_probs=probs.numpy().astype(np.float32),
-            centres=torch.stack([cxf, cyf], 1).numpy().astype(np.float32)))
+            boxes=boxes_np, scores=scores_np, classes=probs.argmax(1).astype(np.int64),
+            class_probs=probs, centres=centres))
     return results
 
 
@@ -167,8 +196,11 @@ def gaussian_sigma(w: float, h: float) -> float:
 
 
 def make_targets(boxes: np.ndarray, classes: np.ndarray, input_size: tuple[int, int],
-                 frame_size: tuple[int, int]) -> dict[str, np.ndarray]:
-    """Training targets for one image from frame-pixel boxes (N, 4) and class indices (N,)."""
+                 frame_size: tuple[int, int], ignore: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Training targets for one image from frame-pixel boxes (N, 4) and class indices (N,).
+
+    ``ignore``: boxes (K, 4) of objects too little visible to be taught either way; the
+    heatmap loss does not count their cells as negatives (``ignore`` map = 1 there)."""
     w_in, h_in = input_size
     hw, hh = w_in // STRIDE, h_in // STRIDE
     sx, sy = w_in / frame_size[0] / STRIDE, h_in / frame_size[1] / STRIDE
@@ -176,6 +208,10 @@ def make_targets(boxes: np.ndarray, classes: np.ndarray, input_size: tuple[int, 
     size = np.zeros((2, hh, hw), np.float32)
     offset = np.zeros((2, hh, hw), np.float32)
     mask = np.zeros((hh, hw), np.float32)
+    ign = np.zeros((hh, hw), np.float32)
+    for x, y, w, h in (ignore if ignore is not None else ()):
+        c0, r0 = max(int(x * sx), 0), max(int(y * sy), 0)
+        ign[r0:max(int(math.ceil((y + h) * sy)), r0), c0:max(int(math.ceil((x + w) * sx)), c0)] = 1.0
     yy, xx = np.mgrid[0:hh, 0:hw]
     for (x, y, w, h), c in zip(boxes, classes, strict=True):
         cx, cy, bw, bh = (x + w / 2) * sx, (y + h / 2) * sy, w * sx, h * sy
@@ -189,7 +225,7 @@ def make_targets(boxes: np.ndarray, classes: np.ndarray, input_size: tuple[int, 
         size[:, iy, ix] = np.log([bw, bh])
         offset[:, iy, ix] = (cx - ix, cy - iy)
         mask[iy, ix] = 1.0
-    return {"heatmap": heat, "size": size, "offset": offset, "mask": mask}
+    return {"heatmap": heat, "size": size, "offset": offset, "mask": mask, "ignore": ign}
 
 
 def detection_loss(out: dict, targets: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -198,6 +234,8 @@ def detection_loss(out: dict, targets: dict[str, torch.Tensor]) -> tuple[torch.T
     gt = targets["heatmap"]
     pos = gt.eq(1).float()
     neg_w = (1 - gt).pow(4)
+    if "ignore" in targets:  # cells of barely visible objects are no negatives
+        neg_w = neg_w * (1 - targets["ignore"][:, None])
     pos_loss = (torch.log(pred) * (1 - pred).pow(2) * pos).sum()
     neg_loss = (torch.log(1 - pred) * pred.pow(2) * neg_w * (1 - pos)).sum()
     npos = pos.sum().clamp(min=1.0)

@@ -5,7 +5,8 @@ iterable of frames works here: a frame has ``image`` (BGR uint8, or None when dr
 and ``gt`` (boxes with ``id``, ``cls`` in CLASSES, ``x``, ``y``, ``w``, ``h``,
 ``visibility``).
 
-* :func:`train_detector`: CenterNet loss, Adam with cosine decay, random flips.
+* :func:`train_detector`: CenterNet loss, Adam with cosine decay, random crops (ground
+  truth clipped to the crop as the camera clips it to the frame) and flips.
 * :func:`train_dan`: backbone frozen; raw backbone features are sampled once at every
   ground-truth centre (plus a few jittered centres, mimicking detection noise), then the
   DAN head trains on frame pairs 1..``max_gap`` frames apart with the four DAN losses.
@@ -34,6 +35,7 @@ from models.detector import (
     detection_loss,
     make_targets,
     preprocess,
+    resize_frame,
 )
 
 log = logging.getLogger(__name__)
@@ -70,6 +72,32 @@ def gt_arrays(frame, min_visibility: float = TRAIN_VISIBILITY) -> tuple[np.ndarr
     return boxes, classes, ids
 
 
+def _all_gt(frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes (N, 4), class indices (N,), visibilities (N,)) of all of a frame's ground truth."""
+    gts = [g for g in frame.gt if g.w > 1 and g.h > 1]
+    boxes = np.array([[g.x, g.y, g.w, g.h] for g in gts], np.float32).reshape(-1, 4)
+    return (boxes, np.array([CLASSES.index(g.cls) for g in gts], np.int64),
+            np.array([g.visibility for g in gts], np.float32))
+
+
+def crop_gt(boxes: np.ndarray, vis: np.ndarray, w: int, h: int,
+            min_visibility: float = TRAIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ground truth of a ``w`` x ``h`` training crop, by the camera's rule for the frame edge:
+    boxes (N, 4) in crop pixels are clipped to the crop, and a box's visibility becomes
+    ``vis`` times the share of its area left. Returns (clipped boxes at least
+    ``min_visibility`` visible, their mask over the input, clipped boxes less visible
+    but not gone: the ones to ignore)."""
+    x0 = np.clip(boxes[:, 0], 0, w)
+    y0 = np.clip(boxes[:, 1], 0, h)
+    x1 = np.clip(boxes[:, 0] + boxes[:, 2], 0, w)
+    y1 = np.clip(boxes[:, 1] + boxes[:, 3], 0, h)
+    clipped = np.stack([x0, y0, x1 - x0, y1 - y0], 1).astype(np.float32)
+    area = clipped[:, 2] * clipped[:, 3]
+    seen = vis * area / np.maximum(boxes[:, 2] * boxes[:, 3], 1e-6)
+    keep = (seen >= min_visibility) & (clipped[:, 2] > 1) & (clipped[:, 3] > 1)
+    return clipped[keep], keep, clipped[~keep & (area > 0)]
+
+
 def _frames(sequences: Iterable) -> list:
     out = []
     for seq in sequences:
@@ -91,7 +119,8 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
 
     Frames are resized to ``input_size`` once; each sample is a random ``crop`` (w, h) of
     it (the network is fully convolutional; crops cost a fraction of whole frames on a CPU),
-    randomly flipped."""
+    randomly flipped. The crop's ground truth follows the camera's rule for the frame edge
+    (:func:`crop_gt`): boxes clipped to the crop, the barely visible ones ignored."""
     rng = random.Random(seed)
     torch.manual_seed(seed)
     frames = _frames(sequences)
@@ -99,11 +128,13 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
         raise ValueError("no frames with images to train on")
     data = []
     for f in frames:
-        boxes, classes, _ = gt_arrays(f)
+        boxes, classes, vis = _all_gt(f)
         img = f.image
         sx, sy = input_size[0] / img.shape[1], input_size[1] / img.shape[0]
-        small = preprocess(img, input_size)  # resize once; flips are applied to the tensor
-        data.append((small[0], boxes * np.array([sx, sy, sx, sy], np.float32), classes))
+        # resized once and kept as uint8 (a quarter of the memory); flips act on the tensor
+        small = torch.from_numpy(np.ascontiguousarray(
+            resize_frame(img, input_size).transpose(2, 0, 1)))
+        data.append((small, boxes * np.array([sx, sy, sx, sy], np.float32), classes, vis))
     model = model or Detector()
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=1e-5)
@@ -115,7 +146,7 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
         for step in range(steps):
             xs, tg = [], []
             for _ in range(batch):
-                x, boxes, classes = data[rng.randrange(len(data))]
+                x, boxes, classes, vis = data[rng.randrange(len(data))]
                 b = boxes.copy()
                 cw, ch = (min(crop[0], input_size[0]), min(crop[1], input_size[1])) if crop else input_size
                 ox, oy = rng.randrange(input_size[0] - cw + 1), rng.randrange(input_size[1] - ch + 1)
@@ -129,9 +160,10 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
                     x = x.flip(-2)
                     b[:, 1] = ch - b[:, 1] - b[:, 3]
                 xs.append(x)
-                tg.append(make_targets(b, classes, (cw, ch), (cw, ch)))
+                b, keep, ignore = crop_gt(b, vis, cw, ch)
+                tg.append(make_targets(b, classes[keep], (cw, ch), (cw, ch), ignore))
             targets = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
-            out = model(torch.stack(xs))
+            out = model(torch.stack(xs).float().div_(255.0).sub_(0.5))  # as preprocess()
             loss, last = detection_loss(out, targets)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -1,6 +1,7 @@
 """Detector: target encoding, peak decoding, loss, a short training run, weights round trip."""
 
 import copy
+import math
 from types import SimpleNamespace as NS
 
 import numpy as np
@@ -11,6 +12,7 @@ from models.detector import (
     CLASSES,
     STRIDE,
     Detector,
+    box_nms,
     decode,
     detection_loss,
     load_detector,
@@ -18,7 +20,7 @@ from models.detector import (
     preprocess,
     save,
 )
-from models.perception_train import evaluate_detector, train_detector
+from models.perception_train import crop_gt, evaluate_detector, train_detector
 
 torch.set_num_threads(1)
 SIZE = (160, 120)
@@ -72,6 +74,56 @@ def test_decode_recovers_a_planted_box_in_frame_pixels():
     np.testing.assert_allclose(det.centres[0], [164.0, 82.0], atol=1e-4)
     np.testing.assert_allclose(det.boxes[0], [164 - 32, 82 - 16, 64, 32], atol=1e-3)
     assert det.scores[0] == pytest.approx(torch.sigmoid(torch.tensor(3.0)).item(), rel=1e-5)
+
+
+def test_decode_keeps_one_box_of_two_peaks_on_one_building():
+    hh, ww = SIZE[1] // STRIDE, SIZE[0] // STRIDE
+    out = {"heatmap": torch.full((1, 2, hh, ww), -10.0), "size": torch.zeros(1, 2, hh, ww),
+           "offset": torch.zeros(1, 2, hh, ww)}
+    out["size"][:] = math.log(12.0)  # 12 x 12 cells everywhere
+    out["heatmap"][0, 0, 10, 10] = 3.0
+    out["heatmap"][0, 0, 10, 13] = 2.0  # second peak 3 cells away: same building
+    out["heatmap"][0, 1, 10, 30] = 1.0  # a building of its own
+    both = decode(out, [SIZE], SIZE, threshold=0.3, nms_overlap=None)[0]
+    assert len(both) == 3
+    det = decode(out, [SIZE], SIZE, threshold=0.3)[0]
+    assert len(det) == 2
+    np.testing.assert_allclose(det.centres[:, 0], [40.0, 120.0])  # the best peak stays
+    assert det.classes.tolist() == [0, 1] and det.class_probs.shape == (2, 2)
+
+
+def test_box_nms_drops_a_box_mostly_inside_a_better_one():
+    boxes = np.array([[0, 0, 100, 100], [10, 10, 30, 30], [90, 0, 50, 50], [200, 0, 10, 10]], np.float32)
+    scores = np.array([0.9, 0.5, 0.8, 0.4], np.float32)
+    # box 1 lies inside box 0; box 2 overlaps box 0 on 10/50 of its width only
+    assert box_nms(boxes, scores, 0.5).tolist() == [0, 2, 3]
+    assert box_nms(boxes, scores, 1.0).tolist() == [0, 2, 1, 3]
+
+
+def test_crop_ground_truth_is_clipped_like_the_frame_edge():
+    boxes = np.array([[10, 10, 20, 20], [90, 10, 20, 20], [-18, 50, 20, 20], [150, 0, 5, 5]], np.float32)
+    vis = np.array([1.0, 1.0, 1.0, 1.0], np.float32)
+    kept, keep, ignore = crop_gt(boxes, vis, 100, 80, min_visibility=0.25)
+    assert keep.tolist() == [True, True, False, False]
+    np.testing.assert_allclose(kept, [[10, 10, 20, 20], [90, 10, 10, 20]])  # half of it left
+    np.testing.assert_allclose(ignore, [[0, 50, 2, 20]])  # 10% left: ignored; outside: gone
+    # a box already half cut by the camera: visibility multiplies
+    _, keep, _ = crop_gt(boxes[1:2], np.array([0.4], np.float32), 100, 80, min_visibility=0.25)
+    assert not keep[0]
+
+
+def test_ignored_cells_are_no_negatives():
+    tg = make_targets(np.zeros((0, 4)), np.zeros(0, np.int64), SIZE, SIZE,
+                      ignore=np.array([[40.0, 20.0, 16.0, 8.0]]))
+    assert tg["ignore"].sum() == 4 * 2 and tg["ignore"][5:7, 10:14].all()
+    t = {k: torch.from_numpy(v)[None] for k, v in tg.items()}
+    hot = torch.full((1, 2) + tg["mask"].shape, -10.0)
+    hot[0, :, 5:7, 10:14] = 5.0  # confident peaks only inside the ignored box
+    out = {"heatmap": hot, "size": torch.zeros(1, 2, *tg["mask"].shape),
+           "offset": torch.zeros(1, 2, *tg["mask"].shape)}
+    assert detection_loss(out, t)[1]["focal"] < 1e-3
+    t.pop("ignore")
+    assert detection_loss(out, t)[1]["focal"] > 1.0
 
 
 def test_loss_is_lower_for_the_right_answer():
