@@ -35,6 +35,7 @@ class Args:
     updates: int = 1  # ... with this many gradient steps
     gamma: float = 0.95
     lr: float = 5e-4
+    lr_end: float | None = None  # anneal the learning rate linearly to this by total_steps (None: constant)
     loss: str = "mse"  # mse (eq. 4) | huber
     target_every: int = 250  # gradient steps between target clones (tau = 1)
     tau: float = 1.0  # < 1: soft target update every gradient step
@@ -49,7 +50,8 @@ class Args:
     guide_fraction: float = 0.3
     demos: int = 0  # guide episodes prefilled into the demonstration buffer
     demo_fraction: float = 0.25
-    margin: float = 0.0  # DQfD large-margin weight on demonstrations (0 = plain DDQN)
+    teacher: str | None = None  # label visited states (DAgger): optimum | best | a baseline
+    margin: float = 0.0  # DQfD large margin on labelled samples: demos, teacher labels (0 = plain DDQN)
     pretrain: int = 0  # gradient steps on the demonstrations alone before acting (DQfD)
     eval_every: int = 20_000  # experiences between evaluations
     eval_instances: int = 200
@@ -88,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         elif isinstance(default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         else:
-            kind = {"extent": int, "guide": str, "save": str, "eval_world": str, "max_steps": int,
+            kind = {"extent": int, "guide": str, "teacher": str, "lr_end": float, "save": str, "eval_world": str, "max_steps": int,
                     "eval_max_steps": int}.get(f.name, type(default))
             parser.add_argument(flag, type=kind, default=default, help=f"(default {default})")
 

@@ -19,6 +19,12 @@
   makes up ``demo_fraction`` of every batch, with an optional DQfD large-margin term
   (``--margin``, 0 = plain Double DQN). Guides: the baselines (``greedy``, ``insertion``,
   ``bottleneck``) and ``optimum`` (follows the exact optimum's routes).
+* Teacher labels (DAgger): ``--teacher NAME`` labels every state the learner visits with
+  the teacher's optimal actions (``optimum``: every move that keeps the exact optimal
+  completion; a baseline: its action; ``best``: optimum where it is exact, bottleneck
+  elsewhere). With ``--margin m`` the DQfD large-margin term on every labelled sample
+  asks the best labelled action's Q-value to exceed every other action's by m, next to
+  the Double-DQN loss. Demonstrations are labelled samples too (their own action).
 * Periodic evaluation on a fixed held-out instance set (greedy policy; ratio of mean
   completion to the mean exact optimum, or to the best lower bound when the optimum is
   out of reach), one JSON line per evaluation in ``<out>/evals.jsonl``.
@@ -90,6 +96,18 @@ class OptimalTeacher:
             raise UsageError(f"the optimum guide handles at most {OPTIMUM_MAX_POINTS} points")
 
     def act(self, batch: CoverageBatch) -> np.ndarray:
+        return self._scores(batch)[1].argmin(1).astype(np.int64)
+
+    def optimal(self, batch: CoverageBatch) -> np.ndarray:
+        """(B, 4) mask of the moves after which the optimal completion is smallest (moves
+        off the grid only where no other move is optimal)."""
+        t, _, off = self._scores(batch)
+        best = t == t.min(1, keepdims=True)
+        on = best & ~off
+        return np.where(on.any(1, keepdims=True), on, best)
+
+    def _scores(self, batch: CoverageBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(optimal completion after each move, tie-broken score, off-grid mask), each (B, 4)."""
         from companion.world.optimum import cell_distances, optimal_times_from_distances
 
         s, d = batch.spec, batch.turn
@@ -112,16 +130,27 @@ class OptimalTeacher:
         t = optimal_times_from_distances(d0, dpp).reshape(n, 4)
         near = np.where(lf, np.abs(agents.reshape(n * 4, a, 1, 2) - pts[:, None]).sum(-1).min(1), 0)
         score = t * big + near.sum(1).reshape(n, 4) + off * big * big
-        return score.argmin(1).astype(np.int64)
+        return t, score, off
 
 
-def make_guide(name: str) -> Any:
-    """A guide policy (the shared Policy interface): ``optimum`` or a baseline name."""
+def make_guide(name: str, spec: WorldSpec | None = None) -> Any:
+    """A guide policy (the shared Policy interface): ``optimum``, a baseline name, or
+    ``best`` (the optimum for worlds of ``spec``'s size where it is exact, else bottleneck)."""
+    if name == "best":
+        name = "optimum" if spec is not None and spec.n_points <= OPTIMUM_MAX_POINTS else "bottleneck"
     if name == "optimum":
         return OptimalTeacher()
     from companion.world.policies import make_policy
 
     return make_policy(name)
+
+
+def expert_mask(teacher: Any, batch: CoverageBatch) -> np.ndarray:
+    """(B, 4) bool: the teacher's optimal moves for agent ``batch.turn`` (its one action
+    where it knows no more)."""
+    if hasattr(teacher, "optimal"):
+        return teacher.optimal(batch)
+    return np.eye(4, dtype=bool)[np.asarray(teacher.act(batch), np.int64)]
 
 
 # ---------------------------------------------------------------------- replay
@@ -139,6 +168,7 @@ class Replay:
             "action": np.zeros(capacity, np.int64),
             "reward": np.zeros(capacity, np.float32),
             "done": np.zeros(capacity, np.float32),
+            "expert": np.zeros((capacity, 4), bool),  # labelled moves (none: unlabelled)
         }
 
     def __len__(self) -> int:
@@ -147,8 +177,8 @@ class Replay:
     def add(self, tr: dict[str, np.ndarray]) -> None:
         n = len(tr["action"])
         idx = (self.pos + np.arange(n)) % self.capacity
-        for k, v in tr.items():
-            self.data[k][idx] = v
+        for k, v in self.data.items():
+            v[idx] = tr[k] if k in tr else 0
         self.full |= self.pos + n >= self.capacity
         self.pos = int((self.pos + n) % self.capacity)
 
@@ -181,6 +211,7 @@ class Rollout:
         self.p_action = np.zeros((a, n), np.int64)
         self.p_reward = np.zeros((a, n), np.float32)
         self.p_valid = np.zeros((a, n), bool)
+        self.p_expert = np.zeros((a, n, 4), bool)
         self.bound = self._maxmin()
 
     def _maxmin(self, mask: np.ndarray | None = None) -> np.ndarray:
@@ -194,10 +225,12 @@ class Rollout:
         return observe(self.batch, self.obs_spec)
 
     def advance(
-        self, local: np.ndarray, glob: np.ndarray, actions: np.ndarray, rng: np.random.Generator
+        self, local: np.ndarray, glob: np.ndarray, actions: np.ndarray, rng: np.random.Generator,
+        expert: np.ndarray | None = None,
     ) -> tuple[list[dict[str, np.ndarray]], list[tuple[int, int]]]:
         """Move the current agent; return finished experiences and finished episodes
-        as (completion or -1, max-min bound)."""
+        as (completion or -1, max-min bound). ``expert`` (B, 4): the teacher's labels of
+        this state (stored with the experience that starts here)."""
         b, d = self.batch, self.batch.turn
         active = ~b.done
         out = []
@@ -208,6 +241,7 @@ class Rollout:
         self.p_reward += reward[None, :]
         self.p_local[d], self.p_glob[d] = local, glob
         self.p_action[d], self.p_reward[d], self.p_valid[d] = actions, reward, active
+        self.p_expert[d] = False if expert is None else expert
         ended = active & b.terminated
         if ended.any():
             for e in range(self.spec.n_agents):
@@ -228,19 +262,19 @@ class Rollout:
         return {
             "local": self.p_local[e][m], "glob": self.p_glob[e][m], "next_local": nl, "next_glob": ng,
             "action": self.p_action[e][m], "reward": self.p_reward[e][m],
-            "done": np.full(int(m.sum()), done, np.float32),
+            "done": np.full(int(m.sum()), done, np.float32), "expert": self.p_expert[e][m],
         }
 
     def state_dict(self) -> dict[str, Any]:
         s = {k: copy.deepcopy(getattr(self.batch, k)) for k in self.STATE}
         s.update(p_local=self.p_local, p_glob=self.p_glob, p_action=self.p_action, p_reward=self.p_reward,
-                 p_valid=self.p_valid, bound=self.bound)
+                 p_valid=self.p_valid, p_expert=self.p_expert, bound=self.bound)
         return s
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
         for k in self.STATE:
             setattr(self.batch, k, s[k])
-        for k in ("p_local", "p_glob", "p_action", "p_reward", "p_valid", "bound"):
+        for k in ("p_local", "p_glob", "p_action", "p_reward", "p_valid", "p_expert", "bound"):
             setattr(self, k, s[k])
 
 
@@ -280,6 +314,11 @@ class Trainer:
             raise UsageError(f"unknown loss {args.loss!r}: mse or huber")
         if (args.demos or args.guide_start > 0) and not args.guide:
             raise UsageError("--demos and --guide-start need a --guide policy")
+        from companion.world.policies import BASELINES
+
+        for flag, name in (("--guide", args.guide), ("--teacher", args.teacher)):
+            if name is not None and name not in ("optimum", "best", *BASELINES):
+                raise UsageError(f"{flag}: unknown policy {name!r} (optimum, best, {', '.join(BASELINES)})")
         self.args = args
         torch.set_num_threads(max(1, args.threads))
         torch.manual_seed(args.seed)
@@ -296,6 +335,7 @@ class Trainer:
         self.demo: Replay | None = None  # filled by prefill_demos()
         self.rollouts = [Rollout(w, args.num_envs, self.obs_spec, self.rng) for w in self.worlds]
         self.guide = make_guide(args.guide) if args.guide else None
+        self.teachers = [make_guide(args.teacher, w) for w in self.worlds] if args.teacher else None
         self.eval_spec = parse_world(args.eval_world or args.world[0], args.eval_max_steps)
         from companion.world.instances import InstanceSet
 
@@ -352,7 +392,8 @@ class Trainer:
             done = 0
             while done < self.args.demos:
                 local, glob = ro.observe()
-                exps, eps = ro.advance(local, glob, np.asarray(self.guide.act(ro.batch), np.int64), rng)
+                actions = np.asarray(self.guide.act(ro.batch), np.int64)
+                exps, eps = ro.advance(local, glob, actions, rng, np.eye(4, dtype=bool)[actions])
                 collected += exps
                 done += len(eps)
                 if eps:
@@ -365,7 +406,8 @@ class Trainer:
 
     # -------------------------------------------------------------- learning
     def update(self, demo_only: bool = False) -> float:
-        """One Double-DQN gradient step (eq. 4-5) on a uniform batch, plus the margin term."""
+        """One Double-DQN gradient step (eq. 4-5) on a uniform batch, plus the margin term
+        on the labelled samples (demonstrations, teacher labels)."""
         a = self.args
         n_demo = int(round(a.batch_size * a.demo_fraction)) if self.demo is not None else 0
         if demo_only:
@@ -374,8 +416,6 @@ class Trainer:
         if n_demo:
             parts.append(self.demo.sample(n_demo, self.rng))
         b = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(self.device) for k in parts[-1]}
-        is_demo = torch.zeros(a.batch_size, dtype=torch.bool, device=self.device)
-        is_demo[a.batch_size - n_demo :] = True
         q_all = self.net(b["local"].float(), b["glob"].float())
         q = q_all.gather(1, b["action"][:, None]).squeeze(1)
         with torch.no_grad():
@@ -384,10 +424,16 @@ class Trainer:
             q_next = self.target(nl, ng).gather(1, a_next).squeeze(1)  # target evaluates
             y = b["reward"] + a.gamma * (1.0 - b["done"]) * q_next
         loss = F.mse_loss(q, y) if a.loss == "mse" else F.smooth_l1_loss(q, y)
-        if a.margin > 0 and n_demo:
-            margins = a.margin * (1.0 - F.one_hot(b["action"], 4).float())
-            jm = ((q_all + margins).max(1).values - q)[is_demo]
+        labelled = b["expert"].any(1)
+        if a.margin > 0 and labelled.any():
+            expert = b["expert"][labelled]
+            ql = q_all[labelled]
+            best_expert = ql.masked_fill(~expert, -torch.inf).max(1).values
+            jm = (ql + a.margin * (~expert).float()).max(1).values - best_expert
             loss = loss + jm.mean()
+        if a.lr_end is not None:
+            for group in self.opt.param_groups:
+                group["lr"] = linear(a.lr, a.lr_end, 1.0, self.progress)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), 10.0)
@@ -504,6 +550,9 @@ class Trainer:
         if self.guide is not None:
             for ro in self.rollouts:
                 self.guide.reset(ro.batch)
+        for i, ro in enumerate(self.rollouts):
+            if self.teachers:
+                self.teachers[i].reset(ro.batch)
         bar = tqdm(total=a.total_steps, initial=self.steps, unit="exp", disable=not progress,
                    file=sys.stderr, dynamic_ncols=True, desc="ddqn")
         t_start, wall0, steps0, last_eval = time.monotonic(), self.wall, self.steps, None
@@ -517,10 +566,13 @@ class Trainer:
                     self.next_eval += a.eval_every
                 g = self.guide_prob()
                 n_new = 0
-                for ro in self.rollouts:
+                for i, ro in enumerate(self.rollouts):
                     local, glob = ro.observe()
                     actions = self.select(ro, local, glob, g)
-                    exps, eps = ro.advance(local, glob, actions, self.rng)
+                    expert = expert_mask(self.teachers[i], ro.batch) if self.teachers else None
+                    exps, eps = ro.advance(local, glob, actions, self.rng, expert)
+                    if eps and self.teachers:
+                        self.teachers[i].reset(ro.batch)
                     for e in exps:
                         self.replay.add(e)
                         n_new += len(e["action"])

@@ -13,7 +13,7 @@ from companion.world.evaluate import evaluate
 from companion.world.instances import InstanceSet
 from companion.world.observation import ObservationSpec
 from models.ddqn import load_metadata, load_policy
-from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, train
+from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, expert_mask, make_guide, train
 
 torch.set_num_threads(1)
 
@@ -66,6 +66,88 @@ def test_optimal_teacher_plays_the_exact_optimum():
     iset = InstanceSet.random(WorldSpec(8, 8, 3, 4), 60, seed=11)
     res = evaluate(OptimalTeacher(), iset)
     assert np.array_equal(res.completion, iset.optimum)
+
+
+def test_any_move_the_teacher_labels_optimal_keeps_the_optimum():
+    """Playing a random labelled move at every turn (not the teacher's tie-break) still
+    finishes every instance in exactly the optimal time: the labels are the whole set."""
+    iset = InstanceSet.random(WorldSpec(7, 7, 3, 4), 40, seed=3)
+    batch = iset.batch()
+    teacher, rng = OptimalTeacher(), np.random.default_rng(0)
+    several = 0
+    while not batch.done.all():
+        mask = teacher.optimal(batch)
+        assert mask[~batch.done].any(1).all()
+        assert mask[np.arange(batch.size), teacher.act(batch)].all()  # the tie-break is one of them
+        several += int((mask[~batch.done].sum(1) > 1).sum())
+        pick = (mask * rng.random(mask.shape)).argmax(1)
+        batch.move(pick)
+    assert np.array_equal(batch.completion, iset.optimum)
+    assert several > 0  # ties do occur, so this is more than the teacher's own path
+
+
+def test_teacher_labels_are_stored_with_the_experience_of_their_state(tmp_path):
+    tr = Trainer(Args(out=str(tmp_path), teacher="optimum", total_steps=0, **TINY))
+    ro, teacher = tr.rollouts[0], tr.teachers[0]
+    labels, checked = {}, 0
+    for move in range(40):
+        local, glob = ro.observe()
+        n = ro.batch.size
+        marker = move * n + np.arange(n)  # tag each state through its local window
+        local = np.broadcast_to(marker[:, None, None, None], local.shape).astype(np.float32)
+        mask = expert_mask(teacher, ro.batch)
+        labels.update(zip(marker.tolist(), mask, strict=True))
+        exps, _ = ro.advance(local, glob, tr.rng.integers(0, 4, n), tr.rng, mask)
+        for e in exps:
+            for tag, stored in zip(e["local"][:, 0, 0, 0].astype(int).tolist(), e["expert"], strict=True):
+                assert np.array_equal(stored, labels[tag]) and stored.any()
+                checked += 1
+    assert checked > 100
+
+
+def test_baseline_teacher_labels_its_own_action_and_best_picks_by_size():
+    from companion.world.core import CoverageBatch
+
+    batch = CoverageBatch.random(WorldSpec(6, 6, 2, 3), 8, np.random.default_rng(1))
+    greedy = make_guide("greedy")
+    assert np.array_equal(expert_mask(greedy, batch).argmax(1), greedy.act(batch))
+    assert expert_mask(greedy, batch).sum(1).tolist() == [1] * 8
+    assert isinstance(make_guide("best", WorldSpec(6, 6, 2, 3)), OptimalTeacher)
+    assert make_guide("best", WorldSpec(32, 32, 20, 40)).name == "bottleneck"
+
+
+def test_margin_term_lifts_the_labelled_moves_above_the_others(tmp_path):
+    tr = Trainer(Args(out=str(tmp_path), teacher="optimum", margin=1.0, gamma=0.0, lr=3e-3, **TINY))
+    ls, gs = tr.obs_spec.shapes(5, 5)
+    rng = np.random.default_rng(0)
+    n = 64
+    expert = np.zeros((n, 4), bool)
+    expert[np.arange(n), rng.integers(0, 4, n)] = True
+    expert[: n // 2, 0] = True  # some states with two optimal moves
+    exp = {"local": rng.random((n, *ls)).astype(np.float32), "glob": rng.random((n, *gs)).astype(np.float32),
+           "next_local": rng.random((n, *ls)).astype(np.float32), "next_glob": rng.random((n, *gs)).astype(np.float32),
+           "action": rng.integers(0, 4, n), "reward": np.zeros(n, np.float32), "done": np.ones(n, np.float32),
+           "expert": expert}
+    tr.replay.add(exp)
+    for _ in range(300):
+        tr.update()
+    with torch.no_grad():
+        q = tr.net(torch.from_numpy(exp["local"]), torch.from_numpy(exp["glob"])).numpy()
+    best = q.argmax(1)
+    assert expert[np.arange(n), best].mean() >= 0.95
+
+
+def test_learning_rate_anneals_to_lr_end_over_the_run(tmp_path):
+    tr = Trainer(Args(out=str(tmp_path), lr=1e-3, lr_end=1e-4, total_steps=1000, **TINY))
+    ls, gs = tr.obs_spec.shapes(5, 5)
+    n = 64
+    tr.replay.add({"local": np.zeros((n, *ls), np.float32), "glob": np.zeros((n, *gs), np.float32),
+                   "next_local": np.zeros((n, *ls), np.float32), "next_glob": np.zeros((n, *gs), np.float32),
+                   "action": np.zeros(n, np.int64), "reward": np.zeros(n, np.float32), "done": np.ones(n, np.float32)})
+    for steps, want in ((0, 1e-3), (500, 5.5e-4), (1000, 1e-4), (5000, 1e-4)):
+        tr.steps = steps
+        tr.update()
+        assert tr.opt.param_groups[0]["lr"] == pytest.approx(want)
 
 
 def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path):
@@ -136,6 +218,7 @@ def test_interrupt_saves_a_checkpoint(tmp_path):
     ["train", "policy", "--world", "10x10:5:5", "--world", "12x12:5:5"],
     ["train", "policy", "--demos", "10"],
     ["train", "policy", "--gamma", "1.5"],
+    ["train", "policy", "--teacher", "oracle"],
 ])
 def test_bad_options_exit_2(argv, tmp_path, capsys):
     assert cli_main([*argv, "--out", str(tmp_path)]) == 2
