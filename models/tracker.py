@@ -5,10 +5,18 @@ it was seen. For a new frame, the DAN compares every remembered feature with eve
 detection; for each memory slot the forward (row) and backward (column) softmax
 probabilities, with the extra "leave"/"appear" column and row, are averaged, and the
 slots' probabilities are accumulated (mean) into one track x detection affinity. A
-loose motion gate zeroes pairs whose centres are more than ``max_shift`` box sizes apart
-(appearance decides; the gate only rules out look-alikes across the frame). The
+loose motion gate rules out pairs whose centres are more than ``max_shift`` box sizes
+apart (appearance decides; the gate only rules out look-alikes across the frame): they
+take no part in the softmaxes and score 0. The
 Hungarian algorithm (scipy) assigns detections to tracks; a pair below
 ``match_threshold`` is no match.
+
+Camera motion: the buildings are static, so the image motion of the tracks matched in a
+frame is the camera's. A similarity transform (rotation, scale, shift) is fitted to it
+(:func:`camera_motion`, RANSAC) and moves the boxes of the tracks not seen in that frame,
+so a track that left the view (or was missed) is looked for where its building now is;
+with ``max_misses`` of tens of frames a building that comes back into view, when the drone
+turns or flies back, gets its old id again, if the DAN finds it alike.
 
 Track life cycle: an unmatched detection starts a tentative track; it is confirmed after
 ``min_hits`` hits, a tentative track dies at its first miss and a confirmed one after
@@ -118,6 +126,23 @@ class TrackerBase:
         return [t for t in self.tracks if t.confirmed and t.misses == 0]
 
 
+def camera_motion(src: np.ndarray, dst: np.ndarray, tolerance: float) -> np.ndarray:
+    """2 x 3 similarity transform taking points ``src`` (N, 2) to ``dst`` (N, 2): RANSAC
+    (inliers within ``tolerance`` pixels) from 3 points, the median shift from 1 or 2, and
+    the identity from none."""
+    if len(src) >= 3:
+        import cv2
+
+        m, _ = cv2.estimateAffinePartial2D(src.astype(np.float32), dst.astype(np.float32),
+                                           method=cv2.RANSAC, ransacReprojThreshold=tolerance)
+        if m is not None:
+            return m
+    out = np.eye(2, 3)
+    if len(src):
+        out[:, 2] = np.median(dst - src, axis=0)
+    return out
+
+
 class DANTracker(TrackerBase):
     """Online tracker on DAN affinities. ``update(dets, feats)`` with ``feats`` (N, D) the
     DAN embeddings of ``dets``; returns the reported tracks."""
@@ -142,26 +167,34 @@ class DANTracker(TrackerBase):
         return dist <= self.max_shift * size[:, None]
 
     @torch.inference_mode()
-    def affinity(self, feats: torch.Tensor) -> np.ndarray:
-        """Accumulated track x detection probabilities (T, M) over the feature memory."""
+    def affinity(self, feats: torch.Tensor, gate: np.ndarray | None = None) -> np.ndarray:
+        """Accumulated track x detection probabilities (T, M) over the feature memory.
+        Pairs outside ``gate`` (T, M) bool are no candidates: they take no share of the
+        softmaxes (so many remembered tracks far away do not dilute a near match)."""
         t, m = len(self.tracks), feats.shape[0]
         if t == 0 or m == 0:
             return np.zeros((t, m), np.float32)
+        outside = None if gate is None else torch.from_numpy(~gate)
         depth = max(len(tr.memory) for tr in self.tracks)
         total = torch.zeros(t, m)
         count = torch.zeros(t, 1)
         for k in range(depth):  # slot k = k-th most recent remembered feature
             rows = [i for i, tr in enumerate(self.tracks) if len(tr.memory) > k]
             mem = torch.stack([self.tracks[i].memory[-1 - k] for i in rows])
-            a1, a2 = self.dan.extended(self.dan.affinity(mem, feats))
+            logits = self.dan.affinity(mem, feats)
+            if outside is not None:
+                logits = logits.masked_fill(outside[rows], -1e4)
+            a1, a2 = self.dan.extended(logits)
             p = (a1[:, :m] + a2[: len(rows), :]) / 2
             total[rows] += p
             count[rows] += 1
         return (total / count.clamp(min=1)).numpy()
 
     def update(self, dets: Detections, feats: torch.Tensor) -> list[Track]:
-        score = self.affinity(feats) * self.gate(dets.boxes)
+        gate = self.gate(dets.boxes)
+        score = self.affinity(feats, gate) * gate
         matches, un_tracks, un_dets = assign(score, self.match_threshold)
+        self._follow_camera(matches, un_tracks, dets.boxes)
         for i, j in matches:
             tr = self.tracks[i]
             tr.hit(dets.boxes[j], dets.scores[j], dets.class_probs[j], self.min_hits)
@@ -172,6 +205,25 @@ class DANTracker(TrackerBase):
                 self._remember(tr, feats[j])
         self._age(un_tracks)
         return self.reported()
+
+    def _follow_camera(self, matches: list[tuple[int, int]], unmatched: list[int],
+                       boxes: np.ndarray) -> None:
+        """Move the boxes of the ``unmatched`` tracks with the camera motion that the
+        tracks seen in the previous frame and matched now show (:func:`camera_motion`)."""
+        if not unmatched:
+            return
+        pairs = [(i, j) for i, j in matches if self.tracks[i].misses == 0]
+        centre = lambda b: b[..., :2] + b[..., 2:] / 2  # noqa: E731
+        src = np.array([centre(self.tracks[i].box) for i, _ in pairs], np.float64).reshape(-1, 2)
+        dst = centre(boxes[[j for _, j in pairs]].astype(np.float64)).reshape(-1, 2)
+        sizes = [float(np.sqrt(self.tracks[i].box[2] * self.tracks[i].box[3])) for i, _ in pairs]
+        m = camera_motion(src, dst, 0.25 * float(np.median(sizes)) if sizes else 1.0)
+        scale = float(np.hypot(m[0, 0], m[1, 0]))
+        for i in unmatched:
+            tr = self.tracks[i]
+            c = m[:, :2] @ centre(tr.box.astype(np.float64)) + m[:, 2]
+            wh = tr.box[2:] * scale
+            tr.box = np.array([*(c - wh / 2), *wh], np.float32)
 
     def _remember(self, tr: Track, feat: torch.Tensor) -> None:
         tr.memory.append(feat.detach())

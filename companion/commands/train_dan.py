@@ -13,8 +13,11 @@ import datetime as dt
 from companion.errors import UsageError
 
 DEFAULT_OUT = "models/weights/dan.pt"
-TRACKER = {"memory": 5, "match_threshold": 0.3, "min_hits": 2, "max_misses": 5, "max_shift": 3.0}
-SORT = {"iou_threshold": 0.3, "min_hits": 2, "max_misses": 5}
+# Tracker settings stored with the weights; chosen on validation seeds 900-905 (all three
+# modes, 100 frames) with the round-5 weights, each tracker for its best MOTA
+# (docs/perception.md).
+TRACKER = {"memory": 5, "match_threshold": 0.3, "min_hits": 1, "max_misses": 40, "max_shift": 4.0}
+SORT = {"iou_threshold": 0.1, "min_hits": 1, "max_misses": 5}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

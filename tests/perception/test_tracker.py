@@ -6,7 +6,7 @@ import torch
 
 from models.dan import DAN
 from models.detector import Detections
-from models.tracker import DANTracker, assign
+from models.tracker import DANTracker, assign, camera_motion
 
 
 class CosineDAN(DAN):
@@ -101,3 +101,41 @@ def test_motion_gate_rules_out_a_look_alike_across_the_frame():
     assert [t.id for t in near] == [1]
     far = tr.update(dets([[200, 0, 10, 10]]), APPEAR[:1])       # 17.5 box sizes: a new one
     assert [t.id for t in far] == [2]
+
+
+def test_camera_motion_fits_a_similarity_despite_an_outlier():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 600, (8, 2))
+    a, s, t = 0.2, 1.1, np.array([30.0, -12.0])
+    rot = s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    dst = src @ rot.T + t
+    dst[3] += 200.0  # one wrong match
+    m = camera_motion(src, dst, tolerance=5.0)
+    np.testing.assert_allclose(m[:, :2], rot, atol=1e-3)
+    np.testing.assert_allclose(m[:, 2], t, atol=0.5)
+    np.testing.assert_allclose(camera_motion(src[:2], src[:2] + [5.0, 1.0], 5.0)[:, 2], [5.0, 1.0])
+    np.testing.assert_allclose(camera_motion(src[:0], src[:0], 5.0), np.eye(2, 3))
+
+
+def test_a_building_back_in_view_gets_its_old_id():
+    """The camera pans 30 px a frame; object 0 is out of view for 4 frames and comes back
+    120 px (12 box sizes, the gate: 4) from where it was last seen: the camera motion the others show
+    moved its track along, so the gate lets it match again."""
+    tr = DANTracker(CosineDAN(), memory=3, min_hits=1, max_misses=10, max_shift=4.0)
+    start = np.array([[0, 0, 10, 10], [100, 50, 10, 10], [200, 0, 10, 10]], np.float32)
+    for k in range(8):
+        boxes = start + [30 * k, 0, 0, 0]
+        seen = [0, 1, 2] if k < 2 or k >= 6 else [1, 2]
+        out = tr.update(dets(boxes[seen]), APPEAR[seen])
+    assert sorted(t.id for t in out) == [1, 2, 3]
+    assert {t.id: float(t.box[0]) for t in out}[1] == 30 * 7
+
+
+def test_far_look_alikes_do_not_dilute_a_near_match():
+    tr = DANTracker(CosineDAN(), memory=1, min_hits=1, max_shift=3.0)
+    tr.update(dets([[0, 0, 10, 10], [200, 0, 10, 10], [400, 0, 10, 10], [600, 0, 10, 10]]),
+              APPEAR[[0, 0, 0, 0]])
+    near = dets([[5, 0, 10, 10]])
+    gate = tr.gate(near.boxes)
+    assert gate[:, 0].tolist() == [True, False, False, False]
+    assert tr.affinity(APPEAR[:1])[0, 0] < 0.7 < tr.affinity(APPEAR[:1], gate)[0, 0]
