@@ -6,9 +6,10 @@ Two levels, kept apart on purpose:
   this very set, plus a 0.01 tolerance; every episode finished; better than the
   baselines they beat then) - a regression in the world rules, the observation builder
   or model loading breaks these;
-* the issue's targets (ratio <= 1.10 / 1.11 / 1.12 and better than *every* baseline),
-  which these models do NOT reach (docs/policy.md): a strict xfail, so that a model that
-  reaches them turns the test red until the expectation is updated.
+* the issue's targets (ratio <= 1.10 / 1.11 / 1.12 and better than *every* baseline):
+  asserted for the models that reach them, a strict xfail for those that do not
+  (docs/policy.md), so that a change either way turns the test red until the
+  expectation is updated.
 """
 
 import pytest
@@ -23,11 +24,12 @@ torch.set_num_threads(1)
 
 SEED = 777  # neither a training seed nor the training-time evaluation seed
 COUNT = 300
-# name -> (world, measured ratio to the optimum on this set when shipped, baselines beaten then, issue target)
+# name -> (world, measured ratio to the optimum on this set when shipped, baselines beaten then,
+#          issue target, whether the shipped model meets the issue's targets)
 SHIPPED = {
-    "10x10": (WorldSpec(10, 10, 5, 5), 1.1248, ("greedy", "insertion"), 1.10),
-    "12x12": (WorldSpec(12, 12, 5, 5), 1.1818, ("greedy",), 1.11),
-    "14x14": (WorldSpec(14, 14, 5, 5), 1.2094, ("greedy",), 1.12),
+    "10x10": (WorldSpec(10, 10, 5, 5), 1.0417, ("greedy", "insertion", "bottleneck"), 1.10, True),
+    "12x12": (WorldSpec(12, 12, 5, 5), 1.1818, ("greedy",), 1.11, False),
+    "14x14": (WorldSpec(14, 14, 5, 5), 1.2094, ("greedy",), 1.12, False),
 }
 
 
@@ -56,7 +58,7 @@ def test_every_issue_model_is_shipped_with_metadata():
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_shipped_model_keeps_its_measured_quality(name, results):
-    _, measured, beaten, _ = SHIPPED[name]
+    _, measured, beaten, _, _ = SHIPPED[name]
     ddqn = results(name, "ddqn")
     assert ddqn["finished_fraction"] == 1.0
     assert ddqn["ratio_optimum"] <= measured + 0.01, ddqn
@@ -64,8 +66,11 @@ def test_shipped_model_keeps_its_measured_quality(name, results):
         assert ddqn["mean"] < results(name, baseline)["mean"], baseline
 
 
-@pytest.mark.xfail(strict=True, reason="issue 8 targets not reached by the shipped models (docs/policy.md)")
-@pytest.mark.parametrize("name", sorted(SHIPPED))
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=() if SHIPPED[n][4] else pytest.mark.xfail(
+        strict=True, reason="issue 8 target not reached by this shipped model (docs/policy.md)"))
+    for n in sorted(SHIPPED)
+])
 def test_issue_targets(name, results):
     target = SHIPPED[name][3]
     ddqn = results(name, "ddqn")
