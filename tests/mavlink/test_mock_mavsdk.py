@@ -20,23 +20,11 @@ from mavsdk.plugins.mission_raw import MissionItem  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
 from sitl_harness.mock_autopilot import MockSwarm  # noqa: E402
+from tests.mavlink.mockclient import HOME, ground_m, offset  # noqa: E402
 
 pytestmark = pytest.mark.timeout(90)
 
-HOME = (47.397742, 8.545594, 488.0)
 SPEEDUP = 10.0
-
-
-def offset(north_m: float, east_m: float) -> tuple[float, float]:
-    lat = HOME[0] + math.degrees(north_m / 6378137.0)
-    lon = HOME[1] + math.degrees(east_m / (6378137.0 * math.cos(math.radians(HOME[0]))))
-    return lat, lon
-
-
-def ground_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    dn = math.radians(lat2 - lat1) * 6378137.0
-    de = math.radians(lon2 - lon1) * 6378137.0 * math.cos(math.radians(lat1))
-    return math.hypot(dn, de)
 
 
 async def until(pred, timeout: float = 20.0) -> bool:
