@@ -14,7 +14,8 @@ the paper's three variants, chosen by name:
 The observation comes only from :mod:`companion.world.observation`; ``NetConfig``
 says which ``ObservationSpec`` a network reads. A network built with ``extent=E``
 sees every grid up to E x E (the centred map is always 2E - 1 wide) and any number of
-agents and points, since the maps hold counts.
+agents and points, since the maps hold counts. With ``glimpse=G`` the global branch reads
+the observation builder's multi-scale glimpses (``scales``) instead of one global map.
 
 ``load_policy(name_or_path)`` returns a :class:`DDQNPolicy` (the shared Policy interface
 of the baselines): ``reset(batch)`` then ``act(batch)`` gives greedy actions for agent
@@ -34,7 +35,7 @@ import torch
 from torch import nn
 
 from companion.errors import UsageError
-from companion.world.core import CoverageBatch
+from companion.world.core import CoverageBatch, WorldError
 from companion.world.observation import ObservationSpec, observe
 
 VARIANTS: tuple[str, ...] = ("avg", "maxpool", "none")
@@ -60,12 +61,21 @@ class NetConfig:
     global_width: int = 16
     hidden: int = 256
     dueling: bool = True
+    glimpse: int = 0
+    scales: tuple[int, ...] = (3, 9)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "scales", tuple(self.scales))
+        if self.glimpse and self.variant != "none":
+            raise UsageError("glimpse maps are pooled already: use them with variant 'none'")
         if self.variant not in VARIANTS:
             raise UsageError(f"unknown network variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.k < 1:
             raise UsageError(f"downsample factor k must be >= 1, got {self.k}")
+        try:
+            self.obs_spec
+        except WorldError as exc:
+            raise UsageError(str(exc)) from None
 
     @property
     def obs_spec(self) -> ObservationSpec:
@@ -75,6 +85,8 @@ class NetConfig:
             downsample=self.k if self.variant == "avg" else 1,
             extent=self.extent,
             turn_channel=self.turn_channel,
+            glimpse=self.glimpse,
+            scales=self.scales,
         )
 
     @property
@@ -104,10 +116,10 @@ class QNet(nn.Module):
     def __init__(self, cfg: NetConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        (c, ls, _), (_, gh, gw) = cfg.obs_spec.shapes(*cfg.canvas)
+        (c, ls, _), (gc, gh, gw) = cfg.obs_spec.shapes(*cfg.canvas)
         w, gwd = cfg.width, cfg.global_width
         self.local = nn.Sequential(*_conv(c, w), *_conv(w, w), nn.Flatten())
-        glob: list[nn.Module] = _conv(c, gwd)
+        glob: list[nn.Module] = _conv(gc, gwd)
         if cfg.variant == "maxpool" and cfg.k > 1:
             glob.append(nn.MaxPool2d(cfg.k, cfg.k, ceil_mode=True))
             gh, gw = -(-gh // cfg.k), -(-gw // cfg.k)

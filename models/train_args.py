@@ -20,6 +20,8 @@ class Args:
     local_size: int = 5
     extent: int | None = None  # fixed global map extent (one model for every grid up to extent)
     turn_channel: bool = False  # add the "pending" channel (agents yet to move this step)
+    glimpse: int = 0  # > 0: the global branch reads G x G multi-scale glimpses instead of one map
+    scales: str = "3,9"  # glimpse scales (odd), comma-separated
     width: int = 16
     global_width: int = 8
     hidden: int = 128
@@ -34,6 +36,7 @@ class Args:
     train_every: int = 1  # learn after every `train_every` batched moves ...
     updates: int = 1  # ... with this many gradient steps
     gamma: float = 0.95
+    per_agent_reward: bool = False  # divide the system reward by the number of agents (mixed swarm sizes)
     lr: float = 5e-4
     lr_end: float | None = None  # anneal the learning rate linearly to this by total_steps (None: constant)
     loss: str = "mse"  # mse (eq. 4) | huber

@@ -8,6 +8,8 @@
   d .. A-1 in step t and 0 .. d-1 in step t+1 (for agent 0 exactly the paper's r(t)).
   It is terminal when every point got visited in that window; a transition cut by the
   step limit (truncation) is dropped rather than bootstrapped on a missing state.
+  ``--per-agent-reward`` divides it by the number of agents, so that worlds with
+  different swarm sizes (one network for all) share one value scale.
 * Uniform experience replay; Double-DQN target (eq. 5): the online network picks
   argmax a', the target network evaluates it; squared loss (eq. 4, ``--loss huber`` as an
   option). The target is cloned every ``target_every`` gradient steps (``tau < 1``: soft
@@ -64,6 +66,14 @@ log = logging.getLogger("models.train_ddqn")
 OPTIMUM_MAX_POINTS = 8  # the optimum teacher plays instances up to this many points
 
 
+def parse_scales(text: str) -> tuple[int, ...]:
+    """``3,9`` -> (3, 9)."""
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"bad --scales {text!r}: expected odd integers, e.g. 3,9") from None
+
+
 def net_config(args: Args) -> NetConfig:
     worlds = [parse_world(w) for w in args.world]
     first = worlds[0]
@@ -71,7 +81,7 @@ def net_config(args: Args) -> NetConfig:
         raise UsageError("several grid sizes need a fixed --extent")
     cfg = NetConfig(
         first.rows, first.cols, args.variant, args.k, args.local_size, args.extent, args.turn_channel,
-        args.width, args.global_width, args.hidden, args.dueling,
+        args.width, args.global_width, args.hidden, args.dueling, args.glimpse, parse_scales(args.scales),
     )
     for w in worlds:
         if not cfg.serves(w.rows, w.cols):
@@ -98,7 +108,7 @@ class OptimalTeacher:
     def act(self, batch: CoverageBatch) -> np.ndarray:
         return self._scores(batch)[1].argmin(1).astype(np.int64)
 
-    def optimal(self, batch: CoverageBatch) -> np.ndarray:
+    def moves(self, batch: CoverageBatch) -> np.ndarray:
         """(B, 4) mask of the moves after which the optimal completion is smallest (moves
         off the grid only where no other move is optimal)."""
         t, _, off = self._scores(batch)
@@ -146,11 +156,9 @@ def make_guide(name: str, spec: WorldSpec | None = None) -> Any:
 
 
 def expert_mask(teacher: Any, batch: CoverageBatch) -> np.ndarray:
-    """(B, 4) bool: the teacher's optimal moves for agent ``batch.turn`` (its one action
-    where it knows no more)."""
-    if hasattr(teacher, "optimal"):
-        return teacher.optimal(batch)
-    return np.eye(4, dtype=bool)[np.asarray(teacher.act(batch), np.int64)]
+    """(B, 4) bool: the teacher's good moves for agent ``batch.turn``: the optimum's optimal
+    moves, a baseline's every shortest-path step towards its target."""
+    return teacher.moves(batch)
 
 
 # ---------------------------------------------------------------------- replay
@@ -200,8 +208,10 @@ class Rollout:
 
     STATE = ("agents", "points", "visited", "t", "turn", "terminated", "truncated", "completion", "step_reward")
 
-    def __init__(self, spec: WorldSpec, n: int, obs_spec: ObservationSpec, rng: np.random.Generator) -> None:
-        self.spec, self.obs_spec = spec, obs_spec
+    def __init__(
+        self, spec: WorldSpec, n: int, obs_spec: ObservationSpec, rng: np.random.Generator, reward_scale: float = 1.0
+    ) -> None:
+        self.spec, self.obs_spec, self.reward_scale = spec, obs_spec, np.float32(reward_scale)
         self.batch = CoverageBatch.random(spec, n, rng)
         (lc, *_), _ = obs_spec.shapes(spec.rows, spec.cols)
         ls, gs = obs_spec.shapes(spec.rows, spec.cols)
@@ -261,7 +271,7 @@ class Rollout:
     def _experience(self, e: int, m: np.ndarray, nl: np.ndarray, ng: np.ndarray, done: float) -> dict[str, np.ndarray]:
         return {
             "local": self.p_local[e][m], "glob": self.p_glob[e][m], "next_local": nl, "next_glob": ng,
-            "action": self.p_action[e][m], "reward": self.p_reward[e][m],
+            "action": self.p_action[e][m], "reward": self.p_reward[e][m] * self.reward_scale,
             "done": np.full(int(m.sum()), done, np.float32), "expert": self.p_expert[e][m],
         }
 
@@ -333,7 +343,10 @@ class Trainer:
         ls, gs = self.obs_spec.shapes(*self.cfg.canvas)
         self.replay = Replay(args.buffer_size, ls, gs)
         self.demo: Replay | None = None  # filled by prefill_demos()
-        self.rollouts = [Rollout(w, args.num_envs, self.obs_spec, self.rng) for w in self.worlds]
+        self.rollouts = [
+            Rollout(w, args.num_envs, self.obs_spec, self.rng, 1.0 / w.n_agents if args.per_agent_reward else 1.0)
+            for w in self.worlds
+        ]
         self.guide = make_guide(args.guide) if args.guide else None
         self.teachers = [make_guide(args.teacher, w) for w in self.worlds] if args.teacher else None
         self.eval_spec = parse_world(args.eval_world or args.world[0], args.eval_max_steps)

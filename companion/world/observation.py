@@ -19,6 +19,13 @@ multiple of k, as blocked cells. The observer sits at index (E - 1) // 2 before 
 Local window: the central ``local_size`` x ``local_size`` crop of the full-resolution
 global map (``local_size`` odd).
 
+Glimpses (``glimpse=G > 0``, for one network that serves large grids and swarms): instead
+of one global map, a stack of G x G maps, one per odd ``scale`` s: the centred (s G) x (s G)
+region summed over s x s blocks (counts stay counts; ``blocked`` becomes the blocked
+fraction). Resolution falls with distance, as in a glimpse sensor, so a near point is
+seen exactly by the local window, a farther one to within s cells, and the input size
+does not depend on the grid: ``(C * len(scales), G, G)``.
+
 This module is the only observation code: training, evaluation and the live planner
 call :func:`observe` (or :meth:`ObservationSpec.build`).
 """
@@ -42,8 +49,18 @@ class ObservationSpec:
     downsample: int = 1
     extent: int | None = None
     turn_channel: bool = False
+    glimpse: int = 0
+    scales: tuple[int, ...] = (3, 9)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "scales", tuple(int(s) for s in self.scales))
+        if self.glimpse:
+            if self.glimpse < 0 or self.glimpse % 2 == 0:
+                raise WorldError(f"glimpse must be a positive odd number, got {self.glimpse}")
+            if not self.scales or any(s < 1 or s % 2 == 0 for s in self.scales):
+                raise WorldError(f"glimpse scales must be positive odd numbers, got {self.scales}")
+            if self.downsample != 1:
+                raise WorldError("glimpses are pooled already: use downsample=1 with them")
         if self.local_size < 1 or self.local_size % 2 == 0:
             raise WorldError(f"local_size must be a positive odd number, got {self.local_size}")
         if self.downsample < 1:
@@ -68,6 +85,8 @@ class ObservationSpec:
         h, w = self.window(rows, cols)
         k = self.downsample
         c = len(self.channels)
+        if self.glimpse:
+            return (c, self.local_size, self.local_size), (c * len(self.scales), self.glimpse, self.glimpse)
         return (c, self.local_size, self.local_size), (c, -(-h // k), -(-w // k))
 
     def build(
@@ -120,7 +139,21 @@ class ObservationSpec:
         half = self.local_size // 2
         cr, cc = (h - 1) // 2, (w - 1) // 2
         local = _crop(full, cr - half, cc - half, self.local_size)
+        if self.glimpse:
+            return local, self._glimpses(full, cr, cc)
         return local, self._downsample(full)
+
+    def _glimpses(self, full: np.ndarray, cr: int, cc: int) -> np.ndarray:
+        b, c = full.shape[:2]
+        g = self.glimpse
+        out = []
+        for s in self.scales:
+            n = s * g
+            crop = _crop(full, cr - n // 2, cc - n // 2, n)
+            pooled = crop.reshape(b, c, g, s, g, s).sum((3, 5))
+            pooled[:, 2] /= s * s
+            out.append(pooled)
+        return np.concatenate(out, axis=1)
 
     def _downsample(self, full: np.ndarray) -> np.ndarray:
         k = self.downsample

@@ -65,11 +65,15 @@ def _distances(batch: CoverageBatch, a: np.ndarray, b: np.ndarray) -> np.ndarray
 
 
 def step_towards(batch: CoverageBatch, agent: int, targets: np.ndarray) -> np.ndarray:
-    """Actions (B,) moving ``agent`` one step along a shortest path to ``targets`` (B, 2).
+    """Actions (B,) moving ``agent`` one step along a shortest path to ``targets`` (B, 2):
+    the first action (in ACTIONS order) of :func:`moves_towards`."""
+    return moves_towards(batch, agent, targets).argmax(1)
 
-    The first action (in ACTIONS order) whose resulting cell is nearest the target; a
-    move off the grid or onto a blocked cell counts as staying put.
-    """
+
+def moves_towards(batch: CoverageBatch, agent: int, targets: np.ndarray) -> np.ndarray:
+    """(B, 4) bool: the moves whose resulting cell is nearest ``targets`` (B, 2), i.e. every
+    first step of a shortest path; a move off the grid or onto a blocked cell counts as
+    staying put."""
     pos = batch.agents[:, agent]
     nb = pos[:, None, :] + DELTAS[None]  # (B, 4, 2)
     rows, cols = batch.spec.rows, batch.spec.cols
@@ -79,7 +83,7 @@ def step_towards(batch: CoverageBatch, agent: int, targets: np.ndarray) -> np.nd
         stuck = batch.blocked[nb[..., 0], nb[..., 1]]
         nb = np.where(stuck[..., None], pos[:, None, :], nb)
     dist = _distances(batch, nb, np.asarray(targets, dtype=np.int64)[:, None, :])[..., 0]
-    return dist.argmin(1)
+    return dist == dist.min(1, keepdims=True)
 
 
 def nearest_unvisited(batch: CoverageBatch, agent: int) -> np.ndarray:
@@ -89,9 +93,21 @@ def nearest_unvisited(batch: CoverageBatch, agent: int) -> np.ndarray:
 
 
 def _go(batch: CoverageBatch, agent: int, target: np.ndarray) -> np.ndarray:
-    """Head for point ``target`` (B,); where it is -1, for the nearest unvisited point."""
+    """(B, 4) moves heading for point ``target`` (B,); where it is -1, for the nearest
+    unvisited point."""
     target = np.where(target >= 0, target, nearest_unvisited(batch, agent))
-    return step_towards(batch, agent, batch.points[np.arange(batch.size), target])
+    return moves_towards(batch, agent, batch.points[np.arange(batch.size), target])
+
+
+class _Heading:
+    """A baseline that heads for one target point per agent: ``moves`` gives every move
+    along a shortest path to it (the set a teacher labels), ``act`` the first of them."""
+
+    def moves(self, batch: CoverageBatch) -> np.ndarray:
+        raise NotImplementedError
+
+    def act(self, batch: CoverageBatch) -> np.ndarray:
+        return self.moves(batch).argmax(1)
 
 
 # ---------------------------------------------------------------------- baselines
@@ -110,7 +126,7 @@ class RandomPolicy:
         return self.rng.integers(0, len(DELTAS), batch.size)
 
 
-class GreedyPolicy:
+class GreedyPolicy(_Heading):
     """Each agent heads for its nearest unvisited point (memoryless)."""
 
     name = "greedy"
@@ -118,11 +134,11 @@ class GreedyPolicy:
     def reset(self, batch: CoverageBatch) -> None:
         pass
 
-    def act(self, batch: CoverageBatch) -> np.ndarray:
+    def moves(self, batch: CoverageBatch) -> np.ndarray:
         return _go(batch, batch.turn, np.full(batch.size, -1))
 
 
-class _Replanning:
+class _Replanning(_Heading):
     """Keeps one target plan per episode; rebuilds it where the episode's state moved on.
 
     Stale: after reset(), a new batch size, points or visited flags that changed, and (with
@@ -172,7 +188,7 @@ class InsertionPolicy(_Replanning):
     def _init(self, batch: CoverageBatch) -> None:
         self.routes = np.full((batch.size, batch.spec.n_agents, batch.spec.n_points), -1, np.int64)
 
-    def act(self, batch: CoverageBatch) -> np.ndarray:
+    def moves(self, batch: CoverageBatch) -> np.ndarray:
         stale = self._stale(batch)
         if stale.any():
             idx = np.flatnonzero(stale)
@@ -260,7 +276,7 @@ class BottleneckPolicy(_Replanning):
     def _init(self, batch: CoverageBatch) -> None:
         self.targets = np.full((batch.size, batch.spec.n_agents), -1, dtype=np.int64)
 
-    def act(self, batch: CoverageBatch) -> np.ndarray:
+    def moves(self, batch: CoverageBatch) -> np.ndarray:
         stale = self._stale(batch)
         for i in np.flatnonzero(stale):
             open_ = np.flatnonzero(~batch.visited[i])

@@ -48,6 +48,22 @@ def test_extent_model_serves_any_grid_and_counts_up_to_its_extent():
         policy.reset(CoverageBatch.random(WorldSpec(33, 33, 2, 2), 1, rng))
 
 
+def test_glimpse_model_has_a_fixed_input_for_any_grid_and_survives_its_file(tmp_path):
+    net = QNet(NetConfig(10, 10, variant="none", local_size=7, extent=32, glimpse=11, scales=(3, 9)))
+    assert net.trunk[0].in_features == net.cfg.width * 7 * 7 + net.cfg.global_width * 11 * 11  # any grid
+    rng = np.random.default_rng(4)
+    path = save_model(net, tmp_path / "g.pt", {})
+    loaded = DDQNPolicy(load_net(str(path)))
+    assert loaded.cfg.scales == (3, 9)
+    for spec in (WorldSpec(7, 9, 2, 3), WorldSpec(32, 32, 20, 40)):
+        batch = CoverageBatch.random(spec, 3, rng)
+        assert np.array_equal(loaded.q_values(batch), DDQNPolicy(net).q_values(batch))
+    with pytest.raises(UsageError, match="pooled already"):
+        NetConfig(10, 10, variant="avg", glimpse=11)
+    with pytest.raises(UsageError, match="odd"):
+        NetConfig(10, 10, variant="none", glimpse=11, scales=(2,))
+
+
 def test_fixed_grid_model_refuses_other_grids():
     policy = DDQNPolicy(QNet(NetConfig(10, 10)))
     with pytest.raises(UsageError, match="10 x 10"):

@@ -8,10 +8,11 @@ import torch
 
 from companion.cli import main as cli_main
 from companion.errors import UsageError
-from companion.world.core import WorldSpec
+from companion.world.core import DELTAS, WorldSpec
 from companion.world.evaluate import evaluate
 from companion.world.instances import InstanceSet
 from companion.world.observation import ObservationSpec
+from companion.world.policies import nearest_unvisited
 from models.ddqn import load_metadata, load_policy
 from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, expert_mask, make_guide, train
 
@@ -21,12 +22,13 @@ TINY = dict(world=["5x5:2:2"], num_envs=16, batch_size=32, buffer_size=4000, lea
             eval_every=300, eval_instances=10, eval_max_steps=12, hidden=32, width=8, global_width=4, threads=1)
 
 
-def test_experiences_follow_each_agent_one_time_step_with_the_system_reward():
+@pytest.mark.parametrize("scale", [1.0, 1 / 3])  # 1/3: --per-agent-reward with 3 agents
+def test_experiences_follow_each_agent_one_time_step_with_the_system_reward(scale):
     spec = WorldSpec(5, 5, 3, 4)
     rng = np.random.default_rng(0)
     checked = 0
     for _ in range(6):
-        ro = Rollout(spec, 1, ObservationSpec(), rng)
+        ro = Rollout(spec, 1, ObservationSpec(), rng, reward_scale=scale)
         moves, got = [], []
         while True:
             local, glob = ro.observe()
@@ -40,7 +42,7 @@ def test_experiences_follow_each_agent_one_time_step_with_the_system_reward():
             continue  # truncated: windows cut by the step limit are dropped
         a, n = spec.n_agents, len(moves)
         # agent d's experience from move m sums the system reward of moves m .. m + A - 1
-        want = sorted((round(sum(moves[m : m + a]), 5), float(m + a >= n)) for m in range(n))
+        want = sorted((round(scale * sum(moves[m : m + a]), 5), float(m + a >= n)) for m in range(n))
         assert sorted(got) == want
         checked += 1
     assert checked >= 3
@@ -76,7 +78,7 @@ def test_any_move_the_teacher_labels_optimal_keeps_the_optimum():
     teacher, rng = OptimalTeacher(), np.random.default_rng(0)
     several = 0
     while not batch.done.all():
-        mask = teacher.optimal(batch)
+        mask = teacher.moves(batch)
         assert mask[~batch.done].any(1).all()
         assert mask[np.arange(batch.size), teacher.act(batch)].all()  # the tie-break is one of them
         several += int((mask[~batch.done].sum(1) > 1).sum())
@@ -105,13 +107,21 @@ def test_teacher_labels_are_stored_with_the_experience_of_their_state(tmp_path):
     assert checked > 100
 
 
-def test_baseline_teacher_labels_its_own_action_and_best_picks_by_size():
+def test_baseline_teacher_labels_every_step_towards_its_target_and_best_picks_by_size():
     from companion.world.core import CoverageBatch
 
     batch = CoverageBatch.random(WorldSpec(6, 6, 2, 3), 8, np.random.default_rng(1))
     greedy = make_guide("greedy")
-    assert np.array_equal(expert_mask(greedy, batch).argmax(1), greedy.act(batch))
-    assert expert_mask(greedy, batch).sum(1).tolist() == [1] * 8
+    mask = expert_mask(greedy, batch)
+    assert np.array_equal(mask.argmax(1), greedy.act(batch))
+    # every labelled move is a first step of a shortest path to the nearest point
+    target = batch.points[np.arange(8), nearest_unvisited(batch, batch.turn)]
+    for i in range(8):
+        me = batch.agents[i, batch.turn]
+        for a in range(4):
+            cell = np.clip(me + DELTAS[a], 0, 5)
+            assert mask[i, a] == (np.abs(target[i] - cell).sum() < np.abs(target[i] - me).sum())
+    assert (mask.sum(1) == 2).any()  # diagonal targets: two labelled moves
     assert isinstance(make_guide("best", WorldSpec(6, 6, 2, 3)), OptimalTeacher)
     assert make_guide("best", WorldSpec(32, 32, 20, 40)).name == "bottleneck"
 

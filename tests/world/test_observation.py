@@ -90,7 +90,37 @@ def test_fixed_extent_serves_smaller_grids():
         spec.window(7, 3)
 
 
-@pytest.mark.parametrize("kwargs", [dict(local_size=4), dict(local_size=0), dict(downsample=0), dict(extent=0)])
+def test_glimpses_at_scale_one_are_the_global_map():
+    b = CoverageBatch.random(WorldSpec(6, 5, 3, 4), 4, np.random.default_rng(3))
+    _, full = observe(b, ObservationSpec(extent=6))
+    _, g1 = observe(b, ObservationSpec(extent=6, glimpse=11, scales=(1,)))
+    assert np.array_equal(full, g1)
+
+
+def test_glimpses_sum_counts_and_average_blocked_cells_per_scale():
+    b = CoverageBatch.random(WorldSpec(9, 7, 4, 6), 6, np.random.default_rng(4))
+    spec = ObservationSpec(extent=9, glimpse=5, scales=(3, 9))
+    local, glob = observe(b, spec)
+    assert glob.shape == (6, 6, 5, 5) == (6, *spec.shapes(9, 7)[1])
+    _, full = observe(b, ObservationSpec(extent=9))  # 17 x 17, observer at (8, 8)
+    padded = np.zeros((6, 3, 45, 45), np.float32)
+    padded[:, 2] = 1.0
+    padded[:, :, 14:31, 14:31] = full  # the 45 x 45 region of scale 9, observer at its centre
+    for i, s in enumerate((3, 9)):
+        lo = 22 - (5 * s) // 2
+        region = padded[:, :, lo : lo + 5 * s, lo : lo + 5 * s]
+        blocks = region.reshape(6, 3, 5, s, 5, s)
+        want = np.concatenate([blocks[:, :2].sum((3, 5)), blocks[:, 2:].mean((3, 5))], axis=1)
+        np.testing.assert_allclose(glob[:, 3 * i : 3 * i + 3], want, rtol=1e-6)
+    # scale 9 covers the whole grid from anywhere: every point and every other agent is counted
+    assert (glob[:, 4].sum((1, 2)) == 6).all() and (glob[:, 3].sum((1, 2)) == 3).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(local_size=4), dict(local_size=0), dict(downsample=0), dict(extent=0), dict(glimpse=4),
+     dict(glimpse=5, scales=(2,)), dict(glimpse=5, scales=()), dict(glimpse=5, downsample=2)],
+)
 def test_bad_observation_specs(kwargs):
     with pytest.raises(WorldError):
         ObservationSpec(**kwargs)

@@ -15,6 +15,7 @@ from companion.world.policies import (
     bottleneck_assignment,
     insertion_routes,
     make_policy,
+    moves_towards,
     step_towards,
 )
 
@@ -67,6 +68,26 @@ def test_step_towards_walks_shortest_paths_around_walls():
         b.move(step_towards(b, 0, goal))
         steps += 1
     assert steps == dist == 12
+
+
+def test_moves_towards_gives_every_first_step_of_a_shortest_path():
+    b = one(6, 6, [(3, 3)], [(0, 0)])
+    goal = np.array([[1, 5]])  # up and right both shorten the way
+    assert moves_towards(b, 0, goal)[0].tolist() == [True, False, False, True]
+    assert step_towards(b, 0, goal)[0] == 0  # the first of them
+    assert moves_towards(b, 0, np.array([[3, 3]]))[0].all()  # already there: all equally far
+    edge = one(6, 6, [(0, 0)], [(5, 5)])  # in a corner, moves off the grid stay put
+    assert moves_towards(edge, 0, np.array([[0, 0]]))[0].tolist() == [True, False, True, False]
+
+
+def test_baselines_act_on_the_first_of_their_moves():
+    rng = np.random.default_rng(6)
+    b = CoverageBatch.random(WorldSpec(8, 8, 3, 4), 16, rng)
+    for name in ("greedy", "insertion", "bottleneck"):
+        p = make_policy(name)
+        p.reset(b)
+        moves = p.moves(b)
+        assert moves.any(1).all() and np.array_equal(p.act(b), moves.argmax(1))
 
 
 def test_bottleneck_assignment_is_optimal():
