@@ -73,7 +73,7 @@ class NetConfig:
         if self.k < 1:
             raise UsageError(f"downsample factor k must be >= 1, got {self.k}")
         try:
-            self.obs_spec
+            _ = self.obs_spec  # validates the observation settings
         except WorldError as exc:
             raise UsageError(str(exc)) from None
 
