@@ -315,6 +315,8 @@ def linear(start: float, end: float, fraction: float, progress: float) -> float:
 class Trainer:
     """Owns every piece of a run's state, so a checkpoint is one ``state_dict``."""
 
+    EVAL_SET = ("eval_world", "eval_instances", "eval_seed", "eval_max_steps")  # args that fix the held-out set
+
     def __init__(self, args: Args) -> None:
         if args.variant not in ("avg", "maxpool", "none"):
             raise UsageError(f"unknown variant {args.variant!r}")
@@ -524,6 +526,9 @@ class Trainer:
         if saved["args"]["world"] != self.args.world or saved["args"]["variant"] != self.args.variant:
             raise UsageError(f"--resume: {path} belongs to another run (world/variant differ)")
         self.load_state_dict(saved)
+        if any(saved["args"].get(k) != getattr(self.args, k) for k in self.EVAL_SET):
+            log.warning("--resume with another evaluation set: the best network so far is forgotten")
+            self.best, self.next_eval = None, self.steps
 
     # ------------------------------------------------------------------ loop
     def _on_sigint(self, *_: object) -> None:

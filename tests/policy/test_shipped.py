@@ -33,6 +33,16 @@ SHIPPED = {
 }
 
 
+# The any-grid model (glimpse observation): world -> (instances, its mean completion measured on
+# this set when shipped); the issue's target at 32x32 / 20 / 40 is to finish faster on average
+# than greedy, where the exact optimum is out of reach.
+ANY = "any32"
+ANY_WORLDS = {
+    "32x32:20:40": (WorldSpec(32, 32, 20, 40, max_steps=160), 100, ANY_32_MEAN),
+    "10x10:5:5": (WorldSpec(10, 10, 5, 5), 300, ANY_10_MEAN),
+}
+
+
 @pytest.fixture(scope="module")
 def results():
     cache = {}
@@ -77,3 +87,18 @@ def test_issue_targets(name, results):
     assert ddqn["ratio_optimum"] <= target
     for baseline in ("greedy", "insertion", "bottleneck"):
         assert ddqn["mean"] < results(name, baseline)["mean"], baseline
+
+
+@pytest.fixture(scope="module")
+def any_sets():
+    return {w: InstanceSet.random(spec, n, seed=SEED) for w, (spec, n, _) in ANY_WORLDS.items()}
+
+
+@pytest.mark.parametrize("world", sorted(ANY_WORLDS))
+def test_any_grid_model_keeps_its_measured_quality_and_beats_greedy(world, any_sets):
+    assert ANY in shipped_models() and load_metadata(ANY)["config"]["extent"] == 32
+    mean = ANY_WORLDS[world][2]
+    ddqn = evaluate(load_policy(ANY), any_sets[world]).summary()
+    assert ddqn["finished_fraction"] == 1.0
+    assert ddqn["mean"] <= mean + 0.05, ddqn
+    assert ddqn["mean"] < evaluate("greedy", any_sets[world]).summary()["mean"]

@@ -236,6 +236,19 @@ def test_bad_options_exit_2(argv, tmp_path, capsys):
     assert err.startswith("swarm-companion: error:") and "Traceback" not in err
 
 
+def test_resume_on_another_evaluation_set_forgets_the_best_network_and_evaluates_at_once(tmp_path):
+    first = train(Args(out=str(tmp_path), total_steps=600, **TINY), progress=False)
+    assert first["best"] is not None
+    n_first = len((tmp_path / "evals.jsonl").read_text().splitlines())
+    moved = dict(TINY, eval_seed=99)
+    train(Args(out=str(tmp_path), total_steps=700, resume=True, **moved), progress=False)
+    evals = [json.loads(line) for line in (tmp_path / "evals.jsonl").read_text().splitlines()]
+    resumed = evals[n_first:]
+    assert resumed[0]["steps"] == first["steps"]  # the resumed network, on the new set
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert saved["best"]["eval"] in resumed  # chosen on the new set only
+
+
 def test_resume_without_checkpoint_is_a_usage_error(tmp_path):
     with pytest.raises(UsageError, match="no checkpoint"):
         train(Args(out=str(tmp_path), resume=True, **TINY), progress=False)
