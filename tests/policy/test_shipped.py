@@ -38,8 +38,8 @@ SHIPPED = {
 # than greedy, where the exact optimum is out of reach.
 ANY = "any32"
 ANY_WORLDS = {
-    "32x32:20:40": (WorldSpec(32, 32, 20, 40, max_steps=160), 100, ANY_32_MEAN),
-    "10x10:5:5": (WorldSpec(10, 10, 5, 5), 300, ANY_10_MEAN),
+    "32x32:20:40": (WorldSpec(32, 32, 20, 40, max_steps=160), 100, 17.99),
+    "10x10:5:5": (WorldSpec(10, 10, 5, 5), 300, 6.02),
 }
 
 
