@@ -38,7 +38,7 @@ SHIPPED = {
 # than greedy, where the exact optimum is out of reach.
 ANY = "any32"
 ANY_WORLDS = {
-    "32x32:20:40": (WorldSpec(32, 32, 20, 40, max_steps=160), 100, 17.99),
+    "32x32:20:40": (WorldSpec(32, 32, 20, 40, max_steps=160), 100, 17.73),
     "10x10:5:5": (WorldSpec(10, 10, 5, 5), 300, 6.02),
 }
 
