@@ -49,6 +49,16 @@ def test_policy_moves_one_cell_towards_the_point():
     assert d.reason == "policy" and d.cell == (0, 1) and d.action_name == "right"
 
 
+def test_the_any_grid_ddqn_plans_a_large_swarm_live():
+    """The service loads the shipped any-grid model by name and flies it on a grid none of
+    the fixed-size models serves: a drone next to the last point steps onto it."""
+    pytest.importorskip("torch")
+    planner = Planner(24, 30, None, make_policy("ddqn:any32"))
+    agents = [(r, c) for r in (2, 12, 21) for c in (3, 15, 27)]  # 9 drones spread out
+    d = planner.decide(agents, 4, {(12, 16)})  # drone 4 sits at (12, 15)
+    assert d.reason == "policy" and d.cell == (12, 16)
+
+
 def test_canonical_order_is_the_same_on_every_drone():
     cells = {"b": (1, 1), "a": (0, 0), "c": None}
     assert canonical_agents(cells, "b", (2, 2)) == ([(0, 0), (2, 2)], 1)
