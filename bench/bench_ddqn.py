@@ -13,7 +13,8 @@ Prints:
   model's training metadata / log (first held-out evaluation at or below 1.10);
 * with ``--quality``: every shipped model against the baselines on held-out random
   instances (1000 per 5-agent grid, seed 2026; ``--count32`` at 32x32 with 20 agents and
-  40 points, where the reference is the subset-3 bound) - the tables of docs/policy.md.
+  40 points, where the reference is the subset-3 bound; ``--models`` picks which) - the
+  tables of docs/policy.md.
 """
 
 from __future__ import annotations
@@ -94,12 +95,12 @@ def time_to_quality(name: str = "10x10", threshold: float = 1.10) -> dict[str, o
             "training_threads": meta.get("training", {}).get("threads")}
 
 
-def quality(count: int, count32: int) -> dict[str, object]:
+def quality(count: int, count32: int, models: list[str]) -> dict[str, object]:
     from companion.world.evaluate import evaluate, format_table
     from companion.world.instances import InstanceSet
 
     out: dict[str, object] = {}
-    for name in shipped_models():
+    for name in models:
         cfg = load_policy(name).cfg
         if cfg.extent is None:
             spec, n = WorldSpec(cfg.rows, cfg.cols, 5, 5), count
@@ -120,14 +121,18 @@ def main() -> int:
     ap.add_argument("--quality", action="store_true", help="also evaluate every shipped model vs the baselines")
     ap.add_argument("--count", type=int, default=1000, help="instances per 5-agent grid for --quality")
     ap.add_argument("--count32", type=int, default=100, help="instances at 32x32 / 20 / 40 for --quality")
+    ap.add_argument("--models", default=None, help="comma-separated shipped models for --quality (default: all)")
     a = ap.parse_args()
+    unknown = set(a.models.split(",")) - set(shipped_models()) if a.models else set()
+    if unknown:
+        ap.error(f"--models: not shipped: {', '.join(sorted(unknown))} (shipped: {', '.join(shipped_models())})")
     torch.set_num_threads(a.threads)
     out = {"load_average": os.getloadavg(), "threads": a.threads, "training": throughput(a.moves, a.threads)}
     out["inference"] = {m: latency(m, a.decisions) for m in shipped_models()}
     if "10x10" in shipped_models():
         out["time_to_1.10x_on_10x10"] = time_to_quality()
     if a.quality:
-        out["quality"] = quality(a.count, a.count32)
+        out["quality"] = quality(a.count, a.count32, a.models.split(",") if a.models else shipped_models())
     print(json.dumps(out, indent=2))
     return 0
 
