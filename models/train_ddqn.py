@@ -213,7 +213,6 @@ class Rollout:
     ) -> None:
         self.spec, self.obs_spec, self.reward_scale = spec, obs_spec, np.float32(reward_scale)
         self.batch = CoverageBatch.random(spec, n, rng)
-        (lc, *_), _ = obs_spec.shapes(spec.rows, spec.cols)
         ls, gs = obs_spec.shapes(spec.rows, spec.cols)
         a = spec.n_agents
         self.p_local = np.zeros((a, n, *ls), np.float32)
