@@ -35,7 +35,7 @@ class Args:
     learning_starts: int = 5_000
     train_every: int = 1  # learn after every `train_every` batched moves ...
     updates: int = 1  # ... with this many gradient steps
-    gamma: float = 0.95
+    gamma: float = 0.95  # 1 allowed: episodes end; undiscounted, the return only counts moves until the last point
     per_agent_reward: bool = False  # divide the system reward by the number of agents (mixed swarm sizes)
     lr: float = 5e-4
     lr_end: float | None = None  # anneal the learning rate linearly to this by total_steps (None: constant)

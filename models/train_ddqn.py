@@ -678,8 +678,8 @@ def train(args: Args, progress: bool = True) -> dict[str, Any]:
     for name in ("total_steps", "num_envs", "buffer_size", "batch_size", "eval_instances", "target_every", "train_every", "updates"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1")
-    if not math.isfinite(args.gamma) or not 0 <= args.gamma < 1:
-        raise UsageError("--gamma must be in [0, 1)")
+    if not math.isfinite(args.gamma) or not 0 <= args.gamma <= 1:
+        raise UsageError("--gamma must be in [0, 1]")
     return Trainer(args).run(progress)
 
 

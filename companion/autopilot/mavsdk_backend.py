@@ -120,6 +120,7 @@ class MavsdkAutopilot:
 
         route_mavsdk_logs()
         mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
+        ap = None
         try:
             try:
                 await mavsdk.add_any_connection(spec.mavsdk_url)
@@ -135,7 +136,10 @@ class MavsdkAutopilot:
                 raise NotConnected(f"no heartbeat from the vehicle within {connect_timeout:g} s") from None
         except BaseException:
             with contextlib.suppress(Exception):
-                mavsdk.destroy()
+                if ap is not None:
+                    await ap.close()
+                else:
+                    mavsdk.destroy()
             raise
         log.info("connected", extra={"url": spec.mavsdk_url, "sysid": ap.sysid, "backend": "mavsdk"})
         return ap
@@ -243,8 +247,12 @@ class MavsdkAutopilot:
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
-        with contextlib.suppress(Exception):
-            self.direct.destroy()
+        # Plugins go first, here on the loop thread: left to the garbage collector, a
+        # plugin's __del__ can run on an executor thread at the same moment as the
+        # Mavsdk destroy below, which aborts the native core.
+        for plugin in (self.action, self.telemetry_plugin, self.mission_raw, self.direct):
+            with contextlib.suppress(Exception):
+                plugin.destroy()
         self._mavsdk.destroy()
 
     # ------------------------------------------------------------------- state

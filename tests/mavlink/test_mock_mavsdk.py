@@ -44,6 +44,29 @@ def swarm():
     s.stop()
 
 
+class Drone:
+    """The discovered System and the plugins a test opens on it.
+
+    Plugins are destroyed here, on the loop thread, before the Mavsdk instance: left to
+    the garbage collector, a plugin's ``__del__`` can run on an executor thread (where its
+    last call held the final reference) at the same moment as ``Mavsdk.destroy`` on this
+    one, and the native core aborts the process.
+    """
+
+    def __init__(self, system):
+        self.system = system
+        self._plugins = []
+
+    def plugin(self, cls):
+        plugin = cls(self.system)
+        self._plugins.append(plugin)
+        return plugin
+
+    def destroy_plugins(self) -> None:
+        for plugin in self._plugins:
+            plugin.destroy()
+
+
 @pytest.fixture(params=["udp", "tcp"])
 async def drone(request, swarm):
     config = mavsdk_asyncio.Configuration.create_with_component_type(mavsdk_asyncio.ComponentType.GROUND_STATION)
@@ -51,15 +74,18 @@ async def drone(request, swarm):
         await mavsdk.add_any_connection(swarm.endpoint(0, request.param, scheme="mavsdk"))
         system = await mavsdk.first_autopilot(timeout_s=15.0)
         assert system is not None, "MAVSDK never discovered the mock"
-        yield system
-        del system
+        vehicle = Drone(system)
+        try:
+            yield vehicle
+        finally:
+            vehicle.destroy_plugins()
 
 
 async def test_connect_identifies_an_ardupilot_copter(drone, swarm):
-    assert await drone.get_system_id() == 1
-    assert await drone.autopilot_type() == mavsdk_asyncio.Autopilot.ARDUPILOT
-    assert await drone.vehicle_type() == mavsdk_asyncio.Vehicle.MULTICOPTER
-    tel = TelemetryAsync(drone)
+    assert await drone.system.get_system_id() == 1
+    assert await drone.system.autopilot_type() == mavsdk_asyncio.Autopilot.ARDUPILOT
+    assert await drone.system.vehicle_type() == mavsdk_asyncio.Vehicle.MULTICOPTER
+    tel = drone.plugin(TelemetryAsync)
     await tel.set_rate_position(10.0)
     assert await until(lambda: [p.get(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) for p in swarm.stream_intervals(0)]
                        == [pytest.approx(0.1)], 10)
@@ -74,7 +100,7 @@ async def test_connect_identifies_an_ardupilot_copter(drone, swarm):
 
 
 async def test_arm_takeoff_goto_rtl(drone, swarm):
-    action = ActionAsync(drone)
+    action = drone.plugin(ActionAsync)
     await action.arm()
     assert swarm.state(0).armed
     await action.set_takeoff_altitude(10.0)
@@ -96,7 +122,7 @@ async def test_arm_takeoff_goto_rtl(drone, swarm):
 
 
 async def test_refusals_reach_mavsdk_as_errors(drone, swarm):
-    action = ActionAsync(drone)
+    action = drone.plugin(ActionAsync)
     swarm.faults(0).gps_loss(60.0 * SPEEDUP)
     with pytest.raises(ActionError):
         await action.arm()
@@ -117,12 +143,12 @@ async def test_mission_raw_upload_download_and_fly(drone, swarm):
         item(2, M.MAV_CMD_NAV_WAYPOINT, lat=wp[0], lon=wp[1], alt=8.0),
         item(3, M.MAV_CMD_NAV_RETURN_TO_LAUNCH),
     ]
-    mission = MissionRawAsync(drone)
+    mission = drone.plugin(MissionRawAsync)
     await mission.upload_mission(items)
     assert [i.command for i in swarm.vehicles[0].mission.items] == [i.command for i in items]
     down = await mission.download_mission()
     assert [(i.seq, i.command, i.x, i.y) for i in down][1:] == [(i.seq, i.command, i.x, i.y) for i in items][1:]
-    action = ActionAsync(drone)
+    action = drone.plugin(ActionAsync)
     await action.arm()  # in STABILIZE; AUTO then starts with the takeoff item
     await mission.start_mission()  # AUTO
     assert await until(lambda: swarm.state(0).mode == "AUTO", 5)
