@@ -28,7 +28,7 @@ COUNT = 300
 #          issue target, whether the shipped model meets the issue's targets)
 SHIPPED = {
     "10x10": (WorldSpec(10, 10, 5, 5), 1.0417, ("greedy", "insertion", "bottleneck"), 1.10, True),
-    "12x12": (WorldSpec(12, 12, 5, 5), 1.0422, ("greedy", "insertion"), 1.11, False),
+    "12x12": (WorldSpec(12, 12, 5, 5), 1.0268, ("greedy", "insertion", "bottleneck"), 1.11, True),
     "14x14": (WorldSpec(14, 14, 5, 5), 1.0440, ("greedy", "insertion"), 1.12, False),
 }
 
