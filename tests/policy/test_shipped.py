@@ -29,7 +29,7 @@ COUNT = 300
 SHIPPED = {
     "10x10": (WorldSpec(10, 10, 5, 5), 1.0417, ("greedy", "insertion", "bottleneck"), 1.10, True),
     "12x12": (WorldSpec(12, 12, 5, 5), 1.0268, ("greedy", "insertion", "bottleneck"), 1.11, True),
-    "14x14": (WorldSpec(14, 14, 5, 5), 1.0440, ("greedy", "insertion"), 1.12, False),
+    "14x14": (WorldSpec(14, 14, 5, 5), 1.0369, ("greedy", "insertion", "bottleneck"), 1.12, True),
 }
 
 
