@@ -27,7 +27,7 @@ COUNT = 300
 # name -> (world, measured ratio to the optimum on this set when shipped, baselines beaten then,
 #          issue target, whether the shipped model meets the issue's targets)
 SHIPPED = {
-    "10x10": (WorldSpec(10, 10, 5, 5), 1.0417, ("greedy", "insertion", "bottleneck"), 1.10, True),
+    "10x10": (WorldSpec(10, 10, 5, 5), 1.0276, ("greedy", "insertion", "bottleneck"), 1.10, True),
     "12x12": (WorldSpec(12, 12, 5, 5), 1.0268, ("greedy", "insertion", "bottleneck"), 1.11, True),
     "14x14": (WorldSpec(14, 14, 5, 5), 1.0369, ("greedy", "insertion", "bottleneck"), 1.12, True),
 }
