@@ -28,7 +28,7 @@ class Args:
     dueling: bool = True
     seed: int = 0
     total_steps: int = 300_000  # per-agent experiences to collect
-    time_limit: float = 0.0  # seconds of wall time (0 = none); stops cleanly with a checkpoint
+    time_limit: float = 0.0  # the run's total wall seconds, across resumes (0 = none); stops with a checkpoint
     num_envs: int = 128  # episodes per world stepped together
     buffer_size: int = 100_000
     batch_size: int = 256
