@@ -160,8 +160,9 @@ def test_learning_rate_anneals_to_lr_end_over_the_run(tmp_path):
         assert tr.opt.param_groups[0]["lr"] == pytest.approx(want)
 
 
-def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path):
-    tr = Trainer(Args(out=str(tmp_path), **TINY))
+@pytest.mark.parametrize("gamma", [0.95, 1.0])  # 1.0: undiscounted, what the shipped models use
+def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path, gamma):
+    tr = Trainer(Args(out=str(tmp_path), gamma=gamma, **TINY))
     ls, gs = tr.obs_spec.shapes(5, 5)
     rng = np.random.default_rng(0)
     n = 64
