@@ -123,7 +123,8 @@ def main() -> int:
     ap.add_argument("--count32", type=int, default=100, help="instances at 32x32 / 20 / 40 for --quality")
     ap.add_argument("--models", default=None, help="comma-separated shipped models for --quality (default: all)")
     a = ap.parse_args()
-    unknown = set(a.models.split(",")) - set(shipped_models()) if a.models else set()
+    models = a.models.split(",") if a.models else shipped_models()
+    unknown = set(models) - set(shipped_models())
     if unknown:
         ap.error(f"--models: not shipped: {', '.join(sorted(unknown))} (shipped: {', '.join(shipped_models())})")
     torch.set_num_threads(a.threads)
@@ -132,7 +133,7 @@ def main() -> int:
     if "10x10" in shipped_models():
         out["time_to_1.10x_on_10x10"] = time_to_quality()
     if a.quality:
-        out["quality"] = quality(a.count, a.count32, a.models.split(",") if a.models else shipped_models())
+        out["quality"] = quality(a.count, a.count32, models)
     print(json.dumps(out, indent=2))
     return 0
 

@@ -132,9 +132,8 @@ class MavsdkAutopilot:
             try:
                 await asyncio.wait_for(ap._heard.wait(), connect_timeout)
             except TimeoutError:
-                await ap.close()
                 raise NotConnected(f"no heartbeat from the vehicle within {connect_timeout:g} s") from None
-        except BaseException:
+        except BaseException:  # close what exists: the plugins before the Mavsdk instance
             with contextlib.suppress(Exception):
                 if ap is not None:
                     await ap.close()
