@@ -14,7 +14,8 @@ Prints:
 * with ``--quality``: every shipped model against the baselines on held-out random
   instances (1000 per 5-agent grid, seed 2026; ``--count32`` at 32x32 with 20 agents and
   40 points, where the reference is the subset-3 bound; ``--models`` picks which) - the
-  tables of docs/policy.md.
+  tables of docs/policy.md - with the paired per-instance difference to each baseline
+  (mean and standard error).
 """
 
 from __future__ import annotations
@@ -107,9 +108,14 @@ def quality(count: int, count32: int, models: list[str]) -> dict[str, object]:
         else:
             spec, n = WorldSpec(32, 32, 20, 40), count32
         iset = InstanceSet.random(spec, n, seed=2026)
-        results = [evaluate(f"ddqn:{name}", iset)] + [evaluate(b, iset) for b in ("greedy", "insertion", "bottleneck")]
-        print(f"## ddqn:{name}\n{format_table(results)}\n", file=sys.stderr)
-        out[name] = [r.summary() for r in results]
+        ddqn, *baselines = [evaluate(f"ddqn:{name}", iset)] + [evaluate(b, iset) for b in ("greedy", "insertion", "bottleneck")]
+        paired = {}  # per-instance completion difference, DDQN minus baseline: mean and standard error
+        for b in baselines:
+            d = ddqn.completion - b.completion
+            paired[b.policy] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d)))}
+        lines = ", ".join(f"{k} {v['mean']:+.3f} +- {v['se']:.3f}" for k, v in paired.items())
+        print(f"## {ddqn.policy}\n{format_table([ddqn, *baselines])}\npaired ({ddqn.policy} - baseline): {lines}\n", file=sys.stderr)
+        out[name] = {"results": [r.summary() for r in (ddqn, *baselines)], "paired": paired}
     return out
 
 

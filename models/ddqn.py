@@ -20,6 +20,10 @@ the observation builder's multi-scale glimpses (``scales``) instead of one globa
 ``load_policy(name_or_path)`` returns a :class:`DDQNPolicy` (the shared Policy interface
 of the baselines): ``reset(batch)`` then ``act(batch)`` gives greedy actions for agent
 ``batch.turn`` in every episode of a :class:`~companion.world.core.CoverageBatch`.
+
+Symmetry averaging: ``ddqn:NAME@8`` averages the Q-values over the 8 flips and transposes
+of the state (``@4``: the flips only, ``@1``: none); a bare ``ddqn:NAME`` uses the count
+in the model's metadata (``"symmetries"``, default 1).
 """
 
 from __future__ import annotations
@@ -36,9 +40,15 @@ from torch import nn
 
 from companion.errors import UsageError
 from companion.world.core import CoverageBatch, WorldError
-from companion.world.observation import ObservationSpec, observe
+from companion.world.observation import (
+    SYMMETRIES,
+    ObservationSpec,
+    observe_symmetric,
+    symmetric_actions,
+)
 
 VARIANTS: tuple[str, ...] = ("avg", "maxpool", "none")
+SYMMETRY_COUNTS: tuple[int, ...] = (1, 2, 4, 8)  # the subgroups that SYMMETRIES starts with
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
@@ -151,16 +161,23 @@ def pick_device(name: str = "auto") -> torch.device:
 class DDQNPolicy:
     """Greedy policy of a trained Q-network, for agent ``batch.turn`` in every episode.
 
-    Works on any state the rules allow (finished episodes get an arbitrary action), so the
-    live planner may call it on a one-episode batch built from the shared map.
+    ``symmetries`` > 1 averages the Q-values over that many symmetric copies of the state
+    (:data:`~companion.world.observation.SYMMETRIES`; 8 transposes the grid, so serves a
+    non-square grid only with an ``extent``). Works on any state the rules allow (finished episodes get an
+    arbitrary action), so the live planner may call it on a one-episode batch built from
+    the shared map.
     """
 
-    def __init__(self, net: QNet, name: str = "ddqn", device: str | torch.device = "cpu") -> None:
-        self.name = name
+    def __init__(self, net: QNet, name: str = "ddqn", device: str | torch.device = "cpu", symmetries: int = 1) -> None:
+        if symmetries not in SYMMETRY_COUNTS:
+            raise UsageError(f"symmetry count must be one of {', '.join(map(str, SYMMETRY_COUNTS))}, got {symmetries}")
+        self.symmetries = symmetries
+        self.name = name if symmetries == 1 else f"{name}@{symmetries}"
         self.cfg = net.cfg
         self.obs_spec = net.cfg.obs_spec
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
+        self._actions = np.stack([symmetric_actions(s) for s in SYMMETRIES[:symmetries]])
 
     def reset(self, batch: CoverageBatch) -> None:
         """Check that the batch's grid fits the network (the policy keeps no episode state)."""
@@ -174,11 +191,13 @@ class DDQNPolicy:
             raise UsageError(f"policy {self.name} serves {served}, not {rows} x {cols}")
 
     def q_values(self, batch: CoverageBatch) -> np.ndarray:
-        """(B, 4) Q-values of the agent whose turn it is."""
-        local, glob = observe(batch, self.obs_spec)
+        """(B, 4) Q-values of the agent whose turn it is (averaged over the symmetries)."""
+        local, glob = observe_symmetric(batch, self.obs_spec, self.symmetries)
         with torch.inference_mode():
             q = self.net(torch.from_numpy(local).to(self.device), torch.from_numpy(glob).to(self.device))
-        return q.float().cpu().numpy()
+        q = q.float().cpu().numpy().reshape(self.symmetries, batch.size, 4)
+        # copy s's value of action a sits at the action that makes a's move in copy s
+        return np.take_along_axis(q, self._actions[:, None, :], axis=2).mean(0)
 
     def act(self, batch: CoverageBatch) -> np.ndarray:
         """(B,) greedy actions (0..3) for agent ``batch.turn`` in every episode."""
@@ -234,11 +253,18 @@ def load_metadata(name_or_path: str) -> dict[str, Any]:
     return json.loads(meta.read_text()) if meta.is_file() else {}
 
 
-def load_policy(name_or_path: str, device: str = "cpu") -> DDQNPolicy:
-    """A shipped model by name (``10x10``, ``ddqn_10x10``, ``ddqn:10x10``) or a .pt path, as a Policy."""
+def load_policy(name_or_path: str, device: str = "cpu", symmetries: int | None = None) -> DDQNPolicy:
+    """A shipped model by name (``10x10``, ``ddqn_10x10``, ``ddqn:10x10``) or a .pt path, as a
+    Policy. A suffix ``@N`` (or ``symmetries``) sets the symmetry averaging; by default the
+    model's metadata says (``"symmetries"``, else 1)."""
+    base, sep, count = name_or_path.rpartition("@")
+    if sep and count.isdigit():
+        name_or_path, symmetries = base, int(count)
     net = load_net(name_or_path, device)
+    if symmetries is None:
+        symmetries = int(load_metadata(name_or_path).get("symmetries", 1))
     stem = resolve(name_or_path).stem
-    return DDQNPolicy(net, name=f"ddqn:{stem.removeprefix('ddqn_')}", device=device)
+    return DDQNPolicy(net, name=f"ddqn:{stem.removeprefix('ddqn_')}", device=device, symmetries=symmetries)
 
 
 def shipped_models() -> list[str]:

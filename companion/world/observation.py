@@ -26,18 +26,24 @@ fraction). Resolution falls with distance, as in a glimpse sensor, so a near poi
 seen exactly by the local window, a farther one to within s cells, and the input size
 does not depend on the grid: ``(C * len(scales), G, G)``.
 
+Symmetries: the rules do not change when the grid is flipped or transposed (the 8
+symmetries of a square, :data:`SYMMETRIES`), so a policy may average its action values
+over the symmetric copies of a state (:func:`observe_symmetric`, :func:`symmetric_actions`):
+test-time augmentation, which a network trained on random instances allows as is.
+
 This module is the only observation code: training, evaluation and the live planner
 call :func:`observe` (or :meth:`ObservationSpec.build`).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from companion.world.core import CoverageBatch, WorldError
+from companion.world.core import DELTAS, CoverageBatch, WorldError
 
 CHANNELS: tuple[str, ...] = ("others", "unvisited", "blocked")
 TURN_CHANNEL = "pending"
@@ -144,14 +150,15 @@ class ObservationSpec:
         return local, self._downsample(full)
 
     def _glimpses(self, full: np.ndarray, cr: int, cc: int) -> np.ndarray:
-        b, c = full.shape[:2]
-        g = self.glimpse
+        # block sums as (g x h) @ map @ (w x g) with 0/1 block matrices; the part of a block
+        # past the map counts as blocked (exact: every value is a small integer count)
+        h, w = full.shape[2:]
         out = []
         for s in self.scales:
-            n = s * g
-            crop = _crop(full, cr - n // 2, cc - n // 2, n)
-            pooled = crop.reshape(b, c, g, s, g, s).sum((3, 5))
-            pooled[:, 2] /= s * s
+            rows, cols = _blocks(h, cr, s, self.glimpse), _blocks(w, cc, s, self.glimpse)
+            pooled = rows @ full @ cols.T
+            outside = s * s - rows.sum(1)[:, None] * cols.sum(1)[None, :]
+            pooled[:, 2] = (pooled[:, 2] + outside) / (s * s)
             out.append(pooled)
         return np.concatenate(out, axis=1)
 
@@ -168,6 +175,17 @@ class ObservationSpec:
             for j in range(k):
                 out += padded[:, :, i::k, j::k]
         return out / np.float32(k * k)
+
+
+@functools.lru_cache(maxsize=64)
+def _blocks(n: int, centre: int, s: int, g: int) -> np.ndarray:
+    """(g, n) float32 0/1: which of n map cells fall in each of g blocks of s cells, the
+    middle block centred on ``centre``."""
+    edges = centre - s * g // 2 + s * np.arange(g + 1)
+    cells = np.arange(n)
+    m = ((cells >= edges[:-1, None]) & (cells < edges[1:, None])).astype(np.float32)
+    m.setflags(write=False)  # shared by every call (cached)
+    return m
 
 
 def _crop(full: np.ndarray, r0: int, c0: int, size: int) -> np.ndarray:
@@ -194,3 +212,59 @@ def observe(batch: CoverageBatch, spec: ObservationSpec, observer: int | None = 
         batch.blocked,
         batch.moved_mask(),
     )
+
+
+# ------------------------------------------------------------------ symmetries
+#: The 8 symmetries of a grid as (transpose, flip rows, flip cols): flips first, then the
+#: transpose. The first four keep a rows x cols grid's shape; the last four swap it.
+SYMMETRIES: tuple[tuple[bool, bool, bool], ...] = tuple(
+    (t, fr, fc) for t in (False, True) for fr in (False, True) for fc in (False, True)
+)
+
+
+def transform_cells(cells: np.ndarray, rows: int, cols: int, sym: tuple[bool, bool, bool]) -> np.ndarray:
+    """Cells (..., 2) of a rows x cols grid, moved by the symmetry ``sym``."""
+    t, fr, fc = sym
+    r = rows - 1 - cells[..., 0] if fr else cells[..., 0]
+    c = cols - 1 - cells[..., 1] if fc else cells[..., 1]
+    return np.stack((c, r) if t else (r, c), axis=-1)
+
+
+def symmetric_actions(sym: tuple[bool, bool, bool]) -> np.ndarray:
+    """(4,): for each action, the action that makes the same move in the transformed grid
+    (read off a 3 x 3 grid, whose centre every symmetry keeps)."""
+    moved = transform_cells(1 + DELTAS, 3, 3, sym) - 1
+    return (moved[:, None, :] == DELTAS[None, :, :]).all(-1).argmax(1)
+
+
+def observe_symmetric(
+    batch: CoverageBatch, spec: ObservationSpec, count: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
+    """Observations of the agent whose turn it is in the first ``count`` symmetric copies
+    of every episode, stacked symmetry-major: local (count * B, ...), global likewise.
+
+    ``count`` > 4 transposes the grid: a rows != cols grid then needs an ``extent``.
+    """
+    if not 1 <= count <= len(SYMMETRIES):
+        raise WorldError(f"symmetry count must be 1..{len(SYMMETRIES)}, got {count}")
+    rows, cols = batch.spec.rows, batch.spec.cols
+    if count > 4 and rows != cols and spec.extent is None:
+        raise WorldError(f"{count} symmetries transpose the {rows} x {cols} grid: that needs an observation extent")
+    locals_, globs = [], []
+    for sym in SYMMETRIES[:count]:
+        blocked = batch.blocked
+        if blocked is not None:
+            blocked = blocked[::-1 if sym[1] else 1, ::-1 if sym[2] else 1]
+            blocked = blocked.T if sym[0] else blocked
+        local, glob = spec.build(
+            *((cols, rows) if sym[0] else (rows, cols)),
+            transform_cells(batch.agents, rows, cols, sym),
+            transform_cells(batch.points, rows, cols, sym),
+            batch.visited,
+            batch.turn,
+            blocked,
+            batch.moved_mask(),
+        )
+        locals_.append(local)
+        globs.append(glob)
+    return np.concatenate(locals_), np.concatenate(globs)

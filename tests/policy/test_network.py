@@ -100,3 +100,24 @@ def test_missing_or_corrupt_model_is_a_usage_error(tmp_path):
     bad.write_bytes(b"not a model")
     with pytest.raises(UsageError, match="not a DDQN model"):
         load_policy(str(bad))
+
+
+def test_symmetry_averaged_policy_is_invariant_under_the_grid_symmetries(tmp_path):
+    from companion.world.observation import SYMMETRIES, symmetric_actions, transform_cells
+
+    net = QNet(NetConfig(8, 8, variant="none", local_size=3))
+    rng = np.random.default_rng(4)
+    b = CoverageBatch.random(WorldSpec(8, 8, 3, 4), 6, rng)
+    p8 = DDQNPolicy(net, symmetries=8)
+    q = p8.q_values(b)
+    for sym in SYMMETRIES[1:]:
+        mirrored = CoverageBatch(b.spec, transform_cells(b.agents, 8, 8, sym), transform_cells(b.points, 8, 8, sym))
+        # the averaged value of action a here is the value of a's image in the mirrored grid
+        assert np.allclose(p8.q_values(mirrored)[:, symmetric_actions(sym)], q, atol=1e-5)
+    assert not np.allclose(DDQNPolicy(net).q_values(b), q)  # averaging changes the values
+    # names and defaults: @N on the name, else the model's metadata, else 1
+    path = save_model(net, tmp_path / "m.pt", {"symmetries": 4})
+    assert load_policy(str(path)).name == "ddqn:m@4" and load_policy(f"{path}@1").name == "ddqn:m"
+    assert make_policy(f"ddqn:{path}@8").symmetries == 8
+    with pytest.raises(UsageError, match="1, 2, 4, 8"):
+        load_policy(f"{path}@3")

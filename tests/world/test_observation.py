@@ -135,3 +135,35 @@ def test_batched_observations_match_single_ones():
         single = CoverageBatch(spec, b.agents[i : i + 1], b.points[i : i + 1])
         l1, g1 = observe(single, obs, observer=1)
         assert (l1[0] == local[i]).all() and (g1[0] == glob[i]).all()
+
+
+def test_symmetric_copies_are_the_flipped_and_transposed_observations():
+    from companion.world.observation import (
+        SYMMETRIES,
+        observe_symmetric,
+        symmetric_actions,
+        transform_cells,
+    )
+
+    blocked = np.zeros((4, 5), bool)
+    blocked[3, 0] = True
+    b = batch(4, 5, [(0, 1), (2, 4)], [(1, 3), (3, 4)], blocked)
+    spec = ObservationSpec(local_size=3, extent=5)
+    local, glob = observe_symmetric(b, spec)
+    assert local.shape == (8, 3, 3, 3) and glob.shape == (8, 3, 9, 9)
+    identity = observe(b, spec)
+    assert (local[0] == identity[0][0]).all() and (glob[0] == identity[1][0]).all()
+    # copy 7 transposes and flips both axes: the map turns by 180 degrees and transposes
+    t, fr, fc = SYMMETRIES[7]
+    assert t and fr and fc
+    assert (glob[7] == glob[0][:, ::-1, ::-1].transpose(0, 2, 1)).all()
+    assert (glob[1] == glob[0][:, :, ::-1]).all() and (glob[2] == glob[0][:, ::-1, :]).all()
+    # the transformed grid's moves: a flip of the rows swaps up/down, a transpose up/left
+    assert symmetric_actions(SYMMETRIES[2]).tolist() == [1, 0, 2, 3]
+    assert symmetric_actions(SYMMETRIES[4]).tolist() == [2, 3, 0, 1]
+    assert transform_cells(np.array([0, 1]), 4, 5, SYMMETRIES[7]).tolist() == [3, 3]
+    with pytest.raises(WorldError, match="1..8"):
+        observe_symmetric(b, spec, 9)
+    with pytest.raises(WorldError, match="needs an observation extent"):  # 4 x 5 and 5 x 4 maps differ
+        observe_symmetric(b, ObservationSpec(), 8)
+    assert observe_symmetric(b, ObservationSpec(), 4)[1].shape == (4, 3, 7, 9)
