@@ -33,14 +33,18 @@ SHIPPED = {
 }
 
 
-# The any-grid model (glimpse observation): world -> (instances, its mean completion measured on
-# this set when shipped); the issue's target at 32x32 / 20 / 40 is to finish faster on average
-# than greedy, where the exact optimum is out of reach.
+# The any-grid model (glimpse observation, Q-values averaged over the 8 grid symmetries as its
+# metadata says): world -> (instances, its mean completion measured on this set when shipped);
+# the issue's target at 32x32 / 20 / 40 is to finish faster on average than greedy, where the
+# exact optimum is out of reach. The slack is relative: near-tied Q-values break differently
+# under other CPUs' float kernels, and a changed decision moves an episode by a step or more
+# (the same network without averaging measured 17.73 on one box and 17.81 on another here).
 ANY = "any32"
 ANY_WORLDS = {
-    "32x32:20:40": (WorldSpec(32, 32, 20, 40, max_steps=160), 100, 17.73),
-    "10x10:5:5": (WorldSpec(10, 10, 5, 5), 300, 6.02),
+    "32x32:20:40": (WorldSpec(32, 32, 20, 40, max_steps=160), 100, 17.53),
+    "10x10:5:5": (WorldSpec(10, 10, 5, 5), 300, 5.99),
 }
+ANY_SLACK = 0.015  # relative
 
 
 @pytest.fixture(scope="module")
@@ -100,5 +104,6 @@ def test_any_grid_model_keeps_its_measured_quality_and_beats_greedy(world, any_s
     mean = ANY_WORLDS[world][2]
     ddqn = evaluate(load_policy(ANY), any_sets[world]).summary()
     assert ddqn["finished_fraction"] == 1.0
-    assert ddqn["mean"] <= mean + 0.05, ddqn
+    assert load_policy(ANY).symmetries == load_metadata(ANY)["symmetries"] == 8
+    assert ddqn["mean"] <= mean * (1 + ANY_SLACK), ddqn
     assert ddqn["mean"] < evaluate("greedy", any_sets[world]).summary()["mean"]
