@@ -35,16 +35,18 @@ def _read(run: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
-def _train(args: Args, fresh: bool, progress: bool) -> list[dict[str, Any]]:
+def _train(args: Args, fresh: bool, progress: bool, plot_only: bool = False) -> list[dict[str, Any]]:
+    """The run's evaluation log: reused when it is finished (or ``plot_only``), else trained
+    or resumed first."""
     from models.train_ddqn import train
 
     run = Path(args.out)
     old = _read(run)
-    if old and not fresh and (old[-1]["steps"] >= args.total_steps or args.total_steps == 0):
+    if old and not fresh and (old[-1]["steps"] >= args.total_steps or plot_only):
         log.info("reusing run", extra={"run": str(run)})
         return old
-    if args.total_steps == 0:
-        raise UsageError(f"--plot-only: no finished run at {run}")
+    if plot_only:
+        raise UsageError(f"--plot-only: no run at {run}")
     train(replace(args, resume=(run / "checkpoint.pt").is_file() and not fresh and bool(old)), progress=progress)
     return _read(run)
 
@@ -59,7 +61,7 @@ def base_args(budget: int, time_limit: float, seed: int, eval_instances: int, ev
 
 
 def figure3(runs: Path, out: Path, base: Args, fresh: bool = False, progress: bool = True,
-            grids: tuple[int, ...] = GRIDS) -> dict[str, Any]:
+            grids: tuple[int, ...] = GRIDS, plot_only: bool = False) -> dict[str, Any]:
     """Train one policy per grid and plot completion vs training episodes."""
     curves = {}
     for n in grids:
@@ -67,7 +69,7 @@ def figure3(runs: Path, out: Path, base: Args, fresh: bool = False, progress: bo
         curves[f"{n}x{n}"] = [
             {k: e[k] for k in ("episodes", "steps", "grad_steps", "wall_s", "mean", "mean_maxmin", "mean_optimum",
                                "ratio_optimum", "ratio_maxmin")}
-            for e in _train(args, fresh, progress)
+            for e in _train(args, fresh, progress, plot_only)
         ]
     doc = {"figure": 3, "world": "5 agents, 5 points", "eval_instances": base.eval_instances,
            "budget_experiences": base.total_steps, "time_limit_s": base.time_limit, "curves": curves}
@@ -83,14 +85,14 @@ def steps_to_quality(evals: list[dict[str, Any]], key: str, threshold: float) ->
 
 def figure4(
     runs: Path, out: Path, base: Args, key: str = "ratio_maxmin", threshold: float = 1.5,
-    fresh: bool = False, progress: bool = True, grids: tuple[int, ...] = GRIDS,
+    fresh: bool = False, progress: bool = True, grids: tuple[int, ...] = GRIDS, plot_only: bool = False,
 ) -> dict[str, Any]:
     """Train every (grid, variant) pair and plot the steps each needed to reach the quality."""
     table: dict[str, dict[str, Any]] = {}
     for n in grids:
         for v in VARIANTS:
             args = replace(base, world=[f"{n}x{n}:5:5"], variant=v, out=str(runs / "fig4" / f"{n}x{n}_{v}"))
-            evals = _train(args, fresh, progress)
+            evals = _train(args, fresh, progress, plot_only)
             table.setdefault(f"{n}x{n}", {})[v] = {
                 "steps_to_quality": steps_to_quality(evals, key, threshold),
                 "experiences_run": evals[-1]["steps"] if evals else 0,

@@ -1,19 +1,20 @@
 """`swarm-companion reproduce`: regenerate the paper's Fig. 3 and Fig. 4 (docs/figures/).
 
     swarm-companion reproduce --figure 3 --budget 150000 --time-limit 600
-    swarm-companion reproduce --figure 4 --budget 80000 --threshold 2.0 --eval-every 5000 --eval-max-steps 60
-    swarm-companion reproduce --figure all --plot-only      # re-plot finished runs
+    swarm-companion reproduce --figure 4 --budget 200000 --time-limit 900 --eval-every 10000 \
+        --eval-instances 100 --eval-max-steps 60      # threshold: 1.5x the max-min bound
+    swarm-companion reproduce --figure 4 --plot-only --budget 200000 ...   # re-plot existing runs
 
 Runs the trainings one after another (progress on stderr, Ctrl-C stops the current one
 with a checkpoint; running the command again resumes it), then writes the PNGs and a
-JSON file with every plotted number.
+JSON file with every plotted number. The JSON records the settings given on the command
+line, so a --plot-only call should repeat the flags the runs were trained with.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
 from pathlib import Path
 
 from companion.errors import UsageError
@@ -50,15 +51,13 @@ def run(args: argparse.Namespace) -> int:
     base = reproduce.base_args(args.budget, args.time_limit, args.seed, args.eval_instances, args.eval_every,
                                args.eval_max_steps)
     grids = tuple(args.grids)
-    if args.plot_only:
-        base = replace(base, total_steps=0)
-        if not runs.is_dir():
-            raise UsageError(f"--plot-only: no runs under {runs}")
+    if args.plot_only and not runs.is_dir():
+        raise UsageError(f"--plot-only: no runs under {runs}")
     figs = {}
     if args.figure in ("3", "all"):
-        figs["fig3"] = reproduce.figure3(runs, out, base, args.fresh, not args.quiet, grids)
+        figs["fig3"] = reproduce.figure3(runs, out, base, args.fresh, not args.quiet, grids, args.plot_only)
     if args.figure in ("4", "all"):
         figs["fig4"] = reproduce.figure4(runs, out, base, threshold=args.threshold, fresh=args.fresh,
-                                         progress=not args.quiet, grids=grids)
+                                         progress=not args.quiet, grids=grids, plot_only=args.plot_only)
     print(json.dumps({k: str(out / f"{k}.json") for k in figs}, indent=2))
     return 0

@@ -38,6 +38,7 @@ def test_plot_only_regenerates_both_figures_from_logs(tmp_path, capsys):
     assert fig3["curves"]["12x12"][-1]["mean"] == 7.0
     assert fig4["table"]["10x10"]["maxpool"]["steps_to_quality"] == 2000
     assert fig4["table"]["14x14"]["none"]["steps_to_quality"] is None
+    assert fig4["budget_experiences"] == fig3["budget_experiences"] == 150_000  # the settings given, not 0
     assert (out / "fig3_completion_vs_episodes.png").stat().st_size > 1000
     assert (out / "fig4_steps_per_variant.png").stat().st_size > 1000
 
