@@ -8,7 +8,8 @@ Prints:
   gradient steps/s and experiences (env moves x episodes) per second, measured over
   ``--moves`` batched moves after warm-up;
 * inference latency of one decision (observation + forward pass, batch of one) for each
-  shipped model: median and p90 over ``--decisions`` calls;
+  shipped model as shipped (and without symmetry averaging where it ships with it):
+  median and p90 over ``--decisions`` calls;
 * wall time to reach 1.10x the exact optimum on 10x10: read from the shipped 10x10
   model's training metadata / log (first held-out evaluation at or below 1.10);
 * with ``--quality``: every shipped model against the baselines on held-out random
@@ -135,7 +136,9 @@ def main() -> int:
         ap.error(f"--models: not shipped: {', '.join(sorted(unknown))} (shipped: {', '.join(shipped_models())})")
     torch.set_num_threads(a.threads)
     out = {"load_average": os.getloadavg(), "threads": a.threads, "training": throughput(a.moves, a.threads)}
-    out["inference"] = {m: latency(m, a.decisions) for m in shipped_models()}
+    timed = shipped_models()
+    timed += [f"{m}@1" for m in timed if load_policy(m).symmetries > 1]  # also without symmetry averaging
+    out["inference"] = {m: latency(m, a.decisions) for m in timed}
     if "10x10" in shipped_models():
         out["time_to_1.10x_on_10x10"] = time_to_quality()
     if a.quality:

@@ -109,7 +109,8 @@ class ObservationSpec:
         """Observations of one agent per episode.
 
         agents (B, A, 2), points (B, P, 2), visited (B, P), observer: agent index (int or
-        (B,)), blocked (rows, cols) or None, moved (A,) or (B, A) bool (turn channel).
+        (B,)), blocked (rows, cols), (B, rows, cols) or None, moved (A,) or (B, A) bool
+        (turn channel).
         Returns local (B, C, L, L) and global (B, C, Hg, Wg), float32.
         """
         agents = np.asarray(agents, dtype=np.int64)
@@ -250,21 +251,26 @@ def observe_symmetric(
     rows, cols = batch.spec.rows, batch.spec.cols
     if count > 4 and rows != cols and spec.extent is None:
         raise WorldError(f"{count} symmetries transpose the {rows} x {cols} grid: that needs an observation extent")
-    locals_, globs = [], []
-    for sym in SYMMETRIES[:count]:
-        blocked = batch.blocked
-        if blocked is not None:
-            blocked = blocked[::-1 if sym[1] else 1, ::-1 if sym[2] else 1]
-            blocked = blocked.T if sym[0] else blocked
-        local, glob = spec.build(
-            *((cols, rows) if sym[0] else (rows, cols)),
-            transform_cells(batch.agents, rows, cols, sym),
-            transform_cells(batch.points, rows, cols, sym),
-            batch.visited,
+    parts = []
+    for transposed in (False, True):  # one build per grid shape, its copies as one batch
+        syms = [sym for sym in SYMMETRIES[:count] if sym[0] == transposed]
+        if not syms:
+            continue
+        shape = (cols, rows) if transposed else (rows, cols)
+        blocked = None
+        if batch.blocked is not None:  # per copy: (copies * B, *shape)
+            blocked = np.zeros((len(syms), batch.size, *shape), bool)
+            for i, sym in enumerate(syms):
+                cells = transform_cells(np.argwhere(batch.blocked), rows, cols, sym)
+                blocked[i, :, cells[:, 0], cells[:, 1]] = True
+            blocked = blocked.reshape(-1, *shape)
+        parts.append(spec.build(
+            *shape,
+            np.concatenate([transform_cells(batch.agents, rows, cols, sym) for sym in syms]),
+            np.concatenate([transform_cells(batch.points, rows, cols, sym) for sym in syms]),
+            np.tile(batch.visited, (len(syms), 1)),
             batch.turn,
             blocked,
             batch.moved_mask(),
-        )
-        locals_.append(local)
-        globs.append(glob)
-    return np.concatenate(locals_), np.concatenate(globs)
+        ))
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
