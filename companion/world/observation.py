@@ -248,6 +248,8 @@ def observe_symmetric(
     """
     if not 1 <= count <= len(SYMMETRIES):
         raise WorldError(f"symmetry count must be 1..{len(SYMMETRIES)}, got {count}")
+    if count == 1:
+        return observe(batch, spec)  # the identity: no copies to make
     rows, cols = batch.spec.rows, batch.spec.cols
     if count > 4 and rows != cols and spec.extent is None:
         raise WorldError(f"{count} symmetries transpose the {rows} x {cols} grid: that needs an observation extent")
