@@ -163,9 +163,9 @@ class DDQNPolicy:
 
     ``symmetries`` > 1 averages the Q-values over that many symmetric copies of the state
     (:data:`~companion.world.observation.SYMMETRIES`; 8 transposes the grid, so serves a
-    non-square grid only with an ``extent``). Works on any state the rules allow (finished episodes get an
-    arbitrary action), so the live planner may call it on a one-episode batch built from
-    the shared map.
+    non-square grid only with an ``extent``). Works on any state the rules allow
+    (finished episodes get an arbitrary action), so the live planner may call it on a
+    one-episode batch built from the shared map.
     """
 
     def __init__(self, net: QNet, name: str = "ddqn", device: str | torch.device = "cpu", symmetries: int = 1) -> None:
