@@ -137,7 +137,7 @@ def main() -> int:
     torch.set_num_threads(a.threads)
     out = {"load_average": os.getloadavg(), "threads": a.threads, "training": throughput(a.moves, a.threads)}
     timed = shipped_models()
-    timed += [f"{m}@1" for m in timed if load_policy(m).symmetries > 1]  # also without symmetry averaging
+    timed += [f"{m}@1" for m in timed if load_metadata(m).get("symmetries", 1) > 1]  # also without averaging
     out["inference"] = {m: latency(m, a.decisions) for m in timed}
     if "10x10" in shipped_models():
         out["time_to_1.10x_on_10x10"] = time_to_quality()

@@ -262,8 +262,9 @@ def observe_symmetric(
         blocked = None
         if batch.blocked is not None:  # per copy: (copies * B, *shape)
             blocked = np.zeros((len(syms), batch.size, *shape), bool)
+            no_go = np.argwhere(batch.blocked)
             for i, sym in enumerate(syms):
-                cells = transform_cells(np.argwhere(batch.blocked), rows, cols, sym)
+                cells = transform_cells(no_go, rows, cols, sym)
                 blocked[i, :, cells[:, 0], cells[:, 1]] = True
             blocked = blocked.reshape(-1, *shape)
         parts.append(spec.build(
