@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from companion.world.core import CoverageBatch, WorldSpec  # noqa: E402
+from world.core import CoverageBatch, WorldSpec  # noqa: E402
 from models.ddqn import load_metadata, load_policy, shipped_models  # noqa: E402
 from models.train_args import Args  # noqa: E402
 from models.train_ddqn import Trainer  # noqa: E402
@@ -98,8 +98,8 @@ def time_to_quality(name: str = "10x10", threshold: float = 1.10) -> dict[str, o
 
 
 def quality(count: int, count32: int, models: list[str]) -> dict[str, object]:
-    from companion.world.evaluate import evaluate, format_table
-    from companion.world.instances import InstanceSet
+    from world.evaluate import evaluate, format_table
+    from world.instances import InstanceSet
 
     out: dict[str, object] = {}
     for name in models:

@@ -62,7 +62,7 @@ def pct(values: list[float], q: float) -> float:
 
 
 def start_mock(count: int) -> tuple[subprocess.Popen, list[tuple[int, tuple[str, int]]]]:
-    cmd = [sys.executable, "-m", "companion.cli", "--log-level", "WARNING", "harness", "autopilots",
+    cmd = [sys.executable, "-m", "swarm_companion.cli", "--log-level", "WARNING", "harness", "autopilots",
            "--count", str(count), "--param", "DISARM_DELAY=0"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     endpoints = []

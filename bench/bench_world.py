@@ -20,13 +20,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from companion.world.core import CoverageBatch, WorldSpec  # noqa: E402
-from companion.world.envs import CoverageEnv  # noqa: E402
-from companion.world.evaluate import evaluate, format_table  # noqa: E402
-from companion.world.instances import InstanceSet  # noqa: E402
-from companion.world.observation import ObservationSpec, observe  # noqa: E402
-from companion.world.optimum import optimal_plan, optimal_times  # noqa: E402
-from companion.world.policies import BASELINES, InsertionPolicy, make_policy  # noqa: E402
+from world.core import CoverageBatch, WorldSpec  # noqa: E402
+from world.envs import CoverageEnv  # noqa: E402
+from world.evaluate import evaluate, format_table  # noqa: E402
+from world.instances import InstanceSet  # noqa: E402
+from world.observation import ObservationSpec, observe  # noqa: E402
+from world.optimum import optimal_plan, optimal_times  # noqa: E402
+from world.policies import BASELINES, InsertionPolicy, make_policy  # noqa: E402
 
 
 def env_throughput(batch: int, seconds: float, rows: int = 10, agents: int = 5, points: int = 5) -> dict:

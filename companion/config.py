@@ -16,7 +16,7 @@ from typing import Any
 
 from companion.autopilot import LinkConfig
 from companion.bus.config import BusConfig
-from companion.errors import UsageError
+from companion.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -79,30 +79,30 @@ def _coerce(where: str, value: Any, typ: Any) -> Any:
     origin = typing.get_origin(typ)
     if origin is dict:
         if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
-            raise UsageError(f"{where}: must be a table of strings")
+            raise ConfigError(f"{where}: must be a table of strings")
         return dict(value)
     if typ is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if typ in (int, float) and isinstance(value, bool) or not isinstance(value, typ):
-        raise UsageError(f"{where}: must be {typ.__name__}, got {type(value).__name__} {value!r}")
+        raise ConfigError(f"{where}: must be {typ.__name__}, got {type(value).__name__} {value!r}")
     return value
 
 
 def _section(name: str, cls: type, table: Any, label: str) -> Any:
     if not isinstance(table, dict):
-        raise UsageError(f"{label}: [{name}] must be a table")
+        raise ConfigError(f"{label}: [{name}] must be a table")
     hints = typing.get_type_hints(cls)
     known = {f.name for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in table.items():
         where = f"{label}: {name}.{key}"
         if key not in known:
-            raise UsageError(f"{where}: unknown option (known: {', '.join(sorted(known))})")
+            raise ConfigError(f"{where}: unknown option (known: {', '.join(sorted(known))})")
         value = _coerce(where, value, hints[key])
         if (name, key) in CHOICES and value not in CHOICES[(name, key)]:
-            raise UsageError(f"{where}: must be one of {', '.join(CHOICES[(name, key)])}, got {value!r}")
+            raise ConfigError(f"{where}: must be one of {', '.join(CHOICES[(name, key)])}, got {value!r}")
         if key in POSITIVE and value <= 0:
-            raise UsageError(f"{where}: must be > 0, got {value!r}")
+            raise ConfigError(f"{where}: must be > 0, got {value!r}")
         kwargs[key] = value
     return cls(**kwargs)
 
@@ -111,25 +111,25 @@ def parse_config(text: str, label: str = "config", base_dir: str = ".") -> Servi
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"{label}: not valid TOML: {exc}") from None
+        raise ConfigError(f"{label}: not valid TOML: {exc}") from None
     sections = {f.name: f.type for f in dataclasses.fields(ServiceConfig) if f.name != "base_dir"}
     hints = typing.get_type_hints(ServiceConfig)
     kwargs: dict[str, Any] = {}
     for name, table in doc.items():
         if name not in sections:
-            raise UsageError(f"{label}: unknown section [{name}] (known: {', '.join(sections)})")
+            raise ConfigError(f"{label}: unknown section [{name}] (known: {', '.join(sections)})")
         if name in ("bus", "autopilot"):  # validated by their own packages: one set of rules
             if not isinstance(table, dict):
-                raise UsageError(f"{label}: [{name}] must be a table")
+                raise ConfigError(f"{label}: [{name}] must be a table")
             try:
                 kwargs[name] = BusConfig.from_dict(table) if name == "bus" else LinkConfig.from_mapping(table)
-            except UsageError as exc:
-                raise UsageError(f"{label}: {exc}") from None
+            except ConfigError as exc:
+                raise ConfigError(f"{label}: {exc}") from None
             continue
         kwargs[name] = _section(name, hints[name], table, label)
     cfg = ServiceConfig(**kwargs, base_dir=base_dir)
     if not 0 <= cfg.safety.low_battery_pct < 100:
-        raise UsageError(f"{label}: safety.low_battery_pct: must be in [0, 100)")
+        raise ConfigError(f"{label}: safety.low_battery_pct: must be in [0, 100)")
     return cfg
 
 
@@ -138,5 +138,5 @@ def load_config(path: str | Path) -> ServiceConfig:
     try:
         text = p.read_text()
     except OSError as exc:
-        raise UsageError(f"{p}: cannot read config: {exc.strerror}") from None
+        raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
     return parse_config(text, label=p.name, base_dir=str(p.parent))

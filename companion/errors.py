@@ -1,8 +1,13 @@
-"""Errors the CLI turns into a one-line message and an exit status instead of a traceback."""
+"""Errors raised by the drone service (autopilot link, bus, perception runtime, planner)."""
+
+from __future__ import annotations
 
 
-class UsageError(Exception):
-    """Bad input from the user (arguments, config, mission or instance files): exit status 2."""
+class ConfigError(ValueError):
+    """Bad input to the service: its configuration, a mission it was given, a key file.
+
+    One clear line naming the file and field; the CLI reports it as exit status 2.
+    """
 
     exit_code = 2
 

@@ -2,9 +2,9 @@
 -> waypoint.
 
 This is the live end of the same code that training and evaluation use: the state the
-drone knows is put into a one-episode :class:`~companion.world.core.CoverageBatch` (the
+drone knows is put into a one-episode :class:`~world.core.CoverageBatch` (the
 drone itself as agent 0, whose turn it is), and the policy (a shipped DDQN or a baseline,
-see :func:`companion.world.policies.make_policy`) picks one of the four grid moves.
+see :func:`world.policies.make_policy`) picks one of the four grid moves.
 
 Safety lives in :func:`waypoint_for`: whatever the policy says, no target outside the
 mission area ever leaves this module.
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.world.core import ACTIONS, DELTAS, CoverageBatch, WorldSpec
+from world.core import ACTIONS, DELTAS, CoverageBatch, WorldSpec
 
 Cell = tuple[int, int]
 
@@ -68,7 +68,7 @@ def waypoint_for(grid, cell: Cell, alt_rel: float) -> Waypoint:
 class Planner:
     """Chooses a drone's next cell from what it knows.
 
-    ``policy`` follows the Policy protocol of companion.world.policies. ``survey`` is the
+    ``policy`` follows the Policy protocol of world.policies. ``survey`` is the
     drone's own survey route (cells, in order) flown while no unvisited point is known.
     """
 

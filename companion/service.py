@@ -36,7 +36,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from companion.config import ServiceConfig
-from companion.errors import MissionError, UsageError
+from companion.errors import MissionError, ConfigError
 from companion.mission import MissionStateMachine, State, TransitionError
 from companion.planner import Planner, UnsafeTarget, canonical_agents, survey_route, waypoint_for
 
@@ -114,18 +114,18 @@ class Companion:
     # ------------------------------------------------------------------ set-up
     def _use_mission(self, mission) -> None:
         from companion.bus import SharedMap
-        from companion.world.policies import make_policy
+        from world.policies import make_policy
 
         ids = list(mission.drone_ids)
         if self.me not in ids:
-            raise UsageError(f"drone {self.me!r} is not in the mission's drones ({', '.join(ids)})")
+            raise ConfigError(f"drone {self.me!r} is not in the mission's drones ({', '.join(ids)})")
         self.mission = mission
         self.grid = mission.grid()
         nogo = self.grid.nogo
         try:
             policy = make_policy(self.cfg.planner.policy)
         except ValueError as exc:
-            raise UsageError(f"planner.policy: {exc}") from None
+            raise ConfigError(f"planner.policy: {exc}") from None
         swath = self._swath_cells()
         self.routes = {d: survey_route(self.grid.rows, self.grid.cols, nogo, i, len(ids), swath)
                        for i, d in enumerate(ids)}
@@ -171,7 +171,7 @@ class Companion:
             try:
                 self.mission = load_mission(self.cfg.path(self.cfg.drone.mission))
             except ValueError as exc:
-                raise UsageError(str(exc)) from None
+                raise ConfigError(str(exc)) from None
         if self.mission is not None:
             self._use_mission(self.mission)
         a = self.cfg.autopilot
@@ -180,7 +180,7 @@ class Companion:
                 self.ap = await a.connect()
                 break
             except ValueError as exc:
-                raise UsageError(f"autopilot: {exc}") from None
+                raise ConfigError(f"autopilot: {exc}") from None
             except Exception as exc:  # noqa: BLE001 - keep trying: the autopilot may boot later
                 log.warning("autopilot not reachable, retrying", extra={"url": a.url, "error": str(exc)})
                 with contextlib.suppress(asyncio.TimeoutError):
@@ -294,7 +294,7 @@ class Companion:
                     await self._start(cmd.mission)
                 elif cmd.action == "abort":
                     await self._abort(cmd.abort_action or self.cfg.safety.abort_action, "operator abort")
-            except (UsageError, ValueError) as exc:
+            except (ConfigError, ValueError) as exc:
                 log.error("operator command refused", extra={"drone": self.me, "action": cmd.action,
                                                                "error": str(exc)})
 
@@ -305,11 +305,11 @@ class Companion:
             mission = loads_mission(mission_text, base_dir=self.cfg.base_dir, source="operator mission")
             if self.mission is None or mission.to_toml() != self.mission.to_toml():
                 if self.sm.airborne:
-                    raise UsageError("a new mission cannot replace the one in flight")
+                    raise ConfigError("a new mission cannot replace the one in flight")
                 self._use_mission(mission)
                 self.bus.smap = self.smap  # the bus resizes its digests and asks peers to resync
         if self.mission is None:
-            raise UsageError("no mission: give one in the config or with `mission start`")
+            raise ConfigError("no mission: give one in the config or with `mission start`")
         if not self.sm.can("start"):
             log.info("start ignored", extra={"drone": self.me, "state": str(self.sm.state)})
             return

@@ -11,7 +11,7 @@ the paper's three variants, chosen by name:
                global conv layer;
 * ``none``     full-resolution input, no downsampling.
 
-The observation comes only from :mod:`companion.world.observation`; ``NetConfig``
+The observation comes only from :mod:`world.observation`; ``NetConfig``
 says which ``ObservationSpec`` a network reads. A network built with ``extent=E``
 sees every grid up to E x E (the centred map is always 2E - 1 wide) and any number of
 agents and points, since the maps hold counts. With ``glimpse=G`` the global branch reads
@@ -19,7 +19,7 @@ the observation builder's multi-scale glimpses (``scales``) instead of one globa
 
 ``load_policy(name_or_path)`` returns a :class:`DDQNPolicy` (the shared Policy interface
 of the baselines): ``reset(batch)`` then ``act(batch)`` gives greedy actions for agent
-``batch.turn`` in every episode of a :class:`~companion.world.core.CoverageBatch`.
+``batch.turn`` in every episode of a :class:`~world.core.CoverageBatch`.
 
 Symmetry averaging: ``ddqn:NAME@8`` averages the Q-values over the 8 flips and transposes
 of the state (``@4``: the flips only, ``@1``: none); a bare ``ddqn:NAME`` uses the count
@@ -38,9 +38,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from companion.errors import UsageError
-from companion.world.core import CoverageBatch, WorldError
-from companion.world.observation import (
+from models.errors import ModelError
+from world.core import CoverageBatch, WorldError
+from world.observation import (
     SYMMETRIES,
     ObservationSpec,
     observe_symmetric,
@@ -77,15 +77,15 @@ class NetConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "scales", tuple(self.scales))
         if self.glimpse and self.variant != "none":
-            raise UsageError("glimpse maps are pooled already: use them with variant 'none'")
+            raise ModelError("glimpse maps are pooled already: use them with variant 'none'")
         if self.variant not in VARIANTS:
-            raise UsageError(f"unknown network variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+            raise ModelError(f"unknown network variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.k < 1:
-            raise UsageError(f"downsample factor k must be >= 1, got {self.k}")
+            raise ModelError(f"downsample factor k must be >= 1, got {self.k}")
         try:
             _ = self.obs_spec  # validates the observation settings
         except WorldError as exc:
-            raise UsageError(str(exc)) from None
+            raise ModelError(str(exc)) from None
 
     @property
     def obs_spec(self) -> ObservationSpec:
@@ -155,14 +155,14 @@ def pick_device(name: str = "auto") -> torch.device:
     try:
         return torch.device(name)
     except RuntimeError as exc:
-        raise UsageError(f"unknown device {name!r}") from exc
+        raise ModelError(f"unknown device {name!r}") from exc
 
 
 class DDQNPolicy:
     """Greedy policy of a trained Q-network, for agent ``batch.turn`` in every episode.
 
     ``symmetries`` > 1 averages the Q-values over that many symmetric copies of the state
-    (:data:`~companion.world.observation.SYMMETRIES`; 8 transposes the grid, so serves a
+    (:data:`~world.observation.SYMMETRIES`; 8 transposes the grid, so serves a
     non-square grid only with an ``extent``). Works on any state the rules allow
     (finished episodes get an arbitrary action), so the live planner may call it on a
     one-episode batch built from the shared map.
@@ -170,7 +170,7 @@ class DDQNPolicy:
 
     def __init__(self, net: QNet, name: str = "ddqn", device: str | torch.device = "cpu", symmetries: int = 1) -> None:
         if symmetries not in SYMMETRY_COUNTS:
-            raise UsageError(f"symmetry count must be one of {', '.join(map(str, SYMMETRY_COUNTS))}, got {symmetries}")
+            raise ModelError(f"symmetry count must be one of {', '.join(map(str, SYMMETRY_COUNTS))}, got {symmetries}")
         self.symmetries = symmetries
         self.name = name if symmetries == 1 else f"{name}@{symmetries}"
         self.cfg = net.cfg
@@ -188,7 +188,7 @@ class DDQNPolicy:
                 if self.cfg.extent is not None
                 else f"{self.cfg.rows} x {self.cfg.cols} grids only"
             )
-            raise UsageError(f"policy {self.name} serves {served}, not {rows} x {cols}")
+            raise ModelError(f"policy {self.name} serves {served}, not {rows} x {cols}")
 
     def q_values(self, batch: CoverageBatch) -> np.ndarray:
         """(B, 4) Q-values of the agent whose turn it is (averaged over the symmetries)."""
@@ -232,7 +232,7 @@ def resolve(name_or_path: str) -> Path:
         if cand.is_file():
             return cand
     shipped = ", ".join(sorted(q.stem.removeprefix("ddqn_") for q in WEIGHTS_DIR.glob("ddqn_*.pt")))
-    raise UsageError(f"no DDQN model {name_or_path!r} (shipped: {shipped or 'none'})")
+    raise ModelError(f"no DDQN model {name_or_path!r} (shipped: {shipped or 'none'})")
 
 
 def load_net(name_or_path: str, device: str | torch.device = "cpu") -> QNet:
@@ -243,7 +243,7 @@ def load_net(name_or_path: str, device: str | torch.device = "cpu") -> QNet:
         net = QNet(NetConfig.from_dict(blob["config"]))
         net.load_state_dict(blob["state_dict"])
     except (pickle.UnpicklingError, RuntimeError, KeyError, TypeError, ValueError, OSError, EOFError) as exc:
-        raise UsageError(f"{path} is not a DDQN model file: {exc}") from exc
+        raise ModelError(f"{path} is not a DDQN model file: {exc}") from exc
     return net.to(device).eval()
 
 

@@ -21,7 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from companion.errors import UsageError
+from models.errors import ModelError
 from models.train_args import Args
 
 log = logging.getLogger("models.reproduce")
@@ -46,7 +46,7 @@ def _train(args: Args, fresh: bool, progress: bool, plot_only: bool = False) -> 
         log.info("reusing run", extra={"run": str(run)})
         return old
     if plot_only:
-        raise UsageError(f"--plot-only: no run at {run}")
+        raise ModelError(f"--plot-only: no run at {run}")
     train(replace(args, resume=(run / "checkpoint.pt").is_file() and not fresh and bool(old)), progress=progress)
     return _read(run)
 

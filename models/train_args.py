@@ -6,8 +6,8 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field, fields
 
-from companion.errors import UsageError
-from companion.world.core import WorldSpec
+from models.errors import ModelError
+from world.core import WorldSpec
 
 
 @dataclass
@@ -77,7 +77,7 @@ def parse_world(text: str, max_steps: int | None = None) -> WorldSpec:
         r, c = grid.lower().split("x")
         return WorldSpec(int(r), int(c), int(a), int(p), max_steps=max_steps)
     except ValueError as exc:
-        raise UsageError(f"bad world {text!r}: expected ROWSxCOLS:AGENTS:POINTS, e.g. 10x10:5:5 ({exc})") from exc
+        raise ModelError(f"bad world {text!r}: expected ROWSxCOLS:AGENTS:POINTS, e.g. 10x10:5:5 ({exc})") from exc
 
 
 # ------------------------------------------------------------------------- CLI

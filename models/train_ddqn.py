@@ -1,7 +1,7 @@
 """Double-DQN training of the shared coverage policy (paper IV-B/C), CleanRL style, one file.
 
 * Batched episodes: ``num_envs`` episodes per world stepped together in numpy
-  (:class:`~companion.world.core.CoverageBatch`); agents move in turn order and every
+  (:class:`~world.core.CoverageBatch`); agents move in turn order and every
   agent's move is decided by the same network from its own observation.
 * Per-agent experiences (eq. 2): ``(s_d(t), a_d(t), r, s_d(t+1))``. Agent d's reward r is
   the system reward of one full time step counted from its own move: the moves of agents
@@ -55,9 +55,9 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from companion.errors import UsageError
-from companion.world.core import DELTAS, CoverageBatch, WorldSpec
-from companion.world.observation import ObservationSpec, observe
+from models.errors import ModelError
+from world.core import DELTAS, CoverageBatch, WorldSpec
+from world.observation import ObservationSpec, observe
 from models.ddqn import DDQNPolicy, NetConfig, QNet, pick_device, save_model
 from models.train_args import Args, add_arguments, args_from_namespace, parse_world
 
@@ -71,21 +71,21 @@ def parse_scales(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(v) for v in text.split(","))
     except ValueError:
-        raise UsageError(f"bad --scales {text!r}: expected odd integers, e.g. 3,9") from None
+        raise ModelError(f"bad --scales {text!r}: expected odd integers, e.g. 3,9") from None
 
 
 def net_config(args: Args) -> NetConfig:
     worlds = [parse_world(w) for w in args.world]
     first = worlds[0]
     if args.extent is None and len({(w.rows, w.cols) for w in worlds}) > 1:
-        raise UsageError("several grid sizes need a fixed --extent")
+        raise ModelError("several grid sizes need a fixed --extent")
     cfg = NetConfig(
         first.rows, first.cols, args.variant, args.k, args.local_size, args.extent, args.turn_channel,
         args.width, args.global_width, args.hidden, args.dueling, args.glimpse, parse_scales(args.scales),
     )
     for w in worlds:
         if not cfg.serves(w.rows, w.cols):
-            raise UsageError(f"world {w.rows}x{w.cols} exceeds --extent {args.extent}")
+            raise ModelError(f"world {w.rows}x{w.cols} exceeds --extent {args.extent}")
     return cfg
 
 
@@ -103,7 +103,7 @@ class OptimalTeacher:
 
     def reset(self, batch: CoverageBatch) -> None:
         if batch.spec.n_points > OPTIMUM_MAX_POINTS:
-            raise UsageError(f"the optimum guide handles at most {OPTIMUM_MAX_POINTS} points")
+            raise ModelError(f"the optimum guide handles at most {OPTIMUM_MAX_POINTS} points")
 
     def act(self, batch: CoverageBatch) -> np.ndarray:
         return self._scores(batch)[1].argmin(1).astype(np.int64)
@@ -118,7 +118,7 @@ class OptimalTeacher:
 
     def _scores(self, batch: CoverageBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(optimal completion after each move, tie-broken score, off-grid mask), each (B, 4)."""
-        from companion.world.optimum import cell_distances, optimal_times_from_distances
+        from world.optimum import cell_distances, optimal_times_from_distances
 
         s, d = batch.spec, batch.turn
         n, a, p = batch.size, s.n_agents, s.n_points
@@ -150,7 +150,7 @@ def make_guide(name: str, spec: WorldSpec | None = None) -> Any:
         name = "optimum" if spec is not None and spec.n_points <= OPTIMUM_MAX_POINTS else "bottleneck"
     if name == "optimum":
         return OptimalTeacher()
-    from companion.world.policies import make_policy
+    from world.policies import make_policy
 
     return make_policy(name)
 
@@ -224,7 +224,7 @@ class Rollout:
         self.bound = self._maxmin()
 
     def _maxmin(self, mask: np.ndarray | None = None) -> np.ndarray:
-        from companion.world.bounds import maxmin_bound
+        from world.bounds import maxmin_bound
 
         b = self.batch
         agents, points = (b.agents, b.points) if mask is None else (b.agents[mask], b.points[mask])
@@ -290,9 +290,9 @@ class Rollout:
 # -------------------------------------------------------------------- evaluate
 def evaluate_net(net: QNet, instances: Any, device: torch.device) -> dict[str, Any]:
     """Greedy evaluation on an InstanceSet with the shared evaluator
-    (:func:`companion.world.evaluate.evaluate`); ``ratio`` is the mean per-instance ratio
+    (:func:`world.evaluate.evaluate`); ``ratio`` is the mean per-instance ratio
     to the exact optimum, or to the subset-3 bound where the optimum is out of reach."""
-    from companion.world.evaluate import evaluate
+    from world.evaluate import evaluate
 
     was_training = net.training
     summary = evaluate(DDQNPolicy(net, device=device), instances).summary()
@@ -318,18 +318,18 @@ class Trainer:
 
     def __init__(self, args: Args) -> None:
         if args.variant not in ("avg", "maxpool", "none"):
-            raise UsageError(f"unknown variant {args.variant!r}")
+            raise ModelError(f"unknown variant {args.variant!r}")
         if args.exploration not in ("epsilon", "softmax"):
-            raise UsageError(f"unknown exploration {args.exploration!r}: epsilon or softmax")
+            raise ModelError(f"unknown exploration {args.exploration!r}: epsilon or softmax")
         if args.loss not in ("mse", "huber"):
-            raise UsageError(f"unknown loss {args.loss!r}: mse or huber")
+            raise ModelError(f"unknown loss {args.loss!r}: mse or huber")
         if (args.demos or args.guide_start > 0) and not args.guide:
-            raise UsageError("--demos and --guide-start need a --guide policy")
-        from companion.world.policies import BASELINES
+            raise ModelError("--demos and --guide-start need a --guide policy")
+        from world.policies import BASELINES
 
         for flag, name in (("--guide", args.guide), ("--teacher", args.teacher)):
             if name is not None and name not in ("optimum", "best", *BASELINES):
-                raise UsageError(f"{flag}: unknown policy {name!r} (optimum, best, {', '.join(BASELINES)})")
+                raise ModelError(f"{flag}: unknown policy {name!r} (optimum, best, {', '.join(BASELINES)})")
         self.args = args
         torch.set_num_threads(max(1, args.threads))
         torch.manual_seed(args.seed)
@@ -351,7 +351,7 @@ class Trainer:
         self.guide = make_guide(args.guide) if args.guide else None
         self.teachers = [make_guide(args.teacher, w) for w in self.worlds] if args.teacher else None
         self.eval_spec = parse_world(args.eval_world or args.world[0], args.eval_max_steps)
-        from companion.world.instances import InstanceSet
+        from world.instances import InstanceSet
 
         self.evalset = InstanceSet.random(self.eval_spec, args.eval_instances, args.eval_seed)
         self.out = Path(args.out)
@@ -520,10 +520,10 @@ class Trainer:
     def load_checkpoint(self) -> None:
         path = self.out / "checkpoint.pt"
         if not path.is_file():
-            raise UsageError(f"--resume: no checkpoint at {path}")
+            raise ModelError(f"--resume: no checkpoint at {path}")
         saved = torch.load(path, map_location="cpu", weights_only=False)
         if saved["args"]["world"] != self.args.world or saved["args"]["variant"] != self.args.variant:
-            raise UsageError(f"--resume: {path} belongs to another run (world/variant differ)")
+            raise ModelError(f"--resume: {path} belongs to another run (world/variant differ)")
         self.load_state_dict(saved)
         if any(saved["args"].get(k) != getattr(self.args, k) for k in self.EVAL_SET):
             log.warning("--resume with another evaluation set: the best network so far is forgotten")
@@ -677,9 +677,9 @@ def train(args: Args, progress: bool = True) -> dict[str, Any]:
     """Run (or resume) one training; returns its summary."""
     for name in ("total_steps", "num_envs", "buffer_size", "batch_size", "eval_instances", "target_every", "train_every", "updates"):
         if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1")
+            raise ModelError(f"--{name.replace('_', '-')} must be >= 1")
     if not math.isfinite(args.gamma) or not 0 <= args.gamma <= 1:
-        raise UsageError("--gamma must be in [0, 1]")
+        raise ModelError("--gamma must be in [0, 1]")
     return Trainer(args).run(progress)
 
 

@@ -21,7 +21,7 @@ the value of the class attribute (``class_attr``, default ``"class"``, matched w
 regard to case) mapped through ``ALIASES`` onto "healthy" or "damaged". Regions with another
 class, no class or an unsupported shape (point, line) are skipped and counted in
 ``ViaProject.skipped``. Anything that is not a VIA project raises
-:class:`companion.errors.UsageError` with one line saying what and where.
+:class:`models.errors.ModelError` with one line saying what and where.
 
 ``load_via(path)`` parses; iterating the project yields ``(image, boxes, classes)`` with
 the image read by OpenCV (BGR uint8) from ``image_dir`` (default: the JSON file's folder);
@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.errors import UsageError
+from models.errors import ModelError
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ class ViaProject:
             path = self.image_path(item)
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is None:
-                raise UsageError(f"via: {self.path.name}: cannot read image {path}")
+                raise ModelError(f"via: {self.path.name}: cannot read image {path}")
             yield image, item.boxes, item.classes
 
     def frames(self) -> Iterator[ViaFrame]:
@@ -127,8 +127,8 @@ class ViaProject:
             yield ViaFrame(index, image, gt)
 
 
-def _fail(path: Path, msg: str) -> UsageError:
-    return UsageError(f"via: {path.name}: {msg}")
+def _fail(path: Path, msg: str) -> ModelError:
+    return ModelError(f"via: {path.name}: {msg}")
 
 
 def _num(path: Path, where: str, value: Any) -> float:
@@ -349,9 +349,9 @@ def load_via(path: str | Path, image_dir: str | Path | None = None, class_attr: 
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise UsageError(f"via: no such file: {path}") from None
+        raise ModelError(f"via: no such file: {path}") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"via: cannot read {path}: {exc}") from None
+        raise ModelError(f"via: cannot read {path}: {exc}") from None
     except json.JSONDecodeError as exc:
         raise _fail(path, f"not JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
     if not isinstance(doc, dict):

@@ -11,6 +11,8 @@ from sitl_harness.autopilot import (
     MockSwarm,
     MockVehicle,
     VehicleState,
+    Warmup,
 )
 
-__all__ = ["COPTER_MODES", "MODE_NAMES", "Counters", "Faults", "MockSwarm", "MockVehicle", "VehicleState"]
+__all__ = ["COPTER_MODES", "MODE_NAMES", "Counters", "Faults", "MockSwarm", "MockVehicle", "VehicleState",
+           "Warmup"]

@@ -31,7 +31,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from companion.errors import UsageError
+from sitl_harness.errors import HarnessError
 
 log = logging.getLogger(__name__)
 
@@ -728,14 +728,14 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
     """
     w_m, h_m = float(size_m[0]), float(size_m[1])
     if not (gsd > 0 and w_m > 0 and h_m > 0):
-        raise UsageError(f"scene: size_m and gsd must be positive, got size_m={size_m} gsd={gsd}")
+        raise HarnessError(f"scene: size_m and gsd must be positive, got size_m={size_m} gsd={gsd}")
     if not 0.0 <= damaged_fraction <= 1.0:
-        raise UsageError(f"scene: damaged_fraction must be in [0, 1], got {damaged_fraction}")
+        raise HarnessError(f"scene: damaged_fraction must be in [0, 1], got {damaged_fraction}")
     if n_buildings is not None and n_buildings < 0:
-        raise UsageError(f"scene: n_buildings must be >= 0, got {n_buildings}")
+        raise HarnessError(f"scene: n_buildings must be >= 0, got {n_buildings}")
     w, h = int(round(w_m / gsd)), int(round(h_m / gsd))
     if w * h > 12000 * 12000:
-        raise UsageError(f"scene: {w}x{h} pixels is too large; raise gsd or shrink size_m")
+        raise HarnessError(f"scene: {w}x{h} pixels is too large; raise gsd or shrink size_m")
     w_m, h_m = w * gsd, h * gsd
     rng = np.random.default_rng(seed)
 

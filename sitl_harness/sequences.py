@@ -37,7 +37,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from companion.errors import UsageError
+from sitl_harness.errors import HarnessError
 from geo import Pose
 from sitl_harness.camera import Frame, GtBox, SimCamera, camera_size, default_camera
 from sitl_harness.scene import GENERATOR_VERSION, Scene, generate_scene
@@ -227,13 +227,13 @@ def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
         progress: show a tqdm progress bar on stderr.
     """
     if mode not in MODES:
-        raise UsageError(f"sequence: unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+        raise HarnessError(f"sequence: unknown mode {mode!r}; choose one of {', '.join(MODES)}")
     preset = MODES[mode]
     fps = float(preset["fps"] if fps is None else fps)
     yaw_rate = float(preset["yaw_rate"] if yaw_rate is None else yaw_rate)
     leg_m = tuple(preset["leg_m"] if leg_m is None else leg_m)
     if n_frames < 1 or fps <= 0 or altitude <= 0 or speed < 0 or yaw_rate <= 0:
-        raise UsageError("sequence: n_frames >= 1, fps > 0, altitude > 0, speed >= 0 and yaw_rate > 0 are required")
+        raise HarnessError("sequence: n_frames >= 1, fps > 0, altitude > 0, speed >= 0 and yaw_rate > 0 are required")
     scene = scene if scene is not None else generate_scene(seed, **(scene_kwargs or {}))
     camera = camera if camera is not None else default_camera()
     sim = SimCamera(scene, camera, seed=seed + 1, blur=blur, noise=noise, exposure=exposure,
@@ -306,22 +306,22 @@ def read_mot(path: str | Path) -> Sequence:
     """Read a MOT-challenge directory (as written by ``write_mot``) back into a Sequence.
 
     Frames whose image file is missing come back as dropped (``image`` None). Poses are
-    read from poses.csv when present. Raises UsageError on a malformed directory.
+    read from poses.csv when present. Raises HarnessError on a malformed directory.
     """
     path = Path(path)
     info = configparser.ConfigParser()
     info.optionxform = str
     if not info.read(path / "seqinfo.ini") or "Sequence" not in info:
-        raise UsageError(f"mot: {path}: no seqinfo.ini with a [Sequence] section")
+        raise HarnessError(f"mot: {path}: no seqinfo.ini with a [Sequence] section")
     s = info["Sequence"]
     try:
         n, fps = int(s["seqLength"]), float(s["frameRate"])
         width, height = int(s["imWidth"]), int(s["imHeight"])
         im_dir, ext = s.get("imDir", "img1"), s.get("imExt", ".jpg")
     except (KeyError, ValueError) as exc:
-        raise UsageError(f"mot: {path}/seqinfo.ini: missing or bad field ({exc})") from None
+        raise HarnessError(f"mot: {path}/seqinfo.ini: missing or bad field ({exc})") from None
     if not (0 <= n <= 1_000_000 and fps > 0 and width > 0 and height > 0):
-        raise UsageError(f"mot: {path}/seqinfo.ini: implausible seqLength/frameRate/imWidth/imHeight")
+        raise HarnessError(f"mot: {path}/seqinfo.ini: implausible seqLength/frameRate/imWidth/imHeight")
     inv_cls = {v: k for k, v in MOT_CLASSES.items()}
     boxes: dict[int, list[GtBox]] = {}
     gt_file = path / "gt" / "gt.txt"
@@ -336,7 +336,7 @@ def read_mot(path: str | Path) -> Sequence:
                 cls = inv_cls[int(float(v[7]))]
                 vis = float(v[8])
             except (ValueError, IndexError, KeyError):
-                raise UsageError(f"mot: {gt_file}:{lineno}: not a gt line: {line!r}") from None
+                raise HarnessError(f"mot: {gt_file}:{lineno}: not a gt line: {line!r}") from None
             boxes.setdefault(fr, []).append(GtBox(tid, cls, x - 1, y - 1, w, h, vis))
     poses: dict[int, tuple[float, Any]] = {}
     pose_file = path / "poses.csv"
@@ -353,7 +353,7 @@ def read_mot(path: str | Path) -> Sequence:
         if img_path.exists():
             image = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
             if image is None:
-                raise UsageError(f"mot: cannot read image {img_path}")
+                raise HarnessError(f"mot: cannot read image {img_path}")
         stamp, pose = poses.get(k, ((k - 1) / fps, None))
         frames.append(Frame(k - 1, image, boxes.get(k, []) if image is not None else [], pose, stamp))
     meta = {}

@@ -35,7 +35,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from companion.errors import UsageError
+from sitl_harness.errors import HarnessError
 
 log = logging.getLogger("sitl_harness.sim")
 
@@ -160,9 +160,9 @@ class Simulation:
 
         o = self.o
         if o.drones < 1 or o.grid < 2 or o.cell_size <= 0:
-            raise UsageError("need >= 1 drone, a grid of >= 2 cells and a positive cell size")
+            raise HarnessError("need >= 1 drone, a grid of >= 2 cells and a positive cell size")
         if o.speedup <= 0 or o.camera_fps <= 0:
-            raise UsageError("speedup and camera fps must be positive")
+            raise HarnessError("speedup and camera fps must be positive")
         side = o.grid * o.cell_size
         n_buildings = o.buildings if o.buildings is not None else max(o.damaged * 3, int(side * side / 1600))
         frac = min(1.0, o.damaged / max(n_buildings, 1))
@@ -231,7 +231,7 @@ class Simulation:
     def start_autopilots(self) -> list[str]:
         if self.o.autopilots:
             if len(self.o.autopilots) != self.o.drones:
-                raise UsageError(f"{len(self.o.autopilots)} autopilot endpoints for {self.o.drones} drones")
+                raise HarnessError(f"{len(self.o.autopilots)} autopilot endpoints for {self.o.drones} drones")
             return list(self.o.autopilots)
         from sitl_harness.mock_autopilot import MockSwarm
 
@@ -304,7 +304,7 @@ class Simulation:
         logf = open(self.out / "logs" / f"{drone}.jsonl", "wb")  # noqa: SIM115 - owned by the process
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         self.procs[drone] = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "--log-format", "json", "run", "--config", str(config),
+            [sys.executable, "-m", "swarm_companion.cli", "--log-format", "json", "run", "--config", str(config),
              "--exit-when-done"], stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
     # ------------------------------------------------------------------ running
@@ -488,9 +488,9 @@ class Simulation:
         return events
 
     def report(self, ok: bool, reason: str, mission_seconds: float, wall: float) -> SimReport:
-        from companion.world.bounds import maxmin_bound
-        from companion.world.core import Instance
-        from companion.world.optimum import optimal_plan
+        from world.bounds import maxmin_bound
+        from world.core import Instance
+        from world.optimum import optimal_plan
 
         ev = self._events()
         found = sorted({tuple(e["cell"]) for e in ev if e.get("msg") == "point found"}
@@ -514,7 +514,7 @@ class Simulation:
             inst = Instance(self.grid.rows, self.grid.cols, tuple(cells), tuple(found))
             bound = int(maxmin_bound(inst))
             with contextlib.suppress(Exception):
-                from companion.world.bounds import subset_bound
+                from world.bounds import subset_bound
 
                 tight = int(subset_bound(inst, 3))
             with contextlib.suppress(ValueError):

@@ -118,15 +118,15 @@ class LinkConfig:
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any]) -> LinkConfig:
-        """Validate a parsed TOML table; companion.errors.UsageError (one line) if bad."""
+        """Validate a parsed TOML table; companion.errors.ConfigError (one line) if bad."""
         from companion.autopilot import signing
         from companion.autopilot.connection import parse
-        from companion.errors import UsageError
+        from companion.errors import ConfigError
 
         fields = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(table) - set(fields)
         if unknown:
-            raise UsageError(f"[autopilot]: unknown key(s) {', '.join(sorted(unknown))}")
+            raise ConfigError(f"[autopilot]: unknown key(s) {', '.join(sorted(unknown))}")
         cfg = cls(**dict(table))
         try:
             parse(cfg.url)
@@ -142,7 +142,7 @@ class LinkConfig:
             if not isinstance(cfg.command_retries, int) or cfg.command_retries < 0:
                 raise ValueError("command_retries must be a non-negative integer")
         except ValueError as exc:
-            raise UsageError(f"[autopilot]: {exc}") from None
+            raise ConfigError(f"[autopilot]: {exc}") from None
         return cfg
 
     async def connect(self) -> Autopilot:

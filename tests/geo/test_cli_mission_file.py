@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from companion.commands import mission_file
-from companion.errors import UsageError
+from swarm_companion.commands import mission_file
+from swarm_companion.errors import UsageError
 from geo.mission import loads_mission
 from geo.qgc import read_wpl
 

@@ -316,7 +316,7 @@ def test_to_geojson_cells_match_cell_corners() -> None:
     f = next(f for f in doc["features"] if (f["properties"]["row"], f["properties"]["col"]) == (3, 4))
     ring = f["geometry"]["coordinates"][0]
     assert ring[0] == ring[-1] and len(ring) == 5
-    assert [(lat, lon) for lon, lat in ring[:4]] == pytest.approx(g.cell_corners(3, 4))
+    np.testing.assert_allclose([(lat, lon) for lon, lat in ring[:4]], g.cell_corners(3, 4), rtol=1e-9)
     assert sum(f["properties"]["nogo"] for f in doc["features"]) == int(g.nogo.sum())
     # the polygons are valid areas (counter-clockwise, the cell's size)
     assert MissionArea.from_geojson(f["geometry"]).area_m2 == pytest.approx(400.0, rel=1e-4)

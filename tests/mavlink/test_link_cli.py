@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from companion.cli import main
+from swarm_companion.cli import main
 from sitl_harness.mock_autopilot import MockSwarm
 
 pytestmark = pytest.mark.timeout(60)

@@ -31,7 +31,7 @@ from companion.autopilot import (
     flavours,
     signing,
 )
-from companion.errors import UsageError
+from companion.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -167,7 +167,7 @@ def test_link_config_validation():
     assert cfg.flavour == "px4" and cfg.signing_key == KEY.hex()
     for bad in ({"url": "nonsense"}, {"flavour": "inav"}, {"signing_key": "abc"},
                 {"command_timeout": -1}, {"colour": "red"}, {"backend": "grpc"}):
-        with pytest.raises(UsageError):
+        with pytest.raises(ConfigError):
             LinkConfig.from_mapping(bad)
 
 

@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from companion.cli import main as cli_main
+from swarm_companion.cli import main as cli_main
 from sitl_harness.autopilot.faults import Faults
 from sitl_harness.autopilot.kinematics import Limits, LocalFrame, PointMass
 from sitl_harness.autopilot.link import Counters, Link
@@ -184,7 +184,7 @@ def test_cli_bad_arguments_exit_2(argv, capsys):
 
 @pytest.mark.timeout(60)
 def test_cli_prints_endpoints_and_stops_on_ctrl_c():
-    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "--log-level", "WARNING", "harness", "autopilots",
+    proc = subprocess.Popen([sys.executable, "-m", "swarm_companion.cli", "--log-level", "WARNING", "harness", "autopilots",
                              "--count", "2", "--speedup", "5"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         lines = [proc.stdout.readline() for _ in range(3)]

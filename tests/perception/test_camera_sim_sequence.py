@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.errors import UsageError
+from sitl_harness.errors import HarnessError
 from geo import Camera
 from sitl_harness.scene import generate_scene
 from sitl_harness.sequences import MOT_CLASSES, generate_sequence, read_mot, write_mot
@@ -109,17 +109,17 @@ def test_gt_is_readable_by_motmetrics(seq, tmp_path):
 
 
 def test_malformed_mot_and_bad_arguments(tmp_path, scene):
-    with pytest.raises(UsageError, match="seqinfo"):
+    with pytest.raises(HarnessError, match="seqinfo"):
         read_mot(tmp_path)
     (tmp_path / "gt").mkdir()
     (tmp_path / "seqinfo.ini").write_text("[Sequence]\nname=x\nseqLength=2\nframeRate=5\nimWidth=4\nimHeight=4\n")
     (tmp_path / "gt" / "gt.txt").write_text("1,2,3\n")
-    with pytest.raises(UsageError, match="gt.txt:1"):
+    with pytest.raises(HarnessError, match="gt.txt:1"):
         read_mot(tmp_path)
     (tmp_path / "seqinfo.ini").write_text("[Sequence]\nseqLength=1000000000\nframeRate=5\nimWidth=4\nimHeight=4\n")
-    with pytest.raises(UsageError, match="implausible"):
+    with pytest.raises(HarnessError, match="implausible"):
         read_mot(tmp_path)
-    with pytest.raises(UsageError, match="mode"):
+    with pytest.raises(HarnessError, match="mode"):
         generate_sequence(0, 5, mode="sideways", scene=scene)
-    with pytest.raises(UsageError):
+    with pytest.raises(HarnessError):
         generate_sequence(0, 0, scene=scene)

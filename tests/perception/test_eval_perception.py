@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from companion.cli import main
-from companion.commands.eval_perception import evaluate, parse_seeds
-from companion.errors import UsageError
+from swarm_companion.cli import main
+from swarm_companion.commands.eval_perception import evaluate, parse_seeds
+from swarm_companion.errors import UsageError
 from models.detector import CLASSES, Detections
 from models.perception_train import MIN_VISIBILITY, make_sequences
 from models.tracker import Track

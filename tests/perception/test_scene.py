@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.errors import UsageError
+from sitl_harness.errors import HarnessError
 from sitl_harness.scene import LABELS, generate_scene
 
 
@@ -126,11 +126,11 @@ def test_healthy_and_damaged_roofs_share_the_palette(scenes):
 
 
 def test_bad_arguments_are_usage_errors():
-    with pytest.raises(UsageError):
+    with pytest.raises(HarnessError):
         generate_scene(0, size_m=(0.0, 10.0))
-    with pytest.raises(UsageError):
+    with pytest.raises(HarnessError):
         generate_scene(0, gsd=-1.0)
-    with pytest.raises(UsageError):
+    with pytest.raises(HarnessError):
         generate_scene(0, damaged_fraction=1.5)
 
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.cli import main
+from swarm_companion.cli import main
 from sitl_harness.sequences import read_mot
 
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.errors import UsageError
+from models.errors import ModelError
 from models.via import iter_via, load_via
 
 DATA = Path(__file__).parent / "data"
@@ -74,7 +74,7 @@ def test_loader_yields_images_boxes_classes(tmp_path):
     g = frames[0].gt[1]
     assert (g.id, g.cls, g.x, g.y, g.w, g.h, g.visibility) == (2, "healthy", 50.0, 10.0, 40.0, 34.0, 1.0)
     (tmp_path / "site_b.jpg").unlink()
-    with pytest.raises(UsageError, match="cannot read image .*site_b.jpg"):
+    with pytest.raises(ModelError, match="cannot read image .*site_b.jpg"):
         list(iter_via(tmp_path / "project.json"))
 
 
@@ -124,12 +124,12 @@ def v3(**changes):
 def test_malformed_files_are_clear_usage_errors(tmp_path, content, message):
     f = tmp_path / "bad.json"
     f.write_text(content)
-    with pytest.raises(UsageError, match=message) as err:
+    with pytest.raises(ModelError, match=message) as err:
         load_via(f)
     text = str(err.value)
     assert "\n" not in text and text.startswith("via: bad.json: ")
 
 
 def test_missing_file():
-    with pytest.raises(UsageError, match="no such file"):
+    with pytest.raises(ModelError, match="no such file"):
         load_via("/nonexistent/project.json")

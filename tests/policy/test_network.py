@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from companion.errors import UsageError
-from companion.world.core import CoverageBatch, WorldSpec
-from companion.world.observation import observe
-from companion.world.policies import make_policy
+from models.errors import ModelError
+from world.core import CoverageBatch, WorldSpec
+from world.observation import observe
+from world.policies import make_policy
 from models.ddqn import VARIANTS, DDQNPolicy, NetConfig, QNet, load_net, load_policy, save_model
 
 torch.set_num_threads(1)
@@ -32,7 +32,7 @@ def test_maxpool_pools_the_conv_output_and_none_keeps_full_resolution():
 
 
 def test_unknown_variant_is_a_usage_error():
-    with pytest.raises(UsageError):
+    with pytest.raises(ModelError):
         NetConfig(10, 10, variant="median")
 
 
@@ -44,7 +44,7 @@ def test_extent_model_serves_any_grid_and_counts_up_to_its_extent():
         policy.reset(batch)
         a = policy.act(batch)
         assert a.shape == (3,) and a.dtype == np.int64 and ((0 <= a) & (a < 4)).all()
-    with pytest.raises(UsageError, match="33 x 33"):
+    with pytest.raises(ModelError, match="33 x 33"):
         policy.reset(CoverageBatch.random(WorldSpec(33, 33, 2, 2), 1, rng))
 
 
@@ -58,15 +58,15 @@ def test_glimpse_model_has_a_fixed_input_for_any_grid_and_survives_its_file(tmp_
     for spec in (WorldSpec(7, 9, 2, 3), WorldSpec(32, 32, 20, 40)):
         batch = CoverageBatch.random(spec, 3, rng)
         assert np.array_equal(loaded.q_values(batch), DDQNPolicy(net).q_values(batch))
-    with pytest.raises(UsageError, match="pooled already"):
+    with pytest.raises(ModelError, match="pooled already"):
         NetConfig(10, 10, variant="avg", glimpse=11)
-    with pytest.raises(UsageError, match="odd"):
+    with pytest.raises(ModelError, match="odd"):
         NetConfig(10, 10, variant="none", glimpse=11, scales=(2,))
 
 
 def test_fixed_grid_model_refuses_other_grids():
     policy = DDQNPolicy(QNet(NetConfig(10, 10)))
-    with pytest.raises(UsageError, match="10 x 10"):
+    with pytest.raises(ModelError, match="10 x 10"):
         policy.reset(CoverageBatch.random(WorldSpec(12, 12, 5, 5), 1, np.random.default_rng(0)))
 
 
@@ -94,16 +94,16 @@ def test_model_file_round_trip_and_registry(tmp_path):
 
 
 def test_missing_or_corrupt_model_is_a_usage_error(tmp_path):
-    with pytest.raises(UsageError, match="no DDQN model"):
+    with pytest.raises(ModelError, match="no DDQN model"):
         load_policy("no-such-model")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a model")
-    with pytest.raises(UsageError, match="not a DDQN model"):
+    with pytest.raises(ModelError, match="not a DDQN model"):
         load_policy(str(bad))
 
 
 def test_symmetry_averaged_policy_is_invariant_under_the_grid_symmetries(tmp_path):
-    from companion.world.observation import SYMMETRIES, symmetric_actions, transform_cells
+    from world.observation import SYMMETRIES, symmetric_actions, transform_cells
 
     net = QNet(NetConfig(8, 8, variant="none", local_size=3))
     rng = np.random.default_rng(4)
@@ -119,5 +119,5 @@ def test_symmetry_averaged_policy_is_invariant_under_the_grid_symmetries(tmp_pat
     path = save_model(net, tmp_path / "m.pt", {"symmetries": 4})
     assert load_policy(str(path)).name == "ddqn:m@4" and load_policy(f"{path}@1").name == "ddqn:m"
     assert make_policy(f"ddqn:{path}@8").symmetries == 8
-    with pytest.raises(UsageError, match="1, 2, 4, 8"):
+    with pytest.raises(ModelError, match="1, 2, 4, 8"):
         load_policy(f"{path}@3")

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from companion.cli import main as cli_main
+from swarm_companion.cli import main as cli_main
 from models import reproduce
 
 

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from companion.cli import main as cli_main
-from companion.errors import UsageError
-from companion.world.core import DELTAS, WorldSpec
-from companion.world.evaluate import evaluate
-from companion.world.instances import InstanceSet
-from companion.world.observation import ObservationSpec
-from companion.world.policies import nearest_unvisited
+from swarm_companion.cli import main as cli_main
+from models.errors import ModelError
+from world.core import DELTAS, WorldSpec
+from world.evaluate import evaluate
+from world.instances import InstanceSet
+from world.observation import ObservationSpec
+from world.policies import nearest_unvisited
 from models.ddqn import load_metadata, load_policy
 from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, expert_mask, make_guide, train
 
@@ -108,7 +108,7 @@ def test_teacher_labels_are_stored_with_the_experience_of_their_state(tmp_path):
 
 
 def test_baseline_teacher_labels_every_step_towards_its_target_and_best_picks_by_size():
-    from companion.world.core import CoverageBatch
+    from world.core import CoverageBatch
 
     batch = CoverageBatch.random(WorldSpec(6, 6, 2, 3), 8, np.random.default_rng(1))
     greedy = make_guide("greedy")
@@ -251,7 +251,7 @@ def test_resume_on_another_evaluation_set_forgets_the_best_network_and_evaluates
 
 
 def test_resume_without_checkpoint_is_a_usage_error(tmp_path):
-    with pytest.raises(UsageError, match="no checkpoint"):
+    with pytest.raises(ModelError, match="no checkpoint"):
         train(Args(out=str(tmp_path), resume=True, **TINY), progress=False)
 
 
@@ -265,7 +265,7 @@ def test_ctrl_c_on_the_command_line_saves_a_checkpoint_and_exits_cleanly(tmp_pat
 
     root = Path(__file__).resolve().parents[2]
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "companion.cli", "train", "policy", "--world", "5x5:2:2", "--out", str(out),
+    cmd = [sys.executable, "-m", "swarm_companion.cli", "train", "policy", "--world", "5x5:2:2", "--out", str(out),
            "--total-steps", "100000000", "--num-envs", "8", "--eval-instances", "5", "--eval-every", "200",
            "--hidden", "16", "--width", "4", "--global-width", "4", "--quiet"]
     proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from companion.cli import main
-from companion.commands.mission import render_table
+from swarm_companion.cli import main
+from swarm_companion.commands.mission import render_table
 from companion.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,7 +40,7 @@ def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
 def test_bad_config_field_via_subprocess(tmp_path):
     bad = tmp_path / "drone.toml"
     bad.write_text('[safety]\nabort_action = "explode"\n')
-    p = subprocess.run([sys.executable, "-m", "companion.cli", "run", "--config", str(bad)],
+    p = subprocess.run([sys.executable, "-m", "swarm_companion.cli", "run", "--config", str(bad)],
                        capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert p.returncode == 2
     assert p.stderr.strip().splitlines() == [

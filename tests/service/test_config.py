@@ -1,7 +1,7 @@
 import pytest
 
 from companion.config import ServiceConfig, load_config, parse_config
-from companion.errors import UsageError
+from companion.errors import ConfigError
 
 
 def test_defaults_work_without_a_file():
@@ -40,7 +40,7 @@ def test_full_file(tmp_path):
     ],
 )
 def test_bad_files_name_the_field(text, message):
-    with pytest.raises(UsageError, match=None) as err:
+    with pytest.raises(ConfigError, match=None) as err:
         parse_config(text, label="drone.toml")
     assert message in str(err.value)
     assert str(err.value).startswith("drone.toml: ")
@@ -48,5 +48,5 @@ def test_bad_files_name_the_field(text, message):
 
 
 def test_missing_file_is_a_usage_error(tmp_path):
-    with pytest.raises(UsageError, match="cannot read config"):
+    with pytest.raises(ConfigError, match="cannot read config"):
         load_config(tmp_path / "nope.toml")

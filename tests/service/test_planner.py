@@ -15,7 +15,7 @@ from companion.planner import (
     survey_route,
     waypoint_for,
 )
-from companion.world.policies import make_policy
+from world.policies import make_policy
 from geo import CoverageGrid, MissionArea
 
 CENTRE = (42.629, 13.29)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.cli import main
+from swarm_companion.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -94,7 +94,7 @@ def test_plot_bad_input_exits_2(capsys, argv):
 
 
 def test_console_entry_point_subprocess():
-    cmd = [sys.executable, "-m", "companion.cli", "eval", "--grid", "5", "--agents", "2", "--points", "3",
+    cmd = [sys.executable, "-m", "swarm_companion.cli", "eval", "--grid", "5", "--agents", "2", "--points", "3",
            "--count", "10", "--policy", "greedy"]
     ok = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0, ok.stderr
@@ -105,7 +105,7 @@ def test_console_entry_point_subprocess():
 
 
 def test_eval_ctrl_c_stops_cleanly(capsys, monkeypatch):
-    from companion.world import policies
+    from world import policies
 
     class Interrupted(policies.GreedyPolicy):
         name = "interrupted"

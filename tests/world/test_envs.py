@@ -3,9 +3,9 @@
 import numpy as np
 from pettingzoo.test import api_test
 
-from companion.world.core import CoverageBatch, WorldSpec
-from companion.world.envs import CoverageAECEnv, CoverageEnv
-from companion.world.observation import ObservationSpec, observe
+from world.core import CoverageBatch, WorldSpec
+from world.envs import CoverageAECEnv, CoverageEnv
+from world.observation import ObservationSpec, observe
 
 SPEC = WorldSpec(6, 6, 3, 4, max_steps=20)
 OBS = ObservationSpec(local_size=3, downsample=2)

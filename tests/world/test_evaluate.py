@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from companion.world.core import Instance, WorldError, WorldSpec
-from companion.world.evaluate import evaluate, format_table
-from companion.world.instances import InstanceFileError, InstanceSet, load_instances, save_instances
+from world.core import Instance, WorldError, WorldSpec
+from world.evaluate import evaluate, format_table
+from world.instances import InstanceFileError, InstanceSet, load_instances, save_instances
 
 
 def test_figures_on_a_hand_made_instance():

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from companion.world.core import CoverageBatch, WorldError, WorldSpec
-from companion.world.observation import ObservationSpec, observe
+from world.core import CoverageBatch, WorldError, WorldSpec
+from world.observation import ObservationSpec, observe
 
 
 def batch(rows, cols, agents, points, blocked=None):
@@ -138,7 +138,7 @@ def test_batched_observations_match_single_ones():
 
 
 def test_symmetric_copies_are_the_flipped_and_transposed_observations():
-    from companion.world.observation import (
+    from world.observation import (
         SYMMETRIES,
         observe_symmetric,
         symmetric_actions,

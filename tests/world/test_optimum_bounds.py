@@ -7,8 +7,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from companion.world.bounds import maxmin_bound, subset_bound
-from companion.world.core import (
+from world.bounds import maxmin_bound, subset_bound
+from world.core import (
     CoverageBatch,
     Instance,
     WorldError,
@@ -16,9 +16,9 @@ from companion.world.core import (
     random_instances,
     step_distances,
 )
-from companion.world.evaluate import run_episodes
-from companion.world.optimum import MAX_POINTS, cell_distances, optimal_plan, optimal_times
-from companion.world.policies import BASELINES, make_policy, step_towards
+from world.evaluate import run_episodes
+from world.optimum import MAX_POINTS, cell_distances, optimal_plan, optimal_times
+from world.policies import BASELINES, make_policy, step_towards
 
 
 def brute_force(rows, cols, agents, points, blocked=None):

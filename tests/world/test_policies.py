@@ -7,9 +7,9 @@ import types
 import numpy as np
 import pytest
 
-from companion.world.core import CoverageBatch, WorldError, WorldSpec, step_distances
-from companion.world.evaluate import run_episodes
-from companion.world.policies import (
+from world.core import CoverageBatch, WorldError, WorldSpec, step_distances
+from world.evaluate import run_episodes
+from world.policies import (
     BASELINES,
     Policy,
     bottleneck_assignment,
@@ -173,7 +173,7 @@ def test_random_policy_is_seeded():
 
 @pytest.mark.parametrize("name", PLANNERS)
 def test_baselines_on_a_grid_with_walls(name):
-    from companion.world.instances import InstanceSet
+    from world.instances import InstanceSet
 
     blocked = np.zeros((7, 7), bool)
     blocked[1:7, 3] = True  # a wall with a gap in row 0

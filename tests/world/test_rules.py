@@ -1,10 +1,10 @@
-"""The rules of companion.world.core: moves, edges, blocked cells, visits, turns, rewards."""
+"""The rules of world.core: moves, edges, blocked cells, visits, turns, rewards."""
 
 import numpy as np
 import pytest
 
-from companion.world.core import CoverageBatch, Instance, WorldError, WorldSpec, random_instances
-from companion.world.observation import ObservationSpec, observe
+from world.core import CoverageBatch, Instance, WorldError, WorldSpec, random_instances
+from world.observation import ObservationSpec, observe
 
 UP, DOWN, LEFT, RIGHT = range(4)
 
@@ -168,7 +168,7 @@ def reference_bfs(rows, cols, source, blocked):
 
 
 def test_step_distances_match_breadth_first_search():
-    from companion.world.core import manhattan, step_distances
+    from world.core import manhattan, step_distances
 
     rng = np.random.default_rng(8)
     for rows, cols in ((5, 7), (8, 3), (6, 6)):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 
 def _key(text: str) -> bytes:

@@ -1,7 +1,7 @@
 """Monte Carlo evaluation of coverage policies against the bounds and the exact optimum.
 
-    from companion.world.evaluate import evaluate
-    from companion.world.instances import InstanceSet
+    from world.evaluate import evaluate
+    from world.instances import InstanceSet
     held_out = InstanceSet.random(WorldSpec(10, 10, 5, 5), 1000, seed=1)
     result = evaluate("greedy", held_out)      # or a Policy object
     result.summary()["ratio_optimum"]
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.world.core import CoverageBatch, Instance, WorldError, WorldSpec
-from companion.world.instances import InstanceSet
-from companion.world.policies import Policy, make_policy
+from world.core import CoverageBatch, Instance, WorldError, WorldSpec
+from world.instances import InstanceSet
+from world.policies import Policy, make_policy
 
 
 def run_episodes(policy: Policy, batch: CoverageBatch, progress: object | None = None) -> np.ndarray:

@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from companion.world.bounds import TIGHT_K, maxmin_bound, subset_bound
-from companion.world.core import CoverageBatch, Instance, WorldError, WorldSpec, random_instances
-from companion.world.optimum import MAX_AGENTS, MAX_POINTS, optimal_times
+from world.bounds import TIGHT_K, maxmin_bound, subset_bound
+from world.core import CoverageBatch, Instance, WorldError, WorldSpec, random_instances
+from world.optimum import MAX_AGENTS, MAX_POINTS, optimal_times
 
 FORMAT = "swarm-companion/coverage-instances"
 

@@ -41,7 +41,7 @@ async def _watch(args: argparse.Namespace) -> int:
         print(f"swarm-companion: {exc}", file=sys.stderr)
         return 1
     except ValueError as exc:
-        from companion.errors import UsageError
+        from swarm_companion.errors import UsageError
 
         raise UsageError(str(exc)) from None
     try:
@@ -64,7 +64,7 @@ async def _watch(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.errors import UsageError
+    from swarm_companion.errors import UsageError
 
     if not (args.seconds >= 0 and math.isfinite(args.seconds)):
         raise UsageError("--seconds must be a number >= 0")

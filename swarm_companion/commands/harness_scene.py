@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 
 def pair(text: str, what: str) -> tuple[float, float]:

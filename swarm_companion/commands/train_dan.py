@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 DEFAULT_OUT = "models/weights/dan.pt"
 # Tracker settings stored with the weights; chosen on validation seeds 900-905 (all three
@@ -41,8 +41,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.commands.eval_perception import MODES, parse_seeds
-    from companion.commands.train_detector import check_modes, command_line
+    from swarm_companion.commands.eval_perception import MODES, parse_seeds
+    from swarm_companion.commands.train_detector import check_modes, command_line
 
     seeds, eval_seeds = parse_seeds(args.seeds), parse_seeds(args.eval_seeds)
     modes = check_modes(args.modes)
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--steps, --pairs, --max-gap, --frames, --eval-frames must be >= 1")
     import torch
 
-    from companion.commands.eval_perception import evaluate
+    from swarm_companion.commands.eval_perception import evaluate
     from companion.perception import Pipeline
     from models.detector import WEIGHTS_DIR, load_detector, save
     from models.perception_train import make_sequences, train_dan

@@ -11,7 +11,7 @@ import datetime as dt
 import shlex
 import sys
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 DEFAULT_OUT = "models/weights/detector.pt"
 
@@ -48,7 +48,7 @@ def command_line() -> str:
 
 
 def check_modes(text: str) -> list[str]:
-    from companion.commands.eval_perception import MODES
+    from swarm_companion.commands.eval_perception import MODES
 
     modes = [m.strip() for m in text.split(",") if m.strip()]
     if not modes or any(m not in MODES for m in modes):
@@ -57,7 +57,7 @@ def check_modes(text: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.commands.eval_perception import parse_seeds
+    from swarm_companion.commands.eval_perception import parse_seeds
 
     seeds, eval_seeds = parse_seeds(args.seeds), parse_seeds(args.eval_seeds)
     val_seeds = parse_seeds(args.val_seeds)

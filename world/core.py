@@ -13,7 +13,7 @@ every point is visited (its completion time is the number of the step in which t
 happened, 0 if all points were covered at t = 0) and is truncated after ``max_steps``.
 
 This is the one implementation of the rules: the Gymnasium and PettingZoo environments
-(companion.world.envs), the baselines, training and the live planner all drive it.
+(world.envs), the baselines, training and the live planner all drive it.
 """
 
 from __future__ import annotations
@@ -23,14 +23,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from world.errors import WorldError
+
 ACTIONS: tuple[str, ...] = ("up", "down", "left", "right")
 DELTAS = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 
 Cell = tuple[int, int]
 
-
-class WorldError(ValueError):
-    """An impossible world: bad sizes, too many agents and points, a step limit too small."""
 
 
 @dataclass(frozen=True)

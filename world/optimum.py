@@ -1,6 +1,6 @@
 """Exact optimal completion time of small coverage instances, vectorised over instances.
 
-Under the rules of :mod:`companion.world.core` an agent reaches a cell ``L`` moves away in
+Under the rules of :mod:`world.core` an agent reaches a cell ``L`` moves away in
 time step ``L`` (it moves once per step, and a shortest path can always be followed), and
 passing over points on the way never hurts. So the optimal completion time is
 
@@ -32,7 +32,7 @@ from functools import cache, lru_cache
 
 import numpy as np
 
-from companion.world.core import Cell, Instance, WorldError, step_distances
+from world.core import Cell, Instance, WorldError, step_distances
 
 MAX_POINTS = 12
 MAX_AGENTS = 64
@@ -45,7 +45,7 @@ _CHUNK_ELEMENTS = 500_000  # work arrays per chunk of instances, to bound memory
 # ------------------------------------------------------------------------ distances
 class _Fields:
     """Distance fields (fewest moves from one cell to every cell) of one blocked grid,
-    computed on demand with :func:`companion.world.core.step_distances` and kept."""
+    computed on demand with :func:`world.core.step_distances` and kept."""
 
     def __init__(self, rows: int, cols: int, blocked: np.ndarray) -> None:
         self.rows, self.cols, self.blocked = rows, cols, blocked
@@ -84,7 +84,7 @@ def cell_distances(
     """Fewest moves from cells ``a`` (..., n, 2) to cells ``b`` (..., m, 2): (..., n, m).
 
     Manhattan distance on an open grid; around blocked cells breadth-first search by
-    :func:`companion.world.core.step_distances`, cached per grid and source cell
+    :func:`world.core.step_distances`, cached per grid and source cell
     (unreachable pairs get 10^9).
     """
     a = np.asarray(a, dtype=np.int64)

@@ -27,7 +27,7 @@ from collections import Counter, defaultdict
 
 import numpy as np
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 log = logging.getLogger(__name__)
 

@@ -13,8 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
-from companion.commands.eval_coverage import add_instance_arguments, instance_set, make_policies
-from companion.errors import UsageError
+from swarm_companion.commands.eval_coverage import add_instance_arguments, instance_set, make_policies
+from swarm_companion.errors import UsageError
 
 PLOT_POLICIES = "greedy,insertion,bottleneck"
 
@@ -43,7 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _episode(args: argparse.Namespace) -> int:
-    from companion.world.plots import plot_policy_episode
+    from world.plots import plot_policy_episode
 
     if args.index < 0:
         raise UsageError(f"--index must be >= 0, got {args.index}")
@@ -87,15 +87,15 @@ def _read_summaries(paths: list[Path]) -> list[dict]:
 
 
 def _bounds(args: argparse.Namespace) -> int:
-    from companion.world.core import WorldError, WorldSpec
-    from companion.world.evaluate import evaluate
-    from companion.world.instances import InstanceSet
-    from companion.world.plots import plot_completion_vs_bounds
+    from world.core import WorldError, WorldSpec
+    from world.evaluate import evaluate
+    from world.instances import InstanceSet
+    from world.plots import plot_completion_vs_bounds
 
     if args.sources:
         summaries = _read_summaries(args.sources)
         if args.policy:
-            from companion.commands.eval_coverage import policy_names
+            from swarm_companion.commands.eval_coverage import policy_names
 
             keep = set(policy_names(args.policy))
             summaries = [s for s in summaries if s["policy"] in keep]

@@ -15,11 +15,11 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 if TYPE_CHECKING:
-    from companion.world.instances import InstanceSet
-    from companion.world.policies import Policy
+    from world.instances import InstanceSet
+    from world.policies import Policy
 
 log = logging.getLogger("companion.eval")
 
@@ -67,8 +67,8 @@ def grid_size(args: argparse.Namespace) -> tuple[int, int]:
 
 def instance_set(args: argparse.Namespace) -> InstanceSet:
     """The InstanceSet the instance options describe (UsageError on bad input)."""
-    from companion.world.core import WorldError, WorldSpec
-    from companion.world.instances import InstanceSet, load_instances
+    from world.core import WorldError, WorldSpec
+    from world.instances import InstanceSet, load_instances
 
     try:
         if args.instances is not None:
@@ -91,7 +91,7 @@ def instance_set(args: argparse.Namespace) -> InstanceSet:
 
 def policy_names(values: list[str] | None) -> list[str]:
     """Names from repeated / comma-separated --policy values (default: every baseline)."""
-    from companion.world.policies import BASELINES
+    from world.policies import BASELINES
 
     names: list[str] = []
     for value in values or [",".join(BASELINES)]:
@@ -105,8 +105,8 @@ def policy_names(values: list[str] | None) -> list[str]:
 
 def make_policies(values: list[str] | None) -> list[Policy]:
     """The policies --policy names (UsageError for unknown names)."""
-    from companion.world.core import WorldError
-    from companion.world.policies import make_policy
+    from world.core import WorldError
+    from world.policies import make_policy
 
     try:
         return [make_policy(name) for name in policy_names(values)]
@@ -115,8 +115,8 @@ def make_policies(values: list[str] | None) -> list[Policy]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.world.core import WorldError
-    from companion.world.evaluate import evaluate, format_table
+    from world.core import WorldError
+    from world.evaluate import evaluate, format_table
 
     iset = instance_set(args)
     policies = make_policies(args.policy)

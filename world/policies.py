@@ -1,7 +1,7 @@
 """Coverage policies: the :class:`Policy` protocol, a registry, and the baselines.
 
 A policy picks the move of the agent whose turn it is (``batch.turn``) in every episode
-of a :class:`~companion.world.core.CoverageBatch`. The same objects serve Monte Carlo
+of a :class:`~world.core.CoverageBatch`. The same objects serve Monte Carlo
 evaluation (many episodes) and the live planner (a one-episode batch built from the
 swarm's shared map, with ``batch.turn`` set to the planner's own agent), so no policy
 assumes it saw an episode from t = 0: plans are rebuilt from whatever state they meet.
@@ -37,8 +37,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from companion.world.core import DELTAS, CoverageBatch, WorldError
-from companion.world.optimum import cell_distances
+from world.core import DELTAS, CoverageBatch, WorldError
+from world.optimum import cell_distances
 
 _BIG = 2**40
 _NEVER = np.iinfo(np.int64).max

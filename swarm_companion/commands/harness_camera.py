@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
     from geo import Pose
     from sitl_harness.camera import SimCamera, default_camera
-    from sitl_harness.cmd_scene import pair
+    from swarm_companion.commands.harness_scene import pair
     from sitl_harness.mjpeg import CameraFeed, MjpegServer
     from sitl_harness.scene import generate_scene
     from sitl_harness.sequences import MODES, flight_box, fly

@@ -17,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -6,7 +6,7 @@
 * :class:`CoverageAECEnv` - PettingZoo AEC: agents act one after another, each observing
   the moves already made in the step, exactly as the rules define turns.
 
-Both wrap a one-episode :class:`~companion.world.core.CoverageBatch`: the rules live in
+Both wrap a one-episode :class:`~world.core.CoverageBatch`: the rules live in
 one place only.
 """
 
@@ -19,8 +19,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import AECEnv
 
-from companion.world.core import ACTIONS, CoverageBatch, WorldSpec
-from companion.world.observation import ObservationSpec, observe
+from world.core import ACTIONS, CoverageBatch, WorldSpec
+from world.observation import ObservationSpec, observe
 
 
 def _obs_space(world: WorldSpec, obs: ObservationSpec, n: int | None = None) -> spaces.Dict:

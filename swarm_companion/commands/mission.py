@@ -26,7 +26,7 @@ def bus_config(args: argparse.Namespace):
     import tomllib
 
     from companion.bus import BusConfig
-    from companion.errors import UsageError
+    from swarm_companion.errors import UsageError
 
     table: dict = {}
     if args.config:
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
 
     from companion.bus import OperatorClient
     from companion.bus.operator import check_mission_text
-    from companion.errors import UsageError
+    from swarm_companion.errors import UsageError
 
     cfg = bus_config(args)
     if args.action == "start":

@@ -16,7 +16,7 @@ size k - 1 lies inside one of size k, the bounds can only grow with k:
     maxmin_bound <= subset_bound(k=2) <= subset_bound(k=3) <= optimum.
 
 The subset optima come from the same dynamic programme as the exact optimum
-(:mod:`companion.world.optimum`), with C(P, k) small problems per instance, so they stay
+(:mod:`world.optimum`), with C(P, k) small problems per instance, so they stay
 cheap long after the exact optimum is out of reach (any number of points).
 """
 
@@ -26,8 +26,8 @@ from itertools import combinations
 
 import numpy as np
 
-from companion.world.core import Instance
-from companion.world.optimum import UNREACHABLE, cell_distances, optimal_times_from_distances
+from world.core import Instance
+from world.optimum import UNREACHABLE, cell_distances, optimal_times_from_distances
 
 TIGHT_K = 3  # the subset size of the "tight" bound in the evaluation tables
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from companion.errors import UsageError
+from swarm_companion.errors import UsageError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from companion.world.core import DELTAS, CoverageBatch, WorldError
+from world.core import DELTAS, CoverageBatch, WorldError
 
 CHANNELS: tuple[str, ...] = ("others", "unvisited", "blocked")
 TURN_CHANNEL = "pending"

@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
     import json
     from dataclasses import asdict
 
-    from companion.errors import MissionError, UsageError
+    from companion.errors import MissionError
+    from swarm_companion.errors import UsageError
     from sitl_harness.sim import SimOptions, run_simulation
 
     if args.drones < 1 or args.drones > 50:

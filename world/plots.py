@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.world.core import CoverageBatch, Instance, WorldError
-from companion.world.optimum import MAX_AGENTS, MAX_POINTS, OptimalPlan, optimal_plan
-from companion.world.policies import Policy
+from world.core import CoverageBatch, Instance, WorldError
+from world.optimum import MAX_AGENTS, MAX_POINTS, OptimalPlan, optimal_plan
+from world.policies import Policy
 
 
 @dataclass(frozen=True)
