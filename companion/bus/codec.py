@@ -3,9 +3,9 @@
 A frame is ``header | body | mac``; this module encodes and decodes header and body, the
 MAC is security.py's business. All integers little-endian.
 
-Header (version 1)::
+Header (version 2)::
 
-    u8 version (=1) | u8 kind | u8 n | n bytes sender id ([A-Za-z0-9_-]{1,32}) | u64 stamp (us, HLC)
+    u8 version (=2) | u8 kind | u8 n | n bytes sender id ([A-Za-z0-9_-]{1,32}) | u64 stamp (us, HLC)
 
 Bodies, by kind (a cell is u16 row, u16 col; 0xFFFF, 0xFFFF means "none")::
 
@@ -16,7 +16,10 @@ Bodies, by kind (a cell is u16 row, u16 col; 0xFFFF, 0xFFFF means "none")::
     DIGEST   u8 k, u8 flags, u16 n, n x (u16 block, u16 found, u16 visited, u32 hash)
     BIRTH    (empty)                                             retained presence: online
     WILL     (empty)                                             last will: offline
-    COMMAND  str target ("" = all), u8 action, u8 abort action, u32 n, n bytes mission TOML
+    COMMAND  str target ("" = all), u8 action, u8 abort action, u64 not after (us, HLC; 0 = none),
+             u32 n, n bytes mission TOML
+    TRACK    u16 n, n x cell                                     cells the sender stood on when it
+                                                                 marked its visits (retained)
     STATUS   str state, str mode, cell, f32 battery %, f32 link age s, u16 found, u16 visited
 
     point = cell, u16 confidence * 65535, u64 stamp, str finder
@@ -39,9 +42,10 @@ from enum import IntEnum
 from companion.bus.clock import to_s, to_us
 from companion.bus.shared_map import CONF_SCALE, AgentState, Cell, PointInfo, VisitInfo
 
-VERSION = 1
+VERSION = 2  # 2: COMMAND carries not_after, TRACK added
 NONE16 = 0xFFFF
 MAX_MISSION_BYTES = 64 * 1024
+MAX_TRACK = 8192  # cells per TRACK frame (32 KiB)
 _ID_RE = re.compile(r"[A-Za-z0-9_-]{1,32}")
 
 
@@ -57,6 +61,7 @@ class Kind(IntEnum):
     WILL = 7
     COMMAND = 8
     STATUS = 9
+    TRACK = 10
 
 
 class DecodeError(ValueError):
@@ -116,12 +121,25 @@ ABORT_ACTIONS = ("rtl", "land", "hold")
 
 @dataclass(frozen=True, slots=True)
 class Command:
-    """Operator command: action "start" (with the mission TOML) or "abort" (rtl/land/hold)."""
+    """Operator command: action "start" (with the mission TOML) or "abort" (rtl/land/hold).
+
+    ``not_after_us``: the HLC stamp after which a start must not be obeyed (0: only the
+    receiver's own ``max_command_age_s`` bounds it). Aborts ignore it: they never expire.
+    """
 
     action: str
     mission: str = ""
     abort_action: str = ""
     target: str = ""  # "" = every drone
+    not_after_us: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Track:
+    """Cells the sender reported standing on when it marked its own visits (the evidence
+    peers need before they count those visits; see SharedMap.offer_visit)."""
+
+    cells: tuple[Cell, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,7 +155,7 @@ class Status:
     visited: int = 0
 
 
-Body = State | Records | Snapshot | Digest | Empty | Command | Status
+Body = State | Records | Snapshot | Digest | Empty | Command | Status | Track
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,12 +223,16 @@ def encode_body(body: Body) -> tuple[Kind | None, bytes]:
             return Kind.DIGEST, b"".join(out)
         case Empty():
             return None, b""
-        case Command(action, mission, abort_action, target):
+        case Command(action, mission, abort_action, target, not_after_us):
             text = mission.encode()
             if len(text) > MAX_MISSION_BYTES:
                 raise ValueError(f"mission text is {len(text)} bytes, the limit is {MAX_MISSION_BYTES}")
-            return Kind.COMMAND, (_str(target) + struct.pack("<BBI", _ACTIONS[action], _ABORTS[abort_action], len(text))
-                                  + text)
+            return Kind.COMMAND, (_str(target) + struct.pack("<BBQI", _ACTIONS[action], _ABORTS[abort_action],
+                                                             not_after_us, len(text)) + text)
+        case Track(cells):
+            if len(cells) > MAX_TRACK:
+                raise ValueError(f"a track frame holds at most {MAX_TRACK} cells")
+            return Kind.TRACK, struct.pack("<H", len(cells)) + b"".join(_cell(c) for c in cells)
         case Status():
             return Kind.STATUS, (_str(body.state) + _str(body.mode) + _cell(body.cell)
                                  + struct.pack("<ffHH", body.battery_pct, body.link_age_s,
@@ -335,7 +357,7 @@ def decode_body(kind: Kind, frame: bytes, start: int, end: int | None = None) ->
             target = rd.str()
             if target and not valid_id(target):
                 raise DecodeError("malformed", "bad command target")
-            action, abort, n = rd.unpack("<BBI")
+            action, abort, not_after, n = rd.unpack("<BBQI")
             if action not in _INV_ACTIONS or abort not in _INV_ABORTS or n > MAX_MISSION_BYTES:
                 raise DecodeError("malformed", "bad command")
             if (action == 2) != (abort != 0):
@@ -344,7 +366,12 @@ def decode_body(kind: Kind, frame: bytes, start: int, end: int | None = None) ->
                 text = rd.take(n).decode()
             except UnicodeDecodeError as exc:
                 raise DecodeError("malformed", "mission is not UTF-8") from exc
-            body = Command(_INV_ACTIONS[action], text, _INV_ABORTS[abort], target)
+            body = Command(_INV_ACTIONS[action], text, _INV_ABORTS[abort], target, not_after)
+        case Kind.TRACK:
+            (n,) = rd.unpack("<H")
+            if n > MAX_TRACK:
+                raise DecodeError("malformed", "track too long")
+            body = Track(tuple(rd.cell() for _ in range(n)))
         case Kind.STATUS:
             state, mode, cell = rd.str(), rd.str(), rd.cell(optional=True)
             battery, age, found, visited = rd.unpack("<ffHH")
@@ -366,4 +393,6 @@ def cells_of(body: Body) -> list[Cell]:
                     + cells_of(records))
         case Status(cell=cell):
             return [cell] if cell is not None else []
+        case Track(cells):
+            return list(cells)
     return []

@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from companion.bus.codec import valid_id
 from companion.bus.security import Keyring
-from companion.errors import UsageError
+from companion.bus.state import default_state_dir
+from companion.errors import ConfigError
 
 log = logging.getLogger("companion.bus")
 
@@ -46,6 +48,9 @@ class BusConfig:
     max_payload: int = 70_000
     max_skew_s: float = 60.0
     replay_window_s: float = 5.0  # frames reordered by less than this are still accepted
+    max_command_age_s: float = 30.0  # an operator start older than this (receiver's HLC) is refused
+    state_dir: str = ""  # replay state + clock across restarts; "" = state.default_state_dir()
+    persist_state: bool = True  # False: nothing survives a restart (tests, throwaway runs)
     keepalive_s: int = 5
     connect_timeout_s: float = 5.0
     flush_timeout_s: float = 5.0  # close(), commands: wait this long at most for the broker to confirm them
@@ -53,39 +58,54 @@ class BusConfig:
     reconnect_max_s: float = 5.0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.state_dir, str):
+            raise ConfigError(f"bus: state_dir must be a path string, not {self.state_dir!r}")
+        if not isinstance(self.persist_state, bool):  # "false" as a string is truthy
+            raise ConfigError(f"bus: persist_state must be true or false, not {self.persist_state!r}")
+        for name in ("max_skew_s", "replay_window_s", "max_command_age_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ConfigError(f"bus: {name} must be a number of seconds, not {v!r}")
         if not valid_id(self.mission):
-            raise UsageError(f"bus: mission {self.mission!r} must be 1-32 of [A-Za-z0-9_-]")
+            raise ConfigError(f"bus: mission {self.mission!r} must be 1-32 of [A-Za-z0-9_-]")
         if self.scheme not in ("delta", "naive"):
-            raise UsageError(f"bus: scheme must be 'delta' or 'naive', not {self.scheme!r}")
+            raise ConfigError(f"bus: scheme must be 'delta' or 'naive', not {self.scheme!r}")
         if not 1 <= self.summary_k <= 64:
-            raise UsageError("bus: summary_k must be 1..64")
+            raise ConfigError("bus: summary_k must be 1..64")
         if not 0 < self.port < 65536:
-            raise UsageError(f"bus: port {self.port} out of range")
+            raise ConfigError(f"bus: port {self.port} out of range")
         for name in ("digest_period_s", "digest_idle_s", "stale_timeout_s", "reconnect_min_s", "reconnect_max_s",
-                     "connect_timeout_s", "max_skew_s", "replay_window_s"):
+                     "connect_timeout_s", "max_skew_s", "replay_window_s", "max_command_age_s"):
             if not getattr(self, name) > 0:
-                raise UsageError(f"bus: {name} must be > 0")
+                raise ConfigError(f"bus: {name} must be > 0")
         if not self.flush_timeout_s >= 0:
-            raise UsageError("bus: flush_timeout_s must be >= 0")
+            raise ConfigError("bus: flush_timeout_s must be >= 0")
         if self.max_payload < 1024:
-            raise UsageError("bus: max_payload must be >= 1024")
+            raise ConfigError("bus: max_payload must be >= 1024")
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any]) -> BusConfig:
-        """From a TOML table (e.g. the service's [bus]); unknown keys are a UsageError."""
+        """From a TOML table (e.g. the service's [bus]); unknown keys are a ConfigError."""
         names = {f.name for f in dataclasses.fields(cls)} - {"keyring"}
         unknown = set(doc) - names
         if unknown:
-            raise UsageError(f"bus: unknown option(s) {', '.join(sorted(unknown))}")
+            raise ConfigError(f"bus: unknown option(s) {', '.join(sorted(unknown))}")
         try:
             return cls(**doc)
         except TypeError as exc:
-            raise UsageError(f"bus: {exc}") from exc
+            raise ConfigError(f"bus: {exc}") from exc
 
     @property
     def prefix(self) -> str:
         """Topic prefix of the mission."""
         return f"swarm/{self.mission}"
+
+    def state_path(self, drone_id: str) -> Path | None:
+        """The state file of `drone_id` in this mission (None when persist_state is off)."""
+        if not self.persist_state:
+            return None
+        base = Path(self.state_dir).expanduser() if self.state_dir else default_state_dir()
+        return base / f"bus-{self.mission}-{drone_id}.json"
 
     def keys(self) -> Keyring:
         """The keyring to sign and verify with."""

@@ -5,6 +5,12 @@ with the operator key (keyring id ``operator``) and published with QoS 1 on
 ``swarm/<mission>/ops/command``; drones accept them only with a valid operator MAC.
 Status reports are signed by each drone and verified here with the drones' keys.
 
+A START carries ``not_after`` = its stamp + ``ttl_s`` (default ``max_command_age_s``) and
+is refused by drones once older than that; before sealing one the client waits (up to
+``SYNC_S``) to hear a drone's retained status or presence, whose stamp pulls its hybrid
+logical clock up to the swarm's, so a start from a laptop whose clock is behind is not
+taken for a stale one. An ABORT is sealed at once and never expires.
+
 >>> async with OperatorClient(BusConfig(port=1883)) as op:      # doctest: +SKIP
 ...     await op.start(open("mission.toml").read())
 ...     async for report in op.status(): print(report)
@@ -13,21 +19,24 @@ Status reports are signed by each drone and verified here with the drones' keys.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import time
 import tomllib
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
-from companion.bus.clock import HybridClock, to_s
+from companion.bus.clock import HybridClock, to_s, to_us
 from companion.bus.codec import ABORT_ACTIONS, MAX_MISSION_BYTES, Command, Kind, Status
 from companion.bus.config import BusConfig
 from companion.bus.security import OPERATOR, Counters, Rejected, Sealer, Verifier
 from companion.bus.sync import Outgoing, command_topic, drone_topic, parse_topic
 from companion.bus.transport import Connection
-from companion.errors import MissionError, UsageError
+from companion.errors import ConfigError, MissionError
 
 log = logging.getLogger("companion.bus")
+
+SYNC_S = 1.0  # a start waits at most this long to hear the swarm's clock first
 
 
 @dataclass(frozen=True)
@@ -40,14 +49,14 @@ class StatusReport:
 
 
 def check_mission_text(text: str) -> None:
-    """UsageError unless `text` is TOML within the 64 KiB limit."""
+    """ConfigError unless `text` is TOML within the 64 KiB limit."""
     size = len(text.encode())
     if size > MAX_MISSION_BYTES:
-        raise UsageError(f"mission document is {size} bytes; the limit is {MAX_MISSION_BYTES}")
+        raise ConfigError(f"mission document is {size} bytes; the limit is {MAX_MISSION_BYTES}")
     try:
         tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"mission document is not valid TOML: {exc}") from exc
+        raise ConfigError(f"mission document is not valid TOML: {exc}") from exc
 
 
 class OperatorClient(Connection):
@@ -61,6 +70,7 @@ class OperatorClient(Connection):
         self.verifier = Verifier(keys, cfg.prefix, self.clock, cfg.max_payload,
                                  window_s=cfg.replay_window_s)
         self.online: dict[str, bool] = {}  # presence of every drone heard of
+        self._heard = asyncio.Event()  # a verified drone frame arrived (its stamp is in our clock)
         self.latest: dict[str, StatusReport] = {}
         self._reports: asyncio.Queue[StatusReport | None] = asyncio.Queue()
 
@@ -90,6 +100,7 @@ class OperatorClient(Connection):
         except Rejected:
             return
         self.verifier.accept()
+        self._heard.set()
         if head.kind == Kind.STATUS:
             report = StatusReport(head.sender, to_s(head.stamp_us), body)
             self.latest[head.sender] = report
@@ -97,12 +108,23 @@ class OperatorClient(Connection):
         else:
             self.online[head.sender] = head.kind == Kind.BIRTH
 
-    async def _command(self, cmd: Command) -> None:
+    async def _command(self, cmd: Command, ttl_s: float | None = None) -> None:
         self.ensure_started()
         if not await self.wait_connected(self.cfg.connect_timeout_s):
             raise MissionError(f"cannot reach the broker at {self.cfg.host}:{self.cfg.port}"
                                f" ({self.last_error or 'timeout'})")
-        frame = self.sealer.seal(Kind.COMMAND, cmd)
+        if ttl_s is not None:
+            # hear the swarm's clock first (retained status/presence arrive right after
+            # subscribing): our HLC then stamps the start no earlier than the drones' time
+            try:
+                await asyncio.wait_for(self._heard.wait(), min(SYNC_S, self.cfg.connect_timeout_s))
+            except TimeoutError:
+                log.info("no drone heard before the start: stamped with this machine's clock")
+            stamp = self.clock.now_us()
+            cmd = dataclasses.replace(cmd, not_after_us=stamp + to_us(ttl_s))
+            frame = self.sealer.seal(Kind.COMMAND, cmd, stamp_us=stamp)
+        else:
+            frame = self.sealer.seal(Kind.COMMAND, cmd)
         out = Outgoing(command_topic(self.cfg.prefix), frame, 1, False, Kind.COMMAND)
         # Wait for the broker to hand the command back, so that a client that disconnects
         # right after (the CLI) does not lose it: amqtt drops what it has acknowledged but
@@ -115,15 +137,21 @@ class OperatorClient(Connection):
                                                                      "wait_s": self.cfg.flush_timeout_s})
         log.info("command sent", extra={"action": cmd.action, "target": cmd.target or "all"})
 
-    async def start(self, mission_toml: str, drones: str = "") -> None:
-        """Start the mission described by `mission_toml` on every drone (or drone `drones`)."""
+    async def start(self, mission_toml: str, drones: str = "", ttl_s: float | None = None) -> None:
+        """Start the mission described by `mission_toml` on every drone (or drone `drones`).
+
+        Drones refuse the start once it is `ttl_s` old (default ``max_command_age_s``).
+        """
         check_mission_text(mission_toml)
-        await self._command(Command("start", mission=mission_toml, target=drones))
+        ttl = self.cfg.max_command_age_s if ttl_s is None else ttl_s
+        if not ttl > 0:
+            raise ConfigError("the start's ttl must be > 0 s")
+        await self._command(Command("start", mission=mission_toml, target=drones), ttl_s=ttl)
 
     async def abort(self, action: str = "rtl", drones: str = "") -> None:
         """Abort: return to launch (rtl), land, or hold position."""
         if action not in ABORT_ACTIONS:
-            raise UsageError(f"abort action must be one of {', '.join(ABORT_ACTIONS)}, not {action!r}")
+            raise ConfigError(f"abort action must be one of {', '.join(ABORT_ACTIONS)}, not {action!r}")
         await self._command(Command("abort", abort_action=action, target=drones))
 
     async def status(self) -> AsyncIterator[StatusReport]:

@@ -12,8 +12,19 @@ increase per sender and identify a frame. Per (sender, kind) the receiver keeps 
 highest accepted stamp and the stamps accepted within ``window_s`` below it: a frame is
 dropped if its stamp was seen or is older than the window. Frames reordered by less than
 the window are still accepted (MQTT keeps order only per topic and QoS; the merge does
-not care about order). Kinds are tracked separately. Stamps more than ``max_skew_s`` ahead of the receiver's clock are refused
-(a broken clock would otherwise lock out a sender's later messages).
+not care about order). Kinds are tracked separately. Stamps more than ``max_skew_s`` ahead
+of the receiver's own physical clock are refused (a broken clock would otherwise lock out
+a sender's later messages); see clock.py for why that is not the wall clock.
+
+Operator commands are checked harder, once their MAC holds (docs/bus.md, "Commands"):
+
+* a START is refused as ``stale_command`` when it is older than ``max_command_age_s`` on
+  the receiver's HLC or past its own ``not_after``; as ``replayed`` when it is not newer
+  than the highest start accepted before (kept in a state file across restarts, see
+  state.py), when it was stamped before this receiver started, or when the broker hands
+  it over as a retained message (the operator never retains commands);
+* an ABORT is never refused for its age or for clock skew: it is obeyed whatever the
+  clocks say; copies of one (the same stamp) are dropped as ``replayed``.
 
 Why HMAC and not Ed25519: 16 bytes per frame instead of 64 (state frames are ~40 bytes,
 so this matters for the bandwidth target) and no dependency beyond the standard library.
@@ -27,15 +38,17 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import os
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.bus.clock import HybridClock
+from companion.bus.clock import HybridClock, to_us
 from companion.bus.codec import (
     Body,
+    Command,
     DecodeError,
     Header,
     Kind,
@@ -44,9 +57,14 @@ from companion.bus.codec import (
     encode,
     valid_id,
 )
-from companion.errors import UsageError
+from companion.errors import ConfigError
+
+log = logging.getLogger("companion.bus")
 
 MAC_LEN = 16
+ABORT_MEMORY = 256  # abort stamps remembered (and persisted) to drop copies
+CLOCK_SAVE_S = 10.0  # the own clock is written to the state file at least this often while it runs
+RESTORE_AHEAD_S = 600.0  # a saved clock further ahead of ours than max_skew_s + this is garbage
 OPERATOR = "operator"
 _DERIVE = b"swarm-companion/bus/v1/key/"
 
@@ -59,9 +77,9 @@ class Keyring:
         self._secret = secret
         for ident, key in self._keys.items():
             if not valid_id(ident) or len(key) < 16:
-                raise UsageError(f"keyring: bad entry for {ident!r} (ids [A-Za-z0-9_-], keys >= 16 bytes)")
+                raise ConfigError(f"keyring: bad entry for {ident!r} (ids [A-Za-z0-9_-], keys >= 16 bytes)")
         if secret is not None and len(secret) < 16:
-            raise UsageError("keyring: the mission secret must be at least 16 bytes")
+            raise ConfigError("keyring: the mission secret must be at least 16 bytes")
 
     @classmethod
     def from_secret(cls, secret: bytes | str) -> Keyring:
@@ -81,9 +99,9 @@ class Keyring:
             keys = {k: bytes.fromhex(v) for k, v in doc.get("keys", {}).items()}
             secret = bytes.fromhex(doc["secret"]) if "secret" in doc else None
         except (OSError, tomllib.TOMLDecodeError, ValueError, TypeError, AttributeError) as exc:
-            raise UsageError(f"cannot read keyring {path}: {exc}") from exc
+            raise ConfigError(f"cannot read keyring {path}: {exc}") from exc
         if not keys and secret is None:
-            raise UsageError(f"keyring {path} has neither [keys] nor secret")
+            raise ConfigError(f"keyring {path} has neither [keys] nor secret")
         return cls(keys, secret)
 
     def to_toml(self) -> str:
@@ -110,9 +128,9 @@ class Sealer:
     def __init__(self, sender: str, keyring: Keyring, context: str, clock: HybridClock) -> None:
         key = keyring.key(sender)
         if key is None:
-            raise UsageError(f"no key for {sender!r} in the keyring")
+            raise ConfigError(f"no key for {sender!r} in the keyring")
         if not valid_id(sender):
-            raise UsageError(f"invalid id {sender!r}: use 1-32 of [A-Za-z0-9_-]")
+            raise ConfigError(f"invalid id {sender!r}: use 1-32 of [A-Za-z0-9_-]")
         self.sender, self._key, self._context, self.clock = sender, key, context.encode(), clock
 
     def seal(self, kind: Kind, body: Body, stamp_us: int | None = None) -> bytes:
@@ -139,7 +157,8 @@ class Sealer:
 
 
 REJECT_REASONS = ("oversized", "truncated", "malformed", "bad_version", "wrong_topic",
-                  "unauthenticated", "clock_skew", "replayed", "duplicates", "out_of_range")
+                  "unauthenticated", "clock_skew", "replayed", "duplicates", "out_of_range",
+                  "stale_command", "implausible_visit")
 
 
 @dataclass
@@ -175,18 +194,76 @@ class Verifier:
 
     size -> header -> kind and sender match the topic -> key -> MAC -> clock skew ->
     replay -> body. Nothing of an unauthenticated frame is parsed beyond its header.
+    Operator commands: MAC -> body -> the command rules of the module docstring.
+
+    ``store`` (state.StateStore or MemoryStore; None: nothing survives a restart) keeps
+    the command replay state and the own clock; it is read here and written after every
+    accepted command (before the command is handed on) and by `maybe_save`.
     """
 
     def __init__(self, keyring: Keyring, context: str, clock: HybridClock,
                  max_payload: int = 70_000, counters: Counters | None = None,
-                 window_s: float = 5.0) -> None:
+                 window_s: float = 5.0, max_command_age_s: float = 30.0,
+                 store: object | None = None) -> None:
         self.keyring, self._context, self.clock = keyring, context.encode(), clock
         self.max_payload = max_payload
         self.counters = counters or Counters()
         self.window_us = int(window_s * 1e6)
+        self.max_command_age_us = to_us(max_command_age_s)
+        self.store = store
         self._last: dict[tuple[str, Kind], int] = {}
         self._seen: dict[tuple[str, Kind], set[int]] = {}
+        self._aborts: dict[int, None] = {}  # recent abort stamps, oldest first
+        self.start_us = 0  # highest start stamp accepted (here or before a restart)
+        self._restore()
+        # Every start stamped before this receiver started is refused: it cannot be told
+        # from a replay (whatever the state file says, or when there is none).
+        self.start_floor_us = max(self.start_us, self.clock.peek_us())
+        self._saved_clock_us = self.clock.last_us
 
+    # ---- persistence --------------------------------------------------------------------
+    def _restore(self) -> None:
+        doc = self.store.load() if self.store is not None else None  # type: ignore[attr-defined]
+        if doc is None:
+            return
+        try:
+            clock_us = int(doc.get("clock_us", 0))
+            start_us = int(doc.get("start_us", 0))
+            aborts = [int(x) for x in doc.get("aborts_us", [])][-ABORT_MEMORY:]
+        except (TypeError, ValueError, AttributeError):
+            log.warning("bus state file has bad values: ignored", extra={"path": str(getattr(self.store, "path", ""))})
+            return
+        # Ahead of our clock: legitimate when the wall clock stepped back before the restart
+        # (we continue from the saved clock, or our peers would take our frames for
+        # replays); beyond RESTORE_AHEAD_S it is taken for garbage.
+        limit = self.clock.ahead_limit_us() + to_us(RESTORE_AHEAD_S)
+        if clock_us > limit or start_us > limit:
+            log.warning("bus state file is far ahead of this clock: ignored (refusing every start stamped before now)",
+                        extra={"path": str(getattr(self.store, "path", ""))})
+            return
+        if clock_us > 0:
+            self.clock.advance_to(clock_us)  # never issue a stamp below the ones sent before the restart
+        self.start_us = max(0, start_us)
+        self._aborts = dict.fromkeys(aborts)
+
+    def persistent(self) -> dict[str, object]:
+        """What the state file holds."""
+        return {"clock_us": self.clock.last_us, "start_us": self.start_us,
+                "aborts_us": list(self._aborts)}
+
+    def save(self) -> bool:
+        """Write the state file now (True: written, or nothing to write to)."""
+        if self.store is None:
+            return True
+        self._saved_clock_us = self.clock.last_us
+        return bool(self.store.save(self.persistent()))  # type: ignore[attr-defined]
+
+    def maybe_save(self, every_s: float = CLOCK_SAVE_S) -> None:
+        """Write the state file if the clock ran `every_s` past its last save."""
+        if self.store is not None and self.clock.last_us - self._saved_clock_us >= to_us(every_s):
+            self.save()
+
+    # ---- checks -------------------------------------------------------------------------
     def open(self, payload: bytes, sender: str | None, kinds: Iterable[Kind],
              retained: bool = False) -> tuple[Header, Body]:
         """Verify and decode; raises Rejected (counted) for anything to drop."""
@@ -215,19 +292,52 @@ class Verifier:
         if key is None or not hmac.compare_digest(mac(key, self._context, payload[:end]),
                                                   payload[end:]):
             raise Rejected("unauthenticated")
+        if head.kind == Kind.COMMAND:
+            body = decode_body(head.kind, payload, head.size, end)  # authentic: safe to parse
+            assert isinstance(body, Command)
+            self._check_command(head, body, retained)
+            return head, body
         if not self.clock.acceptable(head.stamp_us):
             raise Rejected("clock_skew")
-        slot = (head.sender, head.kind)
-        last = self._last.get(slot, -1)
-        seen = self._seen.setdefault(slot, set())
-        if head.stamp_us <= last - self.window_us or head.stamp_us in seen:
-            raise Rejected("duplicates" if retained else "replayed")
-        seen.add(head.stamp_us)
-        if head.stamp_us > last:
-            self._last[slot] = last = head.stamp_us
-            seen.difference_update([s for s in seen if s <= last - self.window_us])
+        self._check_replay((head.sender, head.kind), head.stamp_us, retained)
         self.clock.update(head.stamp_us)
         return head, decode_body(head.kind, payload, head.size, end)
+
+    def _check_replay(self, slot: tuple[str, Kind], stamp: int, retained: bool) -> None:
+        last = self._last.get(slot, -1)
+        seen = self._seen.setdefault(slot, set())
+        if stamp <= last - self.window_us or stamp in seen:
+            raise Rejected("duplicates" if retained else "replayed")
+        seen.add(stamp)
+        if stamp > last:
+            self._last[slot] = last = stamp
+            seen.difference_update([s for s in seen if s <= last - self.window_us])
+
+    def _check_command(self, head: Header, cmd: Command, retained: bool) -> None:
+        stamp = head.stamp_us
+        if cmd.action == "abort":
+            # obeyed whatever the clocks say: no skew, age or window check, only copies dropped
+            if stamp in self._aborts:
+                raise Rejected("duplicates" if retained else "replayed")
+            self._aborts[stamp] = None
+            while len(self._aborts) > ABORT_MEMORY:
+                del self._aborts[next(iter(self._aborts))]
+            self.clock.update(stamp)  # ignored if far ahead
+            self.save()
+            return
+        if retained:  # the operator never retains commands: this is the broker replaying one
+            raise Rejected("replayed")
+        if not self.clock.acceptable(stamp):
+            raise Rejected("clock_skew")
+        now = self.clock.peek_us()
+        if now - stamp > self.max_command_age_us or (cmd.not_after_us and now > cmd.not_after_us):
+            raise Rejected("stale_command")
+        if stamp <= self.start_floor_us:
+            raise Rejected("replayed")
+        self._check_replay((head.sender, Kind.COMMAND), stamp, retained)
+        self.start_us = max(self.start_us, stamp)
+        self.clock.update(stamp)
+        self.save()  # before the start is acted on: a crash after it must not let it be replayed
 
     def accept(self) -> None:
         """Count a frame that passed every check, range checks included."""

@@ -20,6 +20,18 @@ map and its decoded copy compare equal.
 Local writes (``set_agent``, ``add_point``, ``mark_visited``) also land in an outbox that
 the bus drains into delta messages; merges of remote entries (``merge_*``) do not.
 
+Plausible visits (docs/safety.md, "Bus trust model"): a visit that arrives from the
+network counts only if the drone it names reported standing on that cell itself: in
+its own STATE frames, or in the TRACK frame it keeps retained on the broker (the cells
+it stood on when it marked its visits). ``record_track(drone, cells)`` takes those
+reports; ``offer_visit(cell, info)`` merges a remote visit when the visitor's track
+holds the cell and otherwise *holds* it until the report arrives (a visit
+frame may overtake the state or track frame that shows the drone there). The visited
+set is then a function of the visits and reports heard, whatever their order, so the
+merge stays a join. Tracks (``TRACK_LIMIT`` cells per drone, ``TRACKED_DRONES``
+drones) and held visits (``HELD_LIMIT``) are bounded; the oldest go first. Local
+writes are trusted (the owner's own visits always count).
+
 Staleness is local and not part of the CRDT: ``stale(now, timeout)`` marks peers not heard
 from for ``timeout`` seconds (by local receipt time, so clock skew between drones does not
 matter); their claimed targets are released and, by default, they are left out of the
@@ -38,6 +50,9 @@ from companion.bus.clock import HybridClock, to_s, to_us
 
 Cell = tuple[int, int]
 CONF_SCALE = 65535
+TRACK_LIMIT = 8192  # cells remembered per drone
+TRACKED_DRONES = 1024
+HELD_LIMIT = 4096  # implausible-so-far visits held for a report that may still come
 
 
 def quantize_confidence(confidence: float) -> float:
@@ -114,6 +129,11 @@ class SharedMap:
         self._out_visited: dict[Cell, VisitInfo] = {}
         self.points_version = 0
         self._digest_cache: dict[int, tuple[int, dict[int, tuple[int, int, int]]]] = {}
+        self.tracks: dict[str, dict[Cell, None]] = {}  # drone -> cells it reported standing on
+        self.held: dict[Cell, dict[str, VisitInfo]] = {}  # cell -> visitor -> visit held back
+        self.n_held = 0
+        self.own_visits: dict[Cell, None] = {}  # cells the owner stood on when it marked a visit
+        self.own_visits_version = 0
 
     # ---- checks -------------------------------------------------------------------
     def in_grid(self, cell: Cell | None) -> bool:
@@ -137,6 +157,7 @@ class SharedMap:
         """Record a drone's cell and target (LWW by stamp). Returns True if the map changed."""
         cell = self._check(cell, "cell")
         target = self._check(target, "target")
+        self.record_track(drone_id, [cell])
         return self.merge_agent(drone_id, AgentState(cell, target, self._stamp(stamp)), heard)
 
     def add_point(self, cell: Cell, confidence: float, finder: str,
@@ -150,8 +171,18 @@ class SharedMap:
         return changed
 
     def mark_visited(self, cell: Cell, by: str, stamp: float | None = None) -> bool:
-        """Record a visit made locally; it is queued for the peers if it is news."""
+        """Record a visit made locally; it is queued for the peers if it is news.
+
+        Local writes are trusted: the cell joins `by`'s track, and the owner's own visit
+        cells are what its TRACK frame tells the peers (their evidence for the visit).
+        """
         cell = self._check(cell, "visited cell")
+        if by == self.owner and cell not in self.own_visits:
+            self.own_visits[cell] = None
+            if len(self.own_visits) > TRACK_LIMIT:
+                del self.own_visits[next(iter(self.own_visits))]
+            self.own_visits_version += 1
+        self.record_track(by, [cell])
         changed = self.merge_visit(cell, VisitInfo(by, self._stamp(stamp)))
         if changed:
             self._out_visited[cell] = self.visited[cell]
@@ -188,17 +219,93 @@ class SharedMap:
         self.visited[cell] = info
         self.version += 1
         self.points_version += 1
+        held = self.held.get(cell)
+        if held:  # held visits this one beats can never count: forget them
+            for by in [b for b, v in held.items() if v.key() >= info.key()]:
+                del held[by]
+                self.n_held -= 1
+            if not held:
+                del self.held[cell]
         return True
 
+    # ---- plausibility of remote visits -----------------------------------------------
+    def record_track(self, drone_id: str, cells: list[Cell] | tuple[Cell, ...]) -> bool:
+        """`drone_id` reported standing on `cells` (its own STATE or TRACK frame, or a local
+        write). Visits by it held for these cells are merged now. True if the map changed."""
+        track = self.tracks.get(drone_id)
+        if track is None:
+            if len(self.tracks) >= TRACKED_DRONES:
+                del self.tracks[next(iter(self.tracks))]
+            track = self.tracks[drone_id] = {}
+        changed = False
+        for cell in cells:
+            if cell in track:
+                continue
+            track[cell] = None
+            if len(track) > TRACK_LIMIT:
+                del track[next(iter(track))]
+            held = self.held.get(cell)
+            if held and drone_id in held:
+                info = held.pop(drone_id)
+                self.n_held -= 1
+                if not held:
+                    del self.held[cell]
+                changed |= self.merge_visit(cell, info)
+        return changed
+
+    def plausible(self, cell: Cell, by: str) -> bool:
+        """True if `by` reported standing on `cell`."""
+        track = self.tracks.get(by)
+        return track is not None and cell in track
+
+    def offer_visit(self, cell: Cell, info: VisitInfo) -> str:
+        """A visit heard from the network: "merged" (it changed the map), "known" (nothing
+        new), or "held" (the visitor has not reported standing there yet: kept aside,
+        merged if its report arrives; counted by the bus as ``implausible_visit``)."""
+        if self.plausible(cell, info.by):
+            return "merged" if self.merge_visit(cell, info) else "known"
+        old = self.visited.get(cell)
+        if old is not None and old.key() <= info.key():
+            return "known"  # could never win the merge anyway
+        held = self.held.setdefault(cell, {})
+        prev = held.get(info.by)
+        if prev is not None:
+            if info.key() < prev.key():
+                held[info.by] = info
+            return "known"
+        held[info.by] = info
+        self.n_held += 1
+        while self.n_held > HELD_LIMIT:  # drop the oldest held visit
+            first = next(iter(self.held))
+            bucket = self.held[first]
+            del bucket[next(iter(bucket))]
+            self.n_held -= 1
+            if not bucket:
+                del self.held[first]
+        return "held"
+
+    def held_visits(self) -> list[tuple[Cell, VisitInfo]]:
+        """Visits held back for want of the visitor's report, sorted."""
+        return sorted(((c, v) for c, by in self.held.items() for v in by.values()),
+                      key=lambda cv: (cv[0], cv[1].key()))
+
     def merge_map(self, other: SharedMap) -> bool:
-        """Join another map into this one (what a full-state exchange does)."""
+        """Join another map into this one (what a full-state exchange does).
+
+        The other map is trusted (an in-process join): its visits are merged as they are;
+        its tracks and held visits are joined too, so what it held back may count here.
+        """
         changed = False
         for d, s in other.agents.items():
             changed |= self.merge_agent(d, s)
         for c, p in other.found.items():
             changed |= self.merge_point(c, p)
+        for d, track in other.tracks.items():
+            changed |= self.record_track(d, list(track))
         for c, v in other.visited.items():
             changed |= self.merge_visit(c, v)
+        for c, v in other.held_visits():
+            changed |= self.offer_visit(c, v) == "merged"
         return changed
 
     # ---- outbox ---------------------------------------------------------------------
@@ -264,7 +371,7 @@ class SharedMap:
 
     def world_arrays(self, me: str, include_stale: bool = False
                      ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
-        """Inputs of ``companion.world.observation.ObservationSpec.build`` for drone `me`.
+        """Inputs of ``world.observation.ObservationSpec.build`` for drone `me`.
 
         Returns (agents (A, 2), observer index of `me` in agents, points (P, 2),
         visited (P,) bool); `me` must have a state in the map. Add a batch axis with

@@ -17,6 +17,13 @@ Precise near, coarse far, deltas instead of maps (scheme "delta"):
   resolution), and with its own digest if the other one seems to hold entries it lacks;
 * after a (re)connect: BIRTH, STATE and a DIGEST that asks everybody for theirs.
 
+Plausible visits (docs/safety.md): a peer counts a visit only once the visitor reported
+standing on its cell (SharedMap.offer_visit). Every drone therefore keeps a retained
+TRACK frame on the broker, the cells it stood on when it marked its visits, republished
+(before the EVENTS that carry the visit) whenever that set grows, after a reconnect, and
+when a peer asks for digests (a late joiner); a visit frame that overtakes it is held
+until it arrives.
+
 Keeping the background traffic flat as the swarm grows and the broker slows down (a
 storm of digests and repairs loads the broker, which delays the deltas, which makes maps
 differ longer, which triggers more digests and repairs):
@@ -54,6 +61,8 @@ SNAPSHOT   drones/<id>/snapshot            0    no      naive scheme only
 BIRTH      drones/<id>/presence            1    yes     presence: retained birth...
 WILL       drones/<id>/presence            1    yes     ...replaced by the last will
 STATUS     drones/<id>/status              0    yes     for the operator; latest is enough
+TRACK      drones/<id>/track               1    yes     evidence for the drone's visits;
+                                                        retained for late joiners
 COMMAND    ops/command                     1    no      must arrive; never replayed on boot
 =========  ==============================  ===  ======  ===================================
 """
@@ -69,6 +78,7 @@ from dataclasses import dataclass, field
 
 from companion.bus.clock import to_s
 from companion.bus.codec import (
+    MAX_TRACK,
     Body,
     Digest,
     Empty,
@@ -77,6 +87,7 @@ from companion.bus.codec import (
     Snapshot,
     State,
     Status,
+    Track,
     cells_of,
 )
 from companion.bus.config import BusConfig
@@ -94,12 +105,13 @@ ROUTES: dict[Kind, tuple[str, int, bool]] = {
     Kind.BIRTH: ("presence", 1, True),
     Kind.WILL: ("presence", 1, True),
     Kind.STATUS: ("status", 0, True),
+    Kind.TRACK: ("track", 1, True),
 }
 LEAF_KINDS: dict[str, tuple[Kind, ...]] = {}
 for _k, (_leaf, _, _) in ROUTES.items():
     LEAF_KINDS.setdefault(_leaf, ())
     LEAF_KINDS[_leaf] += (_k,)
-PEER_LEAVES = ("state", "events", "digest", "repair", "presence")
+PEER_LEAVES = ("state", "events", "digest", "repair", "presence", "track")
 MAX_RECORDS = 1500  # per frame: ~30 kB, well under max_payload
 LAG_HALF_LIFE_S = 10.0  # the lag estimate halves every 10 s without a slower echo
 LAG_CAP_S = 30.0
@@ -161,7 +173,7 @@ class Replicator:
     """The protocol state machine of drone `me` over its SharedMap."""
 
     def __init__(self, cfg: BusConfig, me: str, smap: SharedMap,
-                 rng: random.Random | None = None) -> None:
+                 rng: random.Random | None = None, store: object | None = None) -> None:
         if me == OPERATOR:
             raise ValueError("'operator' is reserved for the operator")
         self.cfg, self.me = cfg, me
@@ -169,11 +181,13 @@ class Replicator:
         self.k = cfg.summary_k
         self._smap: SharedMap | None = None
         self._want_request = False
+        self._track_sent = 0  # own_visits_version last published (-1: publish again)
         self.smap = smap
         keys = cfg.keys()
         self.sealer = Sealer(me, keys, self.prefix, smap.clock)
         self.verifier = Verifier(keys, self.prefix, smap.clock, cfg.max_payload,
-                                 window_s=cfg.replay_window_s)
+                                 window_s=cfg.replay_window_s,
+                                 max_command_age_s=cfg.max_command_age_s, store=store)
         self.counters = self.verifier.counters
         self._rng = rng or random.Random(me)
         self._pending = _Pending()
@@ -214,6 +228,7 @@ class Replicator:
             self._pending = _Pending()
             self._digest_version = -1
             self._want_request = True
+            self._track_sent = -1  # replace the old mission's retained track (maybe by an empty one)
         self._smap, self.n_blocks = new, n_blocks
 
     # ---- outgoing -----------------------------------------------------------------------
@@ -240,9 +255,21 @@ class Replicator:
         return self._out(Kind.STATE, State(own.cell, own.target), stamp_us=stamp)
 
     def events(self) -> list[Outgoing]:
-        """Deltas: the outbox, in chunks. Empty when there is nothing new."""
+        """Deltas: the outbox, in chunks (after the own TRACK when it grew). Empty when
+        there is nothing new."""
+        out = self._track_due()
         found, visited = self.smap.take_outbox()
-        return self._records(Kind.EVENTS, Records(found, visited))
+        return out + self._records(Kind.EVENTS, Records(found, visited))
+
+    def track(self) -> Outgoing:
+        """Own TRACK: the cells this drone stood on when it marked its visits (retained)."""
+        self._track_sent = self.smap.own_visits_version
+        cells = list(self.smap.own_visits)[-MAX_TRACK:]
+        return self._out(Kind.TRACK, Track(tuple(cells)))
+
+    def _track_due(self) -> list[Outgoing]:
+        """[TRACK] when the own visit cells changed since it was last published."""
+        return [self.track()] if self._track_sent != self.smap.own_visits_version else []
 
     def _records(self, kind: Kind, rec: Records) -> list[Outgoing]:
         out = []
@@ -283,7 +310,7 @@ class Replicator:
         """Frames for the local entries not sent yet (send them before a goodbye: after it
         the service stops ticking, and a drone's last visit must not stay behind)."""
         if self.cfg.scheme == "naive":
-            return [self.snapshot()] if self.smap.pending() else []
+            return self._track_due() + ([self.snapshot()] if self.smap.pending() else [])
         return self.events()
 
     def goodbye(self) -> Outgoing:
@@ -302,7 +329,7 @@ class Replicator:
         back = [self.birth()] if self.offline else []
         self.offline = False
         if self.cfg.scheme == "naive":
-            return back + [self.snapshot()]
+            return back + self._track_due() + [self.snapshot()]
         self._now = now
         out = back
         if self.me in self.smap.agents:
@@ -316,6 +343,10 @@ class Replicator:
             out = [self.will()]
         else:
             out = [self.birth()]
+        if self.smap.own_visits:  # the broker may have lost the retained track (a restart)
+            self._track_sent = -1
+            if self.cfg.scheme == "naive":
+                out += self._track_due()
         if self.me in self.smap.agents and not self.offline:
             out.append(self.state() if self.cfg.scheme == "delta" else self.snapshot())
         out += self.events()
@@ -337,7 +368,7 @@ class Replicator:
             self._want_request = False
             out.append(self.digest(request=True, now=now))
         if self.cfg.scheme == "naive":
-            return out
+            return out + self._track_due()
         out += self.events()  # new local entries go out at once, not at the next tick
         if (self.me in self.smap.agents and not self.offline
                 and now - self._last_state >= self.cfg.stale_timeout_s / 2.5):
@@ -362,6 +393,8 @@ class Replicator:
         """A publish did not go through: keep its deltas for the next try."""
         if out.records is not None:
             self.smap.return_outbox(out.records.found, out.records.visited)
+        if out.kind == Kind.TRACK:
+            self._track_sent = -1
 
     # ---- incoming -----------------------------------------------------------------------
     def receive(self, topic: str, payload: bytes, retained: bool = False,
@@ -377,6 +410,8 @@ class Replicator:
             self.counters.own += 1
             if not retained:
                 self._echo(payload, now)
+            elif leaf == "track":
+                self._own_track(payload)
             return None
         kinds = (Kind.COMMAND,) if leaf == "command" else LEAF_KINDS[leaf]
         if sender == OPERATOR and leaf != "command":
@@ -398,28 +433,60 @@ class Replicator:
             self.on_merge(inbound)
         return inbound
 
+    def _own_track(self, payload: bytes) -> None:
+        """Our own retained TRACK, from before a restart: its cells are ours again (so the
+        next TRACK we publish still holds them, and visits relayed back to us count)."""
+        try:
+            _, body = self.verifier.open(payload, self.me, (Kind.TRACK,), True)
+        except Rejected:
+            return
+        if not isinstance(body, Track) or not all(self.smap.in_grid(c) for c in body.cells):
+            return
+        sm = self.smap
+        new = [c for c in body.cells if c not in sm.own_visits]
+        for c in new:
+            sm.own_visits[c] = None
+        if new:
+            sm.own_visits_version += 1
+        sm.record_track(self.me, list(body.cells))
+
+    def _visits(self, visited: list) -> bool:
+        changed = False
+        for c, v in visited:
+            verdict = self.smap.offer_visit(c, v)
+            if verdict == "held":
+                self.counters.reject("implausible_visit")
+            changed |= verdict == "merged"
+        return changed
+
     def _apply(self, m: Inbound, now: float) -> bool:
         sm = self.smap
         match m.body:
             case State(cell, target):
-                return sm.merge_agent(m.sender, AgentState(cell, target, m.stamp), heard=now)
+                changed = sm.record_track(m.sender, [cell])  # its own report: evidence for its visits
+                return sm.merge_agent(m.sender, AgentState(cell, target, m.stamp), heard=now) or changed
+            case Track(cells):
+                return sm.record_track(m.sender, list(cells))
             case Records(found, visited):
                 changed = False
                 for c, p in found:
                     changed |= sm.merge_point(c, p)
-                for c, v in visited:
-                    changed |= sm.merge_visit(c, v)
+                changed |= self._visits(visited)
                 if m.kind == Kind.REPAIR:
                     self._suppress(m.body)
                 return changed
             case Snapshot(agents, records):
                 changed = False
                 for d, s in agents:
+                    if d == m.sender:
+                        changed |= sm.record_track(d, [s.cell])
                     if d != self.me:
                         changed |= sm.merge_agent(d, s, heard=now if d == m.sender else None)
                 return self._apply(Inbound(Kind.EVENTS, m.sender, records, m.stamp), now) or changed
             case Digest():
                 self.peer_summaries[m.sender] = m.body
+                if m.body.request and sm.own_visits:
+                    self._track_sent = -1  # a late joiner (or a broker without retained frames)
                 if m.body.blocks == sm.block_digest(self.k):
                     # they hold exactly what we hold: nothing to repair either way, and
                     # their digest said everything ours would have

@@ -29,6 +29,7 @@ from companion.bus.codec import Command, Status
 from companion.bus.config import BusConfig
 from companion.bus.security import Counters
 from companion.bus.shared_map import Cell, SharedMap
+from companion.bus.state import StateStore
 from companion.bus.sync import Inbound, Outgoing, Replicator
 
 log = logging.getLogger("companion.bus")
@@ -249,10 +250,14 @@ class PeerBus(Connection):
     ...     async for cmd in bus.commands(): ...
     """
 
-    def __init__(self, cfg: BusConfig, drone_id: str, smap: SharedMap) -> None:
+    def __init__(self, cfg: BusConfig, drone_id: str, smap: SharedMap,
+                 store: object | None = None) -> None:
         super().__init__(cfg, f"{cfg.mission}-{drone_id}")
         self.drone_id = drone_id
-        self.replicator = Replicator(cfg, drone_id, smap)
+        if store is None:
+            path = cfg.state_path(drone_id)
+            store = StateStore(path) if path is not None else None
+        self.replicator = Replicator(cfg, drone_id, smap, store=store)
         self.replicator.on_merge = self._merged
         self.changed = asyncio.Event()  # set whenever a remote message changed the map
         self._commands: asyncio.Queue[Command | None] = asyncio.Queue()
@@ -276,6 +281,11 @@ class PeerBus(Connection):
         """Incoming payload counters (received, accepted, and one per reject reason)."""
         return self.replicator.counters
 
+    def now(self) -> float:
+        """The bus's "now": the map clock's physical time (the wall clock without its
+        steps), for timers and receipt times; pass it to ``smap.stale`` too."""
+        return self.smap.clock.physical()
+
     # ---- hooks --------------------------------------------------------------------------
     def subscriptions(self) -> list[tuple[str, int]]:
         return self.replicator.subscriptions()
@@ -285,10 +295,10 @@ class PeerBus(Connection):
         return aiomqtt.Will(w.topic, w.payload, qos=w.qos, retain=w.retain)
 
     async def on_connect(self) -> None:
-        await self.publish(self.replicator.resync(time.time()))
+        await self.publish(self.replicator.resync(self.now()))
 
     def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
-        m = self.replicator.receive(topic, payload, retained, time.time())
+        m = self.replicator.receive(topic, payload, retained, self.now())
         if m is not None and isinstance(m.body, Command) and m.body.target in ("", self.drone_id):
             log.info("operator command", extra={"drone": self.drone_id, "action": m.body.action})
             self._commands.put_nowait(m.body)
@@ -301,10 +311,11 @@ class PeerBus(Connection):
         next_stale_check = 0.0
         while True:
             await asyncio.sleep(period)
-            now = time.time()
+            now = self.now()
             outs = self.replicator.poll(now)
             if outs:
                 await self.publish(outs)
+            self.replicator.verifier.maybe_save()  # the own clock, for a restart
             if now >= next_stale_check:  # release the targets of peers gone silent
                 next_stale_check = now + 1.0
                 before = set(self.smap.stale_ids)
@@ -340,7 +351,7 @@ class PeerBus(Connection):
         """
         if cell is not None:
             self.smap.set_agent(self.drone_id, cell, target, stamp)
-        return await self.publish(self.replicator.tick(time.time()))
+        return await self.publish(self.replicator.tick(self.now()))
 
     async def publish_status(self, status: Status | None = None, **fields: Any) -> int:
         """Send a status report for the operator: a codec.Status or its fields as keywords."""
@@ -357,4 +368,5 @@ class PeerBus(Connection):
 
     async def close(self) -> None:
         await super().close()
+        self.replicator.verifier.save()
         self._commands.put_nowait(None)

@@ -17,6 +17,13 @@ PASSWORDS = {"d1": "pw-d1", "d2": "pw-d2", "d3": "pw-d3", "operator": "pw-op"}
 ACL_FILE = "deploy/mosquitto/acl"
 
 
+@pytest.fixture(autouse=True)
+def _own_state_dir(tmp_path, monkeypatch):
+    """Every test persists the bus state (replay state, clock) in a directory of its own."""
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "xdg-state"))
+
+
 @pytest.fixture(scope="session")
 def mosquitto(mosquitto_fixture):  # noqa: F811
     return mosquitto_fixture

@@ -139,8 +139,8 @@ async def test_a_slow_acknowledgement_does_not_hold_back_later_frames():
     bus._client = fake = SlowAckClient()
     smap.set_agent("d1", (1, 1))
     smap.mark_visited((2, 2), "d1")
-    outs = bus.replicator.tick(0.0)  # state, events (QoS 1), a digest
-    assert [o.kind.name for o in outs[:2]] == ["STATE", "EVENTS"]
+    outs = bus.replicator.tick(0.0)  # state, track and events (QoS 1), a digest
+    assert [o.kind.name for o in outs[:3]] == ["STATE", "TRACK", "EVENTS"]
     first = asyncio.create_task(bus.publish(outs))
     await asyncio.sleep(0.01)
     smap.set_agent("d1", (1, 2))
@@ -150,8 +150,9 @@ async def test_a_slow_acknowledgement_does_not_hold_back_later_frames():
     assert fake.order == [o.topic.rsplit("/", 1)[-1] for o in outs] + ["state"]
     fake.fail_qos1 = True
     fake.ack.set()
-    assert await first == len(outs) - 1  # all but the events went out...
+    assert await first == len(outs) - 2  # all but the track and the events went out...
     assert smap.pending() == 1  # ...and are back in the outbox for the next tick
+    assert [o.kind.name for o in bus.replicator.events()] == ["TRACK", "EVENTS"]
 
 
 @pytest.mark.parametrize("scheme, leaf", [("delta", "events"), ("naive", "snapshot")])
@@ -165,7 +166,7 @@ async def test_goodbye_first_sends_what_is_unsent(scheme, leaf):
     smap.set_agent("d1", (1, 1))
     smap.mark_visited((2, 2), "d1")
     await bus.goodbye()
-    assert fake.order == [leaf, "presence"]
+    assert fake.order == ["track", leaf, "presence"]  # the track: the peers' evidence for the visit
     assert smap.pending() == 0
     await bus.goodbye()  # nothing left: just the presence
-    assert fake.order == [leaf, "presence", "presence"]
+    assert fake.order == ["track", leaf, "presence", "presence"]

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.bus.codec import (
+    VERSION,
     Command,
     DecodeError,
     Digest,
@@ -19,6 +20,7 @@ from companion.bus.codec import (
     Snapshot,
     State,
     Status,
+    Track,
     decode_body,
     decode_header,
     encode,
@@ -44,9 +46,11 @@ bodies = st.one_of(
                                               st.integers(0, 2**32 - 1)), max_size=6), st.booleans())),
     st.tuples(st.sampled_from([Kind.BIRTH, Kind.WILL]), st.just(Empty())),
     st.tuples(st.just(Kind.COMMAND), st.one_of(
-        st.builds(Command, st.just("start"), st.text(max_size=200), st.just(""), st.just("") | idents),
+        st.builds(Command, st.just("start"), st.text(max_size=200), st.just(""), st.just("") | idents,
+                  st.integers(0, 2**64 - 1)),
         st.builds(Command, st.just("abort"), st.just(""), st.sampled_from(["rtl", "land", "hold"]),
-                  st.just("") | idents))),
+                  st.just("") | idents, st.integers(0, 2**64 - 1)))),
+    st.tuples(st.just(Kind.TRACK), st.builds(Track, st.lists(cells, max_size=8).map(tuple))),
     st.tuples(st.just(Kind.STATUS), st.builds(
         Status, st.text(max_size=20), st.text(max_size=20), st.none() | cells,
         st.floats(0, 100, width=32), st.floats(0, 1e4, width=32), st.integers(0, 0xFFFF),
@@ -108,13 +112,13 @@ def test_every_truncation_is_rejected():
 def test_specific_rejections():
     frame = encode(Kind.STATE, "d1", 1, State((1, 1), None))
     with pytest.raises(DecodeError, match="bad_version"):
-        decode_header(b"\x02" + frame[1:])
+        decode_header(b"\x01" + frame[1:])  # version 1: before not_after and TRACK
     with pytest.raises(DecodeError, match="malformed"):
         decode_header(frame[:1] + b"\x63" + frame[2:])  # unknown kind
     head = decode_header(frame)
     with pytest.raises(DecodeError, match="malformed"):
         decode_body(head.kind, frame + b"\0", head.size)  # trailing bytes
-    bad_id = struct.pack("<BBB", 1, Kind.STATE, 3) + b"a/b" + frame[head.size - 8:]
+    bad_id = struct.pack("<BBB", VERSION, Kind.STATE, 3) + b"a/b" + frame[head.size - 8:]
     with pytest.raises(DecodeError, match="malformed"):
         decode_header(bad_id)  # '/' would break topics: not an id
     with pytest.raises(ValueError):
@@ -125,3 +129,23 @@ def test_state_frame_is_small():
     frame = encode(Kind.STATE, "d07", 1, State((10, 20), (11, 21)))
     assert len(frame) == 2 + 4 + 8 + 8  # header + two cells; the MAC adds 16
     assert math.isfinite(len(frame))
+
+
+def test_new_fields_on_the_wire():
+    """not_after rides in the COMMAND body; a TRACK is a counted list of cells, bounded."""
+    from companion.bus.codec import MAX_TRACK
+
+    frame = encode(Kind.COMMAND, "operator", 7, Command("start", "m = 1", not_after_us=2**63 + 5))
+    head = decode_header(frame)
+    assert decode_body(head.kind, frame, head.size).not_after_us == 2**63 + 5
+    track = encode(Kind.TRACK, "d1", 7, Track(((1, 2), (3, 4))))
+    head = decode_header(track)
+    assert decode_body(head.kind, track, head.size) == Track(((1, 2), (3, 4)))
+    with pytest.raises(DecodeError, match="truncated"):  # says 3 cells, carries 2
+        decode_body(head.kind, track[:head.size] + b"\x03\x00" + track[head.size + 2:], head.size)
+    with pytest.raises(DecodeError, match="malformed"):  # longer than any sender may send
+        decode_body(head.kind, track[:head.size] + struct.pack("<H", MAX_TRACK + 1), head.size)
+    with pytest.raises(DecodeError, match="malformed"):  # half-empty cell
+        decode_body(head.kind, track[:head.size] + struct.pack("<HHH", 1, 0xFFFF, 3), head.size)
+    with pytest.raises(ValueError):
+        encode(Kind.TRACK, "d1", 7, Track(((0, 0),) * (MAX_TRACK + 1)))

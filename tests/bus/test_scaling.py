@@ -199,7 +199,9 @@ def test_a_visit_goes_out_at_the_next_poll_not_the_next_tick():
     outs = rep.poll(net.now + 0.05)
     events = [o for o in outs if o.kind == Kind.EVENTS]
     assert len(events) == 1 and smap.pending() == 0
+    assert [o.kind for o in outs][:2] == [Kind.TRACK, Kind.EVENTS]  # the evidence first
     other = net.reps["d1"]
-    other.receive(events[0].topic, events[0].payload, False, net.now + 0.05)
+    for o in outs:
+        other.receive(o.topic, o.payload, False, net.now + 0.05)
     assert (4, 4) in net.maps["d1"].visited
 

@@ -8,7 +8,7 @@ import pytest
 from companion.bus import HybridClock, Keyring
 from companion.bus.codec import Kind, State
 from companion.bus.security import MAC_LEN, Rejected, Sealer, Verifier
-from companion.errors import UsageError
+from companion.errors import ConfigError
 
 KEYS = Keyring.generate(["d1", "d2"])
 
@@ -82,9 +82,9 @@ def test_keyring_files(tmp_path):
     assert Keyring.from_toml(p).key("d1") == KEYS.key("d1")
     assert Keyring.from_toml(p).key("nobody") is None
     (tmp_path / "bad.toml").write_text("[keys]\nd1 = 'not hex'\n")
-    with pytest.raises(UsageError):
+    with pytest.raises(ConfigError):
         Keyring.from_toml(tmp_path / "bad.toml")
-    with pytest.raises(UsageError):
+    with pytest.raises(ConfigError):
         Keyring.from_toml(tmp_path / "missing.toml")
     derived = Keyring.from_secret("a mission secret of 32 bytes...")
     assert derived.key("d9") == Keyring.from_secret("a mission secret of 32 bytes...").key("d9")
@@ -98,7 +98,7 @@ def test_bus_config_rejects_bad_options():
     assert cfg.prefix == "swarm/quake1"
     for bad in ({"colour": "red"}, {"scheme": "gossip"}, {"mission": "a/b"}, {"port": 0},
                 {"digest_period_s": 0}, {"summary_k": 0}):
-        with pytest.raises(UsageError):
+        with pytest.raises(ConfigError):
             BusConfig.from_dict(bad)
 
 
@@ -108,7 +108,7 @@ def test_keyring_file_is_used_by_the_config(tmp_path):
     p = tmp_path / "keys.toml"
     p.write_text(KEYS.to_toml())
     assert BusConfig(keyring_file=str(p)).keys().key("d2") == KEYS.key("d2")
-    with pytest.raises(UsageError):
+    with pytest.raises(ConfigError):
         BusConfig(keyring_file=str(tmp_path / "nope.toml")).keys()
 
 

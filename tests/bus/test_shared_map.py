@@ -119,7 +119,7 @@ def test_outbox_holds_only_local_news():
 
 
 def test_world_arrays_feed_the_observation_builder():
-    from companion.world.observation import ObservationSpec
+    from world.observation import ObservationSpec
 
     m = SharedMap(8, 8, owner="b")
     m.set_agent("a", (0, 0), stamp=1.0)
@@ -155,3 +155,49 @@ def test_block_digest_detects_any_difference():
     b.add_point((1, 1), 0.6, "x", stamp=1.0)  # only the confidence differs
     assert a.block_digest(4)[0][:2] == b.block_digest(4)[0][:2]
     assert a.block_digest(4)[0][2] != b.block_digest(4)[0][2]
+
+
+# ---- plausible visits: remote visits count once the visitor's track holds the cell ----
+remote_ops = st.one_of(
+    st.tuples(st.just("track"), ids, cells),
+    st.tuples(st.just("offer"), cells, st.builds(VisitInfo, ids, stamps)),
+    st.tuples(st.just("visit"), cells, st.builds(VisitInfo, ids, stamps)),  # trusted (local/full-state)
+)
+
+
+def apply_remote(ops_list) -> SharedMap:
+    m = SharedMap(R, C, owner="me")
+    for kind, key, val in ops_list:
+        if kind == "track":
+            m.record_track(key, [val])
+        elif kind == "offer":
+            m.offer_visit(key, val)
+        else:
+            m.merge_visit(key, val)
+    return m
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(remote_ops, max_size=30), st.randoms(use_true_random=False), st.integers(0, 3))
+def test_plausibility_keeps_the_merge_order_and_duplicate_insensitive(messages, rnd, dup):
+    """A visit that overtakes the report of its visitor is held, then counted: whatever the
+    order, the same visits count and the same claims stay held."""
+    ref = apply_remote(messages)
+    shuffled = messages + [messages[i % len(messages)] for i in range(dup * len(messages) // 2)] \
+        if messages else []
+    rnd.shuffle(shuffled)
+    got = apply_remote(shuffled)
+    assert got.content() == ref.content()
+    assert got.held_visits() == ref.held_visits()
+    for cell, v in ref.held_visits():  # held: not reported, and could still win the merge
+        assert not ref.plausible(cell, v.by)
+        assert cell not in ref.visited or v.key() < ref.visited[cell].key()
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(remote_ops, max_size=15), st.lists(remote_ops, max_size=15))
+def test_full_state_join_with_tracks_commutes(a_ops, b_ops):
+    ab, ba = apply_remote(a_ops), apply_remote(b_ops)
+    ab.merge_map(apply_remote(b_ops))
+    ba.merge_map(apply_remote(a_ops))
+    assert ab.content() == ba.content() and ab.held_visits() == ba.held_visits()

@@ -8,9 +8,9 @@ import random
 import pytest
 
 from companion.bus import BusConfig, HybridClock, Keyring, Replicator, SharedMap
-from companion.bus.codec import Kind, Records, State, encode
+from companion.bus.codec import Command, Kind, Records, State, Track, encode
 from companion.bus.security import MAC_LEN, Sealer
-from companion.bus.shared_map import PointInfo
+from companion.bus.shared_map import PointInfo, VisitInfo
 
 KEYS = Keyring.generate([f"d{i}" for i in range(8)])
 
@@ -166,7 +166,7 @@ def _frames(net):
 
 @pytest.mark.parametrize("mutate, reason", [
     (lambda s, g: g[: len(g) // 2], "truncated"),
-    (lambda s, g: bytes([2]) + g[1:], "bad_version"),
+    (lambda s, g: bytes([1]) + g[1:], "bad_version"),  # a version-1 frame
     (lambda s, g: g[:-1] + bytes([g[-1] ^ 0xFF]), "unauthenticated"),
     (lambda s, g: encode(Kind.EVENTS, "d1", 10**15, Records([((2, 2), PointInfo(0.5, "d1", 1.0))]))
      + b"\0" * MAC_LEN, "unauthenticated"),
@@ -206,7 +206,7 @@ from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 _FUZZ = Net(2)
-_LEAVES = ["state", "events", "digest", "repair", "presence", "snapshot", "status", "x"]
+_LEAVES = ["state", "events", "digest", "repair", "presence", "snapshot", "status", "track", "x"]
 
 
 @settings(max_examples=300, deadline=None)
@@ -240,3 +240,41 @@ def test_swapping_in_the_mission_map_recovers_what_the_placeholder_dropped():
     for _ in range(3):
         net.step(0.3)
     assert (5, 5) in big.found
+
+
+_BODIES = st.one_of(
+    st.builds(Track, st.lists(st.tuples(st.integers(0, 0xFFFE), st.integers(0, 0xFFFE)), max_size=6)
+              .map(tuple)),
+    st.builds(Records, st.just([]), st.lists(st.tuples(
+        st.tuples(st.integers(0, 0xFFFE), st.integers(0, 0xFFFE)),
+        st.builds(VisitInfo, st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True),
+                  st.integers(0, 2**62).map(lambda us: us / 1e6))), max_size=6)),
+    st.builds(Command, st.sampled_from(["start", "abort"]), st.text(max_size=30), st.just(""),
+              st.just(""), st.integers(0, 2**64 - 1)).map(
+        lambda c: Command(c.action, c.mission if c.action == "start" else "",
+                          "rtl" if c.action == "abort" else "", "", c.not_after_us)),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_BODIES, st.sampled_from(["track", "events", "repair", "state", "command"]),
+       st.integers(0, 2**64 - 1), st.data())
+def test_authentic_hostile_frames_are_counted_never_raise(body, leaf, stamp, data):
+    """A compromised peer (or the operator key) sends well-signed nonsense: any stamp, cells
+    outside the grid, a track or a command where it does not belong, mutated bytes."""
+    net = Net(2)
+    rep = net.reps["d0"]
+    sender = "operator" if isinstance(body, Command) else "d1"
+    kind = {Track: Kind.TRACK, Records: Kind.EVENTS, Command: Kind.COMMAND}[type(body)]
+    frame = bytearray(Sealer(sender, KEYS, net.cfg.prefix, HybridClock()).seal(kind, body, stamp_us=stamp))
+    if data.draw(st.booleans()):
+        i = data.draw(st.integers(0, len(frame) - 1))
+        frame[i] ^= data.draw(st.integers(1, 255))
+    topic = (f"{net.cfg.prefix}/ops/command" if leaf == "command"
+             else f"{net.cfg.prefix}/drones/{sender}/{leaf}")
+    before = net.maps["d0"].content()
+    m = rep.receive(topic, bytes(frame), data.draw(st.booleans()), net.now)
+    counted = rep.counters.accepted + rep.counters.dropped
+    assert counted >= 1
+    if m is None or isinstance(body, Command):
+        assert net.maps["d0"].content() == before

@@ -9,7 +9,7 @@ from companion.bus import OperatorClient, PeerBus, SharedMap
 from companion.bus.codec import Kind, State
 from companion.bus.security import Keyring, Sealer
 from companion.bus.transport import Connection
-from companion.errors import UsageError
+from companion.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(60)
 DRONES = ("d1", "d2", "d3")
@@ -98,11 +98,11 @@ async def test_commands_and_status(make_cfg, until):
             await op.abort("land", drones="d2")
             await until(lambda: len(got["d2"]) == 2, 5, "abort at d2")
             assert got["d2"][1].abort_action == "land" and len(got["d1"]) == 1
-            with pytest.raises(UsageError):
+            with pytest.raises(ConfigError):
                 await op.abort("explode")
-            with pytest.raises(UsageError):
+            with pytest.raises(ConfigError):
                 await op.start("this is = = not toml")
-            with pytest.raises(UsageError):
+            with pytest.raises(ConfigError):
                 await op.start("x = '" + "a" * 70_000 + "'")
             await buses["d1"].publish_status(state="surveying", mode="GUIDED", cell=(1, 1),
                                              battery_pct=76.5, link_age_s=0.2, found=3, visited=1)
