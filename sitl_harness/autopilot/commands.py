@@ -75,16 +75,12 @@ class CommandHandlers:
             self._send(after, peer)
 
     def _cmd_arm(self, cmd: Cmd) -> tuple[int, None]:
-        if cmd.p1 == 1.0:
-            ok, reason = self.arm(force=cmd.p2 == FORCE_ARM)
-            if not ok:
-                self.text(M.MAV_SEVERITY_CRITICAL, f"PreArm: {reason}")
+        if cmd.p1 == 1.0:  # refusals are explained by arm() in "Arm: ..." STATUSTEXTs
+            ok, _ = self.arm(force=cmd.p2 == FORCE_ARM)
             return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED), None
         if cmd.p1 == 0.0:
-            if self.armed and not self.landed and cmd.p2 != FORCE_DISARM:
-                return M.MAV_RESULT_FAILED, None  # ArduCopter's disarm check: not in the air
-            self.disarm("GCS")
-            return M.MAV_RESULT_ACCEPTED, None
+            ok = self.disarm_command(force=cmd.p2 == FORCE_DISARM)
+            return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED), None
         self.counters.invalid_values += 1
         return M.MAV_RESULT_UNSUPPORTED, None  # as ArduPilot answers a param1 other than 0 or 1
 
@@ -119,7 +115,8 @@ class CommandHandlers:
         return (M.MAV_RESULT_ACCEPTED if self.set_mode(LAND) else M.MAV_RESULT_FAILED), None
 
     def _cmd_reposition(self, cmd: Cmd) -> tuple[int, None]:
-        """ArduCopter's order: mode rule (DENIED), location sanity (DENIED), GUIDED, target."""
+        """ArduCopter's order: mode rule (DENIED), location sanity (DENIED), GUIDED, target.
+        param1 (ground speed) is ignored, as ArduCopter ignores it: use DO_CHANGE_SPEED."""
         change_mode = finite(cmd.p2) and int(cmd.p2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
         if self.mode != GUIDED and not change_mode:
             return M.MAV_RESULT_DENIED, None
@@ -132,25 +129,15 @@ class CommandHandlers:
             return M.MAV_RESULT_DENIED, None
         if self.mode != GUIDED and not self.set_mode(GUIDED):
             return M.MAV_RESULT_FAILED, None
-        if finite(cmd.p1) and cmd.p1 > 0:
-            self._speed_xy = min(cmd.p1, 50.0)
         # accepted on the ground too, as ArduPilot does; it is flown once airborne (a takeoff replaces it)
-        self._guided_target, self._guided_vel, self._takeoff_alt = target, None, None
+        self.guided_position(target)
         return M.MAV_RESULT_ACCEPTED, None
 
     def _cmd_change_speed(self, cmd: Cmd) -> tuple[int, None]:
-        kind, speed = cmd.p1, cmd.p2
-        if not finite(kind, speed) or speed > 50.0 or int(kind) not in (0, 1, 2, 3):
+        result = self.change_speed(cmd.p1, cmd.p2)
+        if result == M.MAV_RESULT_DENIED:
             self.counters.invalid_values += 1
-            return M.MAV_RESULT_FAILED, None
-        if speed > 0:
-            if int(kind) in (0, 1):
-                self._speed_xy = speed
-            elif int(kind) == 2:
-                self._speed_up = speed
-            else:
-                self._speed_down = speed
-        return M.MAV_RESULT_ACCEPTED, None
+        return result, None
 
     def _cmd_set_message_interval(self, cmd: Cmd) -> tuple[int, None]:
         if not finite(cmd.p1, cmd.p2):
@@ -177,8 +164,7 @@ class CommandHandlers:
     def _cmd_request_message(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
         if not finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
             return M.MAV_RESULT_FAILED, None
-        if int(cmd.p1) == M.MAVLINK_MSG_ID_HOME_POSITION and not self.home_set:
-            return M.MAV_RESULT_ACCEPTED, None  # ArduPilot accepts, and has nothing to send yet
+        # None (no home yet, no target): ArduPilot accepts, and has nothing to send
         return M.MAV_RESULT_ACCEPTED, telemetry.BUILDERS[int(cmd.p1)](self)
 
     def _cmd_capabilities(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
@@ -195,20 +181,20 @@ class CommandHandlers:
             self.mission.set_current(int(cmd.p1))
         return M.MAV_RESULT_ACCEPTED, None
 
-    def _cmd_set_home(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
+    def _cmd_set_home(self, cmd: Cmd) -> tuple[int, None]:
+        """Home here (param1 = 1) or at lat/lon/AMSL alt, locked (arming then keeps it);
+        HOME_POSITION follows the ACK, to every peer."""
         if cmd.p1 == 1.0:
             if self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
                 return M.MAV_RESULT_FAILED, None  # no position to take
-            lat, lon = self.latlon()
-            self.home = (lat, lon, self.alt_amsl())
+            self._set_home(*self.latlon(), self.alt_amsl(), lock=True)
         else:
             if not (finite(cmd.lat, cmd.lon, cmd.z) and -90 <= cmd.lat <= 90 and -180 <= cmd.lon <= 180
                     and abs(cmd.z) <= 20000 and math.hypot(*self.frame.to_ne(cmd.lat, cmd.lon)) <= MAX_RANGE_M):
                 self.counters.invalid_values += 1
                 return M.MAV_RESULT_FAILED, None
-            self.home = (cmd.lat, cmd.lon, cmd.z)  # DO_SET_HOME's altitude is AMSL
-        self.home_set = True
-        return M.MAV_RESULT_ACCEPTED, telemetry.home_position(self)
+            self._set_home(cmd.lat, cmd.lon, cmd.z, lock=True)  # DO_SET_HOME's altitude is AMSL
+        return M.MAV_RESULT_ACCEPTED, None
 
     _COMMANDS: dict[int, Callable[[CommandHandlers, Cmd], tuple[int, mavlink.MAVLink_message | None]]] = {
         M.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,

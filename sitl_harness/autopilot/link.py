@@ -8,8 +8,10 @@ exception). Telemetry goes to every peer; replies go to the peer that asked.
 Optional MAVLink 2 signing (a 32-byte key): outgoing packets are signed, incoming
 packets that are unsigned or wrongly signed are rejected and counted.
 
-Faults (link drop, freeze, loss, latency) are applied per packet here; a ``.tlog``
+Faults (link drop, freeze, reboot, loss, latency) are applied per packet here; a ``.tlog``
 (8-byte big-endian microsecond timestamp + raw packet, both directions) can be written.
+A tlog that cannot be written (a full disk) is logged once, counted and closed: the
+vehicle flies and talks on without it.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ class Counters:
     commands: int = 0
     unsupported_commands: int = 0
     denied_commands: int = 0  # answered DENIED or FAILED
+    tlog_errors: int = 0  # the tlog could not be written (e.g. ENOSPC) and was stopped
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -151,6 +154,7 @@ class Link:
         self._outbox: list[tuple[float, int, bytes, Peer]] = []
         self._seq = itertools.count()
         self._tlog: BinaryIO | None = None
+        self._tlog_path = ""
 
     # ------------------------------------------------------------------ sockets
     def register(self, selector: selectors.BaseSelector) -> None:
@@ -283,10 +287,18 @@ class Link:
 
     def _faulted(self, now: float) -> bool:
         f = self.faults
-        if f.link_down(now) or f.frozen(now):
+        if f.link_down(now) or f.silent(now):
             return True
         rate = f.state.loss_rate
         return rate > 0.0 and self.rng.random() < rate
+
+    def reboot(self) -> None:
+        """A freshly booted autopilot on the same ports: sequence numbers from 0, every
+        peer back to HEARTBEAT only, nothing received is still waiting to be handled."""
+        self.mav.seq = 0
+        self._inbox.clear()
+        for peer in self.peers.values():
+            peer.streams = Streams()
 
     def received(self, now: float) -> Iterator[tuple[mavlink.MAVLink_message, Peer]]:
         """Messages whose (injected) latency has elapsed, oldest first."""
@@ -304,7 +316,7 @@ class Link:
 
     def send(self, msg: mavlink.MAVLink_message, now: float, to: Peer | list[Peer] | None = None) -> None:
         """Send to one peer (a reply), to a list of peers (a stream), or to every peer."""
-        if self.faults.frozen(now):
+        if self.faults.silent(now):
             return
         peers = list(self.peers.values()) if to is None else ([to] if isinstance(to, Peer) else to)
         if not peers and self._tlog is None:
@@ -367,12 +379,30 @@ class Link:
         """Record every packet sent and received (good ones) to a .tlog file."""
         self.stop_tlog()
         self._tlog = open(path, "wb")  # noqa: SIM115 - closed in stop_tlog
+        self._tlog_path = path
 
     def stop_tlog(self) -> None:
-        if self._tlog is not None:
-            self._tlog.close()
-            self._tlog = None
+        tlog, self._tlog = self._tlog, None
+        if tlog is not None:
+            try:
+                tlog.close()  # flushes: a full disk can fail here too
+            except OSError as exc:
+                self._tlog_failed(exc)
 
     def _write_tlog(self, buf: bytes) -> None:
         assert self._tlog is not None
-        self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
+        try:
+            self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
+        except OSError as exc:
+            tlog, self._tlog = self._tlog, None
+            self._tlog_failed(exc)
+            try:
+                tlog.close()
+            except OSError:
+                pass  # already counted and logged: one line per failed tlog
+
+    def _tlog_failed(self, exc: OSError) -> None:
+        """The tlog is given up (logged once, counted); the vehicle carries on without it."""
+        self.counters.tlog_errors += 1
+        log.error("tlog write failed, tlog stopped", extra={"sysid": self.sysid, "path": self._tlog_path,
+                                                            "error": str(exc)})

@@ -164,6 +164,13 @@ class MissionProtocol:
             return False
         return True
 
+    def reboot(self) -> None:
+        """After a reboot: the stored items stay (ArduPilot keeps them in storage), an
+        upload under way is forgotten and the mission starts again from the beginning."""
+        self._upload = None
+        self.current = 0
+        self.generation += 1
+
     def set_current(self, seq: int) -> bool:
         """Make `seq` the item being flown; announces MISSION_CURRENT. False if out of range."""
         if not 0 <= seq < self.count:

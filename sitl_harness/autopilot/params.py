@@ -29,7 +29,7 @@ class ParamSpec:
 # name -> spec. Units as ArduPilot: WPNAV_* and RTL_ALT in centimetres (per second).
 SPECS: dict[str, ParamSpec] = {
     "SYSID_THISMAV": ParamSpec(1, INT16, 1, 255, "MAVLink system id (takes effect on reboot)"),
-    "WPNAV_SPEED": ParamSpec(500, REAL32, 20, 2000, "horizontal speed in GUIDED/AUTO, cm/s"),
+    "WPNAV_SPEED": ParamSpec(1000, REAL32, 20, 2000, "horizontal speed in GUIDED/AUTO, cm/s (ArduCopter 4.7: 1000)"),
     "WPNAV_SPEED_UP": ParamSpec(250, REAL32, 10, 1000, "climb speed, cm/s"),
     "WPNAV_SPEED_DN": ParamSpec(150, REAL32, 10, 500, "descent speed, cm/s"),
     "WPNAV_ACCEL": ParamSpec(250, REAL32, 50, 500, "horizontal acceleration, cm/s/s"),

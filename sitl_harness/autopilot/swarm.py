@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from sitl_harness.autopilot.faults import Faults
 from sitl_harness.autopilot.link import Counters
 from sitl_harness.autopilot.vehicle import MockVehicle, VehicleState
+from sitl_harness.autopilot.warmup import Warmup
 
 log = logging.getLogger("sitl_harness.autopilot")
 
@@ -41,8 +42,11 @@ class MockSwarm:
     `signing_keys` is one 32-byte key for all, or one key (or None) per vehicle.
     `params` overrides ArduCopter parameters on every vehicle (e.g. ``{"DISARM_DELAY": 0}``).
     `tlog_dir`, when given, gets one ``vehicle_<sysid>.tlog`` per vehicle.
-    `gps_lock_s` > 0 boots without a fix for that long (simulated s), home being set at the
-    first fix as ArduPilot does; until then arming is refused. Default 0: ready at once.
+    `warmup` makes every vehicle (and every reboot) start cold, as a real autopilot:
+    ``True`` is the measured ArduCopter 4.7 profile (``Warmup.arducopter()``: fix ~10 s,
+    home ~18 s, armable ~40 s after boot), or give a ``Warmup``. Default: ready at once.
+    `gps_lock_s` > 0 is the older shorthand ``Warmup.gps_lock(gps_lock_s)``: no fix for that
+    long (simulated s), home set at the first fix; until then arming is refused.
     """
 
     def __init__(
@@ -62,6 +66,7 @@ class MockSwarm:
         tlog_dir: str | None = None,
         seed: int = 0,
         gps_lock_s: float = 0.0,
+        warmup: Warmup | bool | None = None,
     ) -> None:
         if not isinstance(count, int) or not 1 <= count <= 250:
             raise ValueError(f"count must be an integer in 1..250, got {count!r}")
@@ -73,6 +78,7 @@ class MockSwarm:
             raise ValueError("system ids must fit in 1..255")
         if homes is not None and len(homes) != count:
             raise ValueError("homes must give one home per vehicle")
+        profile = Warmup.of(warmup, gps_lock_s)
         if isinstance(signing_keys, (bytes, bytearray)):
             keys: list[bytes | None] = [bytes(signing_keys)] * count
         elif signing_keys is None:
@@ -97,7 +103,7 @@ class MockSwarm:
                 vhome = homes[i] if homes is not None else _spaced_home(home, spacing_m * i)
                 udp, tcp = (0, 0) if base_port is None else (base_port + 10 * i, base_port + 10 * i + 1)
                 v = MockVehicle(sysid_base + i, vhome, self.sim_time, self._lock, host, udp, tcp,
-                                keys[i], params, seed, gps_lock_s)
+                                keys[i], params, seed, warmup=profile)
                 v.link.register(self._selector)
                 self.vehicles.append(v)
         except Exception:
@@ -218,7 +224,7 @@ class MockSwarm:
                             log.exception("socket event failed", extra={"sysid": link.sysid})
                         touched.add(link.sysid)
                     for v in self.vehicles:
-                        if v.sysid in touched and not v.faults.frozen(self._sim_time):
+                        if v.sysid in touched and not v.faults.silent(self._sim_time):
                             v.process_input()
             now = time.monotonic()
             if now >= next_tick:

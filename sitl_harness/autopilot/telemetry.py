@@ -3,7 +3,9 @@
 Nothing but HEARTBEAT (1 Hz) is sent until asked for, as ArduPilot does with its SRx_
 rates at zero: SET_MESSAGE_INTERVAL sets one message's rate, REQUEST_DATA_STREAM a
 legacy group (ArduCopter's grouping), REQUEST_MESSAGE sends one message once.
-Rates are in simulated time (like SITL with a speedup).
+Rates are in simulated time (like SITL with a speedup). A builder returns None when
+ArduPilot has nothing to send (HOME_POSITION before home is set, POSITION_TARGET_GLOBAL_INT
+without a navigation target): the stream skips that turn, REQUEST_MESSAGE is still ACCEPTED.
 """
 
 from __future__ import annotations
@@ -19,9 +21,9 @@ if TYPE_CHECKING:
     from sitl_harness.autopilot.vehicle import MockVehicle
 
 M = mavlink
-Builder = Callable[["MockVehicle"], mavlink.MAVLink_message]
+Builder = Callable[["MockVehicle"], "mavlink.MAVLink_message | None"]
 
-FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL  # "4.5.7"
+FLIGHT_SW_VERSION = (4 << 24) | (7 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL  # "4.7.0"
 CAPABILITIES = (
     M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -37,6 +39,19 @@ SENSORS = (
 )
 UINT16_MAX = 65535
 CELLS = 3
+# POSITION_TARGET_GLOBAL_INT as ArduCopter sends it (GCS_MAVLINK_Copter::send_position_target_global_int):
+# only the position is valid; its upper 4 bits are set too, 0xFDF8 in all
+TARGET_TYPE_MASK = (
+    M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_AX_IGNORE | M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE | 0xF000
+)
+# EKF_STATUS_REPORT flags of a converged EKF3 with GPS (831), and without a horizontal position
+EKF_GOOD = (
+    M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_VELOCITY_VERT | M.EKF_POS_HORIZ_REL | M.EKF_POS_HORIZ_ABS
+    | M.EKF_POS_VERT_ABS | M.EKF_PRED_POS_HORIZ_REL | M.EKF_PRED_POS_HORIZ_ABS
+)
+EKF_NO_GPS = M.EKF_ATTITUDE | M.EKF_VELOCITY_VERT | M.EKF_POS_VERT_ABS | M.EKF_CONST_POS_MODE
 
 
 def _e7(deg: float) -> int:
@@ -49,11 +64,15 @@ def heartbeat(v: MockVehicle) -> mavlink.MAVLink_message:
 
 
 def sys_status(v: MockVehicle) -> mavlink.MAVLink_message:
-    health = SENSORS & ~(0 if v.gps_fix >= 3 else M.MAV_SYS_STATUS_SENSOR_GPS)
+    """Sensors present, enabled and healthy; MAV_SYS_STATUS_PREARM_CHECK healthy when armable."""
+    present = SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK
+    health = present & ~(0 if v.gps_fix >= 3 else M.MAV_SYS_STATUS_SENSOR_GPS)
     if v.battery_low:
         health &= ~M.MAV_SYS_STATUS_SENSOR_BATTERY
+    if not v.armable():
+        health &= ~M.MAV_SYS_STATUS_PREARM_CHECK
     b = v.battery
-    return v.mav.sys_status_encode(SENSORS, SENSORS, health, 150, int(b.voltage * 1000),
+    return v.mav.sys_status_encode(present, present, health, 150, int(b.voltage * 1000),
                                    int(b.current * 100), int(round(b.remaining * 100)), 0, 0, 0, 0, 0, 0)
 
 
@@ -103,12 +122,15 @@ def mission_current(v: MockVehicle) -> mavlink.MAVLink_message:
     return v.mission.mission_current()
 
 
-def position_target_global_int(v: MockVehicle) -> mavlink.MAVLink_message:
-    tgt = v.target_ned()
-    lat, lon = v.frame.to_latlon(tgt[0], tgt[1]) if tgt else v.latlon()
-    alt = -tgt[2] if tgt else v.alt_rel()
+def position_target_global_int(v: MockVehicle) -> mavlink.MAVLink_message | None:
+    """The navigation target, as ArduCopter: frame MAV_FRAME_GLOBAL (AMSL altitude), type_mask
+    0xFDF8; nothing while the mode has none (see MockVehicle.wp_target)."""
+    tgt = v.wp_target()
+    if tgt is None:
+        return None
+    lat, lon = v.frame.to_latlon(tgt[0], tgt[1])
     return v.mav.position_target_global_int_encode(
-        v.time_boot_ms(), M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0xDF8, _e7(lat), _e7(lon), alt,
+        v.time_boot_ms(), M.MAV_FRAME_GLOBAL, TARGET_TYPE_MASK, _e7(lat), _e7(lon), v.frame.alt0 - tgt[2],
         0, 0, 0, 0, 0, 0, 0, 0)
 
 
@@ -123,7 +145,9 @@ def battery_status(v: MockVehicle) -> mavlink.MAVLink_message:
         M.MAV_BATTERY_CHARGE_STATE_LOW if v.battery_low else M.MAV_BATTERY_CHARGE_STATE_OK)
 
 
-def home_position(v: MockVehicle) -> mavlink.MAVLink_message:
+def home_position(v: MockVehicle) -> mavlink.MAVLink_message | None:
+    if not v.home_set:
+        return None  # ArduPilot has no home to send yet
     lat, lon, alt = v.home
     hn, he = v.home_ne()
     return v.mav.home_position_encode(_e7(lat), _e7(lon), int(round(alt * 1000)), hn, he, 0.0,
@@ -132,6 +156,18 @@ def home_position(v: MockVehicle) -> mavlink.MAVLink_message:
 
 def extended_sys_state(v: MockVehicle) -> mavlink.MAVLink_message:
     return v.mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, v.landed_state())
+
+
+def ekf_status_report(v: MockVehicle) -> mavlink.MAVLink_message:
+    """EKF_STATUS_REPORT (ardupilotmega, id 193): the horizontal position flags only once the
+    estimate has converged and GPS is there; EKF_CONST_POS_MODE before."""
+    if v.position_ok():
+        flags, var = EKF_GOOD, 0.02
+    elif v.ekf_converged():
+        flags, var = EKF_NO_GPS, 1.0  # GPS lost: attitude and height only
+    else:
+        flags, var = M.EKF_CONST_POS_MODE, 1.0
+    return v.mav.ekf_status_report_encode(flags, var, var, 0.02, 0.02, 0.0, 0.0)
 
 
 def autopilot_version(v: MockVehicle) -> mavlink.MAVLink_message:
@@ -154,6 +190,7 @@ BUILDERS: dict[int, Builder] = {
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
     M.MAVLINK_MSG_ID_HOME_POSITION: home_position,
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
+    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: ekf_status_report,
 }
 
 # REQUEST_DATA_STREAM groups, as ArduCopter assigns its messages to them.
@@ -168,7 +205,7 @@ STREAM_GROUPS: dict[int, tuple[int, ...]] = {
     M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
     M.MAV_DATA_STREAM_EXTRA2: (M.MAVLINK_MSG_ID_VFR_HUD,),
     M.MAV_DATA_STREAM_EXTRA3: (
-        M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_BATTERY_STATUS),
+        M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_BATTERY_STATUS, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT),
 }  # EXTENDED_SYS_STATE and HOME_POSITION are in no group: SET_MESSAGE_INTERVAL / REQUEST_MESSAGE only
 STREAM_GROUPS[M.MAV_DATA_STREAM_ALL] = tuple(m for g in STREAM_GROUPS.values() for m in g)
 DEFAULT_INTERVAL_S = {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}

@@ -1,13 +1,16 @@
 """One ArduCopter-like mock vehicle: modes, commands, failsafes and flight logic.
 
-What it does follows ArduCopter's documented behaviour where the issue asks for it:
-boots disarmed in STABILIZE with a 3D fix and home set; arming runs pre-arm checks
-(GPS fix, home, battery, a mode that allows arming); NAV_TAKEOFF needs GUIDED and
-armed; position targets are obeyed in GUIDED only; RTL climbs to RTL_ALT, returns,
-lands and disarms; AUTO flies the uploaded mission; a low battery takes
-BATT_FS_LOW_ACT; losing GPS while flying in a position mode lands (EKF failsafe).
-Every COMMAND_LONG / COMMAND_INT gets a COMMAND_ACK (UNSUPPORTED for unknown ones).
-All times are simulated seconds.
+What it does follows ArduCopter's behaviour (4.7, read from its source where the issue
+asks for it): boots disarmed in STABILIZE, ready at once or after a warm-up (Warmup:
+GPS fix, home, position estimate); arming runs the pre-arm checks in ArduPilot's order
+and words ("Arm: ..." on a refused arm command, "PreArm: ..." every 30 s while they
+fail) and resets home to where it arms; NAV_TAKEOFF needs GUIDED and armed; position
+targets are obeyed in GUIDED only; RTL climbs to RTL_ALT, returns, lands and disarms;
+AUTO flies the uploaded mission; a low battery takes BATT_FS_LOW_ACT; losing GPS while
+flying in a position mode lands (EKF failsafe); the GCS failsafe watches SYSID_MYGCS's
+heartbeats. Every mode change sends a HEARTBEAT at once. Every COMMAND_LONG /
+COMMAND_INT gets a COMMAND_ACK (UNSUPPORTED for unknown ones). The vehicle can be
+rebooted (faults.reboot). All times are simulated seconds.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from sitl_harness.autopilot.mission import GLOBAL_FRAMES, MissionItem, MissionPr
 from sitl_harness.autopilot.modes import (
     ARMABLE_MODES,
     AUTO,
+    BRAKE,
     FLOWN_MODES,
     GUIDED,
     GUIDED_FLAG_MODES,
@@ -47,6 +51,7 @@ from sitl_harness.autopilot.modes import (
     STABILIZE,
 )
 from sitl_harness.autopilot.params import Params
+from sitl_harness.autopilot.warmup import Warmup
 
 M = mavlink
 log = logging.getLogger("sitl_harness.autopilot")
@@ -56,6 +61,8 @@ GUIDED_VELOCITY_TIMEOUT_S = 3.0
 LAND_SLOW_BELOW_M = 10.0
 SUBSTEP_S = 0.05
 REACHED_ALT_M = 0.1
+PREARM_DISPLAY_S = 30.0  # ArduPilot's PREARM_DISPLAY_PERIOD: failing pre-arm checks are shown this often
+PREARM_REPORT_SOON_S = 4.0  # ... and at most this long after they start failing
 
 
 @dataclass(frozen=True)
@@ -80,7 +87,12 @@ class VehicleState:
     battery_v: float
     gps_fix: int
     mission_current: int
-    sim_time: float
+    sim_time: float  # simulated seconds since the swarm started
+    home_set: bool = True
+    armable: bool = True  # every pre-arm check passes (SYS_STATUS MAV_SYS_STATUS_PREARM_CHECK healthy)
+    rebooting: bool = False  # powered off by faults.reboot, silent
+    boots: int = 1  # how often the autopilot has booted (1 + reboots)
+    time_boot_s: float = 0.0  # simulated seconds since the last boot (time_boot_ms / 1000)
 
 
 class MockVehicle(CommandHandlers):
@@ -99,6 +111,7 @@ class MockVehicle(CommandHandlers):
         params: dict[str, float] | None = None,
         seed: int = 0,
         gps_lock_s: float = 0.0,
+        warmup: Warmup | bool | None = None,
     ) -> None:
         lat, lon, alt = home
         if not (finite(lat, lon, alt) and -90 <= lat <= 90 and -180 <= lon <= 180):
@@ -109,22 +122,33 @@ class MockVehicle(CommandHandlers):
         self._clock = clock
         self._lock = lock
         self.now = clock()
-        self.boot = self.now
-        self._gps_lock_at = self.now + max(0.0, gps_lock_s)  # first 3D fix; home is set then
-        self.home_set = gps_lock_s <= 0.0
+        self.warmup = Warmup.of(warmup, gps_lock_s)
         self.params = Params({"SYSID_THISMAV": sysid, **(params or {})})
         self.counters = Counters()
-        self.faults = Faults(clock, lock)
+        self.faults = Faults(clock, lock, self)
         self.link = Link(sysid, self.faults, self.counters, host, udp_port, tcp_port, signing_key,
                          random.Random(seed * 1000 + sysid))
         self.mav = self.link.mav
         self.mission = MissionProtocol(sysid, self._send, lambda: self.home, self.counters, self._mission_changed)
         self.battery = Battery(capacity_mah=self.params["BATT_CAPACITY"])
         self.pm = PointMass()
+        self.boots = 0
+        self.powered = True  # False while faults.reboot has it off
+        self._boot()
+
+    def _boot(self) -> None:
+        """Start the autopilot: disarmed on the ground in STABILIZE, home unset until the
+        warm-up sets it, every failsafe and override cleared (ArduPilot keeps only its
+        parameters and the stored mission)."""
+        self.boots += 1
+        self.powered = True
+        self.boot = self.now
+        self.home_set = False
+        self.home_locked = False  # DO_SET_HOME locks home: arming then keeps it
         self.armed = False
         self.landed = True
         self.mode = STABILIZE
-        self._hold: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._hold: tuple[float, float, float] = (self.pm.n, self.pm.e, self.pm.d)
         self._guided_target: tuple[float, float, float] | None = None
         self._guided_vel: tuple[float, float, float] | None = None
         self._guided_vel_until = 0.0
@@ -145,9 +169,14 @@ class MockVehicle(CommandHandlers):
         self._batt_fs_taken = False
         self._gps_lost_since: float | None = None
         self._ekf_failsafe = False
-        self._gcs_seen: float | None = None  # last message from SYSID_MYGCS (None: never)
+        self._gcs_seen: float | None = None  # last HEARTBEAT from SYSID_MYGCS (None: none since boot)
         self._gcs_failsafe = False
-        self._last_target: tuple[float, float, float] | None = None
+        self._announce: set[int] = set()  # messages to send to every peer at the next flush
+        self._prearm_next = self.now  # the pre-arm checks run at 1 Hz ...
+        self._prearm_shown = self.now  # ... and are shown every PREARM_DISPLAY_S from boot
+        self._prearm_passed = False
+        self._prearm_soon = False
+        self._warmup_update()
 
     # ------------------------------------------------------------------ derived state
     @property
@@ -164,16 +193,51 @@ class MockVehicle(CommandHandlers):
 
     @property
     def gps_fix(self) -> int:
-        if self.now < self._gps_lock_at or self.faults.gps_lost(self.now):
+        if self.since_boot() < self.warmup.fix_s or self.faults.gps_lost(self.now):
             return M.GPS_FIX_TYPE_NO_FIX
         return M.GPS_FIX_TYPE_3D_FIX
+
+    def since_boot(self) -> float:
+        return self.now - self.boot
+
+    def ekf_converged(self) -> bool:
+        """The EKF has its origin (home) and its warm-up is over."""
+        return self.home_set and self.since_boot() >= self.warmup.ready_s
+
+    def position_ok(self) -> bool:
+        """ArduCopter's position_ok(): a horizontal position estimate to navigate with."""
+        return self.ekf_converged() and self.gps_fix >= M.GPS_FIX_TYPE_3D_FIX
+
+    def prearm_failures(self, force: bool = False) -> list[str]:
+        """The failing pre-arm checks, in ArduCopter's order and words (without the
+        "PreArm: " / "Arm: " prefix). `force` (ArduPilot's arming magic) leaves only the
+        mandatory ones: home and, in a mode that needs it, the position estimate."""
+        needs_position = self.mode in POSITION_MODES  # ArduCopter's Mode::requires_GPS()
+        fails = []
+        if not force and self._gcs_failsafe:
+            fails.append("GCS failsafe on")
+        if not force and self.since_boot() < self.warmup.gyros_s:
+            fails.append("Gyros inconsistent")
+        if not force and needs_position and self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
+            fails.append("GPS 1: Bad fix")  # the GPS checks stop at their first failure
+        elif not self.home_set:
+            fails.append("AHRS: waiting for home")
+        elif needs_position and not self.position_ok():
+            fails.append("Need Position Estimate")
+        if not force and self.battery_low:
+            fails.append("Battery 1 low voltage failsafe")
+        return fails
+
+    def armable(self) -> bool:
+        """The pre-arm checks pass (they are not run, and count as passed, while armed)."""
+        return self.armed or not self.prearm_failures()
 
     @property
     def battery_low(self) -> bool:
         return self.battery.voltage < self.params["BATT_LOW_VOLT"] or self._batt_fs_taken
 
     def time_boot_ms(self) -> int:
-        return int((self.now - self.boot) * 1000) & 0xFFFFFFFF
+        return int(self.since_boot() * 1000) & 0xFFFFFFFF
 
     def latlon(self) -> tuple[float, float]:
         return self.frame.to_latlon(self.pm.n, self.pm.e)
@@ -214,9 +278,18 @@ class MockVehicle(CommandHandlers):
             return M.MAV_LANDED_STATE_LANDING
         return M.MAV_LANDED_STATE_IN_AIR
 
-    def target_ned(self) -> tuple[float, float, float] | None:
-        """The position set-point being flown to (None when landed)."""
-        return None if self.landed else self._last_target
+    def wp_target(self) -> tuple[float, float, float] | None:
+        """The navigation target (NED) as ArduCopter's Mode::get_wp() reports it: GUIDED
+        with a position target, an AUTO waypoint, RTL before its final descent; None in
+        every other case (takeoff, velocity control, LAND, LOITER, hold...)."""
+        if self.mode == GUIDED:
+            return self._guided_target
+        item = self._auto_item() if self.mode == AUTO and self._auto_gen == self.mission.generation else None
+        if self.mode == RTL or (item is not None and item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+            return self._rtl_goal(0.0) if self._rtl_stage in ("climb", "return", "loiter") else None
+        if item is not None and item.command == M.MAV_CMD_NAV_WAYPOINT:
+            return self._hold
+        return None
 
     def state(self) -> VehicleState:
         """Snapshot of the simulated truth (thread-safe)."""
@@ -226,7 +299,8 @@ class MockVehicle(CommandHandlers):
             return VehicleState(self.sysid, lat, lon, self.alt_rel(), self.alt_amsl(), p.vn, p.ve, p.vd,
                                 p.roll, p.pitch, p.yaw, self.mode_name, self.armed, self.landed,
                                 self.battery.remaining * 100.0, self.battery.voltage, self.gps_fix,
-                                self.mission.current, self.now - self.boot)
+                                self.mission.current, self.now, self.home_set, self.armable(),
+                                not self.powered, self.boots, self.since_boot())
 
     # ------------------------------------------------------------------ output
     def _send(self, msg: mavlink.MAVLink_message, to: Peer | None = None) -> None:
@@ -245,12 +319,26 @@ class MockVehicle(CommandHandlers):
     # ------------------------------------------------------------------ input
     def process_input(self) -> None:
         """Handle every received message whose injected latency has elapsed."""
+        if not self.powered:
+            return
         for msg, peer in self.link.received(self.now):
             try:
                 self.handle(msg, peer)
             except Exception:  # a message that trips a bug must not stop the swarm
                 self.counters.bad_other += 1
                 log.exception("message handler failed", extra={"sysid": self.sysid, "type": msg.get_type()})
+        self._flush_announcements()
+
+    def announce(self, msg_id: int) -> None:
+        """Send message `msg_id` to every peer soon (after the replies being sent now), as
+        ArduPilot's gcs().send_message(MSG_...) queues it for every channel."""
+        self._announce.add(msg_id)
+
+    def _flush_announcements(self) -> None:
+        while self._announce:
+            msg = telemetry.BUILDERS[self._announce.pop()](self)
+            if msg is not None:
+                self._send(msg)
 
     def handle(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
         """Dispatch one valid, addressed-or-broadcast MAVLink message."""
@@ -258,8 +346,8 @@ class MockVehicle(CommandHandlers):
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1:
             c.spoofed_source += 1
             return
-        if msg.get_srcSystem() == self.params["SYSID_MYGCS"]:
-            self._gcs_seen = self.now
+        if msg.get_srcSystem() == self.params["SYSID_MYGCS"] and msg.get_type() == "HEARTBEAT":
+            self._gcs_seen = self.now  # ArduPilot's GCS failsafe counts its GCS's heartbeats only
         ts = getattr(msg, "target_system", 0)
         tc = getattr(msg, "target_component", 0)
         if ts not in (0, self.sysid) or tc not in (0, M.MAV_COMP_ID_AUTOPILOT1):
@@ -282,7 +370,7 @@ class MockVehicle(CommandHandlers):
             self.mission.handle(msg, peer)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
-                self._send(self.mav.timesync_encode(int((self.now - self.boot) * 1e9), msg.ts1), peer)
+                self._send(self.mav.timesync_encode(int(self.since_boot() * 1e9), msg.ts1), peer)
 
     def _request_data_stream(self, msg: mavlink.MAVLink_message, peer: Peer) -> None:
         group = telemetry.STREAM_GROUPS.get(msg.req_stream_id)
@@ -326,21 +414,24 @@ class MockVehicle(CommandHandlers):
 
     # ------------------------------------------------------------------ actions
     def arm(self, force: bool = False) -> tuple[bool, str]:
-        """Arm after ArduCopter-like pre-arm checks; (ok, reason)."""
+        """Arm as ArduCopter's AP_Arming::arm: the pre-arm checks (only the mandatory ones
+        when forced), then the mode rule; every failure is a CRITICAL "Arm: ..." STATUSTEXT.
+        Home is reset to here unless DO_SET_HOME locked it. (ok, the failures joined by "; ")."""
         if self.armed:
             return True, ""
-        if self.mode not in ARMABLE_MODES:
-            return False, f"Mode {self.mode_name} not armable"
-        if not force:
-            if self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
-                return False, "GPS 1: Bad fix"
-            if not self.home_set:
-                return False, "AHRS: waiting for home"
-            if self.battery_low:
-                return False, "Battery 1 low voltage failsafe"
+        fails = self.prearm_failures(force)
+        if not fails and self.mode not in ARMABLE_MODES:
+            fails = [f"{self.mode_name} mode not armable"]
+        if fails:
+            for reason in fails:
+                self.text(M.MAV_SEVERITY_CRITICAL, f"Arm: {reason}")
+            return False, "; ".join(fails)
+        self.text(M.MAV_SEVERITY_INFO, "Arming motors")
         self.armed = True
         self._landed_since = self.now
         self._hold = (self.pm.n, self.pm.e, self.pm.d)
+        if self.home_set and not self.home_locked:
+            self._set_home(*self.latlon(), self.alt_amsl())
         log.info("armed", extra={"sysid": self.sysid, "mode": self.mode_name})
         return True, ""
 
@@ -352,15 +443,25 @@ class MockVehicle(CommandHandlers):
         log.info("disarmed", extra={"sysid": self.sysid, "why": why})
         self.text(M.MAV_SEVERITY_INFO, "Disarming motors")
 
+    def disarm_command(self, force: bool = False) -> bool:
+        """A disarm from a ground station: refused in the air unless `force` (then it falls)."""
+        if self.armed and not self.landed and not force:
+            return False  # ArduCopter's disarm check: not in the air
+        self.disarm("GCS")
+        return True
+
     def set_mode(self, mode: int) -> bool:
-        """Change flight mode as ArduCopter would; False when refused."""
+        """Change flight mode as ArduCopter's Copter::set_mode; False when refused. Disarmed,
+        the position and home requirements are not checked (arming checks them)."""
         if mode not in FLOWN_MODES:
             return False
         if mode == self.mode:
-            return True
-        if mode in POSITION_MODES and self.gps_fix < M.GPS_FIX_TYPE_3D_FIX:
+            return True  # no change, no heartbeat
+        name = MODE_NAMES[mode]
+        if self.armed and mode in POSITION_MODES and not self.position_ok():
+            self.text(M.MAV_SEVERITY_WARNING, f"Mode change to {name} failed: requires position")
             return False
-        if mode == RTL and not self.home_set:
+        if self.armed and mode == RTL and not self.home_set:
             return False
         if mode == AUTO:
             if self.mission.count <= 1:
@@ -368,10 +469,16 @@ class MockVehicle(CommandHandlers):
             if self.armed and self.landed and not self._mission_starts_with_takeoff():
                 self.text(M.MAV_SEVERITY_CRITICAL, "Auto: Missing Takeoff Cmd")
                 return False
+        self._enter_mode(mode)
+        return True
+
+    def _enter_mode(self, mode: int) -> None:
+        """Switch to `mode` (no checks) and tell every peer at once with a HEARTBEAT."""
         self.mode = mode
+        self.announce(M.MAVLINK_MSG_ID_HEARTBEAT)
         self._hold = (self.pm.n, self.pm.e, self.pm.d)
         self._guided_target = self._guided_vel = None
-        self._speed_xy = self._speed_up = self._speed_down = None  # a new mode starts at WPNAV_* speeds
+        self._reset_speeds()  # a new mode starts at WPNAV_* speeds
         if not self.landed:
             self._takeoff_alt = None
         self._rtl_stage = None
@@ -382,13 +489,59 @@ class MockVehicle(CommandHandlers):
         elif mode == AUTO:
             self._auto_gen = -1
         log.info("mode", extra={"sysid": self.sysid, "mode": self.mode_name})
-        return True
+
+    def _set_home(self, lat: float, lon: float, alt_amsl: float, lock: bool = False) -> None:
+        """Set home (and announce HOME_POSITION to every peer); `lock` as DO_SET_HOME does."""
+        self.home = (lat, lon, alt_amsl)
+        self.home_set = True
+        self.home_locked = self.home_locked or lock
+        self.announce(M.MAVLINK_MSG_ID_HOME_POSITION)
 
     def takeoff(self, alt_rel: float) -> None:
         self.landed = False
         self._takeoff_alt = alt_rel
         self._hold = (self.pm.n, self.pm.e, self._d_of(alt_rel))
         self._guided_target = self._guided_vel = None
+
+    def guided_position(self, target: tuple[float, float, float]) -> None:
+        """Fly to a GUIDED position target (SET_POSITION_TARGET, DO_REPOSITION). Entering
+        position control from another sub-mode (takeoff, velocity, none) starts again at
+        the WPNAV_* speeds, as ArduCopter's ModeGuided::pos_control_start does: a
+        DO_CHANGE_SPEED sent before the first target is forgotten."""
+        if self._guided_target is None:
+            self._reset_speeds()
+        self._guided_target, self._guided_vel, self._takeoff_alt = target, None, None
+
+    def guided_velocity(self, velocity: tuple[float, float, float]) -> None:
+        """Fly a GUIDED velocity for GUIDED_VELOCITY_TIMEOUT_S (same speed rule as above)."""
+        if self._guided_vel is None:
+            self._reset_speeds()
+        self._guided_vel, self._guided_target, self._takeoff_alt = velocity, None, None
+        self._guided_vel_until = self.now + GUIDED_VELOCITY_TIMEOUT_S
+
+    def _reset_speeds(self) -> None:
+        self._speed_xy = self._speed_up = self._speed_down = None
+
+    def change_speed(self, kind: float, speed: float) -> int:
+        """DO_CHANGE_SPEED as ArduCopter 4.7 (command or mission item): a speed that is not
+        > 0: DENIED; type 0/1 ground (airspeed taken as ground speed), 2 climb, 3 descent;
+        type 4 DENIED, others FAILED; FAILED outside GUIDED and AUTO. The speed holds until
+        the mode (or, in GUIDED, the kind of target) changes; it may exceed WPNAV_SPEED."""
+        if not finite(kind, speed) or speed <= 0:
+            return M.MAV_RESULT_DENIED
+        kind = int(kind)
+        if kind == M.SPEED_TYPE_ENUM_END:
+            return M.MAV_RESULT_DENIED
+        if kind not in (M.SPEED_TYPE_AIRSPEED, M.SPEED_TYPE_GROUNDSPEED, M.SPEED_TYPE_CLIMB_SPEED,
+                        M.SPEED_TYPE_DESCENT_SPEED) or self.mode not in (GUIDED, AUTO):
+            return M.MAV_RESULT_FAILED
+        if kind == M.SPEED_TYPE_CLIMB_SPEED:
+            self._speed_up = speed
+        elif kind == M.SPEED_TYPE_DESCENT_SPEED:
+            self._speed_down = speed
+        else:
+            self._speed_xy = speed
+        return M.MAV_RESULT_ACCEPTED
 
     def _start_rtl(self) -> None:
         self._rtl_stage = "climb"
@@ -443,38 +596,87 @@ class MockVehicle(CommandHandlers):
         if self.mode != GUIDED or not self.armed or self.landed:
             self.counters.ignored_setpoints += 1
             return
-        self._takeoff_alt = None
         if use_pos:
-            self._guided_target, self._guided_vel = target, None
+            self.guided_position(target)
         else:
-            self._guided_vel = (msg.vx, msg.vy, msg.vz)
-            self._guided_vel_until = self.now + GUIDED_VELOCITY_TIMEOUT_S
-            self._guided_target = None
+            self.guided_velocity((msg.vx, msg.vy, msg.vz))
 
     # ------------------------------------------------------------------ simulation
     def step(self, now: float) -> None:
         """Advance the vehicle to simulated time `now`, then send what is due."""
         dt = now - self.now
         self.now = now
-        if self.faults.frozen(now) or dt <= 0:
+        if self.faults.state.reboot_pending:
+            self.faults.state.reboot_pending = False
+            self._power_off()
+        if self.faults.silent(now) or dt <= 0:
             self.link.poll(now)
             return
+        if not self.powered:  # the reboot is over: a fresh autopilot
+            self.link.reboot()
+            self.mission.reboot()
+            self._boot()
+            log.info("rebooted", extra={"sysid": self.sysid, "boots": self.boots})
         self.process_input()
+        self._warmup_update()
         self._failsafes(dt)
         n = max(1, math.ceil(dt / SUBSTEP_S))
         for _ in range(n):
             self._fly(dt / n)
         self.battery.drain(dt, self.armed, not self.landed, math.hypot(self.pm.vn, self.pm.ve))
         self._auto_disarm()
+        self._prearm_report()
         self.mission.poll()
+        self._flush_announcements()
         due: dict[int, list[Peer]] = {}
         for peer in list(self.link.peers.values()):  # each peer has its own rates
             for msg_id in peer.streams.due(now):
-                if msg_id != M.MAVLINK_MSG_ID_HOME_POSITION or self.home_set:  # no home, no HOME_POSITION
-                    due.setdefault(msg_id, []).append(peer)
+                due.setdefault(msg_id, []).append(peer)
         for msg_id, peers in due.items():  # each message built and packed once
-            self.link.send(telemetry.BUILDERS[msg_id](self), now, peers)
+            msg = telemetry.BUILDERS[msg_id](self)
+            if msg is not None:  # nothing to send this time (no home, no target)
+                self.link.send(msg, now, peers)
         self.link.poll(now)
+
+    def _power_off(self) -> None:
+        """faults.reboot: the autopilot stops. Flying, it would fall: it is put on the
+        ground where it is, motors off (the mock does not simulate the crash)."""
+        log.info("rebooting", extra={"sysid": self.sysid, "armed": self.armed, "landed": self.landed})
+        self.powered = False
+        self.armed = False
+        self.landed = True
+        p = self.pm
+        p.d = 0.0
+        p.vn = p.ve = p.vd = p.roll = p.pitch = p.yaw_rate = 0.0
+
+    def _warmup_update(self) -> None:
+        """Home is set once the warm-up has come that far and there is a fix (ArduPilot
+        sets it from the EKF origin at the first good position)."""
+        if (not self.home_set and self.since_boot() >= self.warmup.home_s
+                and self.gps_fix >= M.GPS_FIX_TYPE_3D_FIX):
+            self._set_home(*self.latlon(), self.alt_amsl())
+
+    def _prearm_report(self) -> None:
+        """ArduPilot's AP_Arming::update (1 Hz, disarmed): the failing pre-arm checks as
+        "PreArm: ..." every PREARM_DISPLAY_S, and within PREARM_REPORT_SOON_S of the checks
+        going from passing to failing."""
+        if self.now < self._prearm_next:
+            return
+        self._prearm_next = self.now + 1.0
+        if self.armed:
+            self._prearm_passed = True  # not run while armed: count as passed
+            return
+        since_shown = self.now - self._prearm_shown
+        show = since_shown > PREARM_DISPLAY_S or (self._prearm_soon and since_shown > PREARM_REPORT_SOON_S)
+        fails = self.prearm_failures()
+        if show:
+            self._prearm_soon = False
+            self._prearm_shown = self.now
+            for reason in fails:
+                self.text(M.MAV_SEVERITY_CRITICAL, f"PreArm: {reason}")
+        if fails and self._prearm_passed:
+            self._prearm_soon = True
+        self._prearm_passed = not fails
 
     def _limits(self) -> Limits:
         p = self.params
@@ -568,8 +770,8 @@ class MockVehicle(CommandHandlers):
             if item.command in (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND,
                                 M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM):
                 return self._hold
-            if item.command == M.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0 and math.isfinite(item.param2):
-                self._speed_xy = min(item.param2, 50.0)
+            if item.command == M.MAV_CMD_DO_CHANGE_SPEED:
+                self.change_speed(item.param1, item.param2)
             self._next_item()
         return self._hold
 
@@ -645,7 +847,6 @@ class MockVehicle(CommandHandlers):
                 p.step(dt, lim, on_ground=True)
                 return
         target, velocity = self._goal()
-        self._last_target = target
         p.step(dt, lim, target=target, velocity=velocity)
         if self._takeoff_alt is not None and p.d <= self._d_of(self._takeoff_alt) + REACHED_ALT_M:
             self._takeoff_alt = None
@@ -675,10 +876,6 @@ class MockVehicle(CommandHandlers):
             self.disarm("auto-disarm")
 
     def _failsafes(self, dt: float) -> None:
-        if not self.home_set and self.gps_fix >= M.GPS_FIX_TYPE_3D_FIX:  # home at the first fix
-            lat, lon = self.latlon()
-            self.home, self.home_set = (lat, lon, self.alt_amsl()), True
-            self._send(telemetry.home_position(self))
         # GPS / EKF
         if self.faults.gps_lost(self.now):
             if self._gps_lost_since is None:
@@ -688,9 +885,7 @@ class MockVehicle(CommandHandlers):
                     and self.now - self._gps_lost_since >= EKF_FAILSAFE_S):
                 self.text(M.MAV_SEVERITY_CRITICAL, "EKF Failsafe: changed to LAND Mode")
                 self._ekf_failsafe = True
-                self.mode = LAND  # bypasses the GPS check of set_mode
-                self._rtl_stage = None
-                self._land_ne = (self.pm.n, self.pm.e)
+                self._enter_mode(LAND)  # LAND needs no position
         elif self._gps_lost_since is not None:
             self._gps_lost_since = None
             self._ekf_failsafe = False
@@ -713,29 +908,50 @@ class MockVehicle(CommandHandlers):
             self._low_volt_since = None
 
     def _gcs_check(self) -> None:
-        """ArduCopter's GCS failsafe: FS_GCS_ENABLE, once the GCS has been heard from."""
+        """ArduCopter's GCS failsafe (Copter::failsafe_gcs_check / failsafe_gcs_on_event):
+        with FS_GCS_ENABLE set and a HEARTBEAT from SYSID_MYGCS seen since boot,
+        FS_GCS_TIMEOUT without one triggers it, armed or not (disarmed it is only
+        announced, and blocks arming: "GCS failsafe on"); landed and armed it disarms;
+        flying it takes FS_GCS_ENABLE's action. A heartbeat clears it (the mode stays)."""
         action = int(self.params["FS_GCS_ENABLE"])
         if action == 0 or self._gcs_seen is None:
             return
         lost = self.now - self._gcs_seen > self.params["FS_GCS_TIMEOUT"]
+        if lost == self._gcs_failsafe:
+            return
+        self._gcs_failsafe = lost
         if not lost:
-            if self._gcs_failsafe:
-                self._gcs_failsafe = False
-                self.text(M.MAV_SEVERITY_INFO, "GCS Failsafe Cleared")
-            return
-        if self._gcs_failsafe or not self.armed:
-            return
-        self._gcs_failsafe = True
-        self.text(M.MAV_SEVERITY_CRITICAL, "GCS Failsafe")
-        if self.landed:
+            self.text(M.MAV_SEVERITY_WARNING, "GCS Failsafe Cleared")
+        elif not self.armed:
+            self.text(M.MAV_SEVERITY_WARNING, "GCS Failsafe")
+        elif self.landed:
+            self.text(M.MAV_SEVERITY_WARNING, "GCS Failsafe - Disarming")
             self.disarm("GCS failsafe")
-        elif action == 2 and self.mode == AUTO:
-            pass  # "continue the mission in AUTO"
-        elif action in (1, 2, 3, 6):
-            if not self.set_mode(RTL):
-                self.set_mode(LAND)
+        elif action == 2 and self.mode == AUTO:  # 2 (deprecated): FS_OPTIONS "continue if in AUTO"
+            self.text(M.MAV_SEVERITY_WARNING, "GCS Failsafe - Continuing Auto Mode")
         else:
-            self.set_mode(LAND)
+            self.text(M.MAV_SEVERITY_WARNING, "GCS Failsafe")
+            self._failsafe_action(action)
+
+    def _failsafe_action(self, action: int) -> None:
+        """FS_GCS_ENABLE's action (Copter::do_failsafe_action); SmartRTL and DO_LAND_START
+        are not simulated, so those fall back as ArduPilot does when they are unavailable."""
+        if action == 4:
+            self.text(M.MAV_SEVERITY_WARNING, "SmartRTL Unavailable, Using Land Mode")
+        elif action == 5:
+            pass
+        elif action == 7:
+            if self.set_mode(BRAKE):
+                return
+            self.text(M.MAV_SEVERITY_WARNING, "Trying Land Mode")
+        else:  # 1, 2 and anything else: RTL; 3 SmartRTL or RTL; 6 AUTO DO_LAND_START or RTL
+            if action == 3:
+                self.text(M.MAV_SEVERITY_WARNING, "SmartRTL Unavailable, Trying RTL Mode")
+            elif action == 6:
+                self.text(M.MAV_SEVERITY_WARNING, "Trying RTL Mode")
+            if self.set_mode(RTL):
+                return
+        self.set_mode(LAND)
 
     def _battery_failsafe(self) -> None:
         if self._batt_fs_taken:

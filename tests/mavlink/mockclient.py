@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -42,9 +43,34 @@ class Client:
             self.conn.setup_signing(key, sign_outgoing=True)
         self.mav: mavlink.MAVLink = self.conn.mav
         self.texts: list[str] = []  # every STATUSTEXT seen while waiting for something
+        self._beating: threading.Event | None = None
+        self._beat_thread: threading.Thread | None = None
+        self.heartbeat()
+
+    def heartbeat(self) -> None:
         self.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
+    def start_heartbeats(self, period_s: float = 0.05) -> None:
+        """Send a heartbeat every `period_s` wall seconds from a thread, as a GCS does."""
+        self.stop_heartbeats()
+        stop = self._beating = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(period_s):
+                self.heartbeat()
+
+        self._beat_thread = threading.Thread(target=beat, daemon=True)
+        self._beat_thread.start()
+
+    def stop_heartbeats(self) -> None:
+        """Stop the heartbeat thread; returns once the last heartbeat has been sent."""
+        if self._beating is not None and self._beat_thread is not None:
+            self._beating.set()
+            self._beat_thread.join()
+        self._beating = self._beat_thread = None
+
     def close(self) -> None:
+        self.stop_heartbeats()
         self.conn.close()
 
     def wait(self, types, cond=lambda m: True, timeout: float = 10.0):

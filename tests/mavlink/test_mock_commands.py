@@ -47,9 +47,12 @@ def test_set_home_then_rtl_goes_to_the_new_home(gcs, swarm):
 
 def test_change_speed_and_velocity_targets(gcs, swarm):
     airborne(gcs, swarm)
+    gcs.goto(*offset(60.0, 0.0), 5.0)  # in position control first: a speed sent before would be forgotten
     assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, 2.0, -1) == M.MAV_RESULT_ACCEPTED
-    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan, -1) == M.MAV_RESULT_FAILED
-    gcs.goto(*offset(60.0, 0.0), 5.0)
+    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan, -1) == M.MAV_RESULT_DENIED  # ArduCopter 4.7's answers
+    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, -1.0, -1) == M.MAV_RESULT_DENIED
+    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 4, 2.0, -1) == M.MAV_RESULT_DENIED
+    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 9, 2.0, -1) == M.MAV_RESULT_FAILED
     top = []
     until(lambda: top.append(math.hypot(swarm.state(0).vn, swarm.state(0).ve)) and False, 1.5)
     assert 1.9 < max(top) <= 2.0 + 1e-9
@@ -144,7 +147,8 @@ def test_stopped_swarm_cannot_restart():
 
 
 def test_force_arm_uses_ardupilots_magic(gcs, swarm):
-    swarm.faults(0).gps_loss(60.0 * SPEEDUP)
+    swarm.faults(0).battery_failsafe()  # a failing pre-arm check the magic skips
+    assert until(lambda: swarm.state(0).battery_pct <= 10.0)
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196) == M.MAV_RESULT_FAILED  # PX4's; ArduPilot checks anyway
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 2989) == M.MAV_RESULT_ACCEPTED
     assert swarm.state(0).armed
@@ -166,9 +170,9 @@ def test_boot_without_fix_sets_home_at_first_fix():
     with MockSwarm(count=1, home=HOME, speedup=SPEEDUP, gps_lock_s=3.0 * SPEEDUP) as swarm:
         gcs = Client(swarm.endpoint(0))
         try:
-            assert gcs.set_mode("GUIDED") == M.MAV_RESULT_FAILED  # no position yet
-            assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED
-            assert any(t.startswith("PreArm: GPS") for t in gcs.texts)
+            assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED  # disarmed: any mode (ArduCopter)
+            assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED  # ... but no arming
+            assert "Arm: GPS 1: Bad fix" in gcs.texts
             assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
             assert gcs.wait("HOME_POSITION", timeout=0.5) is None  # nothing to send yet
             assert gcs.result(M.MAV_CMD_DO_SET_HOME, 1) == M.MAV_RESULT_FAILED  # no current position either

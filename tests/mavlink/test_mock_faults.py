@@ -140,18 +140,17 @@ def test_gcs_failsafe_when_enabled(swarm):
     swarm.set_param(0, "FS_GCS_TIMEOUT", 3)
     gcs = Client(swarm.endpoint(0))  # sysid 255 = SYSID_MYGCS
     try:
+        gcs.start_heartbeats(0.05)  # 1 simulated s apart at SPEEDUP 20
         _flying(gcs, swarm, 5.0)
-        t_end = time.monotonic() + 1.0  # 20 simulated s of 10 Hz heartbeats: no failsafe
-        while time.monotonic() < t_end:
-            gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-            t_quiet = swarm.sim_time()  # (the last one, as the mock may have it already)
-            time.sleep(0.1)
+        time.sleep(1.0)  # 20 simulated s of heartbeats: no failsafe
         assert swarm.state(0).mode == "GUIDED"
-        hb = gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["RTL"], 10.0)  # the GCS goes quiet
+        gcs.stop_heartbeats()  # the GCS goes quiet
+        t_quiet = swarm.sim_time()  # (after the last one: the mock may have it already)
+        hb = gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["RTL"], 10.0)
         assert hb is not None and hb.system_status == M.MAV_STATE_CRITICAL
-        assert swarm.sim_time() - t_quiet >= 3.0 - 0.5  # FS_GCS_TIMEOUT after the last heartbeat
+        assert swarm.sim_time() - t_quiet >= 3.0 - 1.5  # FS_GCS_TIMEOUT after the last heartbeat
         assert "GCS Failsafe" in gcs.texts
-        gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        gcs.heartbeat()
         assert gcs.wait("STATUSTEXT", lambda m: m.text == "GCS Failsafe Cleared", 5.0) is not None
     finally:
         gcs.close()

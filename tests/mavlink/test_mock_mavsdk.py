@@ -123,7 +123,8 @@ async def test_arm_takeoff_goto_rtl(drone, swarm):
 
 async def test_refusals_reach_mavsdk_as_errors(drone, swarm):
     action = drone.plugin(ActionAsync)
-    swarm.faults(0).gps_loss(60.0 * SPEEDUP)
+    swarm.faults(0).battery_failsafe()  # a pre-arm check that fails in every mode
+    assert await until(lambda: swarm.state(0).battery_pct <= 10.0, 5)
     with pytest.raises(ActionError):
         await action.arm()
     assert not swarm.state(0).armed

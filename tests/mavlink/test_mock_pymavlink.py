@@ -94,12 +94,12 @@ def test_prearm_checks_and_takeoff_rules(gcs, swarm):
     # no arming in AUTO/RTL/LAND
     assert gcs.set_mode("LAND") == M.MAV_RESULT_ACCEPTED
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED
-    assert any(t.startswith("PreArm: Mode LAND") for t in gcs.texts)
-    # no arming without a GPS fix, nor GUIDED
+    assert "Arm: LAND mode not armable" in gcs.texts
+    # without a GPS fix: GUIDED can be selected disarmed (as in ArduCopter) but not armed
     swarm.faults(0).gps_loss(5.0 * SPEEDUP)
-    assert gcs.set_mode("GUIDED") == M.MAV_RESULT_FAILED
-    assert gcs.set_mode("STABILIZE") == M.MAV_RESULT_ACCEPTED
+    assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED
+    assert "Arm: GPS 1: Bad fix" in gcs.texts
     swarm.faults(0).clear()
     assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
     assert gcs.result(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == M.MAV_RESULT_FAILED  # not armed
@@ -127,7 +127,7 @@ def test_guided_goto_kinematics_and_rtl(gcs, swarm):
         return ground_m(m.lat * 1e-7, m.lon * 1e-7, lat, lon) < 0.5 and abs(m.relative_alt - 20000) < 200
 
     assert gcs.wait("GLOBAL_POSITION_INT", arrived, 20.0) is not None
-    assert max(speeds) <= 5.0 + 1e-6  # WPNAV_SPEED 500 cm/s
+    assert max(speeds) <= 10.0 + 1e-6  # WPNAV_SPEED 1000 cm/s (ArduCopter 4.7 default)
     assert max(speeds) > 4.0  # and it did cruise
     # AMSL frame and the deprecated non-INT synonym both work
     lat2, lon2 = offset(60.0, 0.0)
@@ -211,7 +211,7 @@ def test_mission_upload_download_and_auto(gcs, swarm):
     assert reached[:3] == [1, 2, 4]
     assert {1, 2, 3, 4, 5} <= set(currents)
     st = swarm.state(0)
-    assert st.landed and ground_m(st.lat, st.lon, *wp2) < 1.0
+    assert st.landed and ground_m(st.lat, st.lon, *wp2) < 2.0  # within WPNAV_RADIUS: LAND is "here"
     # clear
     gcs.mav.mission_clear_all_send(1, 1, 0)
     assert gcs.wait("MISSION_ACK").type == M.MAV_MISSION_ACCEPTED
