@@ -424,7 +424,7 @@ class Companion:
 
     def _survey_barrier(self) -> bool:
         """True once every live peer has flown its survey route (stale peers don't count)."""
-        self.smap.stale(time.time(), self.cfg.safety.peer_stale_s)
+        self.smap.stale(self.smap.clock.physical(), self.cfg.safety.peer_stale_s)  # the bus's clock: no wall steps
         live = self.smap.live_agents()
         for d, state in live.items():
             route = self.routes.get(d)
