@@ -35,6 +35,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signing-key", default=None, help="64 hex digits: sign and require signing on all vehicles")
     parser.add_argument("--gps-lock", type=float, default=0.0, metavar="SECONDS",
                         help="boot without a GPS fix (and home) for this long, like SITL (default 0)")
+    parser.add_argument("--warmup", action="store_true",
+                        help="boot cold like ArduCopter 4.7 SITL: fix ~10 s, home ~18 s, armable ~40 s")
     parser.add_argument("--tlog-dir", default=None, help="write vehicle_<sysid>.tlog files here")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="override a parameter on every vehicle (repeatable), e.g. DISARM_DELAY=0")
@@ -59,7 +61,8 @@ def _parse(args: argparse.Namespace) -> dict:
     return dict(count=args.count, home=(lat, lon, alt), speedup=args.speedup, spacing_m=args.spacing,
                 host=args.host, base_port=args.base_port, sysid_base=args.sysid_base,
                 signing_keys=_key(args.signing_key) if args.signing_key else None,
-                params=params or None, tlog_dir=args.tlog_dir, gps_lock_s=args.gps_lock)
+                params=params or None, tlog_dir=args.tlog_dir, gps_lock_s=args.gps_lock,
+                warmup=args.warmup)
 
 
 def run(args: argparse.Namespace) -> int:
