@@ -14,7 +14,7 @@ import time
 import pytest
 
 from sitl_harness.mock_autopilot import COPTER_MODES, MockSwarm
-from tests.mavlink.mockclient import HOME, SPEEDUP, Client, M, ground_m, offset
+from tests.mavlink.mockclient import HOME, Client, M, ground_m, offset
 
 pytestmark = pytest.mark.timeout(60)
 
