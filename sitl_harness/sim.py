@@ -18,28 +18,47 @@ bus, a trajectory plot like the paper's Fig. 2, and every drone's telemetry log.
 
 Interest points are found by each companion's perception pipeline in the rendered
 frames; nothing from the ground truth reaches the drones.
+
+The verdict comes from the vehicles, not from the companions (sitl_harness.vehicles): OK
+only when every vehicle, by its own autopilot's state (the mock's simulated truth, or the
+telemetry the simulation reads itself from a real autopilot), is disarmed on the ground,
+every companion ended on its own, and every interest point was physically entered by
+some vehicle's track. The report is always written (also when the simulation fails);
+a report that cannot be written is one error line.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
+import math
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from sitl_harness.errors import HarnessError
+from sitl_harness.vehicles import (
+    MavlinkRelay,
+    VehicleView,
+    cells_entered,
+    vehicle_problem,
+    view_of_state,
+)
 
 log = logging.getLogger("sitl_harness.sim")
 
 DEFAULT_CENTRE = (42.6290, 13.2900)  # Amatrice, Italy (2016 earthquake)
+#: Modes in which a vehicle nobody commands still gets home by itself (the sim waits for it).
+RETURNING_MODES = ("RTL", "SMART_RTL", "LAND", "AUTO")
 
 
 @dataclass
@@ -64,6 +83,10 @@ class SimOptions:
     kill_drone_at: float | None = None  # fault: SIGKILL one companion this many seconds into cover
     restart_broker_at: float | None = None  # fault: restart the broker this many seconds into cover
     abort_at: float | None = None  # operator abort this many seconds after start
+    cold: bool = False  # mock autopilots boot cold (ArduCopter 4.7's EKF warm-up: armable ~40 s after boot)
+    rotation: float = 0.0  # grid rotation, degrees clockwise from north (the area is rotated with it)
+    armable_timeout_s: float | None = None  # wall s to wait for every vehicle to be armable (None: 300 sim-s)
+    settle_s: float = 20.0  # simulated s a vehicle left armed outside RTL/LAND is given to start a failsafe
 
 
 @dataclass
@@ -95,6 +118,14 @@ class SimReport:
     cpu_s: dict  # per companion process: CPU seconds (user + system) over the run
     abort_latency_s: dict  # per drone: operator abort sent -> autopilot acknowledged the abort command
     out: str
+    entered_cells: list = field(default_factory=list)  # cells some vehicle's track physically flew over
+    vehicles: dict = field(default_factory=dict)  # per drone: its autopilot's state at the end
+    companion_exit: dict = field(default_factory=dict)  # per drone: exit status (None: still running, stopped)
+    problems: list = field(default_factory=list)  # why the run is not OK (empty when OK)
+    warnings: list = field(default_factory=list)  # outputs that could not be written (tlogs, plot)
+    armable_after_s: float | None = None  # simulated s after boot when the last vehicle became armable
+    error: str = ""  # the simulation itself failed (one line; traceback in sim-error.txt)
+    write_error: str = ""  # report.json could not be written
 
     def text(self) -> str:
         def f(x, fmt="{}"):
@@ -115,9 +146,17 @@ class SimReport:
             f"  bus: {self.bus_messages} messages, {self.bus_bytes} bytes "
             f"({self.bus_bytes_per_s_per_drone:.0f} B/s per drone)",
             f"  waypoints outside the area: {self.waypoint_violations}",
-            "  final states: " + ", ".join(f"{d}={s}" for d, s in sorted(self.final_states.items())),
-            f"  output: {self.out} (report.json, trajectories.png, tlogs/, logs/)",
+            f"  points physically entered: {len(set(map(tuple, self.found_cells)) & set(map(tuple, self.entered_cells)))}"
+            f" of {len(self.found_cells)} found",
+            "  companions' final states: " + ", ".join(f"{d}={s}" for d, s in sorted(self.final_states.items())),
+            "  vehicles (their autopilots): " + ", ".join(
+                f"{d}={v.get('state', '?')}" for d, v in sorted(self.vehicles.items())),
         ]
+        lines += [f"  problem: {p}" for p in self.problems]
+        lines += [f"  warning: {w}" for w in self.warnings]
+        if self.write_error:
+            lines.append(f"  error: {self.write_error}")
+        lines.append(f"  output: {self.out} (report.json, trajectories.png, tlogs/, logs/)")
         return "\n".join(lines)
 
 
@@ -145,17 +184,25 @@ class Simulation:
         self.cameras: list = []
         self.swarm = None
         self.broker = None
-        self.tracks: dict[str, list[tuple[float, float, float]]] = {}
+        self.relays: list[MavlinkRelay] = []
+        self.grid = None
+        self.mission = None
+        self.tracks: dict[str, list[tuple[float, float, float, float]]] = {}  # (wall t, lat, lon, alt_rel)
         self.bus_bytes = 0
         self.bus_messages = 0
         self.bus_by_kind: dict[str, tuple[int, int]] = {}
         self.statuses: dict = {}
         self.cpu: dict[str, float] = {}
         self.abort_sent: float | None = None
+        self.ok, self.reason = False, "the simulation did not start"
+        self.t_start: float | None = None
+        self.t_end: float | None = None
+        self.final_views: dict[str, VehicleView] | None = None
+        self.armable_after_s: float | None = None
+        self.report_: SimReport | None = None
 
     # ------------------------------------------------------------------ scenario
     def build(self) -> None:
-        from geo.mission import loads_mission
         from sitl_harness.scene import generate_scene
 
         o = self.o
@@ -163,20 +210,23 @@ class Simulation:
             raise HarnessError("need >= 1 drone, a grid of >= 2 cells and a positive cell size")
         if o.speedup <= 0 or o.camera_fps <= 0:
             raise HarnessError("speedup and camera fps must be positive")
+        if not (math.isfinite(o.rotation) and -360.0 < o.rotation < 360.0):
+            raise HarnessError(f"rotation must be a finite number of degrees in (-360, 360), got {o.rotation!r}")
         side = o.grid * o.cell_size
-        n_buildings = o.buildings if o.buildings is not None else max(o.damaged * 3, int(side * side / 1600))
+        th = math.radians(o.rotation)
+        scene_side = side * (abs(math.cos(th)) + abs(math.sin(th)))  # the rotated area fits in the scene
+        n_buildings = o.buildings if o.buildings is not None else max(o.damaged * 3, int(scene_side ** 2 / 1600))
         frac = min(1.0, o.damaged / max(n_buildings, 1))
-        self.scene = generate_scene(o.seed, size_m=(side, side), centre=o.centre,
+        self.scene = generate_scene(o.seed, size_m=(scene_side, scene_side), centre=o.centre,
                                     n_buildings=n_buildings, damaged_fraction=frac)
         half = side / 2
         inset = half - 0.01  # 1 cm inside, so the area's grid has exactly o.grid cells a side
-        corners = [self.scene.to_latlon(e, n) for e, n in ((-inset, -inset), (inset, -inset), (inset, inset), (-inset, inset))]
-        self.corners = [(float(a), float(b)) for a, b in corners]
-        hlat, hlon = self.scene.to_latlon(0.0, -half - 10.0)
-        self.home = (float(hlat), float(hlon), 950.0)
+        self.corners = [self.grid_frame_latlon(x, y) for x, y in
+                        ((-inset, -inset), (inset, -inset), (inset, inset), (-inset, inset))]
+        self.home = (*self.grid_frame_latlon(0.0, -half - 10.0), 950.0)
         self.truth = []
-        # the drones' grid is the mission file's: build it the same way
-        self.grid = loads_mission(self.mission_toml([])).grid()
+        # the drones' grid is the mission's: the same Mission object, through its own validation
+        self.grid = self.make_mission([]).grid()
         if (self.grid.rows, self.grid.cols) != (o.grid, o.grid):
             raise RuntimeError(f"mission grid is {self.grid.rows} x {self.grid.cols}, expected {o.grid} x {o.grid}")
         # truth: each damaged building's centre cell, and every cell its footprint covers (a
@@ -204,51 +254,116 @@ class Simulation:
         rows, cols, inside = self.grid.to_cells(np.asarray(lat), np.asarray(lon))
         return {(int(r), int(c)) for r, c, ok in zip(rows, cols, inside, strict=True) if ok}
 
-    def mission_toml(self, videos: list[str]) -> str:
+    def grid_frame_latlon(self, x: float, y: float) -> tuple[float, float]:
+        """(lat, lon) of a point `x` metres along the grid's east (cols) axis and `y` along its
+        north (rows) axis from the scene centre: the grid frame, rotated by ``rotation``
+        clockwise from north as geo.grid defines it."""
+        th = math.radians(self.o.rotation)
+        lat, lon = self.scene.to_latlon(x * math.cos(th) + y * math.sin(th), -x * math.sin(th) + y * math.cos(th))
+        return float(lat), float(lon)
+
+    def make_mission(self, videos: list[str]):
+        """The mission as a geo Mission object, validated as every drone will read it
+        (``loads_mission(mission.to_toml())``: the text sent is the text checked)."""
+        from geo import Camera
+        from geo.area import MissionArea
+        from geo.mission import (
+            Altitudes,
+            DroneSpec,
+            Home,
+            KnownPoint,
+            Mission,
+            Speeds,
+            loads_mission,
+        )
+
         o = self.o
-        poly = ", ".join(f"[{lat:.8f}, {lon:.8f}]" for lat, lon in self.corners)
-        lines = [
-            "[mission]", f'id = "sim-{o.seed}"', 'description = "swarm-companion simulation"', "",
-            "[area]", f"polygon = [{poly}]", "",
-            "[grid]", f"cell_size = {o.cell_size}", "rotation = 0.0", "",
-            "[altitudes]", "transit = 40.0", "cover = 30.0", "layer_spacing = 3.0", "",
-            "[speeds]", "transit = 8.0", "cover = 5.0", "",
-            "[navigation]", f"acceptance_radius = {min(3.0, o.cell_size / 4):.1f}", "",
-            "[home]", f"lat = {self.home[0]:.8f}", f"lon = {self.home[1]:.8f}", f"alt_amsl = {self.home[2]}", "",
-            "[camera]", "width = 640", "height = 480", "hfov_deg = 90.0", "",
-        ]
-        for i in range(o.drones):
-            lines += ["[[drones]]", f'id = "d{i + 1}"', f"sysid = {i + 1}"]
-            if videos and videos[i]:
-                lines.append(f'video = "{videos[i]}"')
-            lines.append("")
-        if not o.perception:
-            for r, c in self.truth:
-                lat, lon = self.grid.cell_center(r, c)
-                lines += ["[[interest_points]]", f"lat = {lat:.8f}", f"lon = {lon:.8f}", 'label = "truth"', ""]
-        return "\n".join(lines)
+        alt = Altitudes(transit=40.0, cover=30.0, layer_spacing=3.0)
+        mock = not o.autopilots
+        drones = tuple(DroneSpec(f"d{i + 1}", alt.cover + i * alt.layer_spacing, alt.transit + i * alt.layer_spacing,
+                                 sysid=i + 1 if mock else None, video=(videos[i] or None) if videos else None)
+                       for i in range(o.drones))
+        points: tuple = ()
+        if not o.perception and self.grid is not None:
+            points = tuple(KnownPoint(*self.grid.cell_center(r, c), label="truth") for r, c in self.truth)
+        camera = {"width": 640, "height": 480, "hfov_deg": 90.0}
+        mission = Mission(
+            id=f"sim-{o.seed}", description="swarm-companion simulation", area=MissionArea([self.corners]),
+            cell_size=float(o.cell_size), rotation_deg=float(o.rotation), altitudes=alt,
+            speeds=Speeds(transit=8.0, cover=5.0), acceptance_radius=round(min(3.0, o.cell_size / 4), 1),
+            drones=drones, interest_points=points, home=Home(*self.home),
+            camera=Camera.from_fov(640, 480, 90.0), _camera_table=camera)
+        return loads_mission(mission.to_toml(), source="sim mission")
+
+    def launch_points(self) -> list[tuple[float, float, float]]:
+        """The mock vehicles' homes: spread along the area's southern edge (in the grid
+        frame), 10 m outside it."""
+        o, side = self.o, self.o.grid * self.o.cell_size
+        return [(*self.grid_frame_latlon((i + 0.5 - o.drones / 2) * side / o.drones, -side / 2 - 10.0), self.home[2])
+                for i in range(o.drones)]
 
     def start_autopilots(self) -> list[str]:
+        """Endpoints for the companions: the mock's, or the relays' in front of real autopilots."""
         if self.o.autopilots:
-            if len(self.o.autopilots) != self.o.drones:
-                raise HarnessError(f"{len(self.o.autopilots)} autopilot endpoints for {self.o.drones} drones")
-            return list(self.o.autopilots)
+            return [r.endpoint for r in self.relays]
         from sitl_harness.mock_autopilot import MockSwarm
 
-        homes = []
-        for i in range(self.o.drones):
-            # launch points spread along the area's southern edge, 10 m outside it
-            e = (i + 0.5 - self.o.drones / 2) * self.o.grid * self.o.cell_size / self.o.drones
-            lat, lon = self.scene.to_latlon(e, -self.o.grid * self.o.cell_size / 2 - 10.0)
-            homes.append((float(lat), float(lon), self.home[2]))
-        self.swarm = MockSwarm(self.o.drones, self.home, speedup=self.o.speedup, homes=homes,
-                               tlog_dir=str(self.out / "tlogs"), seed=self.o.seed,
+        self.swarm = MockSwarm(self.o.drones, self.home, speedup=self.o.speedup, homes=self.launch_points(),
+                               tlog_dir=str(self.out / "tlogs"), seed=self.o.seed, warmup=bool(self.o.cold),
                                params={"WPNAV_SPEED": 500.0, "RTL_ALT": 1500.0})
         self.swarm.start()
         return [self.swarm.endpoint(i, "udp") for i in range(self.o.drones)]
 
+    async def start_relays(self) -> None:
+        """Real autopilots: a relay in front of each (the sim reads and records their
+        telemetry itself), then the area placed where they are (its southern edge 10 m
+        north of the vehicles' mean position), since their homes are theirs, not ours."""
+        if len(self.o.autopilots) != self.o.drones:
+            raise HarnessError(f"{len(self.o.autopilots)} autopilot endpoints for {self.o.drones} drones")
+        (self.out / "tlogs").mkdir(parents=True, exist_ok=True)
+        for i, url in enumerate(self.o.autopilots):
+            relay = MavlinkRelay(url, str(self.out / "tlogs" / f"d{i + 1}.tlog"), name=f"d{i + 1}")
+            try:
+                await asyncio.to_thread(relay.start)
+            except (OSError, ValueError) as exc:
+                raise HarnessError(f"--autopilot {url}: cannot open: {exc}") from None
+            self.relays.append(relay)
+        t0 = time.time()
+        while not all(r.view().has_position for r in self.relays):
+            if time.time() - t0 > 60.0:
+                missing = [r.name for r in self.relays if not r.view().has_position]
+                raise TimeoutError(f"no position from the autopilot of {', '.join(missing)} in 60 s")
+            for r in self.relays:
+                if not r.view().has_position:
+                    r.request_streams()
+            await asyncio.sleep(1.0)
+        views = [r.view() for r in self.relays]
+        lat = sum(v.lat for v in views) / len(views)
+        lon = sum(v.lon for v in views) / len(views)
+        from geo.projection import LocalProjection
+
+        proj = LocalProjection(lat, lon)  # the area centre: half the area + 10 m north of the vehicles
+        th, d = math.radians(self.o.rotation), self.o.grid * self.o.cell_size / 2 + 10.0
+        clat, clon = proj.inverse(d * math.sin(th), d * math.cos(th))
+        self.o = dataclasses.replace(self.o, centre=(float(clat), float(clon)))
+        log.info("real autopilots located", extra={"centre": self.o.centre, "drones": len(views)})
+
+    def view(self, i: int) -> VehicleView:
+        """Vehicle `i` as its autopilot is (mock: simulated truth) or reports itself (telemetry
+        the relay read), never as its companion says."""
+        if self.swarm is not None:
+            return view_of_state(self.swarm.state(i))
+        if i < len(self.relays):
+            return self.relays[i].view()
+        return VehicleView(source="none")
+
+    def views(self) -> dict[str, VehicleView]:
+        return {f"d{i + 1}": self.view(i) for i in range(self.o.drones)}
+
     def start_cameras(self) -> list[str]:
-        if self.swarm is None or not self.o.perception:
+        """One MJPEG camera per drone, rendered from its vehicle's pose: the mock's truth, or
+        (real autopilots) the telemetry the relay reads, so perception works with both."""
+        if not self.o.perception:
             return []
         from geo import Camera, Pose
         from sitl_harness.camera import SimCamera
@@ -260,7 +375,9 @@ class Simulation:
             sim = SimCamera(self.scene, cam, seed=self.o.seed * 100 + i, drop_prob=0.01)
 
             def pose_at(i=i):
-                st = self.swarm.state(i)
+                st = self.view(i)
+                if not st.has_position:
+                    return None
                 height = max(st.alt_rel, 1.0)  # on the ground the camera sees the ground 1 m below it
                 return Pose(st.lat, st.lon, height, st.roll, st.pitch, st.yaw), (st.vn, st.ve, st.vd), 0.0
 
@@ -268,7 +385,10 @@ class Simulation:
                 # rendered when the client asks: the frame shows the vehicle's pose at send
                 # time, as a real camera's would (a render thread added up to a period of lag,
                 # which at speed-up 4 put interest points a cell behind)
-                pose, velocity, yaw_rate = pose_at()
+                at = pose_at()
+                if at is None:
+                    return None  # no position yet (real autopilot): no frame
+                pose, velocity, yaw_rate = at
                 return sim.render(pose, velocity=velocity, yaw_rate=yaw_rate).image
 
             server = MjpegServer(frame, port=0, fps=self.o.camera_fps).start()
@@ -286,17 +406,29 @@ class Simulation:
         self.broker = await EmbeddedBroker("127.0.0.1", port).start()
         return "127.0.0.1", port
 
+    def drone_config(self, i: int, endpoint: str, host: str, port: int):
+        """Drone `i`'s service configuration, as a ServiceConfig object."""
+        from companion.autopilot import LinkConfig
+        from companion.bus.config import BusConfig
+        from companion.config import DroneSection, PlannerSection, SafetySection, ServiceConfig
+
+        bus = {"host": host, "port": port, "mission": f"sim-{self.o.seed}", "scheme": self.o.bus_scheme}
+        if "state_dir" in {f.name for f in dataclasses.fields(BusConfig)}:
+            bus["state_dir"] = str((self.out / "state" / f"d{i + 1}").resolve())  # this run's, not the user's
+        return ServiceConfig(
+            drone=DroneSection(id=f"d{i + 1}", mission="mission.toml"),
+            autopilot=LinkConfig(url=endpoint, connect_timeout=30.0),
+            bus=BusConfig(**bus),
+            planner=PlannerSection(policy=self.policy, tick_s=round(max(0.05, 0.5 / self.o.speedup), 3)),
+            safety=SafetySection(peer_stale_s=10.0))
+
     def write_configs(self, endpoints: list[str], host: str, port: int) -> list[Path]:
+        from companion.config import dumps_config
+
         paths = []
         for i in range(self.o.drones):
             p = self.out / f"d{i + 1}.toml"
-            p.write_text("\n".join([
-                "[drone]", f'id = "d{i + 1}"', 'mission = "mission.toml"', "",
-                "[autopilot]", f'url = "{endpoints[i]}"', "connect_timeout = 30.0", "",
-                "[bus]", f'host = "{host}"', f"port = {port}", f'mission = "sim-{self.o.seed}"', f'scheme = "{self.o.bus_scheme}"', "",
-                "[planner]", f'policy = "{self.policy}"', f"tick_s = {max(0.05, 0.5 / self.o.speedup):.3f}", "",
-                "[safety]", "peer_stale_s = 10.0", "",
-            ]) + "\n")
+            _write_text(p, dumps_config(self.drone_config(i, endpoints[i], host, port)))
             paths.append(p)
         return paths
 
@@ -309,60 +441,142 @@ class Simulation:
 
     # ------------------------------------------------------------------ running
     async def run(self) -> SimReport:
+        """Fly the mission and return the report. The report is always written to
+        ``report.json`` (and returned), also when the simulation fails: a failure is the
+        report's ``error``; only bad settings (HarnessError) and interruptions propagate,
+        after the report is written."""
+        try:
+            (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise HarnessError(f"--out {self.out}: cannot create the output folder: {exc.strerror or exc}") from None
+        self.t_wall0 = time.time()
+        error = ""
+        try:
+            await self._fly()
+        except Exception as exc:  # noqa: BLE001 - the report says what happened, then we go on
+            error = f"{type(exc).__name__}: {exc}"
+            self.ok, self.reason = False, f"simulation error: {error}"
+            log.error("simulation failed", extra={"error": error})
+            with contextlib.suppress(OSError):
+                _write_text(self.out / "sim-error.txt", traceback.format_exc())
+            if isinstance(exc, HarnessError):
+                raise
+        finally:
+            try:
+                if self.final_views is None:
+                    self.final_views = self._snapshot_views()
+                self.t_end = self.t_end or time.time()
+                try:
+                    await self.stop()
+                except Exception as exc:  # noqa: BLE001 - stopping must not lose the report
+                    log.error("stopping the simulation failed", extra={"error": f"{type(exc).__name__}: {exc}"})
+            finally:
+                self.report_ = self._safe_report(error)
+                self.write_report(self.report_)
+        return self.report_
+
+    async def _fly(self) -> None:
         from companion.bus import BusConfig, OperatorClient
 
-        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        if self.o.autopilots:
+            await self.start_relays()
         self.build()
-        t_wall0 = time.time()
         endpoints = self.start_autopilots()
         videos = self.start_cameras()
-        mission_text = self.mission_toml(videos)
-        (self.out / "mission.toml").write_text(mission_text)
+        self.mission = self.make_mission(videos)
+        mission_text = self.mission.to_toml()
+        _write_text(self.out / "mission.toml", mission_text)
         host, port = await self.start_broker()
         configs = self.write_configs(endpoints, host, port)
         for i, cfg in enumerate(configs):
             self.spawn(f"d{i + 1}", cfg)
         bus = BusConfig(host=host, port=port, mission=f"sim-{self.o.seed}")
-        tap = asyncio.create_task(self._tap(host, port, bus.prefix))
-        tracker = asyncio.create_task(self._track())
-        reason, ok = "timeout", False
+        tasks = [asyncio.create_task(self._tap(host, port, bus.prefix)), asyncio.create_task(self._track())]
         try:
             async with OperatorClient(bus) as op:
-                collect = asyncio.create_task(self._collect(op))
+                tasks.append(asyncio.create_task(self._collect(op)))
                 await self._wait(lambda: len(self.statuses) >= self.o.drones, 120.0, "companions ready")
+                await self._wait_armable()
                 await op.start(mission_text)
-                t_start = time.time()
+                self.t_start = time.time()
                 log.info("mission started", extra={"drones": self.o.drones})
-                faults = asyncio.create_task(self._faults(op, t_start))
-                resend = asyncio.create_task(self._resend_start(op, mission_text))
-                deadline = t_start + self.o.timeout_s
+                tasks.append(asyncio.create_task(self._faults(op, self.t_start)))
+                tasks.append(asyncio.create_task(self._resend_start(op, mission_text)))
+                deadline = self.t_start + self.o.timeout_s
+                self.reason = f"timeout ({self.o.timeout_s:.0f} s)"
                 while time.time() < deadline:
                     await asyncio.sleep(0.5)
                     alive = [d for d, p in self.procs.items() if p.poll() is None]
                     states = {d: self.statuses[d].status.state for d in self.statuses}
                     if not alive:
-                        ok = all(s == "landed" for s in states.values())
-                        reason = "every drone landed" if ok else "every companion exited"
+                        self.ok = all(s == "landed" for s in states.values())
+                        self.reason = "every drone landed" if self.ok else "every companion exited"
                         break
                     if all(states.get(d) in ("landed", "failed") for d in alive):
-                        ok = all(states.get(d) == "landed" for d in alive)
-                        reason = "every drone landed" if ok else "a drone failed"
+                        self.ok = all(states.get(d) == "landed" for d in alive)
+                        self.reason = "every drone landed" if self.ok else "a drone failed"
                         break
                 await asyncio.sleep(0.5)  # the last status reports still on their way
-                faults.cancel()
-                resend.cancel()
-                collect.cancel()
-                mission_seconds = time.time() - t_start
+                self.t_end = time.time()
+                await self._settle(deadline)
+                self.final_views = self._snapshot_views()
         finally:
-            tap.cancel()
-            tracker.cancel()
-            await self.stop()
-        report = self.report(ok, reason, mission_seconds if "mission_seconds" in locals() else 0.0,
-                             time.time() - t_wall0)
-        (self.out / "report.json").write_text(json.dumps(asdict(report), indent=2, default=list))
-        if self.o.plot:
-            self.plot(report)
-        return report
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    def _snapshot_views(self) -> dict[str, VehicleView]:
+        try:
+            return self.views()
+        except Exception as exc:  # noqa: BLE001 - a stopped swarm: no views
+            log.error("cannot read the vehicles' state", extra={"error": str(exc)})
+            return {}
+
+    async def _wait_armable(self) -> None:
+        """Wait until every autopilot says it can arm (pre-arm checks pass; a real autopilot
+        that does not report them: until it has a position), instead of assuming it: a cold
+        ArduCopter refuses to arm for ~40 s after boot."""
+        timeout = self.o.armable_timeout_s or max(60.0, 300.0 / self.o.speedup)
+        t0 = time.time()
+        logged = False
+        while True:
+            views = self.views()
+            waiting = [d for d, v in views.items()
+                       if v.armable is False or (v.armable is None and not v.has_position)]
+            if not waiting:
+                if self.swarm is not None:
+                    self.armable_after_s = round(self.swarm.sim_time(), 1)
+                if logged:
+                    log.info("every autopilot armable", extra={"after_s": self.armable_after_s})
+                return
+            if not logged:
+                log.info("waiting for the autopilots to be armable", extra={"drones": waiting})
+                logged = True
+            if time.time() - t0 > timeout:
+                raise TimeoutError(f"autopilot of {', '.join(waiting)} not armable after {timeout:.0f} s")
+            dead = [d for d, p in self.procs.items() if p.poll() is not None]
+            if dead:
+                raise RuntimeError(f"companion {dead[0]} exited early (see {self.out}/logs/{dead[0]}.jsonl)")
+            await asyncio.sleep(0.2)
+
+    async def _settle(self, deadline: float) -> None:
+        """The companions are done; a vehicle whose companion died may still be flying. One
+        that is returning or landing by itself (its autopilot's failsafe) is waited for;
+        one left in another mode gets ``settle_s`` (simulated) for a failsafe to begin."""
+        hold_since: dict[str, float] = {}
+        while time.time() < deadline:
+            flying = {d: v for d, v in self.views().items() if v.armed or not v.on_ground}
+            if not flying:
+                return
+            now = time.time()
+            for d, v in flying.items():
+                if v.mode in RETURNING_MODES:
+                    hold_since.pop(d, None)
+                else:
+                    hold_since.setdefault(d, now)
+            if all(d in hold_since and now - hold_since[d] > self.o.settle_s / self.o.speedup for d in flying):
+                return
+            await asyncio.sleep(0.5)
 
     async def _wait(self, cond, timeout: float, what: str) -> None:
         t0 = time.time()
@@ -413,15 +627,17 @@ class Simulation:
         return "/".join(parts[:1] + parts[2:]) if len(parts) > 2 else "/".join(parts)
 
     async def _track(self) -> None:
+        """Every vehicle's track, from its autopilot (mock truth or the relay's telemetry)."""
+        k = 0
         while True:
-            self.cpu.update(self._cpu_seconds())  # sampled: companions exit once landed
-            if self.swarm is None:
-                await asyncio.sleep(0.25)
-                continue
-            for i in range(self.o.drones):
-                st = self.swarm.state(i)
-                self.tracks.setdefault(f"d{i + 1}", []).append((time.time(), st.lat, st.lon))
-            await asyncio.sleep(0.25)
+            if k % 5 == 0:
+                self.cpu.update(self._cpu_seconds())  # sampled: companions exit once landed
+            k += 1
+            now = time.time()
+            for d, v in self.views().items():
+                if v.has_position:
+                    self.tracks.setdefault(d, []).append((now, v.lat, v.lon, v.alt_rel))
+            await asyncio.sleep(0.1)
 
     async def _faults(self, op, t_start: float) -> None:
         events = sorted((t, k) for k, t in (("kill", self.o.kill_drone_at), ("broker", self.o.restart_broker_at),
@@ -474,6 +690,8 @@ class Simulation:
             cam.stop()
         if self.swarm is not None:
             self.swarm.stop()
+        for relay in self.relays:
+            relay.stop()
         if self.broker is not None:
             await self.broker.stop()
 
@@ -486,6 +704,72 @@ class Simulation:
                     with contextlib.suppress(json.JSONDecodeError):
                         events.append(json.loads(line))
         return events
+
+    def _safe_report(self, error: str = "") -> SimReport:
+        """The report, whatever state the run ended in (a report that fails to build is a
+        minimal one saying why)."""
+        mission_seconds = (self.t_end or time.time()) - self.t_start if self.t_start else 0.0
+        try:
+            rep = self.report(self.ok, self.reason, mission_seconds, time.time() - self.t_wall0)
+        except Exception as exc:  # noqa: BLE001
+            log.error("report incomplete", extra={"error": f"{type(exc).__name__}: {exc}"})
+            g = (self.grid.rows, self.grid.cols) if self.grid is not None else (self.o.grid, self.o.grid)
+            rep = SimReport(
+                ok=False, reason=self.reason, drones=self.o.drones, grid=g, policy=getattr(self, "policy", self.o.policy),
+                truth_cells=[], found_cells=[], visited_cells=[], true_positives=0, false_positives=0, missed=0,
+                cover_steps=None, cover_seconds=None, mission_seconds=mission_seconds, maxmin_bound=None,
+                tight_bound=None, optimum=None, bus_bytes=self.bus_bytes, bus_messages=self.bus_messages,
+                bus_by_kind={}, bus_bytes_per_s_per_drone=0.0, final_states={}, waypoint_violations=0,
+                decision_latency_ms={}, cpu_s=dict(self.cpu), abort_latency_s={}, out=str(self.out),
+                vehicles={d: v.to_dict() for d, v in (self.final_views or {}).items()},
+                problems=[self.reason, f"report incomplete: {type(exc).__name__}: {exc}"])
+        if error:
+            rep.error = error
+            rep.ok = False
+            if rep.reason != self.reason:
+                rep.problems.insert(0, self.reason)
+                rep.reason = self.reason
+        return rep
+
+    def write_report(self, report: SimReport) -> None:
+        """report.json first (it matters most), then the plot; a write that fails is one
+        line in the log and in the report (``write_error`` / ``warnings``)."""
+        try:
+            _write_text(self.out / "report.json", json.dumps(asdict(report), indent=2, default=list))
+        except OSError as exc:
+            report.write_error = f"cannot write {self.out / 'report.json'}: {exc.strerror or exc}"
+            log.error("report not written", extra={"error": report.write_error})
+        if self.o.plot and self.grid is not None:
+            try:
+                self.plot(report)
+            except Exception as exc:  # noqa: BLE001 - a plot is not worth a lost run
+                report.warnings.append(f"trajectories.png not written: {type(exc).__name__}: {exc}")
+                log.error("plot not written", extra={"error": str(exc)})
+
+    def _problems(self, ok: bool, reason: str, found: list, visited: list, entered: set, missed: int) -> list[str]:
+        """Why the run is not OK: the companions' end, each vehicle's own state, each
+        companion's exit, and the points no vehicle physically entered."""
+        problems = [] if ok else [reason]
+        for d, p in sorted(self.procs.items()):
+            rc = p.returncode if p.poll() is not None else None
+            if rc is not None and rc != 0 and not (rc == -signal.SIGTERM and self.t_end):
+                how = f"killed by signal {-rc}" if rc < 0 else f"exit status {rc}"
+                problems.append(f"companion {d} died ({how})")
+        for d, v in sorted((self.final_views or {}).items()):
+            problem = vehicle_problem(v)
+            if problem is not None:
+                problems.append(f"vehicle {d} not disarmed on the ground: {problem}")
+        if self.final_views is not None and len(self.final_views) < self.o.drones:
+            problems.append("the vehicles' final state could not be read")
+        if missed:
+            problems.append(f"{missed} damaged building(s) never found")
+        never = sorted(set(found) - entered)
+        if never:
+            problems.append(f"points no vehicle entered: {never}")
+        claimed = sorted(set(visited) - entered)
+        if claimed:
+            problems.append(f"claimed visited but no vehicle entered: {claimed}")
+        return problems
 
     def report(self, ok: bool, reason: str, mission_seconds: float, wall: float) -> SimReport:
         from world.bounds import maxmin_bound
@@ -503,7 +787,6 @@ class Simulation:
         covered = set().union(*(cells for _, cells in self.damaged)) | truth
         tp = len(set(found) & covered)
         missed = sum(1 for c, cells in self.damaged if not (cells | {c}) & set(found))
-        unvisited_buildings = sum(1 for c, cells in self.damaged if not (cells | {c}) & set(visited))
         cover_steps = max((e["moves"] for e in completes), default=None)
         cover_seconds = None
         if starts and completes:
@@ -532,9 +815,19 @@ class Simulation:
 
         latency = {d: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
                    for d, v in sorted(latency.items())}
+        entered = set()
+        for track in self.tracks.values():
+            entered |= cells_entered(self.grid, track)
+        problems = self._problems(ok, reason, found, visited, entered, missed)
+        warnings = []
+        tlog_errors = sum(getattr(self.swarm.counters(i), "tlog_errors", 0) for i in range(self.o.drones)) \
+            if self.swarm is not None else 0
+        tlog_errors += sum(r.tlog_errors for r in self.relays)
+        if tlog_errors:
+            warnings.append(f"{tlog_errors} tlog(s) could not be written (full disk?): see the log")
+        rtt = f"every vehicle disarmed on the ground, every point entered ({reason})"
         return SimReport(
-            ok=ok and missed == 0 and unvisited_buildings == 0 and set(found) <= set(visited),
-            reason=reason if not ok or set(found) <= set(visited) else "some found points were not visited",
+            ok=not problems, reason=problems[0] if problems else rtt,
             drones=self.o.drones, grid=(self.grid.rows, self.grid.cols), policy=self.policy,
             truth_cells=sorted(truth), found_cells=found, visited_cells=visited,
             true_positives=tp, false_positives=len(set(found) - covered), missed=missed,
@@ -543,7 +836,10 @@ class Simulation:
             bus_messages=self.bus_messages, bus_by_kind=dict(sorted(self.bus_by_kind.items())),
             bus_bytes_per_s_per_drone=self.bus_bytes / max(wall, 1e-9) / self.o.drones,
             final_states=final, waypoint_violations=violations, decision_latency_ms=latency,
-            cpu_s=dict(self.cpu), abort_latency_s=abort, out=str(self.out))
+            cpu_s=dict(self.cpu), abort_latency_s=abort, out=str(self.out), entered_cells=sorted(entered),
+            vehicles={d: v.to_dict() for d, v in sorted((self.final_views or {}).items())},
+            companion_exit={d: p.returncode for d, p in sorted(self.procs.items())},
+            problems=problems, warnings=warnings, armable_after_s=self.armable_after_s)
 
     def plot(self, report: SimReport) -> None:
         import matplotlib
@@ -558,12 +854,12 @@ class Simulation:
         for k in range(g.cols + 1):
             ax.axvline(k, color="0.85", lw=0.6)
         for d, pts in sorted(self.tracks.items()):
-            e_n = [g.to_local(p[1], p[2]) for p in pts]
-            xs = [en[0] / g.cell_size + g.cols / 2 for en in e_n]
-            ys = [en[1] / g.cell_size + g.rows / 2 for en in e_n]
+            if not pts:
+                continue
+            x, y = g.to_grid_xy([p[1] for p in pts], [p[2] for p in pts])  # any rotation
+            xs, ys = list(x / g.cell_size), list(y / g.cell_size)
             ax.plot(xs, ys, lw=1.2, label=d)
-            if xs:
-                ax.plot(xs[-1], ys[-1], "o", ms=6)
+            ax.plot(xs[-1], ys[-1], "o", ms=6)
         visited = set(map(tuple, report.visited_cells))
         for r, c in report.found_cells:
             ax.plot(c + 0.5, r + 0.5, "^", ms=11, color="green" if (r, c) in visited else "red")
@@ -579,6 +875,11 @@ class Simulation:
         ax.legend(fontsize=7, loc="upper right")
         fig.savefig(self.out / "trajectories.png", dpi=110, bbox_inches="tight")
         plt.close(fig)
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Every file the simulation writes goes through here (tests inject failures)."""
+    path.write_text(text)
 
 
 def run_simulation(opts: SimOptions) -> SimReport:

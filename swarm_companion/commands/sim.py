@@ -26,15 +26,21 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="", help="output folder (default runs/sim-<time>)")
     p.add_argument("--timeout", type=float, default=900.0, help="wall seconds before giving up (default 900)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--cold", action="store_true",
+                   help="mock autopilots boot cold, as ArduCopter 4.7 does (home ~18 s, armable ~40 s after "
+                        "boot, simulated); the sim waits until every vehicle is armable")
+    p.add_argument("--rotation", type=float, default=0.0,
+                   help="grid rotation, degrees clockwise from north (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
     import json
+    import sys
     from dataclasses import asdict
 
     from companion.errors import MissionError
-    from swarm_companion.errors import UsageError
     from sitl_harness.sim import SimOptions, run_simulation
+    from swarm_companion.errors import UsageError
 
     if args.drones < 1 or args.drones > 50:
         raise UsageError(f"--drones must be in 1..50, got {args.drones}")
@@ -49,10 +55,13 @@ def run(args: argparse.Namespace) -> int:
     opts = SimOptions(drones=args.drones, grid=args.grid, cell_size=args.cell_size, seed=args.seed,
                       policy=args.policy, speedup=args.speedup, camera_fps=args.camera_fps,
                       broker=args.broker, bus_scheme=args.bus_scheme, autopilots=args.autopilot, out=args.out, timeout_s=args.timeout,
-                      damaged=args.damaged, perception=not args.no_perception and not args.autopilot)
+                      damaged=args.damaged, perception=not args.no_perception,
+                      cold=args.cold, rotation=args.rotation)
     try:
         report = run_simulation(opts)
     except (RuntimeError, TimeoutError) as exc:
         raise MissionError(str(exc)) from None
     print(json.dumps(asdict(report), indent=2, default=list) if args.json else report.text())
-    return 0 if report.ok else 1
+    if report.write_error:
+        print(f"swarm-companion sim: {report.write_error}", file=sys.stderr)
+    return 0 if report.ok and not report.write_error else 1

@@ -32,10 +32,23 @@ async def test_operator_abort_returns_every_drone(tmp_path):
 
 
 async def test_killed_companion_its_points_are_taken_by_the_others(tmp_path):
+    """SIGKILL of one companion mid-mission: the others take its points; the report is not
+    OK and says so from the vehicles' side (issue 14 item 10), and the orphaned vehicle's
+    own GCS failsafe (set by its companion's preflight) brings it home by itself."""
     rep = await fly(tmp_path, perception=False, policy="insertion", seed=5, kill_drone_at=2.0)
     assert "d5" not in rep.final_states
     assert set(rep.final_states.values()) == {"landed"}
     assert set(map(tuple, rep.truth_cells)) <= set(map(tuple, rep.visited_cells)), rep.text()
+    assert set(map(tuple, rep.truth_cells)) <= set(map(tuple, rep.entered_cells)), rep.text()
+    # the truth: not OK, the dead companion named, its vehicle's own state in the report
+    assert not rep.ok, rep.text()
+    assert rep.companion_exit["d5"] == -9
+    assert any("companion d5 died" in p and "signal 9" in p for p in rep.problems), rep.text()
+    assert "d5=" in rep.text() and rep.vehicles["d5"]["source"] == "mock"
+    # GCS failsafe: the vehicle whose companion died returned and landed by itself
+    d5 = rep.vehicles["d5"]
+    assert d5["mode"] in ("RTL", "LAND") and not d5["armed"] and d5["on_ground"], rep.text()
+    assert all(not v["armed"] and v["on_ground"] for v in rep.vehicles.values()), rep.text()
 
 
 async def test_broker_restart_mid_mission_still_completes(tmp_path):
