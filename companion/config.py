@@ -140,3 +140,30 @@ def load_config(path: str | Path) -> ServiceConfig:
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
     return parse_config(text, label=p.name, base_dir=str(p.parent))
+
+
+def dumps_config(cfg: ServiceConfig) -> str:
+    """``cfg`` as drone.toml text that ``parse_config`` reads back to the same config.
+
+    Only options that differ from their defaults are written (``base_dir`` never: it is
+    where the file lives). A bus ``keyring`` object cannot be written: use ``keyring_file``.
+    """
+    from geo.mission import dumps_toml
+
+    doc: dict[str, dict[str, Any]] = {}
+    for f in dataclasses.fields(ServiceConfig):
+        if f.name == "base_dir":
+            continue
+        section = getattr(cfg, f.name)
+        default = type(section)()
+        table = {}
+        for opt in dataclasses.fields(section):
+            value = getattr(section, opt.name)
+            if value is None or value == getattr(default, opt.name):
+                continue
+            if opt.name == "keyring":
+                raise ConfigError("bus.keyring cannot be written to TOML; give keyring_file instead")
+            table[opt.name] = dict(value) if isinstance(value, dict) else value
+        if table:
+            doc[f.name] = table
+    return dumps_toml(doc)
