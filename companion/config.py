@@ -1,54 +1,81 @@
 """The service's TOML configuration (`swarm-companion run --config drone.toml`).
 
 Every option has a default that works with the simulation harness; see
-docs/service.md for the reference and examples/drone.toml for an example. Errors name
-the file and the field: ``drone.toml: safety.abort_action: must be one of rtl, land, hold``.
+docs/service.md for the reference and examples/drone.toml for an example.
+
+Each section is a dataclass checked by geo.schema from its declaration: a field's type
+says what a value must be (a ``float`` is a finite number, a ``bool`` true or false, an
+``int`` an integer) and ``setting(default, gt=..., choices=...)`` adds constraints, so a
+field added here is validated without touching the parser. Errors name the file and the
+field: ``drone.toml: safety.abort_action: must be one of rtl, land, hold, got 'explode'``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from companion.autopilot import LinkConfig
 from companion.bus.config import BusConfig
 from companion.errors import ConfigError
+from geo import schema
+from geo.limits import BUS_ID_PATTERN, MAX_TEXT_FILE_BYTES, RESERVED_IDS
+from geo.schema import setting
+
+
+class _Section:
+    """Sections check their fields by declaration when constructed too (not only parsed)."""
+
+    section: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        schema.validate(self, path=self.section, where=_where())
 
 
 @dataclass(frozen=True)
-class DroneSection:
-    id: str = "d1"
+class DroneSection(_Section):
+    section: ClassVar[str] = "drone"
+    id: str = setting("d1", pattern=BUS_ID_PATTERN, reserved=RESERVED_IDS)  # a bus id (MQTT topic level)
     mission: str = ""  # mission file; empty: wait for `mission start` over the bus
 
 
 @dataclass(frozen=True)
-class CameraSection:
+class CameraSection(_Section):
+    section: ClassVar[str] = "camera"
     source: str = ""  # OpenCV VideoCapture source: device index, file, rtsp://, http://...mjpg; empty: none
-    width: int = 640
-    height: int = 480
-    hfov_deg: float = 70.0
-    min_confidence: float = 0.0  # extra filter on top of the detector's calibrated threshold and track confirmation
+    width: int = setting(640, ge=1)
+    height: int = setting(480, ge=1)
+    hfov_deg: float = setting(70.0, gt=0.0, lt=180.0)
+    min_confidence: float = setting(0.0, ge=0.0, le=1.0)  # extra filter on top of the detector's calibrated threshold and track confirmation
 
 
 @dataclass(frozen=True)
-class PlannerSection:
-    policy: str = "bottleneck"  # a shipped DDQN ("ddqn:10x10") or a baseline name
-    tick_s: float = 0.2
+class PlannerSection(_Section):
+    section: ClassVar[str] = "planner"
+    policy: str = setting("bottleneck", nonempty=True)  # a shipped DDQN ("ddqn:10x10") or a baseline name
+    tick_s: float = setting(0.2, gt=0.0)
     survey: bool = True  # fly a survey of the drone's band while no point is known
 
 
 @dataclass(frozen=True)
-class SafetySection:
-    abort_action: str = "rtl"  # rtl | land | hold
-    bus_lost_action: str = "continue"  # continue (fly on the last map) | rtl
-    bus_timeout_s: float = 20.0
-    autopilot_timeout_s: float = 5.0
-    peer_stale_s: float = 10.0
-    low_battery_pct: float = 25.0
+class SafetySection(_Section):
+    section: ClassVar[str] = "safety"
+    abort_action: str = setting("rtl", choices=("rtl", "land", "hold"))
+    bus_lost_action: str = setting("continue", choices=("continue", "rtl"))  # continue: fly on the last map
+    bus_timeout_s: float = setting(20.0, gt=0.0)
+    autopilot_timeout_s: float = setting(5.0, gt=0.0)
+    peer_stale_s: float = setting(10.0, gt=0.0)
+    low_battery_pct: float = setting(25.0, ge=0.0, lt=100.0)
+    # supervision (companion/supervisor.py, docs/safety.md "Fault matrix")
+    preflight_timeout_s: float = 120.0  # wait for home, a position estimate and arming this long, then fail
+    telemetry_stale_s: float = 1.0  # a position older than this (heartbeat still there) is stale
+    command_failures: int = 5  # a goto failing this many times in a row (with backoff): the abort action
+    # the autopilot's own guard for a dead companion: ArduPilot's GCS failsafe watching our heartbeats
+    gcs_failsafe: str = setting("set", choices=("set", "require", "warn", "off"))  # set (FS_GCS_ENABLE, SYSID_MYGCS if needed) | require (refuse to fly) | warn | off
+    gcs_failsafe_action: int = 1  # FS_GCS_ENABLE value "set" writes when it is 0: 1 RTL, 5 LAND ...
+    gcs_failsafe_timeout_s: float = 10.0  # FS_GCS_TIMEOUT "set" writes when it is lower (ArduPilot default 5)
 
 
 @dataclass(frozen=True)
@@ -67,79 +94,47 @@ class ServiceConfig:
         return p if p.is_absolute() else Path(self.base_dir) / p
 
 
-CHOICES = {
-    ("safety", "abort_action"): ("rtl", "land", "hold"),
-    ("safety", "bus_lost_action"): ("continue", "rtl"),
-}
-POSITIVE = {"tick_s", "bus_timeout_s", "autopilot_timeout_s",
-            "peer_stale_s", "width", "height", "hfov_deg"}
-
-
-def _coerce(where: str, value: Any, typ: Any) -> Any:
-    origin = typing.get_origin(typ)
-    if origin is dict:
-        if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
-            raise ConfigError(f"{where}: must be a table of strings")
-        return dict(value)
-    if typ is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if typ in (int, float) and isinstance(value, bool) or not isinstance(value, typ):
-        raise ConfigError(f"{where}: must be {typ.__name__}, got {type(value).__name__} {value!r}")
-    return value
-
-
-def _section(name: str, cls: type, table: Any, label: str) -> Any:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{label}: [{name}] must be a table")
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in table.items():
-        where = f"{label}: {name}.{key}"
-        if key not in known:
-            raise ConfigError(f"{where}: unknown option (known: {', '.join(sorted(known))})")
-        value = _coerce(where, value, hints[key])
-        if (name, key) in CHOICES and value not in CHOICES[(name, key)]:
-            raise ConfigError(f"{where}: must be one of {', '.join(CHOICES[(name, key)])}, got {value!r}")
-        if key in POSITIVE and value <= 0:
-            raise ConfigError(f"{where}: must be > 0, got {value!r}")
-        kwargs[key] = value
-    return cls(**kwargs)
+def _where(label: str = "", base_dir: str | Path | None = None) -> schema.Where:
+    return schema.Where(label, None if base_dir is None else Path(base_dir), ConfigError)
 
 
 def parse_config(text: str, label: str = "config", base_dir: str = ".") -> ServiceConfig:
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{label}: not valid TOML: {exc}") from None
-    sections = {f.name: f.type for f in dataclasses.fields(ServiceConfig) if f.name != "base_dir"}
-    hints = typing.get_type_hints(ServiceConfig)
-    kwargs: dict[str, Any] = {}
-    for name, table in doc.items():
-        if name not in sections:
-            raise ConfigError(f"{label}: unknown section [{name}] (known: {', '.join(sections)})")
-        if name in ("bus", "autopilot"):  # validated by their own packages: one set of rules
-            if not isinstance(table, dict):
-                raise ConfigError(f"{label}: [{name}] must be a table")
-            try:
-                kwargs[name] = BusConfig.from_dict(table) if name == "bus" else LinkConfig.from_mapping(table)
-            except ConfigError as exc:
-                raise ConfigError(f"{label}: {exc}") from None
-            continue
-        kwargs[name] = _section(name, hints[name], table, label)
-    cfg = ServiceConfig(**kwargs, base_dir=base_dir)
-    if not 0 <= cfg.safety.low_battery_pct < 100:
-        raise ConfigError(f"{label}: safety.low_battery_pct: must be in [0, 100)")
-    return cfg
+    """The config in TOML ``text``: every section built and checked by geo.schema from its
+    dataclass (``[autopilot]``: LinkConfig, ``[bus]``: BusConfig); unknown sections and keys,
+    wrong types, NaN/inf, out-of-range values are one ConfigError ``label: field: problem``.
+    Files the config names (``bus.tls_ca`` ...) resolve against ``base_dir``."""
+    where = _where(label, base_dir)
+    doc = schema.loads_toml(text, where=where)
+    cfg = schema.build(ServiceConfig, doc, where=where, skip=("base_dir",))
+    return dataclasses.replace(cfg, base_dir=base_dir)
 
 
 def load_config(path: str | Path) -> ServiceConfig:
+    """parse_config of a file: a regular UTF-8 file of bounded size, read once."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
+    text = schema.read_text(p, where=_where(p.name), max_bytes=MAX_TEXT_FILE_BYTES)
     return parse_config(text, label=p.name, base_dir=str(p.parent))
+
+
+def load_mission_for(cfg: ServiceConfig, path: str | Path | None = None, text: str | None = None, *,
+                     source: str = "mission", files: bool = True):
+    """The mission a drone with config ``cfg`` would fly, checked as ``run`` checks it: the
+    file (``path``) or self-contained text (``text``, e.g. from the bus: ``files=False``
+    refuses any local file reference), with the grid fitting this bus's digest
+    (``bus.summary_k``) and this drone's id among the mission's drones. The one check
+    ``mission-file check --config``, ``mission start --config`` and ``run`` share."""
+    from geo.mission import load_mission, loads_mission
+
+    k = cfg.bus.summary_k
+    try:
+        m = (load_mission(path, summary_k=k) if text is None
+             else loads_mission(text, source=source, files=files, summary_k=k))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if cfg.drone.id not in m.drone_ids:
+        raise ConfigError(f"{m.source}: drones: this drone ({cfg.drone.id!r}, drone.id) is not among "
+                          f"them ({', '.join(m.drone_ids)})")
+    return m
 
 
 def dumps_config(cfg: ServiceConfig) -> str:

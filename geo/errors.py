@@ -10,16 +10,22 @@ class GeoError(ValueError):
     """
 
 
-class MissionFileError(GeoError):
-    """A mission file (or an area/plan file it names) is malformed.
-
-    The message names the file and the field: ``mission.toml: altitudes.cover: must be > 0,
-    got -5``. ``field`` holds the dotted field name ("" for file-level problems).
-    """
+class FieldError(GeoError):
+    """One bad value of some input (a file, a table, an argument), in the one wording
+    ``FILE: FIELD: problem`` (geo.schema raises it; empty parts are left out).
+    ``source``, ``field`` (the dotted field name, "" for file-level problems) and
+    ``problem`` are kept."""
 
     def __init__(self, source: str, field: str, problem: str) -> None:
         self.source = source
         self.field = field
         self.problem = problem
-        where = f"{source}: {field}: " if field else f"{source}: "
-        super().__init__(where + problem)
+        super().__init__(": ".join(p for p in (source, field, problem) if p))
+
+
+class MissionFileError(FieldError):
+    """A mission file (or an area/plan file it names) is malformed.
+
+    The message names the file and the field: ``mission.toml: altitudes.cover: must be > 0,
+    got -5``.
+    """

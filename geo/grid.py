@@ -20,10 +20,12 @@ import numpy as np
 
 from geo.area import MissionArea
 from geo.errors import GeoError
+from geo.limits import MAX_GRID_CELLS
 from geo.projection import MAX_ABS_LAT_DEG, LocalProjection
 
-#: Largest number of cells a grid may have (the no-go mask is one byte per cell).
-MAX_CELLS = 10_000_000
+#: Largest number of cells a grid may have: the one limit in geo.limits (what the service
+#: and the bus can carry), checked before any per-cell array is built.
+MAX_CELLS = MAX_GRID_CELLS
 # An extent within 1 % of a cell of a whole number of cells gets that number (a 200.02 m wide
 # area of 20 m cells, e.g. from vertices rounded to 1e-7 degrees, is 10 cells, not 11).
 _CEIL_TOL = 0.01

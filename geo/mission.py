@@ -9,26 +9,42 @@ be sent to the swarm and loaded anywhere.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import math
 import re
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from geo import schema
 from geo.area import MissionArea
 from geo.camera import Camera
 from geo.errors import GeoError, MissionFileError
 from geo.grid import CoverageGrid
+from geo.limits import (
+    ALT_REL_MAX_M,
+    BUS_ID_PATTERN,
+    DEFAULT_SUMMARY_K,
+    MAX_AREA_FILE_BYTES,
+    MAX_MISSION_BYTES,
+    MAX_TEXT_FILE_BYTES,
+    RESERVED_IDS,
+    SPEED_MAX_MS,
+    SPEED_MIN_MS,
+    SYSID_MAX,
+    SYSID_MIN,
+    grid_problem,
+)
+from geo.schema import setting
 
 #: Home must lie within this distance (metres) of the area centre (catches sign typos).
 MAX_HOME_DISTANCE_M = 50_000.0
-_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-_DRONE_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # used in MQTT topics: no / + #
-_REQUIRED = object()
+MISSION_ID_PATTERN = r"[A-Za-z0-9_.-]{1,64}"
+_ALT = {"gt": 0.0, "le": ALT_REL_MAX_M}  # an altitude the link sends (geo.limits)
+_SPEED = {"ge": SPEED_MIN_MS, "le": SPEED_MAX_MS}  # a speed the link commands (geo.limits)
 
 
 @dataclass(frozen=True)
@@ -36,26 +52,26 @@ class Altitudes:
     """Flight altitudes in metres above home: ``transit`` to and from the area, ``cover``
     while covering, and ``layer_spacing`` between the drones' altitude layers."""
 
-    transit: float = 40.0
-    cover: float = 30.0
-    layer_spacing: float = 5.0
+    transit: float = setting(40.0, **_ALT)
+    cover: float = setting(30.0, **_ALT)
+    layer_spacing: float = setting(5.0, ge=0.0, le=ALT_REL_MAX_M)
 
 
 @dataclass(frozen=True)
 class Speeds:
     """Horizontal speeds in m/s: ``transit`` to and from the area, ``cover`` over it."""
 
-    transit: float = 8.0
-    cover: float = 5.0
+    transit: float = setting(8.0, **_SPEED)
+    cover: float = setting(5.0, **_SPEED)
 
 
 @dataclass(frozen=True)
 class Home:
     """Launch point: (lat, lon) degrees, ``alt_amsl`` metres above mean sea level."""
 
-    lat: float
-    lon: float
-    alt_amsl: float = 0.0
+    lat: float = setting(ge=-90.0, le=90.0)
+    lon: float = setting(ge=-180.0, le=180.0)
+    alt_amsl: float = setting(0.0, ge=-500.0, le=9000.0)
 
 
 @dataclass(frozen=True)
@@ -75,10 +91,10 @@ class DroneSpec:
 class KnownPoint:
     """An interest point known before take-off (lat, lon degrees)."""
 
-    lat: float
-    lon: float
+    lat: float = setting(ge=-90.0, le=90.0)
+    lon: float = setting(ge=-180.0, le=180.0)
     label: str = ""
-    confidence: float = 1.0
+    confidence: float = setting(1.0, gt=0.0, le=1.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -169,99 +185,106 @@ class Mission:
 # -- loading -------------------------------------------------------------------------
 
 
-def load_mission(path: str | Path) -> Mission:
-    """Read and validate a mission TOML file; paths inside it are relative to its folder."""
+def load_mission(path: str | Path, *, summary_k: int = DEFAULT_SUMMARY_K) -> Mission:
+    """Read and validate a mission TOML file; paths inside it are relative to its folder.
+
+    The file must be a regular UTF-8 file of at most geo.limits.MAX_TEXT_FILE_BYTES (a
+    FIFO or a device is refused without being read). ``summary_k`` is the bus digest's
+    block size the grid must fit (BusConfig.summary_k of the drones that fly it)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")  # tolerate a byte-order mark
-    except OSError as exc:
-        raise MissionFileError(str(p), "", f"cannot read ({exc.strerror or exc})") from exc
-    except UnicodeDecodeError as exc:
-        raise MissionFileError(str(p), "", "is not UTF-8 text") from exc
-    return loads_mission(text, p.parent, source=p.name)
+    text = schema.read_text(p, where=schema.Where(str(p), None, MissionFileError),
+                            max_bytes=MAX_TEXT_FILE_BYTES)
+    return loads_mission(text, p.parent, source=p.name, summary_k=summary_k)
 
 
-def loads_mission(text: str, base_dir: str | Path = ".", source: str = "mission.toml") -> Mission:
+def loads_mission(text: str, base_dir: str | Path = ".", source: str = "mission.toml", *,
+                  files: bool = True, summary_k: int = DEFAULT_SUMMARY_K) -> Mission:
     """Parse and validate mission TOML ``text``; ``base_dir`` resolves relative paths and
-    ``source`` names the text in error messages."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise MissionFileError(source, "", f"not valid TOML: {exc}") from exc
-    return _Reader(source, Path(base_dir)).mission(doc)
+    ``source`` names the text in error messages. ``files=False`` (a mission received over
+    the bus) refuses any reference to a local file: such a mission must be self-contained
+    (``Mission.to_toml()``) and nothing outside ``text`` is read."""
+    where = schema.Where(source, Path(base_dir), MissionFileError)
+    if len(text.encode("utf-8", "surrogatepass")) > MAX_TEXT_FILE_BYTES:
+        raise where.fail("", f"is more than {MAX_TEXT_FILE_BYTES} bytes")
+    doc = schema.loads_toml(text, where=where)
+    mission = _Reader(where, files, summary_k).mission(doc)
+    size = len(mission.to_toml().encode())
+    if size > MAX_MISSION_BYTES:
+        raise where.fail("", f"its self-contained copy (mission-file inline) is {size} bytes; a mission "
+                             f"sent to the swarm is at most {MAX_MISSION_BYTES}: simplify the area")
+    return mission
+
+
+# The tables of the file whose shape is not a public dataclass above: declared the same way.
+
+
+@dataclass(frozen=True)
+class _Head:
+    id: str = setting(pattern=MISSION_ID_PATTERN)
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class _Grid:
+    cell_size: float = setting(gt=0.0)
+    rotation: float = setting(0.0, gt=-360.0, lt=360.0)
+
+
+@dataclass(frozen=True)
+class _Navigation:
+    acceptance_radius: float | None = setting(None, gt=0.0)
+
+
+@dataclass(frozen=True)
+class _Drone:
+    id: str = setting(pattern=BUS_ID_PATTERN, reserved=RESERVED_IDS)  # a bus id: one MQTT topic level
+    sysid: int | None = setting(None, ge=SYSID_MIN, le=SYSID_MAX)
+    endpoint: str | None = None
+    video: str | None = None
+    cover_altitude: float | None = setting(None, **_ALT)
+    transit_altitude: float | None = setting(None, **_ALT)
+
+
+@dataclass(frozen=True)
+class _Camera:
+    width: int = setting(ge=1)
+    height: int = setting(ge=1)
+    hfov_deg: float | None = setting(None, gt=0.0, lt=180.0)
+    K: list[list[float]] | None = None  # noqa: N815 - OpenCV's name
+    dist: list[float] | None = None
+    mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class _Reader:
-    """Validates one parsed document; every error names ``source`` and the field path."""
+    """Validates one parsed document; every error names the source and the field path."""
 
     TOP = ("mission", "area", "grid", "altitudes", "speeds", "navigation", "home", "camera",
            "drones", "interest_points")
 
-    def __init__(self, source: str, base_dir: Path) -> None:
-        self.source = source
-        self.base_dir = base_dir
+    def __init__(self, where: schema.Where, files: bool, summary_k: int) -> None:
+        self.where = where
+        self.source = where.source
+        self.files = files
+        self.summary_k = summary_k
 
     def fail(self, path: str, problem: str) -> MissionFileError:
         section = path.split(".")[0].split("[")[0]
         problem = problem.removeprefix(f"{section}: ")  # "grid: grid: ..." reads badly
         return MissionFileError(self.source, path, problem)
 
-    # primitive readers
-
-    def table(self, doc: Mapping[str, Any], key: str, allowed: tuple[str, ...], required: bool = False) -> dict:
+    def table(self, doc: Mapping[str, Any], key: str, required: bool = False) -> dict:
         if key not in doc:
             if required:
                 raise self.fail(key, "missing table")
             return {}
         t = doc[key]
         if not isinstance(t, dict):
-            raise self.fail(key, f"must be a table, got {_kind(t)}")
-        self.known(t, key, allowed)
+            raise self.fail(key, f"must be a table, got {schema.kind(t)}")
         return t
 
-    def known(self, t: Mapping[str, Any], path: str, allowed: tuple[str, ...]) -> None:
-        for k in t:
-            if k not in allowed:
-                raise self.fail(f"{path}.{k}", f"unknown key (allowed: {', '.join(allowed)})")
-
-    def number(self, t: Mapping[str, Any], key: str, path: str, default: Any = _REQUIRED, *,
-               gt: float | None = None, ge: float | None = None, lt: float | None = None,
-               le: float | None = None) -> float:
-        where = f"{path}.{key}"
-        if key not in t:
-            if default is _REQUIRED:
-                raise self.fail(where, "missing")
-            return default
-        v = t[key]
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise self.fail(where, f"must be a number, got {_kind(v)} {v!r}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise self.fail(where, f"must be finite, got {v}")
-        for bound, ok, word in ((gt, lambda b: v > b, ">"), (ge, lambda b: v >= b, ">="),
-                                (lt, lambda b: v < b, "<"), (le, lambda b: v <= b, "<=")):
-            if bound is not None and not ok(bound):
-                raise self.fail(where, f"must be {word} {bound:g}, got {v:g}")
-        return v
-
-    def string(self, t: Mapping[str, Any], key: str, path: str, default: Any = _REQUIRED,
-               pattern: re.Pattern[str] | None = None) -> str:
-        where = f"{path}.{key}"
-        if key not in t:
-            if default is _REQUIRED:
-                raise self.fail(where, "missing")
-            return default
-        v = t[key]
-        if not isinstance(v, str):
-            raise self.fail(where, f"must be a string, got {_kind(v)} {v!r}")
-        if pattern is not None and not pattern.match(v):
-            raise self.fail(where, f"{v!r} must match {pattern.pattern}")
-        return v
-
-    def latlon(self, t: Mapping[str, Any], path: str) -> tuple[float, float]:
-        lat = self.number(t, "lat", path, ge=-90.0, le=90.0)
-        lon = self.number(t, "lon", path, ge=-180.0, le=180.0)
-        return lat, lon
+    def build(self, cls: type, t: Any, path: str) -> Any:
+        return schema.build(cls, t, path=path, where=self.where)
 
     # sections
 
@@ -269,19 +292,14 @@ class _Reader:
         for k, v in doc.items():
             if k not in self.TOP and not isinstance(v, dict):
                 raise self.fail(k, f"unknown key (sections: {', '.join(self.TOP)}; other tables are kept as extra)")
-        head = self.table(doc, "mission", ("id", "description"), required=True)
-        mission_id = self.string(head, "id", "mission", pattern=_ID_RE)
-        description = self.string(head, "description", "mission", default="")
+        head = self.build(_Head, self.table(doc, "mission", required=True), "mission")
         area = self.area(doc)
-        g = self.table(doc, "grid", ("cell_size", "rotation"), required=True)
-        cell = self.number(g, "cell_size", "grid", gt=0.0)
-        rotation = self.number(g, "rotation", "grid", 0.0, gt=-360.0, lt=360.0)
+        g = self.build(_Grid, self.table(doc, "grid", required=True), "grid")
+        cell, rotation = g.cell_size, g.rotation
         alt = self.altitudes(doc)
-        sp = self.table(doc, "speeds", ("transit", "cover"))
-        speeds = Speeds(self.number(sp, "transit", "speeds", Speeds.transit, gt=0.0),
-                        self.number(sp, "cover", "speeds", Speeds.cover, gt=0.0))
-        nav = self.table(doc, "navigation", ("acceptance_radius",))
-        acc = self.number(nav, "acceptance_radius", "navigation", min(2.0, cell / 4.0), gt=0.0)
+        speeds = self.build(Speeds, self.table(doc, "speeds"), "speeds")
+        nav = self.build(_Navigation, self.table(doc, "navigation"), "navigation")
+        acc = min(2.0, cell / 4.0) if nav.acceptance_radius is None else nav.acceptance_radius
         if acc >= cell / 2.0:
             raise self.fail("navigation.acceptance_radius",
                             f"must be < half the cell size ({cell / 2:g}), got {acc:g}")
@@ -289,35 +307,39 @@ class _Reader:
             grid = CoverageGrid.from_area(area, cell, rotation)
         except GeoError as exc:
             raise self.fail("grid", str(exc)) from exc
+        problem = grid_problem(grid.rows, grid.cols, self.summary_k)
+        if problem is not None:
+            raise self.fail("grid", problem)
         home = self.home(doc, area)
         camera, camera_table = self.camera(doc)
         drones = self.drones(doc, alt)
         points = self.points(doc, grid)
         extra = {k: v for k, v in doc.items() if k not in self.TOP}
         return Mission(
-            id=mission_id, area=area, cell_size=cell, rotation_deg=rotation, altitudes=alt,
+            id=head.id, area=area, cell_size=cell, rotation_deg=rotation, altitudes=alt,
             speeds=speeds, acceptance_radius=acc, drones=drones, interest_points=points,
-            home=home, camera=camera, description=description, extra=extra, source=self.source,
+            home=home, camera=camera, description=head.description, extra=extra, source=self.source,
             _camera_table=camera_table, _grid=grid,
         )
 
     def area(self, doc: dict[str, Any]) -> MissionArea:
-        t = self.table(doc, "area", ("file", "geojson", "polygon", "name"), required=True)
+        t = self.table(doc, "area", required=True)
+        schema.known_keys(t, ("file", "geojson", "polygon", "name"), path="area", where=self.where)
         given = [k for k in ("file", "geojson", "polygon") if k in t]
         if len(given) != 1:
             raise self.fail("area", "give exactly one of file, geojson, polygon"
                             + (f" (got {', '.join(given)})" if given else ""))
-        name = self.string(t, "name", "area", default="")
+        name = schema.check(t.get("name", ""), str, name="area.name", where=self.where)
         key = given[0]
         try:
             if key == "file":
-                rel = self.string(t, "file", "area")
-                area = MissionArea.from_file(self.base_dir / rel)
-                return MissionArea(area.include, area.exclude, name=name or area.name)
+                return self.area_file(t, name)
             if key == "geojson":
                 v = t["geojson"]
                 if not isinstance(v, str | dict):
-                    raise self.fail("area.geojson", f"must be a GeoJSON string or table, got {_kind(v)}")
+                    raise self.fail("area.geojson", f"must be a GeoJSON string or table, got {schema.kind(v)}")
+                if isinstance(v, str):
+                    v = schema.loads_json(v, where=self.where, name="area.geojson", what="GeoJSON")
                 return MissionArea.from_geojson(v, name=name)
             pts = t["polygon"]
             if not isinstance(pts, list) or not all(
@@ -330,59 +352,69 @@ class _Reader:
         except GeoError as exc:
             raise self.fail(f"area.{key}", str(exc)) from exc
 
+    def area_file(self, t: Mapping[str, Any], name: str) -> MissionArea:
+        """The area from the file ``area.file`` names (relative to the mission's folder),
+        read once, bounded, as UTF-8; never for a mission that must be self-contained."""
+        rel = schema.check(t["file"], str, schema.Rule(nonempty=True), name="area.file", where=self.where)
+        if not self.files:
+            raise self.fail("area.file", f"{rel!r}: a mission sent over the bus must be self-contained "
+                                         "(no file references); send the output of `mission-file inline`")
+        suffix = Path(rel).suffix.lower()
+        if suffix not in (".geojson", ".json", ".kml", ".plan"):
+            raise self.fail("area.file", f"{rel}: unknown area file type {suffix!r} (use .geojson, .json, .kml or .plan)")
+        text = schema.read_text(rel, where=self.where, name="area.file", max_bytes=MAX_AREA_FILE_BYTES)
+        stem = name or Path(rel).stem
+        try:
+            if suffix == ".kml":
+                return MissionArea.from_kml(text.encode("utf-8"), name=stem)
+            what = "plan" if suffix == ".plan" else "GeoJSON"
+            parsed = schema.loads_json(text, where=schema.Where(error=GeoError), what=what)
+            if suffix == ".plan":
+                from geo.qgc import read_plan_geofence
+
+                return read_plan_geofence(text, name=stem)
+            return MissionArea.from_geojson(parsed, name=stem)
+        except GeoError as exc:
+            raise self.fail("area.file", f"{rel}: {exc}") from exc
+
     def altitudes(self, doc: dict[str, Any]) -> Altitudes:
-        t = self.table(doc, "altitudes", ("transit", "cover", "layer_spacing"))
-        cover = self.number(t, "cover", "altitudes", Altitudes.cover, gt=0.0)
-        transit = self.number(t, "transit", "altitudes", max(cover, Altitudes.transit), gt=0.0)
-        spacing = self.number(t, "layer_spacing", "altitudes", Altitudes.layer_spacing, ge=0.0)
-        return Altitudes(transit=transit, cover=cover, layer_spacing=spacing)
+        t = self.table(doc, "altitudes")
+        alt = self.build(Altitudes, t, "altitudes")
+        if "transit" not in t:
+            alt = dataclasses.replace(alt, transit=max(alt.cover, Altitudes.transit))
+        return alt
 
     def home(self, doc: dict[str, Any], area: MissionArea) -> Home | None:
         if "home" not in doc:
             return None
-        t = self.table(doc, "home", ("lat", "lon", "alt_amsl"))
-        lat, lon = self.latlon(t, "home")
-        alt = self.number(t, "alt_amsl", "home", 0.0, ge=-500.0, le=9000.0)
-        e, n = area.projection.forward(lat, lon)
+        home = self.build(Home, self.table(doc, "home"), "home")
+        e, n = area.projection.forward(home.lat, home.lon)
         d = math.hypot(e, n)
         if not math.isfinite(d) or d > MAX_HOME_DISTANCE_M:
             raise self.fail("home", f"is {d / 1000:.1f} km from the area centre; at most "
                             f"{MAX_HOME_DISTANCE_M / 1000:.0f} km allowed")
-        return Home(lat, lon, alt)
+        return home
 
     def camera(self, doc: dict[str, Any]) -> tuple[Camera | None, dict | None]:
         if "camera" not in doc:
             return None, None
-        keys = ("width", "height", "hfov_deg", "K", "dist", "mount_rpy_deg", "offset_m")
-        t = self.table(doc, "camera", keys)
-        for k in ("width", "height"):
-            v = t.get(k)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise self.fail(f"camera.{k}", f"must be an integer >= 1 pixels, got {v!r}")
-        mount = self.vector(t, "mount_rpy_deg", 3)
-        offset = self.vector(t, "offset_m", 3)
-        kw = {"mount_rpy": tuple(math.radians(a) for a in mount), "offset_m": tuple(offset)}
+        t = self.table(doc, "camera")
+        c = self.build(_Camera, t, "camera")
+        kw = {"mount_rpy": tuple(math.radians(a) for a in c.mount_rpy_deg), "offset_m": tuple(c.offset_m)}
         try:
-            if ("hfov_deg" in t) == ("K" in t):
+            if (c.hfov_deg is None) == (c.K is None):
                 raise self.fail("camera", "give exactly one of hfov_deg or K")
-            if "hfov_deg" in t:
-                if "dist" in t:
+            if c.hfov_deg is not None:
+                if c.dist is not None:
                     raise self.fail("camera.dist", "needs K (a calibration), not hfov_deg")
-                hfov = self.number(t, "hfov_deg", "camera", gt=0.0, lt=180.0)
-                cam = Camera.from_fov(t["width"], t["height"], hfov, **kw)
+                cam = Camera.from_fov(c.width, c.height, c.hfov_deg, **kw)
             else:
-                cam = Camera.from_calibration(t["K"], t.get("dist", []), t["width"], t["height"], **kw)
+                cam = Camera.from_calibration(c.K, c.dist or [], c.width, c.height, **kw)
         except MissionFileError:
             raise
         except (GeoError, ValueError, TypeError) as exc:
             raise self.fail("camera", str(exc)) from exc
         return cam, dict(t)
-
-    def vector(self, t: Mapping[str, Any], key: str, n: int) -> list[float]:
-        v = t.get(key, [0.0] * n)
-        if not isinstance(v, list) or len(v) != n or not all(_is_num(x) and math.isfinite(x) for x in v):
-            raise self.fail(f"camera.{key}", f"must be a list of {n} numbers, got {v!r}")
-        return [float(x) for x in v]
 
     def drones(self, doc: dict[str, Any], alt: Altitudes) -> tuple[DroneSpec, ...]:
         raw = doc.get("drones")
@@ -394,33 +426,30 @@ class _Reader:
         seen: dict[str, int] = {}
         sysids: dict[int, int] = {}
         layers: dict[float, int] = {}
-        allowed = ("id", "sysid", "endpoint", "video", "cover_altitude", "transit_altitude")
-        for i, d in enumerate(raw):
+        for i, table in enumerate(raw):
             path = f"drones[{i}]"
-            self.known(d, path, allowed)
-            did = self.string(d, "id", path, pattern=_DRONE_ID_RE)
-            if did in seen:
-                raise self.fail(f"{path}.id", f"duplicate {did!r} (also drones[{seen[did]}])")
-            seen[did] = i
-            sysid = d.get("sysid")
-            if sysid is not None:
-                if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
-                    raise self.fail(f"{path}.sysid", f"must be an integer in 1..255, got {sysid!r}")
-                if sysid in sysids:
-                    raise self.fail(f"{path}.sysid", f"duplicate {sysid} (also drones[{sysids[sysid]}])")
-                sysids[sysid] = i
-            endpoint = self.string(d, "endpoint", path, default=None)
-            if endpoint is not None and (not endpoint or any(c.isspace() for c in endpoint)):
-                raise self.fail(f"{path}.endpoint", f"must be a MAVLink connection string, got {endpoint!r}")
-            video = self.string(d, "video", path, default=None)
-            cover = self.number(d, "cover_altitude", path, alt.cover + i * alt.layer_spacing, gt=0.0)
-            transit = self.number(d, "transit_altitude", path, alt.transit + i * alt.layer_spacing, gt=0.0)
+            d = self.build(_Drone, table, path)
+            if d.id in seen:
+                raise self.fail(f"{path}.id", f"duplicate {d.id!r} (also drones[{seen[d.id]}])")
+            seen[d.id] = i
+            if d.sysid is not None:
+                if d.sysid in sysids:
+                    raise self.fail(f"{path}.sysid", f"duplicate {d.sysid} (also drones[{sysids[d.sysid]}])")
+                sysids[d.sysid] = i
+            if d.endpoint is not None and (not d.endpoint or any(c.isspace() for c in d.endpoint)):
+                raise self.fail(f"{path}.endpoint", f"must be a MAVLink connection string, got {d.endpoint!r}")
+            cover = alt.cover + i * alt.layer_spacing if d.cover_altitude is None else d.cover_altitude
+            transit = alt.transit + i * alt.layer_spacing if d.transit_altitude is None else d.transit_altitude
+            for key, value in (("cover_altitude", cover), ("transit_altitude", transit)):
+                if value > ALT_REL_MAX_M:  # a layer above what the link sends (geo.limits)
+                    raise self.fail(f"{path}.{key}", f"{value:g} m is above the {ALT_REL_MAX_M:g} m the "
+                                    "autopilot link sends; lower altitudes or layer_spacing")
             if cover in layers:
                 raise self.fail(f"{path}.cover_altitude",
                                 f"{cover:g} m is drones[{layers[cover]}]'s layer too; each drone "
                                 "needs its own (set altitudes.layer_spacing > 0)")
             layers[cover] = i
-            out.append(DroneSpec(did, cover, transit, sysid, endpoint, video))
+            out.append(DroneSpec(d.id, cover, transit, d.sysid, d.endpoint, d.video))
         return tuple(out)
 
     def points(self, doc: dict[str, Any], grid: CoverageGrid) -> tuple[KnownPoint, ...]:
@@ -428,24 +457,17 @@ class _Reader:
         if not isinstance(raw, list) or not all(isinstance(p, dict) for p in raw):
             raise self.fail("interest_points", "must be an array of tables ([[interest_points]])")
         out = []
-        for i, p in enumerate(raw):
+        for i, table in enumerate(raw):
             path = f"interest_points[{i}]"
-            self.known(p, path, ("lat", "lon", "label", "confidence"))
-            lat, lon = self.latlon(p, path)
-            label = self.string(p, "label", path, default="")
-            conf = self.number(p, "confidence", path, 1.0, gt=0.0, le=1.0)
-            if not grid.contains(lat, lon):
-                raise self.fail(path, f"({lat}, {lon}) is outside the mission area")
-            out.append(KnownPoint(lat, lon, label, conf))
+            p = self.build(KnownPoint, table, path)
+            if not grid.contains(p.lat, p.lon):
+                raise self.fail(path, f"({p.lat}, {p.lon}) is outside the mission area")
+            out.append(p)
         return tuple(out)
 
 
 def _is_num(x: Any) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool)
-
-
-def _kind(v: Any) -> str:
-    return {dict: "a table", list: "an array", str: "a string", bool: "a boolean"}.get(type(v), type(v).__name__)
 
 
 # -- a small TOML writer (tomllib only reads) -----------------------------------------

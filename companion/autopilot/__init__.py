@@ -16,7 +16,6 @@ and mavsdk_backend (the same Autopilot interface over two MAVLink implementation
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -39,6 +38,8 @@ from companion.autopilot.base import (
     distance_m,
 )
 from companion.autopilot.flavours import get as get_flavour
+from geo.limits import SYSID_MAX, SYSID_MIN
+from geo.schema import Where, setting, validate
 
 BACKENDS = ("pymavlink", "mavsdk")
 
@@ -104,46 +105,40 @@ class LinkConfig:
         tlog = ""                      # record the link to this .tlog
     """
 
-    url: str = "udpout:127.0.0.1:14550"
+    url: str = setting("udpout:127.0.0.1:14550", nonempty=True)
     flavour: str = "ardupilot"
-    backend: str = "pymavlink"
+    backend: str = setting("pymavlink", choices=BACKENDS)
     signing_key: str = ""
-    accept_unsigned: bool = False
-    target_system: int | None = None
-    heartbeat_timeout: float = 3.0
-    connect_timeout: float = 10.0
-    command_timeout: float = 1.0
-    command_retries: int = 3
+    accept_unsigned: bool = False  # a boolean: the string "false" is refused, not read as true
+    target_system: int | None = setting(None, ge=SYSID_MIN, le=SYSID_MAX)
+    heartbeat_timeout: float = setting(3.0, gt=0.0)
+    connect_timeout: float = setting(10.0, gt=0.0)
+    command_timeout: float = setting(1.0, gt=0.0)
+    command_retries: int = setting(3, ge=0, le=100)
     tlog: str = ""
 
-    @classmethod
-    def from_mapping(cls, table: Mapping[str, Any]) -> LinkConfig:
-        """Validate a parsed TOML table; companion.errors.ConfigError (one line) if bad."""
+    def __post_init__(self) -> None:
+        """Every field checked by its declaration (geo.schema), then what only the link
+        knows: the connection string, the flavour, the signing key. ConfigError, one line."""
         from companion.autopilot import signing
         from companion.autopilot.connection import parse
         from companion.errors import ConfigError
 
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(table) - set(fields)
-        if unknown:
-            raise ConfigError(f"[autopilot]: unknown key(s) {', '.join(sorted(unknown))}")
-        cfg = cls(**dict(table))
-        try:
-            parse(cfg.url)
-            get_flavour(cfg.flavour)
-            if cfg.backend not in BACKENDS:
-                raise ValueError(f"backend must be one of {', '.join(BACKENDS)}")
-            if cfg.signing_key:
-                signing.parse_key(cfg.signing_key)
-            for name in ("heartbeat_timeout", "connect_timeout", "command_timeout"):
-                value = getattr(cfg, name)
-                if not isinstance(value, (int, float)) or not value > 0:
-                    raise ValueError(f"{name} must be a positive number of seconds")
-            if not isinstance(cfg.command_retries, int) or cfg.command_retries < 0:
-                raise ValueError("command_retries must be a non-negative integer")
-        except ValueError as exc:
-            raise ConfigError(f"[autopilot]: {exc}") from None
-        return cfg
+        validate(self, path="autopilot", where=Where(error=ConfigError))
+        for name, check in (("url", parse), ("flavour", get_flavour),
+                            ("signing_key", lambda k: k and signing.parse_key(k))):
+            try:
+                check(getattr(self, name))
+            except ValueError as exc:
+                raise ConfigError(f"autopilot.{name}: {exc}") from None
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any], where: Where | None = None) -> LinkConfig:
+        """Validate a parsed TOML table; companion.errors.ConfigError (one line) if bad."""
+        from companion.errors import ConfigError
+        from geo.schema import build
+
+        return build(cls, table, path="autopilot", where=where or Where(error=ConfigError))
 
     async def connect(self) -> Autopilot:
         """connect() with these settings."""

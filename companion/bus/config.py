@@ -1,17 +1,21 @@
-"""BusConfig: every option of the peer bus, with defaults that work for the harness."""
+"""BusConfig: every option of the peer bus, with defaults that work for the harness.
+
+Each option is checked by geo.schema from its declaration (type + ``setting`` rule), so an
+option added here is validated without more code; the limits shared with mission files
+(ids, summary_k) come from geo.limits."""
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.bus.codec import valid_id
 from companion.bus.security import Keyring
 from companion.bus.state import default_state_dir
 from companion.errors import ConfigError
+from geo.limits import BUS_ID_PATTERN, DEFAULT_SUMMARY_K, MAX_SUMMARY_K
+from geo.schema import Where, build, internal, setting, validate
 
 log = logging.getLogger("companion.bus")
 
@@ -26,74 +30,46 @@ class BusConfig:
     derived from ``secret``, whose default is public and fit for simulations only.
     """
 
-    host: str = "127.0.0.1"
-    port: int = 1883
-    mission: str = "default"  # topics live under swarm/<mission>/
+    host: str = setting("127.0.0.1", nonempty=True)
+    port: int = setting(1883, ge=1, le=65535)
+    mission: str = setting("default", pattern=BUS_ID_PATTERN)  # topics live under swarm/<mission>/
     username: str | None = None
     password: str | None = None
-    tls_ca: str | None = None  # CA file: enables TLS
-    tls_cert: str | None = None  # client certificate (optional)
-    tls_key: str | None = None
+    tls_ca: str | None = setting(None, file=True)  # CA file: enables TLS
+    tls_cert: str | None = setting(None, file=True)  # client certificate (optional)
+    tls_key: str | None = setting(None, file=True)
     tls_insecure: bool = False  # skip the server hostname check (self-signed test setups)
-    secret: str = SIM_SECRET
-    keyring_file: str | None = None
-    keyring: Keyring | None = field(default=None, repr=False)
-    scheme: str = "delta"  # "delta" (ours) or "naive" (full map every tick; for comparison)
-    summary_k: int = 4  # block size of the downsampled digest
-    digest_period_s: float = 5.0  # at most this often, when the points changed
-    digest_idle_s: float = 30.0  # at least this often
-    stale_timeout_s: float = 5.0
-    repair_jitter_s: float = 0.2
-    repair_grace_s: float = 2.0  # periodic digests: do not repair entries this young
-    max_payload: int = 70_000
-    max_skew_s: float = 60.0
-    replay_window_s: float = 5.0  # frames reordered by less than this are still accepted
-    max_command_age_s: float = 30.0  # an operator start older than this (receiver's HLC) is refused
+    secret: str = setting(SIM_SECRET, nonempty=True)
+    keyring_file: str | None = setting(None, file=True)
+    keyring: Keyring | None = internal(None)  # a live object, never read from a file
+    scheme: str = setting("delta", choices=("delta", "naive"))  # naive: full map every tick, for comparison
+    summary_k: int = setting(DEFAULT_SUMMARY_K, ge=1, le=MAX_SUMMARY_K)  # block size of the downsampled digest
+    digest_period_s: float = setting(5.0, gt=0.0)  # at most this often, when the points changed
+    digest_idle_s: float = setting(30.0, gt=0.0)  # at least this often
+    stale_timeout_s: float = setting(5.0, gt=0.0)
+    repair_jitter_s: float = setting(0.2, ge=0.0)
+    repair_grace_s: float = setting(2.0, ge=0.0)  # periodic digests: do not repair entries this young
+    max_payload: int = setting(70_000, ge=1024, le=268_435_455)  # MQTT's largest packet
+    max_skew_s: float = setting(60.0, gt=0.0)
+    replay_window_s: float = setting(5.0, gt=0.0)  # frames reordered by less than this are still accepted
+    max_command_age_s: float = setting(30.0, gt=0.0)  # an operator start older than this (receiver's HLC) is refused
     state_dir: str = ""  # replay state + clock across restarts; "" = state.default_state_dir()
     persist_state: bool = True  # False: nothing survives a restart (tests, throwaway runs)
-    keepalive_s: int = 5
-    connect_timeout_s: float = 5.0
-    flush_timeout_s: float = 5.0  # close(), commands: wait this long at most for the broker to confirm them
-    reconnect_min_s: float = 0.1
-    reconnect_max_s: float = 5.0
+    keepalive_s: int = setting(5, ge=1, le=65535)
+    connect_timeout_s: float = setting(5.0, gt=0.0)
+    flush_timeout_s: float = setting(5.0, ge=0.0)  # close(), commands: wait this long at most for the broker to confirm them
+    reconnect_min_s: float = setting(0.1, gt=0.0)
+    reconnect_max_s: float = setting(5.0, gt=0.0)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.state_dir, str):
-            raise ConfigError(f"bus: state_dir must be a path string, not {self.state_dir!r}")
-        if not isinstance(self.persist_state, bool):  # "false" as a string is truthy
-            raise ConfigError(f"bus: persist_state must be true or false, not {self.persist_state!r}")
-        for name in ("max_skew_s", "replay_window_s", "max_command_age_s"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float):
-                raise ConfigError(f"bus: {name} must be a number of seconds, not {v!r}")
-        if not valid_id(self.mission):
-            raise ConfigError(f"bus: mission {self.mission!r} must be 1-32 of [A-Za-z0-9_-]")
-        if self.scheme not in ("delta", "naive"):
-            raise ConfigError(f"bus: scheme must be 'delta' or 'naive', not {self.scheme!r}")
-        if not 1 <= self.summary_k <= 64:
-            raise ConfigError("bus: summary_k must be 1..64")
-        if not 0 < self.port < 65536:
-            raise ConfigError(f"bus: port {self.port} out of range")
-        for name in ("digest_period_s", "digest_idle_s", "stale_timeout_s", "reconnect_min_s", "reconnect_max_s",
-                     "connect_timeout_s", "max_skew_s", "replay_window_s", "max_command_age_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"bus: {name} must be > 0")
-        if not self.flush_timeout_s >= 0:
-            raise ConfigError("bus: flush_timeout_s must be >= 0")
-        if self.max_payload < 1024:
-            raise ConfigError("bus: max_payload must be >= 1024")
+        """Every field checked by its declaration (geo.schema: types, ranges, NaN/inf, files
+        that must be regular files); ConfigError ``bus.FIELD: problem``."""
+        validate(self, path="bus", where=Where(error=ConfigError))
 
     @classmethod
-    def from_dict(cls, doc: dict[str, Any]) -> BusConfig:
+    def from_dict(cls, doc: dict[str, Any], where: Where | None = None) -> BusConfig:
         """From a TOML table (e.g. the service's [bus]); unknown keys are a ConfigError."""
-        names = {f.name for f in dataclasses.fields(cls)} - {"keyring"}
-        unknown = set(doc) - names
-        if unknown:
-            raise ConfigError(f"bus: unknown option(s) {', '.join(sorted(unknown))}")
-        try:
-            return cls(**doc)
-        except TypeError as exc:
-            raise ConfigError(f"bus: {exc}") from exc
+        return build(cls, doc, path="bus", where=where or Where(error=ConfigError))
 
     @property
     def prefix(self) -> str:

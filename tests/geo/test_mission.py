@@ -169,7 +169,7 @@ MALFORMED = [
     ("camera both", BASE + "\n[camera]\nwidth = 640\nheight = 480\nhfov_deg = 90\nK = [[1,0,0],[0,1,0],[0,0,1]]\n",
      "mission.toml: camera: give exactly one of hfov_deg or K"),
     ("camera width", BASE + "\n[camera]\nwidth = 0\nheight = 480\nhfov_deg = 90\n",
-     "mission.toml: camera.width: must be an integer >= 1 pixels, got 0"),
+     "mission.toml: camera.width: must be >= 1, got 0"),
     ("camera dist", BASE + "\n[camera]\nwidth = 640\nheight = 480\nK = [[500,0,320],[0,500,240],[0,0,1]]\ndist = [0.1]\n",
      "mission.toml: camera: distortion must have 0, 4, 5 or 8"),
     ("unknown top-level key", "speed = 3\n" + BASE, "mission.toml: speed: unknown key"),
