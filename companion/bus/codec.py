@@ -41,12 +41,12 @@ from enum import IntEnum
 
 from companion.bus.clock import to_s, to_us
 from companion.bus.shared_map import CONF_SCALE, AgentState, Cell, PointInfo, VisitInfo
+from geo.limits import BUS_ID_PATTERN, MAX_MISSION_BYTES  # shared with mission files: one rule
 
 VERSION = 2  # 2: COMMAND carries not_after, TRACK added
 NONE16 = 0xFFFF
-MAX_MISSION_BYTES = 64 * 1024
 MAX_TRACK = 8192  # cells per TRACK frame (32 KiB)
-_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,32}")
+_ID_RE = re.compile(BUS_ID_PATTERN)  # geo.limits: mission files check drone ids with the same rule
 
 
 class Kind(IntEnum):

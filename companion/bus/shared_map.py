@@ -114,8 +114,10 @@ class SharedMap:
 
     def __init__(self, rows: int, cols: int, owner: str | None = None,
                  clock: HybridClock | None = None) -> None:
-        if rows < 1 or cols < 1 or rows > 0xFFFE or cols > 0xFFFE:
-            raise ValueError(f"grid size must be 1..65534, got {rows} x {cols}")
+        from geo.limits import MAX_GRID_SIDE  # the codec's u16 cells; mission files check it too
+
+        if rows < 1 or cols < 1 or rows > MAX_GRID_SIDE or cols > MAX_GRID_SIDE:
+            raise ValueError(f"grid size must be 1..{MAX_GRID_SIDE}, got {rows} x {cols}")
         self.rows, self.cols = rows, cols
         self.owner = owner
         self.clock = clock or HybridClock()

@@ -93,6 +93,7 @@ from companion.bus.codec import (
 from companion.bus.config import BusConfig
 from companion.bus.security import OPERATOR, Rejected, Sealer, Verifier
 from companion.bus.shared_map import AgentState, SharedMap, block_of
+from geo.limits import digest_blocks, grid_problem
 
 log = logging.getLogger("companion.bus")
 
@@ -215,9 +216,10 @@ class Replicator:
         replay windows stay valid), pending repairs are dropped, and the next poll asks
         every peer for its digest, to recover whatever the old map could not hold.
         """
-        n_blocks = -(-new.rows // self.k) * -(-new.cols // self.k)
-        if n_blocks > 0xFFFF:
-            raise ValueError("grid too large for the digest at this summary_k")
+        problem = grid_problem(new.rows, new.cols, self.k)  # the rule mission files are checked by
+        if problem is not None:
+            raise ValueError(problem)
+        n_blocks = digest_blocks(new.rows, new.cols, self.k)
         old = self._smap
         if new.owner is None:
             new.owner = self.me
