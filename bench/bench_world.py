@@ -26,7 +26,7 @@ from world.evaluate import evaluate, format_table  # noqa: E402
 from world.instances import InstanceSet  # noqa: E402
 from world.observation import ObservationSpec, observe  # noqa: E402
 from world.optimum import optimal_plan, optimal_times  # noqa: E402
-from world.policies import BASELINES, InsertionPolicy, make_policy  # noqa: E402
+from world.policies import BASELINES, InsertionPolicy, make_baseline  # noqa: E402
 
 
 def env_throughput(batch: int, seconds: float, rows: int = 10, agents: int = 5, points: int = 5) -> dict:
@@ -122,7 +122,7 @@ def main() -> int:
 
     print(f"\n== evaluation: 5 agents, 5 points, {count} instances per grid ==")
     figures["eval"] = []
-    policies = [make_policy(n) for n in BASELINES] + [InsertionPolicy(criterion="increase")]
+    policies = [make_baseline(n) for n in BASELINES] + [InsertionPolicy(criterion="increase")]
     for g in (10, 12, 14):
         iset = InstanceSet.random(WorldSpec(g, g, 5, 5), count, seed=2026)
         start = time.perf_counter()

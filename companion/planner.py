@@ -4,7 +4,7 @@
 This is the live end of the same code that training and evaluation use: the state the
 drone knows is put into a one-episode :class:`~world.core.CoverageBatch` (the
 drone itself as agent 0, whose turn it is), and the policy (a shipped DDQN or a baseline,
-see :func:`world.policies.make_policy`) picks one of the four grid moves.
+see :func:`models.registry.parse_policy`) picks one of the four grid moves.
 
 Safety lives in :func:`waypoint_for`: whatever the policy says, no target outside the
 mission area ever leaves this module.

@@ -39,17 +39,17 @@ import torch
 from torch import nn
 
 from models.errors import ModelError
+from models.registry import WEIGHTS_DIR, resolve, shipped_models  # noqa: F401 - re-exported
 from world.core import CoverageBatch, WorldError
 from world.observation import (
     SYMMETRIES,
+    SYMMETRY_COUNTS,
     ObservationSpec,
     observe_symmetric,
     symmetric_actions,
 )
 
 VARIANTS: tuple[str, ...] = ("avg", "maxpool", "none")
-SYMMETRY_COUNTS: tuple[int, ...] = (1, 2, 4, 8)  # the subgroups that SYMMETRIES starts with
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
 @dataclass(frozen=True)
@@ -181,7 +181,10 @@ class DDQNPolicy:
 
     def reset(self, batch: CoverageBatch) -> None:
         """Check that the batch's grid fits the network (the policy keeps no episode state)."""
-        rows, cols = batch.spec.rows, batch.spec.cols
+        self.check_grid(batch.spec.rows, batch.spec.cols)
+
+    def check_grid(self, rows: int, cols: int) -> None:
+        """ModelError unless the network serves a ``rows`` x ``cols`` grid."""
         if not self.cfg.serves(rows, cols):
             served = (
                 f"grids up to {self.cfg.extent} x {self.cfg.extent}"
@@ -217,24 +220,6 @@ def save_model(net: QNet, path: str | Path, metadata: dict[str, Any] | None = No
     return path
 
 
-def resolve(name_or_path: str) -> Path:
-    """A model file: an existing path, or a shipped name (``10x10``, ``ddqn_10x10`` or
-    ``ddqn:10x10``, the form the policy registry passes on)."""
-    name_or_path = name_or_path.removeprefix("ddqn:")
-    p = Path(name_or_path)
-    if p.suffix == ".pt" and p.is_file():
-        return p
-    for cand in (
-        p.with_suffix(".pt") if p.suffix != ".pt" else p,
-        WEIGHTS_DIR / f"{name_or_path}.pt",
-        WEIGHTS_DIR / f"ddqn_{name_or_path}.pt",
-    ):
-        if cand.is_file():
-            return cand
-    shipped = ", ".join(sorted(q.stem.removeprefix("ddqn_") for q in WEIGHTS_DIR.glob("ddqn_*.pt")))
-    raise ModelError(f"no DDQN model {name_or_path!r} (shipped: {shipped or 'none'})")
-
-
 def load_net(name_or_path: str, device: str | torch.device = "cpu") -> QNet:
     """The Q-network stored in a model file (see :func:`resolve`)."""
     path = resolve(name_or_path)
@@ -265,8 +250,3 @@ def load_policy(name_or_path: str, device: str = "cpu", symmetries: int | None =
         symmetries = int(load_metadata(name_or_path).get("symmetries", 1))
     stem = resolve(name_or_path).stem
     return DDQNPolicy(net, name=f"ddqn:{stem.removeprefix('ddqn_')}", device=device, symmetries=symmetries)
-
-
-def shipped_models() -> list[str]:
-    """Names of the models in models/weights/."""
-    return sorted(p.stem.removeprefix("ddqn_") for p in WEIGHTS_DIR.glob("ddqn_*.pt"))

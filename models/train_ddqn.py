@@ -55,11 +55,11 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from models.ddqn import DDQNPolicy, NetConfig, QNet, pick_device, save_model
 from models.errors import ModelError
+from models.train_args import Args, add_arguments, args_from_namespace, parse_world
 from world.core import DELTAS, CoverageBatch, WorldSpec
 from world.observation import ObservationSpec, observe
-from models.ddqn import DDQNPolicy, NetConfig, QNet, pick_device, save_model
-from models.train_args import Args, add_arguments, args_from_namespace, parse_world
 
 log = logging.getLogger("models.train_ddqn")
 
@@ -150,7 +150,7 @@ def make_guide(name: str, spec: WorldSpec | None = None) -> Any:
         name = "optimum" if spec is not None and spec.n_points <= OPTIMUM_MAX_POINTS else "bottleneck"
     if name == "optimum":
         return OptimalTeacher()
-    from world.policies import make_policy
+    from models.registry import make_policy
 
     return make_policy(name)
 

@@ -37,9 +37,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sitl_harness.errors import HarnessError
 from geo import Pose
 from sitl_harness.camera import Frame, GtBox, SimCamera, camera_size, default_camera
+from sitl_harness.errors import HarnessError
 from sitl_harness.scene import GENERATOR_VERSION, Scene, generate_scene
 
 log = logging.getLogger(__name__)

@@ -22,7 +22,7 @@ import numpy as np
 
 from world.core import CoverageBatch, Instance, WorldError, WorldSpec
 from world.instances import InstanceSet
-from world.policies import Policy, make_policy
+from world.policies import Policy, make_baseline
 
 
 def run_episodes(policy: Policy, batch: CoverageBatch, progress: object | None = None) -> np.ndarray:
@@ -101,13 +101,13 @@ def evaluate(
     batch_size: int = 1000,
     progress: bool = False,
 ) -> EvalResult:
-    """Run ``policy`` (an object or a registry name) on every instance.
+    """Run ``policy`` (an object or a baseline name) on every instance.
 
     ``progress``: show a tqdm bar on stderr. Ctrl-C stops it (KeyboardInterrupt).
     """
     iset = as_instance_set(instances)
     if isinstance(policy, str):
-        policy = make_policy(policy)
+        policy = make_baseline(policy)
     if batch_size < 1:
         raise WorldError(f"batch_size must be at least 1, got {batch_size}")
     from tqdm import tqdm

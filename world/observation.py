@@ -221,6 +221,8 @@ def observe(batch: CoverageBatch, spec: ObservationSpec, observer: int | None = 
 SYMMETRIES: tuple[tuple[bool, bool, bool], ...] = tuple(
     (t, fr, fc) for t in (False, True) for fr in (False, True) for fc in (False, True)
 )
+#: The counts of SYMMETRIES' leading entries that form a group (none, a flip, the flips, all).
+SYMMETRY_COUNTS: tuple[int, ...] = (1, 2, 4, 8)
 
 
 def transform_cells(cells: np.ndarray, rows: int, cols: int, sym: tuple[bool, bool, bool]) -> np.ndarray:

@@ -20,8 +20,7 @@ Baselines (the yardsticks the DDQN must beat):
   unvisited points (at most one each) minimising the largest agent-to-point distance
   (binary search over thresholds, each checked with scipy's linear_sum_assignment), the
   smallest total distance among those; each agent heads for its point.
-* names starting with ``ddqn`` (``ddqn:10x10``) or paths to a checkpoint are handed to
-  :func:`models.ddqn.load_policy` (imported only then: no torch here).
+DDQN models are built by :mod:`models.registry` (the world does not import models).
 
 An agent without a target (no plan entry left) heads for its nearest unvisited point.
 Moves follow shortest paths: the first action in ``ACTIONS`` order whose resulting cell
@@ -31,7 +30,6 @@ is closest to the target (around blocked cells too).
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -297,25 +295,14 @@ POLICIES: dict[str, Callable[..., Policy]] = {
 BASELINES: tuple[str, ...] = tuple(POLICIES)
 
 
-def _is_checkpoint(name: str) -> bool:
-    return name.startswith("ddqn") or name.endswith((".pt", ".pth")) or "/" in name or Path(name).is_file()
+def make_baseline(name: str, **options: object) -> Policy:
+    """A baseline by name (:data:`POLICIES`). WorldError for unknown names or options.
 
-
-def make_policy(name: str, **options: object) -> Policy:
-    """A policy by name: a baseline from :data:`POLICIES`, or a DDQN name / checkpoint.
-
-    Raises WorldError for unknown names or options.
-    """
-    if name in POLICIES:
-        try:
-            return POLICIES[name](**options)
-        except TypeError as exc:
-            raise WorldError(f"bad options for policy {name!r}: {exc}") from None
-    if _is_checkpoint(name):
-        try:
-            from models.ddqn import load_policy
-        except ImportError as exc:
-            raise WorldError(f"policy {name!r} needs models.ddqn, which cannot be imported: {exc}") from None
-        return load_policy(name, **options)
-    known = ", ".join(BASELINES)
-    raise WorldError(f"unknown policy {name!r} (known: {known}, ddqn:<name> or a checkpoint path)")
+    DDQN models and checkpoints are built by :func:`models.registry.make_policy`, which
+    also accepts every baseline name (the world knows nothing of models)."""
+    if name not in POLICIES:
+        raise WorldError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")
+    try:
+        return POLICIES[name](**options)
+    except TypeError as exc:
+        raise WorldError(f"bad options for policy {name!r}: {exc}") from None

@@ -105,13 +105,9 @@ def policy_names(values: list[str] | None) -> list[str]:
 
 def make_policies(values: list[str] | None) -> list[Policy]:
     """The policies --policy names (UsageError for unknown names)."""
-    from world.core import WorldError
-    from world.policies import make_policy
+    from models.registry import make_policy
 
-    try:
-        return [make_policy(name) for name in policy_names(values)]
-    except WorldError as exc:
-        raise UsageError(str(exc)) from None
+    return [make_policy(name) for name in policy_names(values)]
 
 
 def run(args: argparse.Namespace) -> int:

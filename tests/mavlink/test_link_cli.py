@@ -6,8 +6,8 @@ import socket
 
 import pytest
 
-from swarm_companion.cli import main
 from sitl_harness.mock_autopilot import MockSwarm
+from swarm_companion.cli import main
 
 pytestmark = pytest.mark.timeout(60)
 

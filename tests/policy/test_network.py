@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from models.ddqn import VARIANTS, DDQNPolicy, NetConfig, QNet, load_net, load_policy, save_model
 from models.errors import ModelError
+from models.registry import make_policy
 from world.core import CoverageBatch, WorldSpec
 from world.observation import observe
-from world.policies import make_policy
-from models.ddqn import VARIANTS, DDQNPolicy, NetConfig, QNet, load_net, load_policy, save_model
 
 torch.set_num_threads(1)
 

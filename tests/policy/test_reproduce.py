@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from swarm_companion.cli import main as cli_main
 from models import reproduce
+from swarm_companion.cli import main as cli_main
 
 
 def _log(path, rows):

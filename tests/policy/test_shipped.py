@@ -15,10 +15,10 @@ Two levels, kept apart on purpose:
 import pytest
 import torch
 
+from models.ddqn import load_metadata, load_policy, shipped_models
 from world.core import WorldSpec
 from world.evaluate import evaluate
 from world.instances import InstanceSet
-from models.ddqn import load_metadata, load_policy, shipped_models
 
 torch.set_num_threads(1)
 

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from swarm_companion.cli import main as cli_main
+from models.ddqn import load_metadata, load_policy
 from models.errors import ModelError
+from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, expert_mask, make_guide, train
+from swarm_companion.cli import main as cli_main
 from world.core import DELTAS, WorldSpec
 from world.evaluate import evaluate
 from world.instances import InstanceSet
 from world.observation import ObservationSpec
 from world.policies import nearest_unvisited
-from models.ddqn import load_metadata, load_policy
-from models.train_ddqn import Args, OptimalTeacher, Rollout, Trainer, expert_mask, make_guide, train
 
 torch.set_num_threads(1)
 

@@ -18,7 +18,7 @@ from world.core import (
 )
 from world.evaluate import run_episodes
 from world.optimum import MAX_POINTS, cell_distances, optimal_plan, optimal_times
-from world.policies import BASELINES, make_policy, step_towards
+from world.policies import BASELINES, make_baseline, step_towards
 
 
 def brute_force(rows, cols, agents, points, blocked=None):
@@ -160,7 +160,7 @@ def test_bounds_below_optimum_below_baselines(case):
     limit = 4 * rows * cols * len(points)
     spec = WorldSpec(rows, cols, len(agents), len(points), max_steps=limit)
     for name in BASELINES:
-        completion = run_episodes(make_policy(name), CoverageBatch(spec, a, p, blocked))[0]
+        completion = run_episodes(make_baseline(name), CoverageBatch(spec, a, p, blocked))[0]
         if name == "random":
             assert completion == -1 or completion >= opt
         else:

@@ -1,8 +1,6 @@
 """Baselines, the registry and the Policy protocol."""
 
 import itertools
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -14,7 +12,7 @@ from world.policies import (
     Policy,
     bottleneck_assignment,
     insertion_routes,
-    make_policy,
+    make_baseline,
     moves_towards,
     step_towards,
 )
@@ -30,31 +28,21 @@ def one(rows, cols, agents, points, blocked=None):
 
 def test_registry_and_protocol():
     for name in BASELINES:
-        policy = make_policy(name)
+        policy = make_baseline(name)
         assert isinstance(policy, Policy) and policy.name == name
-    with pytest.raises(WorldError, match="unknown policy"):
-        make_policy("nope")
+    with pytest.raises(WorldError, match="unknown baseline"):
+        make_baseline("nope")
     with pytest.raises(WorldError, match="bad options"):
-        make_policy("greedy", speed=3)
+        make_baseline("greedy", speed=3)
     with pytest.raises(WorldError):
-        make_policy("insertion", criterion="whatever")
-
-
-def test_ddqn_names_are_delegated_lazily(monkeypatch):
-    calls = []
-    fake = types.ModuleType("models.ddqn")
-    fake.load_policy = lambda name, **kw: calls.append((name, kw)) or "loaded"
-    monkeypatch.setitem(sys.modules, "models.ddqn", fake)
-    assert make_policy("ddqn:10x10") == "loaded"
-    assert make_policy("runs/model.pt", device="cpu") == "loaded"
-    assert calls == [("ddqn:10x10", {}), ("runs/model.pt", {"device": "cpu"})]
+        make_baseline("insertion", criterion="whatever")
 
 
 def test_greedy_breaks_ties_by_point_index():
     b = one(5, 5, [(2, 2)], [(2, 4), (2, 0)])
-    assert make_policy("greedy").act(b)[0] == RIGHT
+    assert make_baseline("greedy").act(b)[0] == RIGHT
     b = one(5, 5, [(2, 2)], [(2, 0), (2, 4)])
-    assert make_policy("greedy").act(b)[0] == LEFT
+    assert make_baseline("greedy").act(b)[0] == LEFT
 
 
 def test_step_towards_walks_shortest_paths_around_walls():
@@ -84,7 +72,7 @@ def test_baselines_act_on_the_first_of_their_moves():
     rng = np.random.default_rng(6)
     b = CoverageBatch.random(WorldSpec(8, 8, 3, 4), 16, rng)
     for name in ("greedy", "insertion", "bottleneck"):
-        p = make_policy(name)
+        p = make_baseline(name)
         p.reset(b)
         moves = p.moves(b)
         assert moves.any(1).all() and np.array_equal(p.act(b), moves.argmax(1))
@@ -109,7 +97,7 @@ def test_bottleneck_assignment_is_optimal():
 def test_bottleneck_avoids_one_agent_doing_everything():
     b = one(1, 9, [(0, 4), (0, 0)], [(0, 3), (0, 1)])
     # agent 0 is nearer both points; the bottleneck sends it to (0, 3) and agent 1 to (0, 1)
-    policy = make_policy("bottleneck")
+    policy = make_baseline("bottleneck")
     assert run_episodes(policy, b)[0] == 1
 
 
@@ -126,7 +114,7 @@ def test_insertion_routes_cover_every_open_point_once():
 def test_insertion_splits_work_between_agents():
     # one agent near a cluster of two points, another far: "finish" balances finish times
     b = one(1, 10, [(0, 0), (0, 9)], [(0, 1), (0, 8)])
-    assert run_episodes(make_policy("insertion"), b)[0] == 1
+    assert run_episodes(make_baseline("insertion"), b)[0] == 1
 
 
 @pytest.mark.parametrize("name", PLANNERS)
@@ -134,8 +122,8 @@ def test_batched_play_equals_one_by_one(name):
     spec = WorldSpec(7, 6, 3, 4)
     b = CoverageBatch.random(spec, 16, np.random.default_rng(11))
     agents, points = b.agents.copy(), b.points.copy()
-    together = run_episodes(make_policy(name), b)
-    single = [run_episodes(make_policy(name), CoverageBatch(spec, agents[i : i + 1], points[i : i + 1]))[0]
+    together = run_episodes(make_baseline(name), b)
+    single = [run_episodes(make_baseline(name), CoverageBatch(spec, agents[i : i + 1], points[i : i + 1]))[0]
               for i in range(16)]
     assert together.tolist() == single
 
@@ -148,7 +136,7 @@ def test_policies_pick_up_any_state(name):
     b = CoverageBatch.random(spec, 20, rng)
     for _ in range(3):
         b.step(rng.integers(0, 4, (20, 4)))
-    policy = make_policy(name)
+    policy = make_baseline(name)
     policy.reset(b)
     while not b.done.all():
         b.move(policy.act(b))
@@ -159,16 +147,16 @@ def test_policies_pick_up_any_state(name):
 def test_live_planner_turn_set_by_hand(name):
     b = one(6, 6, [(0, 0), (5, 5), (0, 5)], [(5, 4)])
     b.turn = 1  # the planner is agent 1: heading for its point at (5, 4)
-    policy = make_policy(name)
+    policy = make_baseline(name)
     policy.reset(b)
     assert policy.act(b)[0] == LEFT
 
 
 def test_random_policy_is_seeded():
     b = CoverageBatch.random(WorldSpec(5, 5, 1, 1), 400, np.random.default_rng(0))
-    a1, a2 = make_policy("random", seed=3).act(b), make_policy("random", seed=3).act(b)
+    a1, a2 = make_baseline("random", seed=3).act(b), make_baseline("random", seed=3).act(b)
     assert (a1 == a2).all() and set(a1.tolist()) == {0, 1, 2, 3}
-    assert (make_policy("random", seed=4).act(b) != a1).any()
+    assert (make_baseline("random", seed=4).act(b) != a1).any()
 
 
 @pytest.mark.parametrize("name", PLANNERS)
@@ -178,13 +166,13 @@ def test_baselines_on_a_grid_with_walls(name):
     blocked = np.zeros((7, 7), bool)
     blocked[1:7, 3] = True  # a wall with a gap in row 0
     iset = InstanceSet.random(WorldSpec(7, 7, 3, 4), 30, seed=1, blocked=blocked)
-    res = run_episodes(make_policy(name), iset.batch())
+    res = run_episodes(make_baseline(name), iset.batch())
     assert (res >= 0).all() and (res >= iset.optimum).all()
 
 
 def test_bottleneck_replans_when_a_live_batch_moved_its_agents():
     """The live planner rebuilds a t = 0 batch each tick; moved agents must trigger a re-plan."""
-    policy = make_policy("bottleneck")
+    policy = make_baseline("bottleneck")
     b = one(1, 9, [(0, 4), (0, 8)], [(0, 0), (0, 7)])
     b.turn = 0
     assert policy.act(b)[0] == LEFT  # agent 0 takes (0, 0), agent 1 takes (0, 7)
