@@ -198,8 +198,9 @@ class Simulation:
         self.t_start: float | None = None
         self.t_end: float | None = None
         self.final_views: dict[str, VehicleView] | None = None
-        self.armable_after_s: float | None = None
         self.report_: SimReport | None = None
+        self.warnings: list[str] = []
+        self.armable_at: dict[str, float] = {}  # drone -> simulated s after boot when first armable
 
     # ------------------------------------------------------------------ scenario
     def build(self) -> None:
@@ -415,12 +416,18 @@ class Simulation:
         bus = {"host": host, "port": port, "mission": f"sim-{self.o.seed}", "scheme": self.o.bus_scheme}
         if "state_dir" in {f.name for f in dataclasses.fields(BusConfig)}:
             bus["state_dir"] = str((self.out / "state" / f"d{i + 1}").resolve())  # this run's, not the user's
+        safety: dict = {"peer_stale_s": 10.0}
+        if "gcs_failsafe_timeout_s" in {f.name for f in dataclasses.fields(SafetySection)} and self.swarm is not None:
+            # the companion's heartbeats are 1 s apart in wall time, `speedup` s in the mock's
+            # time: its GCS failsafe needs a grace of a few of them (ArduPilot allows 120 s)
+            default = SafetySection().gcs_failsafe_timeout_s
+            safety["gcs_failsafe_timeout_s"] = float(min(120.0, max(default, 4.0 * self.o.speedup)))
         return ServiceConfig(
             drone=DroneSection(id=f"d{i + 1}", mission="mission.toml"),
             autopilot=LinkConfig(url=endpoint, connect_timeout=30.0),
             bus=BusConfig(**bus),
             planner=PlannerSection(policy=self.policy, tick_s=round(max(0.05, 0.5 / self.o.speedup), 3)),
-            safety=SafetySection(peer_stale_s=10.0))
+            safety=SafetySection(**safety))
 
     def write_configs(self, endpoints: list[str], host: str, port: int) -> list[Path]:
         from companion.config import dumps_config
@@ -491,39 +498,46 @@ class Simulation:
         for i, cfg in enumerate(configs):
             self.spawn(f"d{i + 1}", cfg)
         bus = BusConfig(host=host, port=port, mission=f"sim-{self.o.seed}")
+        op = OperatorClient(bus)
+        await op.__aenter__()
         tasks = [asyncio.create_task(self._tap(host, port, bus.prefix)), asyncio.create_task(self._track())]
         try:
-            async with OperatorClient(bus) as op:
-                tasks.append(asyncio.create_task(self._collect(op)))
-                await self._wait(lambda: len(self.statuses) >= self.o.drones, 120.0, "companions ready")
-                await self._wait_armable()
-                await op.start(mission_text)
-                self.t_start = time.time()
-                log.info("mission started", extra={"drones": self.o.drones})
-                tasks.append(asyncio.create_task(self._faults(op, self.t_start)))
-                tasks.append(asyncio.create_task(self._resend_start(op, mission_text)))
-                deadline = self.t_start + self.o.timeout_s
-                self.reason = f"timeout ({self.o.timeout_s:.0f} s)"
-                while time.time() < deadline:
-                    await asyncio.sleep(0.5)
-                    alive = [d for d, p in self.procs.items() if p.poll() is None]
-                    states = {d: self.statuses[d].status.state for d in self.statuses}
-                    if not alive:
-                        self.ok = all(s == "landed" for s in states.values())
-                        self.reason = "every drone landed" if self.ok else "every companion exited"
-                        break
-                    if all(states.get(d) in ("landed", "failed") for d in alive):
-                        self.ok = all(states.get(d) == "landed" for d in alive)
-                        self.reason = "every drone landed" if self.ok else "a drone failed"
-                        break
-                await asyncio.sleep(0.5)  # the last status reports still on their way
-                self.t_end = time.time()
-                await self._settle(deadline)
-                self.final_views = self._snapshot_views()
+            # the operator's session; closed below, where a failed close is a warning, not a lost run
+            tasks.append(asyncio.create_task(self._collect(op)))
+            await self._wait(lambda: len(self.statuses) >= self.o.drones, 120.0, "companions ready")
+            await self._wait_armable()
+            await op.start(mission_text)
+            self.t_start = time.time()
+            log.info("mission started", extra={"drones": self.o.drones})
+            tasks.append(asyncio.create_task(self._faults(op, self.t_start)))
+            tasks.append(asyncio.create_task(self._resend_start(op, mission_text)))
+            deadline = self.t_start + self.o.timeout_s
+            self.reason = f"timeout ({self.o.timeout_s:.0f} s)"
+            while time.time() < deadline:
+                await asyncio.sleep(0.5)
+                alive = [d for d, p in self.procs.items() if p.poll() is None]
+                states = {d: self.statuses[d].status.state for d in self.statuses}
+                if not alive:
+                    self.ok = all(s == "landed" for s in states.values())
+                    self.reason = "every drone landed" if self.ok else "every companion exited"
+                    break
+                if all(states.get(d) in ("landed", "failed") for d in alive):
+                    self.ok = all(states.get(d) == "landed" for d in alive)
+                    self.reason = "every drone landed" if self.ok else "a drone failed"
+                    break
+            await asyncio.sleep(0.5)  # the last status reports still on their way
+            self.t_end = time.time()
+            await self._settle(deadline)
+            self.final_views = self._snapshot_views()
         finally:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            try:
+                await op.__aexit__(None, None, None)
+            except Exception as exc:  # noqa: BLE001
+                self.warnings.append(f"the operator client did not close cleanly: {type(exc).__name__}: {exc}")
+                log.error("operator client close failed", extra={"error": str(exc)})
 
     def _snapshot_views(self) -> dict[str, VehicleView]:
         try:
@@ -544,10 +558,8 @@ class Simulation:
             waiting = [d for d, v in views.items()
                        if v.armable is False or (v.armable is None and not v.has_position)]
             if not waiting:
-                if self.swarm is not None:
-                    self.armable_after_s = round(self.swarm.sim_time(), 1)
                 if logged:
-                    log.info("every autopilot armable", extra={"after_s": self.armable_after_s})
+                    log.info("every autopilot armable", extra={"waited_s": round(time.time() - t0, 1)})
                 return
             if not logged:
                 log.info("waiting for the autopilots to be armable", extra={"drones": waiting})
@@ -634,9 +646,11 @@ class Simulation:
                 self.cpu.update(self._cpu_seconds())  # sampled: companions exit once landed
             k += 1
             now = time.time()
-            for d, v in self.views().items():
+            for i, (d, v) in enumerate(self.views().items()):
                 if v.has_position:
                     self.tracks.setdefault(d, []).append((now, v.lat, v.lon, v.alt_rel))
+                if v.armable and d not in self.armable_at and self.swarm is not None:
+                    self.armable_at[d] = round(getattr(self.swarm.state(i), "time_boot_s", math.nan), 1)
             await asyncio.sleep(0.1)
 
     async def _faults(self, op, t_start: float) -> None:
@@ -819,7 +833,7 @@ class Simulation:
         for track in self.tracks.values():
             entered |= cells_entered(self.grid, track)
         problems = self._problems(ok, reason, found, visited, entered, missed)
-        warnings = []
+        warnings = list(self.warnings)
         tlog_errors = sum(getattr(self.swarm.counters(i), "tlog_errors", 0) for i in range(self.o.drones)) \
             if self.swarm is not None else 0
         tlog_errors += sum(r.tlog_errors for r in self.relays)
@@ -839,7 +853,8 @@ class Simulation:
             cpu_s=dict(self.cpu), abort_latency_s=abort, out=str(self.out), entered_cells=sorted(entered),
             vehicles={d: v.to_dict() for d, v in sorted((self.final_views or {}).items())},
             companion_exit={d: p.returncode for d, p in sorted(self.procs.items())},
-            problems=problems, warnings=warnings, armable_after_s=self.armable_after_s)
+            problems=problems, warnings=warnings,
+            armable_after_s=max(self.armable_at.values()) if len(self.armable_at) == self.o.drones else None)
 
     def plot(self, report: SimReport) -> None:
         import matplotlib
