@@ -37,7 +37,7 @@ def main() -> int:
 
     import numpy as np
 
-    from models.perception_train import make_sequences
+    from sitl_harness.sequences import make_sequences
 
     seq = make_sequences([args.seed], args.frames, ("normal",), progress=False, drop_prob=0.0)[0]
     images = [f.image for f in seq.frames]

@@ -1,7 +1,8 @@
 """Training loops for the detector and the DAN, on generated sequences.
 
-Data: ``sitl_harness.sequences.generate_sequence`` (frames + MOT ground truth). Any
-iterable of frames works here: a frame has ``image`` (BGR uint8, or None when dropped)
+Data: any sequences of frames (the harness generates them with
+``sitl_harness.sequences.make_sequences``; this layer does not import the harness). A
+frame has ``image`` (BGR uint8, or None when dropped)
 and ``gt`` (boxes with ``id``, ``cls`` in CLASSES, ``x``, ``y``, ``w``, ``h``,
 ``visibility``).
 
@@ -41,26 +42,6 @@ from models.detector import (
 log = logging.getLogger(__name__)
 MIN_VISIBILITY = 0.5    # ground truth scored by the evaluation (less visible: ignored)
 TRAIN_VISIBILITY = 0.25  # ground truth the detector and the DAN are trained on
-
-
-def make_sequences(seeds: Iterable[int], n_frames: int, modes: Sequence[str] = ("normal",),
-                   progress: bool = True, **kw) -> list:
-    """Generated sequences (sitl_harness.sequences), one per seed and mode; the modes of a
-    seed fly over the same scene. Ground truth down to visibility 0 is kept, so that
-    training and evaluation can choose their own cut."""
-    from sitl_harness.scene import generate_scene
-    from sitl_harness.sequences import generate_sequence
-
-    seeds = list(seeds)
-    out = []
-    with _progress(len(seeds) * len(modes), "generate sequences", progress) as bar:
-        for seed in seeds:
-            scene = generate_scene(seed)
-            for mode in modes:
-                out.append(generate_sequence(seed, n_frames, mode=mode, scene=scene,
-                                             min_visibility=0.0, **kw))
-                bar.update(1)
-    return out
 
 
 def gt_arrays(frame, min_visibility: float = TRAIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -29,7 +29,7 @@ import csv
 import json
 import logging
 import math
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -361,3 +361,26 @@ def read_mot(path: str | Path) -> Sequence:
         meta = json.loads((path / "meta.json").read_text())
     return Sequence(name=s.get("name", path.name), frames=frames, fps=fps, width=width,
                     height=height, meta=meta)
+
+
+def make_sequences(seeds: Iterable[int], n_frames: int, modes: tuple[str, ...] | list[str] = ("normal",),
+                   progress: bool = True, **kw) -> list:
+    """Generated sequences, one per seed and mode (the training and evaluation data of
+    models.perception_train); the modes of a
+    seed fly over the same scene. Ground truth down to visibility 0 is kept, so that
+    training and evaluation can choose their own cut."""
+    from tqdm import tqdm
+
+    from sitl_harness.scene import generate_scene
+
+    seeds = list(seeds)
+    out = []
+    with tqdm(total=len(seeds) * len(modes), desc="generate sequences", disable=not progress,
+              dynamic_ncols=True, leave=False) as bar:
+        for seed in seeds:
+            scene = generate_scene(seed)
+            for mode in modes:
+                out.append(generate_sequence(seed, n_frames, mode=mode, scene=scene,
+                                             min_visibility=0.0, **kw))
+                bar.update(1)
+    return out

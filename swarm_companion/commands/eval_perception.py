@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     if not modes or any(m not in MODES for m in modes):
         raise UsageError(f"--modes: choose from {', '.join(MODES)}")
     seeds = parse_seeds(args.seeds)
-    from models.perception_train import make_sequences
+    from sitl_harness.sequences import make_sequences
 
     pipeline = load_pipeline(args.detector, args.dan, args.threads)
     seen = training_seeds(pipeline.detector_meta, pipeline.dan_meta) & set(seeds)

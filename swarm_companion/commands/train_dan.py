@@ -52,10 +52,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--steps, --pairs, --max-gap, --frames, --eval-frames must be >= 1")
     import torch
 
-    from swarm_companion.commands.eval_perception import evaluate
     from companion.perception import Pipeline
     from models.detector import WEIGHTS_DIR, load_detector, save
-    from models.perception_train import make_sequences, train_dan
+    from models.perception_train import train_dan
+    from sitl_harness.sequences import make_sequences
+    from swarm_companion.commands.eval_perception import evaluate
 
     torch.set_num_threads(args.threads)
     try:

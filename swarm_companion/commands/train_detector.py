@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from models.detector import load_detector, save
-    from models.perception_train import evaluate_detector, make_sequences, train_detector
+    from models.perception_train import evaluate_detector, train_detector
+    from sitl_harness.sequences import make_sequences
 
     torch.set_num_threads(args.threads)
     input_size = (320, 240)
