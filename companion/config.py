@@ -112,7 +112,7 @@ def parse_config(text: str, label: str = "config", base_dir: str = ".") -> Servi
 def load_config(path: str | Path) -> ServiceConfig:
     """parse_config of a file: a regular UTF-8 file of bounded size, read once."""
     p = Path(path)
-    text = schema.read_text(p, where=_where(p.name), max_bytes=MAX_TEXT_FILE_BYTES)
+    text = schema.read_text(p, where=_where(str(p)), max_bytes=MAX_TEXT_FILE_BYTES)
     return parse_config(text, label=p.name, base_dir=str(p.parent))
 
 

@@ -166,12 +166,9 @@ class Companion:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, self.stop.set)
         if self.mission is None and self.cfg.drone.mission:
-            from geo.mission import load_mission
+            from companion.config import load_mission_for
 
-            try:
-                self.mission = load_mission(self.cfg.path(self.cfg.drone.mission))
-            except ValueError as exc:
-                raise ConfigError(str(exc)) from None
+            self.mission = load_mission_for(self.cfg, self.cfg.path(self.cfg.drone.mission))
         if self.mission is not None:
             self._use_mission(self.mission)
         a = self.cfg.autopilot
@@ -300,9 +297,11 @@ class Companion:
 
     async def _start(self, mission_text: str) -> None:
         if mission_text:
-            from geo.mission import loads_mission
+            from companion.config import load_mission_for
 
-            mission = loads_mission(mission_text, base_dir=self.cfg.base_dir, source="operator mission")
+            # self-contained (no local files), bounded, parsed off the event loop
+            mission = await asyncio.to_thread(load_mission_for, self.cfg, text=mission_text,
+                                              source="operator mission", files=False)
             if self.mission is None or mission.to_toml() != self.mission.to_toml():
                 if self.sm.airborne:
                     raise ConfigError("a new mission cannot replace the one in flight")

@@ -24,6 +24,7 @@ from collections.abc import AsyncIterator, Iterable
 from typing import Any
 
 import aiomqtt
+from aiomqtt.exceptions import MqttConnectError
 
 from companion.bus.codec import Command, Status
 from companion.bus.config import BusConfig
@@ -33,6 +34,11 @@ from companion.bus.state import StateStore
 from companion.bus.sync import Inbound, Outgoing, Replicator
 
 log = logging.getLogger("companion.bus")
+
+# CONNACK refusals that retrying cannot cure (MQTT 3.1.1 codes and their MQTT 5 reason codes):
+# bad protocol version, client id rejected, bad user name or password, not authorized,
+# banned, bad authentication method. "Server unavailable" (3 / 136) is retried.
+REFUSED_FOR_GOOD = frozenset({1, 2, 4, 5, 132, 133, 134, 135, 138, 140})
 
 
 class Connection:
@@ -46,6 +52,7 @@ class Connection:
         self.connected = asyncio.Event()
         self.connects = 0  # successful connections so far
         self.last_error: str | None = None
+        self.refused: str | None = None  # the broker refused us for good (credentials...): not retried
         self._client: aiomqtt.Client | None = None
         self._task: asyncio.Task | None = None
         self._closing = False
@@ -85,11 +92,13 @@ class Connection:
 
     async def wait_connected(self, timeout: float | None = None) -> bool:
         """True once connected (False after `timeout` seconds)."""
-        try:
-            await asyncio.wait_for(self.connected.wait(), timeout)
-        except TimeoutError:
+        if self.refused:
             return False
-        return True
+        waiter = asyncio.ensure_future(self.connected.wait())
+        others = {self._task} if self._task is not None else set()  # ends when refused for good
+        await asyncio.wait({waiter, *others}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+        waiter.cancel()
+        return self.connected.is_set()
 
     async def goodbye(self) -> None:
         """Last words before a clean disconnect."""
@@ -156,13 +165,21 @@ class Connection:
                             self._dispatch(msg.topic.value, bytes(payload), bool(msg.retain))
                     finally:
                         bg.cancel()
+            except MqttConnectError as exc:
+                self.last_error = str(exc)
+                if getattr(exc.rc, "value", exc.rc) in REFUSED_FOR_GOOD:
+                    self.refused = f"broker {self.cfg.host}:{self.cfg.port} refused the connection ({exc})"
+                    log.error("bus connection refused, not retrying", extra={
+                        "client": self.client_id, "error": self.refused})
+                else:
+                    log.warning("bus connect failed", extra={"client": self.client_id, "error": str(exc)})
             except aiomqtt.MqttError as exc:
                 self.last_error = str(exc)
                 log.warning("bus disconnected", extra={"client": self.client_id, "error": str(exc)})
             finally:
                 self._client = None
                 self.connected.clear()
-            if self._closing:
+            if self._closing or self.refused:
                 break
             delay = self.backoff(attempt)
             attempt += 1

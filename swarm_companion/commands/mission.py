@@ -23,24 +23,27 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def bus_config(args: argparse.Namespace):
-    import tomllib
+    """The [bus] table of ``--config`` (checked like the drones check theirs), with the
+    command line's --host, --port, --mission-id on top (checked by the same rules)."""
+    from pathlib import Path
 
     from companion.bus import BusConfig
-    from swarm_companion.errors import UsageError
+    from companion.errors import ConfigError
+    from geo import schema
 
     table: dict = {}
+    where = schema.Where("", None, ConfigError)
     if args.config:
-        try:
-            with open(args.config, "rb") as fh:
-                table = dict(tomllib.load(fh).get("bus", {}))
-        except OSError as exc:
-            raise UsageError(f"{args.config}: cannot read: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise UsageError(f"{args.config}: not valid TOML: {exc}") from None
+        where = schema.Where(Path(args.config).name, Path(args.config).parent, ConfigError)
+        doc = schema.loads_toml(schema.read_text(args.config, where=where), where=where)
+        table = doc.get("bus", {})
+        if not isinstance(table, dict):
+            raise where.fail("bus", f"must be a table, got {schema.kind(table)}")
+        table = dict(table)
     for key, value in (("host", args.host), ("port", args.port), ("mission", args.mission_id)):
         if value is not None:
             table[key] = value
-    return BusConfig.from_dict(table)
+    return BusConfig.from_dict(table, where=where)
 
 
 def render_table(reports: dict, now: float) -> str:
@@ -68,28 +71,29 @@ def run(args: argparse.Namespace) -> int:
 
     from companion.bus import OperatorClient
     from companion.bus.operator import check_mission_text
+    from geo.schema import Rule, check_args
     from swarm_companion.errors import UsageError
 
+    check_args(args, {"wait": (float, Rule(ge=0.0))}, error=UsageError)
     cfg = bus_config(args)
     if args.action == "start":
         if not args.mission_file:
             raise UsageError("mission start needs a mission file")
-        try:
-            text = open(args.mission_file).read()
-        except OSError as exc:
-            raise UsageError(f"{args.mission_file}: cannot read: {exc.strerror}") from None
-        check_mission_text(text)
-        from geo.mission import loads_mission
+        from geo.mission import load_mission
 
-        try:
-            loads_mission(text, source=args.mission_file)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
+        # checked as `mission-file check` and the drones check it (area.file relative to the
+        # mission's folder, the grid against this bus's summary_k); the swarm gets the
+        # self-contained copy, which a drone loads without touching its own files
+        mission = load_mission(args.mission_file, summary_k=cfg.summary_k)
+        if args.drone:
+            mission.drone(args.drone)  # GeoError (exit 2) for a drone the mission does not have
+        text = mission.to_toml()
+        check_mission_text(text)
 
     async def main() -> int:
         async with OperatorClient(cfg) as op:
             if not await op.wait_connected(cfg.connect_timeout_s):
-                raise UsageError(f"no broker at {cfg.host}:{cfg.port}")
+                raise UsageError(op.refused or f"no broker at {cfg.host}:{cfg.port} ({op.last_error or 'timeout'})")
             if args.action == "start":
                 await op.start(text, drones=args.drone)
                 print(f"mission start sent to {args.drone or 'all drones'} on {cfg.prefix}")

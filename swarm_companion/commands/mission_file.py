@@ -25,6 +25,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     sub.required = True
     ck = sub.add_parser("check", help="validate a mission file and summarise it")
     ck.add_argument("file", type=Path, help="mission TOML")
+    ck.add_argument("--config", "-c", type=Path,
+                    help="a drone's drone.toml: check as `run` with it would (its drone id, bus.summary_k)")
     il = sub.add_parser("inline", help="print a self-contained copy (area inlined) to stdout")
     il.add_argument("file", type=Path, help="mission TOML")
     gr = sub.add_parser("grid", help="write the coverage grid's cells as GeoJSON (row, col, nogo)")
@@ -42,10 +44,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     ex.add_argument("--no-rtl", action="store_true", help="no return-to-launch item last")
 
 
-def _load(path: Path):
+def _load(path: Path, config: Path | None = None):
+    """The mission as the service loads it (the same checks and limits: what passes flies);
+    with a drone's config, exactly as `run --config` would load it."""
     from geo import GeoError
     from geo.mission import load_mission
 
+    if config is not None:
+        from companion.config import load_config, load_mission_for
+
+        return load_mission_for(load_config(config), path)
     try:
         return load_mission(path)
     except GeoError as exc:
@@ -96,7 +104,7 @@ def _read_track(path: Path) -> list:
 def run(args: argparse.Namespace) -> int:
     from geo import GeoError, qgc
 
-    m = _load(args.file)
+    m = _load(args.file, getattr(args, "config", None))
     grid = m.grid()
     if args.action == "inline":
         print(m.to_toml(), end="")

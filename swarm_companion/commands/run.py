@@ -16,13 +16,18 @@ def configure(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import dataclasses
+    from pathlib import Path
 
-    from companion.config import ServiceConfig, load_config
+    from companion.config import ServiceConfig, load_config, load_mission_for
     from companion.service import Companion
 
     cfg = load_config(args.config) if args.config else ServiceConfig()
-    if args.mission or args.drone_id:
+    if args.mission or args.drone_id:  # checked by DroneSection's declaration like the file's values
         drone = dataclasses.replace(cfg.drone, **{k: v for k, v in
                                                   (("mission", args.mission), ("id", args.drone_id)) if v})
         cfg = dataclasses.replace(cfg, drone=drone, base_dir=cfg.base_dir if args.config else ".")
-    return asyncio.run(Companion(cfg, exit_when_done=args.exit_when_done).run())
+    mission = None
+    if cfg.drone.mission:  # before anything starts: the check `mission-file check --config` makes
+        path = Path(args.mission) if args.mission else cfg.path(cfg.drone.mission)  # --mission: from here
+        mission = load_mission_for(cfg, path)
+    return asyncio.run(Companion(cfg, mission=mission, exit_when_done=args.exit_when_done).run())

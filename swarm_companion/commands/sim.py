@@ -46,8 +46,22 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--drones must be in 1..50, got {args.drones}")
     if args.grid < 2 or args.grid > 64:
         raise UsageError(f"--grid must be in 2..64, got {args.grid}")
-    if args.speedup <= 0 or args.camera_fps <= 0 or args.cell_size <= 0 or args.timeout <= 0:
-        raise UsageError("--speedup, --camera-fps, --cell-size and --timeout must be positive")
+    from geo.schema import Rule, check_args
+
+    positive = (float, Rule(gt=0.0))  # finite too: nan and inf are refused like in the files
+    check_args(args, {"speedup": positive, "camera_fps": positive, "cell_size": positive,
+                      "timeout": positive, "rotation": (float, Rule(gt=-360.0, lt=360.0))}, error=UsageError)
+    if args.policy != "auto":  # the reference the drones will parse, checked before anything starts
+        from models.registry import parse_policy
+
+        parse_policy(args.policy)  # ModelError: one line, exit 2
+    if args.out:
+        from pathlib import Path
+
+        try:
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"--out: {args.out}: cannot create the output folder ({exc.strerror or exc})") from None
     if args.broker and not args.broker.rpartition(":")[2].isdigit():
         raise UsageError(f"--broker must be HOST:PORT, got {args.broker!r}")
     if args.autopilot and len(args.autopilot) != args.drones:

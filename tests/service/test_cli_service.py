@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
+from companion.config import load_config
 from swarm_companion.cli import main
 from swarm_companion.commands.mission import render_table
-from companion.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -24,7 +24,7 @@ def test_example_config_and_mission_load():
 @pytest.mark.parametrize(
     "argv,needle",
     [
-        (["run", "--config", "/nonexistent/drone.toml"], "cannot read config"),
+        (["run", "--config", "/nonexistent/drone.toml"], "/nonexistent/drone.toml: cannot read (No such file"),
         (["mission", "start"], "needs a mission file"),
         (["mission", "start", "/nonexistent.toml"], "cannot read"),
         (["sim", "--drones", "0"], "--drones must be in 1..50"),

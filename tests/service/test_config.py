@@ -76,7 +76,7 @@ def test_bad_files_name_the_field(text, message):
 
 
 def test_missing_file_is_a_usage_error(tmp_path):
-    with pytest.raises(ConfigError, match=r"^nope.toml: cannot read \(No such file"):
+    with pytest.raises(ConfigError, match=r"/nope.toml: cannot read \(No such file"):
         load_config(tmp_path / "nope.toml")
 
 
@@ -84,10 +84,10 @@ def test_config_files_are_bounded_regular_utf8_files(tmp_path):
     import os
 
     (tmp_path / "latin1.toml").write_bytes(b'[drone]\nid = "caf\xe9"\n')
-    with pytest.raises(ConfigError, match=r"^latin1.toml: is not UTF-8 text \(byte 17"):
+    with pytest.raises(ConfigError, match=r"latin1.toml: is not UTF-8 text \(byte 17"):
         load_config(tmp_path / "latin1.toml")
     os.mkfifo(tmp_path / "fifo.toml")
-    with pytest.raises(ConfigError, match="^fifo.toml: is a FIFO, not a regular file"):
+    with pytest.raises(ConfigError, match="fifo.toml: is a FIFO, not a regular file"):
         load_config(tmp_path / "fifo.toml")  # refused at once, not waited on
     with pytest.raises(ConfigError, match="is a device, not a regular file"):
         load_config("/dev/zero")
