@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Installs everything the test suite needs on a fresh machine, then runs it.
-# Debian packages (mosquitto) via apt-get when missing and we are root.
+# Installs everything the test suite needs on a fresh machine, then checks and runs it:
+# ruff (lint), the layer contracts (import-linter), mypy on geo/ and world/, then pytest.
+# Debian packages (mosquitto) via apt-get when missing and we are root. Python packages at
+# the exact versions of constraints.txt, into the active Python (CI: a fresh venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -15,7 +17,12 @@ fi
 
 # torch first, pinned: the local CPU wheel. Any other torch requirement pulls a CUDA build.
 python -m pip install -q torch==2.13.0
-python -m pip install -q -e '.[test]'
+python -m pip install -q -c constraints.txt -e '.[test]'
+
+echo "test.sh: ruff, import-linter, mypy"
+python -m ruff check --quiet .
+lint-imports --no-cache >/dev/null || { lint-imports --no-cache; exit 1; }
+python -m mypy geo world
 
 set +e
 python -m pytest -q "$@"

@@ -38,6 +38,10 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("harness", "camera"): ("swarm_companion.commands.harness_camera", "serve a simulated drone camera as MJPEG over HTTP until Ctrl-C"),
 }
 
+# Optional dependencies (pyproject.toml extras): the drone's install has none of them.
+OPTIONAL: dict[str, str] = {"amqtt": "sim", "matplotlib": "sim", "mavsdk": "mavsdk",
+                            "motmetrics": "eval", "gymnasium": "rl", "pettingzoo": "rl"}
+
 # `swarm-companion eval ...` means `eval coverage ...` unless a target is named.
 DEFAULT_TARGET: dict[str, str] = {"eval": "coverage"}
 
@@ -138,6 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except ModuleNotFoundError as exc:
+        extra = OPTIONAL.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        print(f"swarm-companion: error: this command needs {exc.name}, an optional dependency: "
+              f"pip install 'swarm-companion[{extra}]'", file=sys.stderr)
+        return 1
     except Exception as exc:
         from companion.errors import MissionError
 
