@@ -9,6 +9,13 @@
     abort (from any state): -> returning (rtl), landing (land) or holding (hold)
     landing --landed--> landed
 
+    supervisor (companion/supervisor.py, docs/safety.md "Fault matrix"), while flying:
+    takeoff | cover | holding | returning | landing --preempt--> preempted  (someone else took the vehicle)
+                                                    --failsafe--> failsafe  (the autopilot's failsafe flies it)
+                                                    --fail--> failed        (autopilot rebooted, a task died)
+    preempted | failsafe | failed --start--> preflight (on the ground); an operator abort
+    while the vehicle still flies commands it again: -> returning | landing | holding
+
 The machine only decides what state the drone is in; the service performs the actions
 (arm, take off, goto, RTL ...) on entering a state. Every transition is logged.
 """
@@ -33,6 +40,8 @@ class State(StrEnum):
     HOLDING = "holding"
     LANDED = "landed"
     FAILED = "failed"
+    PREEMPTED = "preempted"  # someone else took the vehicle: we command it no more
+    FAILSAFE = "failsafe"  # the autopilot's own failsafe flies it
 
 
 ABORT_TARGETS = {"rtl": State.RETURNING, "land": State.LANDING, "hold": State.HOLDING}
@@ -52,9 +61,19 @@ TRANSITIONS: dict[tuple[State, str], State] = {
     (State.HOLDING, "low_battery"): State.RETURNING,
     (State.RETURNING, "landed"): State.LANDED,
     (State.LANDING, "landed"): State.LANDED,
+    (State.PREEMPTED, "start"): State.PREFLIGHT,
+    (State.FAILSAFE, "start"): State.PREFLIGHT,
+    (State.PREFLIGHT, "preempt"): State.PREEMPTED,
+    (State.PREFLIGHT, "failsafe"): State.FAILSAFE,
 }
+for _flying in (State.TAKEOFF, State.COVER, State.HOLDING, State.RETURNING, State.LANDING):
+    TRANSITIONS[(_flying, "preempt")] = State.PREEMPTED
+    TRANSITIONS[(_flying, "failsafe")] = State.FAILSAFE
+    TRANSITIONS[(_flying, "fail")] = State.FAILED
 
 AIRBORNE = {State.TAKEOFF, State.COVER, State.RETURNING, State.LANDING, State.HOLDING}
+# states in which the service commands nothing (an operator abort may still, if the vehicle flies)
+HANDS_OFF = {State.IDLE, State.LANDED, State.FAILED, State.PREEMPTED, State.FAILSAFE}
 
 
 class TransitionError(RuntimeError):
@@ -78,8 +97,10 @@ class MissionStateMachine:
             if action not in ABORT_TARGETS:
                 raise TransitionError(f"unknown abort action {action!r} (rtl, land or hold)")
             target = ABORT_TARGETS[action]
-            if self.state in (State.IDLE, State.LANDED, State.FAILED):
+            if self.state in (State.IDLE, State.LANDED):
                 target = self.state  # nothing is flying: an abort changes nothing
+            # failed / preempted / failsafe: the service fires an abort there only while the
+            # vehicle still flies (it commands it again: the operator's word is the last)
         else:
             try:
                 target = TRANSITIONS[(self.state, event)]

@@ -21,6 +21,11 @@ has its own altitude layer; a lost autopilot link releases the drone's claims af
 returns it, ``safety.bus_lost_action = "rtl"``); low battery returns the drone and
 releases its points; SIGTERM/SIGINT leave an airborne vehicle in the abort action's mode
 (RTL by default), never mid-command.
+
+Supervision (companion/supervisor.py): 20 times a second the vehicle's reports are
+compared with what the service commanded; each finding gets the reaction of one row of
+supervisor.REACTIONS, applied in ``_react`` (docs/safety.md, "Fault matrix"). Every
+background task is started by ``_spawn``: a failure is logged and becomes a state.
 """
 
 from __future__ import annotations
@@ -36,14 +41,19 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from companion.config import ServiceConfig
-from companion.errors import MissionError, ConfigError
+from companion.errors import ConfigError, MissionError
 from companion.mission import MissionStateMachine, State, TransitionError
 from companion.planner import Planner, UnsafeTarget, canonical_agents, survey_route, waypoint_for
+from companion.supervisor import REACTIONS, Fault, Finding, Supervisor, is_prearm_text
 
 log = logging.getLogger("companion.service")
 
 Cell = tuple[int, int]
 STATUS_PERIOD_S = 1.0  # own state to the peers, status report to the operator
+RETRY_BASE_S = 0.5  # a failed goto is retried after 0.5, 1, 2, 4, 8 s ...
+RETRY_MAX_S = 8.0
+ARM_RETRY_MAX_S = 8.0  # arming refused: retried after 1, 2, 4, 8, 8 ... s until the preflight timeout
+PREARM_TEXT_S = 35.0  # a pre-arm STATUSTEXT this recent is shown in status (ArduPilot repeats them every 30 s)
 
 
 @dataclass
@@ -110,11 +120,23 @@ class Companion:
         self._takeoff: asyncio.Task | None = None
         self._centres = None
         self.exit_code = 0
+        self.sup = Supervisor(stale_s=cfg.safety.telemetry_stale_s)
+        self.note = ""  # what the status shows after the state: pre-arm messages, the reason of a fault
+        self._starts = 0
+        self._background: set[asyncio.Task] = set()
+        self._rejoin_pending = False
+        self._goto_failures = 0
+        self._retry_at = 0.0
+        self._speed_sent: float | None = None  # the DO_CHANGE_SPEED in force (None: WPNAV_SPEED)
+        self._fast_since: float | None = None
+        self._text_seen = 0  # the last STATUSTEXT logged
+        self._prearm: tuple[float, str] | None = None  # the latest pre-arm message (stamp, text)
+        self._last_error = ""  # of the last autopilot command that failed
 
     # ------------------------------------------------------------------ set-up
-    def _use_mission(self, mission) -> None:
+    def _use_mission(self, mission, fresh: bool = False) -> None:
         from companion.bus import SharedMap
-        from world.policies import make_policy
+        from models.registry import parse_policy
 
         ids = list(mission.drone_ids)
         if self.me not in ids:
@@ -123,7 +145,7 @@ class Companion:
         self.grid = mission.grid()
         nogo = self.grid.nogo
         try:
-            policy = make_policy(self.cfg.planner.policy)
+            policy = parse_policy(self.cfg.planner.policy).for_grid(self.grid.rows, self.grid.cols)
         except ValueError as exc:
             raise ConfigError(f"planner.policy: {exc}") from None
         swath = self._swath_cells()
@@ -132,8 +154,10 @@ class Companion:
         self.planner = Planner(self.grid.rows, self.grid.cols, nogo, policy, self.routes[self.me])
         known = mission.interest_cells()
         self.phase = "cover" if (known or not self.cfg.planner.survey) else "survey"
-        if self.smap is None or (self.smap.rows, self.smap.cols) != (self.grid.rows, self.grid.cols):
+        if fresh or self.smap is None or (self.smap.rows, self.smap.cols) != (self.grid.rows, self.grid.cols):
             self.smap = SharedMap(self.grid.rows, self.grid.cols, owner=self.me)
+            if self.bus is not None:
+                self.bus.smap = self.smap  # the bus resizes its digests and asks peers to resync
         for cell in known:  # the same stamp on every drone: the entries are equal, nothing to repair
             self.smap.add_point(cell, 1.0, "mission", stamp=0.0)
         log.info("mission loaded", extra={"drone": self.me, "mission": mission.id,
@@ -198,21 +222,20 @@ class Companion:
             self.smap = SharedMap(1, 1, owner=self.me)  # resized when a mission arrives
         self.bus = PeerBus(self.cfg.bus, self.me, self.smap)
         async with self.bus:
-            self._tasks = [asyncio.create_task(coro, name=name) for name, coro in (
+            self._tasks = [self._spawn(name, coro) for name, coro in (
                 ("telemetry", self._telemetry_loop()),
                 ("commands", self._command_loop()),
                 ("planner", self._planner_loop()),
                 ("status", self._status_loop()),
                 ("perception", self._perception_loop()),
             )]
-            for t in self._tasks:
-                t.add_done_callback(self._task_done)
             stop = asyncio.create_task(self.stop.wait())
             done = asyncio.create_task(self.done.wait())
             await asyncio.wait([stop, done], return_when=asyncio.FIRST_COMPLETED)
-            for t in (stop, done, *self._tasks):
+            others = [t for t in self._background if t not in self._tasks]
+            for t in (stop, done, *self._tasks, *others):
                 t.cancel()
-            await asyncio.gather(stop, done, *self._tasks, return_exceptions=True)
+            await asyncio.gather(stop, done, *self._tasks, *others, return_exceptions=True)
             if self.sm.airborne and self.sm.state not in (State.RETURNING, State.LANDING):
                 log.warning("stopping while airborne: leaving the vehicle in the abort mode",
                             extra={"drone": self.me, "action": self.cfg.safety.abort_action})
@@ -220,15 +243,36 @@ class Companion:
             with contextlib.suppress(Exception):
                 await self._publish_status()
 
+    LOOPS = ("telemetry", "commands", "planner", "status")
+
+    def _spawn(self, name: str, coro) -> asyncio.Task:
+        """Every background task starts here: its failure is logged and becomes a state."""
+        task = asyncio.create_task(coro, name=name)
+        self._background.add(task)
+        task.add_done_callback(self._task_done)
+        return task
+
     def _task_done(self, task: asyncio.Task) -> None:
-        """A loop that dies stops the service (exit status 1); one that returns is fine."""
+        """A loop that dies stops the service (exit status 1; an airborne vehicle is left in
+        the abort mode); a one-off task that dies (takeoff, an abort, a reaction) fails the
+        mission with its reason, or aborts it in the air. Perception dying: flying on."""
+        self._background.discard(task)
         if task.cancelled() or task.exception() is None:
             return
-        log.error("task failed", extra={"drone": self.me, "task": task.get_name()}, exc_info=task.exception())
-        if task.get_name() == "perception":
+        exc, name = task.exception(), task.get_name()
+        log.error("task failed", extra={"drone": self.me, "task": name, "state": str(self.sm.state)},
+                  exc_info=exc)
+        reason = f"task {name} failed: {exc!r}"[:200]
+        if name == "perception":
             return  # flying on: the drone still covers the points its peers find
-        self.exit_code = 1
-        self.stop.set()
+        self.note = reason
+        if name in self.LOOPS:
+            self.exit_code = 1
+            self.stop.set()
+        elif self.sm.airborne and name != "abort":
+            self._spawn("abort", self._abort(self.cfg.safety.abort_action, reason))
+        elif self.sm.can("fail"):
+            self.sm.fire("fail", reason)
 
     async def _shutdown(self) -> None:
         if self.ap is not None:
@@ -243,16 +287,9 @@ class Companion:
             await asyncio.sleep(0.05)
             tel = self.ap.telemetry
             now = time.monotonic()
-            if not self.ap.link_ok:
-                self._link_down_since = self._link_down_since or now
-                if now - self._link_down_since > self.cfg.safety.autopilot_timeout_s and not self._released:
-                    log.warning("autopilot link lost: releasing claims", extra={"drone": self.me})
-                    await self._release()
+            await self._supervise(tel, now)
+            if not await self._check_link(now):
                 continue
-            if self._link_down_since is not None:
-                log.info("autopilot link back", extra={"drone": self.me})
-                self._link_down_since = None
-                self._released = False if self.sm.state == State.COVER else self._released
             if not tel.has_position or self.grid is None:
                 continue
             if math.isfinite(tel.alt_rel):
@@ -262,12 +299,106 @@ class Companion:
             cell = self.grid.to_cell(tel.lat, tel.lon)
             if cell is not None:
                 self.cell = cell
-                if self.sm.state == State.COVER and self.phase == "cover" and cell in self.smap.unvisited():
+                if self.sm.state == State.COVER and self.phase == "cover" and not self._released \
+                        and cell in self.smap.unvisited():
                     if self.smap.mark_visited(cell, self.me):
                         self.cover.visited_by_me.append(cell)
                         log.info("point visited", extra={"drone": self.me, "cell": cell})
             await self._check_battery(tel)
             await self._check_landed(tel)
+
+    # ------------------------------------------------------------------ supervision
+    async def _supervise(self, tel, now: float) -> None:
+        """The vehicle's reports against what we commanded; each finding gets its row of
+        supervisor.REACTIONS (see _react)."""
+        texts = getattr(self.ap, "status_texts", ())
+        for t in texts:
+            if t.seq > self._text_seen:
+                self._text_seen = t.seq
+                prearm = is_prearm_text(t.text)
+                if prearm:
+                    self._prearm = (t.stamp, t.text)
+                level = logging.WARNING if t.severity <= 4 or prearm else logging.INFO
+                log.log(level, "autopilot says", extra={"drone": self.me, "text": t.text, "severity": t.severity})
+        supervising = self.sm.state in (State.TAKEOFF, State.COVER, State.HOLDING)
+        findings = self.sup.check(tel, self.ap.link_ok, self.ap.heartbeat_age, texts, now, supervising)
+        if self.sup.want_streams(now):
+            self._spawn("streams", self._request_streams())
+        findings += self._check_speed(tel, now)
+        for f in findings:
+            await self._react(f)
+
+    def _check_speed(self, tel, now: float) -> list[Finding]:
+        """The commanded speed obeyed? Ground speed well above it for 3 s: say so, send it again."""
+        if self.sm.state != State.COVER or self._speed_sent is None or not math.isfinite(tel.vn):
+            self._fast_since = None
+            return []
+        if math.hypot(tel.vn, tel.ve) <= 1.25 * self._speed_sent + 0.5:
+            self._fast_since = None
+            self.sup.clear(Fault.SPEED_NOT_OBEYED)
+            return []
+        self._fast_since = self._fast_since or now
+        if now - self._fast_since < 3.0:
+            return []
+        found = self.sup.note(Fault.SPEED_NOT_OBEYED, f"ground speed {math.hypot(tel.vn, tel.ve):.1f} m/s "
+                                                      f"against {self._speed_sent:g} m/s commanded")
+        return [found] if found else []
+
+    async def _react(self, f: Finding) -> None:
+        """One row of supervisor.REACTIONS: the only place a supervisor finding acts."""
+        r = REACTIONS[f.fault]
+        log.warning(f"supervisor: {f.fault}", extra={"drone": self.me, "fault": str(f.fault), "reason": f.reason,
+                                                      "state": str(self.sm.state), "reaction": r.text})
+        if r.request_streams:
+            self._spawn("streams", self._request_streams())
+        if f.fault == Fault.SPEED_NOT_OBEYED:
+            self._speed_sent = None  # the planner sends it again with the next waypoint
+            return
+        if f.fault == Fault.EKF_POSITION_LOST:
+            self.note = f.reason
+            return
+        if f.fault == Fault.REBOOT and not self.sm.airborne:
+            return  # on the ground (or not ours): nothing was flying on it; preflight starts afresh
+        if r.stop_commanding:
+            self.sup.expect_mode(None)
+            self.sup.expect_armed(None)
+            if self._takeoff is not None and not self._takeoff.done() and self._takeoff is not asyncio.current_task():
+                self._takeoff.cancel()
+        if r.release and not self._released:
+            await self._release()
+        if r.event == "abort":
+            await self._abort(self.cfg.safety.abort_action, f.reason)
+        elif r.event and self.sm.can(r.event):
+            self.sm.fire(r.event, f.reason)
+            self.note = f.reason
+            await self._publish_status()
+
+    async def _request_streams(self) -> None:
+        """Ask for the telemetry streams and home again (a rebooted autopilot forgets them)."""
+        request = getattr(self.ap, "request_streams", None)
+        if request is not None and self.ap.link_ok:
+            await request()
+
+    async def _check_link(self, now: float) -> bool:
+        """The link-loss path: heartbeat lost, or the position stale with the heartbeat there,
+        for safety.autopilot_timeout_s releases the claims; once it is back (and no reboot
+        is suspected) a drone still covering rejoins. True while the telemetry is fresh."""
+        if self.ap.link_ok and not self.sup.position_stale:
+            if self._link_down_since is not None:
+                log.info("autopilot link back", extra={"drone": self.me})
+                self._link_down_since = None
+            if self._rejoin_pending and not self.sup.reboot_suspected:
+                self._rejoin_pending = False
+                if self.sm.state == State.COVER:
+                    self._released = False
+                    log.info("rejoining the coverage", extra={"drone": self.me})
+            return True
+        self._link_down_since = self._link_down_since or now
+        if now - self._link_down_since > self.cfg.safety.autopilot_timeout_s and not self._released:
+            why = "heartbeat lost" if not self.ap.link_ok else "position stale"
+            await self._react(Finding(Fault.LINK_LOST, f"{why} for {now - self._link_down_since:.1f} s"))
+            self._rejoin_pending = self.sm.state == State.COVER
+        return False
 
     async def _check_battery(self, tel) -> None:
         low = self.cfg.safety.low_battery_pct
@@ -283,6 +414,10 @@ class Companion:
             await self._publish_status()
             if self.exit_when_done:
                 self.done.set()
+        elif self.exit_when_done and self._starts and self.sm.state in (State.PREEMPTED, State.FAILSAFE, State.FAILED) \
+                and not tel.armed and tel.alt_rel < 1.0:
+            await self._publish_status()  # the mission ended here, the vehicle is down: the state says why
+            self.done.set()
 
     async def _command_loop(self) -> None:
         async for cmd in self.bus.commands():
@@ -296,50 +431,193 @@ class Companion:
                                                                "error": str(exc)})
 
     async def _start(self, mission_text: str) -> None:
+        mission = self.mission
         if mission_text:
             from companion.config import load_mission_for
 
             # self-contained (no local files), bounded, parsed off the event loop
             mission = await asyncio.to_thread(load_mission_for, self.cfg, text=mission_text,
                                               source="operator mission", files=False)
-            if self.mission is None or mission.to_toml() != self.mission.to_toml():
-                if self.sm.airborne:
-                    raise ConfigError("a new mission cannot replace the one in flight")
-                self._use_mission(mission)
-                self.bus.smap = self.smap  # the bus resizes its digests and asks peers to resync
-        if self.mission is None:
+        if mission is None:
             raise ConfigError("no mission: give one in the config or with `mission start`")
         if not self.sm.can("start"):
             log.info("start ignored", extra={"drone": self.me, "state": str(self.sm.state)})
             return
+        tel = self.ap.telemetry
+        if tel.armed and not _on_ground(tel):
+            raise ConfigError("the vehicle is flying under someone else's control: not starting")
+        changed = self.mission is None or mission.to_toml() != self.mission.to_toml()
+        if changed or self._starts:  # every mission after the first starts from a clean planner and map
+            self._use_mission(mission, fresh=True)
+        self._new_run()
+        self._starts += 1
         self.sm.fire("start", "operator start")
-        self._takeoff = asyncio.create_task(self._fly_to_cover(), name="takeoff")
+        self._takeoff = self._spawn("takeoff", self._fly_to_cover())
+
+    def _new_run(self) -> None:
+        """What one mission run learns is forgotten before the next one."""
+        self.target = None
+        self.survey_finished = set()
+        self.cover = CoverStats()
+        self._released = self._rejoin_pending = False
+        self._goto_failures, self._retry_at = 0, 0.0
+        self._speed_sent = self._fast_since = None
+        self.note = ""
+        self.sup.reset(self.ap.telemetry.reboots)
 
     async def _fly_to_cover(self) -> None:
-        from companion.autopilot import AutopilotError
-
         try:
-            tel = await self.ap.wait_for(lambda t: t.has_position and t.gps_fix >= 3, 30.0)
-            if math.isfinite(tel.battery_pct) and tel.battery_pct < self.cfg.safety.low_battery_pct:
-                raise MissionError(f"battery {tel.battery_pct:.0f}% below the return threshold")
-            if self.grid.to_cell(tel.lat, tel.lon) is None:
-                log.warning("launching from outside the grid", extra={"drone": self.me})
+            await self._preflight()
             async with self._action_lock:
-                await self.ap.set_mode("GUIDED")
-                await self.ap.arm()
                 self.sm.fire("ready", "preflight passed")
+                self._speed_sent = None  # a takeoff starts at the autopilot's own speeds
                 await self.ap.takeoff(self.altitude)
             await self.ap.wait_for(lambda t: t.alt_rel >= 0.9 * self.altitude, 120.0)
             if self.sm.state == State.TAKEOFF:
                 self.sm.fire("airborne")
                 if self.phase == "cover":
                     self._begin_cover()
-        except (AutopilotError, MissionError, TimeoutError) as exc:
-            log.error("preflight/takeoff failed", extra={"drone": self.me, "error": str(exc)})
-            if self.sm.can("fail"):
-                self.sm.fire("fail", str(exc))
-            if self.sm.airborne:
-                await self._abort(self.cfg.safety.abort_action, "takeoff failed")
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - whatever it was, it becomes a state (issue 14, item 7)
+            reason = (str(exc) or type(exc).__name__) if not isinstance(exc, TimeoutError) else \
+                "timed out waiting for the takeoff altitude"
+            log.error("preflight/takeoff failed", extra={"drone": self.me, "state": str(self.sm.state),
+                                                         "error": reason})
+            self.note = reason
+            if self.sm.state not in (State.PREFLIGHT, State.TAKEOFF):
+                return  # the supervisor or an abort has moved on already
+            tel = self.ap.telemetry
+            if not tel.armed or _on_ground(tel):
+                if tel.armed:  # armed on the ground, not taking off: disarm (0 vehicles left armed)
+                    await self._command("disarm")
+                    self.sup.expect_armed(None)
+                self.sm.fire("fail", reason)
+            else:
+                await self._abort(self.cfg.safety.abort_action, f"takeoff failed: {reason}")
+
+    async def _preflight(self) -> None:
+        """Arming as a ground station does: wait for a fix, home and the autopilot's position
+        estimate (EKF_STATUS_REPORT), switch to the guided mode, wait for its pre-arm checks
+        (SYS_STATUS pre-arm bit), check the autopilot's failsafe for a dead companion, arm;
+        a refused arm is retried with backoff. Every wait ends at safety.preflight_timeout_s
+        with MissionError naming what was missing and the autopilot's last pre-arm message."""
+        from companion.autopilot import AutopilotError
+
+        s = self.cfg.safety
+        deadline = time.monotonic() + s.preflight_timeout_s
+        await self._wait_ready(deadline, lambda t: _not_ready(t, prearm=False))
+        tel = self.ap.telemetry
+        if math.isfinite(tel.battery_pct) and tel.battery_pct < s.low_battery_pct:
+            raise MissionError(f"battery {tel.battery_pct:.0f}% below the return threshold")
+        if self.grid.to_cell(tel.lat, tel.lon) is None:
+            log.warning("launching from outside the grid", extra={"drone": self.me})
+        await self._check_gcs_failsafe()
+        guided = self.ap.flavour.guided
+        attempt = 0
+        while True:
+            try:
+                async with self._action_lock:
+                    self.sup.expect_mode(guided)
+                    await self.ap.set_mode(guided)
+                with contextlib.suppress(MissionError):  # not reported / slow: the arm attempt tells
+                    await self._wait_ready(min(deadline, time.monotonic() + 2.0),
+                                           lambda t: _not_ready(t, prearm=True))
+                async with self._action_lock:
+                    await self.ap.arm()
+                    self.sup.expect_armed(True)
+                self.note = ""
+                return
+            except AutopilotError as exc:
+                attempt += 1
+                reason = self._with_prearm(str(exc))
+                wait = min(2.0 ** (attempt - 1), ARM_RETRY_MAX_S)
+                if time.monotonic() + wait > deadline:
+                    raise MissionError(f"arming refused for {s.preflight_timeout_s:g} s ({attempt} attempts): "
+                                       f"{reason}") from None
+                self.note = f"arming refused ({attempt}x): {reason}"
+                log.warning("arming refused, retrying", extra={"drone": self.me, "attempt": attempt,
+                                                               "retry_in_s": wait, "error": reason})
+                await asyncio.sleep(wait)
+
+    async def _wait_ready(self, deadline: float, missing_of) -> None:
+        """Wait until ``missing_of(telemetry)`` is empty; MissionError at ``deadline``."""
+        while missing := missing_of(self.ap.telemetry):
+            note = self._with_prearm("waiting for " + ", ".join(missing))
+            if note != self.note:
+                self.note = note
+                log.info("preflight", extra={"drone": self.me, "note": note})
+            if time.monotonic() >= deadline:
+                raise MissionError(f"not ready after {self.cfg.safety.preflight_timeout_s:g} s: {note}")
+            with contextlib.suppress(TimeoutError):
+                await self.ap.wait_for(lambda t: not missing_of(t), max(0.05, min(1.0, deadline - time.monotonic())))
+
+    def _with_prearm(self, text: str) -> str:
+        """``text`` and the autopilot's latest pre-arm message, if recent."""
+        if self._prearm is not None and time.monotonic() - self._prearm[0] <= PREARM_TEXT_S:
+            return f"{text} (autopilot: {self._prearm[1]})"
+        return text
+
+    async def _check_gcs_failsafe(self) -> None:
+        """The autopilot's own guard for a dead companion (safety.gcs_failsafe). ArduPilot:
+        FS_GCS_ENABLE != 0, FS_GCS_TIMEOUT, and SYSID_MYGCS = the system id our heartbeats
+        come from (the GCS failsafe counts that system's heartbeats only); "set" writes
+        what is missing, "require" refuses to fly without it, "warn" logs and flies.
+        PX4's data-link-loss failsafe watches ground stations, not an onboard companion:
+        there it is checked (NAV_DLL_ACT) and reported, never set."""
+        from companion.autopilot import AutopilotError
+
+        s = self.cfg.safety
+        if s.gcs_failsafe == "off":
+            return
+        ap = self.ap
+        problems: list[str] = []
+        fixes: dict[str, float] = {}
+        try:
+            if not hasattr(ap, "get_param"):
+                raise AutopilotError(f"the {getattr(ap, 'backend', '?')} backend cannot read parameters")
+            if ap.flavour.name == "px4":
+                if not await ap.get_param("NAV_DLL_ACT"):
+                    problems.append("NAV_DLL_ACT is 0 (no data-link-loss failsafe)")
+            else:
+                ours = ap.link.source_system
+                enable = await ap.get_param("FS_GCS_ENABLE")
+                timeout = await ap.get_param("FS_GCS_TIMEOUT")
+                gcs_name = "SYSID_MYGCS"
+                try:
+                    mygcs = await ap.get_param(gcs_name)
+                except AutopilotError:  # ArduPilot 4.7 may call it MAV_GCS_SYSID
+                    gcs_name = "MAV_GCS_SYSID"
+                    mygcs = await ap.get_param(gcs_name)
+                if not enable:
+                    problems.append("FS_GCS_ENABLE is 0 (no GCS failsafe)")
+                    fixes["FS_GCS_ENABLE"] = s.gcs_failsafe_action
+                if timeout < s.gcs_failsafe_timeout_s:
+                    fixes["FS_GCS_TIMEOUT"] = s.gcs_failsafe_timeout_s  # a longer grace, not a problem
+                if int(mygcs) != ours:
+                    problems.append(f"{gcs_name} is {int(mygcs)}, the companion's heartbeats come from {ours}")
+                    fixes[gcs_name] = ours
+        except AutopilotError as exc:
+            problems.append(f"cannot read the failsafe parameters: {exc}")
+            fixes = {}
+        if not problems and not fixes:
+            log.info("autopilot failsafe for a dead companion in place", extra={"drone": self.me})
+            return
+        text = "; ".join(problems)
+        if s.gcs_failsafe == "set" and (fixes or not problems) and ap.flavour.name != "px4":
+            try:
+                for name, value in fixes.items():
+                    await ap.set_param(name, value)
+            except AutopilotError as exc:
+                raise MissionError(f"cannot set the autopilot's GCS failsafe ({', '.join(fixes)}): {exc}") from None
+            log.info("autopilot failsafe for a dead companion set", extra={"drone": self.me, **fixes})
+            return
+        if not problems:
+            return
+        if s.gcs_failsafe == "require":
+            raise MissionError(f"the autopilot's failsafe for a dead companion is not in place: {text}")
+        log.warning("the autopilot's failsafe for a dead companion is not in place: flying anyway",
+                    extra={"drone": self.me, "problems": text, "option": f"safety.gcs_failsafe = {s.gcs_failsafe}"})
 
     def _begin_cover(self) -> None:
         self.phase = "cover"
@@ -366,7 +644,8 @@ class Companion:
         while True:
             await asyncio.sleep(self.cfg.planner.tick_s)
             self._check_bus()
-            if self.sm.state != State.COVER or self._released:
+            if self.sm.state != State.COVER or self._released or self.sup.reboot_suspected \
+                    or time.monotonic() < self._retry_at:
                 continue
             tel = self.ap.telemetry
             if self.target is not None and not self._reached(tel, self.target):
@@ -393,14 +672,41 @@ class Companion:
             except UnsafeTarget as exc:
                 log.error("unsafe target refused", extra={"drone": self.me, "error": str(exc)})
                 continue
-            if await self._command("goto", wp.lat, wp.lon, wp.alt_rel):
-                if decision.reason == "policy":
-                    self.cover.moves += 1
-                self.target = decision.cell
-                # decision latency: from the telemetry that showed the target reached to the goto sent
-                latency = time.monotonic() - (tel.position_stamp or tel.stamp)
-                log.info("waypoint", extra={"drone": self.me, "cell": decision.cell, "reason": decision.reason,
-                                            "action": decision.action_name, "latency_ms": round(latency * 1e3, 2)})
+            if not await self._command("goto", wp.lat, wp.lon, wp.alt_rel):
+                await self._goto_failed()
+                continue
+            self._goto_failures = 0
+            if decision.reason == "policy":
+                self.cover.moves += 1
+            self.target = decision.cell
+            # decision latency: from the telemetry that showed the target reached to the goto sent
+            latency = time.monotonic() - (tel.position_stamp or tel.stamp)
+            log.info("waypoint", extra={"drone": self.me, "cell": decision.cell, "reason": decision.reason,
+                                        "action": decision.action_name, "latency_ms": round(latency * 1e3, 2)})
+            await self._ensure_speed(decision.reason)
+
+    async def _goto_failed(self) -> None:
+        """Bounded retries with backoff (0.5, 1, 2, 4, 8 s), then the supervisor's
+        command_failing row (the abort action, with the reason): never a loop."""
+        self._goto_failures += 1
+        n = self._goto_failures
+        if n < self.cfg.safety.command_failures:
+            self._retry_at = time.monotonic() + min(RETRY_BASE_S * 2 ** (n - 1), RETRY_MAX_S)
+            return
+        found = self.sup.note(Fault.COMMAND_FAILING, f"goto failed {n} times in a row: {self._last_error}")
+        if found is not None:
+            await self._react(found)
+
+    async def _ensure_speed(self, reason: str) -> None:
+        """The mission's speed, commanded (DO_CHANGE_SPEED): transit to the area, cover over it.
+        Sent after a goto, as ArduCopter forgets a speed given before its first position target."""
+        sp = self.mission.speeds
+        want = sp.transit if reason == "entry" else sp.cover
+        if self._speed_sent == want or not hasattr(self.ap, "change_speed"):
+            return
+        self._speed_sent = want  # one try per speed: a refusal is logged, not looped on
+        if await self._command("change_speed", want):
+            log.info("speed commanded", extra={"drone": self.me, "speed_m_s": want, "leg": reason})
 
     def _decide(self):
         assert self.planner is not None
@@ -447,7 +753,7 @@ class Companion:
         if now - self._bus_down_since > self.cfg.safety.bus_timeout_s and self.sm.state == State.COVER \
                 and self.cfg.safety.bus_lost_action == "rtl":
             log.warning("bus lost: returning", extra={"drone": self.me})
-            asyncio.create_task(self._abort("rtl", "bus lost"))
+            self._spawn("abort", self._abort("rtl", "bus lost"))
 
     async def _status_loop(self) -> None:
         while True:
@@ -461,6 +767,8 @@ class Companion:
         state = str(self.sm.state)
         if self.sm.state == State.COVER:
             state = f"cover:{self.phase}"
+        elif self.note and self.sm.state in (State.PREFLIGHT, State.FAILED, State.PREEMPTED, State.FAILSAFE):
+            state = f"{state}: {self.note}"[:160]  # why: pre-arm messages, the fault, the error
         await self.bus.publish_status(
             state=state, mode=tel.mode, cell=self.cell, battery_pct=_finite(tel.battery_pct, math.nan),
             link_age_s=float(self.ap.heartbeat_age), found=len(self.smap.found) if self.smap else 0,
@@ -497,6 +805,13 @@ class Companion:
     async def _abort(self, action: str, reason: str) -> None:
         if self._takeoff is not None and not self._takeoff.done() and self._takeoff is not asyncio.current_task():
             self._takeoff.cancel()
+        if self.sm.state in (State.FAILED, State.PREEMPTED, State.FAILSAFE):
+            tel = self.ap.telemetry
+            if not tel.armed or _on_ground(tel):
+                log.info("abort: the vehicle is on the ground, nothing to command",
+                         extra={"drone": self.me, "state": str(self.sm.state), "reason": reason})
+                return
+            # still flying, whoever flew it: the operator's abort is obeyed (it commands it again)
         try:
             self.sm.fire(f"abort:{action}", reason)
         except TransitionError as exc:
@@ -513,14 +828,45 @@ class Companion:
         """Send one autopilot command; errors are logged, not raised (the loops go on)."""
         from companion.autopilot import AutopilotError
 
+        fl = getattr(self.ap, "flavour", None)
+        expected = {"rtl": "rtl_mode", "land": "land_mode", "hold": "hold_mode"}.get(name)
         async with self._action_lock:
+            if expected and fl is not None:
+                self.sup.expect_mode(getattr(fl, expected))  # before sending: its heartbeat may come first
             try:
                 await getattr(self.ap, name)(*args)
                 return True
             except (AutopilotError, ValueError) as exc:
+                self._last_error = str(exc)
                 log.error("autopilot command failed", extra={"drone": self.me, "command": name,
                                                              "error": str(exc)})
                 return False
+
+
+def _on_ground(tel) -> bool:
+    """On the ground by EXTENDED_SYS_STATE (1 ON_GROUND), or, where it is not reported, by altitude."""
+    if tel.landed_state:
+        return tel.landed_state == 1
+    return not math.isfinite(tel.alt_rel) or tel.alt_rel < 1.0
+
+
+EKF_PRED_POS_HORIZ_ABS = 512  # EKF_STATUS_REPORT: a horizontal position ArduPilot will arm with
+
+
+def _not_ready(tel, prearm: bool) -> list[str]:
+    """What a ground station would wait for before arming (empty: ready)."""
+    missing = []
+    if tel.gps_fix < 3:
+        missing.append("a 3D GPS fix")
+    if not tel.has_position:
+        missing.append("a position")
+    if tel.home is None:
+        missing.append("home (HOME_POSITION)")
+    if tel.ekf_flags is not None and not tel.ekf_flags & EKF_PRED_POS_HORIZ_ABS:
+        missing.append("the EKF's position estimate")
+    if prearm and tel.prearm_ok is False:
+        missing.append("the pre-arm checks (SYS_STATUS)")
+    return missing
 
 
 def _finite(x: float, default: float = 0.0) -> float:

@@ -12,12 +12,11 @@ from collections.abc import AsyncIterator, Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+# Bounds for goto / mission targets: anything outside is refused before it is sent. One
+# place (geo.limits), so that mission files are checked against the same numbers.
+from geo.limits import ALT_REL_MAX_M, ALT_REL_MIN_M
+
 NAN = math.nan
-
-# Bounds for goto / mission targets: anything outside is refused before it is sent.
-ALT_REL_MIN_M = 0.0
-ALT_REL_MAX_M = 5000.0
-
 
 # --------------------------------------------------------------------------- errors
 
@@ -80,6 +79,11 @@ class Telemetry:
     that of the last position (GLOBAL_POSITION_INT). Fields never received are NaN
     (floats), "UNKNOWN" (mode), False (armed), 0 (gps_fix: MAV_GPS_FIX_TYPE) or None (home).
     ``home`` is (lat, lon, alt_amsl).
+
+    For supervision: ``time_boot_ms`` (the autopilot's boot clock, from any message that
+    carries it; 0 before the first), ``reboots`` (how often it went backwards: the
+    autopilot rebooted), ``ekf_flags`` (EKF_STATUS_REPORT flags, None before the first),
+    ``prearm_ok`` (SYS_STATUS MAV_SYS_STATUS_PREARM_CHECK health; None when not reported).
     """
 
     stamp: float = 0.0
@@ -102,11 +106,25 @@ class Telemetry:
     position_stamp: float = 0.0
     system_status: int = 0
     landed_state: int = 0
+    time_boot_ms: int = 0
+    reboots: int = 0
+    ekf_flags: int | None = None
+    prearm_ok: bool | None = None
 
     @property
     def has_position(self) -> bool:
         """True once a position has been received."""
         return math.isfinite(self.lat) and math.isfinite(self.lon)
+
+
+@dataclass(frozen=True, slots=True)
+class StatusText:
+    """One STATUSTEXT of the vehicle: ``seq`` counts them from the link's start."""
+
+    seq: int
+    stamp: float  # time.monotonic() of receipt
+    severity: int  # MAV_SEVERITY (0 emergency ... 7 debug)
+    text: str
 
 
 @dataclass(frozen=True, slots=True)

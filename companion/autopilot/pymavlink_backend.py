@@ -32,6 +32,7 @@ from companion.autopilot.base import (
     LinkStats,
     MissionItem,
     NotConnected,
+    StatusText,
     Telemetry,
     WrongMode,
     as_mission_items,
@@ -50,6 +51,7 @@ MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_REPOSITION = 192
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
@@ -182,6 +184,11 @@ class PymavlinkAutopilot:
     def stats(self) -> LinkStats:
         return self.link.stats
 
+    @property
+    def status_texts(self) -> list[StatusText]:
+        """The vehicle's recent STATUSTEXTs (oldest first; ``seq`` counts every one)."""
+        return list(self.tracker.texts)
+
     def telemetry_updates(self) -> AsyncIterator[Telemetry]:
         """Async iterator over snapshots: the current one, then each newer one."""
         return self.tracker.updates()
@@ -240,6 +247,58 @@ class PymavlinkAutopilot:
             return await self.commander.long(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan,
                                              math.nan, alt)
         return await self.commander.long(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_rel)
+
+    async def change_speed(self, speed_m_s: float, speed_type: int | None = None) -> CommandResult:
+        """MAV_CMD_DO_CHANGE_SPEED: horizontal ground speed (default SPEED_TYPE_GROUNDSPEED), no
+        throttle change (-1). ArduCopter obeys it in GUIDED and AUTO until the mode (or, in
+        GUIDED, the kind of target) changes."""
+        from companion.autopilot.connection import mavlink2
+
+        m = mavlink2().mavlink
+        if not (isinstance(speed_m_s, (int, float)) and math.isfinite(speed_m_s) and 0 < speed_m_s <= 50):
+            raise ValueError(f"speed must be in (0, 50] m/s, got {speed_m_s!r}")
+        kind = m.SPEED_TYPE_GROUNDSPEED if speed_type is None else speed_type
+        return await self.commander.long(m.MAV_CMD_DO_CHANGE_SPEED, kind, float(speed_m_s), -1)
+
+    async def get_param(self, name: str, timeout: float | None = None) -> float:
+        """Read one parameter (PARAM_REQUEST_READ -> PARAM_VALUE), with the link's retries;
+        CommandTimeout when the vehicle does not answer (it may not have that parameter)."""
+        return await self._param(name, None, timeout)
+
+    async def set_param(self, name: str, value: float, timeout: float | None = None) -> float:
+        """Set one parameter (PARAM_SET, confirmed by the PARAM_VALUE echo); the value now set."""
+        return await self._param(name, float(value), timeout)
+
+    async def _param(self, name: str, value: float | None, timeout: float | None) -> float:
+        from companion.autopilot.connection import mavlink2
+
+        m = mavlink2().mavlink
+        link = self.link
+        link.check_usable()
+        timeout = self.command_timeout if timeout is None else timeout
+        key = name.encode()[:16]
+
+        def is_value(msg: Any) -> bool:
+            pid = msg.param_id.encode() if isinstance(msg.param_id, str) else bytes(msg.param_id)
+            return msg.get_type() == "PARAM_VALUE" and pid.rstrip(b"\x00") == key
+
+        with link.subscribe(is_value) as inbox:
+            for _ in range(1 + self.command_retries):
+                if value is None:
+                    link.send("param_request_read", link.target_system, link.target_component, key, -1)
+                else:
+                    link.send("param_set", link.target_system, link.target_component, key, value,
+                              m.MAV_PARAM_TYPE_REAL32)
+                deadline = time.monotonic() + timeout
+                while (left := deadline - time.monotonic()) > 0:
+                    try:
+                        msg = await link.next(inbox, left)
+                    except TimeoutError:
+                        break
+                    if value is None or abs(float(msg.param_value) - value) <= 1e-3 * max(1.0, abs(value)):
+                        return float(msg.param_value)
+        what = f"param {'read' if value is None else 'set'} {name}"
+        raise CommandTimeout(what, 1 + self.command_retries, timeout)
 
     async def hold(self) -> CommandResult:
         """Stop and hold position (ArduPilot LOITER, PX4 Hold). ArduPilot needs

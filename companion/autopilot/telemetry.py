@@ -14,13 +14,16 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+from collections import deque
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
-from companion.autopilot.base import Telemetry, distance_m
+from companion.autopilot.base import StatusText, Telemetry, distance_m
 from companion.autopilot.flavours import Flavour
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
+REBOOT_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the autopilot rebooted
 
 # message id -> rate in Hz
 STREAMS: dict[int, float] = {
@@ -32,6 +35,7 @@ STREAMS: dict[int, float] = {
     245: 1.0,   # EXTENDED_SYS_STATE
     87: 2.0,    # POSITION_TARGET_GLOBAL_INT (goto confirmation)
     242: 0.5,   # HOME_POSITION
+    193: 1.0,   # EKF_STATUS_REPORT (ardupilotmega; PX4 refuses it, harmlessly)
 }
 # REQUEST_DATA_STREAM fallback: (MAV_DATA_STREAM, rate Hz)
 DATA_STREAMS: tuple[tuple[int, int], ...] = (
@@ -108,15 +112,34 @@ class TelemetryTracker(Snapshots):
         self.rejected = 0
         self.position_target: Any | None = None  # the last POSITION_TARGET_GLOBAL_INT
         self.position_target_seen = False
+        self.texts: deque[StatusText] = deque(maxlen=100)  # the vehicle's recent STATUSTEXTs
+        self._text_seq = 0
 
     def apply(self, msg: Any, stamp: float) -> None:
         """Fold one message of the vehicle into a new snapshot (link handler)."""
+        if msg.get_type() == "STATUSTEXT":
+            self._text_seq += 1
+            text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
+            self.texts.append(StatusText(self._text_seq, stamp, int(msg.severity), text.rstrip("\x00").strip()))
+            self.poke()
+            return
         changes = self._changes(msg)
         if changes:
             self.publish(changes, stamp)
 
     def _changes(self, msg: Any) -> dict[str, Any] | None:
         mtype = msg.get_type()
+        changes = self._fields(msg, mtype)
+        boot = getattr(msg, "time_boot_ms", None)
+        if mtype in ("GLOBAL_POSITION_INT", "ATTITUDE", "SYSTEM_TIME") and isinstance(boot, int) and boot > 0:
+            changes = dict(changes or {}, time_boot_ms=boot)
+            if boot < self.current.time_boot_ms - REBOOT_BACKSTEP_MS:
+                changes["reboots"] = self.current.reboots + 1
+        return changes
+
+    def _fields(self, msg: Any, mtype: str) -> dict[str, Any] | None:
+        if mtype == "EKF_STATUS_REPORT":
+            return {"ekf_flags": int(msg.flags)}
         if mtype == "HEARTBEAT":
             return {"mode": self.flavour.mode_name(msg.custom_mode),
                     "armed": bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
@@ -133,6 +156,8 @@ class TelemetryTracker(Snapshots):
             return {"roll": float(msg.roll), "pitch": float(msg.pitch), "yaw": float(msg.yaw)}
         if mtype == "SYS_STATUS":
             out: dict[str, Any] = {}
+            if msg.onboard_control_sensors_present & MAV_SYS_STATUS_PREARM_CHECK:
+                out["prearm_ok"] = bool(msg.onboard_control_sensors_health & MAV_SYS_STATUS_PREARM_CHECK)
             if msg.voltage_battery not in (0, 0xFFFF):
                 out["battery_v"] = msg.voltage_battery * 1e-3
             if 0 <= msg.battery_remaining <= 100:
