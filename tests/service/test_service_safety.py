@@ -18,7 +18,7 @@ pytestmark = pytest.mark.timeout(180)
 def mission_text() -> str:
     sim = Simulation(SimOptions(drones=1, grid=6, perception=False, damaged=2))
     sim.build()
-    return sim.mission_toml([]), sim
+    return sim.make_mission([]).to_toml(), sim
 
 
 async def wait_for(pred, timeout=60.0):
