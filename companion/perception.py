@@ -272,10 +272,15 @@ class Perception:
         frame, stamp = item
         tracks = self.pipeline.step(frame)
         self.stats.processed += 1
-        return self._geolocate(tracks, frame.shape[1], frame.shape[0], stamp)
+        return self.geolocate(tracks, frame.shape[1], frame.shape[0], stamp)
 
-    def _geolocate(self, tracks, width: int, height: int, stamp: float) -> list[InterestPoint]:
-        """Update the per-track position estimates; the points to emit now."""
+    def positions(self) -> dict[int, tuple[float, float]]:
+        """Track id -> the (lat, lon) estimate of every track geolocated so far."""
+        return {tid: (g.lat_sum / g.n, g.lon_sum / g.n) for tid, g in self._geo.items()}
+
+    def geolocate(self, tracks, width: int, height: int, stamp: float) -> list[InterestPoint]:
+        """Update the per-track position estimates from one frame's reported tracks (the
+        frame was ``width`` x ``height``, taken at ``stamp``); the points to emit now."""
         from models.detector import CLASSES
 
         damaged = CLASSES.index("damaged")

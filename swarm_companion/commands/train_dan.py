@@ -53,10 +53,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from companion.perception import Pipeline
+    from companion.perception_eval import evaluate
     from models.detector import WEIGHTS_DIR, load_detector, save
     from models.perception_train import train_dan
     from sitl_harness.sequences import make_sequences
-    from swarm_companion.commands.eval_perception import evaluate
 
     torch.set_num_threads(args.threads)
     try:

@@ -6,12 +6,13 @@ import json
 import numpy as np
 import pytest
 
+from companion.perception_eval import evaluate
 from models.detector import CLASSES, Detections
 from models.perception_train import MIN_VISIBILITY
 from models.tracker import Track
 from sitl_harness.sequences import make_sequences
 from swarm_companion.cli import main
-from swarm_companion.commands.eval_perception import evaluate, parse_seeds
+from swarm_companion.commands.eval_perception import parse_seeds
 from swarm_companion.errors import UsageError
 
 pytestmark = pytest.mark.timeout(240)

@@ -115,17 +115,17 @@ def test_geolocation_rules():
     grid = grid_around(37.0, 37.0)
     p = Perception("unused", cam, grid, lambda s: pose)
     centre_box = [300, 220, 40, 40]          # centre pixel (320, 240): right below the drone
-    out = p._geolocate([_track(1, centre_box), _track(2, centre_box, cls=0),
+    out = p.geolocate([_track(1, centre_box), _track(2, centre_box, cls=0),
                         _track(3, centre_box, hits=1), _track(4, [0, 100, 50, 50])], 640, 480, 1.0)
     assert [ip.track_id for ip in out] == [1]           # healthy, too young, cut by the edge: no
     ip = out[0]
     assert isinstance(ip, InterestPoint) and ip.cell == grid.to_cell(ip.lat, ip.lon)
     assert math.isclose(ip.lat, 37.0, abs_tol=1e-6) and math.isclose(ip.lon, 37.0, abs_tol=1e-6)
     # emitted once; again (an update) only when the estimate rests on 4x the observations
-    counts = [len(p._geolocate([_track(1, centre_box)], 640, 480, 2.0)) for _ in range(6)]
+    counts = [len(p.geolocate([_track(1, centre_box)], 640, 480, 2.0)) for _ in range(6)]
     assert counts == [0, 0, 1, 0, 0, 0]
     p.pose_at = lambda s: None
-    assert p._geolocate([_track(5, centre_box)], 640, 480, 3.0) == [] and p.stats.no_pose == 1
+    assert p.geolocate([_track(5, centre_box)], 640, 480, 3.0) == [] and p.stats.no_pose == 1
 
 
 async def test_hovering_over_damage_yields_accurate_points(tmp_path):
