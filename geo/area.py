@@ -14,7 +14,7 @@ import math
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -124,8 +124,8 @@ class MissionArea:
         self._exclude = tuple(holes)
         self._inc_xy = tuple(self._to_xy(r) for r in rings)
         self._exc_xy = tuple(self._to_xy(r) for r in holes)
-        for kind, rings in (("ring", self._inc_xy), ("exclusion", self._exc_xy)):
-            for i, xy in enumerate(rings):
+        for kind, xys in (("ring", self._inc_xy), ("exclusion", self._exc_xy)):
+            for i, xy in enumerate(xys):
                 self.projection.check_extent(xy[:, 0], xy[:, 1], f"area {kind} {i}")
                 crossing = _self_crossing(xy)
                 if crossing is not None:
@@ -282,7 +282,7 @@ class MissionArea:
         raise GeoError(f"{p}: unknown area file type {suffix!r} (use .geojson, .json, .kml or .plan)")
 
 
-def _is_single_ring(rings: Any) -> bool:
+def _is_single_ring(rings: Any) -> TypeGuard[Iterable[Sequence[float]]]:
     """True for one ring of (lat, lon) pairs rather than a list of rings."""
     try:
         first = rings[0][0]

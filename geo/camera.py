@@ -235,8 +235,8 @@ class Camera:
     ) -> tuple[float, float] | None:
         """Ground point seen at pixel (u, v), as (east, north) metres from the point below
         the vehicle; None when the ray misses the ground (at or above the horizon)."""
-        e, n = self.pixels_to_offsets(u, v, roll, pitch, yaw, height)
-        e, n = float(e), float(n)
+        east, north = self.pixels_to_offsets(u, v, roll, pitch, yaw, height)
+        e, n = float(east), float(north)
         return None if math.isnan(e) else (e, n)
 
     def offsets_to_pixels(self, east, north, roll, pitch, yaw, height) -> tuple[np.ndarray, np.ndarray]:
@@ -260,8 +260,8 @@ class Camera:
     ) -> tuple[float, float] | None:
         """Pixel (u, v) where the ground point (east, north) metres from the point below the
         vehicle appears; None when it is behind the camera. It may be outside the image."""
-        u, v = self.offsets_to_pixels(east_m, north_m, roll, pitch, yaw, height)
-        u, v = float(u), float(v)
+        us, vs = self.offsets_to_pixels(east_m, north_m, roll, pitch, yaw, height)
+        u, v = float(us), float(vs)
         return None if math.isnan(u) else (u, v)
 
     def ground_homography(self, roll: float, pitch: float, yaw: float, height: float) -> np.ndarray:
@@ -290,8 +290,8 @@ class Camera:
     def pixel_to_ground(self, u: float, v: float, pose: Pose) -> tuple[float, float] | None:
         """(lat, lon) of the flat-ground point seen at pixel (u, v); None when the ray
         misses the ground. The offset is carried along the geodesic from below the vehicle."""
-        lat, lon = self.pixels_to_ground(u, v, pose)
-        lat, lon = float(lat), float(lon)
+        lats, lons = self.pixels_to_ground(u, v, pose)
+        lat, lon = float(lats), float(lons)
         return None if math.isnan(lat) else (lat, lon)
 
     def ground_to_offsets(self, lats, lons, pose: Pose) -> tuple[np.ndarray, np.ndarray]:

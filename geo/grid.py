@@ -23,6 +23,10 @@ from geo.errors import GeoError
 from geo.limits import MAX_GRID_CELLS
 from geo.projection import MAX_ABS_LAT_DEG, LocalProjection
 
+#: A grid cell, ``(row, col)`` integers, row 0 at the grid origin: the one cell type of the
+#: project (the coverage world, the planner, the bus and the service use it).
+Cell = tuple[int, int]
+
 #: Largest number of cells a grid may have: the one limit in geo.limits (what the service
 #: and the bus can carry), checked before any per-cell array is built.
 MAX_CELLS = MAX_GRID_CELLS
@@ -218,7 +222,7 @@ class CoverageGrid:
         inside = (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
         return r, c, inside
 
-    def to_cell(self, lat: float, lon: float) -> tuple[int, int] | None:
+    def to_cell(self, lat: float, lon: float) -> Cell | None:
         """The (row, col) containing (lat, lon), or None off the grid (no-go cells count)."""
         r, c, inside = self.to_cells(np.array([lat], float), np.array([lon], float))
         return (int(r[0]), int(c[0])) if inside[0] else None

@@ -24,7 +24,7 @@ from geo.area import MissionArea
 from geo.errors import GeoError
 
 if TYPE_CHECKING:
-    from geo.grid import CoverageGrid
+    from geo.grid import Cell, CoverageGrid
     from geo.mission import Mission
 
 MAV_CMD_NAV_WAYPOINT = 16
@@ -60,7 +60,7 @@ class MissionItem:
     autocontinue: bool = True
 
 
-def route_from_cells(grid: CoverageGrid, cells: Iterable[tuple[int, int]], alt: float) -> list[Waypoint]:
+def route_from_cells(grid: CoverageGrid, cells: Iterable[Cell], alt: float) -> list[Waypoint]:
     """Waypoints at the centres of ``cells`` (row, col), all at ``alt`` metres above home."""
     cells = list(cells)
     if not cells:
@@ -70,11 +70,11 @@ def route_from_cells(grid: CoverageGrid, cells: Iterable[tuple[int, int]], alt: 
     return [Waypoint(float(a), float(b), float(alt)) for a, b in zip(lats, lons, strict=True)]
 
 
-def sweep_cells(grid: CoverageGrid) -> list[tuple[int, int]]:
+def sweep_cells(grid: CoverageGrid) -> list[Cell]:
     """A boustrophedon (lawn-mower) order over the grid's free cells: row 0 by increasing
     col, row 1 by decreasing col, and so on; no-go cells are skipped. A planned route to
     preview or fly when no policy is involved."""
-    out: list[tuple[int, int]] = []
+    out: list[Cell] = []
     for r in range(grid.rows):
         cols = range(grid.cols) if r % 2 == 0 else range(grid.cols - 1, -1, -1)
         out += [(r, c) for c in cols if not grid.nogo[r, c]]
