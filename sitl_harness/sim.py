@@ -353,7 +353,9 @@ class Simulation:
         """Vehicle `i` as its autopilot is (mock: simulated truth) or reports itself (telemetry
         the relay read), never as its companion says."""
         if self.swarm is not None:
-            return view_of_state(self.swarm.state(i))
+            v = self.swarm.vehicles[i]
+            ok = v.position_ok() if hasattr(v, "position_ok") else None  # GUIDED's pre-arm needs it
+            return view_of_state(self.swarm.state(i), ok)
         if i < len(self.relays):
             return self.relays[i].view()
         return VehicleView(source="none")
@@ -556,7 +558,7 @@ class Simulation:
         while True:
             views = self.views()
             waiting = [d for d, v in views.items()
-                       if v.armable is False or (v.armable is None and not v.has_position)]
+                       if v.armable is False or v.position_ok is False or (v.armable is None and not v.has_position)]
             if not waiting:
                 if logged:
                     log.info("every autopilot armable", extra={"waited_s": round(time.time() - t0, 1)})
@@ -649,7 +651,7 @@ class Simulation:
             for i, (d, v) in enumerate(self.views().items()):
                 if v.has_position:
                     self.tracks.setdefault(d, []).append((now, v.lat, v.lon, v.alt_rel))
-                if v.armable and d not in self.armable_at and self.swarm is not None:
+                if v.armable and v.position_ok is not False and d not in self.armable_at and self.swarm is not None:
                     self.armable_at[d] = round(getattr(self.swarm.state(i), "time_boot_s", math.nan), 1)
             await asyncio.sleep(0.1)
 

@@ -51,7 +51,8 @@ class VehicleView:
     armed: bool = False
     mode: str = ""
     landed: bool | None = None  # the autopilot's own landed state, when it reports one
-    armable: bool | None = None  # pre-arm checks pass (None: not reported yet)
+    armable: bool | None = None  # pre-arm checks pass in the current mode (None: not reported yet)
+    position_ok: bool | None = None  # a position estimate to fly GUIDED with (None: not reported)
     roll: float = 0.0
     pitch: float = 0.0
     yaw: float = 0.0
@@ -88,9 +89,9 @@ class VehicleView:
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
-def view_of_state(st) -> VehicleView:
+def view_of_state(st, position_ok: bool | None = None) -> VehicleView:
     """A mock's ``VehicleState`` (simulated truth) as a VehicleView."""
-    return VehicleView(
+    return VehicleView(position_ok=position_ok,
         source="mock", lat=st.lat, lon=st.lon, alt_rel=st.alt_rel, armed=st.armed, mode=st.mode,
         landed=bool(st.landed), armable=getattr(st, "armable", True), roll=st.roll, pitch=st.pitch,
         yaw=st.yaw, vn=st.vn, ve=st.ve, vd=st.vd, age_s=0.0, sysid=st.sysid)
@@ -297,6 +298,8 @@ class MavlinkRelay:
         elif kind == "SYS_STATUS":
             if msg.onboard_control_sensors_present & PREARM_CHECK:
                 f = {"armable": bool(msg.onboard_control_sensors_health & PREARM_CHECK)}
+        elif kind == "EKF_STATUS_REPORT":  # ArduPilot: horizontal absolute position, not constant-position mode
+            f = {"position_ok": bool(msg.flags & 16) and not msg.flags & 128}
         elif kind == "EXTENDED_SYS_STATE":
             if msg.landed_state:  # 0: undefined
                 f = {"landed": msg.landed_state == LANDED_ON_GROUND}
