@@ -50,7 +50,7 @@ class Client:
     def heartbeat(self) -> None:
         self.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
-    def start_heartbeats(self, period_s: float = 0.05) -> None:
+    def start_heartbeats(self, period_s: float = 0.01) -> None:
         """Send a heartbeat every `period_s` wall seconds from a thread, as a GCS does."""
         self.stop_heartbeats()
         stop = self._beating = threading.Event()

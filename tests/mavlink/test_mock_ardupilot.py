@@ -146,7 +146,7 @@ def test_gcs_failsafe_watches_only_sysid_mygcs_heartbeats(swarm):
     gcs = Client(swarm.endpoint(0))  # sysid 255 = SYSID_MYGCS
     other = Client(swarm.endpoint(0), sysid=254)  # another system, heartbeating all along
     try:
-        gcs.start_heartbeats(0.01)  # 0.2 simulated s apart
+        gcs.start_heartbeats()  # 0.2 simulated s apart
         other.start_heartbeats()
         airborne(gcs, swarm, 5.0)
         gcs.stop_heartbeats()

@@ -140,7 +140,7 @@ def test_gcs_failsafe_when_enabled(swarm):
     swarm.set_param(0, "FS_GCS_TIMEOUT", 3)
     gcs = Client(swarm.endpoint(0))  # sysid 255 = SYSID_MYGCS
     try:
-        gcs.start_heartbeats(0.05)  # 1 simulated s apart at SPEEDUP 20
+        gcs.start_heartbeats()  # 0.2 simulated s apart at SPEEDUP 20
         _flying(gcs, swarm, 5.0)
         time.sleep(1.0)  # 20 simulated s of heartbeats: no failsafe
         assert swarm.state(0).mode == "GUIDED"
