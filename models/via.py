@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from models.errors import ModelError
+from models.labels import GtBox
 
 log = logging.getLogger(__name__)
 
@@ -68,26 +69,13 @@ class ViaImage:
     polygons: list[np.ndarray] = field(default_factory=list)
 
 
-@dataclass(frozen=True)
-class ViaBox:
-    """One labelled region as a box (the fields of a generated frame's ground truth)."""
-
-    id: int
-    cls: str
-    x: float
-    y: float
-    w: float
-    h: float
-    visibility: float = 1.0
-
-
 @dataclass
 class ViaFrame:
     """A labelled photo: ``image`` BGR uint8 and its ``gt`` boxes."""
 
     index: int
     image: np.ndarray
-    gt: list[ViaBox]
+    gt: list[GtBox]
 
 
 @dataclass
@@ -122,7 +110,7 @@ class ViaProject:
         training takes labelled photos and generated sequences alike. Ids number the
         regions of each image from 1 (photos are not tracks)."""
         for index, (image, boxes, classes) in enumerate(self):
-            gt = [ViaBox(i + 1, c, *(float(v) for v in box), 1.0)
+            gt = [GtBox(i + 1, c, *(float(v) for v in box), 1.0)
                   for i, (box, c) in enumerate(zip(boxes, classes, strict=True))]
             yield ViaFrame(index, image, gt)
 

@@ -34,25 +34,13 @@ import cv2
 import numpy as np
 
 from geo import Camera
+from models.labels import GtBox
 from sitl_harness.scene import Scene
 
 log = logging.getLogger(__name__)
 
 _NOISE_PAD = 64  # the noise field is this much larger than the frame: random windows
 _SKY = (228, 214, 196)  # BGR, a hazy sky above the horizon (steep attitudes only)
-
-
-@dataclass(frozen=True)
-class GtBox:
-    """Ground truth of one building in one frame: box in pixels, visibility in [0, 1]."""
-
-    id: int
-    cls: str
-    x: float
-    y: float
-    w: float
-    h: float
-    visibility: float
 
 
 @dataclass
