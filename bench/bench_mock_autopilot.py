@@ -8,9 +8,10 @@ autopilots --count N``), so its CPU is measured alone (utime + stime from /proc)
 This process is N lightweight GCS clients on UDP, one per vehicle: each sends a 1 Hz
 heartbeat and asks, by SET_MESSAGE_INTERVAL, for what the companion's link asks for
 (GLOBAL_POSITION_INT and ATTITUDE at 10 Hz, SYS_STATUS / GPS_RAW_INT /
-POSITION_TARGET_GLOBAL_INT at 2 Hz, BATTERY_STATUS / EXTENDED_SYS_STATE at 1 Hz,
-HOME_POSITION at 0.5 Hz, plus HEARTBEAT 1 Hz). Packets are counted by message id from
-the MAVLink 2 header, not decoded, so the clients stay cheap. A vehicle count is
+POSITION_TARGET_GLOBAL_INT at 2 Hz, BATTERY_STATUS / EXTENDED_SYS_STATE / EKF_STATUS_REPORT
+at 1 Hz, HOME_POSITION at 0.5 Hz, plus HEARTBEAT 1 Hz; as on ArduCopter,
+POSITION_TARGET_GLOBAL_INT comes only once the gotos give a target). Packets are counted by
+message id from the MAVLink 2 header, not decoded, so the clients stay cheap. A vehicle count is
 "sustained" when every vehicle gets >= 95 % of the requested 10 Hz of both
 GLOBAL_POSITION_INT and ATTITUDE. Meanwhile a separate client measures the
 COMMAND_LONG (REQUEST_MESSAGE) -> COMMAND_ACK round trip to vehicle 1 at 20 Hz.
@@ -45,6 +46,7 @@ STREAMS = {  # what companion.autopilot asks for (msg id -> Hz)
     M.MAVLINK_MSG_ID_SYS_STATUS: 2.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
     M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: 2.0, M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
 }
 FAST = (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_ATTITUDE)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
