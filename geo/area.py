@@ -262,15 +262,17 @@ class MissionArea:
     @classmethod
     def from_file(cls, path: str | Path) -> MissionArea:
         """Read an area file, by suffix: .geojson/.json, .kml, or .plan (QGC geofence)."""
+        from geo import schema
+        from geo.limits import MAX_AREA_FILE_BYTES
+
         p = Path(path)
         suffix = p.suffix.lower()
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise GeoError(f"{p}: cannot read ({exc.strerror or exc})") from exc
+        # a regular UTF-8 file of bounded size, read once (not a FIFO, not /dev/zero)
+        text = schema.read_text(p, where=schema.Where(str(p), None, GeoError), max_bytes=MAX_AREA_FILE_BYTES)
         try:
             if suffix in (".geojson", ".json"):
-                return cls.from_geojson(text, name=p.stem)
+                return cls.from_geojson(schema.loads_json(text, where=schema.Where(error=GeoError),
+                                                          what="GeoJSON"), name=p.stem)
             if suffix == ".kml":
                 return cls.from_kml(text.encode("utf-8"), name=p.stem)
             if suffix == ".plan":

@@ -76,12 +76,10 @@ def _parse_cells(text: str, grid) -> list[tuple[int, int]]:
 
 
 def _read_track(path: Path) -> list:
+    from geo import schema
     from geo.qgc import Waypoint
 
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise UsageError(f"{path}: cannot read ({exc.strerror})") from None
+    lines = schema.read_text(path, where=schema.Where(str(path), None, UsageError)).splitlines()
     out = []
     for n, line in enumerate(lines, start=1):
         if not line.strip() or line.lstrip().startswith("#"):
