@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from swarm_companion.commands import mission_file
-from swarm_companion.errors import UsageError
 from geo.mission import loads_mission
 from geo.qgc import read_wpl
+from swarm_companion.commands import mission_file
+from swarm_companion.errors import UsageError
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "missions" / "amatrice.toml"
 
