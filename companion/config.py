@@ -121,8 +121,9 @@ def load_mission_for(cfg: ServiceConfig, path: str | Path | None = None, text: s
     """The mission a drone with config ``cfg`` would fly, checked as ``run`` checks it: the
     file (``path``) or self-contained text (``text``, e.g. from the bus: ``files=False``
     refuses any local file reference), with the grid fitting this bus's digest
-    (``bus.summary_k``) and this drone's id among the mission's drones. The one check
-    ``mission-file check --config``, ``mission start --config`` and ``run`` share."""
+    (``bus.summary_k``), this drone's id among the mission's drones and its
+    ``planner.policy`` serving the mission's grid. The one check ``mission-file check
+    --config``, ``mission start --config`` and ``run`` share."""
     from geo.mission import load_mission, loads_mission
 
     k = cfg.bus.summary_k
@@ -134,6 +135,13 @@ def load_mission_for(cfg: ServiceConfig, path: str | Path | None = None, text: s
     if cfg.drone.id not in m.drone_ids:
         raise ConfigError(f"{m.source}: drones: this drone ({cfg.drone.id!r}, drone.id) is not among "
                           f"them ({', '.join(m.drone_ids)})")
+    from models.registry import parse_policy
+
+    grid = m.grid()
+    try:
+        parse_policy(cfg.planner.policy).for_grid(grid.rows, grid.cols)
+    except ValueError as exc:
+        raise ConfigError(f"planner.policy: {exc}") from None
     return m
 
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from companion.config import ServiceConfig, parse_config
+from companion.config import ServiceConfig, load_mission_for, parse_config
 from companion.errors import ConfigError
 from companion.service import Companion
 from geo.mission import load_mission
@@ -47,4 +47,7 @@ def test_the_service_refuses_a_policy_that_does_not_serve_the_mission_grid():
     cfg = parse_config(f'[drone]\nid = "{mission.drone_ids[0]}"\n[planner]\npolicy = "ddqn:12x12"\n')
     with pytest.raises(ConfigError, match=f"planner.policy: .*not {rows} x {cols}"):
         Companion(cfg)._use_mission(mission)
+    with pytest.raises(ConfigError, match=f"planner.policy: .*not {rows} x {cols}"):
+        load_mission_for(cfg, MISSION)  # what `run`, `mission start` and `mission-file check` share
     Companion(ServiceConfig(drone=cfg.drone))._use_mission(mission)  # the default policy flies it
+    assert load_mission_for(ServiceConfig(drone=cfg.drone), MISSION).drone_ids == mission.drone_ids
