@@ -94,23 +94,26 @@ class Faults:
 
     def external_mode(self, name: str) -> bool:
         """A mode change from outside (a pilot's mode switch, another ground station),
-        under ArduCopter's rules; True when the autopilot took it. ValueError for a name
-        that is no ArduCopter mode."""
+        under ArduCopter's rules; True when the autopilot took it (never while it reboots).
+        ValueError for a name that is no ArduCopter mode."""
         if name not in COPTER_MODES:
             raise ValueError(f"no ArduCopter mode {name!r}")
         with self._lock:
-            return self._target().set_mode(COPTER_MODES[name])
+            v = self._target()
+            return v.powered and v.set_mode(COPTER_MODES[name])
 
     def external_land(self) -> bool:
         """MAV_CMD_NAV_LAND from another ground station: mode LAND; True when taken."""
         with self._lock:
-            return self._target().set_mode(LAND)
+            v = self._target()
+            return v.powered and v.set_mode(LAND)
 
     def external_disarm(self, force: bool = False) -> bool:
         """A disarm from another ground station: refused in the air unless `force`
         (ArduPilot's 21196: the vehicle then falls); True when it disarmed."""
         with self._lock:
-            return self._target().disarm_command(force)
+            v = self._target()
+            return v.powered and v.disarm_command(force)
 
     def clear(self) -> None:
         """Remove every injected fault (a battery failsafe already taken is not undone;
