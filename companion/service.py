@@ -132,6 +132,7 @@ class Companion:
         self._text_seen = 0  # the last STATUSTEXT logged
         self._prearm: tuple[float, str] | None = None  # the latest pre-arm message (stamp, text)
         self._last_error = ""  # of the last autopilot command that failed
+        self.released_at: float | None = None
 
     # ------------------------------------------------------------------ set-up
     def _use_mission(self, mission, fresh: bool = False) -> None:
@@ -798,6 +799,7 @@ class Companion:
     async def _release(self) -> None:
         """Leave the coverage: peers stop counting on this drone (its targets are released)."""
         self._released = True
+        self.released_at = time.monotonic()  # for bench/bench_faults.py
         self.target = None
         with contextlib.suppress(Exception):
             await self.bus.goodbye()

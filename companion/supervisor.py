@@ -126,6 +126,7 @@ class Supervisor:
         self._suspect_reason = ""
         self._stale_since: float | None = None
         self._streams_asked = -math.inf
+        self._streams_now = False
         self._ekf_bad = False
         self._active: set[Fault] = set()  # episodes reported and not over yet
         self.findings: list[tuple[float, Finding]] = []  # every finding, for status and tests
@@ -180,6 +181,7 @@ class Supervisor:
             return out
         if self.heartbeat_gap(heartbeat_age, now):
             self._suspect(now, "heartbeat gap")
+            self._streams_now = True  # back after a silence: a rebooted autopilot streams nothing unasked
         # position freshness
         age = now - tel.position_stamp if tel.position_stamp else math.inf
         if tel.has_position and age > self.stale_s:
@@ -227,8 +229,11 @@ class Supervisor:
         return out
 
     def want_streams(self, now: float) -> bool:
-        """True when the streams should be asked for again now (stale position), paced."""
-        if self._stale_since is None or now - self._streams_asked < STREAM_RETRY_S:
+        """True when the streams should be asked for again now: right after a heartbeat gap,
+        and while the position is stale (paced)."""
+        if self._streams_now:
+            self._streams_now = False
+        elif self._stale_since is None or now - self._streams_asked < STREAM_RETRY_S:
             return False
         self._streams_asked = now
         return True
