@@ -1,7 +1,9 @@
 """Building detector: a small CenterNet-style CNN with a healthy/damaged class.
 
 The network sees the frame resized to ``input_size`` (default 320 x 240, half of a
-640 x 480 camera frame). A light backbone yields feature maps at strides 4, 8 and 16 of
+640 x 480 camera frame) — or, for an image of any size whose metres per pixel are known,
+the image resampled to the model's own scale (``model_mpp(meta)``) and cut into
+overlapping tiles (models/tiling.py). A light backbone yields feature maps at strides 4, 8 and 16 of
 the network input; a small top-down neck merges them at stride 4, where three heads
 predict
 
@@ -31,7 +33,19 @@ from torch import nn
 CLASSES: tuple[str, str] = ("healthy", "damaged")
 STRIDE = 4  # heatmap stride relative to the network input
 NMS_OVERLAP = 0.5  # box NMS in decode: intersection / smaller box area above which a box goes
+MAX_DETECTIONS = 1000  # default cap on detections per image (decode, tiled detection)
 WEIGHTS_DIR = Path(__file__).parent / "weights"
+
+#: Metres per pixel of the network input of the weights trained on generated sequences
+#: (the harness camera: 640 px across 70 degrees at 40 m, 0.0875 m/px, halved to the
+#: 320 x 240 input). The scale of weights whose metadata has no ``mpp``.
+GENERATED_MPP = round(2 * 40.0 * math.tan(math.radians(35.0)) / 640 * 2, 4)
+
+
+def model_mpp(meta: dict) -> float:
+    """Metres per pixel the model works at (its metadata's ``mpp``; weights trained before
+    it was recorded: :data:`GENERATED_MPP`)."""
+    return float(meta.get("mpp") or GENERATED_MPP)
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -149,12 +163,12 @@ def box_nms(boxes: np.ndarray, scores: np.ndarray, overlap: float = NMS_OVERLAP)
 
 
 def decode(out: dict, frame_sizes: list[tuple[int, int]], input_size: tuple[int, int],
-           threshold: float = 0.3, max_objects: int = 64,
+           threshold: float = 0.3, max_objects: int = MAX_DETECTIONS,
            nms_overlap: float | None = NMS_OVERLAP) -> list[Detections]:
     """Heatmap peaks -> :class:`Detections` per image, boxes scaled to each frame's (w, h).
 
-    Peaks are local maxima (3 x 3) above ``threshold``; then :func:`box_nms` with
-    ``nms_overlap`` (None: no box NMS)."""
+    Peaks are local maxima (3 x 3) above ``threshold``, at most ``max_objects`` per image
+    (the best); then :func:`box_nms` with ``nms_overlap`` (None: no box NMS)."""
     heat = torch.sigmoid(out["heatmap"])
     obj, _ = heat.max(dim=1)  # (B, h, w): one detection per location, class = argmax
     peaks = obj == F.max_pool2d(obj[:, None], 3, 1, 1)[:, 0]

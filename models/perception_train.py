@@ -1,10 +1,11 @@
-"""Training loops for the detector and the DAN, on generated sequences.
+"""Training loops for the detector and the DAN, on generated sequences and labelled images.
 
 Data: any sequences of frames (the harness generates them with
-``sitl_harness.sequences.make_sequences``; this layer does not import the harness). A
-frame has ``image`` (BGR uint8, or None when dropped)
+``sitl_harness.sequences.make_sequences``; this layer does not import the harness), or
+labelled data sets with a ``frames()`` method (``models.via.ViaProject``,
+``models.labelled.LabelledSet``). A frame has ``image`` (BGR uint8, or None when dropped)
 and ``gt`` (boxes with ``id``, ``cls`` in CLASSES, ``x``, ``y``, ``w``, ``h``,
-``visibility``).
+``visibility``), and optionally ``mpp`` (metres per pixel: resampled to the model's scale).
 
 * :func:`train_detector`: CenterNet loss, Adam with cosine decay, random crops (ground
   truth clipped to the crop as the camera clips it to the frame) and flips.
@@ -80,10 +81,11 @@ def crop_gt(boxes: np.ndarray, vis: np.ndarray, w: int, h: int,
 
 
 def _frames(sequences: Iterable) -> list:
-    out = []
-    for seq in sequences:
-        out.extend(f for f in getattr(seq, "frames", seq) if f.image is not None)
-    return out
+    """The frames with an image of a data set with a ``frames()`` method (a VIA project, a
+    ``models.labelled.LabelledSet``), a sequence, or a list of any of them."""
+    from models.detector_eval import iter_frames
+
+    return list(iter_frames(sequences))
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -92,30 +94,74 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, disable=not enabled, dynamic_ncols=True, leave=False)
 
 
+def damaged_crop_share(data: list, damaged_p: float | str) -> tuple[float, float]:
+    """(share of damaged among the training boxes, probability of a crop centred on a
+    damaged building): ``"auto"`` balances (0.5) when damaged buildings are rare (< 25 %)."""
+    dmg = CLASSES.index("damaged")
+    n = sum(int((d[3] >= TRAIN_VISIBILITY).sum()) for d in data)
+    nd = sum(int(((d[2] == dmg) & (d[3] >= TRAIN_VISIBILITY)).sum()) for d in data)
+    share = nd / max(n, 1)
+    if damaged_p == "auto":
+        return share, (0.5 if 0 < share < 0.25 else 0.0)
+    p = float(damaged_p)
+    if not 0 <= p <= 1:
+        raise ValueError(f"damaged_p must be in [0, 1] or 'auto', got {damaged_p!r}")
+    return share, (p if nd else 0.0)
+
+
 def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
                    input_size: tuple[int, int] = (320, 240), crop: tuple[int, int] | None = (192, 144),
                    lr: float = 2e-3, seed: int = 0, model: Detector | None = None,
-                   progress: bool = True) -> tuple[Detector, dict]:
+                   progress: bool = True, model_mpp: float | None = None,
+                   damaged_p: float | str = "auto") -> tuple[Detector, dict]:
     """Train a :class:`Detector` on the frames of ``sequences``; returns (model, stats).
 
-    Frames are resized to ``input_size`` once; each sample is a random ``crop`` (w, h) of
-    it (the network is fully convolutional; crops cost a fraction of whole frames on a CPU),
-    randomly flipped. The crop's ground truth follows the camera's rule for the frame edge
-    (:func:`crop_gt`): boxes clipped to the crop, the barely visible ones ignored."""
+    ``sequences``: generated sequences, a labelled data set (VIA project,
+    ``models.labelled.LabelledSet``) or a list of them. A frame without a scale (``mpp``
+    None: the generated ones) is resized to ``input_size`` once; a frame with ``mpp``
+    metres per pixel is resampled to the model's ``model_mpp`` (default
+    ``GENERATED_MPP``), whatever its size (models/tiling.py). Each sample is a random
+    ``crop`` (w, h) of a frame (the network is fully convolutional; crops cost a fraction
+    of whole frames on a CPU; a frame smaller than the crop is padded), randomly flipped.
+    The crop's ground truth follows the camera's rule for the frame edge (:func:`crop_gt`):
+    boxes clipped to the crop, the barely visible ones (and ignore regions, visibility 0)
+    ignored.
+
+    Class balance, by sampling: with probability ``damaged_p`` a crop is placed around a
+    damaged building drawn at random (``"auto"``: 0.5 when damaged buildings are under
+    25 % of the boxes, else 0, plain random crops)."""
+    from models.detector import GENERATED_MPP
+    from models.tiling import resample
+
     rng = random.Random(seed)
     torch.manual_seed(seed)
     frames = _frames(sequences)
     if not frames:
         raise ValueError("no frames with images to train on")
+    model_mpp = model_mpp or GENERATED_MPP
     data = []
     for f in frames:
         boxes, classes, vis = _all_gt(f)
         img = f.image
-        sx, sy = input_size[0] / img.shape[1], input_size[1] / img.shape[0]
+        mpp = getattr(f, "mpp", None)
+        if mpp is None:
+            sx, sy = input_size[0] / img.shape[1], input_size[1] / img.shape[0]
+            small = resize_frame(img, input_size)
+        else:
+            small, sx, sy = resample(img, mpp / model_mpp)
         # resized once and kept as uint8 (a quarter of the memory); flips act on the tensor
-        small = torch.from_numpy(np.ascontiguousarray(
-            resize_frame(img, input_size).transpose(2, 0, 1)))
+        small = torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1)))
         data.append((small, boxes * np.array([sx, sy, sx, sy], np.float32), classes, vis))
+    cw, ch = crop or input_size
+    cw, ch = min(cw, max(d[0].shape[2] for d in data)), min(ch, max(d[0].shape[1] for d in data))
+    if any(d[0].shape[2] < cw or d[0].shape[1] < ch for d in data):
+        data = [(torch.nn.functional.pad(x, (0, max(cw - x.shape[2], 0), 0, max(ch - x.shape[1], 0))),
+                 b, c, v) if x.shape[2] < cw or x.shape[1] < ch else (x, b, c, v)
+                for x, b, c, v in data]
+    damaged_share, p_damaged = damaged_crop_share(data, damaged_p)
+    dmg = CLASSES.index("damaged")
+    damaged = [(k, j) for k, d in enumerate(data)
+               for j in np.flatnonzero((d[2] == dmg) & (d[3] >= TRAIN_VISIBILITY))]
     model = model or Detector()
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=1e-5)
@@ -127,10 +173,17 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
         for step in range(steps):
             xs, tg = [], []
             for _ in range(batch):
-                x, boxes, classes, vis = data[rng.randrange(len(data))]
+                if p_damaged and rng.random() < p_damaged:
+                    k, j = damaged[rng.randrange(len(damaged))]
+                    x, boxes, classes, vis = data[k]
+                    bx, by, bw, bh = boxes[j]
+                    cx, cy = bx + bw / 2, by + bh / 2  # the building's centre lands in the crop
+                    ox = int(np.clip(cx - rng.uniform(0.15, 0.85) * cw, 0, x.shape[2] - cw))
+                    oy = int(np.clip(cy - rng.uniform(0.15, 0.85) * ch, 0, x.shape[1] - ch))
+                else:
+                    x, boxes, classes, vis = data[rng.randrange(len(data))]
+                    ox, oy = rng.randrange(x.shape[2] - cw + 1), rng.randrange(x.shape[1] - ch + 1)
                 b = boxes.copy()
-                cw, ch = (min(crop[0], input_size[0]), min(crop[1], input_size[1])) if crop else input_size
-                ox, oy = rng.randrange(input_size[0] - cw + 1), rng.randrange(input_size[1] - ch + 1)
                 x = x[:, oy:oy + ch, ox:ox + cw]
                 b[:, 0] -= ox
                 b[:, 1] -= oy
@@ -154,8 +207,10 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
             if step % 20 == 0:
                 bar.set_postfix(loss=f"{loss.item():.3f}")
     model.eval()
-    stats = {"steps": steps, "batch": batch, "crop": list(crop or input_size), "lr": lr,
-             "frames": len(data),
+    stats = {"steps": steps, "batch": batch, "crop": [cw, ch], "lr": lr,
+             "frames": len(data), "model_mpp": model_mpp,
+             "balance": {"rule": "sampling: crops around a random damaged building",
+                         "damaged_crop_p": p_damaged, "damaged_share": round(damaged_share, 4)},
              "wall_s": round(time.perf_counter() - t0, 1), "final_loss": last}
     log.info("detector trained", extra=stats)
     return model, stats

@@ -26,7 +26,10 @@ class, no class or an unsupported shape (point, line) are skipped and counted in
 ``load_via(path)`` parses; iterating the project yields ``(image, boxes, classes)`` with
 the image read by OpenCV (BGR uint8) from ``image_dir`` (default: the JSON file's folder);
 ``project.frames()`` yields the same as frames with ``gt`` boxes, the shape of the
-generated sequences' frames, for the detector's training.
+generated sequences' frames, for the detector's training (a project can be passed to
+``models.perception_train.train_detector`` / ``evaluate_detector`` as it is). For the
+CLI's ``--data via:PATH`` (metres per pixel, validation split, images folder) see
+:mod:`models.labelled`.
 """
 
 from __future__ import annotations
@@ -76,6 +79,9 @@ class ViaFrame:
     index: int
     image: np.ndarray
     gt: list[GtBox]
+    polygons: list[list[np.ndarray]] = field(default_factory=list)  # per gt box, its outline parts
+    mpp: float | None = None  # metres per pixel (VIA does not record it; the caller may)
+    name: str = ""
 
 
 @dataclass
@@ -109,10 +115,10 @@ class ViaProject:
         (``image``, ``gt`` boxes with id, cls, x, y, w, h, visibility), so the detector's
         training takes labelled photos and generated sequences alike. Ids number the
         regions of each image from 1 (photos are not tracks)."""
-        for index, (image, boxes, classes) in enumerate(self):
+        for index, ((image, boxes, classes), item) in enumerate(zip(self, self.images, strict=True)):
             gt = [GtBox(i + 1, c, *(float(v) for v in box), 1.0)
                   for i, (box, c) in enumerate(zip(boxes, classes, strict=True))]
-            yield ViaFrame(index, image, gt)
+            yield ViaFrame(index, image, gt, [[p] for p in item.polygons], None, item.filename)
 
 
 def _fail(path: Path, msg: str) -> ModelError:
