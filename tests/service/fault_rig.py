@@ -74,6 +74,7 @@ class FaultRig:
         self.exit_when_done = exit_when_done
         self.final = None
         self.killed = False
+        self.peer = None
 
     async def __aenter__(self) -> FaultRig:
         (self.dir / "mq").mkdir(parents=True, exist_ok=True)
@@ -102,6 +103,8 @@ class FaultRig:
                 await asyncio.sleep(0.1)
             self.final = self.state
         finally:
+            if self.peer is not None:
+                await self.peer.__aexit__(None, None, None)
             await self.op.__aexit__(None, None, None)
             if not self.task.done():
                 self.task.cancel()
@@ -130,6 +133,17 @@ class FaultRig:
                 raise TimeoutError(f"{what} not met; state {self.comp.sm.state} ({self.comp.sm.reason}), "
                                    f"vehicle {self.state.mode} armed={self.state.armed}")
             await asyncio.sleep(0.05)
+
+    async def add_peer(self, grid: int = 6):
+        """A second drone's bus ("d2") on the same mission: what the peers believe of d1."""
+        from companion.bus import PeerBus, SharedMap
+
+        self.peer = await PeerBus(self.bus, "d2", SharedMap(grid, grid, owner="d2")).__aenter__()
+        return self.peer
+
+    def d1_claims(self) -> bool:
+        """True while the peer counts on d1 (live, with a claimed target)."""
+        return self.peer is not None and "d1" in self.peer.smap.claimed_targets()
 
     async def kill(self) -> None:
         """The companion dies (no RTL, no goodbye): its task is cancelled, the link closed,

@@ -15,8 +15,8 @@ from companion.planner import (
     survey_route,
     waypoint_for,
 )
-from world.policies import make_policy
 from geo import CoverageGrid, MissionArea
+from models.registry import make_policy
 
 CENTRE = (42.629, 13.29)
 

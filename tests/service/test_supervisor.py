@@ -42,10 +42,13 @@ async def test_nominal_mission_completes_with_nothing_found(tmp_path):
 @pytest.mark.parametrize("mode", ["LOITER", "ALT_HOLD"])
 async def test_pilot_mode_switch_preempts_and_abort_is_still_obeyed(tmp_path, mode):
     async with FaultRig(tmp_path) as rig:
+        await rig.add_peer()
         await fly_to_cover(rig)
+        await rig.until(rig.d1_claims, 20, "the peer counts on d1")
         assert rig.faults.external_mode(mode)
         await rig.until(lambda: rig.comp.sm.state == State.PREEMPTED, 20, "preempted")
         await released(rig)
+        await rig.until(lambda: not rig.d1_claims(), 10, "claims released at the peer")
         assert faults_of(rig.comp) == [Fault.EXTERNAL_MODE]
         assert mode in rig.comp.sm.reason
         assert rig.state.mode == mode  # we did not fight the pilot
@@ -80,10 +83,13 @@ async def test_external_disarm_in_the_air_preempts(tmp_path):
 
 async def test_gps_loss_failsafe_land_is_the_autopilots_failsafe(tmp_path):
     async with FaultRig(tmp_path) as rig:
+        await rig.add_peer()
         await fly_to_cover(rig)
+        await rig.until(rig.d1_claims, 20, "the peer counts on d1")
         rig.faults.gps_loss(600)
         await rig.until(lambda: rig.comp.sm.state == State.FAILSAFE, 30, "failsafe")
         await released(rig)
+        await rig.until(lambda: not rig.d1_claims(), 10, "claims released at the peer")
         assert Fault.AUTOPILOT_FAILSAFE in faults_of(rig.comp)
         assert Fault.EXTERNAL_MODE not in faults_of(rig.comp)
         await rig.until(lambda: not rig.state.armed, 120, "landed by the failsafe")
