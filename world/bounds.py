@@ -23,11 +23,12 @@ cheap long after the exact optimum is out of reach (any number of points).
 from __future__ import annotations
 
 from itertools import combinations
+from typing import overload
 
 import numpy as np
 
-from world.core import Instance
-from world.optimum import UNREACHABLE, cell_distances, optimal_times_from_distances
+from world.core import UNREACHABLE, Instance, cell_distances
+from world.optimum import optimal_times_from_distances
 
 TIGHT_K = 3  # the subset size of the "tight" bound in the evaluation tables
 
@@ -37,6 +38,20 @@ def _one(inst: Instance) -> tuple[int, int, np.ndarray, np.ndarray]:
     return inst.rows, inst.cols, agents, np.array(inst.points, dtype=np.int64).reshape(1, -1, 2)
 
 
+def _batch_args(
+    what: str, cols: int | None, agents: np.ndarray | None, points: np.ndarray | None
+) -> tuple[int, np.ndarray, np.ndarray]:
+    if cols is None or agents is None or points is None:
+        raise TypeError(f"{what} takes one Instance, or rows, cols, agents and points")
+    return cols, agents, points
+
+
+@overload
+def maxmin_bound(rows: Instance) -> float: ...
+@overload
+def maxmin_bound(
+    rows: int, cols: int, agents: np.ndarray, points: np.ndarray, blocked: np.ndarray | None = None
+) -> np.ndarray: ...
 def maxmin_bound(
     rows: int | Instance,
     cols: int | None = None,
@@ -51,6 +66,7 @@ def maxmin_bound(
     """
     if isinstance(rows, Instance):
         return float(maxmin_bound(*_one(rows), blocked=rows.blocked)[0])
+    cols, agents, points = _batch_args("maxmin_bound", cols, agents, points)
     d0 = cell_distances(rows, cols, agents, points, blocked)  # (N, A, P)
     if d0.shape[-1] == 0:
         return np.zeros(d0.shape[0])
@@ -59,6 +75,17 @@ def maxmin_bound(
     return out
 
 
+@overload
+def subset_bound(rows: Instance, cols: int | None = None, *, k: int = TIGHT_K) -> float: ...
+@overload
+def subset_bound(
+    rows: int,
+    cols: int,
+    agents: np.ndarray,
+    points: np.ndarray,
+    k: int = TIGHT_K,
+    blocked: np.ndarray | None = None,
+) -> np.ndarray: ...
 def subset_bound(
     rows: int | Instance,
     cols: int | None = None,
@@ -75,6 +102,7 @@ def subset_bound(
     if isinstance(rows, Instance):
         k = k if cols is None else cols  # subset_bound(instance, 3)
         return float(subset_bound(*_one(rows), k=k, blocked=rows.blocked)[0])
+    cols, agents, points = _batch_args("subset_bound", cols, agents, points)
     d0 = cell_distances(rows, cols, agents, points, blocked)  # (N, A, P)
     dpp = cell_distances(rows, cols, points, points, blocked)  # (N, P, P)
     n, a, p = d0.shape

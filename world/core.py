@@ -20,16 +20,23 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from world.errors import WorldError
 
+if TYPE_CHECKING:  # the one cell type, (row, col); a type only, so world loads without pyproj
+    from geo.grid import Cell
+
 ACTIONS: tuple[str, ...] = ("up", "down", "left", "right")
 DELTAS = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int64)
 
-Cell = tuple[int, int]
-
+#: The fewest moves to a cell that no legal path reaches: the one "unreachable" value of
+#: every step count in the world (distances, route lengths). A time computed from such a
+#: count is impossible; float times (the optimum, the bounds) show it as ``inf``.
+UNREACHABLE = 10**9
 
 
 @dataclass(frozen=True)
@@ -114,6 +121,24 @@ def random_instances(
     return cells[:, : spec.n_agents], cells[:, spec.n_agents :]
 
 
+def move(
+    cells: np.ndarray, actions: np.ndarray | int, rows: int, cols: int, blocked: np.ndarray | None = None
+) -> np.ndarray:
+    """The one move rule: the cells (..., 2) that agents on ``cells`` (..., 2) reach with
+    ``actions`` (ints 0..3, broadcast against ``cells[..., 0]``).
+
+    One cell in the action's direction (:data:`DELTAS`); a move off the ``rows`` x ``cols``
+    grid or onto a ``blocked`` (no-go) cell leaves the agent where it is.
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    new = cells + DELTAS[np.asarray(actions, dtype=np.int64)]
+    r, c = new[..., 0], new[..., 1]
+    ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    if blocked is not None:
+        ok &= ~blocked[r.clip(0, rows - 1), c.clip(0, cols - 1)]
+    return np.where(ok[..., None], new, cells)
+
+
 class CoverageBatch:
     """B coverage episodes of the same spec, stepped in lockstep (vectorised over B).
 
@@ -158,8 +183,11 @@ class CoverageBatch:
         return cls(spec, agents, points, blocked)
 
     @classmethod
-    def from_instances(cls, instances: Sequence[Instance], **rules: float | int | None) -> CoverageBatch:
-        """A batch from given instances, which must share grid size and counts."""
+    def from_instances(
+        cls, instances: Sequence[Instance], r_p: float = 1.0, r_n: float = 0.1, max_steps: int | None = None
+    ) -> CoverageBatch:
+        """A batch from given instances, which must share grid size and counts (rules as in
+        :class:`WorldSpec`)."""
         if not instances:
             raise WorldError("no instances given")
         first = instances[0]
@@ -167,7 +195,7 @@ class CoverageBatch:
         for inst in instances:
             if (inst.rows, inst.cols, len(inst.agents), len(inst.points)) != shape:
                 raise WorldError("instances of one batch must share grid size, agent and point counts")
-        spec = WorldSpec(first.rows, first.cols, len(first.agents), len(first.points), **rules)
+        spec = WorldSpec(first.rows, first.cols, len(first.agents), len(first.points), r_p, r_n, max_steps)
         agents = np.array([inst.agents for inst in instances], dtype=np.int64)
         points = np.array([inst.points for inst in instances], dtype=np.int64).reshape(len(instances), -1, 2)
         return cls(spec, agents, points, first.blocked)
@@ -228,12 +256,8 @@ class CoverageBatch:
             self.step_reward[:] = 0.0
             self._step_active = ~self.done  # t advances for every episode live at the step's start
         active = ~self.done
-        pos = self.agents[:, d]
-        new = pos + DELTAS[actions]
-        ok = active & (new[:, 0] >= 0) & (new[:, 0] < self.spec.rows) & (new[:, 1] >= 0) & (new[:, 1] < self.spec.cols)
-        if self.blocked is not None:
-            ok[ok] &= ~self.blocked[new[ok, 0], new[ok, 1]]
-        pos[ok] = new[ok]
+        pos = self.agents[:, d]  # a view: the moves land in self.agents
+        pos[active] = move(pos[active], actions[active], self.spec.rows, self.spec.cols, self.blocked)
         on = (self.points == pos[:, None, :]).all(-1) & active[:, None]
         hit = (on & ~self.visited).any(1)
         self.visited |= on
@@ -273,43 +297,80 @@ def manhattan(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(a[..., :, None, :] - b[..., None, :, :]).sum(-1)
 
 
-def step_distances(
-    rows: int, cols: int, sources: np.ndarray, targets: np.ndarray, blocked: np.ndarray | None = None
+def cell_distances(
+    rows: int, cols: int, a: np.ndarray, b: np.ndarray, blocked: np.ndarray | None = None
 ) -> np.ndarray:
-    """Fewest moves from each source cell to each target cell under the rules.
+    """The one grid distance: fewest moves under the rules from cells ``a`` (..., n, 2) to
+    cells ``b`` (..., m, 2), int64 (..., n, m).
 
-    Manhattan distance on an open grid; breadth-first search around blocked cells
-    (scipy's csgraph, one search per distinct source; unreachable pairs get a large
-    sentinel, ``rows * cols * 4``).
+    :func:`manhattan` on an open grid; around blocked cells breadth-first search over the
+    legal moves (scipy's csgraph), cached per grid and source cell. Pairs that no path
+    joins get :data:`UNREACHABLE`.
     """
-    sources = np.asarray(sources, dtype=np.int64).reshape(-1, 2)
-    targets = np.asarray(targets, dtype=np.int64).reshape(-1, 2)
+    a = np.asarray(a, dtype=np.int64)
+    b = np.asarray(b, dtype=np.int64)
     if blocked is None or not blocked.any():
-        return manhattan(sources, targets)
+        return manhattan(a, b)
+    fields = _fields(rows, cols, np.ascontiguousarray(blocked, dtype=bool).tobytes())
+    fa = (a[..., 0] * cols + a[..., 1])[..., :, None]
+    fb = (b[..., 0] * cols + b[..., 1])[..., None, :]
+    fa, fb = np.broadcast_arrays(fa, fb)
+    uniq, inverse = np.unique(fa, return_inverse=True)
+    field = fields.rows_for(uniq)
+    return field[inverse.reshape(fa.shape), fb]
+
+
+class _Fields:
+    """Distance fields (fewest moves from one cell to every cell) of one blocked grid,
+    computed on demand by breadth-first search and kept."""
+
+    def __init__(self, rows: int, cols: int, blocked: np.ndarray) -> None:
+        self.rows, self.cols, self.blocked = rows, cols, blocked
+        self.known = np.zeros(rows * cols, dtype=bool)
+        self.table = np.zeros((rows * cols, rows * cols) if rows * cols <= 4096 else (0, 0), dtype=np.int64)
+        self.extra: dict[int, np.ndarray] = {}  # rows of a grid too large for a full table
+
+    def rows_for(self, flat: np.ndarray) -> np.ndarray:
+        """(n, rows * cols) fields of the cells ``flat`` (n,)."""
+        need = np.unique(flat[~self.known[flat]])
+        if len(need):
+            d = _breadth_first(self.rows, self.cols, need, self.blocked)
+            if self.table.size:
+                self.table[need] = d
+            else:
+                if len(self.extra) > 2048:
+                    self.extra.clear()
+                    self.known[:] = False
+                self.extra.update(zip(need.tolist(), d, strict=True))
+            self.known[need] = True
+        if self.table.size:
+            return self.table[flat]
+        return np.stack([self.extra[int(f)] for f in flat]) if len(flat) else np.zeros((0, self.rows * self.cols), np.int64)
+
+
+@lru_cache(maxsize=8)
+def _fields(rows: int, cols: int, blocked_bytes: bytes) -> _Fields:
+    return _Fields(rows, cols, np.frombuffer(blocked_bytes, dtype=bool).reshape(rows, cols))
+
+
+def _breadth_first(rows: int, cols: int, sources: np.ndarray, blocked: np.ndarray) -> np.ndarray:
+    """(n, rows * cols) fewest moves from the flat cells ``sources`` (n,) to every cell
+    (one unweighted search per source over the legal moves; :data:`UNREACHABLE` where none)."""
     from scipy.sparse.csgraph import shortest_path
 
-    unreachable = rows * cols * 4
-    if len(sources) == 0 or len(targets) == 0:
-        return np.zeros((len(sources), len(targets)), dtype=np.int64)
-    starts, inverse = np.unique(sources[:, 0] * cols + sources[:, 1], return_inverse=True)
-    dist = shortest_path(_move_graph(rows, cols, blocked), method="D", unweighted=True, indices=starts)
-    dist = dist[:, targets[:, 0] * cols + targets[:, 1]][inverse.ravel()]
-    return np.where(np.isfinite(dist), dist, unreachable).astype(np.int64)
+    dist = shortest_path(_move_graph(rows, cols, blocked), method="D", unweighted=True, indices=sources)
+    return np.where(np.isfinite(dist), dist, UNREACHABLE).astype(np.int64)
 
 
-def _move_graph(rows: int, cols: int, blocked: np.ndarray):
-    """Sparse directed graph of the legal moves: cell -> each in-grid, free neighbour."""
+def _move_graph(rows: int, cols: int, blocked: np.ndarray) -> Any:
+    """Sparse directed graph of the legal moves (:func:`move`): cell -> each cell one move
+    reaches."""
     from scipy.sparse import csr_matrix
 
-    idx = np.arange(rows * cols).reshape(rows, cols)
-    src, dst = [], []
-    for (dr, dc) in DELTAS:
-        r0, r1 = max(0, -dr), rows - max(0, dr)
-        c0, c1 = max(0, -dc), cols - max(0, dc)
-        u = idx[r0:r1, c0:c1]
-        v = idx[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
-        ok = ~blocked[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
-        src.append(u[ok])
-        dst.append(v[ok])
-    u, v = np.concatenate(src), np.concatenate(dst)
-    return csr_matrix((np.ones(len(u)), (u, v)), shape=(rows * cols, rows * cols))
+    n = rows * cols
+    cells = np.stack(np.divmod(np.arange(n), cols), axis=-1)
+    reach = move(cells[:, None, :], np.arange(len(DELTAS)), rows, cols, blocked)  # (n, 4, 2)
+    u = np.repeat(np.arange(n)[:, None], len(DELTAS), axis=1)
+    v = reach[..., 0] * cols + reach[..., 1]
+    moved = v != u
+    return csr_matrix((np.ones(int(moved.sum())), (u[moved], v[moved])), shape=(n, n))

@@ -142,7 +142,7 @@ class CoverageAECEnv(AECEnv):
         self._cumulative_rewards = {a: 0.0 for a in self.agents}
         self.terminations = {a: bool(self.batch.terminated[0]) for a in self.agents}
         self.truncations = {a: False for a in self.agents}
-        self.infos = {a: {} for a in self.agents}
+        self.infos: dict[str, dict[str, int]] = {a: {} for a in self.agents}
         self.agent_selection = self.agents[0]
 
     def step(self, action) -> None:

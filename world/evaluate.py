@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -25,7 +26,13 @@ from world.instances import InstanceSet
 from world.policies import Policy, make_baseline
 
 
-def run_episodes(policy: Policy, batch: CoverageBatch, progress: object | None = None) -> np.ndarray:
+class Progress(Protocol):
+    """What :func:`run_episodes` reports to (a tqdm bar)."""
+
+    def update(self, n: int, /) -> object: ...
+
+
+def run_episodes(policy: Policy, batch: CoverageBatch, progress: Progress | None = None) -> np.ndarray:
     """Play every episode of ``batch`` to the end with ``policy``; completion times (B,).
 
     -1 where an episode hit the step limit. ``progress``: a tqdm bar advanced per episode.
@@ -57,7 +64,7 @@ class EvalResult:
     completion: np.ndarray  # (N,) float: completion time, the step limit where unfinished
     finished: np.ndarray  # (N,) bool
 
-    def summary(self) -> dict[str, object]:
+    def summary(self) -> dict[str, Any]:
         """The evaluation figures (what the table prints and ``--json`` writes)."""
         s, c = self.instances, self.completion
         opt = s.optimum
@@ -123,7 +130,7 @@ def evaluate(
     return EvalResult(policy.name, iset, times, finished)
 
 
-def _fmt(value: object, pct: bool = False) -> str:
+def _fmt(value: float | None, pct: bool = False) -> str:
     if value is None:
         return "-"
     return f"{100 * value:.1f}%" if pct else f"{value:.2f}"

@@ -27,13 +27,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from world.bounds import TIGHT_K, maxmin_bound, subset_bound
 from world.core import CoverageBatch, Instance, WorldError, WorldSpec, random_instances
 from world.optimum import MAX_AGENTS, MAX_POINTS, optimal_times
+
+if TYPE_CHECKING:
+    from geo.grid import Cell
 
 FORMAT = "swarm-companion/coverage-instances"
 
@@ -143,7 +146,7 @@ def save_instances(path: str | Path, instances: InstanceSet) -> None:
     Path(path).write_text(json.dumps(instances.to_json()) + "\n")
 
 
-def _cells(value: Any, where: str, rows: int, cols: int) -> list[tuple[int, int]]:
+def _cells(value: Any, where: str, rows: int, cols: int) -> list[Cell]:
     if not isinstance(value, list):
         raise InstanceFileError(f"{where} must be a list of [row, col] cells")
     cells = []
@@ -181,7 +184,8 @@ def parse_instances(doc: Any, max_steps: int | None = None) -> InstanceSet:
     limit = max_steps if max_steps is not None else doc.get("max_steps")
     if limit is not None and (type(limit) is not int or limit < 1):
         raise InstanceFileError(f"'max_steps' must be a positive integer, got {limit!r}")
-    agents, points = [], []
+    agents: list[list[Cell]] = []
+    points: list[list[Cell]] = []
     for i, item in enumerate(items):
         if not isinstance(item, dict) or "agents" not in item or "points" not in item:
             raise InstanceFileError(f"instances[{i}] must be an object with 'agents' and 'points'")

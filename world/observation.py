@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -124,12 +125,12 @@ class ObservationSpec:
         bi = np.arange(b)
 
         # others: all agents, minus the observer itself
-        np.add.at(canvas, (bi[:, None], 0, agents[..., 0] + off_r, agents[..., 1] + off_c), 1.0)
+        _count(canvas, (bi[:, None], 0, agents[..., 0] + off_r, agents[..., 1] + off_c))
         me = agents[bi, obs_idx]
         canvas[bi, 0, me[:, 0] + off_r, me[:, 1] + off_c] -= 1.0
         # unvisited points
         pb, pp = np.nonzero(~np.asarray(visited, dtype=bool))
-        np.add.at(canvas, (pb, 1, points[pb, pp, 0] + off_r, points[pb, pp, 1] + off_c), 1.0)
+        _count(canvas, (pb, 1, points[pb, pp, 0] + off_r, points[pb, pp, 1] + off_c))
         # blocked: everything off the grid, plus no-go cells
         canvas[:, 2] = 1.0
         canvas[:, 2, off_r : off_r + rows, off_c : off_c + cols] = 0.0 if blocked is None else blocked
@@ -139,7 +140,7 @@ class ObservationSpec:
             )
             pending = pending & (np.arange(n_agents)[None, :] != obs_idx[:, None])
             ab, aa = np.nonzero(pending)
-            np.add.at(canvas, (ab, 3, agents[ab, aa, 0] + off_r, agents[ab, aa, 1] + off_c), 1.0)
+            _count(canvas, (ab, 3, agents[ab, aa, 0] + off_r, agents[ab, aa, 1] + off_c))
 
         views = sliding_window_view(canvas, (h, w), axis=(2, 3))  # (B, C, rows, cols, h, w)
         full = views[bi, :, me[:, 0], me[:, 1]]  # (B, C, h, w), centred on the observer
@@ -187,6 +188,12 @@ def _blocks(n: int, centre: int, s: int, g: int) -> np.ndarray:
     m = ((cells >= edges[:-1, None]) & (cells < edges[1:, None])).astype(np.float32)
     m.setflags(write=False)  # shared by every call (cached)
     return m
+
+
+def _count(canvas: np.ndarray, index: tuple[Any, ...]) -> None:
+    """``canvas[index] += 1`` with repeated cells counted once each (np.add.at)."""
+    # numpy's stubs type ufunc.at's index as one array, not the tuple of arrays it accepts
+    np.add.at(canvas, index, 1.0)  # type: ignore[arg-type]
 
 
 def _crop(full: np.ndarray, r0: int, c0: int, size: int) -> np.ndarray:
@@ -261,14 +268,14 @@ def observe_symmetric(
         if not syms:
             continue
         shape = (cols, rows) if transposed else (rows, cols)
-        blocked = None
+        blocked: np.ndarray | None = None
         if batch.blocked is not None:  # per copy: (copies * B, *shape)
-            blocked = np.zeros((len(syms), batch.size, *shape), bool)
+            copies = np.zeros((len(syms), batch.size, *shape), bool)
             no_go = np.argwhere(batch.blocked)
             for i, sym in enumerate(syms):
                 cells = transform_cells(no_go, rows, cols, sym)
-                blocked[i, :, cells[:, 0], cells[:, 1]] = True
-            blocked = blocked.reshape(-1, *shape)
+                copies[i, :, cells[:, 0], cells[:, 1]] = True
+            blocked = copies.reshape(-1, *shape)
         parts.append(spec.build(
             *shape,
             np.concatenate([transform_cells(batch.agents, rows, cols, sym) for sym in syms]),

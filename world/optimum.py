@@ -20,84 +20,30 @@ never a hang): at most :data:`MAX_POINTS` = 12 points and :data:`MAX_AGENTS` = 6
 The paper's size (5 agents, 5 points) takes well under a millisecond per instance when
 batched (see docs/BENCHMARKS.md).
 
-Distances are the fewest moves under the rules (:func:`cell_distances`): Manhattan on an
-open grid, breadth-first search around blocked cells. A point no agent can reach makes an
-instance impossible: its time is ``inf``.
+Distances are the fewest moves under the rules (:func:`world.core.cell_distances`):
+Manhattan on an open grid, breadth-first search around blocked cells, and
+:data:`world.core.UNREACHABLE` where no path exists. The programmes' empty states
+(a mask without its end point) are unreachable too. Any route length of at least
+``UNREACHABLE`` is impossible; a point no agent can reach makes an instance's time ``inf``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cache, lru_cache
+from functools import cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from world.core import Cell, Instance, WorldError, step_distances
+from world.core import UNREACHABLE, Instance, WorldError, cell_distances
+
+if TYPE_CHECKING:
+    from geo.grid import Cell
 
 MAX_POINTS = 12
 MAX_AGENTS = 64
 
-UNREACHABLE = 10**9  # one leg to an unreachable cell; any time >= UNREACHABLE means impossible
-_INF = 2**60  # dynamic-programme infinity (an empty state); never added to itself
 _CHUNK_ELEMENTS = 500_000  # work arrays per chunk of instances, to bound memory
-
-
-# ------------------------------------------------------------------------ distances
-class _Fields:
-    """Distance fields (fewest moves from one cell to every cell) of one blocked grid,
-    computed on demand with :func:`world.core.step_distances` and kept."""
-
-    def __init__(self, rows: int, cols: int, blocked: np.ndarray) -> None:
-        self.rows, self.cols, self.blocked = rows, cols, blocked
-        self.cells = np.stack(np.divmod(np.arange(rows * cols), cols), axis=-1)
-        self.known = np.zeros(rows * cols, dtype=bool)
-        self.table = np.zeros((rows * cols, rows * cols) if rows * cols <= 4096 else (0, 0), dtype=np.int64)
-        self.extra: dict[int, np.ndarray] = {}  # rows of a grid too large for a full table
-
-    def rows_for(self, flat: np.ndarray) -> np.ndarray:
-        """(n, rows * cols) fields of the cells ``flat`` (n,)."""
-        need = np.unique(flat[~self.known[flat]])
-        if len(need):
-            d = step_distances(self.rows, self.cols, self.cells[need], self.cells, self.blocked)
-            d[d >= self.rows * self.cols * 4] = UNREACHABLE
-            if self.table.size:
-                self.table[need] = d
-            else:
-                if len(self.extra) > 2048:
-                    self.extra.clear()
-                    self.known[:] = False
-                self.extra.update(zip(need.tolist(), d, strict=True))
-            self.known[need] = True
-        if self.table.size:
-            return self.table[flat]
-        return np.stack([self.extra[int(f)] for f in flat]) if len(flat) else np.zeros((0, self.rows * self.cols), np.int64)
-
-
-@lru_cache(maxsize=8)
-def _fields(rows: int, cols: int, blocked_bytes: bytes) -> _Fields:
-    return _Fields(rows, cols, np.frombuffer(blocked_bytes, dtype=bool).reshape(rows, cols))
-
-
-def cell_distances(
-    rows: int, cols: int, a: np.ndarray, b: np.ndarray, blocked: np.ndarray | None = None
-) -> np.ndarray:
-    """Fewest moves from cells ``a`` (..., n, 2) to cells ``b`` (..., m, 2): (..., n, m).
-
-    Manhattan distance on an open grid; around blocked cells breadth-first search by
-    :func:`world.core.step_distances`, cached per grid and source cell
-    (unreachable pairs get 10^9).
-    """
-    a = np.asarray(a, dtype=np.int64)
-    b = np.asarray(b, dtype=np.int64)
-    if blocked is None or not blocked.any():
-        return np.abs(a[..., :, None, :] - b[..., None, :, :]).sum(-1)
-    fields = _fields(rows, cols, np.ascontiguousarray(blocked, dtype=bool).tobytes())
-    fa = (a[..., 0] * cols + a[..., 1])[..., :, None]
-    fb = (b[..., 0] * cols + b[..., 1])[..., None, :]
-    fa, fb = np.broadcast_arrays(fa, fb)
-    uniq, inverse = np.unique(fa, return_inverse=True)
-    field = fields.rows_for(uniq)
-    return field[inverse.reshape(fa.shape), fb]
 
 
 # ------------------------------------------------------------------- subset tables
@@ -133,14 +79,14 @@ def _held_karp(d0: np.ndarray, dpp: np.ndarray) -> np.ndarray:
     n, a, p = d0.shape
     layers = _subsets(p)[0]
     bits = 1 << np.arange(p)
-    dp = np.full((n, a, 1 << p, p), _INF, dtype=np.int64)
+    dp = np.full((n, a, 1 << p, p), UNREACHABLE, dtype=np.int64)
     dp[:, :, bits, np.arange(p)] = d0
     d_to = dpp.transpose(0, 2, 1)[:, None, None]  # (N, 1, 1, j, i) = d(i -> j)
     for layer in layers[2:]:
         prev = layer[:, None] ^ bits[None, :]  # (L, j): the mask without j
         best = (dp[:, :, prev, :] + d_to).min(-1)  # (N, A, L, j)
         inside = (layer[:, None] & bits[None, :]) != 0
-        dp[:, :, layer, :] = np.where(inside, best, _INF)
+        dp[:, :, layer, :] = np.where(inside, best, UNREACHABLE)
     return dp
 
 

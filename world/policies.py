@@ -24,7 +24,8 @@ DDQN models are built by :mod:`models.registry` (the world does not import model
 
 An agent without a target (no plan entry left) heads for its nearest unvisited point.
 Moves follow shortest paths: the first action in ``ACTIONS`` order whose resulting cell
-is closest to the target (around blocked cells too).
+(:func:`world.core.move`) is closest to the target (:func:`world.core.cell_distances`,
+around blocked cells too).
 """
 
 from __future__ import annotations
@@ -35,11 +36,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from world.core import DELTAS, CoverageBatch, WorldError
-from world.optimum import cell_distances
-
-_BIG = 2**40
-_NEVER = np.iinfo(np.int64).max
+from world.core import DELTAS, CoverageBatch, WorldError, cell_distances, move
 
 
 @runtime_checkable
@@ -72,14 +69,8 @@ def moves_towards(batch: CoverageBatch, agent: int, targets: np.ndarray) -> np.n
     """(B, 4) bool: the moves whose resulting cell is nearest ``targets`` (B, 2), i.e. every
     first step of a shortest path; a move off the grid or onto a blocked cell counts as
     staying put."""
-    pos = batch.agents[:, agent]
-    nb = pos[:, None, :] + DELTAS[None]  # (B, 4, 2)
-    rows, cols = batch.spec.rows, batch.spec.cols
-    off = (nb[..., 0] < 0) | (nb[..., 0] >= rows) | (nb[..., 1] < 0) | (nb[..., 1] >= cols)
-    nb = np.where(off[..., None], pos[:, None, :], nb)
-    if batch.blocked is not None:
-        stuck = batch.blocked[nb[..., 0], nb[..., 1]]
-        nb = np.where(stuck[..., None], pos[:, None, :], nb)
+    nb = move(batch.agents[:, agent, None, :], np.arange(len(DELTAS)), batch.spec.rows, batch.spec.cols,
+              batch.blocked)  # (B, 4, 2)
     dist = _distances(batch, nb, np.asarray(targets, dtype=np.int64)[:, None, :])[..., 0]
     return dist == dist.min(1, keepdims=True)
 
@@ -87,7 +78,7 @@ def moves_towards(batch: CoverageBatch, agent: int, targets: np.ndarray) -> np.n
 def nearest_unvisited(batch: CoverageBatch, agent: int) -> np.ndarray:
     """(B,) index of the unvisited point nearest ``agent`` (lowest index on ties; 0 if none)."""
     dist = _distances(batch, batch.agents[:, agent, None, :], batch.points)[:, 0]
-    return np.where(batch.visited, _BIG, dist).argmin(1)
+    return np.where(batch.visited, np.inf, dist).argmin(1)  # visited: after every unvisited one
 
 
 def _go(batch: CoverageBatch, agent: int, target: np.ndarray) -> np.ndarray:
@@ -228,9 +219,9 @@ def insertion_routes(
         finish = length[:, :, None, None] + delta
         first, second = (finish, delta) if criterion == "finish" else (delta, finish)
         bad = (slot[None, None, :] > count[:, :, None])[..., None] | assigned[:, None, None, :]
-        first = np.where(bad, _NEVER, first).reshape(n, -1)
+        first = np.where(bad, np.inf, first).reshape(n, -1)  # step counts as floats (exact); inf: never
         tied = first == first.min(1, keepdims=True)
-        best = np.where(tied, second.reshape(n, -1), _NEVER).argmin(1)
+        best = np.where(tied, second.reshape(n, -1), np.inf).argmin(1)
         a, k, q = np.unravel_index(best, (n_agents, p + 1, p))
         e = np.flatnonzero(active)
         a, k, q = a[e], k[e], q[e]
@@ -258,7 +249,7 @@ def bottleneck_assignment(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             lo = mid + 1
         else:
             hi = mid
-    return linear_sum_assignment(np.where(cost > values[lo], _BIG, cost))
+    return linear_sum_assignment(np.where(cost > values[lo], np.inf, cost))  # inf: a forbidden pair
 
 
 class BottleneckPolicy(_Replanning):

@@ -9,22 +9,23 @@ from hypothesis import strategies as st
 
 from world.bounds import maxmin_bound, subset_bound
 from world.core import (
+    UNREACHABLE,
     CoverageBatch,
     Instance,
     WorldError,
     WorldSpec,
+    cell_distances,
     random_instances,
-    step_distances,
 )
 from world.evaluate import run_episodes
-from world.optimum import MAX_POINTS, cell_distances, optimal_plan, optimal_times
+from world.optimum import MAX_POINTS, optimal_plan, optimal_times
 from world.policies import BASELINES, make_baseline, step_towards
 
 
 def brute_force(rows, cols, agents, points, blocked=None):
     """Every assignment of points to agents, every visiting order."""
     cells = np.array(list(agents) + list(points))
-    d = step_distances(rows, cols, cells, cells, blocked)
+    d = cell_distances(rows, cols, cells, cells, blocked)
     n_a = len(agents)
     best = np.inf
     for assign in itertools.product(range(n_a), repeat=len(points)):
@@ -57,9 +58,10 @@ def test_optimum_around_blocked_cells():
     expected = [brute_force(5, 5, a.tolist(), p.tolist(), blocked) for a, p in zip(agents, points, strict=True)]
     assert got.tolist() == expected
     cells = np.stack(np.divmod(np.arange(25), 5), -1)
-    mine, bfs = cell_distances(5, 5, cells, cells, blocked), step_distances(5, 5, cells, cells, blocked)
-    reachable = bfs < 5 * 5 * 4
-    assert (mine[reachable] == bfs[reachable]).all() and (mine[~reachable] >= 10**9).all()
+    d = cell_distances(5, 5, cells, cells, blocked)
+    free = ~blocked.ravel()
+    assert (d[np.ix_(free, free)] < 5 * 5).all()  # the wall has a gap: every free cell reaches every other
+    assert (d[np.ix_(free, ~free)] == UNREACHABLE).all()  # no move enters a blocked cell
 
 
 def test_unreachable_point_is_impossible():

@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from world.core import CoverageBatch, WorldError, WorldSpec, step_distances
+from world.core import CoverageBatch, WorldError, WorldSpec, cell_distances
 from world.evaluate import run_episodes
 from world.policies import (
     BASELINES,
@@ -50,7 +50,7 @@ def test_step_towards_walks_shortest_paths_around_walls():
     blocked[0:4, 2] = True
     b = one(5, 5, [(0, 0)], [(0, 4)], blocked)
     goal = np.array([[0, 4]])
-    dist = step_distances(5, 5, np.array([[0, 0]]), goal, blocked)[0, 0]
+    dist = cell_distances(5, 5, np.array([[0, 0]]), goal, blocked)[0, 0]
     steps = 0
     while not b.done[0]:
         b.move(step_towards(b, 0, goal))

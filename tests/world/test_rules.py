@@ -151,7 +151,9 @@ def test_reset_replaces_only_masked_episodes():
 
 def reference_bfs(rows, cols, source, blocked):
     """Plain breadth-first search over the legal moves (the rules' definition)."""
-    far = rows * cols * 4
+    from world.core import UNREACHABLE
+
+    far = UNREACHABLE
     dist = np.full((rows, cols), far, dtype=np.int64)
     dist[source] = 0
     frontier = [source]
@@ -167,15 +169,18 @@ def reference_bfs(rows, cols, source, blocked):
     return dist
 
 
-def test_step_distances_match_breadth_first_search():
-    from world.core import manhattan, step_distances
+def test_cell_distances_match_breadth_first_search():
+    from world.core import cell_distances, manhattan
 
     rng = np.random.default_rng(8)
     for rows, cols in ((5, 7), (8, 3), (6, 6)):
         blocked = rng.random((rows, cols)) < 0.3
         cells = np.stack(np.divmod(np.arange(rows * cols), cols), -1)
-        got = step_distances(rows, cols, cells, cells, blocked)
+        got = cell_distances(rows, cols, cells, cells, blocked)
         for i, (r, c) in enumerate(cells.tolist()):
             assert (got[i] == reference_bfs(rows, cols, (r, c), blocked).ravel()).all()
-        assert (step_distances(rows, cols, cells, cells) == manhattan(cells, cells)).all()
-        assert step_distances(rows, cols, cells[:0], cells, blocked).shape == (0, rows * cols)
+        assert (cell_distances(rows, cols, cells, cells) == manhattan(cells, cells)).all()
+        assert cell_distances(rows, cols, cells[:0], cells, blocked).shape == (0, rows * cols)
+        # batched (..., n, 2) x (..., m, 2) -> (..., n, m), the same fields
+        batched = cell_distances(rows, cols, np.stack([cells[:3], cells[3:6]]), np.stack([cells, cells]), blocked)
+        assert (batched == np.stack([got[:3], got[3:6]])).all()
