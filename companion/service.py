@@ -814,6 +814,11 @@ class Companion:
                          extra={"drone": self.me, "state": str(self.sm.state), "reason": reason})
                 return
             # still flying, whoever flew it: the operator's abort is obeyed (it commands it again)
+        if self.sm.state == State.PREFLIGHT and not self.ap.telemetry.armed:
+            on_ground = "land" if action == "hold" else action  # returning | landing -> landed at the next check
+            self.sm.fire(f"abort:{on_ground}", f"{reason} before takeoff")
+            log.info("abort before takeoff: nothing to command", extra={"drone": self.me, "reason": reason})
+            return
         try:
             self.sm.fire(f"abort:{action}", reason)
         except TransitionError as exc:

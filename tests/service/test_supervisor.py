@@ -244,3 +244,15 @@ async def test_goto_that_keeps_failing_is_retried_with_backoff_then_aborted(tmp_
         await rig.until(lambda: rig.comp.sm.state == State.LANDED, 90, "landed")
         assert len(calls) == rig.comp.cfg.safety.command_failures  # and never again
     assert not rig.final.armed
+
+
+async def test_abort_during_a_cold_preflight_never_arms(tmp_path):
+    async with FaultRig(tmp_path, warmup=True) as rig:
+        await rig.start()
+        await rig.until(lambda: "waiting for" in rig.comp.note, 20, "preflight waiting")
+        await rig.op.abort("rtl")
+        await rig.until(lambda: rig.comp.sm.state == State.LANDED, 20, "landed (never flew)")
+        sim0 = rig.swarm.sim_time()
+        await rig.until(lambda: rig.swarm.sim_time() > max(sim0, 45.0), 30, "past the warm-up")
+        assert not rig.state.armed and rig.comp.sm.state == State.LANDED
+    assert not rig.final.armed
