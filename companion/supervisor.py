@@ -19,7 +19,8 @@ Classification rules (the order matters; the first that applies wins):
 2. ``autopilot_failsafe``: a mode we did not command, or a disarm, while the autopilot
    says it is in a failsafe: system_status CRITICAL/EMERGENCY in the same HEARTBEAT
    (ArduCopter reports CRITICAL in every failsafe), or a STATUSTEXT with "failsafe" in the
-   last ``FAILSAFE_TEXT_S``.
+   last ``FAILSAFE_TEXT_S``, or an RTL/LAND within ``LINK_FAILSAFE_S`` of a lost link (the
+   GCS failsafe's, whose STATUSTEXT was lost with the link).
 3. ``external_mode`` / ``external_disarm``: the same without failsafe evidence: a pilot's
    switch, another ground station's command (NAV_LAND, a disarm).
 4. ``telemetry_stale``: the position is older than ``stale_s`` with the heartbeat still
@@ -46,6 +47,7 @@ FAILSAFE_TEXT_S = 5.0  # a "failsafe" STATUSTEXT this recent explains an uncomma
 REBOOT_SUSPECT_S = 3.0  # hold mode/armed judgements this long after a heartbeat gap or stale position
 MIN_GAP_S = 0.3  # a heartbeat gap shorter than this is never a reboot
 GAP_FACTOR = 1.8  # ... and one shorter than this many heartbeat periods neither
+LINK_FAILSAFE_S = 30.0  # an RTL/LAND we did not command this soon after a link loss: the GCS failsafe's
 STREAM_RETRY_S = 2.0  # re-request the streams at most this often while the position is stale
 
 
@@ -125,6 +127,7 @@ class Supervisor:
         self._suspect_until = -math.inf
         self._suspect_reason = ""
         self._stale_since: float | None = None
+        self._link_lost_at = -math.inf
         self._streams_asked = -math.inf
         self._streams_now = False
         self._ekf_bad = False
@@ -177,6 +180,7 @@ class Supervisor:
         self._read_texts(texts)
         if not link_ok:  # the link-loss path (the service) owns this; judge nothing on old data
             self._last_heartbeat_age = heartbeat_age
+            self._link_lost_at = now
             self._suspect(now, "heartbeat lost")
             return out
         if self.heartbeat_gap(heartbeat_age, now):
@@ -206,6 +210,8 @@ class Supervisor:
         fs_text = self.last_failsafe_text if self.last_failsafe_text and \
             now - self.last_failsafe_text[0] <= FAILSAFE_TEXT_S else None
         evidence = f'"{fs_text[1]}"' if fs_text else ("system_status CRITICAL" if critical else "")
+        if not evidence and tel.mode in self.failsafe_modes and now - self._link_lost_at <= LINK_FAILSAFE_S:
+            evidence = f"after the link was lost {now - self._link_lost_at:.0f} s ago: its GCS failsafe"
         if self.expected_mode is not None and tel.mode != self.expected_mode and tel.mode != "UNKNOWN":
             if evidence:
                 out += self._new(Fault.AUTOPILOT_FAILSAFE, f"autopilot failsafe: mode {tel.mode} ({evidence})")

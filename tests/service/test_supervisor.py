@@ -256,3 +256,19 @@ async def test_abort_during_a_cold_preflight_never_arms(tmp_path):
         await rig.until(lambda: rig.swarm.sim_time() > max(sim0, 45.0), 30, "past the warm-up")
         assert not rig.state.armed and rig.comp.sm.state == State.LANDED
     assert not rig.final.armed
+
+
+async def test_link_drop_releases_then_the_gcs_failsafe_rtl_is_seen_as_the_autopilots(tmp_path):
+    """Telemetry lost -> the link-loss path releases; the vehicle's GCS failsafe (set at
+    preflight) brings it home meanwhile; back, the companion says failsafe, not resuming."""
+    safety = SafetySection(gcs_failsafe_timeout_s=10.0)
+    async with FaultRig(tmp_path, safety=safety) as rig:
+        await fly_to_cover(rig)
+        rig.faults.link_drop(8.0 * SPEEDUP)
+        await released(rig)
+        assert rig.comp.sm.state == State.COVER  # released, the vehicle not yet judged
+        await rig.until(lambda: rig.state.mode == "RTL", 30, "the vehicle's own GCS failsafe")
+        await rig.until(lambda: rig.comp.sm.state == State.FAILSAFE, 30, "failsafe once the link is back")
+        assert Fault.EXTERNAL_MODE not in faults_of(rig.comp)
+        await rig.until(lambda: not rig.state.armed, 120, "landed by the failsafe")
+    assert not rig.final.armed
