@@ -419,7 +419,7 @@ def _default_images(fmt: str, path: Path) -> Path:
 
 def load_labelled(spec: str | tuple[str, str | Path], images: str | Path | None = None,
                   class_map: Mapping[str, str] | None = None, mpp: float | None = None,
-                  camera: tuple[float, float] | None = None) -> LabelledSet:
+                  camera: tuple[float, float] | None = None, class_attr: str = "class") -> LabelledSet:
     """Parse one labelled data set (see the module docstring).
 
     Args:
@@ -429,6 +429,7 @@ def load_labelled(spec: str | tuple[str, str | Path], images: str | Path | None 
         mpp: metres per pixel of every image (overrides the labels').
         camera: (altitude m, horizontal field of view deg): each image's metres per pixel
             from its width, where neither ``mpp`` nor the labels give it.
+        class_attr: VIA only: the region attribute holding the class.
     """
     fmt, path = parse_data_spec(spec) if isinstance(spec, str) else (spec[0], Path(spec[1]))
     if fmt not in FORMATS:
@@ -440,8 +441,10 @@ def load_labelled(spec: str | tuple[str, str | Path], images: str | Path | None 
     if not path.exists():
         raise ModelError(f"{fmt}: no such file: {path}")
     classes = {**DEFAULT_CLASSES, **{k.lower(): v for k, v in (class_map or {}).items()}}
-    parse = {"via": parse_via, "coco": parse_coco, "xbd": parse_xbd}[fmt]
-    items, skipped = parse(path, classes)
+    if fmt == "via":
+        items, skipped = parse_via(path, classes, class_attr)
+    else:
+        items, skipped = (parse_coco if fmt == "coco" else parse_xbd)(path, classes)
     image_dir = Path(images) if images is not None else _default_images(fmt, path)
     if not image_dir.is_dir():
         raise ModelError(f"{fmt}: images folder not found: {image_dir}")

@@ -29,6 +29,7 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("train", "detector"): ("swarm_companion.commands.train_detector", "train the building detector on generated sequences"),
     ("train", "dan"): ("swarm_companion.commands.train_dan", "train the Deep Affinity Network tracker head"),
     ("eval", "perception"): ("swarm_companion.commands.eval_perception", "MOT evaluation: detector + DAN tracker vs SORT"),
+    ("eval", "detector"): ("swarm_companion.commands.eval_detector", "score the building detector on labelled images (IoU 0.5, centre-in-polygon, damaged recall/precision, overlay)"),
     ("train", "policy"): ("swarm_companion.commands.train_policy", "train the Double-DQN coverage policy (paper IV-C)"),
     ("reproduce", None): ("swarm_companion.commands.reproduce", "regenerate the paper's Fig. 3 and Fig. 4 into docs/figures"),
     ("harness", "autopilots"): ("swarm_companion.commands.harness_autopilots", "run N mock ArduCopters (MAVLink 2, UDP+TCP) until Ctrl-C"),
