@@ -17,9 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from world.core import ACTIONS, DELTAS, CoverageBatch, WorldSpec
-
-Cell = tuple[int, int]
+from geo.grid import Cell
+from world.core import ACTIONS, CoverageBatch, WorldSpec, manhattan, move
 
 
 class UnsafeTarget(ValueError):
@@ -131,9 +130,8 @@ class Planner:
         return agents.shape[1] + pts.shape[1] <= self.rows * self.cols
 
     def _apply(self, own: Cell, action: int) -> Cell:
-        r, c = own[0] + int(DELTAS[action][0]), own[1] + int(DELTAS[action][1])
-        if not (0 <= r < self.rows and 0 <= c < self.cols) or (self.nogo is not None and self.nogo[r, c]):
-            return own  # the rules: a move off the grid or into a no-go cell stays put
+        """The rules' move (world.core.move): off the grid or into a no-go cell stays put."""
+        r, c = move(np.array(own), action, self.rows, self.cols, self.nogo).tolist()
         return (r, c)
 
 
@@ -173,7 +171,7 @@ def nearest_free_cell(rows: int, cols: int, nogo: np.ndarray | None, cell: Cell)
     free = np.argwhere(~np.asarray(nogo, dtype=bool))
     if free.size == 0:
         raise UnsafeTarget("the mission area has no flyable cell")
-    k = np.abs(free - np.array([r, c])).sum(1).argmin()
+    k = manhattan(np.array([[r, c]]), free)[0].argmin()
     return (int(free[k][0]), int(free[k][1]))
 
 

@@ -45,10 +45,10 @@ from companion.errors import ConfigError, MissionError
 from companion.mission import MissionStateMachine, State, TransitionError
 from companion.planner import Planner, UnsafeTarget, canonical_agents, survey_route, waypoint_for
 from companion.supervisor import REACTIONS, Fault, Finding, Supervisor, is_prearm_text
+from geo.grid import Cell
 
 log = logging.getLogger("companion.service")
 
-Cell = tuple[int, int]
 STATUS_PERIOD_S = 1.0  # own state to the peers, status report to the operator
 RETRY_BASE_S = 0.5  # a failed goto is retried after 0.5, 1, 2, 4, 8 s ...
 RETRY_MAX_S = 8.0

@@ -58,7 +58,7 @@ from tqdm import tqdm
 from models.ddqn import DDQNPolicy, NetConfig, QNet, pick_device, save_model
 from models.errors import ModelError
 from models.train_args import Args, add_arguments, args_from_namespace, parse_world
-from world.core import DELTAS, CoverageBatch, WorldSpec
+from world.core import DELTAS, UNREACHABLE, CoverageBatch, WorldSpec, cell_distances, move
 from world.observation import ObservationSpec, observe
 
 log = logging.getLogger("models.train_ddqn")
@@ -93,10 +93,13 @@ def net_config(args: Args) -> NetConfig:
 class OptimalTeacher:
     """Guide that plays the exact optimum from the current state (small instances).
 
-    For agent d's turn it tries the four moves and keeps the one after which the optimal
-    completion of what is left is smallest: the agents still to move in this step get
-    one move of credit. Ties go to the move that leaves the least total distance from the
-    unvisited points to their nearest agents, then to the lowest action index.
+    For agent d's turn it tries the four moves (under the rules, :func:`world.core.move`:
+    a move off the grid or onto a no-go cell stays put) and keeps the one after which the
+    optimal completion of what is left is smallest, a move that stays put only where every
+    move does: the agents still to move in this step get one move of credit. Ties go to the
+    move that leaves the least total distance from the unvisited points to their nearest
+    agents, then to the lowest action index. Distances go around no-go cells
+    (:func:`world.core.cell_distances`).
     """
 
     name = "optimum"
@@ -106,25 +109,28 @@ class OptimalTeacher:
             raise ModelError(f"the optimum guide handles at most {OPTIMUM_MAX_POINTS} points")
 
     def act(self, batch: CoverageBatch) -> np.ndarray:
-        return self._scores(batch)[1].argmin(1).astype(np.int64)
+        t, stuck, near = self._scores(batch)
+        # lexicographic (stays put, completion, distance left); stable: lowest action on ties
+        return np.lexsort((near, t, stuck), axis=1)[:, 0].astype(np.int64)
 
     def moves(self, batch: CoverageBatch) -> np.ndarray:
         """(B, 4) mask of the moves after which the optimal completion is smallest (moves
-        off the grid only where no other move is optimal)."""
-        t, _, off = self._scores(batch)
+        that stay put, off the grid or onto a no-go cell, only where no other move is optimal)."""
+        t, stuck, _ = self._scores(batch)
         best = t == t.min(1, keepdims=True)
-        on = best & ~off
+        on = best & ~stuck
         return np.where(on.any(1, keepdims=True), on, best)
 
     def _scores(self, batch: CoverageBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(optimal completion after each move, tie-broken score, off-grid mask), each (B, 4)."""
-        from world.optimum import cell_distances, optimal_times_from_distances
+        """(optimal completion after each move, stays-put mask, total distance from the
+        unvisited points to their nearest agents), each (B, 4)."""
+        from world.optimum import optimal_times_from_distances
 
         s, d = batch.spec, batch.turn
         n, a, p = batch.size, s.n_agents, s.n_points
-        cand = batch.agents[:, None, d] + DELTAS[None, :, :]  # (B, 4, 2)
-        off = (cand[..., 0] < 0) | (cand[..., 0] >= s.rows) | (cand[..., 1] < 0) | (cand[..., 1] >= s.cols)
-        cand = np.where(off[..., None], batch.agents[:, None, d], cand)
+        here = batch.agents[:, None, d]  # (B, 1, 2)
+        cand = move(here, np.arange(len(DELTAS)), s.rows, s.cols, batch.blocked)  # (B, 4, 2)
+        stuck = (cand == here).all(-1)
         agents = np.repeat(batch.agents[:, None], 4, axis=1).copy()  # (B, 4, A, 2)
         agents[:, :, d] = cand
         pts = np.repeat(batch.points[:, None], 4, axis=1)
@@ -132,15 +138,13 @@ class OptimalTeacher:
         left = ~(batch.visited[:, None] | hit)  # unvisited after the move
         # a visited point is moved onto the mover: it then costs nothing on its route
         pts = np.where(left[..., None], pts, cand[:, :, None, :]).reshape(n * 4, p, 2)
-        d0 = cell_distances(s.rows, s.cols, agents.reshape(n * 4, a, 2), pts)
-        d0 = np.maximum(d0 - (np.arange(a) > d)[None, :, None], 0)  # agents still to move this step
-        dpp = cell_distances(s.rows, s.cols, pts, pts)
-        big = 4 * (s.rows + s.cols) * p
-        lf = left.reshape(n * 4, p)
+        dist = cell_distances(s.rows, s.cols, agents.reshape(n * 4, a, 2), pts, batch.blocked)  # (4B, A, P)
+        credit = (np.arange(a) > d)[None, :, None]  # agents still to move this step
+        d0 = np.where(dist >= UNREACHABLE, dist, np.maximum(dist - credit, 0))
+        dpp = cell_distances(s.rows, s.cols, pts, pts, batch.blocked)
         t = optimal_times_from_distances(d0, dpp).reshape(n, 4)
-        near = np.where(lf, np.abs(agents.reshape(n * 4, a, 1, 2) - pts[:, None]).sum(-1).min(1), 0)
-        score = t * big + near.sum(1).reshape(n, 4) + off * big * big
-        return t, score, off
+        near = np.where(left.reshape(n * 4, p), dist.min(1), 0).sum(1).reshape(n, 4)
+        return t, stuck, near
 
 
 def make_guide(name: str, spec: WorldSpec | None = None) -> Any:

@@ -47,8 +47,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.bus.clock import HybridClock, to_s, to_us
+from geo.grid import Cell
 
-Cell = tuple[int, int]
 CONF_SCALE = 65535
 TRACK_LIMIT = 8192  # cells remembered per drone
 TRACKED_DRONES = 1024

@@ -88,6 +88,33 @@ def test_any_move_the_teacher_labels_optimal_keeps_the_optimum():
     assert several > 0  # ties do occur, so this is more than the teacher's own path
 
 
+def test_teacher_labels_never_step_into_a_no_go_cell():
+    """The optimum teacher moves by the rules (world.core.move) and measures around no-go
+    cells (world.core.cell_distances): no labelled move, and not its own pick, steps into
+    one, and following random labelled moves still finishes in the exact optimum."""
+    blocked = np.zeros((7, 7), bool)
+    blocked[1:6, 3] = True  # a wall with gaps in the top and bottom rows
+    blocked[3, :2] = True
+    iset = InstanceSet.random(WorldSpec(7, 7, 2, 4), 40, seed=5, blocked=blocked)
+    batch = iset.batch()
+    teacher, rng = OptimalTeacher(), np.random.default_rng(0)
+    rows = np.arange(batch.size)
+    near_wall = 0
+    while not batch.done.all():
+        live = ~batch.done
+        nxt = batch.agents[:, batch.turn, None, :] + DELTAS[None]  # (B, 4, 2): where each move aims
+        inside = ((nxt >= 0) & (nxt < 7)).all(-1)
+        into = inside & blocked[nxt[..., 0].clip(0, 6), nxt[..., 1].clip(0, 6)]
+        mask = teacher.moves(batch)
+        assert mask[live].any(1).all()
+        assert not (mask & into)[live].any()
+        assert not into[rows, teacher.act(batch)][live].any()
+        near_wall += int(into[live].any(1).sum())
+        batch.move((mask * rng.random(mask.shape)).argmax(1))
+    assert np.array_equal(batch.completion, iset.optimum)
+    assert near_wall > 50  # the labels were tested next to the wall, where Manhattan would walk into it
+
+
 def test_teacher_labels_are_stored_with_the_experience_of_their_state(tmp_path):
     tr = Trainer(Args(out=str(tmp_path), teacher="optimum", total_steps=0, **TINY))
     ro, teacher = tr.rollouts[0], tr.teachers[0]
