@@ -519,9 +519,11 @@ class Simulation:
                 await asyncio.sleep(0.5)
                 alive = [d for d, p in self.procs.items() if p.poll() is None]
                 states = {d: self.statuses[d].status.state for d in self.statuses}
-                if not alive:
-                    self.ok = all(s == "landed" for s in states.values())
-                    self.reason = "every drone landed" if self.ok else "every companion exited"
+                if not alive:  # with --exit-when-done a companion exits 0 once landed, 1 on a failure
+                    failed = sorted(d for d, p in self.procs.items() if p.returncode != 0)
+                    self.ok = not failed  # their last status may not have reached us; the vehicles decide the rest
+                    self.reason = ("every companion finished (exit status 0)" if self.ok
+                                   else f"every companion exited ({', '.join(failed)} with a failure)")
                     break
                 if all(states.get(d) in ("landed", "failed") for d in alive):
                     self.ok = all(states.get(d) == "landed" for d in alive)
