@@ -217,6 +217,13 @@ def select_threshold(model, meta: dict, data: Any, rule: str = "iou50",
     rows, _ = _raw_and_truth(model, meta, data, tile, overlap, 0)
     if not rows:
         raise ValueError("no validation frames with images")
+    return sweep_threshold(rows, rule, thresholds, max_detections)
+
+
+def sweep_threshold(rows: list[tuple[RawDetections, FrameTruth]], rule: str = "iou50",
+                    thresholds: Iterable[float] = THRESHOLDS, max_detections: int = MAX_DETECTIONS
+                    ) -> tuple[float, dict[str, Any]]:
+    """:func:`select_threshold` on precomputed (raw detections, truth) rows."""
     sweep = {float(t): score(rows, float(t), max_detections) for t in thresholds}
     best = max(sweep, key=lambda t: sweep[t][rule]["f1"])
     return best, {"rule": f"best F1 ({rule})", "f1": {str(t): s[rule]["f1"] for t, s in sweep.items()},
