@@ -31,7 +31,7 @@ async def released(rig: FaultRig) -> None:
     await rig.until(lambda: rig.comp._released, 20, "claims released")
 
 
-async def test_nominal_mission_completes_with_nothing_found(tmp_path):
+async def test_nominal_mission_raises_no_finding(tmp_path):
     async with FaultRig(tmp_path) as rig:
         await rig.start()
         await rig.until(lambda: rig.comp.sm.state == State.LANDED, 120, "landed")
