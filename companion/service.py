@@ -210,6 +210,9 @@ class Companion:
         if self.ap is None:
             return 0
         log.info("autopilot connected", extra={"drone": self.me, "url": a.url, "sysid": self.ap.sysid})
+        fl = getattr(self.ap, "flavour", None)
+        if fl is not None:  # the failsafe modes by the flavour's names too (PX4: AUTO.RTL, AUTO.LAND)
+            self.sup.failsafe_modes = self.sup.failsafe_modes | {fl.rtl_mode, fl.land_mode}
         try:
             await self._run_with_bus()
         finally:

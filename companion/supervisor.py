@@ -112,10 +112,9 @@ class Supervisor:
     vehicle (takeoff, cover, holding): only then are mode changes and disarms someone else's.
     """
 
-    def __init__(self, flavour_failsafe_modes: frozenset[str] = frozenset({"LAND", "RTL", "SMART_RTL",
-                                                                           "BRAKE", "AUTO_RTL"}),
+    def __init__(self, failsafe_modes: frozenset[str] = frozenset({"LAND", "RTL", "SMART_RTL", "BRAKE", "AUTO_RTL"}),
                  stale_s: float = 1.0) -> None:
-        self.failsafe_modes = flavour_failsafe_modes
+        self.failsafe_modes = failsafe_modes  # modes an autopilot's failsafe flies in
         self.stale_s = stale_s
         self.expected_mode: str | None = None
         self.expected_armed: bool | None = None
