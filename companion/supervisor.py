@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -131,7 +132,7 @@ class Supervisor:
         self._streams_now = False
         self._ekf_bad = False
         self._active: set[Fault] = set()  # episodes reported and not over yet
-        self.findings: list[tuple[float, Finding]] = []  # every finding, for status and tests
+        self.findings: deque[tuple[float, Finding]] = deque(maxlen=1000)  # (monotonic, finding), for tests
 
     # ------------------------------------------------------------------ expectations
     def expect_mode(self, mode: str | None) -> None:
