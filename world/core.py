@@ -257,7 +257,7 @@ class CoverageBatch:
             self._step_active = ~self.done  # t advances for every episode live at the step's start
         active = ~self.done
         pos = self.agents[:, d]  # a view: the moves land in self.agents
-        pos[active] = move(pos[active], actions[active], self.spec.rows, self.spec.cols, self.blocked)
+        np.copyto(pos, move(pos, actions, self.spec.rows, self.spec.cols, self.blocked), where=active[:, None])
         on = (self.points == pos[:, None, :]).all(-1) & active[:, None]
         hit = (on & ~self.visited).any(1)
         self.visited |= on
