@@ -44,7 +44,14 @@ from companion.config import ServiceConfig
 from companion.errors import ConfigError, MissionError
 from companion.mission import MissionStateMachine, State, TransitionError
 from companion.planner import Planner, UnsafeTarget, canonical_agents, survey_route, waypoint_for
-from companion.supervisor import REACTIONS, Fault, Finding, Supervisor, is_prearm_text
+from companion.supervisor import (
+    EKF_PRED_POS_HORIZ_ABS,
+    REACTIONS,
+    Fault,
+    Finding,
+    Supervisor,
+    is_prearm_text,
+)
 from geo.grid import Cell
 
 log = logging.getLogger("companion.service")
@@ -120,6 +127,7 @@ class Companion:
         self._takeoff: asyncio.Task | None = None
         self._centres = None
         self.exit_code = 0
+        self._bus_refused_seen = False
         self.sup = Supervisor(stale_s=cfg.safety.telemetry_stale_s)
         self.note = ""  # what the status shows after the state: pre-arm messages, the reason of a fault
         self._starts = 0
@@ -749,6 +757,9 @@ class Companion:
         return math.hypot(e1 - e0, n1 - n0) <= self.mission.acceptance_radius
 
     def _check_bus(self) -> None:
+        if self.bus.refused:
+            self._bus_refused()
+            return
         now = time.monotonic()
         if self.bus.connected.is_set():
             self._bus_down_since = None
@@ -758,6 +769,20 @@ class Companion:
                 and self.cfg.safety.bus_lost_action == "rtl":
             log.warning("bus lost: returning", extra={"drone": self.me})
             self._spawn("abort", self._abort("rtl", "bus lost"))
+
+    def _bus_refused(self) -> None:
+        """The broker refused this drone for good (credentials, ACL): no operator and no peers
+        will ever be heard, so a flying vehicle takes the abort action and a grounded
+        companion stops (exit status 2, the configuration's fault). Once."""
+        if self._bus_refused_seen:
+            return
+        self._bus_refused_seen = True
+        log.error("bus refused for good", extra={"drone": self.me, "error": self.bus.refused})
+        if self.sm.airborne and self.sm.state not in (State.RETURNING, State.LANDING):
+            self._spawn("abort", self._abort(self.cfg.safety.abort_action, "bus refused"))
+            return
+        self.exit_code = ConfigError.exit_code
+        self.stop.set()
 
     async def _status_loop(self) -> None:
         while True:
@@ -858,9 +883,6 @@ def _on_ground(tel) -> bool:
     if tel.landed_state:
         return tel.landed_state == 1
     return not math.isfinite(tel.alt_rel) or tel.alt_rel < 1.0
-
-
-EKF_PRED_POS_HORIZ_ABS = 512  # EKF_STATUS_REPORT: a horizontal position ArduPilot will arm with
 
 
 def _not_ready(tel, prearm: bool) -> list[str]:

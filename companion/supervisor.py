@@ -36,14 +36,16 @@ from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 log = logging.getLogger("companion.supervisor")
 
-MAV_STATE_CRITICAL = 5
-MAV_STATE_EMERGENCY = 6
+MAV_STATE_CRITICAL = mavlink.MAV_STATE_CRITICAL
+MAV_STATE_EMERGENCY = mavlink.MAV_STATE_EMERGENCY
 # EKF_STATUS_REPORT flags a GUIDED flight needs (ArduPilot's EKF_POS_HORIZ_ABS and
 # EKF_PRED_POS_HORIZ_ABS: a horizontal position estimate, and one predicted for arming)
-EKF_POS_HORIZ_ABS = 16
-EKF_PRED_POS_HORIZ_ABS = 512
+EKF_POS_HORIZ_ABS = mavlink.EKF_POS_HORIZ_ABS
+EKF_PRED_POS_HORIZ_ABS = mavlink.EKF_PRED_POS_HORIZ_ABS
 FAILSAFE_TEXT_S = 5.0  # a "failsafe" STATUSTEXT this recent explains an uncommanded mode change
 REBOOT_SUSPECT_S = 3.0  # hold mode/armed judgements this long after a heartbeat gap or stale position
 MIN_GAP_S = 0.3  # a heartbeat gap shorter than this is never a reboot

@@ -30,14 +30,16 @@ import threading
 import time
 from dataclasses import asdict, dataclass
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 log = logging.getLogger("sitl_harness.vehicles")
 
 #: Below this height above home a disarmed vehicle counts as on the ground.
 GROUND_M = 1.0
 #: Track points at least this high above home count as flying over a cell.
 AIRBORNE_M = 1.0
-PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
-LANDED_ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
+PREARM_CHECK = mavlink.MAV_SYS_STATUS_PREARM_CHECK  # MAV_SYS_STATUS_PREARM_CHECK
+LANDED_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND  # MAV_LANDED_STATE_ON_GROUND
 
 
 @dataclass(frozen=True)

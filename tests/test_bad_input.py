@@ -298,6 +298,5 @@ def test_broker_refusing_credentials_is_one_clear_error(tmp_path, capsys):
     with Mosquitto(tmp_path, passwords={"operator": "right"}) as mq:
         c = write(tmp_path, "op.toml", f'[bus]\nport = {mq.port}\nusername = "operator"\n'
                                        'password = "wrong"\nconnect_timeout_s = 20.0\n')
-        t0 = time.monotonic()
+        # one refusal, not retried until connect_timeout_s (that would say "not confirmed")
         bad(capsys, "mission", "abort", "--config", str(c), match="refused the connection ([code:135] Not authorized)", logs=True)
-        assert time.monotonic() - t0 < 10.0  # not retried until the connect timeout

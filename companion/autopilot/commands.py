@@ -20,13 +20,15 @@ import time
 from collections import defaultdict
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.autopilot.base import CommandRejected, CommandResult, CommandTimeout
 from companion.autopilot.link import MavlinkLink
 
 log = logging.getLogger("companion.autopilot.commands")
 
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_IN_PROGRESS = 5
+MAV_RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+MAV_RESULT_IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
 MAV_RESULT_NAMES = {0: "MAV_RESULT_ACCEPTED", 1: "MAV_RESULT_TEMPORARILY_REJECTED",
                     2: "MAV_RESULT_DENIED", 3: "MAV_RESULT_UNSUPPORTED", 4: "MAV_RESULT_FAILED",
                     5: "MAV_RESULT_IN_PROGRESS", 6: "MAV_RESULT_CANCELLED",

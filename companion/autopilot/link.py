@@ -33,15 +33,17 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.autopilot.base import LinkLost, LinkStats, NotConnected
 
 log = logging.getLogger("companion.autopilot.link")
 
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-MAV_TYPE_GCS = 6
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
+MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+MAV_TYPE_GCS = mavlink.MAV_TYPE_GCS
+MAV_TYPE_ONBOARD_CONTROLLER = mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+MAV_AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
+MAV_STATE_ACTIVE = mavlink.MAV_STATE_ACTIVE
 _NOT_VEHICLES = {MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER, 26, 27, 30, 31}  # GCS, gimbal, ADSB, camera...
 
 Handler = Callable[[Any, float], None]

@@ -29,6 +29,8 @@ import time
 from collections.abc import AsyncIterator, Callable, Iterable
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.autopilot import mission as mission_proto
 from companion.autopilot.base import (
     AutopilotError,
@@ -53,8 +55,8 @@ from companion.autopilot.telemetry import Snapshots
 
 log = logging.getLogger("companion.autopilot.mavsdk")
 
-MAV_CMD_DO_SET_MODE = 176
-MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_CMD_DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+MAV_MODE_FLAG_SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _LOG_LEVELS = (logging.DEBUG, logging.INFO, logging.WARNING, logging.ERROR)
 _logs_routed = False
 

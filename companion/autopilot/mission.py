@@ -17,14 +17,16 @@ import logging
 import time
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.autopilot.base import CommandTimeout, MissionItem, MissionUploadError
 from companion.autopilot.link import MavlinkLink
 
 log = logging.getLogger("companion.autopilot.mission")
 
-MAV_MISSION_TYPE_MISSION = 0
-MAV_MISSION_ACCEPTED = 0
-MAV_FRAME_GLOBAL = 0
+MAV_MISSION_TYPE_MISSION = mavlink.MAV_MISSION_TYPE_MISSION
+MAV_MISSION_ACCEPTED = mavlink.MAV_MISSION_ACCEPTED
+MAV_FRAME_GLOBAL = mavlink.MAV_FRAME_GLOBAL
 
 
 def mission_result_name(result: int) -> str:

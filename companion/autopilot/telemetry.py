@@ -18,11 +18,13 @@ from collections import deque
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from companion.autopilot.base import StatusText, Telemetry, distance_m
 from companion.autopilot.flavours import Flavour
 
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
+MAV_MODE_FLAG_SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+MAV_SYS_STATUS_PREARM_CHECK = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 REBOOT_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the autopilot rebooted
 
 # message id -> rate in Hz
