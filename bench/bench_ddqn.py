@@ -34,10 +34,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from world.core import CoverageBatch, WorldSpec  # noqa: E402
 from models.ddqn import load_metadata, load_policy, shipped_models  # noqa: E402
 from models.train_args import Args  # noqa: E402
 from models.train_ddqn import Trainer  # noqa: E402
+from world.core import CoverageBatch, WorldSpec  # noqa: E402
 
 
 def throughput(moves: int, threads: int) -> dict[str, float]:

@@ -34,10 +34,10 @@ def run(args: argparse.Namespace) -> int:
 
     from geo import Pose
     from sitl_harness.camera import SimCamera, default_camera
-    from swarm_companion.commands.harness_scene import pair
     from sitl_harness.mjpeg import CameraFeed, MjpegServer
     from sitl_harness.scene import generate_scene
     from sitl_harness.sequences import MODES, flight_box, fly
+    from swarm_companion.commands.harness_scene import pair
 
     if args.fps <= 0 or args.altitude <= 0 or args.speed < 0 or not 0 <= args.port <= 65535:
         raise UsageError("--fps > 0, --altitude > 0, --speed >= 0 and a port in 0..65535 are required")

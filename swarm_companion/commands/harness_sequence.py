@@ -35,9 +35,9 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from geo import Camera
-    from swarm_companion.commands.harness_scene import pair
     from sitl_harness.scene import generate_scene
     from sitl_harness.sequences import generate_sequence, write_mot
+    from swarm_companion.commands.harness_scene import pair
 
     try:
         w, h = (int(v) for v in args.size.split(","))

@@ -13,7 +13,11 @@ import argparse
 import json
 from pathlib import Path
 
-from swarm_companion.commands.eval_coverage import add_instance_arguments, instance_set, make_policies
+from swarm_companion.commands.eval_coverage import (
+    add_instance_arguments,
+    instance_set,
+    make_policies,
+)
 from swarm_companion.errors import UsageError
 
 PLOT_POLICIES = "greedy,insertion,bottleneck"

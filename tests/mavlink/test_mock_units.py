@@ -16,7 +16,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from swarm_companion.cli import main as cli_main
 from sitl_harness.autopilot.faults import Faults
 from sitl_harness.autopilot.kinematics import Limits, LocalFrame, PointMass
 from sitl_harness.autopilot.link import Counters, Link
@@ -24,6 +23,7 @@ from sitl_harness.autopilot.mission import MissionItem
 from sitl_harness.autopilot.params import Params
 from sitl_harness.autopilot.telemetry import Streams
 from sitl_harness.mock_autopilot import MockSwarm
+from swarm_companion.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from sitl_harness.errors import HarnessError
 from geo import Camera
+from sitl_harness.errors import HarnessError
 from sitl_harness.scene import generate_scene
 from sitl_harness.sequences import MOT_CLASSES, generate_sequence, read_mot, write_mot
 

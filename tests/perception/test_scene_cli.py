@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from swarm_companion.cli import main
 from sitl_harness.sequences import read_mot
+from swarm_companion.cli import main
 
 
 def test_harness_scene_writes_image_and_ground_truth(tmp_path, capsys):
