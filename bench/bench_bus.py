@@ -67,8 +67,11 @@ class Drone:
         cell = me.cell
         # a point claimed by a closer drone (ties: smaller id) is left to that drone
         agents = self.smap.agents
-        taken = {t for o, t in self.smap.claimed_targets(exclude=self.id).items()
-                 if (manhattan(agents[o].cell, t), o) < (manhattan(cell, t), self.id)}
+        taken = {
+            t
+            for o, t in self.smap.claimed_targets(exclude=self.id).items()
+            if (manhattan(agents[o].cell, t), o) < (manhattan(cell, t), self.id)
+        }
         options = [c for c in self.smap.unvisited() if c not in taken]
         if options:
             target = min(options, key=lambda c: (manhattan(c, cell), c))
@@ -99,16 +102,24 @@ class SimTime:
         return self.t
 
 
-def make_mission(n: int, size: int, seed: int, scheme: str, mid_mission: bool,
-                 sim: SimTime | None = None, **cfg_kw):
+def make_mission(
+    n: int,
+    size: int,
+    seed: int,
+    scheme: str,
+    mid_mission: bool,
+    sim: SimTime | None = None,
+    **cfg_kw,
+):
     rng = random.Random(seed)
     n_points = max(5, size * size // 16)
     cells = [(r, c) for r in range(size) for c in range(size)]
     points = rng.sample(cells, n_points)
     cfg = BusConfig(keyring=KEYS, scheme=scheme, **cfg_kw)
     ids = [f"d{i:02d}" for i in range(n)]
-    maps = {d: SharedMap(size, size, owner=d, clock=HybridClock(wall=sim) if sim else None)
-            for d in ids}
+    maps = {
+        d: SharedMap(size, size, owner=d, clock=HybridClock(wall=sim) if sim else None) for d in ids
+    }
     reps = {d: Replicator(cfg, d, maps[d], random.Random(seed + i)) for i, d in enumerate(ids)}
     drones = {d: Drone(d, maps[d], size, random.Random(seed * 1000 + i)) for i, d in enumerate(ids)}
     hidden = set(points)
@@ -164,12 +175,17 @@ def run_sizes(n: int, size: int, scheme: str, ticks: int, seed: int = 0) -> dict
         for d in ids[1:]:
             maps[d].merge_map(maps[ids[0]])
     assert reps[ids[0]].counters.dropped == 0, reps[ids[0]].counters
-    return {"payload_Bps": payload / ticks, "wire_Bps": wire / ticks, "frames_ps": frames / ticks,
-            "kinds": {k: v / ticks for k, v in kinds.items()}}
+    return {
+        "payload_Bps": payload / ticks,
+        "wire_Bps": wire / ticks,
+        "frames_ps": frames / ticks,
+        "kinds": {k: v / ticks for k, v in kinds.items()},
+    }
 
 
-def run_completion(n: int, size: int, scheme: str, loss: float, seed: int = 0,
-                   max_ticks: int | None = None) -> tuple[int, bool]:
+def run_completion(
+    n: int, size: int, scheme: str, loss: float, seed: int = 0, max_ticks: int | None = None
+) -> tuple[int, bool]:
     """Ticks until every point is visited, each drone planning on its own map.
 
     Each point starts known to one random drone only, so the others learn it over the
@@ -206,6 +222,7 @@ def _listener(count: dict):
             count["payload"] += len(m.payload)
             count["frames"] += 1
             count["wire"] += wire_bytes(Outgoing(m.topic.value, m.payload, m.qos, False, None))
+
     return listen
 
 
@@ -219,7 +236,8 @@ async def broker_bandwidth(n: int, size: int, seconds: float, port: int) -> dict
     for scheme in ("delta", "naive"):
         mission = f"bench-{scheme}"
         cfg, ids, maps, _, drones, hidden, _ = make_mission(
-            n, size, 3, scheme, True, port=port, mission=mission, repair_jitter_s=0.1)
+            n, size, 3, scheme, True, port=port, mission=mission, repair_jitter_s=0.1
+        )
         buses = {d: PeerBus(cfg, d, maps[d]) for d in ids}
         count = {"payload": 0, "frames": 0, "wire": 0}
         listen = _listener(count)
@@ -268,6 +286,7 @@ async def visit_latency(n: int, trials: int, port: int) -> list[float]:
         def on_merge(m):
             if cell_now[0] in maps[d].visited and d not in arrived:
                 arrived[d] = time.perf_counter()
+
         return on_merge
 
     for d in ids:
@@ -322,8 +341,9 @@ async def embedded_convergence(n: int, ticks: int, grace: float, timeout: float 
             await asyncio.gather(*(b.publish_state() for b in buses.values()))
         ref = maps[ids[0]]
         while time.perf_counter() - t0 < timeout:
-            if all(m.content()[1:] == ref.content()[1:] for m in maps.values()) and \
-                    len(ref.found) == ticks * min(n, 32):
+            if all(m.content()[1:] == ref.content()[1:] for m in maps.values()) and len(
+                ref.found
+            ) == ticks * min(n, 32):
                 break
             await asyncio.sleep(0.05)
         took = time.perf_counter() - t0
@@ -338,53 +358,75 @@ def pct(xs: list[float], q: float) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", choices=["sizes", "completion", "embedded", "broker", "latency"],
-                    action="append")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--only", choices=["sizes", "completion", "embedded", "broker", "latency"], action="append"
+    )
     ap.add_argument("--ticks", type=int, default=30, help="measured ticks (1 s each) for sizes")
     ap.add_argument("--seeds", type=int, default=3, help="missions per completion figure")
     ap.add_argument("--broker-seconds", type=float, default=10.0)
     ap.add_argument("--trials", type=int, default=200, help="visits timed for the latency")
     args = ap.parse_args()
     parts = set(args.only or ["sizes", "completion", "embedded", "broker", "latency"])
-    print(f"# bench_bus  host={os.uname().nodename} cpus={os.cpu_count()}  python={sys.version.split()[0]}")
+    print(
+        f"# bench_bus  host={os.uname().nodename} cpus={os.cpu_count()}  python={sys.version.split()[0]}"
+    )
 
     if "sizes" in parts:
-        print("\n## bytes/s received per drone (1 Hz ticks, digest every 5 s, k=4), computed from real frames")
-        print("| drones | grid | ours payload B/s | naive payload B/s | ratio | ours wire B/s | naive wire B/s | wire ratio |")
+        print(
+            "\n## bytes/s received per drone (1 Hz ticks, digest every 5 s, k=4), computed from real frames"
+        )
+        print(
+            "| drones | grid | ours payload B/s | naive payload B/s | ratio | ours wire B/s | naive wire B/s | wire ratio |"
+        )
         print("|---:|---:|---:|---:|---:|---:|---:|---:|")
         configs = [(n, s) for n in (5, 20, 50) for s in (10, 32, 64)]
         for n, s in tqdm(configs, desc="sizes", file=sys.stderr, leave=False):
             ours = run_sizes(n, s, "delta", args.ticks)
             naive = run_sizes(n, s, "naive", args.ticks)
-            print(f"| {n} | {s}x{s} | {ours['payload_Bps']:.0f} | {naive['payload_Bps']:.0f} | "
-                  f"{naive['payload_Bps'] / ours['payload_Bps']:.1f}x | {ours['wire_Bps']:.0f} | "
-                  f"{naive['wire_Bps']:.0f} | {naive['wire_Bps'] / ours['wire_Bps']:.1f}x |")
+            print(
+                f"| {n} | {s}x{s} | {ours['payload_Bps']:.0f} | {naive['payload_Bps']:.0f} | "
+                f"{naive['payload_Bps'] / ours['payload_Bps']:.1f}x | {ours['wire_Bps']:.0f} | "
+                f"{naive['wire_Bps']:.0f} | {naive['wire_Bps'] / ours['wire_Bps']:.1f}x |"
+            )
             if (n, s) == (20, 32):
                 split = ", ".join(f"{k} {v:.0f}" for k, v in sorted(ours["kinds"].items()))
-                target_line = (f"20 drones 32x32, ours by kind (payload B/s): {split}")
+                target_line = f"20 drones 32x32, ours by kind (payload B/s): {split}"
         if (20, 32) in configs:
             print(f"\n{target_line}")
 
     if "completion" in parts:
-        print("\n## mission completion (ticks until every point is visited; 20 drones, 32x32, 64 points,"
-              " each known at first to one drone)")
+        print(
+            "\n## mission completion (ticks until every point is visited; 20 drones, 32x32, 64 points,"
+            " each known at first to one drone)"
+        )
         print("| QoS-0 loss | ours (delta) | naive | seeds |")
         print("|---:|---:|---:|---:|")
         seeds = range(args.seeds)
         for loss in (0.0, 0.2):
-            res = {sch: [run_completion(20, 32, sch, loss, seed)
-                         for seed in tqdm(seeds, desc=f"completion {sch} loss={loss}",
-                                          file=sys.stderr, leave=False)]
-                   for sch in ("delta", "naive")}
+            res = {
+                sch: [
+                    run_completion(20, 32, sch, loss, seed)
+                    for seed in tqdm(
+                        seeds, desc=f"completion {sch} loss={loss}", file=sys.stderr, leave=False
+                    )
+                ]
+                for sch in ("delta", "naive")
+            }
+
             def fmt(rs):
                 return " / ".join(f"{t}{'' if ok else '(unfinished)'}" for t, ok in rs)
+
             print(f"| {loss:.0%} | {fmt(res['delta'])} | {fmt(res['naive'])} | {len(seeds)} |")
 
     if "embedded" in parts:
         logging.getLogger("amqtt").setLevel(logging.CRITICAL)
-        print("\n## embedded amqtt broker, 20 drones in one process: 5 busy ticks (every drone finds a"
-              " point each tick), seconds from the last tick's publish until every map is equal")
+        print(
+            "\n## embedded amqtt broker, 20 drones in one process: 5 busy ticks (every drone finds a"
+            " point each tick), seconds from the last tick's publish until every map is equal"
+        )
         print("| repair_grace_s | seconds to converge |")
         print("|---:|---:|")
         for grace in (2.0, 0.0):
@@ -398,32 +440,47 @@ def main() -> int:
 
         def mq_binary() -> str:
             return MOSQUITTO
+
         if not have_mosquitto():
             print("\n(mosquitto not installed: broker measurements skipped)")
             return 0
         import tempfile
+
         with tempfile.TemporaryDirectory() as tmp, Mosquitto(Path(tmp)) as mq:
-            version = subprocess.run([mq_binary(), "-h"], capture_output=True, text=True).stdout.split("\n")[0]
+            version = subprocess.run(
+                [mq_binary(), "-h"], capture_output=True, text=True
+            ).stdout.split("\n")[0]
             print(f"\nbroker: {version}, set_tcp_nodelay true unless said otherwise")
             if "broker" in parts:
                 res = asyncio.run(broker_bandwidth(20, 32, args.broker_seconds, mq.port))
                 o, nv = res["delta"], res["naive"]
-                print(f"\n## through Mosquitto 2.0 on loopback: 20 drones, 32x32, {args.broker_seconds:.0f} s per scheme")
+                print(
+                    f"\n## through Mosquitto 2.0 on loopback: 20 drones, 32x32, {args.broker_seconds:.0f} s per scheme"
+                )
                 print("| scheme | frames/s | payload B/s | wire B/s | ticks |")
                 print("|---|---:|---:|---:|---:|")
                 for name, r in (("ours (delta)", o), ("naive", nv)):
-                    print(f"| {name} | {r['frames']:.0f} | {r['payload']:.0f} | {r['wire']:.0f} | {r['ticks']} |")
-                print(f"\nratio naive/ours: payload {nv['payload'] / o['payload']:.1f}x, wire {nv['wire'] / o['wire']:.1f}x")
+                    print(
+                        f"| {name} | {r['frames']:.0f} | {r['payload']:.0f} | {r['wire']:.0f} | {r['ticks']} |"
+                    )
+                print(
+                    f"\nratio naive/ours: payload {nv['payload'] / o['payload']:.1f}x, wire {nv['wire'] / o['wire']:.1f}x"
+                )
         if "latency" in parts:
             print("\n## visit -> every peer, 10 drones in one process via Mosquitto on loopback")
             print("| broker set_tcp_nodelay | visits | p50 ms | p99 ms | max ms |")
             print("|---|---:|---:|---:|---:|")
             for nodelay in (True, False):
-                with tempfile.TemporaryDirectory() as tmp, Mosquitto(Path(tmp), nodelay=nodelay) as mq:
+                with (
+                    tempfile.TemporaryDirectory() as tmp,
+                    Mosquitto(Path(tmp), nodelay=nodelay) as mq,
+                ):
                     lat = asyncio.run(visit_latency(10, args.trials, mq.port))
-                print(f"| {str(nodelay).lower()}{'' if nodelay else ' (Mosquitto default)'} | "
-                      f"{len(lat)} of {args.trials} | {pct(lat, 50) * 1e3:.1f} | "
-                      f"{pct(lat, 99) * 1e3:.1f} | {max(lat) * 1e3:.1f} |")
+                print(
+                    f"| {str(nodelay).lower()}{'' if nodelay else ' (Mosquitto default)'} | "
+                    f"{len(lat)} of {args.trials} | {pct(lat, 50) * 1e3:.1f} | "
+                    f"{pct(lat, 99) * 1e3:.1f} | {max(lat) * 1e3:.1f} |"
+                )
     return 0
 
 

@@ -41,7 +41,14 @@ from world.core import CoverageBatch, WorldSpec  # noqa: E402
 
 
 def throughput(moves: int, threads: int) -> dict[str, float]:
-    args = Args(out="/tmp/bench_ddqn_run", num_envs=64, updates=2, learning_starts=0, eval_instances=10, threads=threads)
+    args = Args(
+        out="/tmp/bench_ddqn_run",
+        num_envs=64,
+        updates=2,
+        learning_starts=0,
+        eval_instances=10,
+        threads=threads,
+    )
     tr = Trainer(args)
     ro = tr.rollouts[0]
     exps = 0
@@ -64,9 +71,14 @@ def throughput(moves: int, threads: int) -> dict[str, float]:
         for _ in range(args.updates):
             tr.update()
     dt = time.perf_counter() - t0
-    return {"grad_steps_per_s": (tr.grad_steps - g0) / dt, "experiences_per_s": exps / dt,
-            "experiences_per_s_acting_only": exps / env_time, "batch_size": args.batch_size,
-            "num_envs": args.num_envs, "updates_per_move": args.updates}
+    return {
+        "grad_steps_per_s": (tr.grad_steps - g0) / dt,
+        "experiences_per_s": exps / dt,
+        "experiences_per_s_acting_only": exps / env_time,
+        "batch_size": args.batch_size,
+        "num_envs": args.num_envs,
+        "updates_per_move": args.updates,
+    }
 
 
 def latency(name: str, decisions: int) -> dict[str, float]:
@@ -84,17 +96,28 @@ def latency(name: str, decisions: int) -> dict[str, float]:
         policy.act(batch)
         times.append(time.perf_counter() - t)
     times.sort()
-    return {"world": f"{rows}x{cols}:{spec.n_agents}:{spec.n_points}",
-            "median_ms": 1000 * statistics.median(times), "p90_ms": 1000 * times[int(0.9 * len(times))]}
+    return {
+        "world": f"{rows}x{cols}:{spec.n_agents}:{spec.n_points}",
+        "median_ms": 1000 * statistics.median(times),
+        "p90_ms": 1000 * times[int(0.9 * len(times))],
+    }
 
 
 def time_to_quality(name: str = "10x10", threshold: float = 1.10) -> dict[str, object]:
     meta = load_metadata(name)
     log = meta.get("training", {}).get("evals", [])
-    hit = next((e for e in log if e.get("ratio_optimum") is not None and e["ratio_optimum"] <= threshold), None)
-    return {"model": name, "threshold": threshold, "reached": hit is not None,
-            "wall_s": hit["wall_s"] if hit else None, "experiences": hit["steps"] if hit else None,
-            "training_threads": meta.get("training", {}).get("threads")}
+    hit = next(
+        (e for e in log if e.get("ratio_optimum") is not None and e["ratio_optimum"] <= threshold),
+        None,
+    )
+    return {
+        "model": name,
+        "threshold": threshold,
+        "reached": hit is not None,
+        "wall_s": hit["wall_s"] if hit else None,
+        "experiences": hit["steps"] if hit else None,
+        "training_threads": meta.get("training", {}).get("threads"),
+    }
 
 
 def quality(count: int, count32: int, models: list[str]) -> dict[str, object]:
@@ -109,13 +132,21 @@ def quality(count: int, count32: int, models: list[str]) -> dict[str, object]:
         else:
             spec, n = WorldSpec(32, 32, 20, 40), count32
         iset = InstanceSet.random(spec, n, seed=2026)
-        ddqn, *baselines = [evaluate(f"ddqn:{name}", iset)] + [evaluate(b, iset) for b in ("greedy", "insertion", "bottleneck")]
+        ddqn, *baselines = [evaluate(f"ddqn:{name}", iset)] + [
+            evaluate(b, iset) for b in ("greedy", "insertion", "bottleneck")
+        ]
         paired = {}  # per-instance completion difference, DDQN minus baseline: mean and standard error
         for b in baselines:
             d = ddqn.completion - b.completion
-            paired[b.policy] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d)))}
+            paired[b.policy] = {
+                "mean": float(d.mean()),
+                "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+            }
         lines = ", ".join(f"{k} {v['mean']:+.3f} +- {v['se']:.3f}" for k, v in paired.items())
-        print(f"## {ddqn.policy}\n{format_table([ddqn, *baselines])}\npaired ({ddqn.policy} - baseline): {lines}\n", file=sys.stderr)
+        print(
+            f"## {ddqn.policy}\n{format_table([ddqn, *baselines])}\npaired ({ddqn.policy} - baseline): {lines}\n",
+            file=sys.stderr,
+        )
         out[name] = {"results": [r.summary() for r in (ddqn, *baselines)], "paired": paired}
     return out
 
@@ -125,19 +156,35 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--moves", type=int, default=150)
     ap.add_argument("--decisions", type=int, default=300)
-    ap.add_argument("--quality", action="store_true", help="also evaluate every shipped model vs the baselines")
-    ap.add_argument("--count", type=int, default=1000, help="instances per 5-agent grid for --quality")
-    ap.add_argument("--count32", type=int, default=100, help="instances at 32x32 / 20 / 40 for --quality")
-    ap.add_argument("--models", default=None, help="comma-separated shipped models for --quality (default: all)")
+    ap.add_argument(
+        "--quality", action="store_true", help="also evaluate every shipped model vs the baselines"
+    )
+    ap.add_argument(
+        "--count", type=int, default=1000, help="instances per 5-agent grid for --quality"
+    )
+    ap.add_argument(
+        "--count32", type=int, default=100, help="instances at 32x32 / 20 / 40 for --quality"
+    )
+    ap.add_argument(
+        "--models", default=None, help="comma-separated shipped models for --quality (default: all)"
+    )
     a = ap.parse_args()
     models = a.models.split(",") if a.models else shipped_models()
     unknown = set(models) - set(shipped_models())
     if unknown:
-        ap.error(f"--models: not shipped: {', '.join(sorted(unknown))} (shipped: {', '.join(shipped_models())})")
+        ap.error(
+            f"--models: not shipped: {', '.join(sorted(unknown))} (shipped: {', '.join(shipped_models())})"
+        )
     torch.set_num_threads(a.threads)
-    out = {"load_average": os.getloadavg(), "threads": a.threads, "training": throughput(a.moves, a.threads)}
+    out = {
+        "load_average": os.getloadavg(),
+        "threads": a.threads,
+        "training": throughput(a.moves, a.threads),
+    }
     timed = shipped_models()
-    timed += [f"{m}@1" for m in timed if load_metadata(m).get("symmetries", 1) > 1]  # also without averaging
+    timed += [
+        f"{m}@1" for m in timed if load_metadata(m).get("symmetries", 1) > 1
+    ]  # also without averaging
     out["inference"] = {m: latency(m, a.decisions) for m in timed}
     if "10x10" in shipped_models():
         out["time_to_1.10x_on_10x10"] = time_to_quality()

@@ -43,12 +43,27 @@ from companion.supervisor import Fault  # noqa: E402
 from tests.service.fault_rig import SPEEDUP, FaultRig  # noqa: E402
 
 # the finding that counts as "noticed" for each fault
-KIND = {"failsafe_land": Fault.AUTOPILOT_FAILSAFE, "external_mode": Fault.EXTERNAL_MODE,
-        "external_land": Fault.EXTERNAL_MODE, "external_disarm": Fault.EXTERNAL_DISARM,
-        "reboot_2s": Fault.REBOOT, "reboot_8s": Fault.REBOOT, "link_lost": Fault.TELEMETRY_STALE,
-        "command_failing": Fault.COMMAND_FAILING}
-FAULTS = ("failsafe_land", "external_mode", "external_land", "external_disarm", "reboot_2s", "reboot_8s",
-          "link_lost", "command_failing", "dead_companion")
+KIND = {
+    "failsafe_land": Fault.AUTOPILOT_FAILSAFE,
+    "external_mode": Fault.EXTERNAL_MODE,
+    "external_land": Fault.EXTERNAL_MODE,
+    "external_disarm": Fault.EXTERNAL_DISARM,
+    "reboot_2s": Fault.REBOOT,
+    "reboot_8s": Fault.REBOOT,
+    "link_lost": Fault.TELEMETRY_STALE,
+    "command_failing": Fault.COMMAND_FAILING,
+}
+FAULTS = (
+    "failsafe_land",
+    "external_mode",
+    "external_land",
+    "external_disarm",
+    "reboot_2s",
+    "reboot_8s",
+    "link_lost",
+    "command_failing",
+    "dead_companion",
+)
 
 
 @dataclasses.dataclass
@@ -71,7 +86,9 @@ async def _poll(pred, timeout: float = 60.0, period: float = 0.005) -> float:
     return time.monotonic()
 
 
-def _state_time(comp, since_wall: float, since_mono: float, states: tuple[State, ...]) -> float | None:
+def _state_time(
+    comp, since_wall: float, since_mono: float, states: tuple[State, ...]
+) -> float | None:
     for t, st, _ in comp.sm.history:
         if t >= since_wall and st in states:
             return t - since_wall
@@ -82,7 +99,9 @@ async def run_one(fault: str, tmp: Path) -> Result:
     safety = SafetySection(gcs_failsafe_timeout_s=10.0)
     async with FaultRig(tmp, safety=safety) as rig:
         await rig.start()
-        await rig.until(lambda: rig.comp.sm.state == State.COVER and rig.comp.target is not None, 90, "cover")
+        await rig.until(
+            lambda: rig.comp.sm.state == State.COVER and rig.comp.target is not None, 90, "cover"
+        )
         comp, f = rig.comp, rig.faults
         t0, w0, back = time.monotonic(), time.time(), None
         states: tuple[State, ...] = (State.PREEMPTED,)
@@ -106,8 +125,10 @@ async def run_one(fault: str, tmp: Path) -> Result:
             f.link_drop(12.0 * SPEEDUP)
             states = ()
         elif fault == "command_failing":
+
             async def refuse(*args):
                 raise CommandTimeout("goto (SET_POSITION_TARGET_GLOBAL_INT echo)", 4, 1.0)
+
             comp.ap.goto = refuse
             states = (State.RETURNING,)
         elif fault == "dead_companion":
@@ -115,7 +136,9 @@ async def run_one(fault: str, tmp: Path) -> Result:
             t_rtl = await _poll(lambda: rig.state.mode == "RTL", 60, 0.01)
             await rig.until(lambda: not rig.state.armed, 120, "landed")
             return Result(fault, t_rtl - t0, None, None, "vehicle RTL (GCS failsafe)", None, False)
-        await rig.until(lambda: comp.released_at is not None and comp.released_at >= t0, 60, "released")
+        await rig.until(
+            lambda: comp.released_at is not None and comp.released_at >= t0, 60, "released"
+        )
         if fault.startswith("reboot"):
             await rig.until(lambda: comp.sm.state == State.FAILED, 30, "failed")
         noticed = [t for t, found in comp.sup.findings if t >= t0 and found.fault == KIND[fault]]
@@ -124,9 +147,20 @@ async def run_one(fault: str, tmp: Path) -> Result:
         if states and state_s is None:
             await rig.until(lambda: comp.sm.state in states, 30, "state")
             state_s = _state_time(comp, w0, t0, states)
-        res = Result(fault, noticed_s, comp.released_at - t0, state_s, str(comp.sm.state),
-                     (noticed[0] - back) if (back and noticed) else None, False)
-        if comp.sm.state in (State.PREEMPTED, State.COVER) and rig.state.armed and not rig.state.landed:
+        res = Result(
+            fault,
+            noticed_s,
+            comp.released_at - t0,
+            state_s,
+            str(comp.sm.state),
+            (noticed[0] - back) if (back and noticed) else None,
+            False,
+        )
+        if (
+            comp.sm.state in (State.PREEMPTED, State.COVER)
+            and rig.state.armed
+            and not rig.state.landed
+        ):
             await rig.op.abort("rtl")  # the operator ends it (obeyed in preempted too)
     res.armed_after = bool(rig.final.armed)
     return res
@@ -153,10 +187,16 @@ async def main(argv: list[str] | None = None) -> int:
             for k in range(args.runs):
                 r = await run_one(fault, Path(d) / f"{fault}-{k}")
                 results.append(r)
-                print(f"  {fault:16s} run {k + 1}: noticed {fmt(r.noticed_s)} s, released {fmt(r.released_s)} s, "
-                      f"state {fmt(r.state_s)} s -> {r.state}", file=sys.stderr, flush=True)
-    print(f"# bench_faults: {platform.node()} {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} cores, mock speed-up {SPEEDUP:g}, {args.runs} run(s) each (median, max)\n")
+                print(
+                    f"  {fault:16s} run {k + 1}: noticed {fmt(r.noticed_s)} s, released {fmt(r.released_s)} s, "
+                    f"state {fmt(r.state_s)} s -> {r.state}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    print(
+        f"# bench_faults: {platform.node()} {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, mock speed-up {SPEEDUP:g}, {args.runs} run(s) each (median, max)\n"
+    )
     print("| fault | noticed s | released s | state s | state | armed after |")
     print("|---|---|---|---|---|---|")
     for fault in faults:
@@ -164,13 +204,23 @@ async def main(argv: list[str] | None = None) -> int:
 
         def agg(name: str, rs: list[Result] = rs) -> str:
             xs = [getattr(r, name) for r in rs if getattr(r, name) is not None]
-            return "-" if not xs else (f"{statistics.median(xs):.2f}" if len(xs) == 1 else
-                                       f"{statistics.median(xs):.2f} ({max(xs):.2f})")
+            return (
+                "-"
+                if not xs
+                else (
+                    f"{statistics.median(xs):.2f}"
+                    if len(xs) == 1
+                    else f"{statistics.median(xs):.2f} ({max(xs):.2f})"
+                )
+            )
+
         extra = ""
         if any(r.after_back_s is not None for r in rs):
             extra = f" ({agg('after_back_s')} after it talked again)"
-        print(f"| {fault} | {agg('noticed_s')}{extra} | {agg('released_s')} | {agg('state_s')} | "
-              f"{rs[-1].state} | {sum(r.armed_after for r in rs)} |")
+        print(
+            f"| {fault} | {agg('noticed_s')}{extra} | {agg('released_s')} | {agg('state_s')} | "
+            f"{rs[-1].state} | {sum(r.armed_after for r in rs)} |"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=1))
     return 0 if not any(r.armed_after for r in results) else 1

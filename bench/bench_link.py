@@ -48,15 +48,19 @@ def pct(values: list[float], q: float) -> float:
 
 def line(name: str, values: list[float]) -> str:
     ms = [v * 1e3 for v in values]
-    return (f"{name:<40} n={len(ms):4d}  p50={pct(ms, .5):7.2f} ms  p99={pct(ms, .99):7.2f} ms  "
-            f"mean={statistics.fmean(ms):7.2f} ms  max={max(ms):7.2f} ms")
+    return (
+        f"{name:<40} n={len(ms):4d}  p50={pct(ms, 0.5):7.2f} ms  p99={pct(ms, 0.99):7.2f} ms  "
+        f"mean={statistics.fmean(ms):7.2f} ms  max={max(ms):7.2f} ms"
+    )
 
 
 async def bench(n: int, backend: str, transport: str) -> None:
     with MockSwarm(count=1, home=HOME, speedup=1.0) as swarm:
         ap = await connect(swarm.endpoint(0, transport), backend=backend, connect_timeout=10.0)
         try:
-            await ap.wait_for(lambda t: t.has_position and t.home is not None and t.gps_fix >= 3, 10)
+            await ap.wait_for(
+                lambda t: t.has_position and t.home is not None and t.gps_fix >= 3, 10
+            )
             await ap.set_mode("GUIDED")
             await ap.arm()
             await ap.takeoff(10.0)
@@ -77,9 +81,13 @@ async def bench(n: int, backend: str, transport: str) -> None:
                     acks.append(res.rtt_s)
         finally:
             await ap.close()
-    print(f"# bench_link: backend={backend} transport={transport} n={n} "
-          f"confirmation={','.join(sorted(hows))}")
-    print(f"# machine: {platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}")
+    print(
+        f"# bench_link: backend={backend} transport={transport} n={n} "
+        f"confirmation={','.join(sorted(hows))}"
+    )
+    print(
+        f"# machine: {platform.machine()} {os.cpu_count()} cpu, python {platform.python_version()}"
+    )
     print(line("goto() call", calls))
     if rtts:
         print(line("goto send -> confirmation (rtt_s)", rtts))

@@ -42,10 +42,14 @@ from tqdm import tqdm  # noqa: E402
 
 M = mavlink
 STREAMS = {  # what companion.autopilot asks for (msg id -> Hz)
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0, M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
-    M.MAVLINK_MSG_ID_SYS_STATUS: 2.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
-    M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: 2.0, M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
-    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    M.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    M.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
+    M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: 2.0,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
 }
 FAST = (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_ATTITUDE)
@@ -64,8 +68,19 @@ def pct(values: list[float], q: float) -> float:
 
 
 def start_mock(count: int) -> tuple[subprocess.Popen, list[tuple[int, tuple[str, int]]]]:
-    cmd = [sys.executable, "-m", "swarm_companion.cli", "--log-level", "WARNING", "harness", "autopilots",
-           "--count", str(count), "--param", "DISARM_DELAY=0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "swarm_companion.cli",
+        "--log-level",
+        "WARNING",
+        "harness",
+        "autopilots",
+        "--count",
+        str(count),
+        "--param",
+        "DISARM_DELAY=0",
+    ]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     endpoints = []
     assert proc.stdout is not None
@@ -81,8 +96,23 @@ def start_mock(count: int) -> tuple[subprocess.Popen, list[tuple[int, tuple[str,
 
 def goto(gcs: mavlink.MAVLink, sysid: int, lat: float, lon: float) -> bytes:
     return gcs.set_position_target_global_int_encode(
-        0, sysid, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, int(lat * 1e7), int(lon * 1e7), 10.0,
-        0, 0, 0, 0, 0, 0, 0, 0).pack(gcs)
+        0,
+        sysid,
+        1,
+        M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        0b110111111000,
+        int(lat * 1e7),
+        int(lon * 1e7),
+        10.0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    ).pack(gcs)
 
 
 def run(count: int, seconds: float, warmup: float) -> dict:
@@ -98,13 +128,37 @@ def run(count: int, seconds: float, warmup: float) -> dict:
             s.connect(addr)
             s.send(gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs))
             for msg_id, hz in STREAMS.items():
-                s.send(gcs.command_long_encode(sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                               msg_id, 1e6 / hz, 0, 0, 0, 0, 0).pack(gcs))
+                s.send(
+                    gcs.command_long_encode(
+                        sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0
+                    ).pack(gcs)
+                )
             # fly: GUIDED, arm, take off to 10 m (then gotos below keep every vehicle moving)
-            s.send(gcs.command_long_encode(sysid, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                           4, 0, 0, 0, 0, 0).pack(gcs))
-            s.send(gcs.command_long_encode(sysid, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs))
-            s.send(gcs.command_long_encode(sysid, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 10).pack(gcs))
+            s.send(
+                gcs.command_long_encode(
+                    sysid,
+                    1,
+                    M.MAV_CMD_DO_SET_MODE,
+                    0,
+                    M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                    4,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                ).pack(gcs)
+            )
+            s.send(
+                gcs.command_long_encode(
+                    sysid, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+                ).pack(gcs)
+            )
+            s.send(
+                gcs.command_long_encode(
+                    sysid, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 10
+                ).pack(gcs)
+            )
             sel.register(s, selectors.EVENT_READ, sysid)
             socks.append(s)
         rtt_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -112,8 +166,19 @@ def run(count: int, seconds: float, warmup: float) -> dict:
         rtt_sock.connect(endpoints[0][1])
         sel.register(rtt_sock, selectors.EVENT_READ, "rtt")
         rtt_gcs = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
-        request = rtt_gcs.command_long_encode(endpoints[0][0], 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
-                                              M.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0)
+        request = rtt_gcs.command_long_encode(
+            endpoints[0][0],
+            1,
+            M.MAV_CMD_REQUEST_MESSAGE,
+            0,
+            M.MAVLINK_MSG_ID_HOME_POSITION,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
         counts: dict[int, dict[int, int]] = {sysid: {} for sysid, _ in endpoints}
         rtts: list[float] = []
         alt_mm: dict[int, int] = {}
@@ -123,7 +188,10 @@ def run(count: int, seconds: float, warmup: float) -> dict:
         cpu0 = None
         next_hb = t_start + 1.0
         n_hb = 0
-        home_lat, home_lon = 47.397742, 8.545594  # the CLI's default home (vehicle 1; others 5 m east)
+        home_lat, home_lon = (
+            47.397742,
+            8.545594,
+        )  # the CLI's default home (vehicle 1; others 5 m east)
         next_cmd = t_start + warmup
         sent_at = None
         measuring = False
@@ -135,13 +203,21 @@ def run(count: int, seconds: float, warmup: float) -> dict:
                 wall0 = now
                 counts = {sysid: {} for sysid, _ in endpoints}
             if now >= next_hb:
-                hb = gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs)
+                hb = gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(
+                    gcs
+                )
                 n_hb += 1
                 for (sysid, _), s in zip(endpoints, socks, strict=True):
                     s.send(hb)
                     if n_hb % 4 == 0:  # a new goto every 4 s: 20 m north or back
-                        s.send(goto(gcs, sysid, home_lat + (n_hb // 4 % 2) * 20 / 111_195.0, home_lon))
-                rtt_sock.send(rtt_gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(rtt_gcs))
+                        s.send(
+                            goto(gcs, sysid, home_lat + (n_hb // 4 % 2) * 20 / 111_195.0, home_lon)
+                        )
+                rtt_sock.send(
+                    rtt_gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(
+                        rtt_gcs
+                    )
+                )
                 next_hb += 1.0
             if measuring and sent_at is None and now >= next_cmd:
                 rtt_sock.send(request.pack(rtt_gcs))
@@ -165,8 +241,11 @@ def run(count: int, seconds: float, warmup: float) -> dict:
                         c = counts[key.data]
                         c[msg_id] = c.get(msg_id, 0) + 1
                         if msg_id == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:  # relative_alt, mm
-                            payload = data[10:10 + data[1]].ljust(28, b"\0")
-                            alt_mm[key.data] = max(alt_mm.get(key.data, 0), int.from_bytes(payload[16:20], "little", signed=True))
+                            payload = data[10 : 10 + data[1]].ljust(28, b"\0")
+                            alt_mm[key.data] = max(
+                                alt_mm.get(key.data, 0),
+                                int.from_bytes(payload[16:20], "little", signed=True),
+                            )
         wall = time.monotonic() - wall0
         cpu = cpu_seconds(proc.pid) - cpu0
         self1 = resource.getrusage(resource.RUSAGE_SELF)
@@ -197,27 +276,41 @@ def run(count: int, seconds: float, warmup: float) -> dict:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--counts", default="1,10,25,50,100", help="vehicle counts to try (comma separated)")
-    ap.add_argument("--seconds", type=float, default=10.0, help="measuring window per count (default 10)")
-    ap.add_argument("--warmup", type=float, default=3.0, help="seconds before measuring (default 3)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--counts", default="1,10,25,50,100", help="vehicle counts to try (comma separated)"
+    )
+    ap.add_argument(
+        "--seconds", type=float, default=10.0, help="measuring window per count (default 10)"
+    )
+    ap.add_argument(
+        "--warmup", type=float, default=3.0, help="seconds before measuring (default 3)"
+    )
     ap.add_argument("--json", default=None, help="also write the figures to this file")
     args = ap.parse_args()
     counts = [int(c) for c in args.counts.split(",")]
-    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
     rows = []
     try:
         for n in tqdm(counts, desc="vehicle counts", file=sys.stderr):
             rows.append(run(n, args.seconds, args.warmup))
     except KeyboardInterrupt:
         print("interrupted; figures so far:", file=sys.stderr)
-    print("| vehicles | flying | min GPI/ATT rate (Hz) | packets/s received | mock CPU (% of a core) | "
-          "client CPU | cmd->ack p50 / p99 (ms) | sustained |")
+    print(
+        "| vehicles | flying | min GPI/ATT rate (Hz) | packets/s received | mock CPU (% of a core) | "
+        "client CPU | cmd->ack p50 / p99 (ms) | sustained |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['vehicles']} | {r['airborne']} | {r['min_fast_hz']:.2f} | {r['packets_per_s']:.0f} | {r['mock_cpu_pct']:.0f} | "
-              f"{r['client_cpu_pct']:.0f} | {r['rtt_p50_ms']:.2f} / {r['rtt_p99_ms']:.2f} (n={r['rtt_n']}) | {'yes' if r['sustained'] else 'no'} |")
+        print(
+            f"| {r['vehicles']} | {r['airborne']} | {r['min_fast_hz']:.2f} | {r['packets_per_s']:.0f} | {r['mock_cpu_pct']:.0f} | "
+            f"{r['client_cpu_pct']:.0f} | {r['rtt_p50_ms']:.2f} / {r['rtt_p99_ms']:.2f} (n={r['rtt_n']}) | {'yes' if r['sustained'] else 'no'} |"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0

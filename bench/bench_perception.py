@@ -65,13 +65,19 @@ def main() -> int:
     cpu = time.process_time() - c0
     peak = rss_peak_mib()
     det_ms, trk_ms = np.array(det_ms), np.array(trk_ms)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-          f"torch threads {args.threads}, load average {os.getloadavg()[0]:.1f}")
-    print(f"frames: {len(images)} at 640x480 (network input {pipe.input_size[0]}x{pipe.input_size[1]}), "
-          f"tracker {args.tracker}, mean detections/frame {np.mean(n_det):.1f}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"torch threads {args.threads}, load average {os.getloadavg()[0]:.1f}"
+    )
+    print(
+        f"frames: {len(images)} at 640x480 (network input {pipe.input_size[0]}x{pipe.input_size[1]}), "
+        f"tracker {args.tracker}, mean detections/frame {np.mean(n_det):.1f}"
+    )
     print(f"FPS (detect + track, wall clock): {len(images) / wall:.1f}")
-    print(f"CPU time per frame: {cpu / len(images) * 1e3:.1f} ms (all threads; with --threads 1, "
-          f"1 / this = {len(images) / cpu:.1f} FPS is what one idle core gives)")
+    print(
+        f"CPU time per frame: {cpu / len(images) * 1e3:.1f} ms (all threads; with --threads 1, "
+        f"1 / this = {len(images) / cpu:.1f} FPS is what one idle core gives)"
+    )
     print(f"detect+features ms: median {np.median(det_ms):.1f} p95 {np.percentile(det_ms, 95):.1f}")
     print(f"track ms:           median {np.median(trk_ms):.2f} p95 {np.percentile(trk_ms, 95):.2f}")
     print(f"peak RSS: {peak:.0f} MiB (growth from models + inference: {peak - base:.0f} MiB)")

@@ -52,7 +52,9 @@ def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float, float]:
 
 def row(name: str, t: tuple[float, float, float], unit: float = 1.0, what: str = "ms") -> None:
     scale = 1000.0 if what == "ms" else 1.0
-    print(f"| {name} | {t[0] / unit * scale:.1f} | {t[1] / unit * scale:.1f} | {t[2] / unit * scale:.1f} |")
+    print(
+        f"| {name} | {t[0] / unit * scale:.1f} | {t[1] / unit * scale:.1f} | {t[2] / unit * scale:.1f} |"
+    )
 
 
 def main() -> int:
@@ -62,30 +64,60 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=100, help="frames of the sequence benchmark")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.2f}, python {platform.python_version()}, "
-          f"OpenCV {cv2.__version__} ({args.threads} thread(s))")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.2f}, python {platform.python_version()}, "
+        f"OpenCV {cv2.__version__} ({args.threads} thread(s))"
+    )
     print("\n| what | best wall ms | median wall ms | best CPU ms |\n|---|---|---|---|")
-    row("generate_scene 200 m x 200 m @ 0.1 m/px", timed(lambda: generate_scene(7), max(2, args.repeats // 2)))
+    row(
+        "generate_scene 200 m x 200 m @ 0.1 m/px",
+        timed(lambda: generate_scene(7), max(2, args.repeats // 2)),
+    )
 
     scene = generate_scene(7)
     cam = Camera.from_fov(640, 480, 70.0)
     lat, lon = scene.to_latlon(5.0, -8.0)
     pose = Pose(lat, lon, 40.0, 0.03, -0.05, 0.7)
-    clean = SimCamera(scene, cam, blur=False, noise=False, exposure=False, jpeg_quality=None, drop_prob=0.0)
+    clean = SimCamera(
+        scene, cam, blur=False, noise=False, exposure=False, jpeg_quality=None, drop_prob=0.0
+    )
     full = SimCamera(scene, cam, drop_prob=0.0)
-    lens = SimCamera(scene, Camera.from_calibration(cam.K, [-0.2, 0.05, 0, 0, 0], 640, 480),
-                     blur=False, noise=False, exposure=False, jpeg_quality=None, drop_prob=0.0)
+    lens = SimCamera(
+        scene,
+        Camera.from_calibration(cam.K, [-0.2, 0.05, 0, 0, 0], 640, 480),
+        blur=False,
+        noise=False,
+        exposure=False,
+        jpeg_quality=None,
+        drop_prob=0.0,
+    )
     n = 20
-    row("render 640x480, no effects (per frame)", timed(lambda: [clean.render(pose) for _ in range(n)], args.repeats), n)
-    row("render 640x480, blur+noise+exposure+JPEG, 8 m/s, 0.6 rad/s", timed(
-        lambda: [full.render(pose, velocity=(8.0, 0.0, 0.0), yaw_rate=0.6) for _ in range(n)], args.repeats), n)
-    row("render 640x480, lens distortion, no effects", timed(lambda: [lens.render(pose) for _ in range(n)], args.repeats), n)
+    row(
+        "render 640x480, no effects (per frame)",
+        timed(lambda: [clean.render(pose) for _ in range(n)], args.repeats),
+        n,
+    )
+    row(
+        "render 640x480, blur+noise+exposure+JPEG, 8 m/s, 0.6 rad/s",
+        timed(
+            lambda: [full.render(pose, velocity=(8.0, 0.0, 0.0), yaw_rate=0.6) for _ in range(n)],
+            args.repeats,
+        ),
+        n,
+    )
+    row(
+        "render 640x480, lens distortion, no effects",
+        timed(lambda: [lens.render(pose) for _ in range(n)], args.repeats),
+        n,
+    )
 
     t = timed(lambda: generate_sequence(11, args.frames, scene=scene), max(1, args.repeats // 2))
-    print(f"\ngenerate_sequence, {args.frames} frames 640x480 over a given scene, all effects: "
-          f"{args.frames / t[0]:.1f} frames/s best, {args.frames / t[1]:.1f} median "
-          f"({args.frames / t[2]:.1f} per CPU second)")
+    print(
+        f"\ngenerate_sequence, {args.frames} frames 640x480 over a given scene, all effects: "
+        f"{args.frames / t[0]:.1f} frames/s best, {args.frames / t[1]:.1f} median "
+        f"({args.frames / t[2]:.1f} per CPU second)"
+    )
 
     frames = [full.render(pose).image for _ in range(8)]
     k = {"i": 0}
@@ -104,8 +136,10 @@ def main() -> int:
             got += bool(ok)
         dt = time.perf_counter() - w
         cap.release()
-    print(f"MJPEG 640x480 q80 through HTTP into cv2.VideoCapture: {got / dt:.1f} frames/s "
-          f"({got} frames, encode + serve + decode on this machine)")
+    print(
+        f"MJPEG 640x480 q80 through HTTP into cv2.VideoCapture: {got / dt:.1f} frames/s "
+        f"({got} frames, encode + serve + decode on this machine)"
+    )
     return 0
 
 

@@ -31,7 +31,9 @@ from sitl_harness.sim import SimOptions, run_simulation  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--drones", type=int, default=5)
     ap.add_argument("--grid", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
@@ -43,16 +45,32 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default="runs/bench-sim")
     ap.add_argument("--json", help="write the report here too")
-    ap.add_argument("--cold", action="store_true", help="mock autopilots boot cold (ArduCopter 4.7 warm-up)")
-    ap.add_argument("--runs", type=int, default=1, help="fly this many missions, seeds seed.. (default 1)")
+    ap.add_argument(
+        "--cold", action="store_true", help="mock autopilots boot cold (ArduCopter 4.7 warm-up)"
+    )
+    ap.add_argument(
+        "--runs", type=int, default=1, help="fly this many missions, seeds seed.. (default 1)"
+    )
     a = ap.parse_args()
     if a.runs > 1:
         repeat(a)
         return
     t0 = time.time()
-    rep = run_simulation(SimOptions(drones=a.drones, grid=a.grid, seed=a.seed, policy=a.policy,
-                                    speedup=a.speedup, perception=not a.no_perception, cold=a.cold,
-                                    abort_at=a.abort_at, bus_scheme=a.bus_scheme, timeout_s=a.timeout, out=a.out))
+    rep = run_simulation(
+        SimOptions(
+            drones=a.drones,
+            grid=a.grid,
+            seed=a.seed,
+            policy=a.policy,
+            speedup=a.speedup,
+            perception=not a.no_perception,
+            cold=a.cold,
+            abort_at=a.abort_at,
+            bus_scheme=a.bus_scheme,
+            timeout_s=a.timeout,
+            out=a.out,
+        )
+    )
     wall = time.time() - t0
     print(rep.text())
     print(f"\nmachine: {platform.machine()}, {platform.python_version()}, wall {wall:.1f} s")
@@ -63,8 +81,10 @@ def main() -> None:
     for d, v in sorted(rep.cpu_s.items()):
         print(f"  {d}: {v:.1f} s, {100 * v / wall:.0f}%")
     if rep.abort_latency_s:
-        print("abort sent -> autopilot acknowledged (s):",
-              ", ".join(f"{d}={v:.3f}" for d, v in sorted(rep.abort_latency_s.items())))
+        print(
+            "abort sent -> autopilot acknowledged (s):",
+            ", ".join(f"{d}={v:.3f}" for d, v in sorted(rep.abort_latency_s.items())),
+        )
     if a.json:
         Path(a.json).write_text(json.dumps(asdict(rep), indent=2, default=list))
 
@@ -75,19 +95,44 @@ def repeat(a) -> None:
     for k in range(a.runs):
         seed = a.seed + k
         t0 = time.time()
-        rep = run_simulation(SimOptions(drones=a.drones, grid=a.grid, seed=seed, policy=a.policy,
-                                        speedup=a.speedup, perception=not a.no_perception, cold=a.cold,
-                                        bus_scheme=a.bus_scheme, timeout_s=a.timeout, out=f"{a.out}-{seed}",
-                                        plot=False))
+        rep = run_simulation(
+            SimOptions(
+                drones=a.drones,
+                grid=a.grid,
+                seed=seed,
+                policy=a.policy,
+                speedup=a.speedup,
+                perception=not a.no_perception,
+                cold=a.cold,
+                bus_scheme=a.bus_scheme,
+                timeout_s=a.timeout,
+                out=f"{a.out}-{seed}",
+                plot=False,
+            )
+        )
         wall = time.time() - t0
         ok += rep.ok
         ratio = f"{rep.cover_steps / rep.optimum:.2f}x" if rep.cover_steps and rep.optimum else "-"
-        rows.append({"seed": seed, "ok": rep.ok, "reason": rep.reason, "armable_after_s": rep.armable_after_s,
-                     "mission_s": round(rep.mission_seconds, 1), "wall_s": round(wall, 1), "ratio": ratio})
-        print(f"seed {seed}: {'OK' if rep.ok else 'FAILED'} ({rep.reason}); armable {rep.armable_after_s} s "
-              f"after boot; mission {rep.mission_seconds:.1f} s, wall {wall:.1f} s; coverage {ratio}", flush=True)
-    print(f"\n{ok} of {a.runs} OK ({'cold' if a.cold else 'warm'} autopilots, speed-up {a.speedup:g}, "
-          f"{platform.machine()}, Python {platform.python_version()})")
+        rows.append(
+            {
+                "seed": seed,
+                "ok": rep.ok,
+                "reason": rep.reason,
+                "armable_after_s": rep.armable_after_s,
+                "mission_s": round(rep.mission_seconds, 1),
+                "wall_s": round(wall, 1),
+                "ratio": ratio,
+            }
+        )
+        print(
+            f"seed {seed}: {'OK' if rep.ok else 'FAILED'} ({rep.reason}); armable {rep.armable_after_s} s "
+            f"after boot; mission {rep.mission_seconds:.1f} s, wall {wall:.1f} s; coverage {ratio}",
+            flush=True,
+        )
+    print(
+        f"\n{ok} of {a.runs} OK ({'cold' if a.cold else 'warm'} autopilots, speed-up {a.speedup:g}, "
+        f"{platform.machine()}, Python {platform.python_version()})"
+    )
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=2))
 

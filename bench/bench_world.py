@@ -29,7 +29,9 @@ from world.optimum import optimal_plan, optimal_times  # noqa: E402
 from world.policies import BASELINES, InsertionPolicy, make_baseline  # noqa: E402
 
 
-def env_throughput(batch: int, seconds: float, rows: int = 10, agents: int = 5, points: int = 5) -> dict:
+def env_throughput(
+    batch: int, seconds: float, rows: int = 10, agents: int = 5, points: int = 5
+) -> dict:
     """Random moves in a batch with auto-reset; agent-steps = moves in live episodes."""
     spec = WorldSpec(rows, rows, agents, points)
     rng = np.random.default_rng(0)
@@ -45,7 +47,11 @@ def env_throughput(batch: int, seconds: float, rows: int = 10, agents: int = 5, 
             i += 1
         b.reset(b.done, rng)
     elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
-    return {"batch": batch, "agent_steps_per_s": moves / elapsed, "agent_steps_per_cpu_s": moves / cpu}
+    return {
+        "batch": batch,
+        "agent_steps_per_s": moves / elapsed,
+        "agent_steps_per_cpu_s": moves / cpu,
+    }
 
 
 def gym_throughput(seconds: float) -> float:
@@ -73,7 +79,9 @@ def observation_throughput(batch: int, repeats: int) -> float:
 def optimum_times(count: int) -> dict:
     out = {}
     for agents, points in ((5, 5), (5, 8), (5, 10), (5, 12)):
-        iset = InstanceSet.random(WorldSpec(10, 10, agents, points), count if points <= 8 else max(5, count // 50), 0)
+        iset = InstanceSet.random(
+            WorldSpec(10, 10, agents, points), count if points <= 8 else max(5, count // 50), 0
+        )
         n = len(iset)
         start = time.perf_counter()
         optimal_times(10, 10, iset.agents, iset.points)
@@ -87,38 +95,54 @@ def optimum_times(count: int) -> dict:
         for i in range(single_n):
             optimal_plan(iset.instance(i))
         plan = (time.perf_counter() - start) / single_n
-        out[f"{agents}/{points}"] = {"batched_ms": 1e3 * batched, "single_ms": 1e3 * single, "plan_ms": 1e3 * plan,
-                                     "instances": n}
+        out[f"{agents}/{points}"] = {
+            "batched_ms": 1e3 * batched,
+            "single_ms": 1e3 * single,
+            "plan_ms": 1e3 * plan,
+            "instances": n,
+        }
     return out
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller run (smoke test)")
-    ap.add_argument("--count", type=int, default=1000, help="instances per grid in the tables (default 1000)")
+    ap.add_argument(
+        "--count", type=int, default=1000, help="instances per grid in the tables (default 1000)"
+    )
     ap.add_argument("--json", type=Path, help="write the figures here too")
     args = ap.parse_args()
     count = 100 if args.quick else args.count
     secs = 0.5 if args.quick else 3.0
-    figures: dict = {"machine": f"{platform.machine()} {os.cpu_count()} CPUs, Python {platform.python_version()}, "
-                                f"numpy {np.__version__}"}
+    figures: dict = {
+        "machine": f"{platform.machine()} {os.cpu_count()} CPUs, Python {platform.python_version()}, "
+        f"numpy {np.__version__}"
+    }
     print(figures["machine"])
 
     print("\n== environment throughput: 10x10, 5 agents, 5 points, random moves, auto-reset ==")
     figures["env"] = [env_throughput(b, secs) for b in (256, 4096, 16384)]
     for f in figures["env"]:
-        print(f"  batched B={f['batch']:>6}: {f['agent_steps_per_s']:>12,.0f} agent-steps/s wall, "
-              f"{f['agent_steps_per_cpu_s']:>12,.0f} per CPU-second")
+        print(
+            f"  batched B={f['batch']:>6}: {f['agent_steps_per_s']:>12,.0f} agent-steps/s wall, "
+            f"{f['agent_steps_per_cpu_s']:>12,.0f} per CPU-second"
+        )
     figures["gym_agent_steps_per_s"] = gym_throughput(secs)
-    print(f"  Gymnasium CoverageEnv (one episode, with observations): {figures['gym_agent_steps_per_s']:,.0f} agent-steps/s")
+    print(
+        f"  Gymnasium CoverageEnv (one episode, with observations): {figures['gym_agent_steps_per_s']:,.0f} agent-steps/s"
+    )
     figures["observations_per_s"] = observation_throughput(4096, 10 if args.quick else 50)
-    print(f"  observe() local 5x5 + global 2x2-averaged, B=4096: {figures['observations_per_s']:,.0f} observations/s")
+    print(
+        f"  observe() local 5x5 + global 2x2-averaged, B=4096: {figures['observations_per_s']:,.0f} observations/s"
+    )
 
     print("\n== exact optimum per instance (10x10) ==")
     figures["optimum"] = optimum_times(200 if args.quick else 1000)
     for k, f in figures["optimum"].items():
-        print(f"  {k} agents/points: batched {f['batched_ms']:.3f} ms, one at a time {f['single_ms']:.3f} ms, "
-              f"with plan {f['plan_ms']:.3f} ms  ({f['instances']} instances)")
+        print(
+            f"  {k} agents/points: batched {f['batched_ms']:.3f} ms, one at a time {f['single_ms']:.3f} ms, "
+            f"with plan {f['plan_ms']:.3f} ms  ({f['instances']} instances)"
+        )
 
     print(f"\n== evaluation: 5 agents, 5 points, {count} instances per grid ==")
     figures["eval"] = []
@@ -134,7 +158,10 @@ def main() -> int:
             results.append(evaluate(p, iset))
             secs_each[p.name] = time.perf_counter() - start
         print(format_table(results))
-        print(f"  time: references {ref_s:.2f} s; " + ", ".join(f"{k} {v:.2f} s" for k, v in secs_each.items()))
+        print(
+            f"  time: references {ref_s:.2f} s; "
+            + ", ".join(f"{k} {v:.2f} s" for k, v in secs_each.items())
+        )
         print()
         figures["eval"] += [{**r.summary(), "seconds": secs_each[r.policy]} for r in results]
     if args.json:

@@ -37,24 +37,32 @@ class _Section:
 @dataclass(frozen=True)
 class DroneSection(_Section):
     section: ClassVar[str] = "drone"
-    id: str = setting("d1", pattern=BUS_ID_PATTERN, reserved=RESERVED_IDS)  # a bus id (MQTT topic level)
+    id: str = setting(
+        "d1", pattern=BUS_ID_PATTERN, reserved=RESERVED_IDS
+    )  # a bus id (MQTT topic level)
     mission: str = ""  # mission file; empty: wait for `mission start` over the bus
 
 
 @dataclass(frozen=True)
 class CameraSection(_Section):
     section: ClassVar[str] = "camera"
-    source: str = ""  # OpenCV VideoCapture source: device index, file, rtsp://, http://...mjpg; empty: none
+    source: str = (
+        ""  # OpenCV VideoCapture source: device index, file, rtsp://, http://...mjpg; empty: none
+    )
     width: int = setting(640, ge=1)
     height: int = setting(480, ge=1)
     hfov_deg: float = setting(70.0, gt=0.0, lt=180.0)
-    min_confidence: float = setting(0.0, ge=0.0, le=1.0)  # extra filter on top of the detector's calibrated threshold and track confirmation
+    min_confidence: float = setting(
+        0.0, ge=0.0, le=1.0
+    )  # extra filter on top of the detector's calibrated threshold and track confirmation
 
 
 @dataclass(frozen=True)
 class PlannerSection(_Section):
     section: ClassVar[str] = "planner"
-    policy: str = setting("bottleneck", nonempty=True)  # a shipped DDQN ("ddqn:10x10") or a baseline name
+    policy: str = setting(
+        "bottleneck", nonempty=True
+    )  # a shipped DDQN ("ddqn:10x10") or a baseline name
     tick_s: float = setting(0.2, gt=0.0)
     survey: bool = True  # fly a survey of the drone's band while no point is known
 
@@ -63,25 +71,37 @@ class PlannerSection(_Section):
 class SafetySection(_Section):
     section: ClassVar[str] = "safety"
     abort_action: str = setting("rtl", choices=("rtl", "land", "hold"))
-    bus_lost_action: str = setting("continue", choices=("continue", "rtl"))  # continue: fly on the last map
+    bus_lost_action: str = setting(
+        "continue", choices=("continue", "rtl")
+    )  # continue: fly on the last map
     bus_timeout_s: float = setting(20.0, gt=0.0)
     autopilot_timeout_s: float = setting(5.0, gt=0.0)
     peer_stale_s: float = setting(10.0, gt=0.0)
     low_battery_pct: float = setting(25.0, ge=0.0, lt=100.0)
     # supervision (companion/supervisor.py, docs/safety.md "Fault matrix")
-    preflight_timeout_s: float = 120.0  # wait for home, a position estimate and arming this long, then fail
+    preflight_timeout_s: float = (
+        120.0  # wait for home, a position estimate and arming this long, then fail
+    )
     telemetry_stale_s: float = 1.0  # a position older than this (heartbeat still there) is stale
-    command_failures: int = 5  # a goto failing this many times in a row (with backoff): the abort action
+    command_failures: int = (
+        5  # a goto failing this many times in a row (with backoff): the abort action
+    )
     # the autopilot's own guard for a dead companion: ArduPilot's GCS failsafe watching our heartbeats
-    gcs_failsafe: str = setting("set", choices=("set", "require", "warn", "off"))  # set (FS_GCS_ENABLE, SYSID_MYGCS if needed) | require (refuse to fly) | warn | off
+    gcs_failsafe: str = setting(
+        "set", choices=("set", "require", "warn", "off")
+    )  # set (FS_GCS_ENABLE, SYSID_MYGCS if needed) | require (refuse to fly) | warn | off
     gcs_failsafe_action: int = 1  # FS_GCS_ENABLE value "set" writes when it is 0: 1 RTL, 5 LAND ...
-    gcs_failsafe_timeout_s: float = 10.0  # FS_GCS_TIMEOUT "set" writes when it is lower (ArduPilot default 5)
+    gcs_failsafe_timeout_s: float = (
+        10.0  # FS_GCS_TIMEOUT "set" writes when it is lower (ArduPilot default 5)
+    )
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
     drone: DroneSection = field(default_factory=DroneSection)
-    autopilot: LinkConfig = field(default_factory=LinkConfig)  # the [autopilot] table: see companion.autopilot
+    autopilot: LinkConfig = field(
+        default_factory=LinkConfig
+    )  # the [autopilot] table: see companion.autopilot
     bus: BusConfig = field(default_factory=BusConfig)  # the [bus] table: see companion.bus.config
     camera: CameraSection = field(default_factory=CameraSection)
     planner: PlannerSection = field(default_factory=PlannerSection)
@@ -116,8 +136,14 @@ def load_config(path: str | Path) -> ServiceConfig:
     return parse_config(text, label=p.name, base_dir=str(p.parent))
 
 
-def load_mission_for(cfg: ServiceConfig, path: str | Path | None = None, text: str | None = None, *,
-                     source: str = "mission", files: bool = True):
+def load_mission_for(
+    cfg: ServiceConfig,
+    path: str | Path | None = None,
+    text: str | None = None,
+    *,
+    source: str = "mission",
+    files: bool = True,
+):
     """The mission a drone with config ``cfg`` would fly, checked as ``run`` checks it: the
     file (``path``) or self-contained text (``text``, e.g. from the bus: ``files=False``
     refuses any local file reference), with the grid fitting this bus's digest
@@ -128,13 +154,18 @@ def load_mission_for(cfg: ServiceConfig, path: str | Path | None = None, text: s
 
     k = cfg.bus.summary_k
     try:
-        m = (load_mission(path, summary_k=k) if text is None
-             else loads_mission(text, source=source, files=files, summary_k=k))
+        m = (
+            load_mission(path, summary_k=k)
+            if text is None
+            else loads_mission(text, source=source, files=files, summary_k=k)
+        )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     if cfg.drone.id not in m.drone_ids:
-        raise ConfigError(f"{m.source}: drones: this drone ({cfg.drone.id!r}, drone.id) is not among "
-                          f"them ({', '.join(m.drone_ids)})")
+        raise ConfigError(
+            f"{m.source}: drones: this drone ({cfg.drone.id!r}, drone.id) is not among "
+            f"them ({', '.join(m.drone_ids)})"
+        )
     from models.registry import parse_policy
 
     grid = m.grid()
@@ -165,7 +196,9 @@ def dumps_config(cfg: ServiceConfig) -> str:
             if value is None or value == getattr(default, opt.name):
                 continue
             if opt.name == "keyring":
-                raise ConfigError("bus.keyring cannot be written to TOML; give keyring_file instead")
+                raise ConfigError(
+                    "bus.keyring cannot be written to TOML; give keyring_file instead"
+                )
             table[opt.name] = dict(value) if isinstance(value, dict) else value
         if table:
             doc[f.name] = table

@@ -105,10 +105,20 @@ class MissionStateMachine:
             try:
                 target = TRANSITIONS[(self.state, event)]
             except KeyError:
-                raise TransitionError(f"event {event!r} is not valid in state {self.state}") from None
+                raise TransitionError(
+                    f"event {event!r} is not valid in state {self.state}"
+                ) from None
         if target != self.state:
-            log.info("mission state", extra={"drone": self.drone_id, "from": str(self.state),
-                                             "to": str(target), "event": event, "reason": reason})
+            log.info(
+                "mission state",
+                extra={
+                    "drone": self.drone_id,
+                    "from": str(self.state),
+                    "to": str(target),
+                    "event": event,
+                    "reason": reason,
+                },
+            )
         self.state, self.reason = target, reason
         self.history.append((time.time(), target, event))
         return target

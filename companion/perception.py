@@ -59,9 +59,15 @@ class Pipeline:
     a job to split, and on a busy CPU a second thread costs far more than it gains
     (docs/BENCHMARKS.md, Perception). None leaves torch's setting alone."""
 
-    def __init__(self, detector_path: str | Path | None = None, dan_path: str | Path | None = None,
-                 tracker: str = "dan", threshold: float | None = None, threads: int | None = 1,
-                 **tracker_kw) -> None:
+    def __init__(
+        self,
+        detector_path: str | Path | None = None,
+        dan_path: str | Path | None = None,
+        tracker: str = "dan",
+        threshold: float | None = None,
+        threads: int | None = 1,
+        **tracker_kw,
+    ) -> None:
         import torch
 
         from models.dan import load_dan
@@ -71,7 +77,9 @@ class Pipeline:
             torch.set_num_threads(threads)
         self.detector, self.detector_meta = load_detector(detector_path)
         self.input_size = tuple(self.detector_meta["input_size"])
-        self.threshold = float(threshold if threshold is not None else self.detector_meta["threshold"])
+        self.threshold = float(
+            threshold if threshold is not None else self.detector_meta["threshold"]
+        )
         self.dan, self.dan_meta = load_dan(dan_path)
         self.tracker = self.make_tracker(tracker, **tracker_kw)
 
@@ -112,20 +120,25 @@ class Pipeline:
 class PerceptionStats:
     """Counters of the runtime. ``fps``: processed frames per second (moving average)."""
 
-    frames: int = 0          # frames read from the camera
-    processed: int = 0       # frames run through detection + tracking
-    dropped: int = 0         # frames replaced before the worker took them
-    camera_errors: int = 0   # failed opens, failed reads and stalls
+    frames: int = 0  # frames read from the camera
+    processed: int = 0  # frames run through detection + tracking
+    dropped: int = 0  # frames replaced before the worker took them
+    camera_errors: int = 0  # failed opens, failed reads and stalls
     reconnects: int = 0
-    no_pose: int = 0         # geolocations skipped: pose_at returned None
-    points: int = 0          # interest points emitted (updates included)
+    no_pose: int = 0  # geolocations skipped: pose_at returned None
+    points: int = 0  # interest points emitted (updates included)
     fps: float = 0.0
 
 
 def _open(source: str | int, timeout_ms: int):
     import cv2
 
-    params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, timeout_ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, timeout_ms]
+    params = [
+        cv2.CAP_PROP_OPEN_TIMEOUT_MSEC,
+        timeout_ms,
+        cv2.CAP_PROP_READ_TIMEOUT_MSEC,
+        timeout_ms,
+    ]
     cap = cv2.VideoCapture(source, cv2.CAP_ANY, params)
     return cap if cap.isOpened() else None
 
@@ -133,8 +146,13 @@ def _open(source: str | int, timeout_ms: int):
 class FrameReader(threading.Thread):
     """Reader thread keeping only the latest (frame, stamp). See the module docstring."""
 
-    def __init__(self, source: str, stats: PerceptionStats, stall_s: float = 5.0,
-                 backoff_s: tuple[float, float] = (0.5, 8.0)) -> None:
+    def __init__(
+        self,
+        source: str,
+        stats: PerceptionStats,
+        stall_s: float = 5.0,
+        backoff_s: tuple[float, float] = (0.5, 8.0),
+    ) -> None:
         super().__init__(name=f"camera-{source}", daemon=True)
         self.source: str | int = int(source) if str(source).isdigit() else source
         self.is_file = isinstance(self.source, str) and Path(self.source).is_file()
@@ -154,8 +172,9 @@ class FrameReader(threading.Thread):
     def take(self, timeout: float) -> tuple[np.ndarray, float] | None:
         """The latest frame (and forget it), waiting up to ``timeout``; None if none came."""
         with self._cond:
-            self._cond.wait_for(lambda: self._latest is not None or self.ended or self._halt.is_set(),
-                                timeout)
+            self._cond.wait_for(
+                lambda: self._latest is not None or self.ended or self._halt.is_set(), timeout
+            )
             item, self._latest = self._latest, None
             return item
 
@@ -226,9 +245,17 @@ class Perception:
     ``grid``: geo.CoverageGrid; ``pose_at(stamp)``: geo.Pose of the camera at a
     ``time.monotonic()`` stamp, or None when unknown."""
 
-    def __init__(self, source: str, camera, grid, pose_at: Callable[[float], object | None],
-                 pipeline: Pipeline | None = None, emit_hits: int = 3, stall_s: float = 5.0,
-                 backoff_s: tuple[float, float] = (0.5, 8.0)) -> None:
+    def __init__(
+        self,
+        source: str,
+        camera,
+        grid,
+        pose_at: Callable[[float], object | None],
+        pipeline: Pipeline | None = None,
+        emit_hits: int = 3,
+        stall_s: float = 5.0,
+        backoff_s: tuple[float, float] = (0.5, 8.0),
+    ) -> None:
         self.source = str(source)
         self.camera = camera
         self.grid = grid
@@ -284,8 +311,11 @@ class Perception:
         from models.detector import CLASSES
 
         damaged = CLASSES.index("damaged")
-        todo = [t for t in tracks if t.cls == damaged and t.hits >= self.emit_hits
-                and _inside(t.box, width, height)]
+        todo = [
+            t
+            for t in tracks
+            if t.cls == damaged and t.hits >= self.emit_hits and _inside(t.box, width, height)
+        ]
         if not todo:
             return []
         pose = self.pose_at(stamp)
@@ -306,8 +336,11 @@ class Perception:
             if g.emitted_at == 0 or g.n >= 4 * g.emitted_at:
                 g.emitted_at = g.n
                 lat, lon = g.lat_sum / g.n, g.lon_sum / g.n
-                out.append(InterestPoint(lat, lon, self.grid.to_cell(lat, lon), round(t.confidence, 4),
-                                         t.id, stamp))
+                out.append(
+                    InterestPoint(
+                        lat, lon, self.grid.to_cell(lat, lon), round(t.confidence, 4), t.id, stamp
+                    )
+                )
         return out
 
 

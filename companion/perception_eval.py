@@ -41,8 +41,12 @@ def evaluate(pipeline, sequences, cell_size: float = 20.0, progress: bool = True
     for s in sequences:
         by_mode[s.meta.get("mode", "normal")].append(s)
     t0 = time.perf_counter()
-    with tqdm(total=sum(len(s.frames) for s in sequences), desc="eval perception",
-              disable=not progress, leave=False) as bar:
+    with tqdm(
+        total=sum(len(s.frames) for s in sequences),
+        desc="eval perception",
+        disable=not progress,
+        leave=False,
+    ) as bar:
         for mode, seqs in by_mode.items():
             out["settings"][mode] = _evaluate_setting(pipeline, seqs, cell_size, bar)
     out["wall_s"] = round(time.perf_counter() - t0, 1)
@@ -64,8 +68,10 @@ def _evaluate_setting(pipeline, sequences, cell_size, bar) -> dict:
     for seq in sequences:
         trackers = {k: pipeline.make_tracker(k) for k in kinds}
         grid = _scene_grid(seq.scene, cell_size)
-        perc = {k: Perception("unused", seq.camera, grid, lambda s, seq=seq: seq.frames[int(s)].pose)
-                for k in kinds}
+        perc = {
+            k: Perception("unused", seq.camera, grid, lambda s, seq=seq: seq.frames[int(s)].pose)
+            for k in kinds
+        }
         acc = {k: mm.MOTAccumulator(auto_id=False) for k in kinds}
         hyp_cls: dict[str, dict] = {k: {} for k in kinds}
         gt_cls: dict[int, int] = {}
@@ -82,7 +88,9 @@ def _evaluate_setting(pipeline, sequences, cell_size, bar) -> dict:
             for k in kinds:
                 reported = trackers[k].update(dets, feats)
                 perc[k].geolocate(reported, f.image.shape[1], f.image.shape[0], float(f.index))
-                drop = ignore_mask(np.array([t.box for t in reported]).reshape(-1, 4), boxes, ignored)
+                drop = ignore_mask(
+                    np.array([t.box for t in reported]).reshape(-1, 4), boxes, ignored
+                )
                 tracks = [t for t, d in zip(reported, drop, strict=True) if not d]
                 hb = np.array([t.box for t in tracks], np.float64).reshape(-1, 4)
                 dist = mm.distances.iou_matrix(boxes, hb, max_iou=0.5)
@@ -119,18 +127,33 @@ def _evaluate_setting(pipeline, sequences, cell_size, bar) -> dict:
         mh = mm.metrics.create()
         logging.disable(logging.INFO)  # motmetrics logs its timings on the root logger
         try:
-            summ = mh.compute_many(accs[k], metrics=["mota", "idf1", "num_switches", "precision",
-                                                      "recall", "num_false_positives", "num_misses",
-                                                      "num_objects"], generate_overall=True)
+            summ = mh.compute_many(
+                accs[k],
+                metrics=[
+                    "mota",
+                    "idf1",
+                    "num_switches",
+                    "precision",
+                    "recall",
+                    "num_false_positives",
+                    "num_misses",
+                    "num_objects",
+                ],
+                generate_overall=True,
+            )
         finally:
             logging.disable(logging.NOTSET)
         row = summ.loc["OVERALL"]
         errs = np.array(geo_err[k])
         result[k] = {
-            "mota": round(float(row.mota), 4), "idf1": round(float(row.idf1), 4),
-            "id_switches": int(row.num_switches), "precision": round(float(row.precision), 4),
-            "recall": round(float(row.recall), 4), "false_positives": int(row.num_false_positives),
-            "misses": int(row.num_misses), "gt_boxes": int(row.num_objects),
+            "mota": round(float(row.mota), 4),
+            "idf1": round(float(row.idf1), 4),
+            "id_switches": int(row.num_switches),
+            "precision": round(float(row.precision), 4),
+            "recall": round(float(row.recall), 4),
+            "false_positives": int(row.num_false_positives),
+            "misses": int(row.num_misses),
+            "gt_boxes": int(row.num_objects),
             "class_accuracy": round(cls_ok[k][0] / max(cls_ok[k][1], 1), 4),
             "interest_points": len(errs) + false_points[k],
             "false_interest_points": false_points[k],
@@ -148,5 +171,6 @@ def _scene_grid(scene, cell_size: float):
 
     w_m, h_m = scene.size_m
     lat0, lon0 = scene.to_latlon(-w_m / 2, -h_m / 2)
-    return CoverageGrid.from_origin(lat0, lon0, max(1, int(h_m // cell_size)),
-                                    max(1, int(w_m // cell_size)), cell_size)
+    return CoverageGrid.from_origin(
+        lat0, lon0, max(1, int(h_m // cell_size)), max(1, int(w_m // cell_size)), cell_size
+    )

@@ -71,7 +71,9 @@ class Planner:
     drone's own survey route (cells, in order) flown while no unvisited point is known.
     """
 
-    def __init__(self, rows: int, cols: int, nogo: np.ndarray | None, policy, survey: Sequence[Cell] = ()):
+    def __init__(
+        self, rows: int, cols: int, nogo: np.ndarray | None, policy, survey: Sequence[Cell] = ()
+    ):
         self.rows, self.cols = rows, cols
         self.nogo = None if nogo is None or not np.any(nogo) else np.asarray(nogo, dtype=bool)
         self.policy = policy
@@ -84,7 +86,9 @@ class Planner:
 
     def survey_step(self, own_cell: Cell) -> Cell | None:
         """The next survey cell (skipping those already reached); None when the route is flown."""
-        while self._survey_next < len(self.survey) and tuple(self.survey[self._survey_next]) == tuple(own_cell):
+        while self._survey_next < len(self.survey) and tuple(
+            self.survey[self._survey_next]
+        ) == tuple(own_cell):
             self._survey_next += 1
         return None if self.survey_done else tuple(self.survey[self._survey_next])
 
@@ -118,7 +122,9 @@ class Planner:
         """Ask the policy for agent ``me``'s action in the episode (agents, unvisited points)."""
         a = np.array([agents], dtype=np.int64)
         pts = np.array([points], dtype=np.int64)
-        if not self._fits(a, pts):  # more known points + agents than cells can only come from odd input
+        if not self._fits(
+            a, pts
+        ):  # more known points + agents than cells can only come from odd input
             pts = pts[:, : max(1, self.rows * self.cols - a.shape[1])]
         spec = WorldSpec(self.rows, self.cols, a.shape[1], pts.shape[1])
         batch = CoverageBatch(spec, a, pts, self.nogo)
@@ -135,7 +141,9 @@ class Planner:
         return (r, c)
 
 
-def survey_route(rows: int, cols: int, nogo: np.ndarray | None, index: int, count: int, swath: int) -> list[Cell]:
+def survey_route(
+    rows: int, cols: int, nogo: np.ndarray | None, index: int, count: int, swath: int
+) -> list[Cell]:
     """Survey of this drone's band of columns, in lanes along the columns (north-south).
 
     The grid's columns are split into ``count`` contiguous bands; drone ``index`` flies
@@ -175,7 +183,9 @@ def nearest_free_cell(rows: int, cols: int, nogo: np.ndarray | None, cell: Cell)
     return (int(free[k][0]), int(free[k][1]))
 
 
-def canonical_agents(cells: Mapping[str, Cell | None], own_id: str, own_cell: Cell) -> tuple[list[Cell], int]:
+def canonical_agents(
+    cells: Mapping[str, Cell | None], own_id: str, own_cell: Cell
+) -> tuple[list[Cell], int]:
     """Every known drone's cell in sorted-id order, with this drone's own (fresh) cell;
     returns (cells, index of this drone)."""
     merged = {d: tuple(c) for d, c in cells.items() if c is not None}

@@ -59,8 +59,12 @@ log = logging.getLogger("companion.service")
 STATUS_PERIOD_S = 1.0  # own state to the peers, status report to the operator
 RETRY_BASE_S = 0.5  # a failed goto is retried after 0.5, 1, 2, 4, 8 s ...
 RETRY_MAX_S = 8.0
-ARM_RETRY_MAX_S = 8.0  # arming refused: retried after 1, 2, 4, 8, 8 ... s until the preflight timeout
-PREARM_TEXT_S = 35.0  # a pre-arm STATUSTEXT this recent is shown in status (ArduPilot repeats them every 30 s)
+ARM_RETRY_MAX_S = (
+    8.0  # arming refused: retried after 1, 2, 4, 8, 8 ... s until the preflight timeout
+)
+PREARM_TEXT_S = (
+    35.0  # a pre-arm STATUSTEXT this recent is shown in status (ArduPilot repeats them every 30 s)
+)
 
 
 @dataclass
@@ -91,8 +95,10 @@ class PoseHistory:
         if not self._stamps:
             return None
         i = bisect.bisect_left(self._stamps, stamp)
-        best = min((j for j in (i - 1, i) if 0 <= j < len(self._stamps)),
-                   key=lambda j: abs(self._stamps[j] - stamp))
+        best = min(
+            (j for j in (i - 1, i) if 0 <= j < len(self._stamps)),
+            key=lambda j: abs(self._stamps[j] - stamp),
+        )
         return self._poses[best] if abs(self._stamps[best] - stamp) <= max_gap else None
 
 
@@ -129,7 +135,9 @@ class Companion:
         self.exit_code = 0
         self._bus_refused_seen = False
         self.sup = Supervisor(stale_s=cfg.safety.telemetry_stale_s)
-        self.note = ""  # what the status shows after the state: pre-arm messages, the reason of a fault
+        self.note = (
+            ""  # what the status shows after the state: pre-arm messages, the reason of a fault
+        )
         self._starts = 0
         self._background: set[asyncio.Task] = set()
         self._rejoin_pending = False
@@ -149,7 +157,9 @@ class Companion:
 
         ids = list(mission.drone_ids)
         if self.me not in ids:
-            raise ConfigError(f"drone {self.me!r} is not in the mission's drones ({', '.join(ids)})")
+            raise ConfigError(
+                f"drone {self.me!r} is not in the mission's drones ({', '.join(ids)})"
+            )
         self.mission = mission
         self.grid = mission.grid()
         nogo = self.grid.nogo
@@ -158,20 +168,35 @@ class Companion:
         except ValueError as exc:
             raise ConfigError(f"planner.policy: {exc}") from None
         swath = self._swath_cells()
-        self.routes = {d: survey_route(self.grid.rows, self.grid.cols, nogo, i, len(ids), swath)
-                       for i, d in enumerate(ids)}
+        self.routes = {
+            d: survey_route(self.grid.rows, self.grid.cols, nogo, i, len(ids), swath)
+            for i, d in enumerate(ids)
+        }
         self.planner = Planner(self.grid.rows, self.grid.cols, nogo, policy, self.routes[self.me])
         known = mission.interest_cells()
         self.phase = "cover" if (known or not self.cfg.planner.survey) else "survey"
-        if fresh or self.smap is None or (self.smap.rows, self.smap.cols) != (self.grid.rows, self.grid.cols):
+        if (
+            fresh
+            or self.smap is None
+            or (self.smap.rows, self.smap.cols) != (self.grid.rows, self.grid.cols)
+        ):
             self.smap = SharedMap(self.grid.rows, self.grid.cols, owner=self.me)
             if self.bus is not None:
                 self.bus.smap = self.smap  # the bus resizes its digests and asks peers to resync
-        for cell in known:  # the same stamp on every drone: the entries are equal, nothing to repair
+        for (
+            cell
+        ) in known:  # the same stamp on every drone: the entries are equal, nothing to repair
             self.smap.add_point(cell, 1.0, "mission", stamp=0.0)
-        log.info("mission loaded", extra={"drone": self.me, "mission": mission.id,
-                                          "grid": f"{self.grid.rows}x{self.grid.cols}",
-                                          "policy": self.cfg.planner.policy, "phase": self.phase})
+        log.info(
+            "mission loaded",
+            extra={
+                "drone": self.me,
+                "mission": mission.id,
+                "grid": f"{self.grid.rows}x{self.grid.cols}",
+                "policy": self.cfg.planner.policy,
+                "phase": self.phase,
+            },
+        )
 
     def _swath_cells(self) -> int:
         """Columns one survey lane sees: the camera's cross-track footprint, 75 % of it for overlap."""
@@ -212,14 +237,20 @@ class Companion:
             except ValueError as exc:
                 raise ConfigError(f"autopilot: {exc}") from None
             except Exception as exc:  # noqa: BLE001 - keep trying: the autopilot may boot later
-                log.warning("autopilot not reachable, retrying", extra={"url": a.url, "error": str(exc)})
+                log.warning(
+                    "autopilot not reachable, retrying", extra={"url": a.url, "error": str(exc)}
+                )
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(self.stop.wait(), 2.0)
         if self.ap is None:
             return 0
-        log.info("autopilot connected", extra={"drone": self.me, "url": a.url, "sysid": self.ap.sysid})
+        log.info(
+            "autopilot connected", extra={"drone": self.me, "url": a.url, "sysid": self.ap.sysid}
+        )
         fl = getattr(self.ap, "flavour", None)
-        if fl is not None:  # the failsafe modes by the flavour's names too (PX4: AUTO.RTL, AUTO.LAND)
+        if (
+            fl is not None
+        ):  # the failsafe modes by the flavour's names too (PX4: AUTO.RTL, AUTO.LAND)
             self.sup.failsafe_modes = self.sup.failsafe_modes | {fl.rtl_mode, fl.land_mode}
         try:
             await self._run_with_bus()
@@ -234,13 +265,16 @@ class Companion:
             self.smap = SharedMap(1, 1, owner=self.me)  # resized when a mission arrives
         self.bus = PeerBus(self.cfg.bus, self.me, self.smap)
         async with self.bus:
-            self._tasks = [self._spawn(name, coro) for name, coro in (
-                ("telemetry", self._telemetry_loop()),
-                ("commands", self._command_loop()),
-                ("planner", self._planner_loop()),
-                ("status", self._status_loop()),
-                ("perception", self._perception_loop()),
-            )]
+            self._tasks = [
+                self._spawn(name, coro)
+                for name, coro in (
+                    ("telemetry", self._telemetry_loop()),
+                    ("commands", self._command_loop()),
+                    ("planner", self._planner_loop()),
+                    ("status", self._status_loop()),
+                    ("perception", self._perception_loop()),
+                )
+            ]
             stop = asyncio.create_task(self.stop.wait())
             done = asyncio.create_task(self.done.wait())
             await asyncio.wait([stop, done], return_when=asyncio.FIRST_COMPLETED)
@@ -249,8 +283,10 @@ class Companion:
                 t.cancel()
             await asyncio.gather(stop, done, *self._tasks, *others, return_exceptions=True)
             if self.sm.airborne and self.sm.state not in (State.RETURNING, State.LANDING):
-                log.warning("stopping while airborne: leaving the vehicle in the abort mode",
-                            extra={"drone": self.me, "action": self.cfg.safety.abort_action})
+                log.warning(
+                    "stopping while airborne: leaving the vehicle in the abort mode",
+                    extra={"drone": self.me, "action": self.cfg.safety.abort_action},
+                )
                 await self._abort(self.cfg.safety.abort_action, "service stopping")
             with contextlib.suppress(Exception):
                 await self._publish_status()
@@ -272,8 +308,11 @@ class Companion:
         if task.cancelled() or task.exception() is None:
             return
         exc, name = task.exception(), task.get_name()
-        log.error("task failed", extra={"drone": self.me, "task": name, "state": str(self.sm.state)},
-                  exc_info=exc)
+        log.error(
+            "task failed",
+            extra={"drone": self.me, "task": name, "state": str(self.sm.state)},
+            exc_info=exc,
+        )
         reason = f"task {name} failed: {exc!r}"[:200]
         if name == "perception":
             return  # flying on: the drone still covers the points its peers find
@@ -305,14 +344,26 @@ class Companion:
             if not tel.has_position or self.grid is None:
                 continue
             if math.isfinite(tel.alt_rel):
-                self.poses.add(tel.position_stamp or tel.stamp, Pose(
-                    tel.lat, tel.lon, max(tel.alt_rel, 0.0),
-                    _finite(tel.roll), _finite(tel.pitch), _finite(tel.yaw)))
+                self.poses.add(
+                    tel.position_stamp or tel.stamp,
+                    Pose(
+                        tel.lat,
+                        tel.lon,
+                        max(tel.alt_rel, 0.0),
+                        _finite(tel.roll),
+                        _finite(tel.pitch),
+                        _finite(tel.yaw),
+                    ),
+                )
             cell = self.grid.to_cell(tel.lat, tel.lon)
             if cell is not None:
                 self.cell = cell
-                if self.sm.state == State.COVER and self.phase == "cover" and not self._released \
-                        and cell in self.smap.unvisited():
+                if (
+                    self.sm.state == State.COVER
+                    and self.phase == "cover"
+                    and not self._released
+                    and cell in self.smap.unvisited()
+                ):
                     if self.smap.mark_visited(cell, self.me):
                         self.cover.visited_by_me.append(cell)
                         log.info("point visited", extra={"drone": self.me, "cell": cell})
@@ -331,9 +382,15 @@ class Companion:
                 if prearm:
                     self._prearm = (t.stamp, t.text)
                 level = logging.WARNING if t.severity <= 4 or prearm else logging.INFO
-                log.log(level, "autopilot says", extra={"drone": self.me, "text": t.text, "severity": t.severity})
+                log.log(
+                    level,
+                    "autopilot says",
+                    extra={"drone": self.me, "text": t.text, "severity": t.severity},
+                )
         supervising = self.sm.state in (State.TAKEOFF, State.COVER, State.HOLDING)
-        findings = self.sup.check(tel, self.ap.link_ok, self.ap.heartbeat_age, texts, now, supervising)
+        findings = self.sup.check(
+            tel, self.ap.link_ok, self.ap.heartbeat_age, texts, now, supervising
+        )
         if self.sup.want_streams(now):
             self._spawn("streams", self._request_streams())
         findings += self._check_speed(tel, now)
@@ -352,15 +409,26 @@ class Companion:
         self._fast_since = self._fast_since or now
         if now - self._fast_since < 3.0:
             return []
-        found = self.sup.note(Fault.SPEED_NOT_OBEYED, f"ground speed {math.hypot(tel.vn, tel.ve):.1f} m/s "
-                                                      f"against {self._speed_sent:g} m/s commanded")
+        found = self.sup.note(
+            Fault.SPEED_NOT_OBEYED,
+            f"ground speed {math.hypot(tel.vn, tel.ve):.1f} m/s "
+            f"against {self._speed_sent:g} m/s commanded",
+        )
         return [found] if found else []
 
     async def _react(self, f: Finding) -> None:
         """One row of supervisor.REACTIONS: the only place a supervisor finding acts."""
         r = REACTIONS[f.fault]
-        log.warning(f"supervisor: {f.fault}", extra={"drone": self.me, "fault": str(f.fault), "reason": f.reason,
-                                                      "state": str(self.sm.state), "reaction": r.text})
+        log.warning(
+            f"supervisor: {f.fault}",
+            extra={
+                "drone": self.me,
+                "fault": str(f.fault),
+                "reason": f.reason,
+                "state": str(self.sm.state),
+                "reaction": r.text,
+            },
+        )
         if r.request_streams:
             self._spawn("streams", self._request_streams())
         if f.fault == Fault.SPEED_NOT_OBEYED:
@@ -374,7 +442,11 @@ class Companion:
         if r.stop_commanding:
             self.sup.expect_mode(None)
             self.sup.expect_armed(None)
-            if self._takeoff is not None and not self._takeoff.done() and self._takeoff is not asyncio.current_task():
+            if (
+                self._takeoff is not None
+                and not self._takeoff.done()
+                and self._takeoff is not asyncio.current_task()
+            ):
                 self._takeoff.cancel()
         if r.release and not self._released:
             await self._release()
@@ -408,27 +480,44 @@ class Companion:
         self._link_down_since = self._link_down_since or now
         if now - self._link_down_since > self.cfg.safety.autopilot_timeout_s and not self._released:
             why = "heartbeat lost" if not self.ap.link_ok else "position stale"
-            await self._react(Finding(Fault.LINK_LOST, f"{why} for {now - self._link_down_since:.1f} s"))
+            await self._react(
+                Finding(Fault.LINK_LOST, f"{why} for {now - self._link_down_since:.1f} s")
+            )
             self._rejoin_pending = self.sm.state == State.COVER
         return False
 
     async def _check_battery(self, tel) -> None:
         low = self.cfg.safety.low_battery_pct
-        if math.isfinite(tel.battery_pct) and tel.battery_pct < low and self.sm.can("low_battery") \
-                and self.sm.state in (State.COVER, State.TAKEOFF, State.HOLDING):
+        if (
+            math.isfinite(tel.battery_pct)
+            and tel.battery_pct < low
+            and self.sm.can("low_battery")
+            and self.sm.state in (State.COVER, State.TAKEOFF, State.HOLDING)
+        ):
             self.sm.fire("low_battery", f"battery {tel.battery_pct:.0f}% < {low:.0f}%")
             await self._release()
             await self._command("rtl")
 
     async def _check_landed(self, tel) -> None:
-        if self.sm.state in (State.RETURNING, State.LANDING) and not tel.armed and tel.alt_rel < 1.0:
+        if (
+            self.sm.state in (State.RETURNING, State.LANDING)
+            and not tel.armed
+            and tel.alt_rel < 1.0
+        ):
             self.sm.fire("landed")
             await self._publish_status()
             if self.exit_when_done:
                 self.done.set()
-        elif self.exit_when_done and self._starts and self.sm.state in (State.PREEMPTED, State.FAILSAFE, State.FAILED) \
-                and not tel.armed and tel.alt_rel < 1.0:
-            await self._publish_status()  # the mission ended here, the vehicle is down: the state says why
+        elif (
+            self.exit_when_done
+            and self._starts
+            and self.sm.state in (State.PREEMPTED, State.FAILSAFE, State.FAILED)
+            and not tel.armed
+            and tel.alt_rel < 1.0
+        ):
+            await (
+                self._publish_status()
+            )  # the mission ended here, the vehicle is down: the state says why
             self.done.set()
 
     async def _command_loop(self) -> None:
@@ -437,10 +526,14 @@ class Companion:
                 if cmd.action == "start":
                     await self._start(cmd.mission)
                 elif cmd.action == "abort":
-                    await self._abort(cmd.abort_action or self.cfg.safety.abort_action, "operator abort")
+                    await self._abort(
+                        cmd.abort_action or self.cfg.safety.abort_action, "operator abort"
+                    )
             except (ConfigError, ValueError) as exc:
-                log.error("operator command refused", extra={"drone": self.me, "action": cmd.action,
-                                                               "error": str(exc)})
+                log.error(
+                    "operator command refused",
+                    extra={"drone": self.me, "action": cmd.action, "error": str(exc)},
+                )
 
     async def _start(self, mission_text: str) -> None:
         mission = self.mission
@@ -448,8 +541,13 @@ class Companion:
             from companion.config import load_mission_for
 
             # self-contained (no local files), bounded, parsed off the event loop
-            mission = await asyncio.to_thread(load_mission_for, self.cfg, text=mission_text,
-                                              source="operator mission", files=False)
+            mission = await asyncio.to_thread(
+                load_mission_for,
+                self.cfg,
+                text=mission_text,
+                source="operator mission",
+                files=False,
+            )
         if mission is None:
             raise ConfigError("no mission: give one in the config or with `mission start`")
         if not self.sm.can("start"):
@@ -459,7 +557,9 @@ class Companion:
         if tel.armed and not _on_ground(tel):
             raise ConfigError("the vehicle is flying under someone else's control: not starting")
         changed = self.mission is None or mission.to_toml() != self.mission.to_toml()
-        if changed or self._starts:  # every mission after the first starts from a clean planner and map
+        if (
+            changed or self._starts
+        ):  # every mission after the first starts from a clean planner and map
             self._use_mission(mission, fresh=True)
         self._new_run()
         self._starts += 1
@@ -492,10 +592,15 @@ class Companion:
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # noqa: BLE001 - whatever it was, it becomes a state (issue 14, item 7)
-            reason = (str(exc) or type(exc).__name__) if not isinstance(exc, TimeoutError) else \
-                "timed out waiting for the takeoff altitude"
-            log.error("preflight/takeoff failed", extra={"drone": self.me, "state": str(self.sm.state),
-                                                         "error": reason})
+            reason = (
+                (str(exc) or type(exc).__name__)
+                if not isinstance(exc, TimeoutError)
+                else "timed out waiting for the takeoff altitude"
+            )
+            log.error(
+                "preflight/takeoff failed",
+                extra={"drone": self.me, "state": str(self.sm.state), "error": reason},
+            )
             self.note = reason
             if self.sm.state not in (State.PREFLIGHT, State.TAKEOFF):
                 return  # the supervisor or an abort has moved on already
@@ -532,9 +637,12 @@ class Companion:
                 async with self._action_lock:
                     self.sup.expect_mode(guided)
                     await self.ap.set_mode(guided)
-                with contextlib.suppress(MissionError):  # not reported / slow: the arm attempt tells
-                    await self._wait_ready(min(deadline, time.monotonic() + 2.0),
-                                           lambda t: _not_ready(t, prearm=True))
+                with contextlib.suppress(
+                    MissionError
+                ):  # not reported / slow: the arm attempt tells
+                    await self._wait_ready(
+                        min(deadline, time.monotonic() + 2.0), lambda t: _not_ready(t, prearm=True)
+                    )
                 async with self._action_lock:
                     await self.ap.arm()
                     self.sup.expect_armed(True)
@@ -545,11 +653,20 @@ class Companion:
                 reason = self._with_prearm(str(exc))
                 wait = min(2.0 ** (attempt - 1), ARM_RETRY_MAX_S)
                 if time.monotonic() + wait > deadline:
-                    raise MissionError(f"arming refused for {s.preflight_timeout_s:g} s ({attempt} attempts): "
-                                       f"{reason}") from None
+                    raise MissionError(
+                        f"arming refused for {s.preflight_timeout_s:g} s ({attempt} attempts): "
+                        f"{reason}"
+                    ) from None
                 self.note = f"arming refused ({attempt}x): {reason}"
-                log.warning("arming refused, retrying", extra={"drone": self.me, "attempt": attempt,
-                                                               "retry_in_s": wait, "error": reason})
+                log.warning(
+                    "arming refused, retrying",
+                    extra={
+                        "drone": self.me,
+                        "attempt": attempt,
+                        "retry_in_s": wait,
+                        "error": reason,
+                    },
+                )
                 await asyncio.sleep(wait)
 
     async def _wait_ready(self, deadline: float, missing_of) -> None:
@@ -560,9 +677,13 @@ class Companion:
                 self.note = note
                 log.info("preflight", extra={"drone": self.me, "note": note})
             if time.monotonic() >= deadline:
-                raise MissionError(f"not ready after {self.cfg.safety.preflight_timeout_s:g} s: {note}")
+                raise MissionError(
+                    f"not ready after {self.cfg.safety.preflight_timeout_s:g} s: {note}"
+                )
             with contextlib.suppress(TimeoutError):
-                await self.ap.wait_for(lambda t: not missing_of(t), max(0.05, min(1.0, deadline - time.monotonic())))
+                await self.ap.wait_for(
+                    lambda t: not missing_of(t), max(0.05, min(1.0, deadline - time.monotonic()))
+                )
 
     def _with_prearm(self, text: str) -> str:
         """``text`` and the autopilot's latest pre-arm message, if recent."""
@@ -587,7 +708,9 @@ class Companion:
         fixes: dict[str, float] = {}
         try:
             if not hasattr(ap, "get_param"):
-                raise AutopilotError(f"the {getattr(ap, 'backend', '?')} backend cannot read parameters")
+                raise AutopilotError(
+                    f"the {getattr(ap, 'backend', '?')} backend cannot read parameters"
+                )
             if ap.flavour.name == "px4":
                 if not await ap.get_param("NAV_DLL_ACT"):
                     problems.append("NAV_DLL_ACT is 0 (no data-link-loss failsafe)")
@@ -605,9 +728,13 @@ class Companion:
                     problems.append("FS_GCS_ENABLE is 0 (no GCS failsafe)")
                     fixes["FS_GCS_ENABLE"] = s.gcs_failsafe_action
                 if timeout < s.gcs_failsafe_timeout_s:
-                    fixes["FS_GCS_TIMEOUT"] = s.gcs_failsafe_timeout_s  # a longer grace, not a problem
+                    fixes["FS_GCS_TIMEOUT"] = (
+                        s.gcs_failsafe_timeout_s
+                    )  # a longer grace, not a problem
                 if int(mygcs) != ours:
-                    problems.append(f"{gcs_name} is {int(mygcs)}, the companion's heartbeats come from {ours}")
+                    problems.append(
+                        f"{gcs_name} is {int(mygcs)}, the companion's heartbeats come from {ours}"
+                    )
                     fixes[gcs_name] = ours
         except AutopilotError as exc:
             problems.append(f"cannot read the failsafe parameters: {exc}")
@@ -621,28 +748,42 @@ class Companion:
                 for name, value in fixes.items():
                     await ap.set_param(name, value)
             except AutopilotError as exc:
-                raise MissionError(f"cannot set the autopilot's GCS failsafe ({', '.join(fixes)}): {exc}") from None
-            log.info("autopilot failsafe for a dead companion set", extra={"drone": self.me, **fixes})
+                raise MissionError(
+                    f"cannot set the autopilot's GCS failsafe ({', '.join(fixes)}): {exc}"
+                ) from None
+            log.info(
+                "autopilot failsafe for a dead companion set", extra={"drone": self.me, **fixes}
+            )
             return
         if not problems:
             return
         if s.gcs_failsafe == "require":
-            raise MissionError(f"the autopilot's failsafe for a dead companion is not in place: {text}")
-        log.warning("the autopilot's failsafe for a dead companion is not in place: flying anyway",
-                    extra={"drone": self.me, "problems": text, "option": f"safety.gcs_failsafe = {s.gcs_failsafe}"})
+            raise MissionError(
+                f"the autopilot's failsafe for a dead companion is not in place: {text}"
+            )
+        log.warning(
+            "the autopilot's failsafe for a dead companion is not in place: flying anyway",
+            extra={
+                "drone": self.me,
+                "problems": text,
+                "option": f"safety.gcs_failsafe = {s.gcs_failsafe}",
+            },
+        )
 
     def _begin_cover(self) -> None:
         self.phase = "cover"
         self.target = None
-        log.info("survey done", extra={"drone": self.me, "cell": self.cell,
-                                       "points": len(self.smap.unvisited())})
+        log.info(
+            "survey done",
+            extra={"drone": self.me, "cell": self.cell, "points": len(self.smap.unvisited())},
+        )
 
     def _entry_cell(self, tel) -> Cell:
         """The flyable cell nearest to a drone that is outside the grid."""
         import numpy as np
 
         if self._centres is None:
-            rr, cc = np.mgrid[0:self.grid.rows, 0:self.grid.cols]
+            rr, cc = np.mgrid[0 : self.grid.rows, 0 : self.grid.cols]
             lat, lon = self.grid.cell_centers(rr.ravel(), cc.ravel())
             e, n = self.grid.to_local(lat, lon)
             free = ~np.asarray(self.grid.nogo).ravel()
@@ -656,13 +797,19 @@ class Companion:
         while True:
             await asyncio.sleep(self.cfg.planner.tick_s)
             self._check_bus()
-            if self.sm.state != State.COVER or self._released or self.sup.reboot_suspected \
-                    or time.monotonic() < self._retry_at:
+            if (
+                self.sm.state != State.COVER
+                or self._released
+                or self.sup.reboot_suspected
+                or time.monotonic() < self._retry_at
+            ):
                 continue
             tel = self.ap.telemetry
             if self.target is not None and not self._reached(tel, self.target):
                 continue
-            if self.cell is None or (self.grid.to_cell(tel.lat, tel.lon) is None and self.target is None):
+            if self.cell is None or (
+                self.grid.to_cell(tel.lat, tel.lon) is None and self.target is None
+            ):
                 from companion.planner import Decision
 
                 decision = Decision(self._entry_cell(tel), "entry")
@@ -693,8 +840,16 @@ class Companion:
             self.target = decision.cell
             # decision latency: from the telemetry that showed the target reached to the goto sent
             latency = time.monotonic() - (tel.position_stamp or tel.stamp)
-            log.info("waypoint", extra={"drone": self.me, "cell": decision.cell, "reason": decision.reason,
-                                        "action": decision.action_name, "latency_ms": round(latency * 1e3, 2)})
+            log.info(
+                "waypoint",
+                extra={
+                    "drone": self.me,
+                    "cell": decision.cell,
+                    "reason": decision.reason,
+                    "action": decision.action_name,
+                    "latency_ms": round(latency * 1e3, 2),
+                },
+            )
             await self._ensure_speed(decision.reason)
 
     async def _goto_failed(self) -> None:
@@ -705,7 +860,9 @@ class Companion:
         if n < self.cfg.safety.command_failures:
             self._retry_at = time.monotonic() + min(RETRY_BASE_S * 2 ** (n - 1), RETRY_MAX_S)
             return
-        found = self.sup.note(Fault.COMMAND_FAILING, f"goto failed {n} times in a row: {self._last_error}")
+        found = self.sup.note(
+            Fault.COMMAND_FAILING, f"goto failed {n} times in a row: {self._last_error}"
+        )
         if found is not None:
             await self._react(found)
 
@@ -734,14 +891,18 @@ class Companion:
             return None
         if self.cover.start_cell is None:
             self.cover.started, self.cover.start_cell = time.time(), self.cell
-            log.info("coverage phase", extra={"drone": self.me, "cell": self.cell,
-                                              "points": len(self.smap.unvisited())})
+            log.info(
+                "coverage phase",
+                extra={"drone": self.me, "cell": self.cell, "points": len(self.smap.unvisited())},
+            )
         agents, me = canonical_agents(self.smap.agent_cells(), self.me, self.cell)
         return self.planner.decide(agents, me, self.smap.unvisited(), allow_survey=False)
 
     def _survey_barrier(self) -> bool:
         """True once every live peer has flown its survey route (stale peers don't count)."""
-        self.smap.stale(self.smap.clock.physical(), self.cfg.safety.peer_stale_s)  # the bus's clock: no wall steps
+        self.smap.stale(
+            self.smap.clock.physical(), self.cfg.safety.peer_stale_s
+        )  # the bus's clock: no wall steps
         live = self.smap.live_agents()
         for d, state in live.items():
             route = self.routes.get(d)
@@ -765,8 +926,11 @@ class Companion:
             self._bus_down_since = None
             return
         self._bus_down_since = self._bus_down_since or now
-        if now - self._bus_down_since > self.cfg.safety.bus_timeout_s and self.sm.state == State.COVER \
-                and self.cfg.safety.bus_lost_action == "rtl":
+        if (
+            now - self._bus_down_since > self.cfg.safety.bus_timeout_s
+            and self.sm.state == State.COVER
+            and self.cfg.safety.bus_lost_action == "rtl"
+        ):
             log.warning("bus lost: returning", extra={"drone": self.me})
             self._spawn("abort", self._abort("rtl", "bus lost"))
 
@@ -796,12 +960,22 @@ class Companion:
         state = str(self.sm.state)
         if self.sm.state == State.COVER:
             state = f"cover:{self.phase}"
-        elif self.note and self.sm.state in (State.PREFLIGHT, State.FAILED, State.PREEMPTED, State.FAILSAFE):
+        elif self.note and self.sm.state in (
+            State.PREFLIGHT,
+            State.FAILED,
+            State.PREEMPTED,
+            State.FAILSAFE,
+        ):
             state = f"{state}: {self.note}"[:160]  # why: pre-arm messages, the fault, the error
         await self.bus.publish_status(
-            state=state, mode=tel.mode, cell=self.cell, battery_pct=_finite(tel.battery_pct, math.nan),
-            link_age_s=float(self.ap.heartbeat_age), found=len(self.smap.found) if self.smap else 0,
-            visited=len(self.smap.visited) if self.smap else 0)
+            state=state,
+            mode=tel.mode,
+            cell=self.cell,
+            battery_pct=_finite(tel.battery_pct, math.nan),
+            link_age_s=float(self.ap.heartbeat_age),
+            found=len(self.smap.found) if self.smap else 0,
+            visited=len(self.smap.visited) if self.smap else 0,
+        )
 
     async def _perception_loop(self) -> None:
         while self.grid is None:
@@ -820,8 +994,15 @@ class Companion:
             if self.grid.nogo[ip.cell]:
                 continue
             if self.smap.add_point(ip.cell, ip.confidence, self.me):
-                log.info("point found", extra={"drone": self.me, "cell": ip.cell,
-                                               "confidence": round(ip.confidence, 2), "track": ip.track_id})
+                log.info(
+                    "point found",
+                    extra={
+                        "drone": self.me,
+                        "cell": ip.cell,
+                        "confidence": round(ip.confidence, 2),
+                        "track": ip.track_id,
+                    },
+                )
 
     # ------------------------------------------------------------------ actions
     async def _release(self) -> None:
@@ -833,19 +1014,30 @@ class Companion:
             await self.bus.goodbye()
 
     async def _abort(self, action: str, reason: str) -> None:
-        if self._takeoff is not None and not self._takeoff.done() and self._takeoff is not asyncio.current_task():
+        if (
+            self._takeoff is not None
+            and not self._takeoff.done()
+            and self._takeoff is not asyncio.current_task()
+        ):
             self._takeoff.cancel()
         if self.sm.state in (State.FAILED, State.PREEMPTED, State.FAILSAFE):
             tel = self.ap.telemetry
             if not tel.armed or _on_ground(tel):
-                log.info("abort: the vehicle is on the ground, nothing to command",
-                         extra={"drone": self.me, "state": str(self.sm.state), "reason": reason})
+                log.info(
+                    "abort: the vehicle is on the ground, nothing to command",
+                    extra={"drone": self.me, "state": str(self.sm.state), "reason": reason},
+                )
                 return
             # still flying, whoever flew it: the operator's abort is obeyed (it commands it again)
         if self.sm.state == State.PREFLIGHT and not self.ap.telemetry.armed:
-            on_ground = "land" if action == "hold" else action  # returning | landing -> landed at the next check
+            on_ground = (
+                "land" if action == "hold" else action
+            )  # returning | landing -> landed at the next check
             self.sm.fire(f"abort:{on_ground}", f"{reason} before takeoff")
-            log.info("abort before takeoff: nothing to command", extra={"drone": self.me, "reason": reason})
+            log.info(
+                "abort before takeoff: nothing to command",
+                extra={"drone": self.me, "reason": reason},
+            )
             return
         try:
             self.sm.fire(f"abort:{action}", reason)
@@ -856,8 +1048,10 @@ class Companion:
             return
         await self._release()
         ok = await self._command({"rtl": "rtl", "land": "land", "hold": "hold"}[action])
-        log.info("abort commanded", extra={"drone": self.me, "action": action, "acknowledged": ok,
-                                           "reason": reason})
+        log.info(
+            "abort commanded",
+            extra={"drone": self.me, "action": action, "acknowledged": ok, "reason": reason},
+        )
 
     async def _command(self, name: str, *args) -> bool:
         """Send one autopilot command; errors are logged, not raised (the loops go on)."""
@@ -867,14 +1061,18 @@ class Companion:
         expected = {"rtl": "rtl_mode", "land": "land_mode", "hold": "hold_mode"}.get(name)
         async with self._action_lock:
             if expected and fl is not None:
-                self.sup.expect_mode(getattr(fl, expected))  # before sending: its heartbeat may come first
+                self.sup.expect_mode(
+                    getattr(fl, expected)
+                )  # before sending: its heartbeat may come first
             try:
                 await getattr(self.ap, name)(*args)
                 return True
             except (AutopilotError, ValueError) as exc:
                 self._last_error = str(exc)
-                log.error("autopilot command failed", extra={"drone": self.me, "command": name,
-                                                             "error": str(exc)})
+                log.error(
+                    "autopilot command failed",
+                    extra={"drone": self.me, "command": name, "error": str(exc)},
+                )
                 return False
 
 

@@ -47,10 +47,14 @@ MAV_STATE_EMERGENCY = mavlink.MAV_STATE_EMERGENCY
 EKF_POS_HORIZ_ABS = mavlink.EKF_POS_HORIZ_ABS
 EKF_PRED_POS_HORIZ_ABS = mavlink.EKF_PRED_POS_HORIZ_ABS
 FAILSAFE_TEXT_S = 5.0  # a "failsafe" STATUSTEXT this recent explains an uncommanded mode change
-REBOOT_SUSPECT_S = 3.0  # hold mode/armed judgements this long after a heartbeat gap or stale position
+REBOOT_SUSPECT_S = (
+    3.0  # hold mode/armed judgements this long after a heartbeat gap or stale position
+)
 MIN_GAP_S = 0.3  # a heartbeat gap shorter than this is never a reboot
 GAP_FACTOR = 1.8  # ... and one shorter than this many heartbeat periods neither
-LINK_FAILSAFE_S = 30.0  # an RTL/LAND we did not command this soon after a link loss: the GCS failsafe's
+LINK_FAILSAFE_S = (
+    30.0  # an RTL/LAND we did not command this soon after a link loss: the GCS failsafe's
+)
 STREAM_RETRY_S = 2.0  # re-request the streams at most this often while the position is stale
 
 
@@ -79,25 +83,66 @@ class Reaction:
 
 # The table. docs/safety.md "Fault matrix" says the same in prose, with measured times.
 REACTIONS: dict[Fault, Reaction] = {
-    Fault.EXTERNAL_MODE: Reaction(True, True, "preempt", False,
-                                  "someone else took the vehicle: stop commanding it, release, state preempted"),
-    Fault.EXTERNAL_DISARM: Reaction(True, True, "preempt", False,
-                                    "disarmed by someone else: stop commanding it, release, state preempted"),
-    Fault.AUTOPILOT_FAILSAFE: Reaction(True, True, "failsafe", False,
-                                       "the autopilot's failsafe flies it: release, state failsafe"),
-    Fault.REBOOT: Reaction(True, True, "fail", True,
-                           "autopilot rebooted: streams and home asked again, release, state failed; never resumes"),
-    Fault.TELEMETRY_STALE: Reaction(False, False, None, True,
-                                    "position stale: streams asked again; the link-loss path releases after "
-                                    "safety.autopilot_timeout_s"),
-    Fault.LINK_LOST: Reaction(True, False, None, False,
-                              "heartbeat lost for safety.autopilot_timeout_s: release; rejoin when it is back"),
-    Fault.EKF_POSITION_LOST: Reaction(False, False, None, False,
-                                      "reported (status, one log line); the autopilot's EKF failsafe acts"),
-    Fault.SPEED_NOT_OBEYED: Reaction(False, False, None, False,
-                                     "ground speed above the commanded speed: DO_CHANGE_SPEED sent again"),
-    Fault.COMMAND_FAILING: Reaction(True, False, "abort", False,
-                                    "bounded retries with backoff, then the abort action with the reason"),
+    Fault.EXTERNAL_MODE: Reaction(
+        True,
+        True,
+        "preempt",
+        False,
+        "someone else took the vehicle: stop commanding it, release, state preempted",
+    ),
+    Fault.EXTERNAL_DISARM: Reaction(
+        True,
+        True,
+        "preempt",
+        False,
+        "disarmed by someone else: stop commanding it, release, state preempted",
+    ),
+    Fault.AUTOPILOT_FAILSAFE: Reaction(
+        True, True, "failsafe", False, "the autopilot's failsafe flies it: release, state failsafe"
+    ),
+    Fault.REBOOT: Reaction(
+        True,
+        True,
+        "fail",
+        True,
+        "autopilot rebooted: streams and home asked again, release, state failed; never resumes",
+    ),
+    Fault.TELEMETRY_STALE: Reaction(
+        False,
+        False,
+        None,
+        True,
+        "position stale: streams asked again; the link-loss path releases after "
+        "safety.autopilot_timeout_s",
+    ),
+    Fault.LINK_LOST: Reaction(
+        True,
+        False,
+        None,
+        False,
+        "heartbeat lost for safety.autopilot_timeout_s: release; rejoin when it is back",
+    ),
+    Fault.EKF_POSITION_LOST: Reaction(
+        False,
+        False,
+        None,
+        False,
+        "reported (status, one log line); the autopilot's EKF failsafe acts",
+    ),
+    Fault.SPEED_NOT_OBEYED: Reaction(
+        False,
+        False,
+        None,
+        False,
+        "ground speed above the commanded speed: DO_CHANGE_SPEED sent again",
+    ),
+    Fault.COMMAND_FAILING: Reaction(
+        True,
+        False,
+        "abort",
+        False,
+        "bounded retries with backoff, then the abort action with the reason",
+    ),
 }
 
 
@@ -115,8 +160,13 @@ class Supervisor:
     vehicle (takeoff, cover, holding): only then are mode changes and disarms someone else's.
     """
 
-    def __init__(self, failsafe_modes: frozenset[str] = frozenset({"LAND", "RTL", "SMART_RTL", "BRAKE", "AUTO_RTL"}),
-                 stale_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        failsafe_modes: frozenset[str] = frozenset(
+            {"LAND", "RTL", "SMART_RTL", "BRAKE", "AUTO_RTL"}
+        ),
+        stale_s: float = 1.0,
+    ) -> None:
         self.failsafe_modes = failsafe_modes  # modes an autopilot's failsafe flies in
         self.stale_s = stale_s
         self.expected_mode: str | None = None
@@ -134,7 +184,9 @@ class Supervisor:
         self._streams_now = False
         self._ekf_bad = False
         self._active: set[Fault] = set()  # episodes reported and not over yet
-        self.findings: deque[tuple[float, Finding]] = deque(maxlen=1000)  # (monotonic, finding), for tests
+        self.findings: deque[tuple[float, Finding]] = deque(
+            maxlen=1000
+        )  # (monotonic, finding), for tests
 
     # ------------------------------------------------------------------ expectations
     def expect_mode(self, mode: str | None) -> None:
@@ -176,7 +228,9 @@ class Supervisor:
             self._hb_period = 0.8 * self._hb_period + 0.2 * max(gap, 0.01)
         return suspicious
 
-    def check(self, tel, link_ok: bool, heartbeat_age: float, texts, now: float, supervising: bool) -> list[Finding]:
+    def check(
+        self, tel, link_ok: bool, heartbeat_age: float, texts, now: float, supervising: bool
+    ) -> list[Finding]:
         self._now = now
         out: list[Finding] = []
         self._read_texts(texts)
@@ -187,14 +241,18 @@ class Supervisor:
             return out
         if self.heartbeat_gap(heartbeat_age, now):
             self._suspect(now, "heartbeat gap")
-            self._streams_now = True  # back after a silence: a rebooted autopilot streams nothing unasked
+            self._streams_now = (
+                True  # back after a silence: a rebooted autopilot streams nothing unasked
+            )
         # position freshness
         age = now - tel.position_stamp if tel.position_stamp else math.inf
         if tel.has_position and age > self.stale_s:
             if self._stale_since is None:
                 self._stale_since = now
                 self._suspect(now, "position stale")
-                out += self._new(Fault.TELEMETRY_STALE, f"no position for {age:.1f} s with the heartbeat there")
+                out += self._new(
+                    Fault.TELEMETRY_STALE, f"no position for {age:.1f} s with the heartbeat there"
+                )
         elif self._stale_since is not None and age <= self.stale_s:
             self._stale_since = None
             self._active.discard(Fault.TELEMETRY_STALE)
@@ -203,34 +261,58 @@ class Supervisor:
             self.reboots_seen = tel.reboots
             self._suspect_until = -math.inf
             self._active.discard(Fault.REBOOT)
-            out += self._new(Fault.REBOOT, f"autopilot rebooted (time_boot_ms went back to {tel.time_boot_ms} ms)")
+            out += self._new(
+                Fault.REBOOT,
+                f"autopilot rebooted (time_boot_ms went back to {tel.time_boot_ms} ms)",
+            )
             return out
         if self.reboot_suspected or not supervising:
             return out
         # mode and armed state against what we commanded
         critical = tel.system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY)
-        fs_text = self.last_failsafe_text if self.last_failsafe_text and \
-            now - self.last_failsafe_text[0] <= FAILSAFE_TEXT_S else None
+        fs_text = (
+            self.last_failsafe_text
+            if self.last_failsafe_text and now - self.last_failsafe_text[0] <= FAILSAFE_TEXT_S
+            else None
+        )
         evidence = f'"{fs_text[1]}"' if fs_text else ("system_status CRITICAL" if critical else "")
-        if not evidence and tel.mode in self.failsafe_modes and now - self._link_lost_at <= LINK_FAILSAFE_S:
-            evidence = f"after the link was lost {now - self._link_lost_at:.0f} s ago: its GCS failsafe"
-        if self.expected_mode is not None and tel.mode != self.expected_mode and tel.mode != "UNKNOWN":
+        if (
+            not evidence
+            and tel.mode in self.failsafe_modes
+            and now - self._link_lost_at <= LINK_FAILSAFE_S
+        ):
+            evidence = (
+                f"after the link was lost {now - self._link_lost_at:.0f} s ago: its GCS failsafe"
+            )
+        if (
+            self.expected_mode is not None
+            and tel.mode != self.expected_mode
+            and tel.mode != "UNKNOWN"
+        ):
             if evidence:
-                out += self._new(Fault.AUTOPILOT_FAILSAFE, f"autopilot failsafe: mode {tel.mode} ({evidence})")
+                out += self._new(
+                    Fault.AUTOPILOT_FAILSAFE, f"autopilot failsafe: mode {tel.mode} ({evidence})"
+                )
             else:
-                out += self._new(Fault.EXTERNAL_MODE, f"mode changed to {tel.mode}, not by us "
-                                                      f"(expected {self.expected_mode})")
+                out += self._new(
+                    Fault.EXTERNAL_MODE,
+                    f"mode changed to {tel.mode}, not by us (expected {self.expected_mode})",
+                )
         elif self.expected_armed and not tel.armed:
             if evidence:
-                out += self._new(Fault.AUTOPILOT_FAILSAFE, f"autopilot failsafe: disarmed ({evidence})")
+                out += self._new(
+                    Fault.AUTOPILOT_FAILSAFE, f"autopilot failsafe: disarmed ({evidence})"
+                )
             else:
                 out += self._new(Fault.EXTERNAL_DISARM, "disarmed, not by us")
         # EKF: report only (the autopilot's EKF failsafe acts on it)
         if tel.ekf_flags is not None:
             bad = not tel.ekf_flags & EKF_POS_HORIZ_ABS
             if bad and not self._ekf_bad:
-                out += self._new(Fault.EKF_POSITION_LOST, f"EKF reports no horizontal position "
-                                                          f"(flags 0x{tel.ekf_flags:x})")
+                out += self._new(
+                    Fault.EKF_POSITION_LOST,
+                    f"EKF reports no horizontal position (flags 0x{tel.ekf_flags:x})",
+                )
             elif not bad:
                 self._active.discard(Fault.EKF_POSITION_LOST)
             self._ekf_bad = bad

@@ -60,8 +60,10 @@ def _self_crossing(xy: np.ndarray) -> tuple[int, int] | None:
     a, b = xy, np.roll(xy, -1, axis=0)
 
     def orient(p, q, r):  # sign of the cross product (q - p) x (r - p), pairwise
-        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
-                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+        return np.sign(
+            (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+            - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+        )
 
     A, B = a[:, None, :], b[:, None, :]
     C, D = a[None, :, :], b[None, :, :]
@@ -226,7 +228,11 @@ class MissionArea:
         polys: list[list[list[list[float]]]] = [[ring(r, True)] for r in self._include]
         for hole, hxy in zip(self._exclude, self._exc_xy, strict=True):
             owner = next(
-                (i for i, xy in enumerate(self._inc_xy) if points_in_ring(hxy[:1, 0], hxy[:1, 1], xy)[0]),
+                (
+                    i
+                    for i, xy in enumerate(self._inc_xy)
+                    if points_in_ring(hxy[:1, 0], hxy[:1, 1], xy)[0]
+                ),
                 0,
             )
             polys[owner].append(ring(hole, False))
@@ -268,11 +274,15 @@ class MissionArea:
         p = Path(path)
         suffix = p.suffix.lower()
         # a regular UTF-8 file of bounded size, read once (not a FIFO, not /dev/zero)
-        text = schema.read_text(p, where=schema.Where(str(p), None, GeoError), max_bytes=MAX_AREA_FILE_BYTES)
+        text = schema.read_text(
+            p, where=schema.Where(str(p), None, GeoError), max_bytes=MAX_AREA_FILE_BYTES
+        )
         try:
             if suffix in (".geojson", ".json"):
-                return cls.from_geojson(schema.loads_json(text, where=schema.Where(error=GeoError),
-                                                          what="GeoJSON"), name=p.stem)
+                return cls.from_geojson(
+                    schema.loads_json(text, where=schema.Where(error=GeoError), what="GeoJSON"),
+                    name=p.stem,
+                )
             if suffix == ".kml":
                 return cls.from_kml(text.encode("utf-8"), name=p.stem)
             if suffix == ".plan":
@@ -281,7 +291,9 @@ class MissionArea:
                 return read_plan_geofence(text, name=p.stem)
         except GeoError as exc:
             raise GeoError(f"{p}: {exc}") from exc
-        raise GeoError(f"{p}: unknown area file type {suffix!r} (use .geojson, .json, .kml or .plan)")
+        raise GeoError(
+            f"{p}: unknown area file type {suffix!r} (use .geojson, .json, .kml or .plan)"
+        )
 
 
 def _is_single_ring(rings: Any) -> TypeGuard[Iterable[Sequence[float]]]:
@@ -304,7 +316,9 @@ def _kml_coords(text: str, index: int) -> list[LatLon]:
         try:
             lon, lat = float(parts[0]), float(parts[1])
         except (ValueError, IndexError) as exc:
-            raise GeoError(f"KML: ring {index}: bad coordinate tuple {tup!r} (want lon,lat[,alt])") from exc
+            raise GeoError(
+                f"KML: ring {index}: bad coordinate tuple {tup!r} (want lon,lat[,alt])"
+            ) from exc
         pts.append((lat, lon))
     return pts
 

@@ -85,7 +85,9 @@ class Camera:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
             raise GeoError(f"camera: K must be a finite 3x3 matrix, got shape {K.shape}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
-            raise GeoError("camera: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+            raise GeoError(
+                "camera: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"
+            )
         dist = np.array(self.dist if self.dist is not None else (), dtype=float).ravel()
         if dist.size not in (0, 4, 5, 8) or not np.all(np.isfinite(dist)):
             raise GeoError(
@@ -146,7 +148,9 @@ class Camera:
         offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> Camera:
         """Camera from OpenCV calibration output (``cv2.calibrateCamera``'s K and dist)."""
-        return cls(np.asarray(K, float), np.asarray(dist, float), width, height, mount_rpy, offset_m)
+        return cls(
+            np.asarray(K, float), np.asarray(dist, float), width, height, mount_rpy, offset_m
+        )
 
     # -- intrinsics -------------------------------------------------------------------
 
@@ -239,7 +243,9 @@ class Camera:
         e, n = float(east), float(north)
         return None if math.isnan(e) else (e, n)
 
-    def offsets_to_pixels(self, east, north, roll, pitch, yaw, height) -> tuple[np.ndarray, np.ndarray]:
+    def offsets_to_pixels(
+        self, east, north, roll, pitch, yaw, height
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised ``offset_to_pixel``: (u, v) arrays, NaN behind the camera."""
         east = np.asarray(east, dtype=float)
         north = np.asarray(north, dtype=float)
@@ -300,14 +306,18 @@ class Camera:
         lats = np.atleast_1d(np.asarray(lats, float))
         lons = np.atleast_1d(np.asarray(lons, float))
         lats, lons = np.broadcast_arrays(lats, lons)
-        az, _, d = _GEOD.inv(np.full(lats.shape, pose.lon), np.full(lats.shape, pose.lat), lons, lats)
+        az, _, d = _GEOD.inv(
+            np.full(lats.shape, pose.lon), np.full(lats.shape, pose.lat), lons, lats
+        )
         az = np.radians(az)
         return d * np.sin(az), d * np.cos(az)
 
     def ground_to_pixel(self, lat: float, lon: float, pose: Pose) -> tuple[float, float] | None:
         """Pixel (u, v) where the ground point (lat, lon) appears, or None behind the camera."""
         e, n = self.ground_to_offsets(lat, lon, pose)
-        return self.offset_to_pixel(float(e[0]), float(n[0]), pose.roll, pose.pitch, pose.yaw, pose.height)
+        return self.offset_to_pixel(
+            float(e[0]), float(n[0]), pose.roll, pose.pitch, pose.yaw, pose.height
+        )
 
     def footprint(
         self, pose: Pose, max_range_m: float | None = None, samples_per_edge: int = 1
@@ -323,8 +333,12 @@ class Camera:
             raise GeoError(f"camera: samples_per_edge must be >= 1, got {samples_per_edge}")
         w, h = self.width - 0.5, self.height - 0.5
         t = np.arange(samples_per_edge) / samples_per_edge
-        u = np.concatenate([-0.5 + t * self.width, np.full_like(t, w), w - t * self.width, np.full_like(t, -0.5)])
-        v = np.concatenate([np.full_like(t, -0.5), -0.5 + t * self.height, np.full_like(t, h), h - t * self.height])
+        u = np.concatenate(
+            [-0.5 + t * self.width, np.full_like(t, w), w - t * self.width, np.full_like(t, -0.5)]
+        )
+        v = np.concatenate(
+            [np.full_like(t, -0.5), -0.5 + t * self.height, np.full_like(t, h), h - t * self.height]
+        )
         e, n = self.pixels_to_offsets(u, v, pose.roll, pose.pitch, pose.yaw, pose.height)
         miss = np.isnan(e)
         if max_range_m is None:
@@ -349,5 +363,7 @@ class Camera:
             return []
         e, n = e[ok], n[ok]
         az = np.degrees(np.arctan2(e, n))
-        lo, la, _ = _GEOD.fwd(np.full(az.shape, pose.lon), np.full(az.shape, pose.lat), az, np.hypot(e, n))
+        lo, la, _ = _GEOD.fwd(
+            np.full(az.shape, pose.lon), np.full(az.shape, pose.lat), az, np.hypot(e, n)
+        )
         return [(float(a), float(b)) for a, b in zip(la, lo, strict=True)]

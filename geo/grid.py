@@ -208,7 +208,9 @@ class CoverageGrid:
 
     def from_grid_xy(self, x, y):
         """Inverse of ``to_grid_xy``: grid-frame metres -> (lat, lon)."""
-        return self.projection.inverse(*self._grid_to_plane(np.asarray(x, float), np.asarray(y, float)))
+        return self.projection.inverse(
+            *self._grid_to_plane(np.asarray(x, float), np.asarray(y, float))
+        )
 
     def to_cells(self, lats, lons) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised (lat, lon) -> (rows, cols, inside) int64/int64/bool arrays.
@@ -285,8 +287,15 @@ class CoverageGrid:
         feats = [
             {
                 "type": "Feature",
-                "properties": {"row": int(r[k]), "col": int(c[k]), "nogo": bool(self.nogo[r[k], c[k]])},
-                "geometry": {"type": "Polygon", "coordinates": [np.column_stack([lon[k], lat[k]]).tolist()]},
+                "properties": {
+                    "row": int(r[k]),
+                    "col": int(c[k]),
+                    "nogo": bool(self.nogo[r[k], c[k]]),
+                },
+                "geometry": {
+                    "type": "Polygon",
+                    "coordinates": [np.column_stack([lon[k], lat[k]]).tolist()],
+                },
             }
             for k in range(r.size)
         ]

@@ -62,13 +62,19 @@ def grid_problem(rows: int, cols: int, summary_k: int = DEFAULT_SUMMARY_K) -> st
     if rows < 1 or cols < 1:
         return f"{rows} x {cols} cells is empty"
     if rows > MAX_GRID_SIDE or cols > MAX_GRID_SIDE:
-        return (f"{rows} x {cols} cells: at most {MAX_GRID_SIDE} cells a side "
-                "(the bus carries a cell as two u16); use larger cells")
+        return (
+            f"{rows} x {cols} cells: at most {MAX_GRID_SIDE} cells a side "
+            "(the bus carries a cell as two u16); use larger cells"
+        )
     if rows * cols > MAX_GRID_CELLS:
-        return f"{rows} x {cols} = {rows * cols} cells is more than {MAX_GRID_CELLS}; use larger cells"
+        return (
+            f"{rows} x {cols} = {rows * cols} cells is more than {MAX_GRID_CELLS}; use larger cells"
+        )
     n = digest_blocks(rows, cols, summary_k)
     if n > MAX_DIGEST_BLOCKS:
-        return (f"{rows} x {cols} cells make {n} digest blocks of {summary_k} x {summary_k} "
-                f"(bus.summary_k); the bus carries at most {MAX_DIGEST_BLOCKS}: use larger cells "
-                "or a larger summary_k")
+        return (
+            f"{rows} x {cols} cells make {n} digest blocks of {summary_k} x {summary_k} "
+            f"(bus.summary_k); the bus carries at most {MAX_DIGEST_BLOCKS}: use larger cells "
+            "or a larger summary_k"
+        )
     return None

@@ -132,7 +132,9 @@ class Mission:
         for d in self.drones:
             if d.id == drone_id:
                 return d
-        raise GeoError(f"mission {self.id}: no drone {drone_id!r} (have {', '.join(d.id for d in self.drones)})")
+        raise GeoError(
+            f"mission {self.id}: no drone {drone_id!r} (have {', '.join(d.id for d in self.drones)})"
+        )
 
     @property
     def drone_ids(self) -> tuple[str, ...]:
@@ -153,16 +155,28 @@ class Mission:
             doc["area"]["name"] = self.area.name
         doc["grid"] = {"cell_size": self.cell_size, "rotation": self.rotation_deg}
         a, s = self.altitudes, self.speeds
-        doc["altitudes"] = {"transit": a.transit, "cover": a.cover, "layer_spacing": a.layer_spacing}
+        doc["altitudes"] = {
+            "transit": a.transit,
+            "cover": a.cover,
+            "layer_spacing": a.layer_spacing,
+        }
         doc["speeds"] = {"transit": s.transit, "cover": s.cover}
         doc["navigation"] = {"acceptance_radius": self.acceptance_radius}
         if self.home is not None:
-            doc["home"] = {"lat": self.home.lat, "lon": self.home.lon, "alt_amsl": self.home.alt_amsl}
+            doc["home"] = {
+                "lat": self.home.lat,
+                "lon": self.home.lon,
+                "alt_amsl": self.home.alt_amsl,
+            }
         if self._camera_table is not None:
             doc["camera"] = dict(self._camera_table)
         drones = []
         for d in self.drones:
-            t: dict[str, Any] = {"id": d.id, "cover_altitude": d.cover_alt, "transit_altitude": d.transit_alt}
+            t: dict[str, Any] = {
+                "id": d.id,
+                "cover_altitude": d.cover_alt,
+                "transit_altitude": d.transit_alt,
+            }
             for k in ("sysid", "endpoint", "video"):
                 if getattr(d, k) is not None:
                     t[k] = getattr(d, k)
@@ -192,13 +206,20 @@ def load_mission(path: str | Path, *, summary_k: int = DEFAULT_SUMMARY_K) -> Mis
     FIFO or a device is refused without being read). ``summary_k`` is the bus digest's
     block size the grid must fit (BusConfig.summary_k of the drones that fly it)."""
     p = Path(path)
-    text = schema.read_text(p, where=schema.Where(str(p), None, MissionFileError),
-                            max_bytes=MAX_TEXT_FILE_BYTES)
+    text = schema.read_text(
+        p, where=schema.Where(str(p), None, MissionFileError), max_bytes=MAX_TEXT_FILE_BYTES
+    )
     return loads_mission(text, p.parent, source=p.name, summary_k=summary_k)
 
 
-def loads_mission(text: str, base_dir: str | Path = ".", source: str = "mission.toml", *,
-                  files: bool = True, summary_k: int = DEFAULT_SUMMARY_K) -> Mission:
+def loads_mission(
+    text: str,
+    base_dir: str | Path = ".",
+    source: str = "mission.toml",
+    *,
+    files: bool = True,
+    summary_k: int = DEFAULT_SUMMARY_K,
+) -> Mission:
     """Parse and validate mission TOML ``text``; ``base_dir`` resolves relative paths and
     ``source`` names the text in error messages. ``files=False`` (a mission received over
     the bus) refuses any reference to a local file: such a mission must be self-contained
@@ -210,8 +231,11 @@ def loads_mission(text: str, base_dir: str | Path = ".", source: str = "mission.
     mission = _Reader(where, files, summary_k).mission(doc)
     size = len(mission.to_toml().encode())
     if size > MAX_MISSION_BYTES:
-        raise where.fail("", f"its self-contained copy (mission-file inline) is {size} bytes; a mission "
-                             f"sent to the swarm is at most {MAX_MISSION_BYTES}: simplify the area")
+        raise where.fail(
+            "",
+            f"its self-contained copy (mission-file inline) is {size} bytes; a mission "
+            f"sent to the swarm is at most {MAX_MISSION_BYTES}: simplify the area",
+        )
     return mission
 
 
@@ -237,7 +261,9 @@ class _Navigation:
 
 @dataclass(frozen=True)
 class _Drone:
-    id: str = setting(pattern=BUS_ID_PATTERN, reserved=RESERVED_IDS)  # a bus id: one MQTT topic level
+    id: str = setting(
+        pattern=BUS_ID_PATTERN, reserved=RESERVED_IDS
+    )  # a bus id: one MQTT topic level
     sysid: int | None = setting(None, ge=SYSID_MIN, le=SYSID_MAX)
     endpoint: str | None = None
     video: str | None = None
@@ -259,8 +285,18 @@ class _Camera:
 class _Reader:
     """Validates one parsed document; every error names the source and the field path."""
 
-    TOP = ("mission", "area", "grid", "altitudes", "speeds", "navigation", "home", "camera",
-           "drones", "interest_points")
+    TOP = (
+        "mission",
+        "area",
+        "grid",
+        "altitudes",
+        "speeds",
+        "navigation",
+        "home",
+        "camera",
+        "drones",
+        "interest_points",
+    )
 
     def __init__(self, where: schema.Where, files: bool, summary_k: int) -> None:
         self.where = where
@@ -291,7 +327,10 @@ class _Reader:
     def mission(self, doc: dict[str, Any]) -> Mission:
         for k, v in doc.items():
             if k not in self.TOP and not isinstance(v, dict):
-                raise self.fail(k, f"unknown key (sections: {', '.join(self.TOP)}; other tables are kept as extra)")
+                raise self.fail(
+                    k,
+                    f"unknown key (sections: {', '.join(self.TOP)}; other tables are kept as extra)",
+                )
         head = self.build(_Head, self.table(doc, "mission", required=True), "mission")
         area = self.area(doc)
         g = self.build(_Grid, self.table(doc, "grid", required=True), "grid")
@@ -301,8 +340,10 @@ class _Reader:
         nav = self.build(_Navigation, self.table(doc, "navigation"), "navigation")
         acc = min(2.0, cell / 4.0) if nav.acceptance_radius is None else nav.acceptance_radius
         if acc >= cell / 2.0:
-            raise self.fail("navigation.acceptance_radius",
-                            f"must be < half the cell size ({cell / 2:g}), got {acc:g}")
+            raise self.fail(
+                "navigation.acceptance_radius",
+                f"must be < half the cell size ({cell / 2:g}), got {acc:g}",
+            )
         try:
             grid = CoverageGrid.from_area(area, cell, rotation)
         except GeoError as exc:
@@ -316,10 +357,22 @@ class _Reader:
         points = self.points(doc, grid)
         extra = {k: v for k, v in doc.items() if k not in self.TOP}
         return Mission(
-            id=head.id, area=area, cell_size=cell, rotation_deg=rotation, altitudes=alt,
-            speeds=speeds, acceptance_radius=acc, drones=drones, interest_points=points,
-            home=home, camera=camera, description=head.description, extra=extra, source=self.source,
-            _camera_table=camera_table, _grid=grid,
+            id=head.id,
+            area=area,
+            cell_size=cell,
+            rotation_deg=rotation,
+            altitudes=alt,
+            speeds=speeds,
+            acceptance_radius=acc,
+            drones=drones,
+            interest_points=points,
+            home=home,
+            camera=camera,
+            description=head.description,
+            extra=extra,
+            source=self.source,
+            _camera_table=camera_table,
+            _grid=grid,
         )
 
     def area(self, doc: dict[str, Any]) -> MissionArea:
@@ -327,8 +380,11 @@ class _Reader:
         schema.known_keys(t, ("file", "geojson", "polygon", "name"), path="area", where=self.where)
         given = [k for k in ("file", "geojson", "polygon") if k in t]
         if len(given) != 1:
-            raise self.fail("area", "give exactly one of file, geojson, polygon"
-                            + (f" (got {', '.join(given)})" if given else ""))
+            raise self.fail(
+                "area",
+                "give exactly one of file, geojson, polygon"
+                + (f" (got {', '.join(given)})" if given else ""),
+            )
         name = schema.check(t.get("name", ""), str, name="area.name", where=self.where)
         key = given[0]
         try:
@@ -337,7 +393,9 @@ class _Reader:
             if key == "geojson":
                 v = t["geojson"]
                 if not isinstance(v, str | dict):
-                    raise self.fail("area.geojson", f"must be a GeoJSON string or table, got {schema.kind(v)}")
+                    raise self.fail(
+                        "area.geojson", f"must be a GeoJSON string or table, got {schema.kind(v)}"
+                    )
                 if isinstance(v, str):
                     v = schema.loads_json(v, where=self.where, name="area.geojson", what="GeoJSON")
                 return MissionArea.from_geojson(v, name=name)
@@ -355,14 +413,24 @@ class _Reader:
     def area_file(self, t: Mapping[str, Any], name: str) -> MissionArea:
         """The area from the file ``area.file`` names (relative to the mission's folder),
         read once, bounded, as UTF-8; never for a mission that must be self-contained."""
-        rel = schema.check(t["file"], str, schema.Rule(nonempty=True), name="area.file", where=self.where)
+        rel = schema.check(
+            t["file"], str, schema.Rule(nonempty=True), name="area.file", where=self.where
+        )
         if not self.files:
-            raise self.fail("area.file", f"{rel!r}: a mission sent over the bus must be self-contained "
-                                         "(no file references); send the output of `mission-file inline`")
+            raise self.fail(
+                "area.file",
+                f"{rel!r}: a mission sent over the bus must be self-contained "
+                "(no file references); send the output of `mission-file inline`",
+            )
         suffix = Path(rel).suffix.lower()
         if suffix not in (".geojson", ".json", ".kml", ".plan"):
-            raise self.fail("area.file", f"{rel}: unknown area file type {suffix!r} (use .geojson, .json, .kml or .plan)")
-        text = schema.read_text(rel, where=self.where, name="area.file", max_bytes=MAX_AREA_FILE_BYTES)
+            raise self.fail(
+                "area.file",
+                f"{rel}: unknown area file type {suffix!r} (use .geojson, .json, .kml or .plan)",
+            )
+        text = schema.read_text(
+            rel, where=self.where, name="area.file", max_bytes=MAX_AREA_FILE_BYTES
+        )
         stem = name or Path(rel).stem
         try:
             if suffix == ".kml":
@@ -391,8 +459,11 @@ class _Reader:
         e, n = area.projection.forward(home.lat, home.lon)
         d = math.hypot(e, n)
         if not math.isfinite(d) or d > MAX_HOME_DISTANCE_M:
-            raise self.fail("home", f"is {d / 1000:.1f} km from the area centre; at most "
-                            f"{MAX_HOME_DISTANCE_M / 1000:.0f} km allowed")
+            raise self.fail(
+                "home",
+                f"is {d / 1000:.1f} km from the area centre; at most "
+                f"{MAX_HOME_DISTANCE_M / 1000:.0f} km allowed",
+            )
         return home
 
     def camera(self, doc: dict[str, Any]) -> tuple[Camera | None, dict | None]:
@@ -400,7 +471,10 @@ class _Reader:
             return None, None
         t = self.table(doc, "camera")
         c = self.build(_Camera, t, "camera")
-        kw = {"mount_rpy": tuple(math.radians(a) for a in c.mount_rpy_deg), "offset_m": tuple(c.offset_m)}
+        kw = {
+            "mount_rpy": tuple(math.radians(a) for a in c.mount_rpy_deg),
+            "offset_m": tuple(c.offset_m),
+        }
         try:
             if (c.hfov_deg is None) == (c.K is None):
                 raise self.fail("camera", "give exactly one of hfov_deg or K")
@@ -434,20 +508,35 @@ class _Reader:
             seen[d.id] = i
             if d.sysid is not None:
                 if d.sysid in sysids:
-                    raise self.fail(f"{path}.sysid", f"duplicate {d.sysid} (also drones[{sysids[d.sysid]}])")
+                    raise self.fail(
+                        f"{path}.sysid", f"duplicate {d.sysid} (also drones[{sysids[d.sysid]}])"
+                    )
                 sysids[d.sysid] = i
             if d.endpoint is not None and (not d.endpoint or any(c.isspace() for c in d.endpoint)):
-                raise self.fail(f"{path}.endpoint", f"must be a MAVLink connection string, got {d.endpoint!r}")
-            cover = alt.cover + i * alt.layer_spacing if d.cover_altitude is None else d.cover_altitude
-            transit = alt.transit + i * alt.layer_spacing if d.transit_altitude is None else d.transit_altitude
+                raise self.fail(
+                    f"{path}.endpoint", f"must be a MAVLink connection string, got {d.endpoint!r}"
+                )
+            cover = (
+                alt.cover + i * alt.layer_spacing if d.cover_altitude is None else d.cover_altitude
+            )
+            transit = (
+                alt.transit + i * alt.layer_spacing
+                if d.transit_altitude is None
+                else d.transit_altitude
+            )
             for key, value in (("cover_altitude", cover), ("transit_altitude", transit)):
                 if value > ALT_REL_MAX_M:  # a layer above what the link sends (geo.limits)
-                    raise self.fail(f"{path}.{key}", f"{value:g} m is above the {ALT_REL_MAX_M:g} m the "
-                                    "autopilot link sends; lower altitudes or layer_spacing")
+                    raise self.fail(
+                        f"{path}.{key}",
+                        f"{value:g} m is above the {ALT_REL_MAX_M:g} m the "
+                        "autopilot link sends; lower altitudes or layer_spacing",
+                    )
             if cover in layers:
-                raise self.fail(f"{path}.cover_altitude",
-                                f"{cover:g} m is drones[{layers[cover]}]'s layer too; each drone "
-                                "needs its own (set altitudes.layer_spacing > 0)")
+                raise self.fail(
+                    f"{path}.cover_altitude",
+                    f"{cover:g} m is drones[{layers[cover]}]'s layer too; each drone "
+                    "needs its own (set altitudes.layer_spacing > 0)",
+                )
             layers[cover] = i
             out.append(DroneSpec(d.id, cover, transit, d.sysid, d.endpoint, d.video))
         return tuple(out)
@@ -479,7 +568,11 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+        return (
+            repr(v)
+            if math.isfinite(v)
+            else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+        )
     if isinstance(v, str):
         return json.dumps(v, ensure_ascii=False)  # a JSON string is a valid TOML basic string
     if isinstance(v, datetime.date | datetime.time):  # datetime is a date

@@ -37,7 +37,6 @@ MAX_RADIUS_M = 250_000.0
 MAX_ABS_LAT_DEG = 84.0
 
 
-
 def normalize_lon(lon):
     """Longitude(s) reduced to [-180, 180) (values already there are returned unchanged):
     a float for a scalar, else an ndarray."""
@@ -80,9 +79,7 @@ class LocalProjection:
         check_latlon(lat0, lon0, "projection centre")
         self.lat0 = float(lat0)
         self.lon0 = float(normalize_lon(lon0))
-        self.proj_string = (
-            f"+proj=tmerc +lat_0={self.lat0!r} +lon_0={self.lon0!r} +k_0=1 +x_0=0 +y_0=0 +ellps=WGS84"
-        )
+        self.proj_string = f"+proj=tmerc +lat_0={self.lat0!r} +lon_0={self.lon0!r} +k_0=1 +x_0=0 +y_0=0 +ellps=WGS84"
         # A bare pipeline (degrees in, metres out; lon, lat order) builds in ~0.1 ms, where
         # going through CRS objects costs ~25 ms of database look-ups per projection.
         self._tr = Transformer.from_pipeline(

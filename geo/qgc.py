@@ -102,13 +102,23 @@ def mission_items(
     if takeoff_alt is not None:
         if not takeoff_alt > 0:
             raise GeoError(f"qgc: takeoff_alt must be > 0, got {takeoff_alt}")
-        items.append(MissionItem(MAV_CMD_NAV_TAKEOFF, MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                                 (0.0, 0.0, 0.0, yaw, home[0], home[1], float(takeoff_alt))))
+        items.append(
+            MissionItem(
+                MAV_CMD_NAV_TAKEOFF,
+                MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                (0.0, 0.0, 0.0, yaw, home[0], home[1], float(takeoff_alt)),
+            )
+        )
     for i, wp in enumerate(route):
         if not (math.isfinite(wp.lat) and math.isfinite(wp.lon) and math.isfinite(wp.alt)):
             raise GeoError(f"qgc: route point {i} is not finite: {wp}")
-        items.append(MissionItem(MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                                 (float(wp.hold), float(acceptance_radius), 0.0, yaw, wp.lat, wp.lon, wp.alt)))
+        items.append(
+            MissionItem(
+                MAV_CMD_NAV_WAYPOINT,
+                MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                (float(wp.hold), float(acceptance_radius), 0.0, yaw, wp.lat, wp.lon, wp.alt),
+            )
+        )
     if rtl:
         items.append(MissionItem(MAV_CMD_NAV_RETURN_TO_LAUNCH, MAV_FRAME_MISSION, (0.0,) * 7))
     return items
@@ -138,13 +148,22 @@ def plan_document(
             "params": [None if math.isnan(p) else float(p) for p in it.params],
         }
         if it.frame == MAV_FRAME_GLOBAL_RELATIVE_ALT:
-            doc.update({"AMSLAltAboveTerrain": None, "Altitude": float(it.params[6]), "AltitudeMode": 1})
+            doc.update(
+                {"AMSLAltAboveTerrain": None, "Altitude": float(it.params[6]), "AltitudeMode": 1}
+            )
         out_items.append(doc)
     polygons = []
     if fence is not None:
-        for ring, inclusion in [(r, True) for r in fence.include] + [(r, False) for r in fence.exclude]:
-            polygons.append({"inclusion": inclusion, "polygon": [[float(a), float(b)] for a, b in ring],
-                             "version": 1})
+        for ring, inclusion in [(r, True) for r in fence.include] + [
+            (r, False) for r in fence.exclude
+        ]:
+            polygons.append(
+                {
+                    "inclusion": inclusion,
+                    "polygon": [[float(a), float(b)] for a, b in ring],
+                    "version": 1,
+                }
+            )
     return {
         "fileType": "Plan",
         "version": 1,
@@ -221,7 +240,9 @@ def read_plan_geofence(text: str, name: str = "") -> MissionArea:
         what = f"geoFence.polygons[{i}]"
         if not isinstance(poly, dict) or not isinstance(poly.get("polygon"), list):
             raise GeoError(f"plan: {what}: needs a 'polygon' list of [lat, lon]")
-        (include if poly.get("inclusion", True) else exclude).append(_plan_ring(poly["polygon"], what))
+        (include if poly.get("inclusion", True) else exclude).append(
+            _plan_ring(poly["polygon"], what)
+        )
     for i, circ in enumerate(fence.get("circles") or []):
         what = f"geoFence.circles[{i}]"
         try:
@@ -229,11 +250,15 @@ def read_plan_geofence(text: str, name: str = "") -> MissionArea:
             lat, lon = float(c["center"][0]), float(c["center"][1])
             radius = float(c["radius"])
         except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise GeoError(f"plan: {what}: needs circle.center [lat, lon] and circle.radius") from exc
+            raise GeoError(
+                f"plan: {what}: needs circle.center [lat, lon] and circle.radius"
+            ) from exc
         if not radius > 0:
             raise GeoError(f"plan: {what}: radius must be > 0, got {radius}")
         az = np.linspace(0.0, 360.0, _CIRCLE_VERTICES, endpoint=False)
-        lo, la, _ = _GEOD.fwd(np.full(az.shape, lon), np.full(az.shape, lat), az, np.full(az.shape, radius))
+        lo, la, _ = _GEOD.fwd(
+            np.full(az.shape, lon), np.full(az.shape, lat), az, np.full(az.shape, radius)
+        )
         (include if circ.get("inclusion", True) else exclude).append(list(zip(la, lo, strict=True)))
     if not include:
         raise GeoError("plan: the geofence has no inclusion polygon or circle")
@@ -268,8 +293,14 @@ def mission_plan(
         home = (route[0].lat, route[0].lon, 0.0)
     else:
         home = (*mission.area.centre, 0.0)
-    items = mission_items(route, home, acceptance_radius=mission.acceptance_radius,
-                          takeoff_alt=d.transit_alt if takeoff else None, rtl=rtl, firmware=firmware)
+    items = mission_items(
+        route,
+        home,
+        acceptance_radius=mission.acceptance_radius,
+        takeoff_alt=d.transit_alt if takeoff else None,
+        rtl=rtl,
+        firmware=firmware,
+    )
     return items, home
 
 
@@ -282,7 +313,9 @@ def write_route(
     """Write items as ``.plan`` (JSON) or, for ``.waypoints`` / ``.txt``, QGC WPL 110."""
     p = Path(path)
     if p.suffix.lower() == ".plan":
-        p.write_text(json.dumps(plan_document(items, home, **plan_kw), indent=2) + "\n", encoding="utf-8")
+        p.write_text(
+            json.dumps(plan_document(items, home, **plan_kw), indent=2) + "\n", encoding="utf-8"
+        )
     elif p.suffix.lower() in (".waypoints", ".txt", ".wpl"):
         p.write_text(wpl_text(items, home), encoding="utf-8")
     else:

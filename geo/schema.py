@@ -73,8 +73,11 @@ class Rule:
     def merge(self, other: Rule) -> Rule:
         """This rule with ``other``'s non-default constraints on top."""
         base = Rule()
-        changes = {f.name: getattr(other, f.name) for f in dataclasses.fields(other)
-                   if getattr(other, f.name) != getattr(base, f.name)}
+        changes = {
+            f.name: getattr(other, f.name)
+            for f in dataclasses.fields(other)
+            if getattr(other, f.name) != getattr(base, f.name)
+        }
         return dataclasses.replace(self, **changes)
 
 
@@ -112,8 +115,13 @@ def wording(source: str, field_: str, problem: str) -> str:
 
 def kind(v: Any) -> str:
     """How a value's type reads in a message ("a string", "a table", "int", ...)."""
-    return {dict: "a table", list: "an array", tuple: "an array", str: "a string",
-            bool: "a boolean"}.get(type(v), type(v).__name__)
+    return {
+        dict: "a table",
+        list: "an array",
+        tuple: "an array",
+        str: "a string",
+        bool: "a boolean",
+    }.get(type(v), type(v).__name__)
 
 
 def _num(v: float) -> str:
@@ -147,7 +155,9 @@ def check(value: Any, typ: Any, rule: Rule = Rule(), *, name: str, where: Where 
                 return check(value, a, rule, name=name, where=where)
             except Exception:  # noqa: BLE001, S112 - try the next alternative
                 continue
-        raise where.fail(name, f"must be {' or '.join(_type_name(a) for a in rest)}, got {kind(value)} {value!r}")
+        raise where.fail(
+            name, f"must be {' or '.join(_type_name(a) for a in rest)}, got {kind(value)} {value!r}"
+        )
     if origin is Literal:
         rule = dataclasses.replace(rule, choices=typing.get_args(typ))
         typ = type(typing.get_args(typ)[0])
@@ -196,15 +206,24 @@ def check(value: Any, typ: Any, rule: Rule = Rule(), *, name: str, where: Where 
 
 
 def _type_name(t: Any) -> str:
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string",
-            type(None): "none"}.get(t, getattr(t, "__name__", str(t)))
+    return {
+        bool: "true or false",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        type(None): "none",
+    }.get(t, getattr(t, "__name__", str(t)))
 
 
 def _bounds(v: float, rule: Rule, name: str, where: Where, integer: bool = False) -> None:
     if integer and rule.ge is not None and rule.le is not None and not rule.ge <= v <= rule.le:
         raise where.fail(name, f"must be an integer in {_num(rule.ge)}..{_num(rule.le)}, got {v}")
-    for bound, ok, word in ((rule.gt, lambda b: v > b, ">"), (rule.ge, lambda b: v >= b, ">="),
-                            (rule.lt, lambda b: v < b, "<"), (rule.le, lambda b: v <= b, "<=")):
+    for bound, ok, word in (
+        (rule.gt, lambda b: v > b, ">"),
+        (rule.ge, lambda b: v >= b, ">="),
+        (rule.lt, lambda b: v < b, "<"),
+        (rule.le, lambda b: v <= b, "<="),
+    ):
         if bound is not None and not ok(bound):
             raise where.fail(name, f"must be {word} {_num(bound)}, got {_num(v)}")
 
@@ -241,7 +260,10 @@ def _array(value: Any, typ: Any, rule: Rule, name: str, where: Where) -> Any:
     if rule.length is not None and len(value) != rule.length:
         raise where.fail(name, f"must be an array of {rule.length}, got {len(value)} item(s)")
     inner = dataclasses.replace(rule, length=None)
-    out = [check(v, t, inner, name=f"{name}[{i}]", where=where) for i, (v, t) in enumerate(zip(value, elems, strict=True))]
+    out = [
+        check(v, t, inner, name=f"{name}[{i}]", where=where)
+        for i, (v, t) in enumerate(zip(value, elems, strict=True))
+    ]
     return tuple(out) if typing.get_origin(typ) is tuple or typ is tuple else out
 
 
@@ -257,17 +279,23 @@ def known_keys(table: Mapping[str, Any], allowed: Any, *, path: str, where: Wher
     allowed = tuple(allowed)
     for k in table:
         if k not in allowed:
-            raise where.fail(f"{path}.{k}" if path else k, f"unknown key (allowed: {', '.join(allowed)})")
+            raise where.fail(
+                f"{path}.{k}" if path else k, f"unknown key (allowed: {', '.join(allowed)})"
+            )
 
 
 def table_fields(cls: type) -> tuple[str, ...]:
     """Field names that may appear in input (``init`` fields not starting with ``_``)."""
-    return tuple(f.name for f in dataclasses.fields(cls) if f.init and not f.name.startswith("_")
-                 and not f.metadata.get(RULE + ".internal"))
+    return tuple(
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.init and not f.name.startswith("_") and not f.metadata.get(RULE + ".internal")
+    )
 
 
-def build(cls: type, table: Any, *, path: str = "", where: Where = Where(),
-          skip: tuple[str, ...] = ()) -> Any:
+def build(
+    cls: type, table: Any, *, path: str = "", where: Where = Where(), skip: tuple[str, ...] = ()
+) -> Any:
     """An instance of dataclass ``cls`` from a parsed table: unknown keys refused, every
     given value checked by its field's type and rule, defaults for the rest. ``skip``: field
     names not taken from input (set by the caller)."""
@@ -281,8 +309,10 @@ def build(cls: type, table: Any, *, path: str = "", where: Where = Where(),
         f = fields[n]
         if n not in table and f.default is MISSING and f.default_factory is MISSING:
             raise where.fail(f"{path}.{n}" if path else n, "missing")
-    kwargs = {k: check(v, hints[k], rule_of(fields[k]), name=f"{path}.{k}" if path else k, where=where)
-              for k, v in table.items()}
+    kwargs = {
+        k: check(v, hints[k], rule_of(fields[k]), name=f"{path}.{k}" if path else k, where=where)
+        for k, v in table.items()
+    }
     try:
         return cls(**kwargs)
     except FieldError as exc:  # a check in __post_init__ (no file name there)
@@ -302,15 +332,25 @@ def validate(obj: Any, *, path: str = "", where: Where = Where()) -> None:
         if not f.init or f.name.startswith("_") or f.metadata.get(RULE + ".internal"):
             continue
         value = getattr(obj, f.name)
-        new = check(value, hints[f.name], rule_of(f), name=f"{path}.{f.name}" if path else f.name, where=where)
+        new = check(
+            value,
+            hints[f.name],
+            rule_of(f),
+            name=f"{path}.{f.name}" if path else f.name,
+            where=where,
+        )
         if new is not value:
             object.__setattr__(obj, f.name, new)
 
 
 def internal(default: Any = MISSING, *, default_factory: Any = MISSING) -> Any:
     """A dataclass field that is never read from input nor validated (e.g. a live object)."""
-    return field(default=default, default_factory=default_factory, repr=False,
-                 metadata={RULE + ".internal": True})
+    return field(
+        default=default,
+        default_factory=default_factory,
+        repr=False,
+        metadata={RULE + ".internal": True},
+    )
 
 
 def describe(cls: type) -> list[tuple[str, str, str, str]]:
@@ -321,23 +361,45 @@ def describe(cls: type) -> list[tuple[str, str, str, str]]:
         if f.name not in table_fields(cls):
             continue
         r = rule_of(f)
-        default = (repr(f.default) if f.default is not MISSING
-                   else "(table)" if f.default_factory is not MISSING else "required")
-        cons = [f"{w} {_num(b)}" for w, b in ((">", r.gt), (">=", r.ge), ("<", r.lt), ("<=", r.le)) if b is not None]
+        default = (
+            repr(f.default)
+            if f.default is not MISSING
+            else "(table)"
+            if f.default_factory is not MISSING
+            else "required"
+        )
+        cons = [
+            f"{w} {_num(b)}"
+            for w, b in ((">", r.gt), (">=", r.ge), ("<", r.lt), ("<=", r.le))
+            if b is not None
+        ]
         cons += ["non-empty"] if r.nonempty else []
         cons += [f"one of {', '.join(map(str, r.choices))}"] if r.choices else []
         cons += ["a regular file"] if r.file else []
         cons += [r.doc] if r.doc else []
-        rows.append((f.name, _type_name(hints[f.name]) if isinstance(hints[f.name], type) else str(hints[f.name]),
-                     default, "; ".join(cons)))
+        rows.append(
+            (
+                f.name,
+                _type_name(hints[f.name])
+                if isinstance(hints[f.name], type)
+                else str(hints[f.name]),
+                default,
+                "; ".join(cons),
+            )
+        )
     return rows
 
 
 # -- files and documents ---------------------------------------------------------------
 
 
-def regular_file(path: str | Path, *, where: Where = Where(), name: str = "",
-                 max_bytes: int = MAX_TEXT_FILE_BYTES) -> Path:
+def regular_file(
+    path: str | Path,
+    *,
+    where: Where = Where(),
+    name: str = "",
+    max_bytes: int = MAX_TEXT_FILE_BYTES,
+) -> Path:
     """``path`` (relative ones against ``where.base_dir``) if it is a regular file (symlinks
     followed) of at most ``max_bytes``; one-line error otherwise. Nothing is opened."""
     p = Path(path).expanduser()
@@ -355,17 +417,30 @@ def regular_file(path: str | Path, *, where: Where = Where(), name: str = "",
 def _irregular(st: os.stat_result, max_bytes: int) -> str | None:
     """Why a file with this stat may not be read as input (None when it may)."""
     if not stat.S_ISREG(st.st_mode):
-        what = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
-                else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a file")
+        what = (
+            "a directory"
+            if stat.S_ISDIR(st.st_mode)
+            else "a FIFO"
+            if stat.S_ISFIFO(st.st_mode)
+            else "a device"
+            if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+            else "a socket"
+            if stat.S_ISSOCK(st.st_mode)
+            else "not a file"
+        )
         return f"is {what}, not a regular file"
     if st.st_size > max_bytes:
         return f"is {st.st_size} bytes; at most {max_bytes} allowed"
     return None
 
 
-def read_text(path: str | Path, *, where: Where | None = None, name: str = "",
-              max_bytes: int = MAX_TEXT_FILE_BYTES) -> str:
+def read_text(
+    path: str | Path,
+    *,
+    where: Where | None = None,
+    name: str = "",
+    max_bytes: int = MAX_TEXT_FILE_BYTES,
+) -> str:
     """The text of a regular file of at most ``max_bytes``, read once, as UTF-8 (a byte-order
     mark is dropped). FIFOs are not waited on, devices not read. Errors name ``where.source``
     (default: the path itself) and ``name``."""
@@ -408,7 +483,7 @@ def decode(data: bytes, *, where: Where = Where(), name: str = "", label: str = 
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        problem = f"is not UTF-8 text (byte {exc.start}: {data[exc.start:exc.start + 1]!r})"
+        problem = f"is not UTF-8 text (byte {exc.start}: {data[exc.start : exc.start + 1]!r})"
         raise where.fail(name, f"{label}: {problem}" if label else problem) from None
 
 
@@ -430,7 +505,9 @@ def _nesting(doc: Any, where: Where, name: str, max_depth: int) -> Any:
     return doc
 
 
-def loads_toml(text: str, *, where: Where = Where(), max_depth: int = MAX_NESTING) -> dict[str, Any]:
+def loads_toml(
+    text: str, *, where: Where = Where(), max_depth: int = MAX_NESTING
+) -> dict[str, Any]:
     """Parse TOML; invalid or too deeply nested documents are one line."""
     try:
         doc = tomllib.loads(text)
@@ -441,8 +518,14 @@ def loads_toml(text: str, *, where: Where = Where(), max_depth: int = MAX_NESTIN
     return _nesting(doc, where, "", max_depth)
 
 
-def loads_json(text: str, *, where: Where = Where(), name: str = "", what: str = "JSON",
-               max_depth: int = MAX_NESTING) -> Any:
+def loads_json(
+    text: str,
+    *,
+    where: Where = Where(),
+    name: str = "",
+    what: str = "JSON",
+    max_depth: int = MAX_NESTING,
+) -> Any:
     """Parse JSON; invalid or too deeply nested documents are one line."""
     try:
         doc = json.loads(text)
@@ -456,8 +539,13 @@ def loads_json(text: str, *, where: Where = Where(), name: str = "", what: str =
 # -- command-line arguments ---------------------------------------------------------------
 
 
-def check_args(args: Any, spec: Mapping[str, tuple[Any, Rule]], *,
-               error: type[Exception] = FieldError, flag: Callable[[str], str] | None = None) -> None:
+def check_args(
+    args: Any,
+    spec: Mapping[str, tuple[Any, Rule]],
+    *,
+    error: type[Exception] = FieldError,
+    flag: Callable[[str], str] | None = None,
+) -> None:
     """Check parsed argparse ``args`` with the same rules: ``{"speedup": (float, Rule(gt=0))}``.
     The message names the option: ``--speedup: must be finite, got nan``."""
     where = Where("", None, error)

@@ -35,29 +35,40 @@ from models.detector import WEIGHTS_DIR, load_meta
 class DAN(nn.Module):
     """Feature compression + affinity estimator. ``channels``: backbone map channels."""
 
-    def __init__(self, channels: tuple[int, ...] = (32, 64, 64), part_dim: int = 32,
-                 feat_dim: int = 64, hidden: int = 64) -> None:
+    def __init__(
+        self,
+        channels: tuple[int, ...] = (32, 64, 64),
+        part_dim: int = 32,
+        feat_dim: int = 64,
+        hidden: int = 64,
+    ) -> None:
         super().__init__()
         self.channels = tuple(channels)
         self.feat_dim = feat_dim
         self.compress = nn.ModuleList(nn.Linear(c, part_dim) for c in self.channels)
         self.project = nn.Linear(part_dim * len(self.channels), feat_dim)
         self.estimator = nn.Sequential(
-            nn.Linear(2 * feat_dim, hidden), nn.ReLU(inplace=True),
-            nn.Linear(hidden, hidden // 2), nn.ReLU(inplace=True),
+            nn.Linear(2 * feat_dim, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden // 2),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden // 2, 1),
         )
         self.extra = nn.Parameter(torch.tensor(0.0))  # logit of "no match" (leave / appear)
 
     @staticmethod
-    def sample(feature_maps: list[torch.Tensor], centres: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    def sample(
+        feature_maps: list[torch.Tensor], centres: torch.Tensor, size: tuple[int, int]
+    ) -> torch.Tensor:
         """Raw features (N, sum(channels)) at ``centres`` (N, 2) in network-input pixels (u, v)
         of an input of ``size`` = (w, h), from maps of batch size 1."""
         w, h = size
         grid = torch.stack([centres[:, 0] / w * 2 - 1, centres[:, 1] / h * 2 - 1], dim=1)
         grid = grid.view(1, 1, -1, 2).to(feature_maps[0].dtype)
-        parts = [F.grid_sample(fm, grid, mode="bilinear", align_corners=False)[0, :, 0].T
-                 for fm in feature_maps]
+        parts = [
+            F.grid_sample(fm, grid, mode="bilinear", align_corners=False)[0, :, 0].T
+            for fm in feature_maps
+        ]
         return torch.cat(parts, dim=1)
 
     def embed(self, raw: torch.Tensor) -> torch.Tensor:
@@ -103,24 +114,31 @@ def match_matrix(ids1: np.ndarray, ids2: np.ndarray) -> np.ndarray:
     return target
 
 
-def dan_loss(model: DAN, f1: torch.Tensor, f2: torch.Tensor, target: torch.Tensor
-             ) -> tuple[torch.Tensor, dict[str, float]]:
+def dan_loss(
+    model: DAN, f1: torch.Tensor, f2: torch.Tensor, target: torch.Tensor
+) -> tuple[torch.Tensor, dict[str, float]]:
     """Forward, backward, consistency and assemble losses of one frame pair (DAN eq. 4-8).
 
     ``target`` is :func:`match_matrix` (N+1, M+1)."""
     n, m = f1.shape[0], f2.shape[0]
     a1, a2 = model.extended(model.affinity(f1, f2))
     eps = 1e-8
-    l1 = target[:n, :]          # rows of frame-1 objects, with the extra column
-    l2 = target[:, :m]          # columns of frame-2 objects, with the extra row
-    l3 = target[:n, :m]         # real matches only
+    l1 = target[:n, :]  # rows of frame-1 objects, with the extra column
+    l2 = target[:, :m]  # columns of frame-2 objects, with the extra row
+    l3 = target[:n, :m]  # real matches only
     forward = -(l1 * torch.log(a1 + eps)).sum() / l1.sum().clamp(min=1.0)
     backward = -(l2 * torch.log(a2 + eps)).sum() / l2.sum().clamp(min=1.0)
     consistency = (a1[:, :m] - a2[:n, :]).abs().mean() if n and m else a1.sum() * 0
-    assemble = -(l3 * torch.log(torch.maximum(a1[:, :m], a2[:n, :]) + eps)).sum() / l3.sum().clamp(min=1.0)
+    assemble = -(l3 * torch.log(torch.maximum(a1[:, :m], a2[:n, :]) + eps)).sum() / l3.sum().clamp(
+        min=1.0
+    )
     total = (forward + backward + assemble) / 3 + consistency
-    return total, {"forward": forward.item(), "backward": backward.item(),
-                   "consistency": consistency.item(), "assemble": assemble.item()}
+    return total, {
+        "forward": forward.item(),
+        "backward": backward.item(),
+        "consistency": consistency.item(),
+        "assemble": assemble.item(),
+    }
 
 
 def load_dan(path: str | Path | None = None) -> tuple[DAN, dict]:

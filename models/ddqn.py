@@ -79,7 +79,9 @@ class NetConfig:
         if self.glimpse and self.variant != "none":
             raise ModelError("glimpse maps are pooled already: use them with variant 'none'")
         if self.variant not in VARIANTS:
-            raise ModelError(f"unknown network variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+            raise ModelError(
+                f"unknown network variant {self.variant!r}; choose one of {', '.join(VARIANTS)}"
+            )
         if self.k < 1:
             raise ModelError(f"downsample factor k must be >= 1, got {self.k}")
         try:
@@ -168,9 +170,13 @@ class DDQNPolicy:
     one-episode batch built from the shared map.
     """
 
-    def __init__(self, net: QNet, name: str = "ddqn", device: str | torch.device = "cpu", symmetries: int = 1) -> None:
+    def __init__(
+        self, net: QNet, name: str = "ddqn", device: str | torch.device = "cpu", symmetries: int = 1
+    ) -> None:
         if symmetries not in SYMMETRY_COUNTS:
-            raise ModelError(f"symmetry count must be one of {', '.join(map(str, SYMMETRY_COUNTS))}, got {symmetries}")
+            raise ModelError(
+                f"symmetry count must be one of {', '.join(map(str, SYMMETRY_COUNTS))}, got {symmetries}"
+            )
         self.symmetries = symmetries
         self.name = name if symmetries == 1 else f"{name}@{symmetries}"
         self.cfg = net.cfg
@@ -197,7 +203,9 @@ class DDQNPolicy:
         """(B, 4) Q-values of the agent whose turn it is (averaged over the symmetries)."""
         local, glob = observe_symmetric(batch, self.obs_spec, self.symmetries)
         with torch.inference_mode():
-            q = self.net(torch.from_numpy(local).to(self.device), torch.from_numpy(glob).to(self.device))
+            q = self.net(
+                torch.from_numpy(local).to(self.device), torch.from_numpy(glob).to(self.device)
+            )
         q = q.float().cpu().numpy().reshape(self.symmetries, batch.size, 4)
         # copy s's value of action a sits at the action that makes a's move in copy s
         return np.take_along_axis(q, self._actions[:, None, :], axis=2).mean(0)
@@ -227,7 +235,15 @@ def load_net(name_or_path: str, device: str | torch.device = "cpu") -> QNet:
         blob = torch.load(path, map_location="cpu", weights_only=True)
         net = QNet(NetConfig.from_dict(blob["config"]))
         net.load_state_dict(blob["state_dict"])
-    except (pickle.UnpicklingError, RuntimeError, KeyError, TypeError, ValueError, OSError, EOFError) as exc:
+    except (
+        pickle.UnpicklingError,
+        RuntimeError,
+        KeyError,
+        TypeError,
+        ValueError,
+        OSError,
+        EOFError,
+    ) as exc:
         raise ModelError(f"{path} is not a DDQN model file: {exc}") from exc
     return net.to(device).eval()
 
@@ -238,7 +254,9 @@ def load_metadata(name_or_path: str) -> dict[str, Any]:
     return json.loads(meta.read_text()) if meta.is_file() else {}
 
 
-def load_policy(name_or_path: str, device: str = "cpu", symmetries: int | None = None) -> DDQNPolicy:
+def load_policy(
+    name_or_path: str, device: str = "cpu", symmetries: int | None = None
+) -> DDQNPolicy:
     """A shipped model by name (``10x10``, ``ddqn_10x10``, ``ddqn:10x10``) or a .pt path, as a
     Policy. A suffix ``@N`` (or ``symmetries``) sets the symmetry averaging; by default the
     model's metadata says (``"symmetries"``, else 1)."""
@@ -249,4 +267,6 @@ def load_policy(name_or_path: str, device: str = "cpu", symmetries: int | None =
     if symmetries is None:
         symmetries = int(load_metadata(name_or_path).get("symmetries", 1))
     stem = resolve(name_or_path).stem
-    return DDQNPolicy(net, name=f"ddqn:{stem.removeprefix('ddqn_')}", device=device, symmetries=symmetries)
+    return DDQNPolicy(
+        net, name=f"ddqn:{stem.removeprefix('ddqn_')}", device=device, symmetries=symmetries
+    )

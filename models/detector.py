@@ -60,10 +60,10 @@ class Backbone(nn.Module):
     def __init__(self, widths: tuple[int, int, int, int] = (16, 32, 64, 64)) -> None:
         super().__init__()
         w1, w2, w3, w4 = widths
-        self.stage1 = nn.Sequential(_conv(3, w1, 2))                       # /2
-        self.stage2 = nn.Sequential(_conv(w1, w2, 2), _conv(w2, w2))        # /4
-        self.stage3 = nn.Sequential(_conv(w2, w3, 2), _conv(w3, w3))        # /8
-        self.stage4 = nn.Sequential(_conv(w3, w4, 2), _conv(w4, w4))        # /16
+        self.stage1 = nn.Sequential(_conv(3, w1, 2))  # /2
+        self.stage2 = nn.Sequential(_conv(w1, w2, 2), _conv(w2, w2))  # /4
+        self.stage3 = nn.Sequential(_conv(w2, w3, 2), _conv(w3, w3))  # /8
+        self.stage4 = nn.Sequential(_conv(w3, w4, 2), _conv(w4, w4))  # /16
         self.channels = (w2, w3, w4)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
@@ -81,7 +81,9 @@ class Detector(nn.Module):
     (B, 2, ...) and ``features``: the backbone maps at strides 4, 8, 16.
     """
 
-    def __init__(self, widths: tuple[int, int, int, int] = (16, 32, 64, 64), neck: int = 32) -> None:
+    def __init__(
+        self, widths: tuple[int, int, int, int] = (16, 32, 64, 64), neck: int = 32
+    ) -> None:
         super().__init__()
         self.widths = tuple(widths)
         self.neck = neck
@@ -105,8 +107,12 @@ class Detector(nn.Module):
         p = F.interpolate(p, size=c3.shape[-2:], mode="nearest") + self.lat3(c3)
         p = F.interpolate(p, size=c2.shape[-2:], mode="nearest") + self.lat2(c2)
         p = self.smooth(p)
-        return {"heatmap": self.heatmap(p), "size": self.size(p), "offset": self.offset(p),
-                "features": feats}
+        return {
+            "heatmap": self.heatmap(p),
+            "size": self.size(p),
+            "offset": self.offset(p),
+            "features": feats,
+        }
 
 
 @dataclass
@@ -162,9 +168,14 @@ def box_nms(boxes: np.ndarray, scores: np.ndarray, overlap: float = NMS_OVERLAP)
     return np.array(keep, np.int64)
 
 
-def decode(out: dict, frame_sizes: list[tuple[int, int]], input_size: tuple[int, int],
-           threshold: float = 0.3, max_objects: int = MAX_DETECTIONS,
-           nms_overlap: float | None = NMS_OVERLAP) -> list[Detections]:
+def decode(
+    out: dict,
+    frame_sizes: list[tuple[int, int]],
+    input_size: tuple[int, int],
+    threshold: float = 0.3,
+    max_objects: int = MAX_DETECTIONS,
+    nms_overlap: float | None = NMS_OVERLAP,
+) -> list[Detections]:
     """Heatmap peaks -> :class:`Detections` per image, boxes scaled to each frame's (w, h).
 
     Peaks are local maxima (3 x 3) above ``threshold``, at most ``max_objects`` per image
@@ -195,22 +206,39 @@ def decode(out: dict, frame_sizes: list[tuple[int, int]], input_size: tuple[int,
         centres = torch.stack([cxf, cyf], 1).numpy().astype(np.float32)
         if nms_overlap is not None and len(scores_np) > 1:
             keep = box_nms(boxes_np, scores_np, nms_overlap)
-            boxes_np, scores_np, probs, centres = boxes_np[keep], scores_np[keep], probs[keep], centres[keep]
-        results.append(Detections(
-            boxes=boxes_np, scores=scores_np, classes=probs.argmax(1).astype(np.int64),
-            class_probs=probs, centres=centres))
+            boxes_np, scores_np, probs, centres = (
+                boxes_np[keep],
+                scores_np[keep],
+                probs[keep],
+                centres[keep],
+            )
+        results.append(
+            Detections(
+                boxes=boxes_np,
+                scores=scores_np,
+                classes=probs.argmax(1).astype(np.int64),
+                class_probs=probs,
+                centres=centres,
+            )
+        )
     return results
 
 
 # ---------------------------------------------------------------- training targets / loss
+
 
 def gaussian_sigma(w: float, h: float) -> float:
     """Heatmap gaussian sigma (in heatmap cells) for a box of w x h heatmap cells."""
     return max(0.8, 0.15 * math.sqrt(w * h))
 
 
-def make_targets(boxes: np.ndarray, classes: np.ndarray, input_size: tuple[int, int],
-                 frame_size: tuple[int, int], ignore: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def make_targets(
+    boxes: np.ndarray,
+    classes: np.ndarray,
+    input_size: tuple[int, int],
+    frame_size: tuple[int, int],
+    ignore: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """Training targets for one image from frame-pixel boxes (N, 4) and class indices (N,).
 
     ``ignore``: boxes (K, 4) of objects too little visible to be taught either way; the
@@ -223,9 +251,11 @@ def make_targets(boxes: np.ndarray, classes: np.ndarray, input_size: tuple[int, 
     offset = np.zeros((2, hh, hw), np.float32)
     mask = np.zeros((hh, hw), np.float32)
     ign = np.zeros((hh, hw), np.float32)
-    for x, y, w, h in (ignore if ignore is not None else ()):
+    for x, y, w, h in ignore if ignore is not None else ():
         c0, r0 = max(int(x * sx), 0), max(int(y * sy), 0)
-        ign[r0:max(int(math.ceil((y + h) * sy)), r0), c0:max(int(math.ceil((x + w) * sx)), c0)] = 1.0
+        ign[
+            r0 : max(int(math.ceil((y + h) * sy)), r0), c0 : max(int(math.ceil((x + w) * sx)), c0)
+        ] = 1.0
     yy, xx = np.mgrid[0:hh, 0:hw]
     for (x, y, w, h), c in zip(boxes, classes, strict=True):
         cx, cy, bw, bh = (x + w / 2) * sx, (y + h / 2) * sy, w * sx, h * sy
@@ -242,7 +272,9 @@ def make_targets(boxes: np.ndarray, classes: np.ndarray, input_size: tuple[int, 
     return {"heatmap": heat, "size": size, "offset": offset, "mask": mask, "ignore": ign}
 
 
-def detection_loss(out: dict, targets: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+def detection_loss(
+    out: dict, targets: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, float]]:
     """CenterNet loss: penalty-reduced focal loss on the heatmap + L1 on size and offset."""
     pred = torch.sigmoid(out["heatmap"]).clamp(1e-4, 1 - 1e-4)
     gt = targets["heatmap"]
@@ -263,6 +295,7 @@ def detection_loss(out: dict, targets: dict[str, torch.Tensor]) -> tuple[torch.T
 
 
 # ---------------------------------------------------------------- weights
+
 
 def save(model: nn.Module, path: str | Path, meta: dict) -> None:
     """Save ``state_dict`` to ``path`` and ``meta`` (plus the architecture) beside it as .json."""

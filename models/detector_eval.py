@@ -101,7 +101,9 @@ def _inside(points: np.ndarray, outlines: list[list[np.ndarray]]) -> np.ndarray:
     return out
 
 
-def match(det: Detections, truth: FrameTruth, rule: str) -> tuple[list[tuple[int, int]], list[int], list[int]]:
+def match(
+    det: Detections, truth: FrameTruth, rule: str
+) -> tuple[list[tuple[int, int]], list[int], list[int]]:
     """(pairs (detection, building), unmatched detections, left-out detections)."""
     from models.sort import iou
 
@@ -114,8 +116,11 @@ def match(det: Detections, truth: FrameTruth, rule: str) -> tuple[list[tuple[int
         on_ignored &= (ign.max(1) if ign.shape[1] else 0) > (ov.max(1) if ov.shape[1] else 0)
     elif rule == "centre_in_polygon":
         ok = _inside(det.centres, truth.outlines)
-        on_ignored = _inside(det.centres, truth.ignored_outlines).any(1) if truth.ignored_outlines \
+        on_ignored = (
+            _inside(det.centres, truth.ignored_outlines).any(1)
+            if truth.ignored_outlines
             else np.zeros(n, bool)
+        )
     else:
         raise ValueError(f"unknown rule {rule!r}")
     used: set[int] = set()
@@ -146,26 +151,40 @@ class Score:
         self.fn += len(truth.boxes) - len(pairs)
         self.correct += sum(int(det.classes[i] == truth.classes[j]) for i, j in pairs)
         self.gt_damaged += int((truth.classes == dmg).sum())
-        self.damaged_found += sum(int(det.classes[i] == dmg and truth.classes[j] == dmg) for i, j in pairs)
-        self.det_damaged += sum(int(det.classes[i] == dmg) for i, _ in pairs) + \
-            sum(int(det.classes[i] == dmg) for i in fps)
-        self.det_damaged_true += sum(int(det.classes[i] == dmg and truth.classes[j] == dmg)
-                                     for i, j in pairs)
+        self.damaged_found += sum(
+            int(det.classes[i] == dmg and truth.classes[j] == dmg) for i, j in pairs
+        )
+        self.det_damaged += sum(int(det.classes[i] == dmg) for i, _ in pairs) + sum(
+            int(det.classes[i] == dmg) for i in fps
+        )
+        self.det_damaged_true += sum(
+            int(det.classes[i] == dmg and truth.classes[j] == dmg) for i, j in pairs
+        )
 
     def result(self) -> dict[str, float | int]:
         p = self.tp / max(self.tp + self.fp, 1)
         r = self.tp / max(self.tp + self.fn, 1)
-        return {"precision": round(p, 4), "recall": round(r, 4),
-                "f1": round(2 * p * r / max(p + r, 1e-9), 4),
-                "class_accuracy": round(self.correct / max(self.tp, 1), 4),
-                "damaged_recall": round(self.damaged_found / max(self.gt_damaged, 1), 4),
-                "damaged_precision": round(self.det_damaged_true / max(self.det_damaged, 1), 4),
-                "tp": self.tp, "fp": self.fp, "fn": self.fn, "damaged": self.gt_damaged,
-                "damaged_found": self.damaged_found, "detected_damaged": self.det_damaged}
+        return {
+            "precision": round(p, 4),
+            "recall": round(r, 4),
+            "f1": round(2 * p * r / max(p + r, 1e-9), 4),
+            "class_accuracy": round(self.correct / max(self.tp, 1), 4),
+            "damaged_recall": round(self.damaged_found / max(self.gt_damaged, 1), 4),
+            "damaged_precision": round(self.det_damaged_true / max(self.det_damaged, 1), 4),
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+            "damaged": self.gt_damaged,
+            "damaged_found": self.damaged_found,
+            "detected_damaged": self.det_damaged,
+        }
 
 
-def _raw_and_truth(model, meta: dict, data: Any, tile, overlap, keep_images: int
-                   ) -> tuple[list[tuple[RawDetections, FrameTruth]], list[tuple[np.ndarray, FrameTruth, RawDetections]]]:
+def _raw_and_truth(
+    model, meta: dict, data: Any, tile, overlap, keep_images: int
+) -> tuple[
+    list[tuple[RawDetections, FrameTruth]], list[tuple[np.ndarray, FrameTruth, RawDetections]]
+]:
     rows, shown = [], []
     model.eval()
     with torch.inference_mode():
@@ -178,8 +197,11 @@ def _raw_and_truth(model, meta: dict, data: Any, tile, overlap, keep_images: int
     return rows, shown
 
 
-def score(rows: list[tuple[RawDetections, FrameTruth]], threshold: float,
-          max_detections: int = MAX_DETECTIONS) -> dict[str, Any]:
+def score(
+    rows: list[tuple[RawDetections, FrameTruth]],
+    threshold: float,
+    max_detections: int = MAX_DETECTIONS,
+) -> dict[str, Any]:
     """Both rules' figures at ``threshold`` over precomputed raw detections."""
     scores = {r: Score() for r in RULES}
     n_det = 0
@@ -188,28 +210,47 @@ def score(rows: list[tuple[RawDetections, FrameTruth]], threshold: float,
         n_det += len(det)
         for r in RULES:
             scores[r].add(det, truth, r)
-    return {"threshold": threshold, "images": len(rows),
-            "buildings": int(sum(len(t.boxes) for _, t in rows)), "detections": n_det,
-            **{r: s.result() for r, s in scores.items()}}
+    return {
+        "threshold": threshold,
+        "images": len(rows),
+        "buildings": int(sum(len(t.boxes) for _, t in rows)),
+        "detections": n_det,
+        **{r: s.result() for r, s in scores.items()},
+    }
 
 
-def evaluate(model, meta: dict, data: Any, threshold: float | None = None,
-             max_detections: int = MAX_DETECTIONS, tile: tuple[int, int] = DEFAULT_TILE,
-             overlap: int = DEFAULT_OVERLAP, overlays: int = 0) -> tuple[dict[str, Any], list[np.ndarray]]:
+def evaluate(
+    model,
+    meta: dict,
+    data: Any,
+    threshold: float | None = None,
+    max_detections: int = MAX_DETECTIONS,
+    tile: tuple[int, int] = DEFAULT_TILE,
+    overlap: int = DEFAULT_OVERLAP,
+    overlays: int = 0,
+) -> tuple[dict[str, Any], list[np.ndarray]]:
     """(figures at ``threshold`` (default the model's stored one), overlay images of the
     first ``overlays`` frames)."""
     threshold = float(meta.get("threshold", 0.3) if threshold is None else threshold)
     rows, shown = _raw_and_truth(model, meta, data, tile, overlap, overlays)
     result = score(rows, threshold, max_detections)
-    images = [draw_overlay(img, truth, finish(raw, threshold, max_detections))
-              for img, truth, raw in shown]
+    images = [
+        draw_overlay(img, truth, finish(raw, threshold, max_detections))
+        for img, truth, raw in shown
+    ]
     return result, images
 
 
-def select_threshold(model, meta: dict, data: Any, rule: str = "iou50",
-                     thresholds: Iterable[float] = THRESHOLDS, max_detections: int = MAX_DETECTIONS,
-                     tile: tuple[int, int] = DEFAULT_TILE, overlap: int = DEFAULT_OVERLAP
-                     ) -> tuple[float, dict[str, Any]]:
+def select_threshold(
+    model,
+    meta: dict,
+    data: Any,
+    rule: str = "iou50",
+    thresholds: Iterable[float] = THRESHOLDS,
+    max_detections: int = MAX_DETECTIONS,
+    tile: tuple[int, int] = DEFAULT_TILE,
+    overlap: int = DEFAULT_OVERLAP,
+) -> tuple[float, dict[str, Any]]:
     """The threshold of best F1 under ``rule`` on ``data`` (the lowest of equal ones), and
     the sweep (F1 per threshold, the figures at the one chosen)."""
     if rule not in RULES:
@@ -220,20 +261,27 @@ def select_threshold(model, meta: dict, data: Any, rule: str = "iou50",
     return sweep_threshold(rows, rule, thresholds, max_detections)
 
 
-def sweep_threshold(rows: list[tuple[RawDetections, FrameTruth]], rule: str = "iou50",
-                    thresholds: Iterable[float] = THRESHOLDS, max_detections: int = MAX_DETECTIONS
-                    ) -> tuple[float, dict[str, Any]]:
+def sweep_threshold(
+    rows: list[tuple[RawDetections, FrameTruth]],
+    rule: str = "iou50",
+    thresholds: Iterable[float] = THRESHOLDS,
+    max_detections: int = MAX_DETECTIONS,
+) -> tuple[float, dict[str, Any]]:
     """:func:`select_threshold` on precomputed (raw detections, truth) rows."""
     sweep = {float(t): score(rows, float(t), max_detections) for t in thresholds}
     best = max(sweep, key=lambda t: sweep[t][rule]["f1"])
-    return best, {"rule": f"best F1 ({rule})", "f1": {str(t): s[rule]["f1"] for t, s in sweep.items()},
-                  "at_threshold": sweep[best], "frames": len(rows)}
+    return best, {
+        "rule": f"best F1 ({rule})",
+        "f1": {str(t): s[rule]["f1"] for t, s in sweep.items()},
+        "at_threshold": sweep[best],
+        "frames": len(rows),
+    }
 
 
 # ---------------------------------------------------------------- overlay
 
-TRUTH_COLOURS = {0: (0, 200, 0), 1: (0, 0, 230)}      # BGR: healthy green, damaged red
-DET_COLOURS = {0: (255, 200, 0), 1: (255, 0, 255)}    # healthy cyan, damaged magenta
+TRUTH_COLOURS = {0: (0, 200, 0), 1: (0, 0, 230)}  # BGR: healthy green, damaged red
+DET_COLOURS = {0: (255, 200, 0), 1: (255, 0, 255)}  # healthy cyan, damaged magenta
 MAX_OVERLAY_SIDE = 4096
 
 
@@ -258,6 +306,11 @@ def draw_overlay(image: np.ndarray, truth: FrameTruth, det: Detections) -> np.nd
     for parts, c in zip(truth.outlines, truth.classes, strict=True):
         poly(parts, TRUTH_COLOURS[int(c)], t)
     for (x, y, w, h), c in zip(det.boxes, det.classes, strict=True):
-        cv2.rectangle(out, (int(round(x * s)), int(round(y * s))),
-                      (int(round((x + w) * s)), int(round((y + h) * s))), DET_COLOURS[int(c)], t + 1)
+        cv2.rectangle(
+            out,
+            (int(round(x * s)), int(round(y * s))),
+            (int(round((x + w) * s)), int(round((y + h) * s))),
+            DET_COLOURS[int(c)],
+            t + 1,
+        )
     return out

@@ -60,8 +60,11 @@ TARGETS = ("healthy", "damaged", "ignore", "skip")
 
 #: xView2 / xBD damage subtypes -> target class (see the module docstring).
 XBD_SUBTYPES: dict[str, str] = {
-    "no-damage": "healthy", "minor-damage": "damaged", "major-damage": "damaged",
-    "destroyed": "damaged", "un-classified": "ignore",
+    "no-damage": "healthy",
+    "minor-damage": "damaged",
+    "major-damage": "damaged",
+    "destroyed": "damaged",
+    "un-classified": "ignore",
 }
 
 
@@ -90,7 +93,9 @@ def parse_data_spec(spec: str) -> tuple[str, Path]:
     """``"coco:labels.json"`` -> ("coco", Path("labels.json"))."""
     fmt, sep, path = spec.partition(":")
     if not sep or fmt.lower() not in FORMATS or not path:
-        raise ModelError(f"data {spec!r}: expected FORMAT:PATH with FORMAT one of {', '.join(FORMATS)}")
+        raise ModelError(
+            f"data {spec!r}: expected FORMAT:PATH with FORMAT one of {', '.join(FORMATS)}"
+        )
     return fmt.lower(), Path(path)
 
 
@@ -131,8 +136,10 @@ class LabelledSet:
     image_dir: Path
     images: list[LabelledImage]
     skipped: Counter = field(default_factory=Counter)
-    mpp: float | None = None              # overrides every image's own
-    camera: tuple[float, float] | None = None  # (altitude m, horizontal FOV deg): mpp from the width
+    mpp: float | None = None  # overrides every image's own
+    camera: tuple[float, float] | None = (
+        None  # (altitude m, horizontal FOV deg): mpp from the width
+    )
 
     def __len__(self) -> int:
         return len(self.images)
@@ -164,13 +171,22 @@ class LabelledSet:
                 raise ModelError(f"{self.format}: {self.path.name}: cannot read image {path}")
             h, w = image.shape[:2]
             if item.size is not None and tuple(item.size) != (w, h):
-                raise ModelError(f"{self.format}: {self.path.name}: image {path.name} is {w} x {h}, "
-                                 f"the labels say {item.size[0]} x {item.size[1]}")
-            gt = [GtBox(i + 1, "healthy" if c == "ignore" else c, *(float(v) for v in box),
-                        0.0 if c == "ignore" else 1.0)
-                  for i, (box, c) in enumerate(zip(item.boxes, item.classes, strict=True))]
-            yield LabelledFrame(index, image, gt, item.polygons, self.image_mpp(item, w, h),
-                                item.filename)
+                raise ModelError(
+                    f"{self.format}: {self.path.name}: image {path.name} is {w} x {h}, "
+                    f"the labels say {item.size[0]} x {item.size[1]}"
+                )
+            gt = [
+                GtBox(
+                    i + 1,
+                    "healthy" if c == "ignore" else c,
+                    *(float(v) for v in box),
+                    0.0 if c == "ignore" else 1.0,
+                )
+                for i, (box, c) in enumerate(zip(item.boxes, item.classes, strict=True))
+            ]
+            yield LabelledFrame(
+                index, image, gt, item.polygons, self.image_mpp(item, w, h), item.filename
+            )
 
     def split(self, val_fraction: float, seed: int = 0) -> tuple[LabelledSet, LabelledSet]:
         """(train, validation): a random ``val_fraction`` of the images (at least one of
@@ -178,25 +194,38 @@ class LabelledSet:
         if not 0 < val_fraction < 1:
             raise ModelError(f"validation split must be in (0, 1), got {val_fraction}")
         if len(self.images) < 2:
-            raise ModelError(f"{self.format}: {self.path.name}: a validation split needs at least "
-                             f"2 images, this set has {len(self.images)} (give separate validation data)")
+            raise ModelError(
+                f"{self.format}: {self.path.name}: a validation split needs at least "
+                f"2 images, this set has {len(self.images)} (give separate validation data)"
+            )
         order = np.random.default_rng(seed).permutation(len(self.images))
         n_val = min(max(1, int(round(val_fraction * len(self.images)))), len(self.images) - 1)
         val = sorted(order[:n_val].tolist())
         train = sorted(order[n_val:].tolist())
-        return (replace(self, images=[self.images[i] for i in train]),
-                replace(self, images=[self.images[i] for i in val]))
+        return (
+            replace(self, images=[self.images[i] for i in train]),
+            replace(self, images=[self.images[i] for i in val]),
+        )
 
     def summary(self) -> dict[str, Any]:
         """What the set is, for a model's metadata."""
         counts = Counter(c for i in self.images for c in i.classes)
-        return {"format": self.format, "path": str(self.path), "images_dir": str(self.image_dir),
-                "images": [i.filename for i in self.images], "healthy": counts["healthy"],
-                "damaged": counts["damaged"], "ignored": counts["ignore"],
-                "skipped": dict(self.skipped), "mpp": self.mpp, "camera": self.camera}
+        return {
+            "format": self.format,
+            "path": str(self.path),
+            "images_dir": str(self.image_dir),
+            "images": [i.filename for i in self.images],
+            "healthy": counts["healthy"],
+            "damaged": counts["damaged"],
+            "ignored": counts["ignore"],
+            "skipped": dict(self.skipped),
+            "mpp": self.mpp,
+            "camera": self.camera,
+        }
 
 
 # ---------------------------------------------------------------- helpers
+
 
 def _fail(fmt: str, path: Path, msg: str) -> ModelError:
     return ModelError(f"{fmt}: {path.name}: {msg}")
@@ -212,7 +241,9 @@ def _read_json(fmt: str, path: Path) -> Any:
     except (OSError, UnicodeDecodeError) as exc:
         raise ModelError(f"{fmt}: cannot read {path}: {exc}") from None
     except json.JSONDecodeError as exc:
-        raise _fail(fmt, path, f"not JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+        raise _fail(
+            fmt, path, f"not JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
+        ) from None
 
 
 def _finite(value: Any) -> bool:
@@ -226,8 +257,12 @@ def _positive(value: Any) -> float | None:
 def _target(fmt: str, path: Path, name: Any, classes: Mapping[str, str], where: str) -> str:
     key = str(name).strip().lower()
     if key not in classes:
-        raise _fail(fmt, path, f"{where}: class {name!r} is neither healthy nor damaged; map it with "
-                               f"--class-map '{key}=healthy|damaged|ignore|skip'")
+        raise _fail(
+            fmt,
+            path,
+            f"{where}: class {name!r} is neither healthy nor damaged; map it with "
+            f"--class-map '{key}=healthy|damaged|ignore|skip'",
+        )
     return classes[key]
 
 
@@ -237,10 +272,16 @@ def _box(parts: list[np.ndarray]) -> list[float]:
     return [float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])]
 
 
-def _image(filename: str, regions: list[tuple[list[np.ndarray], str]], mpp: float | None,
-           size: tuple[int, int] | None) -> LabelledImage:
+def _image(
+    filename: str,
+    regions: list[tuple[list[np.ndarray], str]],
+    mpp: float | None,
+    size: tuple[int, int] | None,
+) -> LabelledImage:
     boxes = np.array([_box(p) for p, _ in regions], np.float32).reshape(-1, 4)
-    return LabelledImage(filename, boxes, [c for _, c in regions], [p for p, _ in regions], mpp, size)
+    return LabelledImage(
+        filename, boxes, [c for _, c in regions], [p for p, _ in regions], mpp, size
+    )
 
 
 def _size(entry: Mapping[str, Any]) -> tuple[int, int] | None:
@@ -252,14 +293,24 @@ def _size(entry: Mapping[str, Any]) -> tuple[int, int] | None:
 
 # ---------------------------------------------------------------- COCO
 
+
 def _coco_polygons(fmt: str, path: Path, where: str, seg: Any) -> list[np.ndarray] | None:
     if not isinstance(seg, list) or not seg:
         return None  # RLE masks or none: the bbox is the outline
     parts = []
     for poly in seg:
-        if not isinstance(poly, list) or len(poly) < 6 or len(poly) % 2 or not all(map(_finite, poly)):
-            raise _fail(fmt, path, f"{where}: bad polygon (a segmentation polygon is an even "
-                                   "number >= 6 of finite coordinates x0, y0, x1, y1, ...)")
+        if (
+            not isinstance(poly, list)
+            or len(poly) < 6
+            or len(poly) % 2
+            or not all(map(_finite, poly))
+        ):
+            raise _fail(
+                fmt,
+                path,
+                f"{where}: bad polygon (a segmentation polygon is an even "
+                "number >= 6 of finite coordinates x0, y0, x1, y1, ...)",
+            )
         parts.append(np.asarray(poly, float).reshape(-1, 2))
     return parts
 
@@ -267,9 +318,14 @@ def _coco_polygons(fmt: str, path: Path, where: str, seg: Any) -> list[np.ndarra
 def parse_coco(path: Path, classes: Mapping[str, str]) -> tuple[list[LabelledImage], Counter]:
     fmt = "coco"
     doc = _read_json(fmt, path)
-    if not isinstance(doc, dict) or not isinstance(doc.get("images"), list) \
-            or not isinstance(doc.get("annotations"), list):
-        raise _fail(fmt, path, "not a COCO file (expected an object with 'images' and 'annotations' lists)")
+    if (
+        not isinstance(doc, dict)
+        or not isinstance(doc.get("images"), list)
+        or not isinstance(doc.get("annotations"), list)
+    ):
+        raise _fail(
+            fmt, path, "not a COCO file (expected an object with 'images' and 'annotations' lists)"
+        )
     cats = {}
     for c in doc.get("categories") or []:
         if not isinstance(c, dict) or "id" not in c or not isinstance(c.get("name"), str):
@@ -277,9 +333,17 @@ def parse_coco(path: Path, classes: Mapping[str, str]) -> tuple[list[LabelledIma
         cats[c["id"]] = c["name"]
     images: dict[Any, tuple[str, float | None, tuple[int, int] | None]] = {}
     for i, img in enumerate(doc["images"]):
-        if not isinstance(img, dict) or "id" not in img or not isinstance(img.get("file_name"), str):
+        if (
+            not isinstance(img, dict)
+            or "id" not in img
+            or not isinstance(img.get("file_name"), str)
+        ):
             raise _fail(fmt, path, f"images[{i}]: expected an object with 'id' and 'file_name'")
-        images[img["id"]] = (img["file_name"], _positive(img.get("gsd", img.get("mpp"))), _size(img))
+        images[img["id"]] = (
+            img["file_name"],
+            _positive(img.get("gsd", img.get("mpp"))),
+            _size(img),
+        )
     regions: dict[Any, list[tuple[list[np.ndarray], str]]] = {k: [] for k in images}
     skipped: Counter = Counter()
     for i, ann in enumerate(doc["annotations"]):
@@ -299,9 +363,16 @@ def parse_coco(path: Path, classes: Mapping[str, str]) -> tuple[list[LabelledIma
         parts = _coco_polygons(fmt, path, where, ann.get("segmentation"))
         if parts is None:
             bbox = ann.get("bbox")
-            if not isinstance(bbox, list) or len(bbox) != 4 or not all(map(_finite, bbox)) \
-                    or bbox[2] <= 0 or bbox[3] <= 0:
-                raise _fail(fmt, path, f"{where}: bad bbox {bbox!r} (expected [x, y, w, h], w, h > 0)")
+            if (
+                not isinstance(bbox, list)
+                or len(bbox) != 4
+                or not all(map(_finite, bbox))
+                or bbox[2] <= 0
+                or bbox[3] <= 0
+            ):
+                raise _fail(
+                    fmt, path, f"{where}: bad bbox {bbox!r} (expected [x, y, w, h], w, h > 0)"
+                )
             x, y, w, h = (float(v) for v in bbox)
             parts = [np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]])]
         regions[ann["image_id"]].append((parts, target))
@@ -357,8 +428,11 @@ def parse_wkt(text: Any) -> list[np.ndarray] | None:
 
 def _xbd_image(path: Path, doc: Any, classes: Mapping[str, str], skipped: Counter) -> LabelledImage:
     fmt = "xbd"
-    if not isinstance(doc, dict) or not isinstance(doc.get("features"), dict) \
-            or not isinstance(doc["features"].get("xy"), list):
+    if (
+        not isinstance(doc, dict)
+        or not isinstance(doc.get("features"), dict)
+        or not isinstance(doc["features"].get("xy"), list)
+    ):
         raise _fail(fmt, path, "not an xBD label file (expected 'features': {'xy': [...]})")
     meta = doc.get("metadata") if isinstance(doc.get("metadata"), dict) else {}
     name = meta.get("img_name") if isinstance(meta.get("img_name"), str) else path.stem + ".png"
@@ -375,11 +449,17 @@ def _xbd_image(path: Path, doc: Any, classes: Mapping[str, str], skipped: Counte
         try:
             parts = parse_wkt(feat.get("wkt"))
         except ValueError as exc:
-            raise _fail(fmt, path, f"{where}: bad polygon ({exc}): {str(feat.get('wkt'))[:60]!r}") from None
+            raise _fail(
+                fmt, path, f"{where}: bad polygon ({exc}): {str(feat.get('wkt'))[:60]!r}"
+            ) from None
         if parts is None:
             skipped["empty polygon"] += 1
             continue
-        target = _target(fmt, path, props["subtype"], classes, where) if "subtype" in props else "healthy"
+        target = (
+            _target(fmt, path, props["subtype"], classes, where)
+            if "subtype" in props
+            else "healthy"
+        )
         if target == "skip":
             skipped[f"class:{props.get('subtype')}"] += 1
             continue
@@ -397,14 +477,18 @@ def parse_xbd(path: Path, classes: Mapping[str, str]) -> tuple[list[LabelledImag
 
 # ---------------------------------------------------------------- VIA
 
-def parse_via(path: Path, classes: Mapping[str, str], class_attr: str = "class"
-              ) -> tuple[list[LabelledImage], Counter]:
+
+def parse_via(
+    path: Path, classes: Mapping[str, str], class_attr: str = "class"
+) -> tuple[list[LabelledImage], Counter]:
     from models.via import load_via
 
     aliases = {k: v for k, v in classes.items() if v != "skip"}
     project = load_via(path, class_attr=class_attr, aliases=aliases)
-    images = [LabelledImage(i.filename, i.boxes, list(i.classes), [[p] for p in i.polygons])
-              for i in project.images]
+    images = [
+        LabelledImage(i.filename, i.boxes, list(i.classes), [[p] for p in i.polygons])
+        for i in project.images
+    ]
     return images, project.skipped
 
 
@@ -417,9 +501,14 @@ def _default_images(fmt: str, path: Path) -> Path:
     return folder
 
 
-def load_labelled(spec: str | tuple[str, str | Path], images: str | Path | None = None,
-                  class_map: Mapping[str, str] | None = None, mpp: float | None = None,
-                  camera: tuple[float, float] | None = None, class_attr: str = "class") -> LabelledSet:
+def load_labelled(
+    spec: str | tuple[str, str | Path],
+    images: str | Path | None = None,
+    class_map: Mapping[str, str] | None = None,
+    mpp: float | None = None,
+    camera: tuple[float, float] | None = None,
+    class_attr: str = "class",
+) -> LabelledSet:
     """Parse one labelled data set (see the module docstring).
 
     Args:
@@ -436,8 +525,12 @@ def load_labelled(spec: str | tuple[str, str | Path], images: str | Path | None 
         raise ModelError(f"data format {fmt!r}: choose from {', '.join(FORMATS)}")
     if mpp is not None and not (_finite(mpp) and mpp > 0):
         raise ModelError(f"metres per pixel must be a positive number, got {mpp!r}")
-    if camera is not None and not (all(map(_finite, camera)) and camera[0] > 0 and 0 < camera[1] < 180):
-        raise ModelError(f"camera: altitude > 0 m and field of view in (0, 180) deg, got {camera!r}")
+    if camera is not None and not (
+        all(map(_finite, camera)) and camera[0] > 0 and 0 < camera[1] < 180
+    ):
+        raise ModelError(
+            f"camera: altitude > 0 m and field of view in (0, 180) deg, got {camera!r}"
+        )
     if not path.exists():
         raise ModelError(f"{fmt}: no such file: {path}")
     classes = {**DEFAULT_CLASSES, **{k.lower(): v for k, v in (class_map or {}).items()}}
@@ -452,6 +545,8 @@ def load_labelled(spec: str | tuple[str, str | Path], images: str | Path | None 
         if not (image_dir / item.filename).is_file():
             raise ModelError(f"{fmt}: {path.name}: image not found: {image_dir / item.filename}")
     if not any(c in ("healthy", "damaged") for i in items for c in i.classes):
-        raise ModelError(f"{fmt}: {path.name}: no healthy or damaged building labelled "
-                         f"(skipped: {dict(skipped) or 'none'})")
+        raise ModelError(
+            f"{fmt}: {path.name}: no healthy or damaged building labelled "
+            f"(skipped: {dict(skipped) or 'none'})"
+        )
     return LabelledSet(fmt, path, image_dir, items, skipped, mpp, camera)

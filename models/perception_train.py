@@ -41,11 +41,13 @@ from models.detector import (
 )
 
 log = logging.getLogger(__name__)
-MIN_VISIBILITY = 0.5    # ground truth scored by the evaluation (less visible: ignored)
+MIN_VISIBILITY = 0.5  # ground truth scored by the evaluation (less visible: ignored)
 TRAIN_VISIBILITY = 0.25  # ground truth the detector and the DAN are trained on
 
 
-def gt_arrays(frame, min_visibility: float = TRAIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gt_arrays(
+    frame, min_visibility: float = TRAIN_VISIBILITY
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(boxes (N, 4) x, y, w, h; class indices (N,); ids (N,)) of a frame's ground truth."""
     gts = [g for g in frame.gt if g.visibility >= min_visibility and g.w > 1 and g.h > 1]
     boxes = np.array([[g.x, g.y, g.w, g.h] for g in gts], np.float32).reshape(-1, 4)
@@ -58,12 +60,16 @@ def _all_gt(frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(boxes (N, 4), class indices (N,), visibilities (N,)) of all of a frame's ground truth."""
     gts = [g for g in frame.gt if g.w > 1 and g.h > 1]
     boxes = np.array([[g.x, g.y, g.w, g.h] for g in gts], np.float32).reshape(-1, 4)
-    return (boxes, np.array([CLASSES.index(g.cls) for g in gts], np.int64),
-            np.array([g.visibility for g in gts], np.float32))
+    return (
+        boxes,
+        np.array([CLASSES.index(g.cls) for g in gts], np.int64),
+        np.array([g.visibility for g in gts], np.float32),
+    )
 
 
-def crop_gt(boxes: np.ndarray, vis: np.ndarray, w: int, h: int,
-            min_visibility: float = TRAIN_VISIBILITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def crop_gt(
+    boxes: np.ndarray, vis: np.ndarray, w: int, h: int, min_visibility: float = TRAIN_VISIBILITY
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ground truth of a ``w`` x ``h`` training crop, by the camera's rule for the frame edge:
     boxes (N, 4) in crop pixels are clipped to the crop, and a box's visibility becomes
     ``vis`` times the share of its area left. Returns (clipped boxes at least
@@ -109,11 +115,19 @@ def damaged_crop_share(data: list, damaged_p: float | str) -> tuple[float, float
     return share, (p if nd else 0.0)
 
 
-def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
-                   input_size: tuple[int, int] = (320, 240), crop: tuple[int, int] | None = (192, 144),
-                   lr: float = 2e-3, seed: int = 0, model: Detector | None = None,
-                   progress: bool = True, model_mpp: float | None = None,
-                   damaged_p: float | str = "auto") -> tuple[Detector, dict]:
+def train_detector(
+    sequences: Sequence,
+    steps: int = 600,
+    batch: int = 8,
+    input_size: tuple[int, int] = (320, 240),
+    crop: tuple[int, int] | None = (192, 144),
+    lr: float = 2e-3,
+    seed: int = 0,
+    model: Detector | None = None,
+    progress: bool = True,
+    model_mpp: float | None = None,
+    damaged_p: float | str = "auto",
+) -> tuple[Detector, dict]:
     """Train a :class:`Detector` on the frames of ``sequences``; returns (model, stats).
 
     ``sequences``: generated sequences, a labelled data set (VIA project,
@@ -155,18 +169,32 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
     cw, ch = crop or input_size
     cw, ch = min(cw, max(d[0].shape[2] for d in data)), min(ch, max(d[0].shape[1] for d in data))
     if any(d[0].shape[2] < cw or d[0].shape[1] < ch for d in data):
-        data = [(torch.nn.functional.pad(x, (0, max(cw - x.shape[2], 0), 0, max(ch - x.shape[1], 0))),
-                 b, c, v) if x.shape[2] < cw or x.shape[1] < ch else (x, b, c, v)
-                for x, b, c, v in data]
+        data = [
+            (
+                torch.nn.functional.pad(
+                    x, (0, max(cw - x.shape[2], 0), 0, max(ch - x.shape[1], 0))
+                ),
+                b,
+                c,
+                v,
+            )
+            if x.shape[2] < cw or x.shape[1] < ch
+            else (x, b, c, v)
+            for x, b, c, v in data
+        ]
     damaged_share, p_damaged = damaged_crop_share(data, damaged_p)
     dmg = CLASSES.index("damaged")
-    damaged = [(k, j) for k, d in enumerate(data)
-               for j in np.flatnonzero((d[2] == dmg) & (d[3] >= TRAIN_VISIBILITY))]
+    damaged = [
+        (k, j)
+        for k, d in enumerate(data)
+        for j in np.flatnonzero((d[2] == dmg) & (d[3] >= TRAIN_VISIBILITY))
+    ]
     model = model or Detector()
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=1e-5)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / steps)))
+        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / steps))
+    )
     t0 = time.perf_counter()
     last: dict[str, float] = {}
     with _progress(steps, "train detector", progress) as bar:
@@ -184,7 +212,7 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
                     x, boxes, classes, vis = data[rng.randrange(len(data))]
                     ox, oy = rng.randrange(x.shape[2] - cw + 1), rng.randrange(x.shape[1] - ch + 1)
                 b = boxes.copy()
-                x = x[:, oy:oy + ch, ox:ox + cw]
+                x = x[:, oy : oy + ch, ox : ox + cw]
                 b[:, 0] -= ox
                 b[:, 1] -= oy
                 if rng.random() < 0.5:
@@ -207,18 +235,34 @@ def train_detector(sequences: Sequence, steps: int = 600, batch: int = 8,
             if step % 20 == 0:
                 bar.set_postfix(loss=f"{loss.item():.3f}")
     model.eval()
-    stats = {"steps": steps, "batch": batch, "crop": [cw, ch], "lr": lr,
-             "frames": len(data), "model_mpp": model_mpp,
-             "balance": {"rule": "sampling: crops around a random damaged building",
-                         "damaged_crop_p": p_damaged, "damaged_share": round(damaged_share, 4)},
-             "wall_s": round(time.perf_counter() - t0, 1), "final_loss": last}
+    stats = {
+        "steps": steps,
+        "batch": batch,
+        "crop": [cw, ch],
+        "lr": lr,
+        "frames": len(data),
+        "model_mpp": model_mpp,
+        "balance": {
+            "rule": "sampling: crops around a random damaged building",
+            "damaged_crop_p": p_damaged,
+            "damaged_share": round(damaged_share, 4),
+        },
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "final_loss": last,
+    }
     log.info("detector trained", extra=stats)
     return model, stats
 
 
 @torch.no_grad()
-def sample_gt_features(detector: Detector, sequences: Sequence, input_size: tuple[int, int],
-                       jitter: int = 4, seed: int = 0, progress: bool = True) -> list[list[tuple]]:
+def sample_gt_features(
+    detector: Detector,
+    sequences: Sequence,
+    input_size: tuple[int, int],
+    jitter: int = 4,
+    seed: int = 0,
+    progress: bool = True,
+) -> list[list[tuple]]:
     """Per sequence, per non-dropped frame: (frame index, ids, raw features (J, N, C)), with
     J = 1 + ``jitter`` samples (exact centre first, then centres moved by up to 10% of the box)."""
     rng = np.random.default_rng(seed)
@@ -250,23 +294,38 @@ def sample_gt_features(detector: Detector, sequences: Sequence, input_size: tupl
     return out
 
 
-def train_dan(detector: Detector, sequences: Sequence, steps: int = 1500, pairs: int = 8,
-              max_gap: int = 6, input_size: tuple[int, int] = (320, 240), lr: float = 2e-3,
-              seed: int = 0, model: DAN | None = None, progress: bool = True) -> tuple[DAN, dict]:
+def train_dan(
+    detector: Detector,
+    sequences: Sequence,
+    steps: int = 1500,
+    pairs: int = 8,
+    max_gap: int = 6,
+    input_size: tuple[int, int] = (320, 240),
+    lr: float = 2e-3,
+    seed: int = 0,
+    model: DAN | None = None,
+    progress: bool = True,
+) -> tuple[DAN, dict]:
     """Train the DAN head on frame pairs 1..``max_gap`` frames apart (backbone frozen)."""
     rng = random.Random(seed)
     torch.manual_seed(seed)
     t0 = time.perf_counter()
     detector.eval()
-    table = [rows for rows in sample_gt_features(detector, sequences, input_size, seed=seed,
-                                                 progress=progress) if len(rows) > 1]
+    table = [
+        rows
+        for rows in sample_gt_features(
+            detector, sequences, input_size, seed=seed, progress=progress
+        )
+        if len(rows) > 1
+    ]
     if not table:
         raise ValueError("no sequence with two usable frames to train the DAN on")
     model = model or DAN(detector.backbone.channels)
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / steps)))
+        opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / steps))
+    )
     last: dict[str, float] = {}
     with _progress(steps, "train dan", progress) as bar:
         for step in range(steps):
@@ -282,8 +341,12 @@ def train_dan(detector: Detector, sequences: Sequence, steps: int = 1500, pairs:
                 (_, ids1, r1), (_, ids2, r2) = rows[i], rows[j]
                 if len(ids1) == 0 and len(ids2) == 0:
                     continue
-                f1, f2 = (model.embed(r[rng.randrange(r.shape[0])]) if len(ids)
-                          else torch.zeros(0, model.feat_dim) for ids, r in ((ids1, r1), (ids2, r2)))
+                f1, f2 = (
+                    model.embed(r[rng.randrange(r.shape[0])])
+                    if len(ids)
+                    else torch.zeros(0, model.feat_dim)
+                    for ids, r in ((ids1, r1), (ids2, r2))
+                )
                 target = torch.from_numpy(match_matrix(ids1, ids2))
                 loss, part = dan_loss(model, f1, f2, target)
                 losses.append(loss)
@@ -300,17 +363,24 @@ def train_dan(detector: Detector, sequences: Sequence, steps: int = 1500, pairs:
             if step % 50 == 0:
                 bar.set_postfix(loss=f"{loss.item():.3f}")
     model.eval()
-    stats = {"steps": steps, "pairs_per_step": pairs, "max_gap": max_gap, "lr": lr,
-             "sequences": len(table), "wall_s": round(time.perf_counter() - t0, 1),
-             "final_loss": last}
+    stats = {
+        "steps": steps,
+        "pairs_per_step": pairs,
+        "max_gap": max_gap,
+        "lr": lr,
+        "sequences": len(table),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "final_loss": last,
+    }
     log.info("dan trained", extra=stats)
     return model, stats
 
 
 def ignored_boxes(frame) -> np.ndarray:
     """Boxes (N, 4) of ground truth too little visible to be scored (cut by the frame edge)."""
-    return np.array([[g.x, g.y, g.w, g.h] for g in frame.gt if g.visibility < MIN_VISIBILITY],
-                    np.float32).reshape(-1, 4)
+    return np.array(
+        [[g.x, g.y, g.w, g.h] for g in frame.gt if g.visibility < MIN_VISIBILITY], np.float32
+    ).reshape(-1, 4)
 
 
 def ignore_mask(boxes: np.ndarray, scored: np.ndarray, ignored: np.ndarray) -> np.ndarray:
@@ -330,13 +400,24 @@ def drop_ignored(det, scored: np.ndarray, ignored: np.ndarray):
     from dataclasses import replace
 
     keep = ~ignore_mask(det.boxes, scored, ignored)
-    return replace(det, boxes=det.boxes[keep], scores=det.scores[keep], classes=det.classes[keep],
-                   class_probs=det.class_probs[keep], centres=det.centres[keep])
+    return replace(
+        det,
+        boxes=det.boxes[keep],
+        scores=det.scores[keep],
+        classes=det.classes[keep],
+        class_probs=det.class_probs[keep],
+        centres=det.centres[keep],
+    )
 
 
 @torch.inference_mode()
-def evaluate_detector(detector: Detector, sequences: Sequence, input_size: tuple[int, int],
-                      threshold: float = 0.3, iou_threshold: float = 0.5) -> dict[str, float]:
+def evaluate_detector(
+    detector: Detector,
+    sequences: Sequence,
+    input_size: tuple[int, int],
+    threshold: float = 0.3,
+    iou_threshold: float = 0.5,
+) -> dict[str, float]:
     """Greedy IoU matching of detections to ground truth: precision, recall, class accuracy
     (over matched detections) and counts."""
     from models.sort import iou
@@ -344,8 +425,12 @@ def evaluate_detector(detector: Detector, sequences: Sequence, input_size: tuple
     tp = fp = fn = correct = 0
     for f in _frames(sequences):
         boxes, classes, _ = gt_arrays(f, MIN_VISIBILITY)
-        det = decode(detector(preprocess(f.image, input_size)),
-                     [(f.image.shape[1], f.image.shape[0])], input_size, threshold)[0]
+        det = decode(
+            detector(preprocess(f.image, input_size)),
+            [(f.image.shape[1], f.image.shape[0])],
+            input_size,
+            threshold,
+        )[0]
         det = drop_ignored(det, boxes, ignored_boxes(f))
         ov = iou(det.boxes, boxes)
         used: set[int] = set()
@@ -359,5 +444,11 @@ def evaluate_detector(detector: Detector, sequences: Sequence, input_size: tuple
             tp += 1
             correct += int(det.classes[i] == classes[j])
         fn += len(boxes) - len(used)
-    return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
-            "class_accuracy": correct / max(tp, 1), "tp": tp, "fp": fp, "fn": fn}
+    return {
+        "precision": tp / max(tp + fp, 1),
+        "recall": tp / max(tp + fn, 1),
+        "class_accuracy": correct / max(tp, 1),
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+    }

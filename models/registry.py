@@ -75,8 +75,10 @@ def parse_policy(text: str) -> PolicyRef:
     symmetries = None
     if sep:
         if not count.isdigit() or int(count) not in SYMMETRY_COUNTS:
-            raise ModelError(f"policy {text!r}: the symmetry count after '@' must be one of "
-                             f"{', '.join(map(str, SYMMETRY_COUNTS))}")
+            raise ModelError(
+                f"policy {text!r}: the symmetry count after '@' must be one of "
+                f"{', '.join(map(str, SYMMETRY_COUNTS))}"
+            )
         symmetries, text_base = int(count), base
     else:
         text_base = text
@@ -84,7 +86,9 @@ def parse_policy(text: str) -> PolicyRef:
         resolve(text_base)  # a missing model is refused now, with the shipped names
         return PolicyRef(text, "ddqn", text_base, symmetries)
     known = ", ".join(POLICIES)
-    raise ModelError(f"unknown policy {text!r} (known: {known}, ddqn:<name>[@N] or a checkpoint path)")
+    raise ModelError(
+        f"unknown policy {text!r} (known: {known}, ddqn:<name>[@N] or a checkpoint path)"
+    )
 
 
 # ------------------------------------------------------------------ model files

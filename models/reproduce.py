@@ -32,10 +32,16 @@ VARIANTS = ("avg", "maxpool", "none")
 
 def _read(run: Path) -> list[dict[str, Any]]:
     path = run / "evals.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    return (
+        [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if path.is_file()
+        else []
+    )
 
 
-def _train(args: Args, fresh: bool, progress: bool, plot_only: bool = False) -> list[dict[str, Any]]:
+def _train(
+    args: Args, fresh: bool, progress: bool, plot_only: bool = False
+) -> list[dict[str, Any]]:
     """The run's evaluation log: reused when it is finished (or ``plot_only``), else trained
     or resumed first."""
     from models.train_ddqn import train
@@ -47,32 +53,75 @@ def _train(args: Args, fresh: bool, progress: bool, plot_only: bool = False) -> 
         return old
     if plot_only:
         raise ModelError(f"--plot-only: no run at {run}")
-    train(replace(args, resume=(run / "checkpoint.pt").is_file() and not fresh and bool(old)), progress=progress)
+    train(
+        replace(args, resume=(run / "checkpoint.pt").is_file() and not fresh and bool(old)),
+        progress=progress,
+    )
     return _read(run)
 
 
-def base_args(budget: int, time_limit: float, seed: int, eval_instances: int, eval_every: int = 25_000,
-              eval_max_steps: int | None = None) -> Args:
+def base_args(
+    budget: int,
+    time_limit: float,
+    seed: int,
+    eval_instances: int,
+    eval_every: int = 25_000,
+    eval_max_steps: int | None = None,
+) -> Args:
     """The paper's method as we train it (the recipe of the shipped 5-agent models):
     plain Double DQN, epsilon-greedy, 2x2 average filter, soft target updates."""
-    return Args(total_steps=budget, time_limit=time_limit, seed=seed, eval_instances=eval_instances,
-                eval_every=eval_every, eval_max_steps=eval_max_steps, updates=2, num_envs=64,
-                learning_starts=2000, tau=0.01)
+    return Args(
+        total_steps=budget,
+        time_limit=time_limit,
+        seed=seed,
+        eval_instances=eval_instances,
+        eval_every=eval_every,
+        eval_max_steps=eval_max_steps,
+        updates=2,
+        num_envs=64,
+        learning_starts=2000,
+        tau=0.01,
+    )
 
 
-def figure3(runs: Path, out: Path, base: Args, fresh: bool = False, progress: bool = True,
-            grids: tuple[int, ...] = GRIDS, plot_only: bool = False) -> dict[str, Any]:
+def figure3(
+    runs: Path,
+    out: Path,
+    base: Args,
+    fresh: bool = False,
+    progress: bool = True,
+    grids: tuple[int, ...] = GRIDS,
+    plot_only: bool = False,
+) -> dict[str, Any]:
     """Train one policy per grid and plot completion vs training episodes."""
     curves = {}
     for n in grids:
         args = replace(base, world=[f"{n}x{n}:5:5"], out=str(runs / "fig3" / f"{n}x{n}"))
         curves[f"{n}x{n}"] = [
-            {k: e[k] for k in ("episodes", "steps", "grad_steps", "wall_s", "mean", "mean_maxmin", "mean_optimum",
-                               "ratio_optimum", "ratio_maxmin")}
+            {
+                k: e[k]
+                for k in (
+                    "episodes",
+                    "steps",
+                    "grad_steps",
+                    "wall_s",
+                    "mean",
+                    "mean_maxmin",
+                    "mean_optimum",
+                    "ratio_optimum",
+                    "ratio_maxmin",
+                )
+            }
             for e in _train(args, fresh, progress, plot_only)
         ]
-    doc = {"figure": 3, "world": "5 agents, 5 points", "eval_instances": base.eval_instances,
-           "budget_experiences": base.total_steps, "time_limit_s": base.time_limit, "curves": curves}
+    doc = {
+        "figure": 3,
+        "world": "5 agents, 5 points",
+        "eval_instances": base.eval_instances,
+        "budget_experiences": base.total_steps,
+        "time_limit_s": base.time_limit,
+        "curves": curves,
+    }
     _plot3(doc, out / "fig3_completion_vs_episodes.png")
     (out / "fig3.json").write_text(json.dumps(doc, indent=1) + "\n")
     return doc
@@ -84,25 +133,43 @@ def steps_to_quality(evals: list[dict[str, Any]], key: str, threshold: float) ->
 
 
 def figure4(
-    runs: Path, out: Path, base: Args, key: str = "ratio_maxmin", threshold: float = 1.5,
-    fresh: bool = False, progress: bool = True, grids: tuple[int, ...] = GRIDS, plot_only: bool = False,
+    runs: Path,
+    out: Path,
+    base: Args,
+    key: str = "ratio_maxmin",
+    threshold: float = 1.5,
+    fresh: bool = False,
+    progress: bool = True,
+    grids: tuple[int, ...] = GRIDS,
+    plot_only: bool = False,
 ) -> dict[str, Any]:
     """Train every (grid, variant) pair and plot the steps each needed to reach the quality."""
     table: dict[str, dict[str, Any]] = {}
     for n in grids:
         for v in VARIANTS:
-            args = replace(base, world=[f"{n}x{n}:5:5"], variant=v, out=str(runs / "fig4" / f"{n}x{n}_{v}"))
+            args = replace(
+                base, world=[f"{n}x{n}:5:5"], variant=v, out=str(runs / "fig4" / f"{n}x{n}_{v}")
+            )
             evals = _train(args, fresh, progress, plot_only)
             table.setdefault(f"{n}x{n}", {})[v] = {
                 "steps_to_quality": steps_to_quality(evals, key, threshold),
                 "experiences_run": evals[-1]["steps"] if evals else 0,
-                "best_ratio_optimum": min((e["ratio_optimum"] for e in evals if e["ratio_optimum"] is not None),
-                                          default=None),
+                "best_ratio_optimum": min(
+                    (e["ratio_optimum"] for e in evals if e["ratio_optimum"] is not None),
+                    default=None,
+                ),
                 "wall_s": evals[-1]["wall_s"] if evals else 0.0,
             }
-    doc = {"figure": 4, "world": "5 agents, 5 points", "quality": f"{key} <= {threshold}",
-           "budget_experiences": base.total_steps, "time_limit_s": base.time_limit,
-           "eval_every": base.eval_every, "eval_instances": base.eval_instances, "table": table}
+    doc = {
+        "figure": 4,
+        "world": "5 agents, 5 points",
+        "quality": f"{key} <= {threshold}",
+        "budget_experiences": base.total_steps,
+        "time_limit_s": base.time_limit,
+        "eval_every": base.eval_every,
+        "eval_instances": base.eval_instances,
+        "table": table,
+    }
     _plot4(doc, out / "fig4_steps_per_variant.png")
     (out / "fig4.json").write_text(json.dumps(doc, indent=1) + "\n")
     return doc
@@ -115,13 +182,27 @@ def _plot3(doc: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(doc["curves"]), figsize=(4.2 * len(doc["curves"]), 3.4), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(doc["curves"]), figsize=(4.2 * len(doc["curves"]), 3.4), squeeze=False
+    )
     for ax, (name, pts) in zip(axes[0], doc["curves"].items(), strict=True):
         ep = [p["episodes"] for p in pts]
-        ax.plot(ep, [p["mean"] for p in pts], color="tab:blue", marker=".", label="DDQN (greedy, held-out)")
+        ax.plot(
+            ep,
+            [p["mean"] for p in pts],
+            color="tab:blue",
+            marker=".",
+            label="DDQN (greedy, held-out)",
+        )
         ax.plot(ep, [p["mean_maxmin"] for p in pts], color="tab:orange", label="max-min bound (6)")
         if pts and pts[0]["mean_optimum"] is not None:
-            ax.plot(ep, [p["mean_optimum"] for p in pts], color="tab:green", ls="--", label="exact optimum")
+            ax.plot(
+                ep,
+                [p["mean_optimum"] for p in pts],
+                color="tab:green",
+                ls="--",
+                label="exact optimum",
+            )
         ax.set_yscale("log")
         ax.set_title(f"{name}, 5 agents, 5 points")
         ax.set_xlabel("training episodes")
@@ -149,10 +230,19 @@ def _plot4(doc: dict[str, Any], path: Path) -> None:
             cell = doc["table"][g][v]
             reached = cell["steps_to_quality"]
             h = reached if reached is not None else cell["experiences_run"]
-            ax.bar(j + (i - 1) * width, h, width, color=colours[v], hatch=None if reached else "//",
-                   edgecolor="black" if reached is None else None, label=v if j == 0 else None)
+            ax.bar(
+                j + (i - 1) * width,
+                h,
+                width,
+                color=colours[v],
+                hatch=None if reached else "//",
+                edgecolor="black" if reached is None else None,
+                label=v if j == 0 else None,
+            )
             if reached is None:
-                ax.text(j + (i - 1) * width, h, "not\nreached", ha="center", va="bottom", fontsize=6)
+                ax.text(
+                    j + (i - 1) * width, h, "not\nreached", ha="center", va="bottom", fontsize=6
+                )
     ax.set_xticks(range(len(grids)), grids)
     ax.set_ylabel("experiences to reach quality")
     ax.set_title(f"training steps to {doc['quality']} (5 agents, 5 points)", fontsize=9)

@@ -68,8 +68,13 @@ class KalmanBox:
 class SortTracker(TrackerBase):
     """SORT: ``update(dets)`` returns the reported tracks (as :class:`Track`)."""
 
-    def __init__(self, iou_threshold: float = 0.3, min_hits: int = 2, max_misses: int = 5,
-                 birth_score: float = 0.0) -> None:
+    def __init__(
+        self,
+        iou_threshold: float = 0.3,
+        min_hits: int = 2,
+        max_misses: int = 5,
+        birth_score: float = 0.0,
+    ) -> None:
         super().__init__(min_hits, max_misses, birth_score)
         self.iou_threshold = iou_threshold
         self._kf: dict[int, KalmanBox] = {}

@@ -43,7 +43,7 @@ from models.errors import ModelError
 DEFAULT_TILE = (512, 512)
 DEFAULT_OVERLAP = 128
 PAD_MULTIPLE = 16  # tiles are padded (edge pixels repeated) to a multiple of the backbone stride
-RAW_FLOOR = 0.05   # detect_raw keeps peaks above this score
+RAW_FLOOR = 0.05  # detect_raw keeps peaks above this score
 
 
 def resample(image: np.ndarray, scale: float) -> tuple[np.ndarray, float, float]:
@@ -76,12 +76,16 @@ def tile_origins(length: int, tile: int, overlap: int) -> list[int]:
     return [int(round(i * (length - tile) / (n - 1))) for i in range(n)]
 
 
-def tile_grid(width: int, height: int, tile: tuple[int, int] = DEFAULT_TILE,
-              overlap: int = DEFAULT_OVERLAP) -> list[tuple[int, int, int, int]]:
+def tile_grid(
+    width: int, height: int, tile: tuple[int, int] = DEFAULT_TILE, overlap: int = DEFAULT_OVERLAP
+) -> list[tuple[int, int, int, int]]:
     """Tiles (x0, y0, w, h) covering a ``width`` x ``height`` image."""
     tw, th = min(tile[0], width), min(tile[1], height)
-    return [(x0, y0, tw, th) for y0 in tile_origins(height, tile[1], overlap)
-            for x0 in tile_origins(width, tile[0], overlap)]
+    return [
+        (x0, y0, tw, th)
+        for y0 in tile_origins(height, tile[1], overlap)
+        for x0 in tile_origins(width, tile[0], overlap)
+    ]
 
 
 def clip_boxes(boxes: np.ndarray, x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
@@ -115,45 +119,70 @@ class RawDetections:
 
 
 def _empty_raw(size: tuple[int, int], n_cls: int = 2) -> RawDetections:
-    return RawDetections(np.zeros((0, 4), np.float32), np.zeros(0, np.float32),
-                         np.zeros((0, n_cls), np.float32), np.zeros((0, 2), np.float32),
-                         np.zeros(0, bool), size)
+    return RawDetections(
+        np.zeros((0, 4), np.float32),
+        np.zeros(0, np.float32),
+        np.zeros((0, n_cls), np.float32),
+        np.zeros((0, 2), np.float32),
+        np.zeros(0, bool),
+        size,
+    )
 
 
 @torch.inference_mode()
-def detect_raw(model, image: np.ndarray, mpp: float | None, meta: dict,
-               tile: tuple[int, int] = DEFAULT_TILE, overlap: int = DEFAULT_OVERLAP,
-               floor: float = RAW_FLOOR, batch: int = 4) -> RawDetections:
+def detect_raw(
+    model,
+    image: np.ndarray,
+    mpp: float | None,
+    meta: dict,
+    tile: tuple[int, int] = DEFAULT_TILE,
+    overlap: int = DEFAULT_OVERLAP,
+    floor: float = RAW_FLOOR,
+    batch: int = 4,
+) -> RawDetections:
     """The network's peaks on ``image`` (BGR uint8, any size) at ``mpp`` metres per pixel
     (None: squash the frame to the model's ``input_size``, the generated frames' path)."""
     h, w = image.shape[:2]
     if mpp is None:
         input_size = tuple(meta.get("input_size", (320, 240)))
-        det = decode(model(preprocess(image, input_size)), [(w, h)], input_size, floor,
-                     max_objects=10**9, nms_overlap=None)[0]
-        return RawDetections(det.boxes, det.scores, det.class_probs, det.centres,
-                             np.zeros(len(det), bool), (w, h))
+        det = decode(
+            model(preprocess(image, input_size)),
+            [(w, h)],
+            input_size,
+            floor,
+            max_objects=10**9,
+            nms_overlap=None,
+        )[0]
+        return RawDetections(
+            det.boxes, det.scores, det.class_probs, det.centres, np.zeros(len(det), bool), (w, h)
+        )
     if tile[0] < PAD_MULTIPLE or tile[1] < PAD_MULTIPLE or not 0 <= overlap < min(tile):
-        raise ModelError(f"tile {tile[0]}x{tile[1]} with overlap {overlap}: tiles >= {PAD_MULTIPLE} px "
-                         "and 0 <= overlap < tile side")
+        raise ModelError(
+            f"tile {tile[0]}x{tile[1]} with overlap {overlap}: tiles >= {PAD_MULTIPLE} px "
+            "and 0 <= overlap < tile side"
+        )
     small, sx, sy = resample(image, scale_for(mpp, meta))
     H, W = small.shape[:2]
     grid = tile_grid(W, H, tile, overlap)
     parts: list[tuple] = []
     for i in range(0, len(grid), batch):
-        chunk = grid[i:i + batch]
-        crops = [_pad(small[y0:y0 + th, x0:x0 + tw]) for x0, y0, tw, th in chunk]
+        chunk = grid[i : i + batch]
+        crops = [_pad(small[y0 : y0 + th, x0 : x0 + tw]) for x0, y0, tw, th in chunk]
         ph, pw = crops[0].shape[:2]
         x = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
-        dets = decode(model(x), [(pw, ph)] * len(crops), (pw, ph), floor,
-                      max_objects=10**9, nms_overlap=None)
+        dets = decode(
+            model(x), [(pw, ph)] * len(crops), (pw, ph), floor, max_objects=10**9, nms_overlap=None
+        )
         for (x0, y0, tw, th), det in zip(chunk, dets, strict=True):
             inside = (det.centres[:, 0] < tw) & (det.centres[:, 1] < th)  # not in the padding
             boxes = clip_boxes(det.boxes[inside], 0, 0, tw, th)
             e = 1.0  # a box within a pixel of an inner tile edge is cut there
-            cut = (((boxes[:, 0] <= e) & (x0 > 0)) | ((boxes[:, 1] <= e) & (y0 > 0))
-                   | ((boxes[:, 0] + boxes[:, 2] >= tw - e) & (x0 + tw < W))
-                   | ((boxes[:, 1] + boxes[:, 3] >= th - e) & (y0 + th < H)))
+            cut = (
+                ((boxes[:, 0] <= e) & (x0 > 0))
+                | ((boxes[:, 1] <= e) & (y0 > 0))
+                | ((boxes[:, 0] + boxes[:, 2] >= tw - e) & (x0 + tw < W))
+                | ((boxes[:, 1] + boxes[:, 3] >= th - e) & (y0 + th < H))
+            )
             boxes[:, 0] += x0
             boxes[:, 1] += y0
             centres = det.centres[inside] + np.array([x0, y0], np.float32)
@@ -168,8 +197,9 @@ def detect_raw(model, image: np.ndarray, mpp: float | None, meta: dict,
     return RawDetections(boxes, scores, probs, centres, cut, (w, h))
 
 
-def merge(boxes: np.ndarray, scores: np.ndarray, cut: np.ndarray,
-          overlap: float = NMS_OVERLAP) -> np.ndarray:
+def merge(
+    boxes: np.ndarray, scores: np.ndarray, cut: np.ndarray, overlap: float = NMS_OVERLAP
+) -> np.ndarray:
     """Indices kept by greedy NMS across tile seams: whole boxes before cut ones, then by
     score (``box_nms``'s overlap rule)."""
     if len(scores) == 0:
@@ -178,22 +208,37 @@ def merge(boxes: np.ndarray, scores: np.ndarray, cut: np.ndarray,
     return box_nms(boxes, priority, overlap)
 
 
-def finish(raw: RawDetections, threshold: float, max_detections: int = MAX_DETECTIONS,
-           nms_overlap: float = NMS_OVERLAP) -> Detections:
+def finish(
+    raw: RawDetections,
+    threshold: float,
+    max_detections: int = MAX_DETECTIONS,
+    nms_overlap: float = NMS_OVERLAP,
+) -> Detections:
     """:class:`~models.detector.Detections` of ``raw`` above ``threshold``, merged across
     tiles, the ``max_detections`` best kept."""
     keep = np.flatnonzero(raw.scores > threshold)
     keep = keep[merge(raw.boxes[keep], raw.scores[keep], raw.cut[keep], nms_overlap)]
     keep = keep[np.argsort(-raw.scores[keep], kind="stable")][:max_detections]
     probs = raw.class_probs[keep]
-    return Detections(boxes=raw.boxes[keep], scores=raw.scores[keep],
-                      classes=probs.argmax(1).astype(np.int64) if len(keep) else np.zeros(0, np.int64),
-                      class_probs=probs, centres=raw.centres[keep])
+    return Detections(
+        boxes=raw.boxes[keep],
+        scores=raw.scores[keep],
+        classes=probs.argmax(1).astype(np.int64) if len(keep) else np.zeros(0, np.int64),
+        class_probs=probs,
+        centres=raw.centres[keep],
+    )
 
 
-def detect(model, image: np.ndarray, mpp: float | None, meta: dict, threshold: float | None = None,
-           max_detections: int = MAX_DETECTIONS, tile: tuple[int, int] = DEFAULT_TILE,
-           overlap: int = DEFAULT_OVERLAP) -> Detections:
+def detect(
+    model,
+    image: np.ndarray,
+    mpp: float | None,
+    meta: dict,
+    threshold: float | None = None,
+    max_detections: int = MAX_DETECTIONS,
+    tile: tuple[int, int] = DEFAULT_TILE,
+    overlap: int = DEFAULT_OVERLAP,
+) -> Detections:
     """Detections on an image of any size (see the module docstring); ``threshold``
     default: the one stored in ``meta``."""
     threshold = float(meta.get("threshold", 0.3) if threshold is None else threshold)

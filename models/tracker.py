@@ -80,14 +80,18 @@ class Track:
         self.confirmed = self.confirmed or self.hits >= min_hits
 
 
-def assign(score: np.ndarray, threshold: float) -> tuple[list[tuple[int, int]], list[int], list[int]]:
+def assign(
+    score: np.ndarray, threshold: float
+) -> tuple[list[tuple[int, int]], list[int], list[int]]:
     """Hungarian assignment maximising ``score`` (rows x cols); pairs below ``threshold``
     are dropped. Returns (matches, unmatched rows, unmatched cols)."""
     n, m = score.shape
     if n == 0 or m == 0:
         return [], list(range(n)), list(range(m))
     rows, cols = linear_sum_assignment(-score)
-    matches = [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if score[r, c] >= threshold]
+    matches = [
+        (int(r), int(c)) for r, c in zip(rows, cols, strict=True) if score[r, c] >= threshold
+    ]
     mr = {r for r, _ in matches}
     mc = {c for _, c in matches}
     return matches, [r for r in range(n) if r not in mr], [c for c in range(m) if c not in mc]
@@ -106,8 +110,13 @@ class TrackerBase:
     def _birth(self, dets: Detections, j: int) -> Track | None:
         if dets.scores[j] < self.birth_score:
             return None
-        t = Track(self._next_id, dets.boxes[j].astype(np.float32), dets.class_probs[j].copy(),
-                  float(dets.scores[j]), confirmed=self.min_hits <= 1)
+        t = Track(
+            self._next_id,
+            dets.boxes[j].astype(np.float32),
+            dets.class_probs[j].copy(),
+            float(dets.scores[j]),
+            confirmed=self.min_hits <= 1,
+        )
         self._next_id += 1
         self.tracks.append(t)
         return t
@@ -133,8 +142,12 @@ def camera_motion(src: np.ndarray, dst: np.ndarray, tolerance: float) -> np.ndar
     if len(src) >= 3:
         import cv2
 
-        m, _ = cv2.estimateAffinePartial2D(src.astype(np.float32), dst.astype(np.float32),
-                                           method=cv2.RANSAC, ransacReprojThreshold=tolerance)
+        m, _ = cv2.estimateAffinePartial2D(
+            src.astype(np.float32),
+            dst.astype(np.float32),
+            method=cv2.RANSAC,
+            ransacReprojThreshold=tolerance,
+        )
         if m is not None:
             return m
     out = np.eye(2, 3)
@@ -147,8 +160,16 @@ class DANTracker(TrackerBase):
     """Online tracker on DAN affinities. ``update(dets, feats)`` with ``feats`` (N, D) the
     DAN embeddings of ``dets``; returns the reported tracks."""
 
-    def __init__(self, dan, memory: int = 5, match_threshold: float = 0.3, min_hits: int = 2,
-                 max_misses: int = 5, birth_score: float = 0.0, max_shift: float | None = 3.0) -> None:
+    def __init__(
+        self,
+        dan,
+        memory: int = 5,
+        match_threshold: float = 0.3,
+        min_hits: int = 2,
+        max_misses: int = 5,
+        birth_score: float = 0.0,
+        max_shift: float | None = 3.0,
+    ) -> None:
         super().__init__(min_hits, max_misses, birth_score)
         self.dan = dan
         self.memory = memory
@@ -206,8 +227,9 @@ class DANTracker(TrackerBase):
         self._age(un_tracks)
         return self.reported()
 
-    def _follow_camera(self, matches: list[tuple[int, int]], unmatched: list[int],
-                       boxes: np.ndarray) -> None:
+    def _follow_camera(
+        self, matches: list[tuple[int, int]], unmatched: list[int], boxes: np.ndarray
+    ) -> None:
         """Move the boxes of the ``unmatched`` tracks with the camera motion that the
         tracks seen in the previous frame and matched now show (:func:`camera_motion`)."""
         if not unmatched:

@@ -14,7 +14,9 @@ from world.core import WorldSpec
 class Args:
     """Every option of a training run (the CLI exposes each as ``--name``)."""
 
-    world: list[str] = field(default_factory=lambda: ["10x10:5:5"])  # ROWSxCOLS:AGENTS:POINTS, repeatable
+    world: list[str] = field(
+        default_factory=lambda: ["10x10:5:5"]
+    )  # ROWSxCOLS:AGENTS:POINTS, repeatable
     variant: str = "avg"  # global branch: avg | maxpool | none
     k: int = 2  # downsampling filter size and stride
     local_size: int = 5
@@ -28,7 +30,9 @@ class Args:
     dueling: bool = True
     seed: int = 0
     total_steps: int = 300_000  # per-agent experiences to collect
-    time_limit: float = 0.0  # the run's total wall seconds, across resumes (0 = none); stops with a checkpoint
+    time_limit: float = (
+        0.0  # the run's total wall seconds, across resumes (0 = none); stops with a checkpoint
+    )
     num_envs: int = 128  # episodes per world stepped together
     buffer_size: int = 100_000
     batch_size: int = 256
@@ -36,9 +40,13 @@ class Args:
     train_every: int = 1  # learn after every `train_every` batched moves ...
     updates: int = 1  # ... with this many gradient steps
     gamma: float = 0.95  # 1 allowed: episodes end; undiscounted, the return only counts moves until the last point
-    per_agent_reward: bool = False  # divide the system reward by the number of agents (mixed swarm sizes)
+    per_agent_reward: bool = (
+        False  # divide the system reward by the number of agents (mixed swarm sizes)
+    )
     lr: float = 5e-4
-    lr_end: float | None = None  # anneal the learning rate linearly to this by total_steps (None: constant)
+    lr_end: float | None = (
+        None  # anneal the learning rate linearly to this by total_steps (None: constant)
+    )
     loss: str = "mse"  # mse (eq. 4) | huber
     target_every: int = 250  # gradient steps between target clones (tau = 1)
     tau: float = 1.0  # < 1: soft target update every gradient step
@@ -54,7 +62,9 @@ class Args:
     demos: int = 0  # guide episodes prefilled into the demonstration buffer
     demo_fraction: float = 0.25
     teacher: str | None = None  # label visited states (DAgger): optimum | best | a baseline
-    margin: float = 0.0  # DQfD large margin on labelled samples: demos, teacher labels (0 = plain DDQN)
+    margin: float = (
+        0.0  # DQfD large margin on labelled samples: demos, teacher labels (0 = plain DDQN)
+    )
     pretrain: int = 0  # gradient steps on the demonstrations alone before acting (DQfD)
     eval_every: int = 20_000  # experiences between evaluations
     eval_instances: int = 200
@@ -77,7 +87,9 @@ def parse_world(text: str, max_steps: int | None = None) -> WorldSpec:
         r, c = grid.lower().split("x")
         return WorldSpec(int(r), int(c), int(a), int(p), max_steps=max_steps)
     except ValueError as exc:
-        raise ModelError(f"bad world {text!r}: expected ROWSxCOLS:AGENTS:POINTS, e.g. 10x10:5:5 ({exc})") from exc
+        raise ModelError(
+            f"bad world {text!r}: expected ROWSxCOLS:AGENTS:POINTS, e.g. 10x10:5:5 ({exc})"
+        ) from exc
 
 
 # ------------------------------------------------------------------------- CLI
@@ -88,13 +100,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         flag = "--" + f.name.replace("_", "-")
         default = getattr(defaults, f.name)
         if f.name == "world":
-            parser.add_argument(flag, action="append", default=None, metavar="RxC:A:P",
-                                help="training world, repeatable (default 10x10:5:5)")
+            parser.add_argument(
+                flag,
+                action="append",
+                default=None,
+                metavar="RxC:A:P",
+                help="training world, repeatable (default 10x10:5:5)",
+            )
         elif isinstance(default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         else:
-            kind = {"extent": int, "guide": str, "teacher": str, "lr_end": float, "save": str, "eval_world": str, "max_steps": int,
-                    "eval_max_steps": int}.get(f.name, type(default))
+            kind = {
+                "extent": int,
+                "guide": str,
+                "teacher": str,
+                "lr_end": float,
+                "save": str,
+                "eval_world": str,
+                "max_steps": int,
+                "eval_max_steps": int,
+            }.get(f.name, type(default))
             parser.add_argument(flag, type=kind, default=default, help=f"(default {default})")
 
 
@@ -103,5 +128,3 @@ def args_from_namespace(ns: argparse.Namespace) -> Args:
     if values.get("world") is None:
         values.pop("world", None)
     return Args(**values)
-
-

@@ -80,8 +80,19 @@ def net_config(args: Args) -> NetConfig:
     if args.extent is None and len({(w.rows, w.cols) for w in worlds}) > 1:
         raise ModelError("several grid sizes need a fixed --extent")
     cfg = NetConfig(
-        first.rows, first.cols, args.variant, args.k, args.local_size, args.extent, args.turn_channel,
-        args.width, args.global_width, args.hidden, args.dueling, args.glimpse, parse_scales(args.scales),
+        first.rows,
+        first.cols,
+        args.variant,
+        args.k,
+        args.local_size,
+        args.extent,
+        args.turn_channel,
+        args.width,
+        args.global_width,
+        args.hidden,
+        args.dueling,
+        args.glimpse,
+        parse_scales(args.scales),
     )
     for w in worlds:
         if not cfg.serves(w.rows, w.cols):
@@ -138,7 +149,9 @@ class OptimalTeacher:
         left = ~(batch.visited[:, None] | hit)  # unvisited after the move
         # a visited point is moved onto the mover: it then costs nothing on its route
         pts = np.where(left[..., None], pts, cand[:, :, None, :]).reshape(n * 4, p, 2)
-        dist = cell_distances(s.rows, s.cols, agents.reshape(n * 4, a, 2), pts, batch.blocked)  # (4B, A, P)
+        dist = cell_distances(
+            s.rows, s.cols, agents.reshape(n * 4, a, 2), pts, batch.blocked
+        )  # (4B, A, P)
         credit = (np.arange(a) > d)[None, :, None]  # agents still to move this step
         d0 = np.where(dist >= UNREACHABLE, dist, np.maximum(dist - credit, 0))
         dpp = cell_distances(s.rows, s.cols, pts, pts, batch.blocked)
@@ -151,7 +164,9 @@ def make_guide(name: str, spec: WorldSpec | None = None) -> Any:
     """A guide policy (the shared Policy interface): ``optimum``, a baseline name, or
     ``best`` (the optimum for worlds of ``spec``'s size where it is exact, else bottleneck)."""
     if name == "best":
-        name = "optimum" if spec is not None and spec.n_points <= OPTIMUM_MAX_POINTS else "bottleneck"
+        name = (
+            "optimum" if spec is not None and spec.n_points <= OPTIMUM_MAX_POINTS else "bottleneck"
+        )
     if name == "optimum":
         return OptimalTeacher()
     from models.registry import make_policy
@@ -170,7 +185,9 @@ class Replay:
     """Uniform experience replay in numpy (observations stored as float16: the maps hold
     small counts and k x k averages, which float16 keeps exactly)."""
 
-    def __init__(self, capacity: int, local_shape: tuple[int, ...], global_shape: tuple[int, ...]) -> None:
+    def __init__(
+        self, capacity: int, local_shape: tuple[int, ...], global_shape: tuple[int, ...]
+    ) -> None:
         self.capacity, self.pos, self.full = capacity, 0, False
         self.data = {
             "local": np.zeros((capacity, *local_shape), np.float16),
@@ -210,10 +227,25 @@ class Replay:
 class Rollout:
     """``n`` episodes of one world, turned into per-agent experiences as agents move."""
 
-    STATE = ("agents", "points", "visited", "t", "turn", "terminated", "truncated", "completion", "step_reward")
+    STATE = (
+        "agents",
+        "points",
+        "visited",
+        "t",
+        "turn",
+        "terminated",
+        "truncated",
+        "completion",
+        "step_reward",
+    )
 
     def __init__(
-        self, spec: WorldSpec, n: int, obs_spec: ObservationSpec, rng: np.random.Generator, reward_scale: float = 1.0
+        self,
+        spec: WorldSpec,
+        n: int,
+        obs_spec: ObservationSpec,
+        rng: np.random.Generator,
+        reward_scale: float = 1.0,
     ) -> None:
         self.spec, self.obs_spec, self.reward_scale = spec, obs_spec, np.float32(reward_scale)
         self.batch = CoverageBatch.random(spec, n, rng)
@@ -238,7 +270,11 @@ class Rollout:
         return observe(self.batch, self.obs_spec)
 
     def advance(
-        self, local: np.ndarray, glob: np.ndarray, actions: np.ndarray, rng: np.random.Generator,
+        self,
+        local: np.ndarray,
+        glob: np.ndarray,
+        actions: np.ndarray,
+        rng: np.random.Generator,
         expert: np.ndarray | None = None,
     ) -> tuple[list[dict[str, np.ndarray]], list[tuple[int, int]]]:
         """Move the current agent; return finished experiences and finished episodes
@@ -260,28 +296,46 @@ class Rollout:
             for e in range(self.spec.n_agents):
                 me = self.p_valid[e] & ended
                 if me.any():
-                    out.append(self._experience(e, me, self.p_local[e][me], self.p_glob[e][me], 1.0))
+                    out.append(
+                        self._experience(e, me, self.p_local[e][me], self.p_glob[e][me], 1.0)
+                    )
             self.p_valid[:, ended] = False
         episodes: list[tuple[int, int]] = []
         if b.turn == 0 and b.done.any():
             done = b.done.copy()
             self.p_valid[:, done] = False  # truncated: dropped
-            episodes = list(zip(b.completion[done].tolist(), self.bound[done].tolist(), strict=True))
+            episodes = list(
+                zip(b.completion[done].tolist(), self.bound[done].tolist(), strict=True)
+            )
             b.reset(done, rng)
             self.bound[done] = self._maxmin(done)
         return out, episodes
 
-    def _experience(self, e: int, m: np.ndarray, nl: np.ndarray, ng: np.ndarray, done: float) -> dict[str, np.ndarray]:
+    def _experience(
+        self, e: int, m: np.ndarray, nl: np.ndarray, ng: np.ndarray, done: float
+    ) -> dict[str, np.ndarray]:
         return {
-            "local": self.p_local[e][m], "glob": self.p_glob[e][m], "next_local": nl, "next_glob": ng,
-            "action": self.p_action[e][m], "reward": self.p_reward[e][m] * self.reward_scale,
-            "done": np.full(int(m.sum()), done, np.float32), "expert": self.p_expert[e][m],
+            "local": self.p_local[e][m],
+            "glob": self.p_glob[e][m],
+            "next_local": nl,
+            "next_glob": ng,
+            "action": self.p_action[e][m],
+            "reward": self.p_reward[e][m] * self.reward_scale,
+            "done": np.full(int(m.sum()), done, np.float32),
+            "expert": self.p_expert[e][m],
         }
 
     def state_dict(self) -> dict[str, Any]:
         s = {k: copy.deepcopy(getattr(self.batch, k)) for k in self.STATE}
-        s.update(p_local=self.p_local, p_glob=self.p_glob, p_action=self.p_action, p_reward=self.p_reward,
-                 p_valid=self.p_valid, p_expert=self.p_expert, bound=self.bound)
+        s.update(
+            p_local=self.p_local,
+            p_glob=self.p_glob,
+            p_action=self.p_action,
+            p_reward=self.p_reward,
+            p_valid=self.p_valid,
+            p_expert=self.p_expert,
+            bound=self.bound,
+        )
         return s
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
@@ -302,10 +356,22 @@ def evaluate_net(net: QNet, instances: Any, device: torch.device) -> dict[str, A
     summary = evaluate(DDQNPolicy(net, device=device), instances).summary()
     net.train(was_training)
     exact = summary["ratio_optimum"] is not None
-    keep = ("mean", "ratio_optimum", "ratio_tight", "ratio_maxmin", "optimal_fraction", "finished_fraction",
-            "mean_optimum", "mean_tight", "mean_maxmin")
-    return {"ratio": summary["ratio_optimum"] if exact else summary["ratio_tight"],
-            "reference": "optimum" if exact else "subset-3 bound", **{k: summary[k] for k in keep}}
+    keep = (
+        "mean",
+        "ratio_optimum",
+        "ratio_tight",
+        "ratio_maxmin",
+        "optimal_fraction",
+        "finished_fraction",
+        "mean_optimum",
+        "mean_tight",
+        "mean_maxmin",
+    )
+    return {
+        "ratio": summary["ratio_optimum"] if exact else summary["ratio_tight"],
+        "reference": "optimum" if exact else "subset-3 bound",
+        **{k: summary[k] for k in keep},
+    }
 
 
 # ----------------------------------------------------------------------- train
@@ -318,7 +384,12 @@ def linear(start: float, end: float, fraction: float, progress: float) -> float:
 class Trainer:
     """Owns every piece of a run's state, so a checkpoint is one ``state_dict``."""
 
-    EVAL_SET = ("eval_world", "eval_instances", "eval_seed", "eval_max_steps")  # args that fix the held-out set
+    EVAL_SET = (
+        "eval_world",
+        "eval_instances",
+        "eval_seed",
+        "eval_max_steps",
+    )  # args that fix the held-out set
 
     def __init__(self, args: Args) -> None:
         if args.variant not in ("avg", "maxpool", "none"):
@@ -333,7 +404,9 @@ class Trainer:
 
         for flag, name in (("--guide", args.guide), ("--teacher", args.teacher)):
             if name is not None and name not in ("optimum", "best", *BASELINES):
-                raise ModelError(f"{flag}: unknown policy {name!r} (optimum, best, {', '.join(BASELINES)})")
+                raise ModelError(
+                    f"{flag}: unknown policy {name!r} (optimum, best, {', '.join(BASELINES)})"
+                )
         self.args = args
         torch.set_num_threads(max(1, args.threads))
         torch.manual_seed(args.seed)
@@ -349,7 +422,13 @@ class Trainer:
         self.replay = Replay(args.buffer_size, ls, gs)
         self.demo: Replay | None = None  # filled by prefill_demos()
         self.rollouts = [
-            Rollout(w, args.num_envs, self.obs_spec, self.rng, 1.0 / w.n_agents if args.per_agent_reward else 1.0)
+            Rollout(
+                w,
+                args.num_envs,
+                self.obs_spec,
+                self.rng,
+                1.0 / w.n_agents if args.per_agent_reward else 1.0,
+            )
             for w in self.worlds
         ]
         self.guide = make_guide(args.guide) if args.guide else None
@@ -379,12 +458,24 @@ class Trainer:
         return linear(a.eps_start, a.eps_end, a.eps_fraction, self.progress)
 
     def guide_prob(self) -> float:
-        return linear(self.args.guide_start, 0.0, self.args.guide_fraction, self.progress) if self.guide else 0.0
+        return (
+            linear(self.args.guide_start, 0.0, self.args.guide_fraction, self.progress)
+            if self.guide
+            else 0.0
+        )
 
-    def select(self, ro: Rollout, local: np.ndarray, glob: np.ndarray, guide_p: float) -> np.ndarray:
+    def select(
+        self, ro: Rollout, local: np.ndarray, glob: np.ndarray, guide_p: float
+    ) -> np.ndarray:
         n = len(local)
         with torch.no_grad():
-            q = self.net(torch.from_numpy(local).to(self.device), torch.from_numpy(glob).to(self.device)).cpu().numpy()
+            q = (
+                self.net(
+                    torch.from_numpy(local).to(self.device), torch.from_numpy(glob).to(self.device)
+                )
+                .cpu()
+                .numpy()
+            )
         if self.args.exploration == "softmax":
             z = q / max(self.epsilon(), 1e-6)
             p = np.exp(z - z.max(1, keepdims=True))
@@ -420,7 +511,14 @@ class Trainer:
         self.demo = Replay(sum(len(e["action"]) for e in collected), ls, gs)
         for e in collected:
             self.demo.add(e)
-        log.info("demonstrations", extra={"guide": self.args.guide, "episodes": self.args.demos, "experiences": len(self.demo)})
+        log.info(
+            "demonstrations",
+            extra={
+                "guide": self.args.guide,
+                "episodes": self.args.demos,
+                "experiences": len(self.demo),
+            },
+        )
 
     # -------------------------------------------------------------- learning
     def update(self, demo_only: bool = False) -> float:
@@ -430,10 +528,15 @@ class Trainer:
         n_demo = int(round(a.batch_size * a.demo_fraction)) if self.demo is not None else 0
         if demo_only:
             n_demo = a.batch_size
-        parts = [self.replay.sample(a.batch_size - n_demo, self.rng)] if n_demo < a.batch_size else []
+        parts = (
+            [self.replay.sample(a.batch_size - n_demo, self.rng)] if n_demo < a.batch_size else []
+        )
         if n_demo:
             parts.append(self.demo.sample(n_demo, self.rng))
-        b = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(self.device) for k in parts[-1]}
+        b = {
+            k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(self.device)
+            for k in parts[-1]
+        }
         q_all = self.net(b["local"].float(), b["glob"].float())
         q = q_all.gather(1, b["action"][:, None]).squeeze(1)
         with torch.no_grad():
@@ -469,28 +572,49 @@ class Trainer:
     def evaluate(self) -> dict[str, Any]:
         figs = evaluate_net(self.net, self.evalset, self.device)
         rec = {
-            "steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
-            "wall_s": round(self.wall, 2), "epsilon": round(self.epsilon(), 4),
+            "steps": self.steps,
+            "grad_steps": self.grad_steps,
+            "episodes": self.episodes,
+            "wall_s": round(self.wall, 2),
+            "epsilon": round(self.epsilon(), 4),
             **{k: round(v, 5) if isinstance(v, float) else v for k, v in figs.items()},
         }
         self.out.mkdir(parents=True, exist_ok=True)
         with open(self.out / "evals.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         if self.best is None or rec["ratio"] < self.best["eval"]["ratio"]:
-            self.best = {"eval": rec, "state": {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}}
-        log.info("evaluation", extra={k: rec[k] for k in ("steps", "episodes", "ratio", "ratio_maxmin")})
+            self.best = {
+                "eval": rec,
+                "state": {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()},
+            }
+        log.info(
+            "evaluation", extra={k: rec[k] for k in ("steps", "episodes", "ratio", "ratio_maxmin")}
+        )
         return rec
 
     def state_dict(self) -> dict[str, Any]:
         return {
-            "args": asdict(self.args), "net": self.net.state_dict(), "target": self.target.state_dict(),
-            "opt": self.opt.state_dict(), "replay": self.replay.state_dict(),
+            "args": asdict(self.args),
+            "net": self.net.state_dict(),
+            "target": self.target.state_dict(),
+            "opt": self.opt.state_dict(),
+            "replay": self.replay.state_dict(),
             "demo": self.demo.state_dict() if self.demo is not None else None,
-            "rollouts": [r.state_dict() for r in self.rollouts], "rng": self.rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(), "guide": _guide_state(self.guide),
-            "counters": {"steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
-                         "moves": self.moves, "wall": self.wall, "next_eval": self.next_eval},
-            "best": self.best, "recent": self.recent, "commands": self.commands,
+            "rollouts": [r.state_dict() for r in self.rollouts],
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "guide": _guide_state(self.guide),
+            "counters": {
+                "steps": self.steps,
+                "grad_steps": self.grad_steps,
+                "episodes": self.episodes,
+                "moves": self.moves,
+                "wall": self.wall,
+                "next_eval": self.next_eval,
+            },
+            "best": self.best,
+            "recent": self.recent,
+            "commands": self.commands,
         }
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
@@ -506,7 +630,11 @@ class Trainer:
             r.load_state_dict(rs)
         self.rng.bit_generator.state = s["rng"]
         torch.set_rng_state(s["torch_rng"])
-        if self.guide is not None and s.get("guide") is not None and hasattr(self.guide, "load_state_dict"):
+        if (
+            self.guide is not None
+            and s.get("guide") is not None
+            and hasattr(self.guide, "load_state_dict")
+        ):
             self.guide.load_state_dict(s["guide"])
         for k, v in s["counters"].items():
             setattr(self, k, v)
@@ -526,11 +654,16 @@ class Trainer:
         if not path.is_file():
             raise ModelError(f"--resume: no checkpoint at {path}")
         saved = torch.load(path, map_location="cpu", weights_only=False)
-        if saved["args"]["world"] != self.args.world or saved["args"]["variant"] != self.args.variant:
+        if (
+            saved["args"]["world"] != self.args.world
+            or saved["args"]["variant"] != self.args.variant
+        ):
             raise ModelError(f"--resume: {path} belongs to another run (world/variant differ)")
         self.load_state_dict(saved)
         if any(saved["args"].get(k) != getattr(self.args, k) for k in self.EVAL_SET):
-            log.warning("--resume with another evaluation set: the best network so far is forgotten")
+            log.warning(
+                "--resume with another evaluation set: the best network so far is forgotten"
+            )
             self.best, self.next_eval = None, self.steps
 
     # ------------------------------------------------------------------ loop
@@ -561,8 +694,13 @@ class Trainer:
             if a.demos:
                 t_demo = time.monotonic()
                 self.prefill_demos()
-                for _ in tqdm(range(a.pretrain), desc="pretrain", disable=not progress or not a.pretrain,
-                              file=sys.stderr, dynamic_ncols=True):
+                for _ in tqdm(
+                    range(a.pretrain),
+                    desc="pretrain",
+                    disable=not progress or not a.pretrain,
+                    file=sys.stderr,
+                    dynamic_ncols=True,
+                ):
                     if self._stop:
                         break
                     self.update(demo_only=True)
@@ -574,8 +712,15 @@ class Trainer:
         for i, ro in enumerate(self.rollouts):
             if self.teachers:
                 self.teachers[i].reset(ro.batch)
-        bar = tqdm(total=a.total_steps, initial=self.steps, unit="exp", disable=not progress,
-                   file=sys.stderr, dynamic_ncols=True, desc="ddqn")
+        bar = tqdm(
+            total=a.total_steps,
+            initial=self.steps,
+            unit="exp",
+            disable=not progress,
+            file=sys.stderr,
+            dynamic_ncols=True,
+            desc="ddqn",
+        )
         t_start, wall0, steps0, last_eval = time.monotonic(), self.wall, self.steps, None
         interrupted = False
         try:
@@ -606,16 +751,22 @@ class Trainer:
                 self.recent = self.recent[-500:]
                 self.steps += n_new
                 self.moves += 1
-                if self.steps >= a.learning_starts and len(self.replay) >= a.batch_size and self.moves % a.train_every == 0:
+                if (
+                    self.steps >= a.learning_starts
+                    and len(self.replay) >= a.batch_size
+                    and self.moves % a.train_every == 0
+                ):
                     for _ in range(a.updates):
                         self.update()
                 self.wall = wall0 + time.monotonic() - t_start
                 bar.update(n_new)
                 if self.moves % 20 == 0:
                     bar.set_postfix(
-                        ep=self.episodes, sps=f"{(self.steps - steps0) / max(time.monotonic() - t_start, 1e-9):.0f}",
+                        ep=self.episodes,
+                        sps=f"{(self.steps - steps0) / max(time.monotonic() - t_start, 1e-9):.0f}",
                         vs_maxmin=f"{np.mean(self.recent):.2f}" if self.recent else "-",
-                        eval=f"{last_eval['ratio']:.3f}" if last_eval else "-", eps=f"{self.epsilon():.3f}",
+                        eval=f"{last_eval['ratio']:.3f}" if last_eval else "-",
+                        eps=f"{self.epsilon():.3f}",
                         refresh=False,
                     )
         finally:
@@ -624,9 +775,16 @@ class Trainer:
         final = self.evaluate()
         self.next_eval = self.steps + a.eval_every
         ckpt = self.save_checkpoint()
-        summary = {"steps": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
-                   "wall_s": round(self.wall, 1), "final": final, "best": self.best["eval"] if self.best else None,
-                   "interrupted": interrupted, "checkpoint": str(ckpt)}
+        summary = {
+            "steps": self.steps,
+            "grad_steps": self.grad_steps,
+            "episodes": self.episodes,
+            "wall_s": round(self.wall, 1),
+            "final": final,
+            "best": self.best["eval"] if self.best else None,
+            "interrupted": interrupted,
+            "checkpoint": str(ckpt),
+        }
         if a.save:
             self.export(a.save)
             summary["saved"] = a.save
@@ -637,13 +795,24 @@ class Trainer:
         net = QNet(self.cfg)
         net.load_state_dict(self.best["state"] if self.best else self.net.state_dict())
         meta = {
-            "worlds": self.args.world, "variant": self.cfg.variant, "seed": self.args.seed,
-            "training": {"experiences": self.steps, "grad_steps": self.grad_steps, "episodes": self.episodes,
-                         "wall_s": round(self.wall, 1), "best_at": self.best["eval"] if self.best else None,
-                         "evals": _read_evals(self.out / "evals.jsonl"),
-                         "threads": self.args.threads, "device": str(self.device)},
-            "evaluation_during_training": {"world": self.eval_spec.__dict__, "instances": self.args.eval_instances,
-                                           "seed": self.args.eval_seed},
+            "worlds": self.args.world,
+            "variant": self.cfg.variant,
+            "seed": self.args.seed,
+            "training": {
+                "experiences": self.steps,
+                "grad_steps": self.grad_steps,
+                "episodes": self.episodes,
+                "wall_s": round(self.wall, 1),
+                "best_at": self.best["eval"] if self.best else None,
+                "evals": _read_evals(self.out / "evals.jsonl"),
+                "threads": self.args.threads,
+                "device": str(self.device),
+            },
+            "evaluation_during_training": {
+                "world": self.eval_spec.__dict__,
+                "instances": self.args.eval_instances,
+                "seed": self.args.eval_seed,
+            },
             "command": self.commands[0] if self.commands else _command_line(),
             "commands": self.commands,
             "args": asdict(self.args),
@@ -652,7 +821,11 @@ class Trainer:
 
 
 def _read_evals(path: Path) -> list[dict[str, Any]]:
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
+    return (
+        [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+        if path.is_file()
+        else []
+    )
 
 
 def _guide_state(guide: Any) -> Any:
@@ -679,7 +852,16 @@ def _command_line() -> str:
 
 def train(args: Args, progress: bool = True) -> dict[str, Any]:
     """Run (or resume) one training; returns its summary."""
-    for name in ("total_steps", "num_envs", "buffer_size", "batch_size", "eval_instances", "target_every", "train_every", "updates"):
+    for name in (
+        "total_steps",
+        "num_envs",
+        "buffer_size",
+        "batch_size",
+        "eval_instances",
+        "target_every",
+        "train_every",
+        "updates",
+    ):
         if getattr(args, name) < 1:
             raise ModelError(f"--{name.replace('_', '-')} must be >= 1")
     if not math.isfinite(args.gamma) or not 0 <= args.gamma <= 1:

@@ -52,13 +52,29 @@ log = logging.getLogger(__name__)
 
 #: Class labels (lower-cased) accepted for each of the two classes.
 ALIASES: dict[str, str] = {
-    "healthy": "healthy", "intact": "healthy", "undamaged": "healthy", "no damage": "healthy",
-    "no-damage": "healthy", "normal": "healthy",
-    "damaged": "damaged", "damage": "damaged", "destroyed": "damaged", "collapsed": "damaged",
-    "partially damaged": "damaged", "partially collapsed": "damaged",
+    "healthy": "healthy",
+    "intact": "healthy",
+    "undamaged": "healthy",
+    "no damage": "healthy",
+    "no-damage": "healthy",
+    "normal": "healthy",
+    "damaged": "damaged",
+    "damage": "damaged",
+    "destroyed": "damaged",
+    "collapsed": "damaged",
+    "partially damaged": "damaged",
+    "partially collapsed": "damaged",
 }
 
-_V3_SHAPES = {1: "point", 2: "rect", 3: "circle", 4: "ellipse", 5: "line", 6: "polyline", 7: "polygon"}
+_V3_SHAPES = {
+    1: "point",
+    2: "rect",
+    3: "circle",
+    4: "ellipse",
+    5: "line",
+    6: "polyline",
+    7: "polygon",
+}
 
 
 @dataclass
@@ -115,9 +131,13 @@ class ViaProject:
         (``image``, ``gt`` boxes with id, cls, x, y, w, h, visibility), so the detector's
         training takes labelled photos and generated sequences alike. Ids number the
         regions of each image from 1 (photos are not tracks)."""
-        for index, ((image, boxes, classes), item) in enumerate(zip(self, self.images, strict=True)):
-            gt = [GtBox(i + 1, c, *(float(v) for v in box), 1.0)
-                  for i, (box, c) in enumerate(zip(boxes, classes, strict=True))]
+        for index, ((image, boxes, classes), item) in enumerate(
+            zip(self, self.images, strict=True)
+        ):
+            gt = [
+                GtBox(i + 1, c, *(float(v) for v in box), 1.0)
+                for i, (box, c) in enumerate(zip(boxes, classes, strict=True))
+            ]
             yield ViaFrame(index, image, gt, [[p] for p in item.polygons], None, item.filename)
 
 
@@ -133,6 +153,7 @@ def _num(path: Path, where: str, value: Any) -> float:
 
 def _outline(path: Path, where: str, shape: str, values: dict[str, Any]) -> np.ndarray | None:
     """(K, 2) outline of a region, or None for shapes without an area (point, line)."""
+
     def get(key: str) -> float:
         if key not in values:
             raise _fail(path, f"{where}: {shape} without '{key}'")
@@ -145,9 +166,18 @@ def _outline(path: Path, where: str, shape: str, values: dict[str, Any]) -> np.n
         return np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]])
     if shape in ("polygon", "polyline"):
         xs, ys = values.get("all_points_x"), values.get("all_points_y")
-        if not isinstance(xs, list) or not isinstance(ys, list) or len(xs) != len(ys) or len(xs) < 3:
-            raise _fail(path, f"{where}: {shape} needs all_points_x and all_points_y of equal length >= 3")
-        return np.array([[_num(path, where, a), _num(path, where, b)] for a, b in zip(xs, ys, strict=True)])
+        if (
+            not isinstance(xs, list)
+            or not isinstance(ys, list)
+            or len(xs) != len(ys)
+            or len(xs) < 3
+        ):
+            raise _fail(
+                path, f"{where}: {shape} needs all_points_x and all_points_y of equal length >= 3"
+            )
+        return np.array(
+            [[_num(path, where, a), _num(path, where, b)] for a, b in zip(xs, ys, strict=True)]
+        )
     if shape == "circle":
         cx, cy, r = get("cx"), get("cy"), get("r")
         return np.array([[cx - r, cy - r], [cx + r, cy + r]])
@@ -206,13 +236,15 @@ def _find_key(d: Mapping[str, Any], name: str) -> str | None:
 
 
 def _image(filename: str, regions: list[tuple[np.ndarray, str]]) -> ViaImage:
-    boxes = np.array([[*pts.min(axis=0), *(pts.max(axis=0) - pts.min(axis=0))] for pts, _ in regions],
-                     np.float32).reshape(-1, 4)
+    boxes = np.array(
+        [[*pts.min(axis=0), *(pts.max(axis=0) - pts.min(axis=0))] for pts, _ in regions], np.float32
+    ).reshape(-1, 4)
     return ViaImage(filename, boxes, [c for _, c in regions], [pts for pts, _ in regions])
 
 
-def _parse_v2(path: Path, meta: Any, class_attr: str, aliases: Mapping[str, str],
-              skipped: Counter) -> list[ViaImage]:
+def _parse_v2(
+    path: Path, meta: Any, class_attr: str, aliases: Mapping[str, str], skipped: Counter
+) -> list[ViaImage]:
     if not isinstance(meta, dict):
         raise _fail(path, "_via_img_metadata must be an object")
     images = []
@@ -250,8 +282,9 @@ def _parse_v2(path: Path, meta: Any, class_attr: str, aliases: Mapping[str, str]
     return images
 
 
-def _parse_v3(path: Path, doc: dict, class_attr: str, aliases: Mapping[str, str],
-              skipped: Counter) -> list[ViaImage]:
+def _parse_v3(
+    path: Path, doc: dict, class_attr: str, aliases: Mapping[str, str], skipped: Counter
+) -> list[ViaImage]:
     for key in ("attribute", "file", "view", "metadata"):
         if not isinstance(doc.get(key), dict):
             raise _fail(path, f"VIA 3 project without a '{key}' object")
@@ -263,7 +296,9 @@ def _parse_v3(path: Path, doc: dict, class_attr: str, aliases: Mapping[str, str]
             break
     if aid is None:
         names = sorted(str(a.get("aname")) for a in attrs.values() if isinstance(a, dict))
-        raise _fail(path, f"no attribute named '{class_attr}' (attributes: {', '.join(names) or 'none'})")
+        raise _fail(
+            path, f"no attribute named '{class_attr}' (attributes: {', '.join(names) or 'none'})"
+        )
     attr = attrs[aid]
     options = attr.get("options") or {}
     if not isinstance(options, dict):
@@ -304,7 +339,11 @@ def _parse_v3(path: Path, doc: dict, class_attr: str, aliases: Mapping[str, str]
     per_file: dict[str, list[tuple[np.ndarray, str]]] = {name: [] for name in view_file.values()}
     for mid, m in doc["metadata"].items():
         where = f"metadata '{mid}'"
-        if not isinstance(m, dict) or not isinstance(m.get("xy"), list) or not isinstance(m.get("z", []), list):
+        if (
+            not isinstance(m, dict)
+            or not isinstance(m.get("xy"), list)
+            or not isinstance(m.get("z", []), list)
+        ):
             raise _fail(path, f"{where}: expected an object with 'xy' and 'z' lists")
         if m.get("z"):
             skipped["temporal"] += 1
@@ -329,8 +368,12 @@ def _parse_v3(path: Path, doc: dict, class_attr: str, aliases: Mapping[str, str]
     return [_image(name, regions) for name, regions in per_file.items()]
 
 
-def load_via(path: str | Path, image_dir: str | Path | None = None, class_attr: str = "class",
-             aliases: Mapping[str, str] | None = None) -> ViaProject:
+def load_via(
+    path: str | Path,
+    image_dir: str | Path | None = None,
+    class_attr: str = "class",
+    aliases: Mapping[str, str] | None = None,
+) -> ViaProject:
     """Parse a VIA 2 or VIA 3 JSON project (see the module docstring).
 
     Args:
@@ -359,18 +402,30 @@ def load_via(path: str | Path, image_dir: str | Path | None = None, class_attr: 
     elif doc and all(isinstance(v, dict) and "filename" in v for v in doc.values()):
         version, images = 2, _parse_v2(path, doc, class_attr, aliases, skipped)
     else:
-        raise _fail(path, "not a VIA 2 or VIA 3 project (no _via_img_metadata, no attribute/file/metadata)")
+        raise _fail(
+            path, "not a VIA 2 or VIA 3 project (no _via_img_metadata, no attribute/file/metadata)"
+        )
     n = sum(len(i.classes) for i in images)
     if skipped:
-        log.warning("via: regions skipped", extra={"file": str(path), "kept": n, **{
-            k.replace(":", "_").replace(" ", "_"): v for k, v in skipped.items()}})
+        log.warning(
+            "via: regions skipped",
+            extra={
+                "file": str(path),
+                "kept": n,
+                **{k.replace(":", "_").replace(" ", "_"): v for k, v in skipped.items()},
+            },
+        )
     if n == 0:
-        raise _fail(path, f"no region with a healthy/damaged '{class_attr}' attribute "
-                          f"(skipped: {dict(skipped) or 'none'})")
+        raise _fail(
+            path,
+            f"no region with a healthy/damaged '{class_attr}' attribute "
+            f"(skipped: {dict(skipped) or 'none'})",
+        )
     return ViaProject(path, version, images, Path(image_dir) if image_dir else path.parent, skipped)
 
 
-def iter_via(path: str | Path, image_dir: str | Path | None = None,
-             class_attr: str = "class") -> Iterator[tuple[np.ndarray, np.ndarray, list[str]]]:
+def iter_via(
+    path: str | Path, image_dir: str | Path | None = None, class_attr: str = "class"
+) -> Iterator[tuple[np.ndarray, np.ndarray, list[str]]]:
     """Yield ``(image BGR uint8, boxes (N, 4) x, y, w, h, classes)`` for each labelled image."""
     yield from load_via(path, image_dir, class_attr)

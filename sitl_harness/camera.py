@@ -69,8 +69,9 @@ def camera_size(camera: Camera) -> tuple[int, int]:
     return int(camera.width), int(camera.height)
 
 
-def offset_homography(camera: Camera, roll: float, pitch: float, yaw: float,
-                      height: float) -> np.ndarray:
+def offset_homography(
+    camera: Camera, roll: float, pitch: float, yaw: float, height: float
+) -> np.ndarray:
     """3x3 homography mapping ground offsets (east, north, 1) in metres to pixels (u, v, 1)
     (OpenCV pixel centres), lens distortion aside: geo's ``ground_homography``."""
     return np.asarray(camera.ground_homography(roll, pitch, yaw, height), float)
@@ -123,10 +124,20 @@ class SimCamera:
         min_visibility: buildings less visible than this are left out of the ground truth.
     """
 
-    def __init__(self, scene: Scene, camera: Camera, seed: int = 0, blur: bool = True, noise: bool = True,
-                 exposure: bool = True, jpeg_quality: int | None = 80, drop_prob: float = 0.02,
-                 exposure_time: float = 1 / 100, min_visibility: float = 0.5,
-                 max_blur_samples: int = 8):
+    def __init__(
+        self,
+        scene: Scene,
+        camera: Camera,
+        seed: int = 0,
+        blur: bool = True,
+        noise: bool = True,
+        exposure: bool = True,
+        jpeg_quality: int | None = 80,
+        drop_prob: float = 0.02,
+        exposure_time: float = 1 / 100,
+        min_visibility: float = 0.5,
+        max_blur_samples: int = 8,
+    ):
         self.scene, self.camera = scene, camera
         self.width, self.height = camera_size(camera)
         self.blur, self.noise, self.exposure = blur, noise, exposure
@@ -141,8 +152,10 @@ class SimCamera:
         self._noise: np.ndarray | None = None
         self._index = 0
         self._border = tuple(float(c) for c in scene.image.reshape(-1, 3)[::97].mean(axis=0))
-        yy, xx = np.mgrid[0:self.height, 0:self.width].astype(np.float32)
-        r2 = ((xx - self.width / 2) ** 2 + (yy - self.height / 2) ** 2) / ((self.width / 2) ** 2 + (self.height / 2) ** 2)
+        yy, xx = np.mgrid[0 : self.height, 0 : self.width].astype(np.float32)
+        r2 = ((xx - self.width / 2) ** 2 + (yy - self.height / 2) ** 2) / (
+            (self.width / 2) ** 2 + (self.height / 2) ** 2
+        )
         self._vignette = cv2.merge([1.0 - 0.22 * r2] * 3)
         self._px_from_local = scene.pixel_from_local_matrix()
         self._local_from_px = np.linalg.inv(self._px_from_local)
@@ -153,7 +166,7 @@ class SimCamera:
         """For a camera with lens distortion: where each output pixel lies in the ideal
         pinhole view (a canvas big enough for the whole distorted frame)."""
         K = np.asarray(self.camera.K, float)
-        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         yd = (v - K[1, 2]) / K[1, 1]
         xd = (u - K[0, 2] - K[0, 1] * yd) / K[0, 0]
         x, y = self.camera.undistort(xd, yd)
@@ -163,8 +176,12 @@ class SimCamera:
         mu, mv = np.clip(mu, -lim, lim), np.clip(mv, -lim, lim)
         ox, oy = math.floor(np.nanmin(mu)) - 1, math.floor(np.nanmin(mv)) - 1
         size = (math.ceil(np.nanmax(mu)) - ox + 2, math.ceil(np.nanmax(mv)) - oy + 2)
-        return (mu - ox).astype(np.float32), (mv - oy).astype(np.float32), np.array(
-            [[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]]), size
+        return (
+            (mu - ox).astype(np.float32),
+            (mv - oy).astype(np.float32),
+            np.array([[1.0, 0, -ox], [0, 1.0, -oy], [0, 0, 1]]),
+            size,
+        )
 
     def _distort_px(self, uv: np.ndarray) -> np.ndarray:
         """Ideal pinhole pixels (N, 2) -> the camera's distorted pixels."""
@@ -180,8 +197,9 @@ class SimCamera:
         e, n = self.scene.to_local(pose.lat, pose.lon)
         return float(e), float(n)
 
-    def image_from_local(self, east: float, north: float, roll: float, pitch: float, yaw: float,
-                         height: float) -> np.ndarray:
+    def image_from_local(
+        self, east: float, north: float, roll: float, pitch: float, yaw: float, height: float
+    ) -> np.ndarray:
         """3x3 homography: scene-local (east, north, 1) metres -> image (u, v, 1), camera at
         (east, north) with this attitude and height."""
         hom = offset_homography(self.camera, roll, pitch, yaw, height)
@@ -201,7 +219,11 @@ class SimCamera:
             fp = b.footprint
             if self._lens is not None:  # straight walls bend: follow each edge
                 t = np.arange(8)[:, None, None] / 8
-                fp = (fp[None] + (np.roll(fp, -1, axis=0) - fp)[None] * t).transpose(1, 0, 2).reshape(-1, 2)
+                fp = (
+                    (fp[None] + (np.roll(fp, -1, axis=0) - fp)[None] * t)
+                    .transpose(1, 0, 2)
+                    .reshape(-1, 2)
+                )
             pts = np.c_[fp, np.ones(len(fp))] @ hom.T
             if (pts[:, 2] <= 1e-9).any():
                 continue
@@ -222,8 +244,11 @@ class SimCamera:
             x1, y1 = np.minimum(clipped.max(axis=0), (w, h))
             if x1 - x0 < 1 or y1 - y0 < 1:
                 continue
-            out.append(GtBox(b.id, b.cls, float(x0), float(y0), float(x1 - x0), float(y1 - y0),
-                             round(vis, 4)))
+            out.append(
+                GtBox(
+                    b.id, b.cls, float(x0), float(y0), float(x1 - x0), float(y1 - y0), round(vis, 4)
+                )
+            )
         return out
 
     def _warp(self, hom_local: np.ndarray) -> np.ndarray:
@@ -236,24 +261,47 @@ class SimCamera:
         a, b = pu - p0, pv - p0
         ratio = math.sqrt(abs(a[0] * b[1] - a[1] * b[0]))  # scene px per image px
         level = min(6, max(0, int(math.floor(math.log2(ratio))))) if ratio > 1 else 0
-        s = 2.0 ** level
+        s = 2.0**level
         up = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])  # level -> level 0
         src = self.scene.level(level)
         if self._lens is None:
-            img = cv2.warpPerspective(src, hom_px @ up, (self.width, self.height), flags=cv2.INTER_LINEAR,
-                                      borderMode=cv2.BORDER_CONSTANT, borderValue=self._border)
+            img = cv2.warpPerspective(
+                src,
+                hom_px @ up,
+                (self.width, self.height),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=self._border,
+            )
         else:  # the ideal pinhole view on a larger canvas, then bent by the lens
             map_u, map_v, shift, size = self._lens
-            canvas = cv2.warpPerspective(src, shift @ hom_px @ up, size, flags=cv2.INTER_LINEAR,
-                                         borderMode=cv2.BORDER_CONSTANT, borderValue=self._border)
-            img = cv2.remap(canvas, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=self._border)
+            canvas = cv2.warpPerspective(
+                src,
+                shift @ hom_px @ up,
+                size,
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=self._border,
+            )
+            img = cv2.remap(
+                canvas,
+                map_u,
+                map_v,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=self._border,
+            )
         return img.astype(np.float32)
 
     # -- rendering ---------------------------------------------------------------------
 
-    def render(self, pose, velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
-               yaw_rate: float = 0.0, stamp: float | None = None) -> Frame:
+    def render(
+        self,
+        pose,
+        velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        yaw_rate: float = 0.0,
+        stamp: float | None = None,
+    ) -> Frame:
         """Render the frame seen from ``pose``.
 
         Args:
@@ -272,7 +320,9 @@ class SimCamera:
         if self.drop_prob > 0 and self._rng.random() < self.drop_prob:
             return Frame(index, None, [], pose, stamp)
         if not pose.height > 0:
-            raise ValueError(f"SimCamera: the camera must be above the ground, got height {pose.height} m")
+            raise ValueError(
+                f"SimCamera: the camera must be above the ground, got height {pose.height} m"
+            )
         e, n = self._pose_local(pose)
         hom = self.image_from_local(e, n, pose.roll, pose.pitch, pose.yaw, pose.height)
         gt = self._boxes(hom)
@@ -290,7 +340,7 @@ class SimCamera:
             # the unit noise is a random window of a pre-drawn field: cheap and uncorrelated
             # enough between frames
             dy, dx = self._rng.integers(0, _NOISE_PAD, 2)
-            unit = self._noise_field()[dy:dy + self.height, dx:dx + self.width]
+            unit = self._noise_field()[dy : dy + self.height, dx : dx + self.width]
             img += unit * (1.4 + 0.02 * img)
         np.clip(img, 0, 255, out=img)
         out = cv2.convertScaleAbs(img)  # rounds to uint8
@@ -302,16 +352,20 @@ class SimCamera:
             out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         return Frame(index, out, gt, pose, stamp, jpeg)
 
-    def _expose(self, pose, e: float, n: float, velocity, yaw_rate: float,
-                hom: np.ndarray) -> np.ndarray:
+    def _expose(
+        self, pose, e: float, n: float, velocity, yaw_rate: float, hom: np.ndarray
+    ) -> np.ndarray:
         """The (motion-blurred) view: the exposure integrated over sub-poses."""
         vn, ve, vd = (float(v) for v in velocity)
         t_exp = self.exposure_time
         if self.blur and t_exp > 0:
             m_per_px = self.metres_per_px(hom)
             diag = math.hypot(self.width, self.height) / 2
-            disp = (math.hypot(vn, ve) * t_exp / m_per_px + abs(yaw_rate) * t_exp * diag
-                    + abs(vd) * t_exp / max(pose.height, 1e-3) * diag)
+            disp = (
+                math.hypot(vn, ve) * t_exp / m_per_px
+                + abs(yaw_rate) * t_exp * diag
+                + abs(vd) * t_exp / max(pose.height, 1e-3) * diag
+            )
             k = int(min(self.max_blur_samples, math.ceil(disp))) if disp > 0.7 else 1
         else:
             k = 1
@@ -320,8 +374,14 @@ class SimCamera:
         acc = np.zeros((self.height, self.width, 3), np.float32)
         for t in (np.arange(k) + 0.5) / k - 0.5:
             t *= t_exp
-            sub = self.image_from_local(e + ve * t, n + vn * t, pose.roll, pose.pitch,
-                                        pose.yaw + yaw_rate * t, max(0.5, pose.height - vd * t))
+            sub = self.image_from_local(
+                e + ve * t,
+                n + vn * t,
+                pose.roll,
+                pose.pitch,
+                pose.yaw + yaw_rate * t,
+                max(0.5, pose.height - vd * t),
+            )
             acc += self._warp(sub)
         return acc / k
 
@@ -329,10 +389,12 @@ class SimCamera:
         """Mask of the pixels whose rays miss the ground (steep attitudes), else None."""
         w, h = self.width - 0.5, self.height - 0.5
         att = (pose.roll, pose.pitch, pose.yaw, pose.height)
-        e, _ = self.camera.pixels_to_offsets(np.array([-0.5, w, w, -0.5]), np.array([-0.5, -0.5, h, h]), *att)
+        e, _ = self.camera.pixels_to_offsets(
+            np.array([-0.5, w, w, -0.5]), np.array([-0.5, -0.5, h, h]), *att
+        )
         if np.all(np.isfinite(e)):
             return None  # for a pinhole the ground is convex in the image: corners suffice
-        v, u = np.mgrid[0:self.height, 0:self.width]
+        v, u = np.mgrid[0 : self.height, 0 : self.width]
         e, n = self.camera.pixels_to_offsets(u, v, *att)
         return ~np.isfinite(e) | (np.hypot(e, n) > 1e4)
 

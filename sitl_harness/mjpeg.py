@@ -57,7 +57,9 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Connection", "close")
         self.end_headers()
         owner.clients += 1
-        log.info("mjpeg client connected", extra={"client": self.client_address[0], "port": owner.port})
+        log.info(
+            "mjpeg client connected", extra={"client": self.client_address[0], "port": owner.port}
+        )
         last = None
         try:
             while not owner.stopping.is_set():
@@ -65,7 +67,8 @@ class _Handler(BaseHTTPRequestHandler):
                 jpeg = owner.wait_jpeg(timeout=0.5)
                 if jpeg is not None and jpeg is not last:
                     self.wfile.write(
-                        f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode())
+                        f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode()
+                    )
                     self.wfile.write(jpeg)
                     self.wfile.write(b"\r\n")
                     self.wfile.flush()
@@ -76,7 +79,9 @@ class _Handler(BaseHTTPRequestHandler):
             pass
         finally:
             owner.clients -= 1
-            log.info("mjpeg client gone", extra={"client": self.client_address[0], "port": owner.port})
+            log.info(
+                "mjpeg client gone", extra={"client": self.client_address[0], "port": owner.port}
+            )
 
 
 class _Server(ThreadingHTTPServer):
@@ -99,9 +104,15 @@ class MjpegServer:
     A frame counts as new when ``get_frame`` returns a different object than last time.
     """
 
-    def __init__(self, get_frame: Callable[[], np.ndarray | bytes | None], port: int = 0,
-                 host: str = "127.0.0.1", fps: float = 15.0, quality: int = 80,
-                 snapshot_timeout: float = 5.0):
+    def __init__(
+        self,
+        get_frame: Callable[[], np.ndarray | bytes | None],
+        port: int = 0,
+        host: str = "127.0.0.1",
+        fps: float = 15.0,
+        quality: int = 80,
+        snapshot_timeout: float = 5.0,
+    ):
         self.get_frame = get_frame
         self.host, self.port = host, port
         self.period = 1.0 / fps if fps > 0 else 0.0
@@ -133,8 +144,12 @@ class MjpegServer:
         self._httpd = _Server((self.host, self.port), _Handler)
         self._httpd.owner = self
         self.port = self._httpd.server_address[1]
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.2},
-                                        name=f"mjpeg-{self.port}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever,
+            kwargs={"poll_interval": 0.2},
+            name=f"mjpeg-{self.port}",
+            daemon=True,
+        )
         self._thread.start()
         log.info("mjpeg serving", extra={"url": self.url})
         return self

@@ -14,5 +14,13 @@ from sitl_harness.autopilot import (
     Warmup,
 )
 
-__all__ = ["COPTER_MODES", "MODE_NAMES", "Counters", "Faults", "MockSwarm", "MockVehicle", "VehicleState",
-           "Warmup"]
+__all__ = [
+    "COPTER_MODES",
+    "MODE_NAMES",
+    "Counters",
+    "Faults",
+    "MockSwarm",
+    "MockVehicle",
+    "VehicleState",
+    "Warmup",
+]

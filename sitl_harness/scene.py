@@ -37,27 +37,33 @@ log = logging.getLogger(__name__)
 
 #: Semantic classes of ``Scene.labels``.
 LABELS: dict[str, int] = {
-    "ground": 0, "road": 1, "vegetation": 2, "roof": 3, "collapse": 4, "rubble": 5, "car": 6,
+    "ground": 0,
+    "road": 1,
+    "vegetation": 2,
+    "roof": 3,
+    "collapse": 4,
+    "rubble": 5,
+    "car": 6,
 }
 
 #: Roof colours (BGR), shared by healthy and damaged buildings.
 ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
-    (62, 84, 172),    # terracotta tiles
-    (52, 62, 128),    # dark red-brown tiles
+    (62, 84, 172),  # terracotta tiles
+    (52, 62, 128),  # dark red-brown tiles
     (150, 150, 148),  # grey concrete
-    (96, 96, 100),    # dark grey
+    (96, 96, 100),  # dark grey
     (150, 176, 196),  # beige
     (206, 206, 200),  # white
     (142, 124, 104),  # blue-grey metal
-    (92, 122, 96),    # green metal
-    (78, 110, 140),   # brown
+    (92, 122, 96),  # green metal
+    (78, 110, 140),  # brown
 )
 
 #: Bumped whenever the same seed draws a different scene (recorded in sequence metadata).
 GENERATOR_VERSION = 8
 
 DEFAULT_CENTRE = (37.1700, 37.0300)  # somewhere plausible for earthquake damage
-_SHIFT = 3                            # cv2 fixed-point bits: sub-pixel polygon drawing
+_SHIFT = 3  # cv2 fixed-point bits: sub-pixel polygon drawing
 _ONE = 1 << _SHIFT
 
 
@@ -89,8 +95,8 @@ class Scene:
     buildings: list[Building]
     labels: np.ndarray
     seed: int = 0
-    sun_azimuth: float = 0.0     # radians, clockwise from north, towards the sun
-    sun_elevation: float = 0.8   # radians
+    sun_azimuth: float = 0.0  # radians, clockwise from north, towards the sun
+    sun_elevation: float = 0.8  # radians
     _levels: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
     _proj: object | None = field(default=None, repr=False)
 
@@ -152,8 +158,9 @@ class Scene:
         if n not in self._levels:
             prev = self.level(n - 1)
             h, w = prev.shape[:2]
-            self._levels[n] = cv2.resize(prev, (max(1, w // 2), max(1, h // 2)),
-                                         interpolation=cv2.INTER_AREA)
+            self._levels[n] = cv2.resize(
+                prev, (max(1, w // 2), max(1, h // 2)), interpolation=cv2.INTER_AREA
+            )
         return self._levels[n]
 
     def building(self, building_id: int) -> Building:
@@ -167,8 +174,9 @@ class Scene:
 # ----------------------------------------------------------------------------- textures
 
 
-def _noise(rng: np.random.Generator, shape: tuple[int, int], cell_px: float,
-           octaves: int = 3) -> np.ndarray:
+def _noise(
+    rng: np.random.Generator, shape: tuple[int, int], cell_px: float, octaves: int = 3
+) -> np.ndarray:
     """Smooth value noise in about [-1, 1] with cells of ``cell_px`` pixels and finer octaves.
 
     Summed coarse to fine on the grids themselves (each level upsampled onto the next,
@@ -209,8 +217,9 @@ def _polygon_area(p: np.ndarray) -> float:
 # ----------------------------------------------------------------------------- layout
 
 
-def _footprint(rng: np.random.Generator, centre: np.ndarray, theta: float,
-               big: bool) -> tuple[np.ndarray, str]:
+def _footprint(
+    rng: np.random.Generator, centre: np.ndarray, theta: float, big: bool
+) -> tuple[np.ndarray, str]:
     """A building outline (K, 2) in local metres, counter-clockwise, and its shape name."""
     if big:
         w, d = rng.uniform(18, 30), rng.uniform(12, 20)
@@ -221,8 +230,16 @@ def _footprint(rng: np.random.Generator, centre: np.ndarray, theta: float,
         pts = np.array([[-w / 2, -d / 2], [w / 2, -d / 2], [w / 2, d / 2], [-w / 2, d / 2]])
     else:
         cw, cd = w * rng.uniform(0.35, 0.6), d * rng.uniform(0.35, 0.6)
-        pts = np.array([[-w / 2, -d / 2], [w / 2, -d / 2], [w / 2, d / 2 - cd],
-                        [w / 2 - cw, d / 2 - cd], [w / 2 - cw, d / 2], [-w / 2, d / 2]])
+        pts = np.array(
+            [
+                [-w / 2, -d / 2],
+                [w / 2, -d / 2],
+                [w / 2, d / 2 - cd],
+                [w / 2 - cw, d / 2 - cd],
+                [w / 2 - cw, d / 2],
+                [-w / 2, d / 2],
+            ]
+        )
         pts = pts * np.array([rng.choice([-1, 1]), 1.0])  # mirror half the time
         if _polygon_area(pts) < 0:
             pts = pts[::-1]
@@ -264,19 +281,22 @@ def _roads(rng: np.random.Generator, w_m: float, h_m: float, theta: float) -> li
 class _Painter:
     """Holds the float32 canvas, the label map and the pixel mapping while drawing."""
 
-    def __init__(self, rng: np.random.Generator, h: int, w: int, gsd: float,
-                 shadow_dir: np.ndarray):
+    def __init__(
+        self, rng: np.random.Generator, h: int, w: int, gsd: float, shadow_dir: np.ndarray
+    ):
         self.rng, self.h, self.w, self.gsd = rng, h, w, gsd
-        self.shadow_dir = shadow_dir          # unit (east, north) vector away from the sun
+        self.shadow_dir = shadow_dir  # unit (east, north) vector away from the sun
         self.img = np.zeros((h, w, 3), np.float32)
         self.labels = np.zeros((h, w), np.uint8)
         self.shadow = np.zeros((h, w), np.float32)
-        self.soft_shadow = self.shadow        # the blurred shadow, once the shadows are cast
-        self.pending: list[tuple] = []        # roofs and damage, drawn after the shadows
+        self.soft_shadow = self.shadow  # the blurred shadow, once the shadows are cast
+        self.pending: list[tuple] = []  # roofs and damage, drawn after the shadows
         w_m, h_m = w * gsd, h * gsd
 
         def px(east, north):
-            return (np.asarray(east) + w_m / 2) / gsd - 0.5, (h_m / 2 - np.asarray(north)) / gsd - 0.5
+            return (np.asarray(east) + w_m / 2) / gsd - 0.5, (
+                h_m / 2 - np.asarray(north)
+            ) / gsd - 0.5
 
         self.px = px
 
@@ -300,8 +320,9 @@ class _Painter:
             cv2.fillPoly(m, [poly - off], 255, cv2.LINE_AA, _SHIFT)
         return m
 
-    def blend(self, roi, mask: np.ndarray, colour, alpha: float = 1.0,
-              texture: np.ndarray | None = None) -> None:
+    def blend(
+        self, roi, mask: np.ndarray, colour, alpha: float = 1.0, texture: np.ndarray | None = None
+    ) -> None:
         """Paint ``colour`` (BGR, or an (h, w, 3) array) over the ROI where mask is set.
 
         ``texture`` (h, w) modulates the colour by ``1 + texture``. Only the masked pixels
@@ -376,8 +397,15 @@ def _draw_roads(p: _Painter, roads: list[_Road]) -> None:
 def _draw_cars(p: _Painter, roads: list[_Road]) -> None:
     """Cars along the paved roads, in their lanes."""
     rng = p.rng
-    colours = [(40, 40, 40), (200, 200, 200), (220, 220, 225), (40, 40, 160), (150, 90, 40),
-               (120, 120, 120), (60, 120, 190)]
+    colours = [
+        (40, 40, 40),
+        (200, 200, 200),
+        (220, 220, 225),
+        (40, 40, 160),
+        (150, 90, 40),
+        (120, 120, 120),
+        (60, 120, 190),
+    ]
     for r in roads:
         if not r.paved:
             continue
@@ -397,14 +425,17 @@ def _draw_cars(p: _Painter, roads: list[_Road]) -> None:
             m = p.mask([p.poly(pts)], roi)
             col = colours[rng.integers(len(colours))]
             p.blend(roi, m, col)
-            glass = np.array([[-0.4, -0.75], [1.1, -0.75], [1.1, 0.75], [-0.4, 0.75]]) @ _rot(ang).T + c
+            glass = (
+                np.array([[-0.4, -0.75], [1.1, -0.75], [1.1, 0.75], [-0.4, 0.75]]) @ _rot(ang).T + c
+            )
             p.blend(roi, p.mask([p.poly(glass)], roi), (50, 45, 40), 0.85)
             x0, y0, x1, y1 = roi
             p.labels[y0:y1, x0:x1][m > 127] = LABELS["car"]
 
 
-def _draw_vegetation(p: _Painter, occupied: np.ndarray, occ_scale: float,
-                     shadow_dir: np.ndarray, tan_elev: float) -> None:
+def _draw_vegetation(
+    p: _Painter, occupied: np.ndarray, occ_scale: float, shadow_dir: np.ndarray, tan_elev: float
+) -> None:
     """Trees and bushes as lumpy dark-green crowns with soft shadows."""
     rng, h, w, g = p.rng, p.h, p.w, p.gsd
     w_m, h_m = w * g, h * g
@@ -417,15 +448,27 @@ def _draw_vegetation(p: _Painter, occupied: np.ndarray, occ_scale: float,
         for _ in range(rng.integers(3, 14)):
             tx, ty = cx + rng.normal(0, 7), cy + rng.normal(0, 7)
             oy, ox = int((h_m / 2 - ty) / occ_scale), int((tx + w_m / 2) / occ_scale)
-            if not (0 <= oy < occupied.shape[0] and 0 <= ox < occupied.shape[1]) or occupied[oy, ox]:
+            if (
+                not (0 <= oy < occupied.shape[0] and 0 <= ox < occupied.shape[1])
+                or occupied[oy, ox]
+            ):
                 continue
             rad = rng.uniform(1.2, 4.0)
             tree_h = rad * rng.uniform(1.5, 3.0)
             x, y = p.px(tx, ty)
-            sx, sy = p.px(tx + shadow_dir[0] * tree_h / tan_elev, ty + shadow_dir[1] * tree_h / tan_elev)
+            sx, sy = p.px(
+                tx + shadow_dir[0] * tree_h / tan_elev, ty + shadow_dir[1] * tree_h / tan_elev
+            )
             # the crown's shadow, swept from the trunk along the sun direction
-            cv2.line(shadows, (int(x * _ONE), int(y * _ONE)), (int(sx * _ONE), int(sy * _ONE)), 255,
-                     max(1, int(round(1.6 * rad / g))), cv2.LINE_AA, _SHIFT)
+            cv2.line(
+                shadows,
+                (int(x * _ONE), int(y * _ONE)),
+                (int(sx * _ONE), int(sy * _ONE)),
+                255,
+                max(1, int(round(1.6 * rad / g))),
+                cv2.LINE_AA,
+                _SHIFT,
+            )
             for _ in range(4):  # lumpy crown
                 jx, jy = rng.normal(0, rad * 0.3, 2)
                 rr = int(round(rad * rng.uniform(0.55, 0.8) / g * _ONE))
@@ -450,8 +493,16 @@ def _shadow_polys(p: _Painter, outline: np.ndarray, offset: np.ndarray) -> list[
     return polys
 
 
-def _roof(p: _Painter, b_pts: np.ndarray, theta: float, centre: np.ndarray, roof: str,
-          colour: np.ndarray, roi, sun_dir: np.ndarray) -> np.ndarray:
+def _roof(
+    p: _Painter,
+    b_pts: np.ndarray,
+    theta: float,
+    centre: np.ndarray,
+    roof: str,
+    colour: np.ndarray,
+    roi,
+    sun_dir: np.ndarray,
+) -> np.ndarray:
     """Roof colour image over the ROI (before any damage): sun-shaded faces, tiles or
     sheets, parapets and rooftop units."""
     rng, g = p.rng, p.gsd
@@ -464,8 +515,8 @@ def _roof(p: _Painter, b_pts: np.ndarray, theta: float, centre: np.ndarray, roof
     east = (xs + 0.5) * g - w_m / 2 - centre[0]
     north = h_m / 2 - (ys + 0.5) * g - centre[1]
     c, s = math.cos(theta), math.sin(theta)
-    u = east * c + north * s            # along the ridge
-    v = -east * s + north * c           # across the ridge
+    u = east * c + north * s  # along the ridge
+    v = -east * s + north * c  # across the ridge
     shade = np.ones((hh, ww), np.float32)
     loc = (b_pts - centre) @ _rot(-theta).T
     half_d = (loc[:, 1].max() - loc[:, 1].min()) / 2
@@ -485,7 +536,9 @@ def _roof(p: _Painter, b_pts: np.ndarray, theta: float, centre: np.ndarray, roof
         ridge = (np.abs(v - vc) < 0.15) & ~((roof == "hip") & (np.abs(u - uc) > half_w - half_d))
         shade[ridge] *= 0.85
         # tile / sheet rows
-        shade *= (1.0 + 0.05 * np.sin(2 * np.pi * (v - vc) / rng.uniform(0.3, 0.6))).astype(np.float32)
+        shade *= (1.0 + 0.05 * np.sin(2 * np.pi * (v - vc) / rng.uniform(0.3, 0.6))).astype(
+            np.float32
+        )
     else:
         # flat roof: a parapet rim and some rooftop clutter
         edge = cv2.erode(mask, np.ones((3, 3), np.uint8), iterations=max(1, int(0.3 / g)))
@@ -496,8 +549,14 @@ def _roof(p: _Painter, b_pts: np.ndarray, theta: float, centre: np.ndarray, roof
     if roof == "flat":
         for _ in range(rng.integers(0, 4)):  # AC units, water tanks, skylights
             sz = rng.uniform(0.6, 1.8, 2)
-            pos = centre + (np.array([rng.uniform(-0.6, 0.6) * half_w, rng.uniform(-0.6, 0.6) * half_d])
-                            + np.array([uc, vc])) @ _rot(theta).T
+            pos = (
+                centre
+                + (
+                    np.array([rng.uniform(-0.6, 0.6) * half_w, rng.uniform(-0.6, 0.6) * half_d])
+                    + np.array([uc, vc])
+                )
+                @ _rot(theta).T
+            )
             box = np.array([[-sz[0], -sz[1]], [sz[0], -sz[1]], [sz[0], sz[1]], [-sz[0], sz[1]]]) / 2
             m = p.mask([p.poly(box @ _rot(theta).T + pos)], roi)
             val = rng.uniform(0.6, 1.4)
@@ -520,8 +579,13 @@ def _ragged(rng: np.random.Generator, pts: np.ndarray, step: float, depth: float
     return np.array(out)
 
 
-def _blob(rng: np.random.Generator, centre: np.ndarray, radius: float, k: int = 12,
-          spread: tuple[float, float] = (0.5, 1.2)) -> np.ndarray:
+def _blob(
+    rng: np.random.Generator,
+    centre: np.ndarray,
+    radius: float,
+    k: int = 12,
+    spread: tuple[float, float] = (0.5, 1.2),
+) -> np.ndarray:
     """An irregular star-shaped polygon (k vertices) around ``centre``."""
     ang = np.sort(rng.uniform(0, 2 * np.pi, k))
     rad = radius * rng.uniform(*spread, k)
@@ -535,8 +599,12 @@ def _draw_yard(p: _Painter, b: Building, theta: float) -> None:
     (u0, v0), (u1, v1) = loc.min(axis=0), loc.max(axis=0)
     depth = rng.uniform(2.0, 3.8)
     side = rng.integers(4)
-    box = {0: (u0, v1, u1, v1 + depth), 1: (u0, v0 - depth, u1, v0),
-           2: (u1, v0, u1 + depth, v1), 3: (u0 - depth, v0, u0, v1)}[int(side)]
+    box = {
+        0: (u0, v1, u1, v1 + depth),
+        1: (u0, v0 - depth, u1, v0),
+        2: (u1, v0, u1 + depth, v1),
+        3: (u0 - depth, v0, u0, v1),
+    }[int(side)]
     ua, va, ub, vb = box
 
     def to_local(pts):
@@ -557,14 +625,27 @@ def _draw_yard(p: _Painter, b: Building, theta: float) -> None:
             continue
         cu = rng.uniform(ua + size[0] / 2, ub - size[0] / 2)
         cv = rng.uniform(va + size[1] / 2, vb - size[1] / 2)
-        obj = to_local([[cu - size[0] / 2, cv - size[1] / 2], [cu + size[0] / 2, cv - size[1] / 2],
-                        [cu + size[0] / 2, cv + size[1] / 2], [cu - size[0] / 2, cv + size[1] / 2]])
+        obj = to_local(
+            [
+                [cu - size[0] / 2, cv - size[1] / 2],
+                [cu + size[0] / 2, cv - size[1] / 2],
+                [cu + size[0] / 2, cv + size[1] / 2],
+                [cu - size[0] / 2, cv + size[1] / 2],
+            ]
+        )
         col = {0: (60, 100, 140), 1: (60, 90, 50), 2: (200, 200, 205)}[int(kind)]
         p.blend(roi, p.mask([p.poly(obj)], roi), np.array(col) * rng.uniform(0.6, 1.2))
 
 
-def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
-                   shadow_dir: np.ndarray, tan_elev: float, sun_dir: np.ndarray) -> None:
+def _draw_building(
+    p: _Painter,
+    b: Building,
+    theta: float,
+    colour: np.ndarray,
+    shadow_dir: np.ndarray,
+    tan_elev: float,
+    sun_dir: np.ndarray,
+) -> None:
     rng = p.rng
     damaged = b.cls == "damaged"
     centre = np.array(b.centre)
@@ -586,7 +667,7 @@ def _draw_building(p: _Painter, b: Building, theta: float, colour: np.ndarray,
     tight = p.roi(b.footprint, 0.5)
     tight_col = _roof(p, b.footprint, theta, centre, b.roof, colour, tight, sun_dir)
     roof_col = np.zeros((y1 - y0, x1 - x0, 3), np.float32)
-    roof_col[tight[1] - y0:tight[3] - y0, tight[0] - x0:tight[2] - x0] = tight_col
+    roof_col[tight[1] - y0 : tight[3] - y0, tight[0] - x0 : tight[2] - x0] = tight_col
     roof_mask = p.mask([p.poly(outline)], roi)
     p.pending.append((roi, roof_col, roof_mask, b, outline, damaged))
 
@@ -607,21 +688,33 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     area = abs(_polygon_area(fp))
     scale = math.sqrt(area)
     rubble_tex = _noise(rng, (hh, ww), 0.25 / g, 2)
-    debris_cols = np.array([roof_col[roof_mask > 127].mean(axis=0) if (roof_mask > 127).any()
-                            else (120, 120, 120), (140, 140, 138), (150, 160, 168),
-                            (62, 64, 68), (100, 115, 130)], np.float32)
+    debris_cols = np.array(
+        [
+            roof_col[roof_mask > 127].mean(axis=0) if (roof_mask > 127).any() else (120, 120, 120),
+            (140, 140, 138),
+            (150, 160, 168),
+            (62, 64, 68),
+            (100, 115, 130),
+        ],
+        np.float32,
+    )
 
     # 1) debris apron: an irregular rubble field hugging the footprint, outside and under it
     # (the window reaches 10 m out: debris up to 7 m, the dust veil's tail)
     apron_r = rng.uniform(1.0, 3.0)
     k = max(1, int(round(apron_r / g)))
-    dil = cv2.dilate(p.mask([p.poly(fp)], roi), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
-    irregular = (_noise(rng, (hh, ww), 1.2 / g, 2) > rng.uniform(-0.25, 0.05)).astype(np.uint8) * 255
+    dil = cv2.dilate(
+        p.mask([p.poly(fp)], roi),
+        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)),
+    )
+    irregular = (_noise(rng, (hh, ww), 1.2 / g, 2) > rng.uniform(-0.25, 0.05)).astype(
+        np.uint8
+    ) * 255
     apron = cv2.bitwise_and(dil, irregular)
     apron = cv2.GaussianBlur(apron, (0, 0), 0.15 / g)
     under_trees = lab == LABELS["vegetation"]  # debris lies under the crowns, unseen
     apron[under_trees] = 0
-    apron_col = (debris_cols[1] * 0.5 + debris_cols[4] * 0.5)
+    apron_col = debris_cols[1] * 0.5 + debris_cols[4] * 0.5
     p.blend(roi, apron, apron_col, 0.85, rubble_tex * 0.35)
     lab[apron > 127] = LABELS["rubble"]
 
@@ -636,7 +729,9 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     for _ in range(n_voids):
         corner = fp[rng.integers(len(fp))]
         # half the voids eat a corner (breaking the outline), half open up inside
-        anchor = corner if rng.random() < 0.5 else centre + (corner - centre) * rng.uniform(0.1, 0.7)
+        anchor = (
+            corner if rng.random() < 0.5 else centre + (corner - centre) * rng.uniform(0.1, 0.7)
+        )
         blob = _blob(rng, anchor, scale * rng.uniform(0.3, 0.55))
         voids = cv2.bitwise_or(voids, p.mask([p.poly(blob)], roi))
     voids = cv2.bitwise_and(voids, fp_mask)
@@ -685,7 +780,9 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     rad = size[:, None] * rng.uniform(0.6, 1.1, (n_pieces, 6))
     pts = pos[:, None, :] + np.stack([np.cos(ang) * rad, np.sin(ang) * rad], axis=2)
     polys = p.poly(pts.reshape(-1, 2)).reshape(n_pieces, 6, 2) - np.array([x0, y0]) * _ONE
-    cols = debris_cols[rng.integers(len(debris_cols), size=n_pieces)] * rng.uniform(0.65, 1.05, (n_pieces, 1))
+    cols = debris_cols[rng.integers(len(debris_cols), size=n_pieces)] * rng.uniform(
+        0.65, 1.05, (n_pieces, 1)
+    )
     for poly, col in zip(polys, cols.tolist(), strict=True):
         cv2.fillPoly(piece_img, [poly], col, cv2.LINE_AA, _SHIFT)
         cv2.fillPoly(pieces, [poly], 255, cv2.LINE_AA, _SHIFT)
@@ -705,15 +802,22 @@ def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline
     # 7) dust haze: a soft light veil over and around the building
     # (blurred at quarter resolution: it is smooth, and a 3 m blur at full size is costly)
     small = cv2.resize(dil, (max(1, ww // 4), max(1, hh // 4)), interpolation=cv2.INTER_AREA)
-    small = cv2.GaussianBlur(small.astype(np.float32) / 255.0, (0, 0), rng.uniform(1.5, 3.5) / g / 4)
+    small = cv2.GaussianBlur(
+        small.astype(np.float32) / 255.0, (0, 0), rng.uniform(1.5, 3.5) / g / 4
+    )
     small *= rng.uniform(0.15, 0.35) * (0.7 + 0.3 * (_noise(rng, small.shape, 0.5 / g, 2) + 1))
     haze = cv2.resize(np.clip(small, 0, 0.5) * 255, (ww, hh), interpolation=cv2.INTER_LINEAR)
     p.blend(roi, haze.astype(np.uint8), (172, 186, 198))
 
 
-def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd: float = 0.1,
-                   centre: tuple[float, float] = DEFAULT_CENTRE, n_buildings: int | None = None,
-                   damaged_fraction: float = 0.4) -> Scene:
+def generate_scene(
+    seed: int,
+    size_m: tuple[float, float] = (200.0, 200.0),
+    gsd: float = 0.1,
+    centre: tuple[float, float] = DEFAULT_CENTRE,
+    n_buildings: int | None = None,
+    damaged_fraction: float = 0.4,
+) -> Scene:
     """Draw a post-earthquake scene (see the module docstring).
 
     Args:
@@ -741,7 +845,7 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
 
     sun_az = rng.uniform(0, 2 * np.pi)
     sun_el = rng.uniform(math.radians(35), math.radians(65))
-    sun_dir = np.array([math.sin(sun_az), math.cos(sun_az)])   # east, north towards the sun
+    sun_dir = np.array([math.sin(sun_az), math.cos(sun_az)])  # east, north towards the sun
     shadow_dir = -sun_dir
     p = _Painter(rng, h, w, gsd, shadow_dir)
     tan_elev = math.tan(sun_el)
@@ -755,13 +859,19 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
     occupied = np.zeros((oh, ow), np.uint8)
 
     def occ_px(pts):
-        return np.round(np.stack([(pts[:, 0] + w_m / 2) / occ_scale,
-                                  (h_m / 2 - pts[:, 1]) / occ_scale], 1)).astype(np.int32)
+        return np.round(
+            np.stack([(pts[:, 0] + w_m / 2) / occ_scale, (h_m / 2 - pts[:, 1]) / occ_scale], 1)
+        ).astype(np.int32)
 
     for r in roads:
         a, b = occ_px(np.array([r.a]))[0], occ_px(np.array([r.b]))[0]
-        cv2.line(occupied, tuple(int(v) for v in a), tuple(int(v) for v in b), 1,
-                 int(round((r.width + 4.0) / occ_scale)))
+        cv2.line(
+            occupied,
+            tuple(int(v) for v in a),
+            tuple(int(v) for v in b),
+            1,
+            int(round((r.width + 4.0) / occ_scale)),
+        )
 
     target = n_buildings if n_buildings is not None else int(w_m * h_m / 1100)
     n_damaged = int(round(target * damaged_fraction))
@@ -775,15 +885,20 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
         if len(buildings) >= target:
             break
         cls = classes[len(buildings)]
-        theta = float(grid_theta + rng.integers(4) * np.pi / 2 + rng.normal(0, 0.03)
-                      if rng.random() < 0.75 else rng.uniform(0, np.pi))
+        theta = float(
+            grid_theta + rng.integers(4) * np.pi / 2 + rng.normal(0, 0.03)
+            if rng.random() < 0.75
+            else rng.uniform(0, np.pi)
+        )
         fp, shape = _footprint(rng, np.zeros(2), theta, big=rng.random() < 0.12)
-        margin = 4.5 if cls == "damaged" else 2.5   # debris needs room
+        margin = 4.5 if cls == "damaged" else 2.5  # debris needs room
         edge = 1.0 + (2.0 if cls == "damaged" else 0.0)  # whole buildings only, debris too
         # candidate centres: free cells at least the building's smaller half-size away from
         # anything (distance transform), then the exact test on the footprint's window
         if dist is None:
-            dist = cv2.distanceTransform((occupied == 0).astype(np.uint8), cv2.DIST_L2, 3) * occ_scale
+            dist = (
+                cv2.distanceTransform((occupied == 0).astype(np.uint8), cv2.DIST_L2, 3) * occ_scale
+            )
         loc = fp @ _rot(-theta).T
         need = 0.5 * min(np.ptp(loc[:, 0]), np.ptp(loc[:, 1])) + margin
         ys, xs = rng.integers(oh, size=64), rng.integers(ow, size=64)
@@ -809,13 +924,28 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
             continue
         occupied[y0:y1, x0:x1] |= test
         dist = None
-        roof = "flat" if shape == "L" else str(rng.choice(["flat", "gable", "hip"], p=[0.45, 0.35, 0.2]))
-        buildings.append(Building(
-            id=len(buildings) + 1, cls=cls, footprint=fp, centre=tuple(fp.mean(axis=0)),
-            height=float(rng.uniform(3.0, 11.0)), shape=shape, roof=roof))
+        roof = (
+            "flat"
+            if shape == "L"
+            else str(rng.choice(["flat", "gable", "hip"], p=[0.45, 0.35, 0.2]))
+        )
+        buildings.append(
+            Building(
+                id=len(buildings) + 1,
+                cls=cls,
+                footprint=fp,
+                centre=tuple(fp.mean(axis=0)),
+                height=float(rng.uniform(3.0, 11.0)),
+                shape=shape,
+                roof=roof,
+            )
+        )
         thetas.append(theta)
     if len(buildings) < target and n_buildings is not None:  # the default density is an aim
-        log.warning("scene: placed fewer buildings than asked", extra={"asked": target, "placed": len(buildings)})
+        log.warning(
+            "scene: placed fewer buildings than asked",
+            extra={"asked": target, "placed": len(buildings)},
+        )
     order = rng.permutation(len(buildings))
     buildings = [replace(buildings[k], id=i + 1) for i, k in enumerate(order)]
     thetas = [thetas[k] for k in order]
@@ -843,6 +973,13 @@ def generate_scene(seed: int, size_m: tuple[float, float] = (200.0, 200.0), gsd:
 
     np.maximum(p.img, 0.0, out=p.img)
     image = cv2.convertScaleAbs(p.img)  # round and saturate to uint8
-    return Scene(image=image, gsd=gsd, centre=(float(centre[0]), float(centre[1])),
-                 buildings=buildings, labels=p.labels, seed=seed,
-                 sun_azimuth=float(sun_az), sun_elevation=float(sun_el))
+    return Scene(
+        image=image,
+        gsd=gsd,
+        centre=(float(centre[0]), float(centre[1])),
+        buildings=buildings,
+        labels=p.labels,
+        seed=seed,
+        sun_azimuth=float(sun_az),
+        sun_elevation=float(sun_el),
+    )

@@ -106,10 +106,19 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def fly(rng: np.random.Generator, duration: float | None, half_box: tuple[float, float], altitude: float,
-        speed: float, yaw_rate: float, leg_m: tuple[float, float], attitude_noise: float,
-        free_yaw: bool = False, dt: float = 0.02,
-        max_bank: float = math.radians(25)) -> Iterator[FlightState]:
+def fly(
+    rng: np.random.Generator,
+    duration: float | None,
+    half_box: tuple[float, float],
+    altitude: float,
+    speed: float,
+    yaw_rate: float,
+    leg_m: tuple[float, float],
+    attitude_noise: float,
+    free_yaw: bool = False,
+    dt: float = 0.02,
+    max_bank: float = math.radians(25),
+) -> Iterator[FlightState]:
     """Simulate a multirotor flight at ``dt`` steps; yields the state every step, for
     ``duration`` seconds or, with None, for ever.
 
@@ -150,20 +159,28 @@ def fly(rng: np.random.Generator, duration: float | None, half_box: tuple[float,
         v += float(np.clip(v_target - v, -3.0 * dt, 2.0 * dt))
         course = _wrap(course + course_rate * dt)
         if free_yaw and t >= next_swing:
-            yaw_goal, next_swing = course + rng.uniform(-math.pi, math.pi), t + rng.uniform(1.0, 3.0)
+            yaw_goal, next_swing = (
+                course + rng.uniform(-math.pi, math.pi),
+                t + rng.uniform(1.0, 3.0),
+            )
         elif not free_yaw:
             yaw_goal = course
         omega = float(np.clip(_wrap(yaw_goal - yaw) / 0.2, -yaw_rate, yaw_rate))
         yaw = _wrap(yaw + omega * dt)
-        d = np.array([math.sin(course), math.cos(course)])          # east, north
+        d = np.array([math.sin(course), math.cos(course)])  # east, north
         acc = v * course_rate * np.array([d[1], -d[0]]) + 0.012 * _G * v * d
-        fwd, right = np.array([math.sin(yaw), math.cos(yaw)]), np.array([math.cos(yaw), -math.sin(yaw)])
+        fwd, right = (
+            np.array([math.sin(yaw), math.cos(yaw)]),
+            np.array([math.cos(yaw), -math.sin(yaw)]),
+        )
         n_roll = alpha * n_roll + s_noise * rng.standard_normal()
         n_pitch = alpha * n_pitch + s_noise * rng.standard_normal()
         roll = math.atan(float(acc @ right) / _G) + n_roll
         pitch = -math.atan(float(acc @ fwd) / _G) + n_pitch
         ve, vn = v * d[0], v * d[1]
-        yield FlightState(t, float(pos[0]), float(pos[1]), altitude, roll, pitch, yaw, vn, ve, omega)
+        yield FlightState(
+            t, float(pos[0]), float(pos[1]), altitude, roll, pitch, yaw, vn, ve, omega
+        )
         pos = pos + np.array([ve, vn]) * dt
         step += 1
         t = step * dt  # no drift from summing dt
@@ -178,16 +195,36 @@ def flight_box(scene: Scene, sim: SimCamera, altitude: float) -> tuple[float, fl
     return max(2.0, w_m / 2 - margin), max(2.0, h_m / 2 - margin)
 
 
-def iter_frames(scene: Scene, sim: SimCamera, n_frames: int, fps: float, rng: np.random.Generator,
-                altitude: float, speed: float, yaw_rate: float, leg_m: tuple[float, float],
-                attitude_noise: float, free_yaw: bool = False) -> Iterator[Frame]:
+def iter_frames(
+    scene: Scene,
+    sim: SimCamera,
+    n_frames: int,
+    fps: float,
+    rng: np.random.Generator,
+    altitude: float,
+    speed: float,
+    yaw_rate: float,
+    leg_m: tuple[float, float],
+    attitude_noise: float,
+    free_yaw: bool = False,
+) -> Iterator[Frame]:
     """Render ``n_frames`` frames at ``fps`` along a simulated flight over ``scene``."""
     half_box = flight_box(scene, sim, altitude)
     # the flight is simulated at ~50 Hz, in whole steps per frame: a frame is exactly on a
     # step (and 2 frames/s sees every fifth frame of the same flight at 10 frames/s)
     per_frame = max(1, math.ceil(1.0 / fps / 0.02))
-    states = fly(rng, None, half_box, altitude, speed, yaw_rate, leg_m, attitude_noise,
-                 free_yaw=free_yaw, dt=1.0 / fps / per_frame)
+    states = fly(
+        rng,
+        None,
+        half_box,
+        altitude,
+        speed,
+        yaw_rate,
+        leg_m,
+        attitude_noise,
+        free_yaw=free_yaw,
+        dt=1.0 / fps / per_frame,
+    )
     for i, st in enumerate(states):
         k, r = divmod(i, per_frame)
         if k >= n_frames:
@@ -199,15 +236,29 @@ def iter_frames(scene: Scene, sim: SimCamera, n_frames: int, fps: float, rng: np
         yield sim.render(pose, velocity=(st.vn, st.ve, 0.0), yaw_rate=st.yaw_rate, stamp=k / fps)
 
 
-def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
-                      altitude: float = 40.0, speed: float = 8.0, yaw_rate: float | None = None, *,
-                      mode: str = "normal", scene: Scene | None = None, camera=None,
-                      leg_m: tuple[float, float] | None = None, free_yaw: bool | None = None,
-                      attitude_noise: float = math.radians(1.5), drop_prob: float = 0.02,
-                      blur: bool = True, noise: bool = True, exposure: bool = True,
-                      jpeg_quality: int | None = 80, min_visibility: float = 0.5,
-                      scene_kwargs: dict[str, Any] | None = None,
-                      progress: bool = False) -> Sequence:
+def generate_sequence(
+    seed: int,
+    n_frames: int = 100,
+    fps: float | None = None,
+    altitude: float = 40.0,
+    speed: float = 8.0,
+    yaw_rate: float | None = None,
+    *,
+    mode: str = "normal",
+    scene: Scene | None = None,
+    camera=None,
+    leg_m: tuple[float, float] | None = None,
+    free_yaw: bool | None = None,
+    attitude_noise: float = math.radians(1.5),
+    drop_prob: float = 0.02,
+    blur: bool = True,
+    noise: bool = True,
+    exposure: bool = True,
+    jpeg_quality: int | None = 80,
+    min_visibility: float = 0.5,
+    scene_kwargs: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> Sequence:
     """Fly over a scene and render a sequence (see the module docstring).
 
     Args:
@@ -233,26 +284,57 @@ def generate_sequence(seed: int, n_frames: int = 100, fps: float | None = None,
     yaw_rate = float(preset["yaw_rate"] if yaw_rate is None else yaw_rate)
     leg_m = tuple(preset["leg_m"] if leg_m is None else leg_m)
     if n_frames < 1 or fps <= 0 or altitude <= 0 or speed < 0 or yaw_rate <= 0:
-        raise HarnessError("sequence: n_frames >= 1, fps > 0, altitude > 0, speed >= 0 and yaw_rate > 0 are required")
+        raise HarnessError(
+            "sequence: n_frames >= 1, fps > 0, altitude > 0, speed >= 0 and yaw_rate > 0 are required"
+        )
     scene = scene if scene is not None else generate_scene(seed, **(scene_kwargs or {}))
     camera = camera if camera is not None else default_camera()
-    sim = SimCamera(scene, camera, seed=seed + 1, blur=blur, noise=noise, exposure=exposure,
-                    jpeg_quality=jpeg_quality, drop_prob=drop_prob, min_visibility=min_visibility)
+    sim = SimCamera(
+        scene,
+        camera,
+        seed=seed + 1,
+        blur=blur,
+        noise=noise,
+        exposure=exposure,
+        jpeg_quality=jpeg_quality,
+        drop_prob=drop_prob,
+        min_visibility=min_visibility,
+    )
     rng = np.random.default_rng([seed, 2])
     free_yaw = bool(preset["free_yaw"] if free_yaw is None else free_yaw)
-    frames_iter = iter_frames(scene, sim, n_frames, fps, rng, altitude, speed, yaw_rate, leg_m,
-                              attitude_noise, free_yaw)
+    frames_iter = iter_frames(
+        scene, sim, n_frames, fps, rng, altitude, speed, yaw_rate, leg_m, attitude_noise, free_yaw
+    )
     if progress:
         from tqdm import tqdm
 
         frames_iter = tqdm(frames_iter, total=n_frames, desc=f"sequence {seed}", unit="frame")
     frames = list(frames_iter)
     w, h = camera_size(camera)
-    meta = {"mode": mode, "fps": fps, "altitude": altitude, "speed": speed, "yaw_rate": yaw_rate,
-            "leg_m": list(leg_m), "free_yaw": free_yaw, "attitude_noise": attitude_noise, "drop_prob": drop_prob,
-            "scene_seed": scene.seed, "generator_version": GENERATOR_VERSION}
-    return Sequence(name=f"SYN-{seed:04d}-{mode}", frames=frames, fps=fps, width=w, height=h,
-                    scene=scene, camera=camera, seed=seed, meta=meta)
+    meta = {
+        "mode": mode,
+        "fps": fps,
+        "altitude": altitude,
+        "speed": speed,
+        "yaw_rate": yaw_rate,
+        "leg_m": list(leg_m),
+        "free_yaw": free_yaw,
+        "attitude_noise": attitude_noise,
+        "drop_prob": drop_prob,
+        "scene_seed": scene.seed,
+        "generator_version": GENERATOR_VERSION,
+    }
+    return Sequence(
+        name=f"SYN-{seed:04d}-{mode}",
+        frames=frames,
+        fps=fps,
+        width=w,
+        height=h,
+        scene=scene,
+        camera=camera,
+        seed=seed,
+        meta=meta,
+    )
 
 
 # ------------------------------------------------------------------ MOT files
@@ -265,9 +347,15 @@ def write_mot(seq: Sequence, root: str | Path, jpeg_quality: int = 90) -> Path:
     (out / "gt").mkdir(exist_ok=True)
     info = configparser.ConfigParser()
     info.optionxform = str
-    info["Sequence"] = {"name": seq.name, "imDir": "img1", "frameRate": f"{seq.fps:g}",
-                        "seqLength": str(len(seq.frames)), "imWidth": str(seq.width),
-                        "imHeight": str(seq.height), "imExt": ".jpg"}
+    info["Sequence"] = {
+        "name": seq.name,
+        "imDir": "img1",
+        "frameRate": f"{seq.fps:g}",
+        "seqLength": str(len(seq.frames)),
+        "imWidth": str(seq.width),
+        "imHeight": str(seq.height),
+        "imExt": ".jpg",
+    }
     with open(out / "seqinfo.ini", "w") as fh:
         info.write(fh, space_around_delimiters=False)
     with open(out / "gt" / "gt.txt", "w") as gt, open(out / "poses.csv", "w", newline="") as pf:
@@ -277,8 +365,18 @@ def write_mot(seq: Sequence, root: str | Path, jpeg_quality: int = 90) -> Path:
             n = f.index + 1
             if f.pose is not None:
                 p = f.pose
-                poses.writerow([n, f"{f.stamp:.4f}", f"{p.lat:.9f}", f"{p.lon:.9f}", f"{p.height:.3f}",
-                                f"{p.roll:.6f}", f"{p.pitch:.6f}", f"{p.yaw:.6f}"])
+                poses.writerow(
+                    [
+                        n,
+                        f"{f.stamp:.4f}",
+                        f"{p.lat:.9f}",
+                        f"{p.lon:.9f}",
+                        f"{p.height:.3f}",
+                        f"{p.roll:.6f}",
+                        f"{p.pitch:.6f}",
+                        f"{p.yaw:.6f}",
+                    ]
+                )
             if f.image is None:
                 continue
             path = out / "img1" / f"{n:06d}.jpg"
@@ -287,16 +385,24 @@ def write_mot(seq: Sequence, root: str | Path, jpeg_quality: int = 90) -> Path:
             else:
                 cv2.imwrite(str(path), f.image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
             for b in f.gt:
-                gt.write(f"{n},{b.id},{b.x + 1:.2f},{b.y + 1:.2f},{b.w:.2f},{b.h:.2f},1,"
-                         f"{MOT_CLASSES[b.cls]},{b.visibility:.4f}\n")
+                gt.write(
+                    f"{n},{b.id},{b.x + 1:.2f},{b.y + 1:.2f},{b.w:.2f},{b.h:.2f},1,"
+                    f"{MOT_CLASSES[b.cls]},{b.visibility:.4f}\n"
+                )
     if seq.scene is not None:
         sc = seq.scene
         doc = {"centre": list(sc.centre), "gsd": sc.gsd, "seed": sc.seed, "buildings": []}
         for b in sc.buildings:
             lat, lon = sc.to_latlon(b.footprint[:, 0], b.footprint[:, 1])
             clat, clon = sc.to_latlon(b.centre[0], b.centre[1])
-            doc["buildings"].append({"id": b.id, "class": b.cls, "centre": [float(clat), float(clon)],
-                                     "footprint": [[float(a), float(o)] for a, o in zip(lat, lon, strict=True)]})
+            doc["buildings"].append(
+                {
+                    "id": b.id,
+                    "class": b.cls,
+                    "centre": [float(clat), float(clon)],
+                    "footprint": [[float(a), float(o)] for a, o in zip(lat, lon, strict=True)],
+                }
+            )
         (out / "buildings.json").write_text(json.dumps(doc, indent=1))
     (out / "meta.json").write_text(json.dumps(seq.meta, indent=1))
     return out
@@ -321,7 +427,9 @@ def read_mot(path: str | Path) -> Sequence:
     except (KeyError, ValueError) as exc:
         raise HarnessError(f"mot: {path}/seqinfo.ini: missing or bad field ({exc})") from None
     if not (0 <= n <= 1_000_000 and fps > 0 and width > 0 and height > 0):
-        raise HarnessError(f"mot: {path}/seqinfo.ini: implausible seqLength/frameRate/imWidth/imHeight")
+        raise HarnessError(
+            f"mot: {path}/seqinfo.ini: implausible seqLength/frameRate/imWidth/imHeight"
+        )
     inv_cls = {v: k for k, v in MOT_CLASSES.items()}
     boxes: dict[int, list[GtBox]] = {}
     gt_file = path / "gt" / "gt.txt"
@@ -343,9 +451,17 @@ def read_mot(path: str | Path) -> Sequence:
     if pose_file.exists():
         with open(pose_file, newline="") as fh:
             for row in csv.DictReader(fh):
-                poses[int(row["frame"])] = (float(row["stamp"]), Pose(
-                    float(row["lat"]), float(row["lon"]), float(row["height"]),
-                    float(row["roll"]), float(row["pitch"]), float(row["yaw"])))
+                poses[int(row["frame"])] = (
+                    float(row["stamp"]),
+                    Pose(
+                        float(row["lat"]),
+                        float(row["lon"]),
+                        float(row["height"]),
+                        float(row["roll"]),
+                        float(row["pitch"]),
+                        float(row["yaw"]),
+                    ),
+                )
     frames = []
     for k in range(1, n + 1):
         img_path = path / im_dir / f"{k:06d}{ext}"
@@ -355,16 +471,24 @@ def read_mot(path: str | Path) -> Sequence:
             if image is None:
                 raise HarnessError(f"mot: cannot read image {img_path}")
         stamp, pose = poses.get(k, ((k - 1) / fps, None))
-        frames.append(Frame(k - 1, image, boxes.get(k, []) if image is not None else [], pose, stamp))
+        frames.append(
+            Frame(k - 1, image, boxes.get(k, []) if image is not None else [], pose, stamp)
+        )
     meta = {}
     if (path / "meta.json").exists():
         meta = json.loads((path / "meta.json").read_text())
-    return Sequence(name=s.get("name", path.name), frames=frames, fps=fps, width=width,
-                    height=height, meta=meta)
+    return Sequence(
+        name=s.get("name", path.name), frames=frames, fps=fps, width=width, height=height, meta=meta
+    )
 
 
-def make_sequences(seeds: Iterable[int], n_frames: int, modes: tuple[str, ...] | list[str] = ("normal",),
-                   progress: bool = True, **kw) -> list:
+def make_sequences(
+    seeds: Iterable[int],
+    n_frames: int,
+    modes: tuple[str, ...] | list[str] = ("normal",),
+    progress: bool = True,
+    **kw,
+) -> list:
     """Generated sequences, one per seed and mode (the training and evaluation data of
     models.perception_train); the modes of a
     seed fly over the same scene. Ground truth down to visibility 0 is kept, so that
@@ -375,12 +499,20 @@ def make_sequences(seeds: Iterable[int], n_frames: int, modes: tuple[str, ...] |
 
     seeds = list(seeds)
     out = []
-    with tqdm(total=len(seeds) * len(modes), desc="generate sequences", disable=not progress,
-              dynamic_ncols=True, leave=False) as bar:
+    with tqdm(
+        total=len(seeds) * len(modes),
+        desc="generate sequences",
+        disable=not progress,
+        dynamic_ncols=True,
+        leave=False,
+    ) as bar:
         for seed in seeds:
             scene = generate_scene(seed)
             for mode in modes:
-                out.append(generate_sequence(seed, n_frames, mode=mode, scene=scene,
-                                             min_visibility=0.0, **kw))
+                out.append(
+                    generate_sequence(
+                        seed, n_frames, mode=mode, scene=scene, min_visibility=0.0, **kw
+                    )
+                )
                 bar.update(1)
     return out

@@ -71,7 +71,9 @@ class SimOptions:
     speedup: float = 4.0
     camera_fps: float = 4.0
     broker: str = ""  # host:port of an external broker; "" = embedded
-    bus_scheme: str = "delta"  # "delta" (ours) or "naive" (every drone sends its full map every tick)
+    bus_scheme: str = (
+        "delta"  # "delta" (ours) or "naive" (every drone sends its full map every tick)
+    )
     autopilots: list[str] = field(default_factory=list)  # external endpoints (no mock)
     out: str = ""
     timeout_s: float = 900.0
@@ -83,10 +85,18 @@ class SimOptions:
     kill_drone_at: float | None = None  # fault: SIGKILL one companion this many seconds into cover
     restart_broker_at: float | None = None  # fault: restart the broker this many seconds into cover
     abort_at: float | None = None  # operator abort this many seconds after start
-    cold: bool = False  # mock autopilots boot cold (ArduCopter 4.7's EKF warm-up: armable ~40 s after boot)
-    rotation: float = 0.0  # grid rotation, degrees clockwise from north (the area is rotated with it)
-    armable_timeout_s: float | None = None  # wall s to wait for every vehicle to be armable (None: 300 sim-s)
-    settle_s: float = 20.0  # simulated s a vehicle left armed outside RTL/LAND is given to start a failsafe
+    cold: bool = (
+        False  # mock autopilots boot cold (ArduCopter 4.7's EKF warm-up: armable ~40 s after boot)
+    )
+    rotation: float = (
+        0.0  # grid rotation, degrees clockwise from north (the area is rotated with it)
+    )
+    armable_timeout_s: float | None = (
+        None  # wall s to wait for every vehicle to be armable (None: 300 sim-s)
+    )
+    settle_s: float = (
+        20.0  # simulated s a vehicle left armed outside RTL/LAND is given to start a failsafe
+    )
 
 
 @dataclass
@@ -114,16 +124,26 @@ class SimReport:
     bus_bytes_per_s_per_drone: float
     final_states: dict
     waypoint_violations: int
-    decision_latency_ms: dict  # per drone: p50, p99 (telemetry showing the target reached -> goto sent)
+    decision_latency_ms: (
+        dict  # per drone: p50, p99 (telemetry showing the target reached -> goto sent)
+    )
     cpu_s: dict  # per companion process: CPU seconds (user + system) over the run
-    abort_latency_s: dict  # per drone: operator abort sent -> autopilot acknowledged the abort command
+    abort_latency_s: (
+        dict  # per drone: operator abort sent -> autopilot acknowledged the abort command
+    )
     out: str
-    entered_cells: list = field(default_factory=list)  # cells some vehicle's track physically flew over
+    entered_cells: list = field(
+        default_factory=list
+    )  # cells some vehicle's track physically flew over
     vehicles: dict = field(default_factory=dict)  # per drone: its autopilot's state at the end
-    companion_exit: dict = field(default_factory=dict)  # per drone: exit status (None: still running, stopped)
+    companion_exit: dict = field(
+        default_factory=dict
+    )  # per drone: exit status (None: still running, stopped)
     problems: list = field(default_factory=list)  # why the run is not OK (empty when OK)
     warnings: list = field(default_factory=list)  # outputs that could not be written (tlogs, plot)
-    armable_after_s: float | None = None  # simulated s after boot when the last vehicle became armable
+    armable_after_s: float | None = (
+        None  # simulated s after boot when the last vehicle became armable
+    )
     error: str = ""  # the simulation itself failed (one line; traceback in sim-error.txt)
     write_error: str = ""  # report.json could not be written
 
@@ -131,8 +151,11 @@ class SimReport:
         def f(x, fmt="{}"):
             return "-" if x is None else fmt.format(x)
 
-        ratio = (f"{self.cover_steps / self.optimum:.2f}x" if self.cover_steps is not None and self.optimum
-                 else "-")
+        ratio = (
+            f"{self.cover_steps / self.optimum:.2f}x"
+            if self.cover_steps is not None and self.optimum
+            else "-"
+        )
         lines = [
             f"swarm simulation: {'OK' if self.ok else 'FAILED'} ({self.reason})",
             f"  drones {self.drones}, grid {self.grid[0]} x {self.grid[1]}, policy {self.policy}",
@@ -148,9 +171,10 @@ class SimReport:
             f"  waypoints outside the area: {self.waypoint_violations}",
             f"  points physically entered: {len(set(map(tuple, self.found_cells)) & set(map(tuple, self.entered_cells)))}"
             f" of {len(self.found_cells)} found",
-            "  companions' final states: " + ", ".join(f"{d}={s}" for d, s in sorted(self.final_states.items())),
-            "  vehicles (their autopilots): " + ", ".join(
-                f"{d}={v.get('state', '?')}" for d, v in sorted(self.vehicles.items())),
+            "  companions' final states: "
+            + ", ".join(f"{d}={s}" for d, s in sorted(self.final_states.items())),
+            "  vehicles (their autopilots): "
+            + ", ".join(f"{d}={v.get('state', '?')}" for d, v in sorted(self.vehicles.items())),
         ]
         lines += [f"  problem: {p}" for p in self.problems]
         lines += [f"  warning: {w}" for w in self.warnings]
@@ -187,7 +211,9 @@ class Simulation:
         self.relays: list[MavlinkRelay] = []
         self.grid = None
         self.mission = None
-        self.tracks: dict[str, list[tuple[float, float, float, float]]] = {}  # (wall t, lat, lon, alt_rel)
+        self.tracks: dict[
+            str, list[tuple[float, float, float, float]]
+        ] = {}  # (wall t, lat, lon, alt_rel)
         self.bus_bytes = 0
         self.bus_messages = 0
         self.bus_by_kind: dict[str, tuple[int, int]] = {}
@@ -212,24 +238,41 @@ class Simulation:
         if o.speedup <= 0 or o.camera_fps <= 0:
             raise HarnessError("speedup and camera fps must be positive")
         if not (math.isfinite(o.rotation) and -360.0 < o.rotation < 360.0):
-            raise HarnessError(f"rotation must be a finite number of degrees in (-360, 360), got {o.rotation!r}")
+            raise HarnessError(
+                f"rotation must be a finite number of degrees in (-360, 360), got {o.rotation!r}"
+            )
         side = o.grid * o.cell_size
         th = math.radians(o.rotation)
-        scene_side = side * (abs(math.cos(th)) + abs(math.sin(th)))  # the rotated area fits in the scene
-        n_buildings = o.buildings if o.buildings is not None else max(o.damaged * 3, int(scene_side ** 2 / 1600))
+        scene_side = side * (
+            abs(math.cos(th)) + abs(math.sin(th))
+        )  # the rotated area fits in the scene
+        n_buildings = (
+            o.buildings
+            if o.buildings is not None
+            else max(o.damaged * 3, int(scene_side**2 / 1600))
+        )
         frac = min(1.0, o.damaged / max(n_buildings, 1))
-        self.scene = generate_scene(o.seed, size_m=(scene_side, scene_side), centre=o.centre,
-                                    n_buildings=n_buildings, damaged_fraction=frac)
+        self.scene = generate_scene(
+            o.seed,
+            size_m=(scene_side, scene_side),
+            centre=o.centre,
+            n_buildings=n_buildings,
+            damaged_fraction=frac,
+        )
         half = side / 2
         inset = half - 0.01  # 1 cm inside, so the area's grid has exactly o.grid cells a side
-        self.corners = [self.grid_frame_latlon(x, y) for x, y in
-                        ((-inset, -inset), (inset, -inset), (inset, inset), (-inset, inset))]
+        self.corners = [
+            self.grid_frame_latlon(x, y)
+            for x, y in ((-inset, -inset), (inset, -inset), (inset, inset), (-inset, inset))
+        ]
         self.home = (*self.grid_frame_latlon(0.0, -half - 10.0), 950.0)
         self.truth = []
         # the drones' grid is the mission's: the same Mission object, through its own validation
         self.grid = self.make_mission([]).grid()
         if (self.grid.rows, self.grid.cols) != (o.grid, o.grid):
-            raise RuntimeError(f"mission grid is {self.grid.rows} x {self.grid.cols}, expected {o.grid} x {o.grid}")
+            raise RuntimeError(
+                f"mission grid is {self.grid.rows} x {self.grid.cols}, expected {o.grid} x {o.grid}"
+            )
         # truth: each damaged building's centre cell, and every cell its footprint covers (a
         # point reported in any of those is a true find of that building)
         self.damaged: list[tuple[tuple[int, int], set[tuple[int, int]]]] = []
@@ -260,7 +303,9 @@ class Simulation:
         north (rows) axis from the scene centre: the grid frame, rotated by ``rotation``
         clockwise from north as geo.grid defines it."""
         th = math.radians(self.o.rotation)
-        lat, lon = self.scene.to_latlon(x * math.cos(th) + y * math.sin(th), -x * math.sin(th) + y * math.cos(th))
+        lat, lon = self.scene.to_latlon(
+            x * math.cos(th) + y * math.sin(th), -x * math.sin(th) + y * math.cos(th)
+        )
         return float(lat), float(lon)
 
     def make_mission(self, videos: list[str]):
@@ -281,27 +326,52 @@ class Simulation:
         o = self.o
         alt = Altitudes(transit=40.0, cover=30.0, layer_spacing=3.0)
         mock = not o.autopilots
-        drones = tuple(DroneSpec(f"d{i + 1}", alt.cover + i * alt.layer_spacing, alt.transit + i * alt.layer_spacing,
-                                 sysid=i + 1 if mock else None, video=(videos[i] or None) if videos else None)
-                       for i in range(o.drones))
+        drones = tuple(
+            DroneSpec(
+                f"d{i + 1}",
+                alt.cover + i * alt.layer_spacing,
+                alt.transit + i * alt.layer_spacing,
+                sysid=i + 1 if mock else None,
+                video=(videos[i] or None) if videos else None,
+            )
+            for i in range(o.drones)
+        )
         points: tuple = ()
         if not o.perception and self.grid is not None:
-            points = tuple(KnownPoint(*self.grid.cell_center(r, c), label="truth") for r, c in self.truth)
+            points = tuple(
+                KnownPoint(*self.grid.cell_center(r, c), label="truth") for r, c in self.truth
+            )
         camera = {"width": 640, "height": 480, "hfov_deg": 90.0}
         mission = Mission(
-            id=f"sim-{o.seed}", description="swarm-companion simulation", area=MissionArea([self.corners]),
-            cell_size=float(o.cell_size), rotation_deg=float(o.rotation), altitudes=alt,
-            speeds=Speeds(transit=8.0, cover=5.0), acceptance_radius=round(min(3.0, o.cell_size / 4), 1),
-            drones=drones, interest_points=points, home=Home(*self.home),
-            camera=Camera.from_fov(640, 480, 90.0), _camera_table=camera)
+            id=f"sim-{o.seed}",
+            description="swarm-companion simulation",
+            area=MissionArea([self.corners]),
+            cell_size=float(o.cell_size),
+            rotation_deg=float(o.rotation),
+            altitudes=alt,
+            speeds=Speeds(transit=8.0, cover=5.0),
+            acceptance_radius=round(min(3.0, o.cell_size / 4), 1),
+            drones=drones,
+            interest_points=points,
+            home=Home(*self.home),
+            camera=Camera.from_fov(640, 480, 90.0),
+            _camera_table=camera,
+        )
         return loads_mission(mission.to_toml(), source="sim mission")
 
     def launch_points(self) -> list[tuple[float, float, float]]:
         """The mock vehicles' homes: spread along the area's southern edge (in the grid
         frame), 10 m outside it."""
         o, side = self.o, self.o.grid * self.o.cell_size
-        return [(*self.grid_frame_latlon((i + 0.5 - o.drones / 2) * side / o.drones, -side / 2 - 10.0), self.home[2])
-                for i in range(o.drones)]
+        return [
+            (
+                *self.grid_frame_latlon(
+                    (i + 0.5 - o.drones / 2) * side / o.drones, -side / 2 - 10.0
+                ),
+                self.home[2],
+            )
+            for i in range(o.drones)
+        ]
 
     def start_autopilots(self) -> list[str]:
         """Endpoints for the companions: the mock's, or the relays' in front of real autopilots."""
@@ -309,9 +379,16 @@ class Simulation:
             return [r.endpoint for r in self.relays]
         from sitl_harness.mock_autopilot import MockSwarm
 
-        self.swarm = MockSwarm(self.o.drones, self.home, speedup=self.o.speedup, homes=self.launch_points(),
-                               tlog_dir=str(self.out / "tlogs"), seed=self.o.seed, warmup=bool(self.o.cold),
-                               params={"WPNAV_SPEED": 500.0, "RTL_ALT": 1500.0})
+        self.swarm = MockSwarm(
+            self.o.drones,
+            self.home,
+            speedup=self.o.speedup,
+            homes=self.launch_points(),
+            tlog_dir=str(self.out / "tlogs"),
+            seed=self.o.seed,
+            warmup=bool(self.o.cold),
+            params={"WPNAV_SPEED": 500.0, "RTL_ALT": 1500.0},
+        )
         self.swarm.start()
         return [self.swarm.endpoint(i, "udp") for i in range(self.o.drones)]
 
@@ -320,7 +397,9 @@ class Simulation:
         telemetry itself), then the area placed where they are (its southern edge 10 m
         north of the vehicles' mean position), since their homes are theirs, not ours."""
         if len(self.o.autopilots) != self.o.drones:
-            raise HarnessError(f"{len(self.o.autopilots)} autopilot endpoints for {self.o.drones} drones")
+            raise HarnessError(
+                f"{len(self.o.autopilots)} autopilot endpoints for {self.o.drones} drones"
+            )
         (self.out / "tlogs").mkdir(parents=True, exist_ok=True)
         for i, url in enumerate(self.o.autopilots):
             relay = MavlinkRelay(url, str(self.out / "tlogs" / f"d{i + 1}.tlog"), name=f"d{i + 1}")
@@ -333,7 +412,9 @@ class Simulation:
         while not all(r.view().has_position for r in self.relays):
             if time.time() - t0 > 60.0:
                 missing = [r.name for r in self.relays if not r.view().has_position]
-                raise TimeoutError(f"no position from the autopilot of {', '.join(missing)} in 60 s")
+                raise TimeoutError(
+                    f"no position from the autopilot of {', '.join(missing)} in 60 s"
+                )
             for r in self.relays:
                 if not r.view().has_position:
                     r.request_streams()
@@ -343,7 +424,9 @@ class Simulation:
         lon = sum(v.lon for v in views) / len(views)
         from geo.projection import LocalProjection
 
-        proj = LocalProjection(lat, lon)  # the area centre: half the area + 10 m north of the vehicles
+        proj = LocalProjection(
+            lat, lon
+        )  # the area centre: half the area + 10 m north of the vehicles
         th, d = math.radians(self.o.rotation), self.o.grid * self.o.cell_size / 2 + 10.0
         clat, clon = proj.inverse(d * math.sin(th), d * math.cos(th))
         self.o = dataclasses.replace(self.o, centre=(float(clat), float(clon)))
@@ -381,8 +464,14 @@ class Simulation:
                 st = self.view(i)
                 if not st.has_position:
                     return None
-                height = max(st.alt_rel, 1.0)  # on the ground the camera sees the ground 1 m below it
-                return Pose(st.lat, st.lon, height, st.roll, st.pitch, st.yaw), (st.vn, st.ve, st.vd), 0.0
+                height = max(
+                    st.alt_rel, 1.0
+                )  # on the ground the camera sees the ground 1 m below it
+                return (
+                    Pose(st.lat, st.lon, height, st.roll, st.pitch, st.yaw),
+                    (st.vn, st.ve, st.vd),
+                    0.0,
+                )
 
             def frame(sim=sim, pose_at=pose_at):
                 # rendered when the client asks: the frame shows the vehicle's pose at send
@@ -415,11 +504,21 @@ class Simulation:
         from companion.bus.config import BusConfig
         from companion.config import DroneSection, PlannerSection, SafetySection, ServiceConfig
 
-        bus = {"host": host, "port": port, "mission": f"sim-{self.o.seed}", "scheme": self.o.bus_scheme}
+        bus = {
+            "host": host,
+            "port": port,
+            "mission": f"sim-{self.o.seed}",
+            "scheme": self.o.bus_scheme,
+        }
         if "state_dir" in {f.name for f in dataclasses.fields(BusConfig)}:
-            bus["state_dir"] = str((self.out / "state" / f"d{i + 1}").resolve())  # this run's, not the user's
+            bus["state_dir"] = str(
+                (self.out / "state" / f"d{i + 1}").resolve()
+            )  # this run's, not the user's
         safety: dict = {"peer_stale_s": 10.0}
-        if "gcs_failsafe_timeout_s" in {f.name for f in dataclasses.fields(SafetySection)} and self.swarm is not None:
+        if (
+            "gcs_failsafe_timeout_s" in {f.name for f in dataclasses.fields(SafetySection)}
+            and self.swarm is not None
+        ):
             # the companion's heartbeats are 1 s apart in wall time, `speedup` s in the mock's
             # time: its GCS failsafe needs a grace of a few of them (ArduPilot allows 120 s)
             default = SafetySection().gcs_failsafe_timeout_s
@@ -428,8 +527,11 @@ class Simulation:
             drone=DroneSection(id=f"d{i + 1}", mission="mission.toml"),
             autopilot=LinkConfig(url=endpoint, connect_timeout=30.0),
             bus=BusConfig(**bus),
-            planner=PlannerSection(policy=self.policy, tick_s=round(max(0.05, 0.5 / self.o.speedup), 3)),
-            safety=SafetySection(**safety))
+            planner=PlannerSection(
+                policy=self.policy, tick_s=round(max(0.05, 0.5 / self.o.speedup), 3)
+            ),
+            safety=SafetySection(**safety),
+        )
 
     def write_configs(self, endpoints: list[str], host: str, port: int) -> list[Path]:
         from companion.config import dumps_config
@@ -445,8 +547,22 @@ class Simulation:
         logf = open(self.out / "logs" / f"{drone}.jsonl", "wb")  # noqa: SIM115 - owned by the process
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         self.procs[drone] = subprocess.Popen(
-            [sys.executable, "-m", "swarm_companion.cli", "--log-format", "json", "run", "--config", str(config),
-             "--exit-when-done"], stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            [
+                sys.executable,
+                "-m",
+                "swarm_companion.cli",
+                "--log-format",
+                "json",
+                "run",
+                "--config",
+                str(config),
+                "--exit-when-done",
+            ],
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
 
     # ------------------------------------------------------------------ running
     async def run(self) -> SimReport:
@@ -457,7 +573,9 @@ class Simulation:
         try:
             (self.out / "logs").mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise HarnessError(f"--out {self.out}: cannot create the output folder: {exc.strerror or exc}") from None
+            raise HarnessError(
+                f"--out {self.out}: cannot create the output folder: {exc.strerror or exc}"
+            ) from None
         self.t_wall0 = time.time()
         error = ""
         try:
@@ -478,7 +596,10 @@ class Simulation:
                 try:
                     await self.stop()
                 except Exception as exc:  # noqa: BLE001 - stopping must not lose the report
-                    log.error("stopping the simulation failed", extra={"error": f"{type(exc).__name__}: {exc}"})
+                    log.error(
+                        "stopping the simulation failed",
+                        extra={"error": f"{type(exc).__name__}: {exc}"},
+                    )
             finally:
                 self.report_ = self._safe_report(error)
                 self.write_report(self.report_)
@@ -502,7 +623,10 @@ class Simulation:
         bus = BusConfig(host=host, port=port, mission=f"sim-{self.o.seed}")
         op = OperatorClient(bus)
         await op.__aenter__()
-        tasks = [asyncio.create_task(self._tap(host, port, bus.prefix)), asyncio.create_task(self._track())]
+        tasks = [
+            asyncio.create_task(self._tap(host, port, bus.prefix)),
+            asyncio.create_task(self._track()),
+        ]
         try:
             # the operator's session; closed below, where a failed close is a warning, not a lost run
             tasks.append(asyncio.create_task(self._collect(op)))
@@ -519,11 +643,18 @@ class Simulation:
                 await asyncio.sleep(0.5)
                 alive = [d for d, p in self.procs.items() if p.poll() is None]
                 states = {d: self.statuses[d].status.state for d in self.statuses}
-                if not alive:  # with --exit-when-done a companion exits 0 once landed, 1 on a failure
+                if (
+                    not alive
+                ):  # with --exit-when-done a companion exits 0 once landed, 1 on a failure
                     failed = sorted(d for d, p in self.procs.items() if p.returncode != 0)
-                    self.ok = not failed  # their last status may not have reached us; the vehicles decide the rest
-                    self.reason = ("every companion finished (exit status 0)" if self.ok
-                                   else f"every companion exited ({', '.join(failed)} with a failure)")
+                    self.ok = (
+                        not failed
+                    )  # their last status may not have reached us; the vehicles decide the rest
+                    self.reason = (
+                        "every companion finished (exit status 0)"
+                        if self.ok
+                        else f"every companion exited ({', '.join(failed)} with a failure)"
+                    )
                     break
                 if all(states.get(d) in ("landed", "failed") for d in alive):
                     self.ok = all(states.get(d) == "landed" for d in alive)
@@ -540,7 +671,9 @@ class Simulation:
             try:
                 await op.__aexit__(None, None, None)
             except Exception as exc:  # noqa: BLE001
-                self.warnings.append(f"the operator client did not close cleanly: {type(exc).__name__}: {exc}")
+                self.warnings.append(
+                    f"the operator client did not close cleanly: {type(exc).__name__}: {exc}"
+                )
                 log.error("operator client close failed", extra={"error": str(exc)})
 
     def _snapshot_views(self) -> dict[str, VehicleView]:
@@ -559,20 +692,31 @@ class Simulation:
         logged = False
         while True:
             views = self.views()
-            waiting = [d for d, v in views.items()
-                       if v.armable is False or v.position_ok is False or (v.armable is None and not v.has_position)]
+            waiting = [
+                d
+                for d, v in views.items()
+                if v.armable is False
+                or v.position_ok is False
+                or (v.armable is None and not v.has_position)
+            ]
             if not waiting:
                 if logged:
-                    log.info("every autopilot armable", extra={"waited_s": round(time.time() - t0, 1)})
+                    log.info(
+                        "every autopilot armable", extra={"waited_s": round(time.time() - t0, 1)}
+                    )
                 return
             if not logged:
                 log.info("waiting for the autopilots to be armable", extra={"drones": waiting})
                 logged = True
             if time.time() - t0 > timeout:
-                raise TimeoutError(f"autopilot of {', '.join(waiting)} not armable after {timeout:.0f} s")
+                raise TimeoutError(
+                    f"autopilot of {', '.join(waiting)} not armable after {timeout:.0f} s"
+                )
             dead = [d for d, p in self.procs.items() if p.poll() is not None]
             if dead:
-                raise RuntimeError(f"companion {dead[0]} exited early (see {self.out}/logs/{dead[0]}.jsonl)")
+                raise RuntimeError(
+                    f"companion {dead[0]} exited early (see {self.out}/logs/{dead[0]}.jsonl)"
+                )
             await asyncio.sleep(0.2)
 
     async def _settle(self, deadline: float) -> None:
@@ -590,7 +734,10 @@ class Simulation:
                     hold_since.pop(d, None)
                 else:
                     hold_since.setdefault(d, now)
-            if all(d in hold_since and now - hold_since[d] > self.o.settle_s / self.o.speedup for d in flying):
+            if all(
+                d in hold_since and now - hold_since[d] > self.o.settle_s / self.o.speedup
+                for d in flying
+            ):
                 return
             await asyncio.sleep(0.5)
 
@@ -601,7 +748,9 @@ class Simulation:
                 raise TimeoutError(f"timed out waiting for {what}")
             dead = [d for d, p in self.procs.items() if p.poll() is not None]
             if dead:
-                raise RuntimeError(f"companion {dead[0]} exited early (see {self.out}/logs/{dead[0]}.jsonl)")
+                raise RuntimeError(
+                    f"companion {dead[0]} exited early (see {self.out}/logs/{dead[0]}.jsonl)"
+                )
             await asyncio.sleep(0.2)
 
     async def _resend_start(self, op, mission_text: str) -> None:
@@ -624,10 +773,14 @@ class Simulation:
 
         while True:
             try:
-                async with aiomqtt.Client(host, port, identifier=f"sim-tap-{os.getpid()}") as client:
+                async with aiomqtt.Client(
+                    host, port, identifier=f"sim-tap-{os.getpid()}"
+                ) as client:
                     await client.subscribe(f"{prefix}/#", qos=0)
                     async for msg in client.messages:
-                        size = len(msg.payload) if isinstance(msg.payload, (bytes, bytearray)) else 0
+                        size = (
+                            len(msg.payload) if isinstance(msg.payload, (bytes, bytearray)) else 0
+                        )
                         self.bus_messages += 1
                         self.bus_bytes += size
                         kind = self._topic_kind(str(msg.topic), prefix)
@@ -653,13 +806,27 @@ class Simulation:
             for i, (d, v) in enumerate(self.views().items()):
                 if v.has_position:
                     self.tracks.setdefault(d, []).append((now, v.lat, v.lon, v.alt_rel))
-                if v.armable and v.position_ok is not False and d not in self.armable_at and self.swarm is not None:
-                    self.armable_at[d] = round(getattr(self.swarm.state(i), "time_boot_s", math.nan), 1)
+                if (
+                    v.armable
+                    and v.position_ok is not False
+                    and d not in self.armable_at
+                    and self.swarm is not None
+                ):
+                    self.armable_at[d] = round(
+                        getattr(self.swarm.state(i), "time_boot_s", math.nan), 1
+                    )
             await asyncio.sleep(0.1)
 
     async def _faults(self, op, t_start: float) -> None:
-        events = sorted((t, k) for k, t in (("kill", self.o.kill_drone_at), ("broker", self.o.restart_broker_at),
-                                             ("abort", self.o.abort_at)) if t is not None)
+        events = sorted(
+            (t, k)
+            for k, t in (
+                ("kill", self.o.kill_drone_at),
+                ("broker", self.o.restart_broker_at),
+                ("abort", self.o.abort_at),
+            )
+            if t is not None
+        )
         for at, kind in events:
             await asyncio.sleep(max(0.0, t_start + at - time.time()))
             if kind == "kill":
@@ -731,16 +898,42 @@ class Simulation:
             rep = self.report(self.ok, self.reason, mission_seconds, time.time() - self.t_wall0)
         except Exception as exc:  # noqa: BLE001
             log.error("report incomplete", extra={"error": f"{type(exc).__name__}: {exc}"})
-            g = (self.grid.rows, self.grid.cols) if self.grid is not None else (self.o.grid, self.o.grid)
+            g = (
+                (self.grid.rows, self.grid.cols)
+                if self.grid is not None
+                else (self.o.grid, self.o.grid)
+            )
             rep = SimReport(
-                ok=False, reason=self.reason, drones=self.o.drones, grid=g, policy=getattr(self, "policy", self.o.policy),
-                truth_cells=[], found_cells=[], visited_cells=[], true_positives=0, false_positives=0, missed=0,
-                cover_steps=None, cover_seconds=None, mission_seconds=mission_seconds, maxmin_bound=None,
-                tight_bound=None, optimum=None, bus_bytes=self.bus_bytes, bus_messages=self.bus_messages,
-                bus_by_kind={}, bus_bytes_per_s_per_drone=0.0, final_states={}, waypoint_violations=0,
-                decision_latency_ms={}, cpu_s=dict(self.cpu), abort_latency_s={}, out=str(self.out),
+                ok=False,
+                reason=self.reason,
+                drones=self.o.drones,
+                grid=g,
+                policy=getattr(self, "policy", self.o.policy),
+                truth_cells=[],
+                found_cells=[],
+                visited_cells=[],
+                true_positives=0,
+                false_positives=0,
+                missed=0,
+                cover_steps=None,
+                cover_seconds=None,
+                mission_seconds=mission_seconds,
+                maxmin_bound=None,
+                tight_bound=None,
+                optimum=None,
+                bus_bytes=self.bus_bytes,
+                bus_messages=self.bus_messages,
+                bus_by_kind={},
+                bus_bytes_per_s_per_drone=0.0,
+                final_states={},
+                waypoint_violations=0,
+                decision_latency_ms={},
+                cpu_s=dict(self.cpu),
+                abort_latency_s={},
+                out=str(self.out),
                 vehicles={d: v.to_dict() for d, v in (self.final_views or {}).items()},
-                problems=[self.reason, f"report incomplete: {type(exc).__name__}: {exc}"])
+                problems=[self.reason, f"report incomplete: {type(exc).__name__}: {exc}"],
+            )
         if error:
             rep.error = error
             rep.ok = False
@@ -753,7 +946,9 @@ class Simulation:
         """report.json first (it matters most), then the plot; a write that fails is one
         line in the log and in the report (``write_error`` / ``warnings``)."""
         try:
-            _write_text(self.out / "report.json", json.dumps(asdict(report), indent=2, default=list))
+            _write_text(
+                self.out / "report.json", json.dumps(asdict(report), indent=2, default=list)
+            )
         except OSError as exc:
             report.write_error = f"cannot write {self.out / 'report.json'}: {exc.strerror or exc}"
             log.error("report not written", extra={"error": report.write_error})
@@ -764,7 +959,9 @@ class Simulation:
                 report.warnings.append(f"trajectories.png not written: {type(exc).__name__}: {exc}")
                 log.error("plot not written", extra={"error": str(exc)})
 
-    def _problems(self, ok: bool, reason: str, found: list, visited: list, entered: set, missed: int) -> list[str]:
+    def _problems(
+        self, ok: bool, reason: str, found: list, visited: list, entered: set, missed: int
+    ) -> list[str]:
         """Why the run is not OK: the companions' end, each vehicle's own state, each
         companion's exit, and the points no vehicle physically entered."""
         problems = [] if ok else [reason]
@@ -795,8 +992,10 @@ class Simulation:
         from world.optimum import optimal_plan
 
         ev = self._events()
-        found = sorted({tuple(e["cell"]) for e in ev if e.get("msg") == "point found"}
-                       | ({tuple(c) for c in self.truth} if not self.o.perception else set()))
+        found = sorted(
+            {tuple(e["cell"]) for e in ev if e.get("msg") == "point found"}
+            | ({tuple(c) for c in self.truth} if not self.o.perception else set())
+        )
         visited = sorted({tuple(e["cell"]) for e in ev if e.get("msg") == "point visited"})
         starts = {e["drone"]: e for e in ev if e.get("msg") == "coverage phase"}
         completes = [e for e in ev if e.get("msg") == "coverage complete"]
@@ -823,42 +1022,72 @@ class Simulation:
         final = {d: r.status.state for d, r in self.statuses.items()}
         abort = {}
         if self.abort_sent is not None:
-            abort = {e["drone"]: round(e["ts"] - self.abort_sent, 4) for e in ev
-                     if e.get("msg") == "abort commanded" and e.get("reason") == "operator abort"}
+            abort = {
+                e["drone"]: round(e["ts"] - self.abort_sent, 4)
+                for e in ev
+                if e.get("msg") == "abort commanded" and e.get("reason") == "operator abort"
+            }
         latency: dict[str, dict[str, float]] = {}
         for e in ev:
             if e.get("msg") == "waypoint" and "latency_ms" in e:
                 latency.setdefault(e["drone"], []).append(e["latency_ms"])
         import numpy as np
 
-        latency = {d: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
-                   for d, v in sorted(latency.items())}
+        latency = {
+            d: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "n": len(v)}
+            for d, v in sorted(latency.items())
+        }
         entered = set()
         for track in self.tracks.values():
             entered |= cells_entered(self.grid, track)
         problems = self._problems(ok, reason, found, visited, entered, missed)
         warnings = list(self.warnings)
-        tlog_errors = sum(getattr(self.swarm.counters(i), "tlog_errors", 0) for i in range(self.o.drones)) \
-            if self.swarm is not None else 0
+        tlog_errors = (
+            sum(getattr(self.swarm.counters(i), "tlog_errors", 0) for i in range(self.o.drones))
+            if self.swarm is not None
+            else 0
+        )
         tlog_errors += sum(r.tlog_errors for r in self.relays)
         if tlog_errors:
             warnings.append(f"{tlog_errors} tlog(s) could not be written (full disk?): see the log")
         rtt = f"every vehicle disarmed on the ground, every point entered ({reason})"
         return SimReport(
-            ok=not problems, reason=problems[0] if problems else rtt,
-            drones=self.o.drones, grid=(self.grid.rows, self.grid.cols), policy=self.policy,
-            truth_cells=sorted(truth), found_cells=found, visited_cells=visited,
-            true_positives=tp, false_positives=len(set(found) - covered), missed=missed,
-            cover_steps=cover_steps, cover_seconds=cover_seconds, mission_seconds=mission_seconds,
-            maxmin_bound=bound, tight_bound=tight, optimum=opt, bus_bytes=self.bus_bytes,
-            bus_messages=self.bus_messages, bus_by_kind=dict(sorted(self.bus_by_kind.items())),
+            ok=not problems,
+            reason=problems[0] if problems else rtt,
+            drones=self.o.drones,
+            grid=(self.grid.rows, self.grid.cols),
+            policy=self.policy,
+            truth_cells=sorted(truth),
+            found_cells=found,
+            visited_cells=visited,
+            true_positives=tp,
+            false_positives=len(set(found) - covered),
+            missed=missed,
+            cover_steps=cover_steps,
+            cover_seconds=cover_seconds,
+            mission_seconds=mission_seconds,
+            maxmin_bound=bound,
+            tight_bound=tight,
+            optimum=opt,
+            bus_bytes=self.bus_bytes,
+            bus_messages=self.bus_messages,
+            bus_by_kind=dict(sorted(self.bus_by_kind.items())),
             bus_bytes_per_s_per_drone=self.bus_bytes / max(wall, 1e-9) / self.o.drones,
-            final_states=final, waypoint_violations=violations, decision_latency_ms=latency,
-            cpu_s=dict(self.cpu), abort_latency_s=abort, out=str(self.out), entered_cells=sorted(entered),
+            final_states=final,
+            waypoint_violations=violations,
+            decision_latency_ms=latency,
+            cpu_s=dict(self.cpu),
+            abort_latency_s=abort,
+            out=str(self.out),
+            entered_cells=sorted(entered),
             vehicles={d: v.to_dict() for d, v in sorted((self.final_views or {}).items())},
             companion_exit={d: p.returncode for d, p in sorted(self.procs.items())},
-            problems=problems, warnings=warnings,
-            armable_after_s=max(self.armable_at.values()) if len(self.armable_at) == self.o.drones else None)
+            problems=problems,
+            warnings=warnings,
+            armable_after_s=max(self.armable_at.values())
+            if len(self.armable_at) == self.o.drones
+            else None,
+        )
 
     def plot(self, report: SimReport) -> None:
         import matplotlib
@@ -889,8 +1118,11 @@ class Simulation:
         ax.set_aspect("equal")
         ax.set_xlabel("col (cells east)")
         ax.set_ylabel("row (cells north)")
-        ax.set_title(f"{report.drones} drones, {g.rows}x{g.cols}: found (triangles; green = visited), "
-                     "truth (squares)", fontsize=9)
+        ax.set_title(
+            f"{report.drones} drones, {g.rows}x{g.cols}: found (triangles; green = visited), "
+            "truth (squares)",
+            fontsize=9,
+        )
         ax.legend(fontsize=7, loc="upper right")
         fig.savefig(self.out / "trajectories.png", dpi=110, bbox_inches="tight")
         plt.close(fig)

@@ -88,15 +88,32 @@ class VehicleView:
         d = asdict(self)
         d["on_ground"] = self.on_ground
         d["state"] = self.describe()
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+        return {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()
+        }
 
 
 def view_of_state(st, position_ok: bool | None = None) -> VehicleView:
     """A mock's ``VehicleState`` (simulated truth) as a VehicleView."""
-    return VehicleView(position_ok=position_ok,
-        source="mock", lat=st.lat, lon=st.lon, alt_rel=st.alt_rel, armed=st.armed, mode=st.mode,
-        landed=bool(st.landed), armable=getattr(st, "armable", True), roll=st.roll, pitch=st.pitch,
-        yaw=st.yaw, vn=st.vn, ve=st.ve, vd=st.vd, age_s=0.0, sysid=st.sysid)
+    return VehicleView(
+        position_ok=position_ok,
+        source="mock",
+        lat=st.lat,
+        lon=st.lon,
+        alt_rel=st.alt_rel,
+        armed=st.armed,
+        mode=st.mode,
+        landed=bool(st.landed),
+        armable=getattr(st, "armable", True),
+        roll=st.roll,
+        pitch=st.pitch,
+        yaw=st.yaw,
+        vn=st.vn,
+        ve=st.ve,
+        vd=st.vd,
+        age_s=0.0,
+        sysid=st.sysid,
+    )
 
 
 def vehicle_problem(v: VehicleView, stale_s: float = 10.0) -> str | None:
@@ -194,7 +211,12 @@ class MavlinkRelay:
         if conn is None:
             return
         m = conn.mav
-        for stream in (2, 6, 10, 12):  # EXTENDED_STATUS, POSITION, EXTRA1, EXTRA3 (ArduPilot's SRx groups)
+        for stream in (
+            2,
+            6,
+            10,
+            12,
+        ):  # EXTENDED_STATUS, POSITION, EXTRA1, EXTRA3 (ArduPilot's SRx groups)
             with contextlib.suppress(OSError):
                 conn.write(m.request_data_stream_encode(self.sysid or 0, 0, stream, hz, 1).pack(m))
 
@@ -278,7 +300,9 @@ class MavlinkRelay:
 
     def _tlog_failed(self, exc: OSError) -> None:
         self.tlog_errors += 1
-        log.error("relay tlog stopped: cannot write", extra={"path": self.tlog_path, "error": str(exc)})
+        log.error(
+            "relay tlog stopped: cannot write", extra={"path": self.tlog_path, "error": str(exc)}
+        )
 
     def _observe(self, msg) -> None:
         from pymavlink import mavutil
@@ -293,14 +317,22 @@ class MavlinkRelay:
             self.sysid = msg.get_srcSystem()
             f = {"armed": bool(msg.base_mode & 128), "mode": mavutil.mode_string_v10(msg)}
         elif kind == "GLOBAL_POSITION_INT":
-            f = {"lat": msg.lat / 1e7, "lon": msg.lon / 1e7, "alt_rel": msg.relative_alt / 1000.0,
-                 "vn": msg.vx / 100.0, "ve": msg.vy / 100.0, "vd": msg.vz / 100.0}
+            f = {
+                "lat": msg.lat / 1e7,
+                "lon": msg.lon / 1e7,
+                "alt_rel": msg.relative_alt / 1000.0,
+                "vn": msg.vx / 100.0,
+                "ve": msg.vy / 100.0,
+                "vd": msg.vz / 100.0,
+            }
         elif kind == "ATTITUDE":
             f = {"roll": msg.roll, "pitch": msg.pitch, "yaw": msg.yaw}
         elif kind == "SYS_STATUS":
             if msg.onboard_control_sensors_present & PREARM_CHECK:
                 f = {"armable": bool(msg.onboard_control_sensors_health & PREARM_CHECK)}
-        elif kind == "EKF_STATUS_REPORT":  # ArduPilot: horizontal absolute position, not constant-position mode
+        elif (
+            kind == "EKF_STATUS_REPORT"
+        ):  # ArduPilot: horizontal absolute position, not constant-position mode
             f = {"position_ok": bool(msg.flags & 16) and not msg.flags & 128}
         elif kind == "EXTENDED_SYS_STATE":
             if msg.landed_state:  # 0: undefined

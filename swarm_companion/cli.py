@@ -20,28 +20,82 @@ import sys
 
 # (command, target) -> (module, one-line help). A target of None means a plain command.
 COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
-    ("eval", "coverage"): ("swarm_companion.commands.eval_coverage", "Monte Carlo evaluation of coverage policies"),
-    ("sim", None): ("swarm_companion.commands.sim", "fly a whole simulated swarm mission (the default job)"),
+    ("eval", "coverage"): (
+        "swarm_companion.commands.eval_coverage",
+        "Monte Carlo evaluation of coverage policies",
+    ),
+    ("sim", None): (
+        "swarm_companion.commands.sim",
+        "fly a whole simulated swarm mission (the default job)",
+    ),
     ("run", None): ("swarm_companion.commands.run", "run the companion service of one drone"),
-    ("mission", None): ("swarm_companion.commands.mission", "operator: mission start <file> | abort | status"),
-    ("plot", None): ("swarm_companion.commands.plot", "plot an episode (paper Fig. 2) or completion vs bounds"),
-    ("mission-file", None): ("swarm_companion.commands.mission_file", "check a mission file, inline it, export routes to QGroundControl"),
-    ("train", "detector"): ("swarm_companion.commands.train_detector", "train the building detector on generated sequences"),
-    ("train", "dan"): ("swarm_companion.commands.train_dan", "train the Deep Affinity Network tracker head"),
-    ("eval", "perception"): ("swarm_companion.commands.eval_perception", "MOT evaluation: detector + DAN tracker vs SORT"),
-    ("eval", "detector"): ("swarm_companion.commands.eval_detector", "score the building detector on labelled images (IoU 0.5, centre-in-polygon, damaged recall/precision, overlay)"),
-    ("train", "policy"): ("swarm_companion.commands.train_policy", "train the Double-DQN coverage policy (paper IV-C)"),
-    ("reproduce", None): ("swarm_companion.commands.reproduce", "regenerate the paper's Fig. 3 and Fig. 4 into docs/figures"),
-    ("harness", "autopilots"): ("swarm_companion.commands.harness_autopilots", "run N mock ArduCopters (MAVLink 2, UDP+TCP) until Ctrl-C"),
-    ("link", None): ("swarm_companion.commands.link", "connect to an autopilot and show its telemetry and link counters"),
-    ("harness", "scene"): ("swarm_companion.commands.harness_scene", "draw a synthetic disaster scene (PNG + ground-truth JSON)"),
-    ("harness", "sequence"): ("swarm_companion.commands.harness_sequence", "write flown camera sequences as MOT-challenge folders"),
-    ("harness", "camera"): ("swarm_companion.commands.harness_camera", "serve a simulated drone camera as MJPEG over HTTP until Ctrl-C"),
+    ("mission", None): (
+        "swarm_companion.commands.mission",
+        "operator: mission start <file> | abort | status",
+    ),
+    ("plot", None): (
+        "swarm_companion.commands.plot",
+        "plot an episode (paper Fig. 2) or completion vs bounds",
+    ),
+    ("mission-file", None): (
+        "swarm_companion.commands.mission_file",
+        "check a mission file, inline it, export routes to QGroundControl",
+    ),
+    ("train", "detector"): (
+        "swarm_companion.commands.train_detector",
+        "train the building detector on generated sequences",
+    ),
+    ("train", "dan"): (
+        "swarm_companion.commands.train_dan",
+        "train the Deep Affinity Network tracker head",
+    ),
+    ("eval", "perception"): (
+        "swarm_companion.commands.eval_perception",
+        "MOT evaluation: detector + DAN tracker vs SORT",
+    ),
+    ("eval", "detector"): (
+        "swarm_companion.commands.eval_detector",
+        "score the building detector on labelled images (IoU 0.5, centre-in-polygon, damaged recall/precision, overlay)",
+    ),
+    ("train", "policy"): (
+        "swarm_companion.commands.train_policy",
+        "train the Double-DQN coverage policy (paper IV-C)",
+    ),
+    ("reproduce", None): (
+        "swarm_companion.commands.reproduce",
+        "regenerate the paper's Fig. 3 and Fig. 4 into docs/figures",
+    ),
+    ("harness", "autopilots"): (
+        "swarm_companion.commands.harness_autopilots",
+        "run N mock ArduCopters (MAVLink 2, UDP+TCP) until Ctrl-C",
+    ),
+    ("link", None): (
+        "swarm_companion.commands.link",
+        "connect to an autopilot and show its telemetry and link counters",
+    ),
+    ("harness", "scene"): (
+        "swarm_companion.commands.harness_scene",
+        "draw a synthetic disaster scene (PNG + ground-truth JSON)",
+    ),
+    ("harness", "sequence"): (
+        "swarm_companion.commands.harness_sequence",
+        "write flown camera sequences as MOT-challenge folders",
+    ),
+    ("harness", "camera"): (
+        "swarm_companion.commands.harness_camera",
+        "serve a simulated drone camera as MJPEG over HTTP until Ctrl-C",
+    ),
 }
 
 # Optional dependencies (pyproject.toml extras): the drone's install has none of them.
-OPTIONAL: dict[str, str] = {"amqtt": "sim", "matplotlib": "sim", "mavsdk": "mavsdk",
-                            "motmetrics": "eval", "gymnasium": "rl", "pettingzoo": "rl"}
+OPTIONAL: dict[str, str] = {
+    "amqtt": "sim",
+    "matplotlib": "sim",
+    "mavsdk": "mavsdk",
+    "motmetrics": "eval",
+    "gymnasium": "rl",
+    "pettingzoo": "rl",
+}
 
 # `swarm-companion eval ...` means `eval coverage ...` unless a target is named.
 DEFAULT_TARGET: dict[str, str] = {"eval": "coverage"}
@@ -54,15 +108,18 @@ _GROUP_HELP = {
 }
 
 
-def build_parser(only: tuple[str, str | None] | None = None
-                 ) -> tuple[argparse.ArgumentParser, dict[tuple[str, str | None], object]]:
+def build_parser(
+    only: tuple[str, str | None] | None = None,
+) -> tuple[argparse.ArgumentParser, dict[tuple[str, str | None], object]]:
     """The parser; the command modules are imported and configured only for ``only``
     (every command when None). The others are listed with their one-line help."""
     parser = argparse.ArgumentParser(
         prog="swarm-companion",
         description="Autonomy companion for UAV swarms (DDQN coverage, DAN tracking, MAVLink, MQTT).",
     )
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)")
+    parser.add_argument(
+        "--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)"
+    )
     parser.add_argument("--log-format", choices=["text", "json"], default="text")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
@@ -112,7 +169,9 @@ def _input_error(exc: BaseException) -> bool:
     from swarm_companion.errors import UsageError
     from world.errors import WorldError
 
-    return isinstance(exc, (UsageError, ConfigError, GeoError, WorldError, ModelError, HarnessError))
+    return isinstance(
+        exc, (UsageError, ConfigError, GeoError, WorldError, ModelError, HarnessError)
+    )
 
 
 def _with_default_target(argv: list[str]) -> list[str]:
@@ -147,8 +206,11 @@ def main(argv: list[str] | None = None) -> int:
         extra = OPTIONAL.get((exc.name or "").partition(".")[0])
         if extra is None:
             raise
-        print(f"swarm-companion: error: this command needs {exc.name}, an optional dependency: "
-              f"pip install 'swarm-companion[{extra}]'", file=sys.stderr)
+        print(
+            f"swarm-companion: error: this command needs {exc.name}, an optional dependency: "
+            f"pip install 'swarm-companion[{extra}]'",
+            file=sys.stderr,
+        )
         return 1
     except Exception as exc:
         from companion.errors import MissionError

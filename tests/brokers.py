@@ -69,38 +69,72 @@ def make_tls(directory: Path, host: str = "127.0.0.1") -> TlsFiles:
     now = dt.datetime.now(dt.UTC)
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "swarm-test-ca")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
-          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-          .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=1))
-          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                       content_commitment=False, key_encipherment=False,
-                                       data_encipherment=False, key_agreement=False,
-                                       encipher_only=False, decipher_only=False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
     key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, host)]))
-            .issuer_name(ca_name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=1))
-            .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address(host)),
-                                                        x509.DNSName("localhost")]), critical=False)
-            .sign(ca_key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, host)]))
+        .issuer_name(ca_name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=1))
+        .add_extension(
+            x509.SubjectAlternativeName(
+                [x509.IPAddress(ipaddress.ip_address(host)), x509.DNSName("localhost")]
+            ),
+            critical=False,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
     files = TlsFiles(directory / "ca.crt", directory / "server.crt", directory / "server.key")
     files.ca.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
     files.cert.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    files.key.write_bytes(key.private_bytes(serialization.Encoding.PEM,
-                                            serialization.PrivateFormat.TraditionalOpenSSL,
-                                            serialization.NoEncryption()))
+    files.key.write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.TraditionalOpenSSL,
+            serialization.NoEncryption(),
+        )
+    )
     return files
 
 
 class Mosquitto:
     """One mosquitto process; `stop`/`start` keep the port (for broker-restart tests)."""
 
-    def __init__(self, workdir: Path, passwords: dict[str, str] | None = None,
-                 acl: str | None = None, tls: TlsFiles | None = None, nodelay: bool = True) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        passwords: dict[str, str] | None = None,
+        acl: str | None = None,
+        tls: TlsFiles | None = None,
+        nodelay: bool = True,
+    ) -> None:
         self.dir = Path(workdir)
         self.nodelay = nodelay  # Mosquitto's default is false: Nagle adds ~40 ms to small frames
         self.passwords, self.acl, self.tls = passwords, acl, tls
@@ -111,20 +145,33 @@ class Mosquitto:
         self._write_config()
 
     def _write_config(self) -> None:
-        lines = ["per_listener_settings false", "persistence false", "user root",
-                 f"set_tcp_nodelay {'true' if self.nodelay else 'false'}",
-                 f"log_dest file {self.dir / 'mosquitto.log'}", "log_type error",
-                 "log_type warning", "log_type notice",
-                 f"listener {self.port} 127.0.0.1"]
+        lines = [
+            "per_listener_settings false",
+            "persistence false",
+            "user root",
+            f"set_tcp_nodelay {'true' if self.nodelay else 'false'}",
+            f"log_dest file {self.dir / 'mosquitto.log'}",
+            "log_type error",
+            "log_type warning",
+            "log_type notice",
+            f"listener {self.port} 127.0.0.1",
+        ]
         if self.tls:
-            lines += [f"listener {self.tls_port} 127.0.0.1", f"cafile {self.tls.ca}",
-                      f"certfile {self.tls.cert}", f"keyfile {self.tls.key}"]
+            lines += [
+                f"listener {self.tls_port} 127.0.0.1",
+                f"cafile {self.tls.ca}",
+                f"certfile {self.tls.cert}",
+                f"keyfile {self.tls.key}",
+            ]
         if self.passwords:
             pw = self.dir / "passwd"
             pw.write_text("")
             for user, password in self.passwords.items():
-                subprocess.run([MOSQUITTO_PASSWD, "-b", str(pw), user, password], check=True,
-                               capture_output=True)
+                subprocess.run(
+                    [MOSQUITTO_PASSWD, "-b", str(pw), user, password],
+                    check=True,
+                    capture_output=True,
+                )
             lines += ["allow_anonymous false", f"password_file {pw}"]
         else:
             lines.append("allow_anonymous true")
@@ -136,13 +183,16 @@ class Mosquitto:
 
     def start(self, timeout: float = 10.0) -> Mosquitto:
         """Start (again) on the same port(s); waits until it accepts connections."""
-        self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)], stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            [MOSQUITTO, "-c", str(self.conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         deadline = time.monotonic() + timeout
         while not _port_open(self.port):
             if self.proc.poll() is not None or time.monotonic() > deadline:
-                log = (self.dir / "mosquitto.log")
-                raise RuntimeError(f"mosquitto did not start: {log.read_text() if log.exists() else ''}")
+                log = self.dir / "mosquitto.log"
+                raise RuntimeError(
+                    f"mosquitto did not start: {log.read_text() if log.exists() else ''}"
+                )
             time.sleep(0.02)
         return self
 

@@ -20,10 +20,13 @@ EXAMPLE = ROOT / "examples" / "missions" / "amatrice.toml"
 RING = "[[42.6284998, 13.2880809], [42.6284998, 13.2905191], [42.6303002, 13.2905191], [42.6303002, 13.2880809]]"
 
 
-def mission_text(area: str = f"polygon = {RING}", cell: float = 20.0, drones: str = 'id = "a"',
-                 extra: str = "") -> str:
-    return (f'[mission]\nid = "t"\n\n[area]\n{area}\n\n[grid]\ncell_size = {cell}\n{extra}\n'
-            f"[[drones]]\n{drones}\n")
+def mission_text(
+    area: str = f"polygon = {RING}", cell: float = 20.0, drones: str = 'id = "a"', extra: str = ""
+) -> str:
+    return (
+        f'[mission]\nid = "t"\n\n[area]\n{area}\n\n[grid]\ncell_size = {cell}\n{extra}\n'
+        f"[[drones]]\n{drones}\n"
+    )
 
 
 def bad(capsys, *argv: str, match: str = "", logs: bool = False) -> str:
@@ -56,22 +59,45 @@ def write(tmp_path: Path, name: str, text: str | bytes) -> Path:
 def test_deeply_nested_geojson_is_one_line(tmp_path, capsys):
     write(tmp_path, "deep.geojson", "[" * 100_000 + "]" * 100_000)
     m = write(tmp_path, "m.toml", mission_text('file = "deep.geojson"'))
-    bad(capsys, "mission-file", "check", str(m), match="m.toml: area.file: deep.geojson: GeoJSON: nested more than 64 levels")
+    bad(
+        capsys,
+        "mission-file",
+        "check",
+        str(m),
+        match="m.toml: area.file: deep.geojson: GeoJSON: nested more than 64 levels",
+    )
     inline = write(tmp_path, "i.toml", mission_text("geojson = '" + "[" * 100_000 + "'"))
-    bad(capsys, "mission-file", "check", str(inline), match="i.toml: area.geojson: GeoJSON: nested more than")
-    toml = write(tmp_path, "t.toml", mission_text() + "[sim]\nx = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    bad(
+        capsys,
+        "mission-file",
+        "check",
+        str(inline),
+        match="i.toml: area.geojson: GeoJSON: nested more than",
+    )
+    toml = write(
+        tmp_path, "t.toml", mission_text() + "[sim]\nx = " + "[" * 100_000 + "]" * 100_000 + "\n"
+    )
     bad(capsys, "mission-file", "check", str(toml), match="t.toml: nested more than")
 
 
 def test_non_utf8_mission_and_config(tmp_path, capsys):
-    m = write(tmp_path, "m.toml", mission_text().replace('id = "t"', 'id = "t"\ndescription = "caf\xe9"')
-              .encode("latin-1"))
+    m = write(
+        tmp_path,
+        "m.toml",
+        mission_text().replace('id = "t"', 'id = "t"\ndescription = "caf\xe9"').encode("latin-1"),
+    )
     bad(capsys, "mission-file", "check", str(m), match="m.toml: is not UTF-8 text")
     c = write(tmp_path, "drone.toml", b'[drone]\nid = "caf\xe9"\n')
     bad(capsys, "run", "--config", str(c), match="drone.toml: is not UTF-8 text")
     write(tmp_path, "a.geojson", b'{"type": "Polygon", "name": "\xff"}')
     m2 = write(tmp_path, "m2.toml", mission_text('file = "a.geojson"'))
-    bad(capsys, "mission-file", "check", str(m2), match="m2.toml: area.file: a.geojson: is not UTF-8 text")
+    bad(
+        capsys,
+        "mission-file",
+        "check",
+        str(m2),
+        match="m2.toml: area.file: a.geojson: is not UTF-8 text",
+    )
 
 
 def test_mission_start_dev_zero_is_not_read(capsys):
@@ -83,17 +109,31 @@ def test_mission_start_dev_zero_is_not_read(capsys):
 def test_area_file_symlink_to_dev_zero_and_fifo(tmp_path, capsys):
     os.symlink("/dev/zero", tmp_path / "zero.geojson")
     m = write(tmp_path, "m.toml", mission_text('file = "zero.geojson"'))
-    bad(capsys, "mission-file", "check", str(m), match="m.toml: area.file: zero.geojson: is a device, not a regular file")
+    bad(
+        capsys,
+        "mission-file",
+        "check",
+        str(m),
+        match="m.toml: area.file: zero.geojson: is a device, not a regular file",
+    )
     os.mkfifo(tmp_path / "fifo.geojson")
     m = write(tmp_path, "f.toml", mission_text('file = "fifo.geojson"'))
-    bad(capsys, "mission-file", "check", str(m), match="f.toml: area.file: fifo.geojson: is a FIFO")  # no hang
+    bad(
+        capsys, "mission-file", "check", str(m), match="f.toml: area.file: fifo.geojson: is a FIFO"
+    )  # no hang
     os.mkfifo(tmp_path / "mission-fifo.toml")
     bad(capsys, "mission", "start", str(tmp_path / "mission-fifo.toml"), match="is a FIFO")
 
 
 def test_reserved_drone_id(tmp_path, capsys):
     m = write(tmp_path, "m.toml", mission_text(drones='id = "operator"'))
-    bad(capsys, "mission-file", "check", str(m), match="m.toml: drones[0].id: 'operator' is reserved")
+    bad(
+        capsys,
+        "mission-file",
+        "check",
+        str(m),
+        match="m.toml: drones[0].id: 'operator' is reserved",
+    )
 
 
 def strip_polygon(length_m: float, width_m: float) -> str:
@@ -103,10 +143,26 @@ def strip_polygon(length_m: float, width_m: float) -> str:
 
 
 def test_grids_the_bus_cannot_carry(tmp_path, capsys):
-    huge = write(tmp_path, "huge.toml", mission_text(strip_polygon(2000, 2000), cell=1.0))  # 4 M cells
-    bad(capsys, "mission-file", "check", str(huge), match="cells is more than 1000000; use larger cells")
-    strip = write(tmp_path, "strip.toml", mission_text(strip_polygon(96_112, 1.0), cell=1.0))  # 1 x 96,112
-    bad(capsys, "mission-file", "check", str(strip), match="strip.toml: grid: 1 x 96113 cells: at most 65534 cells a side")
+    huge = write(
+        tmp_path, "huge.toml", mission_text(strip_polygon(2000, 2000), cell=1.0)
+    )  # 4 M cells
+    bad(
+        capsys,
+        "mission-file",
+        "check",
+        str(huge),
+        match="cells is more than 1000000; use larger cells",
+    )
+    strip = write(
+        tmp_path, "strip.toml", mission_text(strip_polygon(96_112, 1.0), cell=1.0)
+    )  # 1 x 96,112
+    bad(
+        capsys,
+        "mission-file",
+        "check",
+        str(strip),
+        match="strip.toml: grid: 1 x 96113 cells: at most 65534 cells a side",
+    )
     bad(capsys, "mission", "start", str(strip), match="at most 65534")
 
 
@@ -124,16 +180,25 @@ def test_digest_blocks_use_the_drones_summary_k(tmp_path, capsys):
 
 def test_target_system_out_of_range(tmp_path, capsys):
     c = write(tmp_path, "drone.toml", "[autopilot]\ntarget_system = 999\n")
-    bad(capsys, "run", "--config", str(c), match="drone.toml: autopilot.target_system: must be an integer in 1..255, got 999")
+    bad(
+        capsys,
+        "run",
+        "--config",
+        str(c),
+        match="drone.toml: autopilot.target_system: must be an integer in 1..255, got 999",
+    )
 
 
-@pytest.mark.parametrize(("argv", "match"), [
-    (["--speedup", "nan"], "--speedup: must be finite, got nan"),
-    (["--cell-size", "inf"], "--cell-size: must be finite, got inf"),
-    (["--camera-fps", "0"], "--camera-fps: must be > 0, got 0"),
-    (["--out", "/proc/x"], "--out: /proc/x: cannot create the output folder"),
-    (["--policy", "bogus"], "unknown policy 'bogus'"),
-])
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["--speedup", "nan"], "--speedup: must be finite, got nan"),
+        (["--cell-size", "inf"], "--cell-size: must be finite, got inf"),
+        (["--camera-fps", "0"], "--camera-fps: must be > 0, got 0"),
+        (["--out", "/proc/x"], "--out: /proc/x: cannot create the output folder"),
+        (["--policy", "bogus"], "unknown policy 'bogus'"),
+    ],
+)
 def test_sim_arguments(capsys, argv, match):
     bad(capsys, "sim", *argv, match=match)
 
@@ -146,22 +211,34 @@ def test_operator_empty_host(capsys):
 # -- accepted before, refused now ---------------------------------------------------------
 
 
-@pytest.mark.parametrize(("text", "match"), [
-    ('[autopilot]\naccept_unsigned = "false"\n', "autopilot.accept_unsigned: must be true or false, got a string 'false'"),
-    ("[autopilot]\ntlog = 2\n", "autopilot.tlog: must be a string, got int 2"),
-    ('[bus]\nhost = ""\n', "bus.host: must not be empty"),
-    ("[bus]\nhost = 5\n", "bus.host: must be a string, got int 5"),
-    ("[bus]\nkeepalive_s = -5\n", "bus.keepalive_s: must be an integer in 1..65535, got -5"),
-    ("[bus]\nport = 1883.5\n", "bus.port: must be an integer, got float 1883.5"),
-    ('[bus]\ntls_ca = "no-such-ca.pem"\n', "bus.tls_ca: no-such-ca.pem: cannot read (No such file or directory)"),
-    ("[planner]\ntick_s = nan\n", "planner.tick_s: must be finite, got nan"),
-    ("[planner]\ntick_s = inf\n", "planner.tick_s: must be finite, got inf"),
-    ("[safety]\nbus_timeout_s = nan\n", "safety.bus_timeout_s: must be finite, got nan"),
-    ("[safety]\npeer_stale_s = inf\n", "safety.peer_stale_s: must be finite, got inf"),
-    ("[bus]\nstale_timeout_s = nan\n", "bus.stale_timeout_s: must be finite, got nan"),
-    ("[autopilot]\nheartbeat_timeout = inf\n", "autopilot.heartbeat_timeout: must be finite, got inf"),
-    ("[bus]\nsummary_k = 2.5\n", "bus.summary_k: must be an integer, got float 2.5"),
-])
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        (
+            '[autopilot]\naccept_unsigned = "false"\n',
+            "autopilot.accept_unsigned: must be true or false, got a string 'false'",
+        ),
+        ("[autopilot]\ntlog = 2\n", "autopilot.tlog: must be a string, got int 2"),
+        ('[bus]\nhost = ""\n', "bus.host: must not be empty"),
+        ("[bus]\nhost = 5\n", "bus.host: must be a string, got int 5"),
+        ("[bus]\nkeepalive_s = -5\n", "bus.keepalive_s: must be an integer in 1..65535, got -5"),
+        ("[bus]\nport = 1883.5\n", "bus.port: must be an integer, got float 1883.5"),
+        (
+            '[bus]\ntls_ca = "no-such-ca.pem"\n',
+            "bus.tls_ca: no-such-ca.pem: cannot read (No such file or directory)",
+        ),
+        ("[planner]\ntick_s = nan\n", "planner.tick_s: must be finite, got nan"),
+        ("[planner]\ntick_s = inf\n", "planner.tick_s: must be finite, got inf"),
+        ("[safety]\nbus_timeout_s = nan\n", "safety.bus_timeout_s: must be finite, got nan"),
+        ("[safety]\npeer_stale_s = inf\n", "safety.peer_stale_s: must be finite, got inf"),
+        ("[bus]\nstale_timeout_s = nan\n", "bus.stale_timeout_s: must be finite, got nan"),
+        (
+            "[autopilot]\nheartbeat_timeout = inf\n",
+            "autopilot.heartbeat_timeout: must be finite, got inf",
+        ),
+        ("[bus]\nsummary_k = 2.5\n", "bus.summary_k: must be an integer, got float 2.5"),
+    ],
+)
 def test_config_values_refused(tmp_path, capsys, text, match):
     c = write(tmp_path, "drone.toml", text)
     bad(capsys, "run", "--config", str(c), match=f"drone.toml: {match}")
@@ -183,13 +260,22 @@ def test_tls_files_resolve_against_the_config(tmp_path, capsys):
 # -- check, start and run accept the same missions ----------------------------------------
 
 
-@pytest.mark.parametrize(("extra", "match"), [
-    ("[altitudes]\ncover = 6000\n", "altitudes.cover: must be <= 5000, got 6000"),
-    ("[altitudes]\ncover = 4990\ntransit = 4995\nlayer_spacing = 10\n", "drones[1].transit_altitude: 5005 m is above the 5000 m the autopilot link sends"),
-    ("[speeds]\ncover = 50\n", "speeds.cover: must be <= 20, got 50"),
-    ("[speeds]\ntransit = nan\n", "speeds.transit: must be finite, got nan"),
-    ("[[drones]]\nid = \"b\"\nsysid = 999\n", "drones[1].sysid: must be an integer in 1..255, got 999"),
-])
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        ("[altitudes]\ncover = 6000\n", "altitudes.cover: must be <= 5000, got 6000"),
+        (
+            "[altitudes]\ncover = 4990\ntransit = 4995\nlayer_spacing = 10\n",
+            "drones[1].transit_altitude: 5005 m is above the 5000 m the autopilot link sends",
+        ),
+        ("[speeds]\ncover = 50\n", "speeds.cover: must be <= 20, got 50"),
+        ("[speeds]\ntransit = nan\n", "speeds.transit: must be finite, got nan"),
+        (
+            '[[drones]]\nid = "b"\nsysid = 999\n',
+            "drones[1].sysid: must be an integer in 1..255, got 999",
+        ),
+    ],
+)
 def test_missions_the_link_refuses_fail_check_start_and_run(tmp_path, capsys, extra, match):
     text = mission_text(drones='id = "a"\n\n[[drones]]\nid = "a2"') + "\n" + extra
     if "drones[1].sysid" in match:
@@ -262,7 +348,9 @@ def test_bus_mission_never_touches_local_files(tmp_path, target):
     assert time.monotonic() - t0 < 1.0
 
 
-def test_service_start_parses_bus_missions_off_the_loop_and_refuses_file_references(tmp_path, caplog):
+def test_service_start_parses_bus_missions_off_the_loop_and_refuses_file_references(
+    tmp_path, caplog
+):
     from companion.config import ServiceConfig
     from companion.errors import ConfigError
     from companion.service import Companion
@@ -296,7 +384,19 @@ def test_broker_refusing_credentials_is_one_clear_error(tmp_path, capsys):
     if not have_mosquitto():
         pytest.skip("mosquitto not installed")
     with Mosquitto(tmp_path, passwords={"operator": "right"}) as mq:
-        c = write(tmp_path, "op.toml", f'[bus]\nport = {mq.port}\nusername = "operator"\n'
-                                       'password = "wrong"\nconnect_timeout_s = 20.0\n')
+        c = write(
+            tmp_path,
+            "op.toml",
+            f'[bus]\nport = {mq.port}\nusername = "operator"\n'
+            'password = "wrong"\nconnect_timeout_s = 20.0\n',
+        )
         # one refusal, not retried until connect_timeout_s (that would say "not confirmed")
-        bad(capsys, "mission", "abort", "--config", str(c), match="refused the connection ([code:135] Not authorized)", logs=True)
+        bad(
+            capsys,
+            "mission",
+            "abort",
+            "--config",
+            str(c),
+            match="refused the connection ([code:135] Not authorized)",
+            logs=True,
+        )

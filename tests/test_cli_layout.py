@@ -20,8 +20,9 @@ print("HEAVY", " ".join(heavy))
 
 
 def loaded(argv: list[str]) -> set[str]:
-    out = subprocess.run([sys.executable, "-c", PROBE.format(argv=argv)], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE.format(argv=argv)], capture_output=True, text=True, timeout=120
+    )
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("HEAVY"))
     return set(line.split()[1:])
 
@@ -33,7 +34,14 @@ def test_help_imports_no_command_module():
 
 def test_run_loads_the_drone_not_the_lab():
     mods = loaded(["run", "--help"])
-    assert not mods & {"sitl_harness", "matplotlib", "amqtt", "motmetrics", "gymnasium", "models.train_ddqn"}
+    assert not mods & {
+        "sitl_harness",
+        "matplotlib",
+        "amqtt",
+        "motmetrics",
+        "gymnasium",
+        "models.train_ddqn",
+    }
 
 
 def test_every_command_module_has_configure_and_run():

@@ -96,7 +96,9 @@ class Instance:
         for kind, cells in (("agent", self.agents), ("point", self.points)):
             for r, c in cells:
                 if not (0 <= r < self.rows and 0 <= c < self.cols):
-                    raise WorldError(f"{kind} cell ({r}, {c}) is outside the {self.rows} x {self.cols} grid")
+                    raise WorldError(
+                        f"{kind} cell ({r}, {c}) is outside the {self.rows} x {self.cols} grid"
+                    )
                 if self.blocked is not None and self.blocked[r, c]:
                     raise WorldError(f"{kind} cell ({r}, {c}) is a blocked cell")
 
@@ -108,21 +110,31 @@ def random_instances(
 
     Returns ``(agents, points)`` of shapes (count, n_agents, 2) and (count, n_points, 2).
     """
-    free = np.flatnonzero(~blocked.ravel()) if blocked is not None else np.arange(spec.rows * spec.cols)
+    free = (
+        np.flatnonzero(~blocked.ravel())
+        if blocked is not None
+        else np.arange(spec.rows * spec.cols)
+    )
     need = spec.n_agents + spec.n_points
     if need > free.size:
         raise WorldError(f"{need} agents + points do not fit on {free.size} free cells")
     keys = rng.random((count, free.size))
-    picks = free[np.argpartition(keys, need - 1, axis=1)[:, :need]] if need < free.size else free[
-        np.argsort(keys, axis=1)
-    ]
+    picks = (
+        free[np.argpartition(keys, need - 1, axis=1)[:, :need]]
+        if need < free.size
+        else free[np.argsort(keys, axis=1)]
+    )
     rng.permuted(picks, axis=1, out=picks)
     cells = np.stack(np.divmod(picks, spec.cols), axis=-1).astype(np.int64)
     return cells[:, : spec.n_agents], cells[:, spec.n_agents :]
 
 
 def move(
-    cells: np.ndarray, actions: np.ndarray | int, rows: int, cols: int, blocked: np.ndarray | None = None
+    cells: np.ndarray,
+    actions: np.ndarray | int,
+    rows: int,
+    cols: int,
+    blocked: np.ndarray | None = None,
 ) -> np.ndarray:
     """The one move rule: the cells (..., 2) that agents on ``cells`` (..., 2) reach with
     ``actions`` (ints 0..3, broadcast against ``cells[..., 0]``).
@@ -159,7 +171,11 @@ class CoverageBatch:
         self.agents = np.array(agents, dtype=np.int64)
         self.points = np.array(points, dtype=np.int64)
         b = self.agents.shape[0]
-        if self.agents.shape[1:] != (spec.n_agents, 2) or self.points.shape != (b, spec.n_points, 2):
+        if self.agents.shape[1:] != (spec.n_agents, 2) or self.points.shape != (
+            b,
+            spec.n_points,
+            2,
+        ):
             raise WorldError(
                 f"agents {self.agents.shape} / points {self.points.shape} do not match the spec "
                 f"({spec.n_agents} agents, {spec.n_points} points)"
@@ -177,14 +193,22 @@ class CoverageBatch:
     # ----------------------------------------------------------------- construction
     @classmethod
     def random(
-        cls, spec: WorldSpec, batch: int, rng: np.random.Generator, blocked: np.ndarray | None = None
+        cls,
+        spec: WorldSpec,
+        batch: int,
+        rng: np.random.Generator,
+        blocked: np.ndarray | None = None,
     ) -> CoverageBatch:
         agents, points = random_instances(spec, batch, rng, blocked)
         return cls(spec, agents, points, blocked)
 
     @classmethod
     def from_instances(
-        cls, instances: Sequence[Instance], r_p: float = 1.0, r_n: float = 0.1, max_steps: int | None = None
+        cls,
+        instances: Sequence[Instance],
+        r_p: float = 1.0,
+        r_n: float = 0.1,
+        max_steps: int | None = None,
     ) -> CoverageBatch:
         """A batch from given instances, which must share grid size and counts (rules as in
         :class:`WorldSpec`)."""
@@ -194,10 +218,16 @@ class CoverageBatch:
         shape = (first.rows, first.cols, len(first.agents), len(first.points))
         for inst in instances:
             if (inst.rows, inst.cols, len(inst.agents), len(inst.points)) != shape:
-                raise WorldError("instances of one batch must share grid size, agent and point counts")
-        spec = WorldSpec(first.rows, first.cols, len(first.agents), len(first.points), r_p, r_n, max_steps)
+                raise WorldError(
+                    "instances of one batch must share grid size, agent and point counts"
+                )
+        spec = WorldSpec(
+            first.rows, first.cols, len(first.agents), len(first.points), r_p, r_n, max_steps
+        )
         agents = np.array([inst.agents for inst in instances], dtype=np.int64)
-        points = np.array([inst.points for inst in instances], dtype=np.int64).reshape(len(instances), -1, 2)
+        points = np.array([inst.points for inst in instances], dtype=np.int64).reshape(
+            len(instances), -1, 2
+        )
         return cls(spec, agents, points, first.blocked)
 
     def instance(self, i: int) -> Instance:
@@ -249,7 +279,11 @@ class CoverageBatch:
         ``actions``: (B,) ints in 0..3. Returns the move's reward (B,), 0 in finished episodes.
         """
         actions = np.asarray(actions, dtype=np.int64)
-        if actions.shape != (self.size,) or actions.min(initial=0) < 0 or actions.max(initial=0) > 3:
+        if (
+            actions.shape != (self.size,)
+            or actions.min(initial=0) < 0
+            or actions.max(initial=0) > 3
+        ):
             raise ValueError(f"actions must be {self.size} integers in 0..3")
         d = self.turn
         if d == 0:
@@ -257,7 +291,11 @@ class CoverageBatch:
             self._step_active = ~self.done  # t advances for every episode live at the step's start
         active = ~self.done
         pos = self.agents[:, d]  # a view: the moves land in self.agents
-        np.copyto(pos, move(pos, actions, self.spec.rows, self.spec.cols, self.blocked), where=active[:, None])
+        np.copyto(
+            pos,
+            move(pos, actions, self.spec.rows, self.spec.cols, self.blocked),
+            where=active[:, None],
+        )
         on = (self.points == pos[:, None, :]).all(-1) & active[:, None]
         hit = (on & ~self.visited).any(1)
         self.visited |= on
@@ -327,7 +365,9 @@ class _Fields:
     def __init__(self, rows: int, cols: int, blocked: np.ndarray) -> None:
         self.rows, self.cols, self.blocked = rows, cols, blocked
         self.known = np.zeros(rows * cols, dtype=bool)
-        self.table = np.zeros((rows * cols, rows * cols) if rows * cols <= 4096 else (0, 0), dtype=np.int64)
+        self.table = np.zeros(
+            (rows * cols, rows * cols) if rows * cols <= 4096 else (0, 0), dtype=np.int64
+        )
         self.extra: dict[int, np.ndarray] = {}  # rows of a grid too large for a full table
 
     def rows_for(self, flat: np.ndarray) -> np.ndarray:
@@ -345,7 +385,11 @@ class _Fields:
             self.known[need] = True
         if self.table.size:
             return self.table[flat]
-        return np.stack([self.extra[int(f)] for f in flat]) if len(flat) else np.zeros((0, self.rows * self.cols), np.int64)
+        return (
+            np.stack([self.extra[int(f)] for f in flat])
+            if len(flat)
+            else np.zeros((0, self.rows * self.cols), np.int64)
+        )
 
 
 @lru_cache(maxsize=8)
@@ -358,7 +402,9 @@ def _breadth_first(rows: int, cols: int, sources: np.ndarray, blocked: np.ndarra
     (one unweighted search per source over the legal moves; :data:`UNREACHABLE` where none)."""
     from scipy.sparse.csgraph import shortest_path
 
-    dist = shortest_path(_move_graph(rows, cols, blocked), method="D", unweighted=True, indices=sources)
+    dist = shortest_path(
+        _move_graph(rows, cols, blocked), method="D", unweighted=True, indices=sources
+    )
     return np.where(np.isfinite(dist), dist, UNREACHABLE).astype(np.int64)
 
 

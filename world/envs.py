@@ -53,7 +53,9 @@ class CoverageEnv(gym.Env):
 
     metadata = {"render_modes": ["ansi"]}
 
-    def __init__(self, world: WorldSpec, obs: ObservationSpec | None = None, render_mode: str | None = None):
+    def __init__(
+        self, world: WorldSpec, obs: ObservationSpec | None = None, render_mode: str | None = None
+    ):
         self.world = world
         self.obs_spec = obs or ObservationSpec()
         self.action_space = spaces.MultiDiscrete([len(ACTIONS)] * world.n_agents)
@@ -64,14 +66,18 @@ class CoverageEnv(gym.Env):
     def _observation(self) -> dict[str, np.ndarray]:
         assert self.batch is not None
         locals_, globals_ = zip(
-            *(observe(self.batch, self.obs_spec, d) for d in range(self.world.n_agents)), strict=True
+            *(observe(self.batch, self.obs_spec, d) for d in range(self.world.n_agents)),
+            strict=True,
         )
         return {"local": np.concatenate(locals_), "global": np.concatenate(globals_)}
 
     def _info(self) -> dict[str, Any]:
         assert self.batch is not None
-        return {"t": int(self.batch.t[0]), "visited": int(self.batch.visited[0].sum()),
-                "completion": int(self.batch.completion[0])}
+        return {
+            "t": int(self.batch.t[0]),
+            "visited": int(self.batch.visited[0].sum()),
+            "completion": int(self.batch.completion[0]),
+        }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -80,14 +86,21 @@ class CoverageEnv(gym.Env):
             points = np.asarray(options["points"], dtype=np.int64)[None]
             self.batch = CoverageBatch(self.world, agents, points, options.get("blocked"))
         else:
-            self.batch = CoverageBatch.random(self.world, 1, self.np_random, (options or {}).get("blocked"))
+            self.batch = CoverageBatch.random(
+                self.world, 1, self.np_random, (options or {}).get("blocked")
+            )
         return self._observation(), self._info()
 
     def step(self, action):
         assert self.batch is not None, "call reset() first"
         reward, _ = self.batch.step(np.asarray(action, dtype=np.int64)[None])
-        return (self._observation(), float(reward[0]), bool(self.batch.terminated[0]),
-                bool(self.batch.truncated[0]), self._info())
+        return (
+            self._observation(),
+            float(reward[0]),
+            bool(self.batch.terminated[0]),
+            bool(self.batch.truncated[0]),
+            self._info(),
+        )
 
     def render(self):
         if self.render_mode == "ansi" and self.batch is not None:
@@ -104,7 +117,9 @@ class CoverageAECEnv(AECEnv):
 
     metadata = {"render_modes": ["ansi"], "name": "coverage_v0", "is_parallelizable": False}
 
-    def __init__(self, world: WorldSpec, obs: ObservationSpec | None = None, render_mode: str | None = None):
+    def __init__(
+        self, world: WorldSpec, obs: ObservationSpec | None = None, render_mode: str | None = None
+    ):
         super().__init__()
         self.world = world
         self.obs_spec = obs or ObservationSpec()

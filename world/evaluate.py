@@ -32,7 +32,9 @@ class Progress(Protocol):
     def update(self, n: int, /) -> object: ...
 
 
-def run_episodes(policy: Policy, batch: CoverageBatch, progress: Progress | None = None) -> np.ndarray:
+def run_episodes(
+    policy: Policy, batch: CoverageBatch, progress: Progress | None = None
+) -> np.ndarray:
     """Play every episode of ``batch`` to the end with ``policy``; completion times (B,).
 
     -1 where an episode hit the step limit. ``progress``: a tqdm bar advanced per episode.
@@ -52,7 +54,9 @@ def run_episodes(policy: Policy, batch: CoverageBatch, progress: Progress | None
 def _ratio(completion: np.ndarray, reference: np.ndarray) -> float:
     ok = np.isfinite(reference)
     ref, c = reference[ok], completion[ok]
-    return float(np.mean(np.where(ref > 0, c / np.maximum(ref, 1), 1.0))) if ok.any() else float("nan")
+    return (
+        float(np.mean(np.where(ref > 0, c / np.maximum(ref, 1), 1.0))) if ok.any() else float("nan")
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,7 +95,9 @@ class EvalResult:
         }
 
 
-def as_instance_set(instances: InstanceSet | Sequence[Instance] | tuple[WorldSpec, int, int]) -> InstanceSet:
+def as_instance_set(
+    instances: InstanceSet | Sequence[Instance] | tuple[WorldSpec, int, int],
+) -> InstanceSet:
     """Accept an InstanceSet, a sequence of Instances, or ``(spec, count, seed)``."""
     if isinstance(instances, InstanceSet):
         return instances
@@ -120,8 +126,14 @@ def evaluate(
     from tqdm import tqdm
 
     completion = np.empty(len(iset), dtype=np.int64)
-    with tqdm(total=len(iset), desc=policy.name, unit="ep", file=sys.stderr, disable=not progress,
-              leave=False) as bar:
+    with tqdm(
+        total=len(iset),
+        desc=policy.name,
+        unit="ep",
+        file=sys.stderr,
+        disable=not progress,
+        leave=False,
+    ) as bar:
         for lo in range(0, len(iset), batch_size):
             hi = min(len(iset), lo + batch_size)
             completion[lo:hi] = run_episodes(policy, iset.batch(lo, hi), bar)

@@ -62,8 +62,14 @@ class InstanceSet:
         self.agents = np.asarray(self.agents, dtype=np.int64)
         self.points = np.asarray(self.points, dtype=np.int64)
         n = len(self.agents)
-        if self.agents.shape != (n, self.spec.n_agents, 2) or self.points.shape != (n, self.spec.n_points, 2):
-            raise WorldError(f"agents {self.agents.shape} / points {self.points.shape} do not match the spec")
+        if self.agents.shape != (n, self.spec.n_agents, 2) or self.points.shape != (
+            n,
+            self.spec.n_points,
+            2,
+        ):
+            raise WorldError(
+                f"agents {self.agents.shape} / points {self.points.shape} do not match the spec"
+            )
         if self.blocked is not None:
             self.blocked = np.asarray(self.blocked, dtype=bool)
             if self.blocked.shape != (self.spec.rows, self.spec.cols):
@@ -130,13 +136,19 @@ class InstanceSet:
     # ----------------------------------------------------------------- files
     def to_json(self) -> dict[str, Any]:
         """The instance-file document (format in the module docstring)."""
-        doc: dict[str, Any] = {"format": FORMAT, "version": 1, "rows": self.spec.rows, "cols": self.spec.cols}
+        doc: dict[str, Any] = {
+            "format": FORMAT,
+            "version": 1,
+            "rows": self.spec.rows,
+            "cols": self.spec.cols,
+        }
         if self.blocked is not None and self.blocked.any():
             doc["blocked"] = np.argwhere(self.blocked).tolist()
         if self.spec.max_steps is not None:
             doc["max_steps"] = self.spec.max_steps
         doc["instances"] = [
-            {"agents": a.tolist(), "points": p.tolist()} for a, p in zip(self.agents, self.points, strict=True)
+            {"agents": a.tolist(), "points": p.tolist()}
+            for a, p in zip(self.agents, self.points, strict=True)
         ]
         return doc
 
@@ -153,10 +165,14 @@ def _cells(value: Any, where: str, rows: int, cols: int) -> list[Cell]:
     for i, cell in enumerate(value):
         ok = isinstance(cell, list) and len(cell) == 2 and all(type(x) is int for x in cell)
         if not ok:
-            raise InstanceFileError(f"{where}[{i}] must be a [row, col] pair of integers, got {cell!r}")
+            raise InstanceFileError(
+                f"{where}[{i}] must be a [row, col] pair of integers, got {cell!r}"
+            )
         r, c = cell
         if not (0 <= r < rows and 0 <= c < cols):
-            raise InstanceFileError(f"{where}[{i}] = [{r}, {c}] is outside the {rows} x {cols} grid")
+            raise InstanceFileError(
+                f"{where}[{i}] = [{r}, {c}] is outside the {rows} x {cols} grid"
+            )
         cells.append((r, c))
     return cells
 
@@ -168,7 +184,9 @@ def parse_instances(doc: Any, max_steps: int | None = None) -> InstanceSet:
     if "format" in doc and doc["format"] != FORMAT:
         raise InstanceFileError(f"format must be {FORMAT!r}, got {doc['format']!r}")
     if doc.get("version", 1) != 1:
-        raise InstanceFileError(f"unsupported version {doc.get('version')!r} (this reads version 1)")
+        raise InstanceFileError(
+            f"unsupported version {doc.get('version')!r} (this reads version 1)"
+        )
     for key in ("rows", "cols"):
         if type(doc.get(key)) is not int or doc[key] < 1:
             raise InstanceFileError(f"{key!r} must be a positive integer, got {doc.get(key)!r}")
@@ -202,7 +220,9 @@ def parse_instances(doc: Any, max_steps: int | None = None) -> InstanceSet:
             for kind, cells in (("agents", a), ("points", p)):
                 for r, c in cells:
                     if blocked[r, c]:
-                        raise InstanceFileError(f"instances[{i}].{kind}: cell [{r}, {c}] is blocked")
+                        raise InstanceFileError(
+                            f"instances[{i}].{kind}: cell [{r}, {c}] is blocked"
+                        )
         agents.append(a)
         points.append(p)
     try:

@@ -83,7 +83,9 @@ class ObservationSpec:
         """Full-resolution size of the centred global map for a rows x cols grid."""
         if self.extent is not None:
             if rows > self.extent or cols > self.extent:
-                raise WorldError(f"grid {rows} x {cols} exceeds the observation extent {self.extent}")
+                raise WorldError(
+                    f"grid {rows} x {cols} exceeds the observation extent {self.extent}"
+                )
             return 2 * self.extent - 1, 2 * self.extent - 1
         return 2 * rows - 1, 2 * cols - 1
 
@@ -93,7 +95,11 @@ class ObservationSpec:
         k = self.downsample
         c = len(self.channels)
         if self.glimpse:
-            return (c, self.local_size, self.local_size), (c * len(self.scales), self.glimpse, self.glimpse)
+            return (c, self.local_size, self.local_size), (
+                c * len(self.scales),
+                self.glimpse,
+                self.glimpse,
+            )
         return (c, self.local_size, self.local_size), (c, -(-h // k), -(-w // k))
 
     def build(
@@ -133,10 +139,13 @@ class ObservationSpec:
         _count(canvas, (pb, 1, points[pb, pp, 0] + off_r, points[pb, pp, 1] + off_c))
         # blocked: everything off the grid, plus no-go cells
         canvas[:, 2] = 1.0
-        canvas[:, 2, off_r : off_r + rows, off_c : off_c + cols] = 0.0 if blocked is None else blocked
+        canvas[:, 2, off_r : off_r + rows, off_c : off_c + cols] = (
+            0.0 if blocked is None else blocked
+        )
         if self.turn_channel:
             pending = ~np.broadcast_to(
-                np.zeros(n_agents, bool) if moved is None else np.asarray(moved, bool), (b, n_agents)
+                np.zeros(n_agents, bool) if moved is None else np.asarray(moved, bool),
+                (b, n_agents),
             )
             pending = pending & (np.arange(n_agents)[None, :] != obs_idx[:, None])
             ab, aa = np.nonzero(pending)
@@ -170,7 +179,9 @@ class ObservationSpec:
             return np.ascontiguousarray(full)
         b, c, h, w = full.shape
         hp, wp = -(-h // k) * k, -(-w // k) * k
-        padded = np.ones((b, c, hp, wp), dtype=np.float32) * (np.arange(c) == 2)[None, :, None, None]
+        padded = (
+            np.ones((b, c, hp, wp), dtype=np.float32) * (np.arange(c) == 2)[None, :, None, None]
+        )
         padded[:, :, :h, :w] = full
         out = np.zeros((b, c, hp // k, wp // k), dtype=np.float32)
         for i in range(k):  # summing k x k strided views beats reshape(...).mean() by ~10x
@@ -207,7 +218,9 @@ def _crop(full: np.ndarray, r0: int, c0: int, size: int) -> np.ndarray:
     return out
 
 
-def observe(batch: CoverageBatch, spec: ObservationSpec, observer: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def observe(
+    batch: CoverageBatch, spec: ObservationSpec, observer: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Observations of ``observer`` (default: the agent whose turn it is) in every episode."""
     who = batch.turn if observer is None else observer
     return spec.build(
@@ -232,7 +245,9 @@ SYMMETRIES: tuple[tuple[bool, bool, bool], ...] = tuple(
 SYMMETRY_COUNTS: tuple[int, ...] = (1, 2, 4, 8)
 
 
-def transform_cells(cells: np.ndarray, rows: int, cols: int, sym: tuple[bool, bool, bool]) -> np.ndarray:
+def transform_cells(
+    cells: np.ndarray, rows: int, cols: int, sym: tuple[bool, bool, bool]
+) -> np.ndarray:
     """Cells (..., 2) of a rows x cols grid, moved by the symmetry ``sym``."""
     t, fr, fc = sym
     r = rows - 1 - cells[..., 0] if fr else cells[..., 0]
@@ -261,7 +276,9 @@ def observe_symmetric(
         return observe(batch, spec)  # the identity: no copies to make
     rows, cols = batch.spec.rows, batch.spec.cols
     if count > 4 and rows != cols and spec.extent is None:
-        raise WorldError(f"{count} symmetries transpose the {rows} x {cols} grid: that needs an observation extent")
+        raise WorldError(
+            f"{count} symmetries transpose the {rows} x {cols} grid: that needs an observation extent"
+        )
     parts = []
     for transposed in (False, True):  # one build per grid shape, its copies as one batch
         syms = [sym for sym in SYMMETRIES[:count] if sym[0] == transposed]
@@ -276,13 +293,15 @@ def observe_symmetric(
                 cells = transform_cells(no_go, rows, cols, sym)
                 copies[i, :, cells[:, 0], cells[:, 1]] = True
             blocked = copies.reshape(-1, *shape)
-        parts.append(spec.build(
-            *shape,
-            np.concatenate([transform_cells(batch.agents, rows, cols, sym) for sym in syms]),
-            np.concatenate([transform_cells(batch.points, rows, cols, sym) for sym in syms]),
-            np.tile(batch.visited, (len(syms), 1)),
-            batch.turn,
-            blocked,
-            batch.moved_mask(),
-        ))
+        parts.append(
+            spec.build(
+                *shape,
+                np.concatenate([transform_cells(batch.agents, rows, cols, sym) for sym in syms]),
+                np.concatenate([transform_cells(batch.points, rows, cols, sym) for sym in syms]),
+                np.tile(batch.visited, (len(syms), 1)),
+                batch.turn,
+                blocked,
+                batch.moved_mask(),
+            )
+        )
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])

@@ -212,6 +212,8 @@ def _order(dp: np.ndarray, dpp: np.ndarray, mask: int) -> tuple[int, ...]:
         if prev == 0:
             break
         here = dp[mask, last]
-        last = next(i for i in range(dp.shape[1]) if prev >> i & 1 and dp[prev, i] + dpp[i, last] == here)
+        last = next(
+            i for i in range(dp.shape[1]) if prev >> i & 1 and dp[prev, i] + dpp[i, last] == here
+        )
         mask = prev
     return tuple(reversed(order))

@@ -57,8 +57,14 @@ def _board(ax, inst: Instance) -> None:
     ax.tick_params(which="both", length=0, labelsize=6)
     ax.set_aspect("equal")
     if inst.blocked is not None and inst.blocked.any():
-        ax.imshow(inst.blocked, cmap="Greys", alpha=0.5, vmin=0, vmax=1.5,
-                  extent=(-0.5, inst.cols - 0.5, inst.rows - 0.5, -0.5))
+        ax.imshow(
+            inst.blocked,
+            cmap="Greys",
+            alpha=0.5,
+            vmin=0,
+            vmax=1.5,
+            extent=(-0.5, inst.cols - 0.5, inst.rows - 0.5, -0.5),
+        )
 
 
 def _points(ax, pts: np.ndarray, visited: np.ndarray) -> None:
@@ -95,7 +101,9 @@ def plot_episode(
         _points(ax, pts, seen)
         for a, colour in enumerate(colours):
             ax.plot(pos[: t + 1, a, 1], pos[: t + 1, a, 0], color=colour, linewidth=1.5, alpha=0.8)
-            ax.scatter(pos[t, a, 1], pos[t, a, 0], marker="o", s=70, color=colour, edgecolor="k", zorder=4)
+            ax.scatter(
+                pos[t, a, 1], pos[t, a, 0], marker="o", s=70, color=colour, edgecolor="k", zorder=4
+            )
         ax.set_title(f"t = {t}", fontsize=9)
     if plan is not None:
         ax = axes[-1]
@@ -104,9 +112,15 @@ def plot_episode(
         for a, colour in enumerate(colours):
             route = np.array([inst.agents[a], *plan.cells[a]], dtype=np.int64)
             ax.plot(route[:, 1], route[:, 0], "--", color=colour, linewidth=1.5)
-            ax.scatter(route[0, 1], route[0, 0], marker="o", s=70, color=colour, edgecolor="k", zorder=4)
+            ax.scatter(
+                route[0, 1], route[0, 0], marker="o", s=70, color=colour, edgecolor="k", zorder=4
+            )
         ax.set_title(f"optimal visiting order: {plan.time} steps", fontsize=9)
-    done = f"completed in {trajectory.completion} steps" if trajectory.completion >= 0 else "step limit reached"
+    done = (
+        f"completed in {trajectory.completion} steps"
+        if trajectory.completion >= 0
+        else "step limit reached"
+    )
     fig.suptitle(f"{title} {done}".strip(), fontsize=10)
     fig.tight_layout()
     path = Path(path)
@@ -115,7 +129,11 @@ def plot_episode(
 
 
 def plot_policy_episode(
-    policy: Policy, instance: Instance, path: str | Path, panels: int = 4, max_steps: int | None = None
+    policy: Policy,
+    instance: Instance,
+    path: str | Path,
+    panels: int = 4,
+    max_steps: int | None = None,
 ) -> tuple[Path, Trajectory]:
     """Record ``policy`` on ``instance`` and plot it, with an optimal plan where computable."""
     trajectory = record_episode(policy, instance, max_steps)
@@ -143,8 +161,11 @@ def plot_completion_vs_bounds(summaries: Sequence[dict], path: str | Path) -> Pa
         by_grid = {(s["rows"], s["cols"]): s["mean"] for s in summaries if s["policy"] == name}
         ax.plot(x, [by_grid.get(g, np.nan) for g in grids], "o-", label=name)
     first = {(s["rows"], s["cols"]): s for s in reversed(summaries)}
-    for key, label, style in (("mean_optimum", "exact optimum", "k-"), ("mean_tight", "subset-3 bound", "k--"),
-                              ("mean_maxmin", "max-min bound (eq. 6)", "k:")):
+    for key, label, style in (
+        ("mean_optimum", "exact optimum", "k-"),
+        ("mean_tight", "subset-3 bound", "k--"),
+        ("mean_maxmin", "max-min bound (eq. 6)", "k:"),
+    ):
         values = [first[g][key] if first[g][key] is not None else np.nan for g in grids]
         ax.plot(x, values, style, linewidth=2, label=label)
     means = [s["mean"] for s in summaries] + [s["mean_maxmin"] for s in summaries]
@@ -154,8 +175,10 @@ def plot_completion_vs_bounds(summaries: Sequence[dict], path: str | Path) -> Pa
     ax.set_xlabel("grid")
     ax.set_ylabel("mean completion time (steps)")
     head = summaries[0]
-    ax.set_title(f"{head['agents']} agents, {head['points']} points, {head['instances']} instances per grid",
-                 fontsize=10)
+    ax.set_title(
+        f"{head['agents']} agents, {head['points']} points, {head['instances']} instances per grid",
+        fontsize=10,
+    )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -69,8 +69,13 @@ def moves_towards(batch: CoverageBatch, agent: int, targets: np.ndarray) -> np.n
     """(B, 4) bool: the moves whose resulting cell is nearest ``targets`` (B, 2), i.e. every
     first step of a shortest path; a move off the grid or onto a blocked cell counts as
     staying put."""
-    nb = move(batch.agents[:, agent, None, :], np.arange(len(DELTAS)), batch.spec.rows, batch.spec.cols,
-              batch.blocked)  # (B, 4, 2)
+    nb = move(
+        batch.agents[:, agent, None, :],
+        np.arange(len(DELTAS)),
+        batch.spec.rows,
+        batch.spec.cols,
+        batch.blocked,
+    )  # (B, 4, 2)
     dist = _distances(batch, nb, np.asarray(targets, dtype=np.int64)[:, None, :])[..., 0]
     return dist == dist.min(1, keepdims=True)
 
@@ -145,7 +150,11 @@ class _Replanning(_Heading):
 
     def _stale(self, batch: CoverageBatch) -> np.ndarray:
         now = (batch.points, batch.visited, batch.t, batch.agents)
-        if self._seen is None or self._seen[0].shape != batch.points.shape or self._seen[3].shape != batch.agents.shape:
+        if (
+            self._seen is None
+            or self._seen[0].shape != batch.points.shape
+            or self._seen[3].shape != batch.agents.shape
+        ):
             stale = np.ones(batch.size, dtype=bool)
             self._init(batch)
         else:
@@ -153,7 +162,9 @@ class _Replanning(_Heading):
             stale = (old_p != batch.points).any((1, 2)) | (old_v != batch.visited).any(1)
             if self.per_step:
                 waiting = slice(batch.turn, None)  # agents that have not moved in this step
-                stale |= (old_t != batch.t) | (old_a[:, waiting] != batch.agents[:, waiting]).any((1, 2))
+                stale |= (old_t != batch.t) | (old_a[:, waiting] != batch.agents[:, waiting]).any(
+                    (1, 2)
+                )
         self._seen = tuple(x.copy() for x in now)
         return stale & ~batch.done
 
@@ -169,7 +180,9 @@ class InsertionPolicy(_Replanning):
     def __init__(self, criterion: str = "finish") -> None:
         super().__init__()
         if criterion not in ("finish", "increase"):
-            raise WorldError(f"insertion criterion must be 'finish' or 'increase', got {criterion!r}")
+            raise WorldError(
+                f"insertion criterion must be 'finish' or 'increase', got {criterion!r}"
+            )
         self.criterion = criterion
         self.name = "insertion" if criterion == "finish" else f"insertion({criterion})"
         self.routes = np.zeros((0, 0, 0), dtype=np.int64)
@@ -188,7 +201,11 @@ class InsertionPolicy(_Replanning):
 
 
 def insertion_routes(
-    batch: CoverageBatch, agents: np.ndarray, points: np.ndarray, done: np.ndarray, criterion: str = "finish"
+    batch: CoverageBatch,
+    agents: np.ndarray,
+    points: np.ndarray,
+    done: np.ndarray,
+    criterion: str = "finish",
 ) -> np.ndarray:
     """Routes (n, A, P) of point indices (-1 padded) by sequential greedy insertion.
 
@@ -219,7 +236,9 @@ def insertion_routes(
         finish = length[:, :, None, None] + delta
         first, second = (finish, delta) if criterion == "finish" else (delta, finish)
         bad = (slot[None, None, :] > count[:, :, None])[..., None] | assigned[:, None, None, :]
-        first = np.where(bad, np.inf, first).reshape(n, -1)  # step counts as floats (exact); inf: never
+        first = np.where(bad, np.inf, first).reshape(
+            n, -1
+        )  # step counts as floats (exact); inf: never
         tied = first == first.min(1, keepdims=True)
         best = np.where(tied, second.reshape(n, -1), np.inf).argmin(1)
         a, k, q = np.unravel_index(best, (n_agents, p + 1, p))

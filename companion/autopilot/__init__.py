@@ -74,16 +74,30 @@ async def connect(
         from companion.autopilot.pymavlink_backend import PymavlinkAutopilot
 
         return await PymavlinkAutopilot.open(
-            url, fl, signing_key=signing_key, accept_unsigned=accept_unsigned,
-            target_system=target_system, source_system=source_system,
-            heartbeat_timeout=heartbeat_timeout, connect_timeout=connect_timeout,
-            command_timeout=command_timeout, command_retries=command_retries, tlog=tlog)
+            url,
+            fl,
+            signing_key=signing_key,
+            accept_unsigned=accept_unsigned,
+            target_system=target_system,
+            source_system=source_system,
+            heartbeat_timeout=heartbeat_timeout,
+            connect_timeout=connect_timeout,
+            command_timeout=command_timeout,
+            command_retries=command_retries,
+            tlog=tlog,
+        )
     if backend == "mavsdk":
         from companion.autopilot.mavsdk_backend import MavsdkAutopilot
 
         return await MavsdkAutopilot.open(
-            url, fl, signing_key=signing_key, target_system=target_system,
-            heartbeat_timeout=heartbeat_timeout, connect_timeout=connect_timeout, tlog=tlog)
+            url,
+            fl,
+            signing_key=signing_key,
+            target_system=target_system,
+            heartbeat_timeout=heartbeat_timeout,
+            connect_timeout=connect_timeout,
+            tlog=tlog,
+        )
     raise ValueError(f"unknown autopilot backend {backend!r}; use {' or '.join(BACKENDS)}")
 
 
@@ -125,8 +139,11 @@ class LinkConfig:
         from companion.errors import ConfigError
 
         validate(self, path="autopilot", where=Where(error=ConfigError))
-        for name, check in (("url", parse), ("flavour", get_flavour),
-                            ("signing_key", lambda k: k and signing.parse_key(k))):
+        for name, check in (
+            ("url", parse),
+            ("flavour", get_flavour),
+            ("signing_key", lambda k: k and signing.parse_key(k)),
+        ):
             try:
                 check(getattr(self, name))
             except ValueError as exc:
@@ -142,16 +159,37 @@ class LinkConfig:
 
     async def connect(self) -> Autopilot:
         """connect() with these settings."""
-        return await connect(self.url, self.flavour, self.backend, self.signing_key or None,
-                             accept_unsigned=self.accept_unsigned, target_system=self.target_system,
-                             heartbeat_timeout=self.heartbeat_timeout,
-                             connect_timeout=self.connect_timeout,
-                             command_timeout=self.command_timeout,
-                             command_retries=self.command_retries, tlog=self.tlog or None)
+        return await connect(
+            self.url,
+            self.flavour,
+            self.backend,
+            self.signing_key or None,
+            accept_unsigned=self.accept_unsigned,
+            target_system=self.target_system,
+            heartbeat_timeout=self.heartbeat_timeout,
+            connect_timeout=self.connect_timeout,
+            command_timeout=self.command_timeout,
+            command_retries=self.command_retries,
+            tlog=self.tlog or None,
+        )
 
 
 __all__ = [
-    "Autopilot", "AutopilotError", "CommandRejected", "CommandResult", "CommandTimeout",
-    "GotoResult", "LinkConfig", "LinkLost", "LinkStats", "MissionItem", "MissionUploadError",
-    "NotConnected", "Telemetry", "WrongMode", "check_target", "connect", "distance_m",
+    "Autopilot",
+    "AutopilotError",
+    "CommandRejected",
+    "CommandResult",
+    "CommandTimeout",
+    "GotoResult",
+    "LinkConfig",
+    "LinkLost",
+    "LinkStats",
+    "MissionItem",
+    "MissionUploadError",
+    "NotConnected",
+    "Telemetry",
+    "WrongMode",
+    "check_target",
+    "connect",
+    "distance_m",
 ]

@@ -37,7 +37,9 @@ class CommandTimeout(AutopilotError):
     """No acknowledgement (or confirmation) arrived after every retry."""
 
     def __init__(self, what: str, attempts: int, timeout_s: float):
-        super().__init__(f"{what}: no acknowledgement after {attempts} attempt(s) of {timeout_s:g} s")
+        super().__init__(
+            f"{what}: no acknowledgement after {attempts} attempt(s) of {timeout_s:g} s"
+        )
         self.what = what
         self.attempts = attempts
 
@@ -196,7 +198,11 @@ class LinkStats:
 def check_target(lat: float, lon: float, alt_rel: float) -> None:
     """Raise ValueError unless (lat, lon, alt_rel) is a finite, plausible target."""
     for name, value in (("lat", lat), ("lon", lon), ("alt_rel", alt_rel)):
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        if (
+            not isinstance(value, (int, float))
+            or isinstance(value, bool)
+            or not math.isfinite(value)
+        ):
             raise ValueError(f"target {name} must be a finite number, got {value!r}")
     if abs(lat) > 90.0:
         raise ValueError(f"target latitude {lat} is outside [-90, 90] degrees")
@@ -235,9 +241,17 @@ class Autopilot(Protocol):
     def sysid(self) -> int: ...
 
     def telemetry_updates(self) -> AsyncIterator[Telemetry]: ...
-    async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout: float) -> Telemetry: ...
+    async def wait_for(
+        self, predicate: Callable[[Telemetry], bool], timeout: float
+    ) -> Telemetry: ...
     async def wait_reached(
-        self, lat: float, lon: float, alt_rel: float, *, radius_m: float = 1.0, timeout: float = 60.0
+        self,
+        lat: float,
+        lon: float,
+        alt_rel: float,
+        *,
+        radius_m: float = 1.0,
+        timeout: float = 60.0,
     ) -> Telemetry: ...
     async def arm(self) -> CommandResult: ...
     async def disarm(self) -> CommandResult: ...
@@ -247,13 +261,17 @@ class Autopilot(Protocol):
     async def hold(self) -> CommandResult: ...
     async def rtl(self) -> CommandResult: ...
     async def land(self) -> CommandResult: ...
-    async def upload_mission(self, items: Iterable[MissionItem | tuple[float, float, float]]) -> int: ...
+    async def upload_mission(
+        self, items: Iterable[MissionItem | tuple[float, float, float]]
+    ) -> int: ...
     async def start_mission(self) -> CommandResult: ...
     async def command_long(self, command: int, *params: float) -> CommandResult: ...
     async def close(self) -> None: ...
 
 
-def as_mission_items(items: Iterable[MissionItem | tuple[float, float, float]]) -> list[MissionItem]:
+def as_mission_items(
+    items: Iterable[MissionItem | tuple[float, float, float]],
+) -> list[MissionItem]:
     """Normalise (lat, lon, alt_rel) tuples to MissionItem and validate every target."""
     out: list[MissionItem] = []
     for i, it in enumerate(items):
@@ -265,7 +283,9 @@ def as_mission_items(items: Iterable[MissionItem | tuple[float, float, float]]) 
                 item = MissionItem(float(lat), float(lon), float(alt_rel))
             check_target(item.lat, item.lon, item.alt_rel)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"mission item {i}: expected (lat, lon, alt_rel) or MissionItem: {exc}") from None
+            raise ValueError(
+                f"mission item {i}: expected (lat, lon, alt_rel) or MissionItem: {exc}"
+            ) from None
         out.append(item)
     if not out:
         raise ValueError("a mission needs at least one item")

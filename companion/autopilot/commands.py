@@ -29,11 +29,18 @@ log = logging.getLogger("companion.autopilot.commands")
 
 MAV_RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 MAV_RESULT_IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
-MAV_RESULT_NAMES = {0: "MAV_RESULT_ACCEPTED", 1: "MAV_RESULT_TEMPORARILY_REJECTED",
-                    2: "MAV_RESULT_DENIED", 3: "MAV_RESULT_UNSUPPORTED", 4: "MAV_RESULT_FAILED",
-                    5: "MAV_RESULT_IN_PROGRESS", 6: "MAV_RESULT_CANCELLED",
-                    7: "MAV_RESULT_COMMAND_LONG_ONLY", 8: "MAV_RESULT_COMMAND_INT_ONLY",
-                    9: "MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME"}
+MAV_RESULT_NAMES = {
+    0: "MAV_RESULT_ACCEPTED",
+    1: "MAV_RESULT_TEMPORARILY_REJECTED",
+    2: "MAV_RESULT_DENIED",
+    3: "MAV_RESULT_UNSUPPORTED",
+    4: "MAV_RESULT_FAILED",
+    5: "MAV_RESULT_IN_PROGRESS",
+    6: "MAV_RESULT_CANCELLED",
+    7: "MAV_RESULT_COMMAND_LONG_ONLY",
+    8: "MAV_RESULT_COMMAND_INT_ONLY",
+    9: "MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME",
+}
 
 
 def command_name(command: int) -> str:
@@ -51,48 +58,89 @@ def result_name(result: int) -> str:
 class Commander:
     """Sends commands to the vehicle over ``link`` and waits for their acknowledgement."""
 
-    def __init__(self, link: MavlinkLink, *, timeout: float = 1.0, retries: int = 3,
-                 progress_timeout: float = 10.0):
+    def __init__(
+        self,
+        link: MavlinkLink,
+        *,
+        timeout: float = 1.0,
+        retries: int = 3,
+        progress_timeout: float = 10.0,
+    ):
         self.link = link
         self.timeout = timeout
         self.retries = retries
         self.progress_timeout = progress_timeout
         self._locks: defaultdict[int, asyncio.Lock] = defaultdict(asyncio.Lock)
 
-    async def long(self, command: int, *params: float, timeout: float | None = None,
-                   retries: int | None = None) -> CommandResult:
+    async def long(
+        self, command: int, *params: float, timeout: float | None = None, retries: int | None = None
+    ) -> CommandResult:
         """COMMAND_LONG ``command`` with up to 7 params (missing ones are 0)."""
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         if len(p) != 7:
             raise ValueError("COMMAND_LONG takes at most 7 params")
 
         def send(attempt: int) -> None:
-            self.link.send("command_long", self.link.target_system, self.link.target_component,
-                           command, min(attempt, 255), *p)
+            self.link.send(
+                "command_long",
+                self.link.target_system,
+                self.link.target_component,
+                command,
+                min(attempt, 255),
+                *p,
+            )
 
         return await self._run(command, send, timeout, retries)
 
-    async def int_(self, command: int, frame: int, p1: float = 0.0, p2: float = 0.0,
-                   p3: float = 0.0, p4: float = 0.0, x: int = 0, y: int = 0, z: float = 0.0, *,
-                   timeout: float | None = None, retries: int | None = None) -> CommandResult:
+    async def int_(
+        self,
+        command: int,
+        frame: int,
+        p1: float = 0.0,
+        p2: float = 0.0,
+        p3: float = 0.0,
+        p4: float = 0.0,
+        x: int = 0,
+        y: int = 0,
+        z: float = 0.0,
+        *,
+        timeout: float | None = None,
+        retries: int | None = None,
+    ) -> CommandResult:
         """COMMAND_INT ``command``: x, y are degrees * 1e7 in global frames, z metres."""
 
         def send(_attempt: int) -> None:
-            self.link.send("command_int", self.link.target_system, self.link.target_component,
-                           frame, command, 0, 0, float(p1), float(p2), float(p3), float(p4),
-                           int(x), int(y), float(z))
+            self.link.send(
+                "command_int",
+                self.link.target_system,
+                self.link.target_component,
+                frame,
+                command,
+                0,
+                0,
+                float(p1),
+                float(p2),
+                float(p3),
+                float(p4),
+                int(x),
+                int(y),
+                float(z),
+            )
 
         return await self._run(command, send, timeout, retries)
 
-    async def _run(self, command: int, send: Any, timeout: float | None,
-                   retries: int | None) -> CommandResult:
+    async def _run(
+        self, command: int, send: Any, timeout: float | None, retries: int | None
+    ) -> CommandResult:
         timeout = self.timeout if timeout is None else timeout
         attempts_max = 1 + (self.retries if retries is None else retries)
         name = command_name(command)
         link = self.link
 
         def is_ack(m: Any) -> bool:
-            return m.get_type() == "COMMAND_ACK" and m.command == command and link.addressed_to_us(m)
+            return (
+                m.get_type() == "COMMAND_ACK" and m.command == command and link.addressed_to_us(m)
+            )
 
         async with self._locks[command]:
             link.check_usable()
@@ -105,7 +153,10 @@ class Commander:
                         try:
                             ack = await link.next(acks, deadline - time.monotonic())
                         except TimeoutError:
-                            log.debug("command not acknowledged", extra={"command": name, "attempt": attempt})
+                            log.debug(
+                                "command not acknowledged",
+                                extra={"command": name, "attempt": attempt},
+                            )
                             break
                         result = int(ack.result)
                         if result == MAV_RESULT_IN_PROGRESS:
@@ -113,6 +164,12 @@ class Commander:
                             continue
                         if result != MAV_RESULT_ACCEPTED:
                             raise CommandRejected(name, result, result_name(result))
-                        return CommandResult(command, name, result, result_name(result), attempt,
-                                             time.monotonic() - sent)
+                        return CommandResult(
+                            command,
+                            name,
+                            result,
+                            result_name(result),
+                            attempt,
+                            time.monotonic() - sent,
+                        )
             raise CommandTimeout(name, attempts_max, timeout)

@@ -19,9 +19,27 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-SERIAL_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000,
-                1500000, 2000000)
-_NET_SCHEMES = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpin": "tcpin"}
+SERIAL_BAUDS = (
+    9600,
+    19200,
+    38400,
+    57600,
+    115200,
+    230400,
+    460800,
+    500000,
+    921600,
+    1000000,
+    1500000,
+    2000000,
+)
+_NET_SCHEMES = {
+    "udpin": "udpin",
+    "udp": "udpin",
+    "udpout": "udpout",
+    "tcp": "tcp",
+    "tcpin": "tcpin",
+}
 _HOSTPORT = re.compile(r"^(?P<host>[A-Za-z0-9_.\-]*|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
 
 
@@ -64,7 +82,9 @@ class ConnectionSpec:
 def parse(url: str) -> ConnectionSpec:
     """Parse a connection string (see the module docstring); ValueError if malformed."""
     if not isinstance(url, str) or not url.strip():
-        raise ValueError("empty connection string (e.g. udpin:0.0.0.0:14550, tcp:127.0.0.1:5760, /dev/ttyUSB0,57600)")
+        raise ValueError(
+            "empty connection string (e.g. udpin:0.0.0.0:14550, tcp:127.0.0.1:5760, /dev/ttyUSB0,57600)"
+        )
     url = url.strip()
     scheme, sep, rest = url.partition(":")
     if sep and scheme in _NET_SCHEMES:
@@ -86,8 +106,10 @@ def parse(url: str) -> ConnectionSpec:
         if m and not os.path.exists(dev):
             dev, baud = m["dev"], int(m["baud"])
             if baud not in SERIAL_BAUDS:
-                raise ValueError(f"connection string {url!r}: unusual baud rate {baud} "
-                                 f"(one of {', '.join(map(str, SERIAL_BAUDS))})")
+                raise ValueError(
+                    f"connection string {url!r}: unusual baud rate {baud} "
+                    f"(one of {', '.join(map(str, SERIAL_BAUDS))})"
+                )
         return ConnectionSpec("serial", device=dev, baud=baud)
     raise ValueError(
         f"connection string {url!r} not understood: use udpin:HOST:PORT, udpout:HOST:PORT, "
@@ -121,10 +143,19 @@ def open_mavfile(spec: ConnectionSpec, source_system: int, source_component: int
             import serial  # noqa: F401  (pymavlink imports it lazily; fail clearly here)
         except ImportError as exc:  # pragma: no cover - pyserial is a dependency
             raise OSError("serial links need pyserial (pip install pyserial)") from exc
-        conn = mavutil.mavlink_connection(spec.device, baud=spec.baud, source_system=source_system,
-                                          source_component=source_component, autoreconnect=False)
+        conn = mavutil.mavlink_connection(
+            spec.device,
+            baud=spec.baud,
+            source_system=source_system,
+            source_component=source_component,
+            autoreconnect=False,
+        )
     else:
-        conn = mavutil.mavlink_connection(spec.pymavlink_device, source_system=source_system,
-                                          source_component=source_component, retries=1)
+        conn = mavutil.mavlink_connection(
+            spec.pymavlink_device,
+            source_system=source_system,
+            source_component=source_component,
+            retries=1,
+        )
     conn.mav.robust_parsing = True
     return conn

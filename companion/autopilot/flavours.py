@@ -21,16 +21,55 @@ MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 MAV_MODE_FLAG_SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 COPTER_MODES: dict[int, str] = {
-    0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
-    7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD",
-    17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL",
-    22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL",
+    0: "STABILIZE",
+    1: "ACRO",
+    2: "ALT_HOLD",
+    3: "AUTO",
+    4: "GUIDED",
+    5: "LOITER",
+    6: "RTL",
+    7: "CIRCLE",
+    9: "LAND",
+    11: "DRIFT",
+    13: "SPORT",
+    14: "FLIP",
+    15: "AUTOTUNE",
+    16: "POSHOLD",
+    17: "BRAKE",
+    18: "THROW",
+    19: "AVOID_ADSB",
+    20: "GUIDED_NOGPS",
+    21: "SMART_RTL",
+    22: "FLOWHOLD",
+    23: "FOLLOW",
+    24: "ZIGZAG",
+    25: "SYSTEMID",
+    26: "AUTOROTATE",
+    27: "AUTO_RTL",
 }
 
-PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-            7: "STABILIZED", 8: "RATTITUDE"}
-PX4_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
+PX4_MAIN = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+}
+PX4_AUTO_SUB = {
+    1: "READY",
+    2: "TAKEOFF",
+    3: "LOITER",
+    4: "MISSION",
+    5: "RTL",
+    6: "LAND",
+    7: "RTGS",
+    8: "FOLLOW_TARGET",
+    9: "PRECLAND",
+    10: "VTOL_TAKEOFF",
+}
 
 
 @dataclass(frozen=True)
@@ -38,16 +77,16 @@ class Flavour:
     """Mode table and command conventions of one autopilot family."""
 
     name: str
-    modes: dict[str, int]                  # mode name -> custom_mode
+    modes: dict[str, int]  # mode name -> custom_mode
     aliases: dict[str, str] = field(default_factory=dict)
-    guided: str = "GUIDED"                 # the mode gotos are flown in
+    guided: str = "GUIDED"  # the mode gotos are flown in
     hold_mode: str = "LOITER"
     rtl_mode: str = "RTL"
     land_mode: str = "LAND"
     auto_mode: str = "AUTO"
-    goto_by_reposition: bool = False       # PX4: DO_REPOSITION (acknowledged)
-    takeoff_amsl: bool = False             # PX4: NAV_TAKEOFF param7 is AMSL
-    mission_home_item: bool = True         # ArduPilot: seq 0 is home
+    goto_by_reposition: bool = False  # PX4: DO_REPOSITION (acknowledged)
+    takeoff_amsl: bool = False  # PX4: NAV_TAKEOFF param7 is AMSL
+    mission_home_item: bool = True  # ArduPilot: seq 0 is home
 
     def mode_name(self, custom_mode: int) -> str:
         """Name of a HEARTBEAT custom_mode (``MODE(<n>)`` when unknown)."""
@@ -68,14 +107,19 @@ class Flavour:
         """param1..3 of MAV_CMD_DO_SET_MODE for ``mode``."""
         custom = self.modes[self.resolve(mode)]
         if self.name == "px4":
-            return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float((custom >> 16) & 0xFF),
-                    float((custom >> 24) & 0xFF))
+            return (
+                float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                float((custom >> 16) & 0xFF),
+                float((custom >> 24) & 0xFF),
+            )
         return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(custom), 0.0)
 
 
 def _px4_modes() -> dict[str, int]:
     modes = {name: main << 16 for main, name in PX4_MAIN.items() if name != "AUTO"}
-    modes.update({f"AUTO.{sub}": (4 << 16) | (number << 24) for number, sub in PX4_AUTO_SUB.items()})
+    modes.update(
+        {f"AUTO.{sub}": (4 << 16) | (number << 24) for number, sub in PX4_AUTO_SUB.items()}
+    )
     return modes
 
 
@@ -88,10 +132,19 @@ ARDUPILOT = Flavour(
 PX4 = Flavour(
     name="px4",
     modes=_px4_modes(),
-    aliases={"GUIDED": "AUTO.LOITER", "HOLD": "AUTO.LOITER", "LOITER": "AUTO.LOITER",
-             "RTL": "AUTO.RTL", "RETURN": "AUTO.RTL", "LAND": "AUTO.LAND", "AUTO": "AUTO.MISSION",
-             "MISSION": "AUTO.MISSION", "TAKEOFF": "AUTO.TAKEOFF", "POSITION": "POSCTL",
-             "ALTITUDE": "ALTCTL"},
+    aliases={
+        "GUIDED": "AUTO.LOITER",
+        "HOLD": "AUTO.LOITER",
+        "LOITER": "AUTO.LOITER",
+        "RTL": "AUTO.RTL",
+        "RETURN": "AUTO.RTL",
+        "LAND": "AUTO.LAND",
+        "AUTO": "AUTO.MISSION",
+        "MISSION": "AUTO.MISSION",
+        "TAKEOFF": "AUTO.TAKEOFF",
+        "POSITION": "POSCTL",
+        "ALTITUDE": "ALTCTL",
+    },
     guided="AUTO.LOITER",
     hold_mode="AUTO.LOITER",
     rtl_mode="AUTO.RTL",

@@ -44,7 +44,14 @@ MAV_TYPE_GCS = mavlink.MAV_TYPE_GCS
 MAV_TYPE_ONBOARD_CONTROLLER = mavlink.MAV_TYPE_ONBOARD_CONTROLLER
 MAV_AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
 MAV_STATE_ACTIVE = mavlink.MAV_STATE_ACTIVE
-_NOT_VEHICLES = {MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER, 26, 27, 30, 31}  # GCS, gimbal, ADSB, camera...
+_NOT_VEHICLES = {
+    MAV_TYPE_GCS,
+    MAV_TYPE_ONBOARD_CONTROLLER,
+    26,
+    27,
+    30,
+    31,
+}  # GCS, gimbal, ADSB, camera...
 
 Handler = Callable[[Any, float], None]
 READ_SIZE = 65536
@@ -89,8 +96,15 @@ class MavlinkLink:
         self._set_source(source_system or target_system or 1)
         from pymavlink import mavutil
 
-        self._kind = ("udp" if isinstance(conn, mavutil.mavudp) else "tcp" if isinstance(conn, mavutil.mavtcp)
-                      else "tcpin" if isinstance(conn, mavutil.mavtcpin) else "serial")
+        self._kind = (
+            "udp"
+            if isinstance(conn, mavutil.mavudp)
+            else "tcp"
+            if isinstance(conn, mavutil.mavtcp)
+            else "tcpin"
+            if isinstance(conn, mavutil.mavtcpin)
+            else "serial"
+        )
         self._eof = False
         self._header_len = sys.modules[type(conn.mav).__module__].HEADER_LEN_V1 + 2
 
@@ -101,8 +115,10 @@ class MavlinkLink:
         self._loop = asyncio.get_running_loop()
         self._thread = threading.Thread(target=self._reader, name="mavlink-reader", daemon=True)
         self._thread.start()
-        self._tasks = [asyncio.create_task(self._heartbeat_loop(), name="mavlink-heartbeat"),
-                       asyncio.create_task(self._watch_loop(), name="mavlink-watch")]
+        self._tasks = [
+            asyncio.create_task(self._heartbeat_loop(), name="mavlink-heartbeat"),
+            asyncio.create_task(self._watch_loop(), name="mavlink-watch"),
+        ]
 
     async def wait_vehicle(self, timeout: float) -> None:
         """Wait for the first HEARTBEAT of the vehicle; NotConnected after ``timeout``."""
@@ -148,7 +164,9 @@ class MavlinkLink:
         if self.target_system is None:
             raise NotConnected("no vehicle heard yet")
         if not self.link_ok:
-            raise LinkLost(f"no heartbeat from system {self.target_system} for {self.heartbeat_age:.1f} s")
+            raise LinkLost(
+                f"no heartbeat from system {self.target_system} for {self.heartbeat_age:.1f} s"
+            )
 
     # ------------------------------------------------------------------- sending
 
@@ -360,13 +378,21 @@ class MavlinkLink:
                 self.stats.bad_data += 1
             return False
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
-        if self.target_system is None and mtype == "HEARTBEAT" and comp == self.target_component \
-                and msg.autopilot != MAV_AUTOPILOT_INVALID and msg.type not in _NOT_VEHICLES:
+        if (
+            self.target_system is None
+            and mtype == "HEARTBEAT"
+            and comp == self.target_component
+            and msg.autopilot != MAV_AUTOPILOT_INVALID
+            and msg.type not in _NOT_VEHICLES
+        ):
             self.target_system = src
             if self._fixed_source is None:
                 with contextlib.suppress(Exception):
                     self._set_source(src)
-            log.info("vehicle found", extra={"sysid": src, "autopilot": msg.autopilot, "mav_type": msg.type})
+            log.info(
+                "vehicle found",
+                extra={"sysid": src, "autopilot": msg.autopilot, "mav_type": msg.type},
+            )
         if src != self.target_system or comp != self.target_component:
             self.stats.foreign += 1
             return False
@@ -415,8 +441,14 @@ class MavlinkLink:
     async def _heartbeat_loop(self) -> None:
         while True:
             try:
-                self.send("heartbeat", MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0,
-                          MAV_STATE_ACTIVE)
+                self.send(
+                    "heartbeat",
+                    MAV_TYPE_ONBOARD_CONTROLLER,
+                    MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    MAV_STATE_ACTIVE,
+                )
             except NotConnected:
                 return
             except OSError as exc:
@@ -431,9 +463,18 @@ class MavlinkLink:
             if self.link_ok and self.heartbeat_age > self.heartbeat_timeout:
                 self.link_ok = False
                 self.stats.link_losses += 1
-                log.warning("link lost", extra={"sysid": self.target_system,
-                                                "heartbeat_age": round(self.heartbeat_age, 2)})
-                self._fail_waiters(LinkLost(f"no heartbeat from system {self.target_system} "
-                                            f"for {self.heartbeat_age:.1f} s"))
+                log.warning(
+                    "link lost",
+                    extra={
+                        "sysid": self.target_system,
+                        "heartbeat_age": round(self.heartbeat_age, 2),
+                    },
+                )
+                self._fail_waiters(
+                    LinkLost(
+                        f"no heartbeat from system {self.target_system} "
+                        f"for {self.heartbeat_age:.1f} s"
+                    )
+                )
                 if self.on_state is not None:
                     self.on_state(False)

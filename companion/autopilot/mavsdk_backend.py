@@ -83,8 +83,15 @@ class MavsdkAutopilot:
 
     backend = "mavsdk"
 
-    def __init__(self, mavsdk: Any, system: Any, flavour: Flavour, *, heartbeat_timeout: float,
-                 confirm_timeout: float = 3.0):
+    def __init__(
+        self,
+        mavsdk: Any,
+        system: Any,
+        flavour: Flavour,
+        *,
+        heartbeat_timeout: float,
+        confirm_timeout: float = 3.0,
+    ):
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
         from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
@@ -109,14 +116,24 @@ class MavsdkAutopilot:
         self._tasks: list[asyncio.Task] = []
 
     @classmethod
-    async def open(cls, url: str, flavour: Flavour, *, signing_key: bytes | str | None = None,
-                   target_system: int | None = None, heartbeat_timeout: float = 3.0,
-                   connect_timeout: float = 10.0, tlog: str | None = None) -> MavsdkAutopilot:
+    async def open(
+        cls,
+        url: str,
+        flavour: Flavour,
+        *,
+        signing_key: bytes | str | None = None,
+        target_system: int | None = None,
+        heartbeat_timeout: float = 3.0,
+        connect_timeout: float = 10.0,
+        tlog: str | None = None,
+    ) -> MavsdkAutopilot:
         if tlog:
             raise ValueError("the mavsdk backend cannot record a tlog; use backend='pymavlink'")
         if signing_key is not None:
-            raise ValueError("the mavsdk backend cannot sign MAVLink 2 (MAVSDK 4 has no signing API); "
-                             "use backend='pymavlink'")
+            raise ValueError(
+                "the mavsdk backend cannot sign MAVLink 2 (MAVSDK 4 has no signing API); "
+                "use backend='pymavlink'"
+            )
         spec = parse(url)
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
@@ -134,7 +151,9 @@ class MavsdkAutopilot:
             try:
                 await asyncio.wait_for(ap._heard.wait(), connect_timeout)
             except TimeoutError:
-                raise NotConnected(f"no heartbeat from the vehicle within {connect_timeout:g} s") from None
+                raise NotConnected(
+                    f"no heartbeat from the vehicle within {connect_timeout:g} s"
+                ) from None
         except BaseException:  # close what exists: the plugins before the Mavsdk instance
             with contextlib.suppress(Exception):
                 if ap is not None:
@@ -142,7 +161,9 @@ class MavsdkAutopilot:
                 else:
                     mavsdk.destroy()
             raise
-        log.info("connected", extra={"url": spec.mavsdk_url, "sysid": ap.sysid, "backend": "mavsdk"})
+        log.info(
+            "connected", extra={"url": spec.mavsdk_url, "sysid": ap.sysid, "backend": "mavsdk"}
+        )
         return ap
 
     @staticmethod
@@ -165,35 +186,65 @@ class MavsdkAutopilot:
         self._sysid = await self._system.get_system_id()
         tp = self.telemetry_plugin
         streams: list[tuple[Callable[[], AsyncIterator[Any]], Callable[[Any], dict[str, Any]]]] = [
-            (tp.subscribe_position, lambda p: {
-                "lat": p.latitude_deg, "lon": p.longitude_deg, "alt_amsl": p.absolute_altitude_m,
-                "alt_rel": p.relative_altitude_m}),
-            (tp.subscribe_attitude_euler, lambda a: {
-                "roll": math.radians(a.roll_deg), "pitch": math.radians(a.pitch_deg),
-                "yaw": math.radians((a.yaw_deg + 180.0) % 360.0 - 180.0)}),
-            (tp.subscribe_velocity_ned, lambda v: {"vn": v.north_m_s, "ve": v.east_m_s,
-                                                   "vd": v.down_m_s}),
-            (tp.subscribe_battery, lambda b: {"battery_v": b.voltage_v,
-                                              "battery_pct": b.remaining_percent}),
+            (
+                tp.subscribe_position,
+                lambda p: {
+                    "lat": p.latitude_deg,
+                    "lon": p.longitude_deg,
+                    "alt_amsl": p.absolute_altitude_m,
+                    "alt_rel": p.relative_altitude_m,
+                },
+            ),
+            (
+                tp.subscribe_attitude_euler,
+                lambda a: {
+                    "roll": math.radians(a.roll_deg),
+                    "pitch": math.radians(a.pitch_deg),
+                    "yaw": math.radians((a.yaw_deg + 180.0) % 360.0 - 180.0),
+                },
+            ),
+            (
+                tp.subscribe_velocity_ned,
+                lambda v: {"vn": v.north_m_s, "ve": v.east_m_s, "vd": v.down_m_s},
+            ),
+            (
+                tp.subscribe_battery,
+                lambda b: {"battery_v": b.voltage_v, "battery_pct": b.remaining_percent},
+            ),
             (tp.subscribe_gps_info, lambda g: {"gps_fix": int(g.fix_type)}),
-            (tp.subscribe_home, lambda h: {"home": (h.latitude_deg, h.longitude_deg,
-                                                    h.absolute_altitude_m)}),
+            (
+                tp.subscribe_home,
+                lambda h: {"home": (h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)},
+            ),
         ]
         self._tasks = [asyncio.create_task(self._follow(sub, conv)) for sub, conv in streams]
-        self._tasks.append(asyncio.create_task(self._follow(
-            lambda: self.direct.subscribe_message("HEARTBEAT"), self._heartbeat)))
+        self._tasks.append(
+            asyncio.create_task(
+                self._follow(lambda: self.direct.subscribe_message("HEARTBEAT"), self._heartbeat)
+            )
+        )
         self._tasks.append(asyncio.create_task(self._watch_link()))
         # Autopilots stream only what is asked for (ArduPilot); MAVSDK asks on set_rate_*.
-        for set_rate, hz in ((tp.set_rate_position, 10.0), (tp.set_rate_attitude_euler, 10.0),
-                             (tp.set_rate_velocity_ned, 10.0), (tp.set_rate_battery, 1.0),
-                             (tp.set_rate_gps_info, 2.0), (tp.set_rate_home, 0.5)):
+        for set_rate, hz in (
+            (tp.set_rate_position, 10.0),
+            (tp.set_rate_attitude_euler, 10.0),
+            (tp.set_rate_velocity_ned, 10.0),
+            (tp.set_rate_battery, 1.0),
+            (tp.set_rate_gps_info, 2.0),
+            (tp.set_rate_home, 0.5),
+        ):
             try:
                 await set_rate(hz)
             except Exception as exc:  # noqa: BLE001 - a refused rate is not fatal
-                log.info("MAVSDK set_rate refused", extra={"call": set_rate.__name__, "error": str(exc)})
+                log.info(
+                    "MAVSDK set_rate refused", extra={"call": set_rate.__name__, "error": str(exc)}
+                )
 
-    async def _follow(self, subscribe: Callable[[], AsyncIterator[Any]],
-                      convert: Callable[[Any], dict[str, Any] | None]) -> None:
+    async def _follow(
+        self,
+        subscribe: Callable[[], AsyncIterator[Any]],
+        convert: Callable[[Any], dict[str, Any] | None],
+    ) -> None:
         async for item in subscribe():
             try:
                 changes = convert(item)
@@ -211,13 +262,27 @@ class MavsdkAutopilot:
         self.stats.received += 1
         self._last_heartbeat = time.monotonic()
         self._heard.set()
-        return {"mode": self.flavour.mode_name(int(fields["custom_mode"])),
-                "armed": bool(int(fields["base_mode"]) & MAV_MODE_FLAG_SAFETY_ARMED),
-                "system_status": int(fields["system_status"])}
+        return {
+            "mode": self.flavour.mode_name(int(fields["custom_mode"])),
+            "armed": bool(int(fields["base_mode"]) & MAV_MODE_FLAG_SAFETY_ARMED),
+            "system_status": int(fields["system_status"]),
+        }
 
     def _update(self, changes: dict[str, Any]) -> None:
-        for key in ("lat", "lon", "alt_rel", "alt_amsl", "roll", "pitch", "yaw", "vn", "ve", "vd",
-                    "battery_v", "battery_pct"):
+        for key in (
+            "lat",
+            "lon",
+            "alt_rel",
+            "alt_amsl",
+            "roll",
+            "pitch",
+            "yaw",
+            "vn",
+            "ve",
+            "vd",
+            "battery_v",
+            "battery_pct",
+        ):
             if key in changes and not math.isfinite(changes[key]):
                 changes.pop(key)  # MAVSDK reports NaN for "unknown"
         if "home" in changes and not all(math.isfinite(v) for v in changes["home"]):
@@ -234,8 +299,11 @@ class MavsdkAutopilot:
                 self._was_ok = ok
                 if not ok:
                     self.stats.link_losses += 1
-                log.log(logging.INFO if ok else logging.WARNING,
-                        "link recovered" if ok else "link lost", extra={"sysid": self._sysid})
+                log.log(
+                    logging.INFO if ok else logging.WARNING,
+                    "link recovered" if ok else "link lost",
+                    extra={"sysid": self._sysid},
+                )
                 self.snapshots.poke()
 
     async def close(self) -> None:
@@ -281,9 +349,18 @@ class MavsdkAutopilot:
     async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
         return await self.snapshots.wait_for(predicate, timeout)
 
-    async def wait_reached(self, lat: float, lon: float, alt_rel: float, *, radius_m: float = 1.0,
-                           timeout: float = 60.0) -> Telemetry:
-        return await self.snapshots.wait_reached(lat, lon, alt_rel, radius_m=radius_m, timeout=timeout)
+    async def wait_reached(
+        self,
+        lat: float,
+        lon: float,
+        alt_rel: float,
+        *,
+        radius_m: float = 1.0,
+        timeout: float = 60.0,
+    ) -> Telemetry:
+        return await self.snapshots.wait_reached(
+            lat, lon, alt_rel, radius_m=radius_m, timeout=timeout
+        )
 
     def _check(self) -> None:
         if self._closed:
@@ -307,16 +384,20 @@ class MavsdkAutopilot:
             if res in (ActionResult.NO_SYSTEM, ActionResult.CONNECTION_ERROR):
                 raise LinkLost(f"{what}: {res.name}") from exc
             raise CommandRejected(what, int(res), f"ACTION_{res.name}") from exc
-        return CommandResult(command, command_name(command), 0, "MAV_RESULT_ACCEPTED", 1,
-                             time.monotonic() - sent)
+        return CommandResult(
+            command, command_name(command), 0, "MAV_RESULT_ACCEPTED", 1, time.monotonic() - sent
+        )
 
     async def _confirm(self, predicate: Callable[[Telemetry], bool], what: str) -> None:
         try:
             await self.wait_for(predicate, self.confirm_timeout)
         except TimeoutError:
             self._check()
-            raise CommandTimeout(f"{what} (acknowledged, but the heartbeat does not show it)", 1,
-                                 self.confirm_timeout) from None
+            raise CommandTimeout(
+                f"{what} (acknowledged, but the heartbeat does not show it)",
+                1,
+                self.confirm_timeout,
+            ) from None
 
     async def arm(self) -> CommandResult:
         res = await self._action("arm", 400, self.action.arm)
@@ -337,13 +418,19 @@ class MavsdkAutopilot:
         if len(p) != 7:
             raise ValueError("COMMAND_LONG takes at most 7 params")
         self._check()
-        fields = {"target_system": self._sysid, "target_component": 1, "command": int(command),
-                  "confirmation": 0, **{f"param{i + 1}": v for i, v in enumerate(p)}}
+        fields = {
+            "target_system": self._sysid,
+            "target_component": 1,
+            "command": int(command),
+            "confirmation": 0,
+            **{f"param{i + 1}": v for i, v in enumerate(p)},
+        }
         what = command_name(command)
         sent = time.monotonic()
         try:
             ack = await self.direct.send_command(
-                MavlinkMessage("COMMAND_LONG", 0, 0, self._sysid, 1, json.dumps(fields)))
+                MavlinkMessage("COMMAND_LONG", 0, 0, self._sysid, 1, json.dumps(fields))
+            )
         except MavlinkDirectError as exc:
             raise CommandTimeout(what, 1, 0.0) from exc
         result = int(json.loads(ack.fields_json).get("result", -1))
@@ -379,24 +466,46 @@ class MavsdkAutopilot:
         check_target(lat, lon, alt_rel)
         self._check()
         if self.telemetry.mode != self.flavour.guided:
-            raise WrongMode(f"goto needs {self.flavour.guided} mode; the vehicle is in {self.telemetry.mode}")
+            raise WrongMode(
+                f"goto needs {self.flavour.guided} mode; the vehicle is in {self.telemetry.mode}"
+            )
         home = self.telemetry.home
         if home is None:
             raise AutopilotError("goto needs the home position (AMSL), not received yet")
-        res = await self._action("goto", 192, lambda: self.action.goto_location(
-            float(lat), float(lon), home[2] + float(alt_rel), math.nan))
+        res = await self._action(
+            "goto",
+            192,
+            lambda: self.action.goto_location(
+                float(lat), float(lon), home[2] + float(alt_rel), math.nan
+            ),
+        )
         return GotoResult(lat, lon, alt_rel, True, "mavsdk_action", 1, res.rtt_s)
 
-    async def upload_mission(self, items: Iterable[MissionItem | tuple[float, float, float]]) -> int:
+    async def upload_mission(
+        self, items: Iterable[MissionItem | tuple[float, float, float]]
+    ) -> int:
         from mavsdk.plugins.mission_raw import MissionItem as RawItem
         from mavsdk.plugins.mission_raw import MissionRawError
 
-        planned = mission_proto.plan(as_mission_items(items), self.telemetry.home,
-                                     self.flavour.mission_home_item)
+        planned = mission_proto.plan(
+            as_mission_items(items), self.telemetry.home, self.flavour.mission_home_item
+        )
         self._check()
-        raw = [RawItem(seq, it.frame, it.command, 1 if seq == 0 else 0, int(it.autocontinue),
-                       *map(float, it.params), round(it.lat * 1e7), round(it.lon * 1e7),
-                       float(it.alt_rel), 0) for seq, it in enumerate(planned)]
+        raw = [
+            RawItem(
+                seq,
+                it.frame,
+                it.command,
+                1 if seq == 0 else 0,
+                int(it.autocontinue),
+                *map(float, it.params),
+                round(it.lat * 1e7),
+                round(it.lon * 1e7),
+                float(it.alt_rel),
+                0,
+            )
+            for seq, it in enumerate(planned)
+        ]
         try:
             await self.mission_raw.upload_mission(raw)
         except MissionRawError as exc:

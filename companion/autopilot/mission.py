@@ -36,8 +36,9 @@ def mission_result_name(result: int) -> str:
     return entry.name if entry is not None else f"MAV_MISSION_RESULT({result})"
 
 
-def plan(items: list[MissionItem], home: tuple[float, float, float] | None,
-         home_item: bool) -> list[MissionItem]:
+def plan(
+    items: list[MissionItem], home: tuple[float, float, float] | None, home_item: bool
+) -> list[MissionItem]:
     """The items as uploaded: a home placeholder first when the flavour keeps one."""
     if not home_item:
         return list(items)
@@ -45,21 +46,29 @@ def plan(items: list[MissionItem], home: tuple[float, float, float] | None,
     return [MissionItem(lat, lon, alt, frame=MAV_FRAME_GLOBAL), *items]
 
 
-async def upload(link: MavlinkLink, items: list[MissionItem], *, timeout: float = 1.0,
-                 retries: int = 5) -> int:
+async def upload(
+    link: MavlinkLink, items: list[MissionItem], *, timeout: float = 1.0, retries: int = 5
+) -> int:
     """Upload ``items`` (already planned) and return how many the vehicle accepted."""
     link.check_usable()
     count = len(items)
 
     def relevant(m: Any) -> bool:
-        return (m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK")
-                and link.addressed_to_us(m)
-                and getattr(m, "mission_type", MAV_MISSION_TYPE_MISSION) == MAV_MISSION_TYPE_MISSION)
+        return (
+            m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK")
+            and link.addressed_to_us(m)
+            and getattr(m, "mission_type", MAV_MISSION_TYPE_MISSION) == MAV_MISSION_TYPE_MISSION
+        )
 
     with link.subscribe(relevant) as inbox:
         started = time.monotonic()
-        link.send("mission_count", link.target_system, link.target_component, count,
-                  MAV_MISSION_TYPE_MISSION)
+        link.send(
+            "mission_count",
+            link.target_system,
+            link.target_component,
+            count,
+            MAV_MISSION_TYPE_MISSION,
+        )
         asked = False
         sent_last = False
         silent = 0
@@ -71,16 +80,23 @@ async def upload(link: MavlinkLink, items: list[MissionItem], *, timeout: float 
                 if silent > retries:
                     raise CommandTimeout("mission upload", silent, timeout) from None
                 if not asked:
-                    link.send("mission_count", link.target_system, link.target_component, count,
-                              MAV_MISSION_TYPE_MISSION)
+                    link.send(
+                        "mission_count",
+                        link.target_system,
+                        link.target_component,
+                        count,
+                        MAV_MISSION_TYPE_MISSION,
+                    )
                 continue
             silent = 0
             if msg.get_type() == "MISSION_ACK":
                 if msg.type != MAV_MISSION_ACCEPTED:
                     raise MissionUploadError(int(msg.type), mission_result_name(int(msg.type)))
                 if sent_last or count == 0:
-                    log.info("mission uploaded", extra={"items": count,
-                                                        "seconds": round(time.monotonic() - started, 3)})
+                    log.info(
+                        "mission uploaded",
+                        extra={"items": count, "seconds": round(time.monotonic() - started, 3)},
+                    )
                     return count
                 continue  # an ACCEPTED left over from an earlier transfer
             seq = int(msg.seq)
@@ -89,8 +105,19 @@ async def upload(link: MavlinkLink, items: list[MissionItem], *, timeout: float 
                 continue
             asked = True
             it = items[seq]
-            link.send("mission_item_int", link.target_system, link.target_component, seq, it.frame,
-                      it.command, 0, int(it.autocontinue), *map(float, it.params),
-                      round(it.lat * 1e7), round(it.lon * 1e7), float(it.alt_rel),
-                      MAV_MISSION_TYPE_MISSION)
+            link.send(
+                "mission_item_int",
+                link.target_system,
+                link.target_component,
+                seq,
+                it.frame,
+                it.command,
+                0,
+                int(it.autocontinue),
+                *map(float, it.params),
+                round(it.lat * 1e7),
+                round(it.lon * 1e7),
+                float(it.alt_rel),
+                MAV_MISSION_TYPE_MISSION,
+            )
             sent_last = sent_last or seq == count - 1

@@ -66,8 +66,8 @@ MSG_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 # SET_POSITION_TARGET type_mask: use position only (ignore velocity, acceleration, yaw, yaw rate).
 TYPE_MASK_POSITION = 0b0000_1101_1111_1000
 ECHO_REPOLL_S = 0.02  # re-ask for the echo at most this often while it shows an old target
-_RELATIVE_FRAMES = {3, 6}   # GLOBAL_RELATIVE_ALT(_INT)
-_ABSOLUTE_FRAMES = {0, 5}   # GLOBAL(_INT): AMSL
+_RELATIVE_FRAMES = {3, 6}  # GLOBAL_RELATIVE_ALT(_INT)
+_ABSOLUTE_FRAMES = {0, 5}  # GLOBAL(_INT): AMSL
 
 
 class PymavlinkAutopilot:
@@ -75,8 +75,15 @@ class PymavlinkAutopilot:
 
     backend = "pymavlink"
 
-    def __init__(self, link: MavlinkLink, flavour: Flavour, *, command_timeout: float = 1.0,
-                 command_retries: int = 3, confirm_timeout: float = 3.0):
+    def __init__(
+        self,
+        link: MavlinkLink,
+        flavour: Flavour,
+        *,
+        command_timeout: float = 1.0,
+        command_retries: int = 3,
+        confirm_timeout: float = 3.0,
+    ):
         self.link = link
         self.flavour = flavour
         self.tracker = TelemetryTracker(flavour)
@@ -84,7 +91,9 @@ class PymavlinkAutopilot:
         self.command_timeout = command_timeout
         self.command_retries = command_retries
         self.confirm_timeout = confirm_timeout
-        self._echo_supported: bool | None = None  # does the vehicle send POSITION_TARGET_GLOBAL_INT?
+        self._echo_supported: bool | None = (
+            None  # does the vehicle send POSITION_TARGET_GLOBAL_INT?
+        )
         self._background: set[asyncio.Task] = set()
         link.add_handler(self.tracker.apply)
         link.on_state = self._on_link_state
@@ -92,12 +101,22 @@ class PymavlinkAutopilot:
     # ------------------------------------------------------------------ opening
 
     @classmethod
-    async def open(cls, url: str, flavour: Flavour, *, signing_key: bytes | str | None = None,
-                   accept_unsigned: bool = False, target_system: int | None = None,
-                   source_system: int | None = None, heartbeat_timeout: float = 3.0,
-                   connect_timeout: float = 10.0, command_timeout: float = 1.0,
-                   command_retries: int = 3, request_streams: bool = True,
-                   tlog: str | None = None) -> PymavlinkAutopilot:
+    async def open(
+        cls,
+        url: str,
+        flavour: Flavour,
+        *,
+        signing_key: bytes | str | None = None,
+        accept_unsigned: bool = False,
+        target_system: int | None = None,
+        source_system: int | None = None,
+        heartbeat_timeout: float = 3.0,
+        connect_timeout: float = 10.0,
+        command_timeout: float = 1.0,
+        command_retries: int = 3,
+        request_streams: bool = True,
+        tlog: str | None = None,
+    ) -> PymavlinkAutopilot:
         spec = parse(url)
         key = signing_mod.parse_key(signing_key) if signing_key is not None else None
         loop = asyncio.get_running_loop()
@@ -107,8 +126,12 @@ class PymavlinkAutopilot:
             raise NotConnected(f"cannot open {spec}: {exc}") from exc
         if key is not None:
             signing_mod.setup(conn, key, accept_unsigned=accept_unsigned)
-        link = MavlinkLink(conn, target_system=target_system, source_system=source_system,
-                           heartbeat_timeout=heartbeat_timeout)
+        link = MavlinkLink(
+            conn,
+            target_system=target_system,
+            source_system=source_system,
+            heartbeat_timeout=heartbeat_timeout,
+        )
         ap = cls(link, flavour, command_timeout=command_timeout, command_retries=command_retries)
         if tlog:
             try:
@@ -124,8 +147,15 @@ class PymavlinkAutopilot:
         except BaseException:
             await ap.close()
             raise
-        log.info("connected", extra={"url": str(spec), "sysid": link.target_system,
-                                     "flavour": flavour.name, "signed": key is not None})
+        log.info(
+            "connected",
+            extra={
+                "url": str(spec),
+                "sysid": link.target_system,
+                "flavour": flavour.name,
+                "signed": key is not None,
+            },
+        )
         return ap
 
     async def request_streams(self) -> None:
@@ -133,11 +163,14 @@ class PymavlinkAutopilot:
         fallback = False
         for msg_id, hz in STREAMS.items():
             try:
-                await self.commander.long(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz,
-                                          timeout=0.5, retries=1)
+                await self.commander.long(
+                    MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, timeout=0.5, retries=1
+                )
             except AutopilotError as exc:
-                log.info("SET_MESSAGE_INTERVAL refused; using REQUEST_DATA_STREAM too",
-                         extra={"msg_id": msg_id, "error": str(exc)})
+                log.info(
+                    "SET_MESSAGE_INTERVAL refused; using REQUEST_DATA_STREAM too",
+                    extra={"msg_id": msg_id, "error": str(exc)},
+                )
                 if not self.link_ok:
                     return
                 fallback = True
@@ -145,10 +178,18 @@ class PymavlinkAutopilot:
                     break  # unanswered or UNSUPPORTED: the command itself is not there
         if fallback:
             for stream, hz in DATA_STREAMS:
-                self.link.send("request_data_stream", self.link.target_system,
-                               self.link.target_component, stream, hz, 1)
+                self.link.send(
+                    "request_data_stream",
+                    self.link.target_system,
+                    self.link.target_component,
+                    stream,
+                    hz,
+                    1,
+                )
         with contextlib.suppress(AutopilotError):
-            await self.commander.long(MAV_CMD_REQUEST_MESSAGE, MSG_HOME_POSITION, timeout=0.5, retries=1)
+            await self.commander.long(
+                MAV_CMD_REQUEST_MESSAGE, MSG_HOME_POSITION, timeout=0.5, retries=1
+            )
 
     def _on_link_state(self, ok: bool) -> None:
         self.tracker.poke()  # re-evaluate wait_for() predicates that look at link_ok
@@ -200,15 +241,25 @@ class PymavlinkAutopilot:
         link loss/recovery); TimeoutError after ``timeout`` seconds."""
         return await self.tracker.wait_for(predicate, timeout)
 
-    async def wait_reached(self, lat: float, lon: float, alt_rel: float, *, radius_m: float = 1.0,
-                           timeout: float = 60.0) -> Telemetry:
+    async def wait_reached(
+        self,
+        lat: float,
+        lon: float,
+        alt_rel: float,
+        *,
+        radius_m: float = 1.0,
+        timeout: float = 60.0,
+    ) -> Telemetry:
         """Wait until within ``radius_m`` of the target (horizontally and vertically)."""
-        return await self.tracker.wait_reached(lat, lon, alt_rel, radius_m=radius_m, timeout=timeout)
+        return await self.tracker.wait_reached(
+            lat, lon, alt_rel, radius_m=radius_m, timeout=timeout
+        )
 
     # ---------------------------------------------------------------- commands
 
-    async def command_long(self, command: int, *params: float, timeout: float | None = None,
-                           retries: int | None = None) -> CommandResult:
+    async def command_long(
+        self, command: int, *params: float, timeout: float | None = None, retries: int | None = None
+    ) -> CommandResult:
         """Any COMMAND_LONG with ack/timeout/retry (see companion.autopilot.commands)."""
         return await self.commander.long(command, *params, timeout=timeout, retries=retries)
 
@@ -237,8 +288,11 @@ class PymavlinkAutopilot:
             await self.wait_for(predicate, self.confirm_timeout)
         except TimeoutError:
             self.link.check_usable()
-            raise CommandTimeout(f"{what} (acknowledged, but the heartbeat does not show it)", 1,
-                                 self.confirm_timeout) from None
+            raise CommandTimeout(
+                f"{what} (acknowledged, but the heartbeat does not show it)",
+                1,
+                self.confirm_timeout,
+            ) from None
 
     async def takeoff(self, alt_rel: float) -> CommandResult:
         """NAV_TAKEOFF to ``alt_rel`` metres above home (ArduPilot: in GUIDED, armed)."""
@@ -246,8 +300,9 @@ class PymavlinkAutopilot:
         check_target(t.lat if t.has_position else 0.0, t.lon if t.has_position else 0.0, alt_rel)
         if self.flavour.takeoff_amsl:
             alt = self._home_amsl("takeoff") + alt_rel
-            return await self.commander.long(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan,
-                                             math.nan, alt)
+            return await self.commander.long(
+                MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt
+            )
         return await self.commander.long(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_rel)
 
     async def change_speed(self, speed_m_s: float, speed_type: int | None = None) -> CommandResult:
@@ -257,7 +312,9 @@ class PymavlinkAutopilot:
         from companion.autopilot.connection import mavlink2
 
         m = mavlink2().mavlink
-        if not (isinstance(speed_m_s, (int, float)) and math.isfinite(speed_m_s) and 0 < speed_m_s <= 50):
+        if not (
+            isinstance(speed_m_s, (int, float)) and math.isfinite(speed_m_s) and 0 < speed_m_s <= 50
+        ):
             raise ValueError(f"speed must be in (0, 50] m/s, got {speed_m_s!r}")
         kind = m.SPEED_TYPE_GROUNDSPEED if speed_type is None else speed_type
         return await self.commander.long(m.MAV_CMD_DO_CHANGE_SPEED, kind, float(speed_m_s), -1)
@@ -287,17 +344,27 @@ class PymavlinkAutopilot:
         with link.subscribe(is_value) as inbox:
             for _ in range(1 + self.command_retries):
                 if value is None:
-                    link.send("param_request_read", link.target_system, link.target_component, key, -1)
+                    link.send(
+                        "param_request_read", link.target_system, link.target_component, key, -1
+                    )
                 else:
-                    link.send("param_set", link.target_system, link.target_component, key, value,
-                              m.MAV_PARAM_TYPE_REAL32)
+                    link.send(
+                        "param_set",
+                        link.target_system,
+                        link.target_component,
+                        key,
+                        value,
+                        m.MAV_PARAM_TYPE_REAL32,
+                    )
                 deadline = time.monotonic() + timeout
                 while (left := deadline - time.monotonic()) > 0:
                     try:
                         msg = await link.next(inbox, left)
                     except TimeoutError:
                         break
-                    if value is None or abs(float(msg.param_value) - value) <= 1e-3 * max(1.0, abs(value)):
+                    if value is None or abs(float(msg.param_value) - value) <= 1e-3 * max(
+                        1.0, abs(value)
+                    ):
                         return float(msg.param_value)
         what = f"param {'read' if value is None else 'set'} {name}"
         raise CommandTimeout(what, 1 + self.command_retries, timeout)
@@ -314,8 +381,9 @@ class PymavlinkAutopilot:
     async def land(self) -> CommandResult:
         """Land where the vehicle is (NAV_LAND at the current position)."""
         if self.flavour.name == "px4":
-            return await self.commander.long(MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan,
-                                             math.nan, math.nan)
+            return await self.commander.long(
+                MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan
+            )
         return await self.commander.long(MAV_CMD_NAV_LAND)
 
     async def goto(self, lat: float, lon: float, alt_rel: float) -> GotoResult:
@@ -325,11 +393,21 @@ class PymavlinkAutopilot:
         check_target(lat, lon, alt_rel)
         self.link.check_usable()
         if self.telemetry.mode != self.flavour.guided:
-            raise WrongMode(f"goto needs {self.flavour.guided} mode; the vehicle is in {self.telemetry.mode}")
+            raise WrongMode(
+                f"goto needs {self.flavour.guided} mode; the vehicle is in {self.telemetry.mode}"
+            )
         if self.flavour.goto_by_reposition:
             res = await self.commander.int_(
-                MAV_CMD_DO_REPOSITION, MAV_FRAME_GLOBAL, -1.0, MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0.0,
-                math.nan, round(lat * 1e7), round(lon * 1e7), self._home_amsl("goto") + alt_rel)
+                MAV_CMD_DO_REPOSITION,
+                MAV_FRAME_GLOBAL,
+                -1.0,
+                MAV_DO_REPOSITION_FLAGS_CHANGE_MODE,
+                0.0,
+                math.nan,
+                round(lat * 1e7),
+                round(lon * 1e7),
+                self._home_amsl("goto") + alt_rel,
+            )
             return GotoResult(lat, lon, alt_rel, True, "command_ack", res.attempts, res.rtt_s)
         return await self._goto_position_target(lat, lon, alt_rel)
 
@@ -348,16 +426,44 @@ class PymavlinkAutopilot:
             return True
 
         def request_echo() -> None:  # ask for POSITION_TARGET_GLOBAL_INT now (ack ignored)
-            link.send("command_long", link.target_system, link.target_component,
-                      MAV_CMD_REQUEST_MESSAGE, 0, MSG_POSITION_TARGET_GLOBAL_INT, 0, 0, 0, 0, 0, 0)
+            link.send(
+                "command_long",
+                link.target_system,
+                link.target_component,
+                MAV_CMD_REQUEST_MESSAGE,
+                0,
+                MSG_POSITION_TARGET_GLOBAL_INT,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
 
         attempts = 1 + self.command_retries if self._echo_supported is not False else 1
         with link.subscribe(lambda m: m.get_type() == "POSITION_TARGET_GLOBAL_INT") as inbox:
             for attempt in range(1, attempts + 1):
                 sent = time.monotonic()
-                link.send("set_position_target_global_int", int(sent * 1000) & 0xFFFFFFFF,
-                          link.target_system, link.target_component, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                          TYPE_MASK_POSITION, lat_i, lon_i, float(alt_rel), 0, 0, 0, 0, 0, 0, 0, 0)
+                link.send(
+                    "set_position_target_global_int",
+                    int(sent * 1000) & 0xFFFFFFFF,
+                    link.target_system,
+                    link.target_component,
+                    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                    TYPE_MASK_POSITION,
+                    lat_i,
+                    lon_i,
+                    float(alt_rel),
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
                 if self._echo_supported is False and not self.tracker.position_target_seen:
                     return GotoResult(lat, lon, alt_rel, False, "sent", 1, None)
                 request_echo()
@@ -372,17 +478,30 @@ class PymavlinkAutopilot:
                         heard = True
                         if matches(echo):
                             self._echo_supported = True
-                            return GotoResult(lat, lon, alt_rel, True, "position_target_echo",
-                                              attempt, time.monotonic() - sent)
+                            return GotoResult(
+                                lat,
+                                lon,
+                                alt_rel,
+                                True,
+                                "position_target_echo",
+                                attempt,
+                                time.monotonic() - sent,
+                            )
                     # An old target (the vehicle had not applied ours yet): ask again, paced.
                     if heard and time.monotonic() - asked >= ECHO_REPOLL_S:
                         request_echo()
                         asked = time.monotonic()
-                if not heard and self._echo_supported is None and not self.tracker.position_target_seen:
+                if (
+                    not heard
+                    and self._echo_supported is None
+                    and not self.tracker.position_target_seen
+                ):
                     self._echo_supported = False
                     log.info("vehicle sends no POSITION_TARGET_GLOBAL_INT; gotos are unconfirmed")
                     return GotoResult(lat, lon, alt_rel, False, "sent", attempt, None)
-        raise CommandTimeout("goto (SET_POSITION_TARGET_GLOBAL_INT echo)", attempts, self.command_timeout)
+        raise CommandTimeout(
+            "goto (SET_POSITION_TARGET_GLOBAL_INT echo)", attempts, self.command_timeout
+        )
 
     def _home_amsl(self, what: str) -> float:
         home = self.telemetry.home
@@ -392,7 +511,9 @@ class PymavlinkAutopilot:
 
     # ----------------------------------------------------------------- mission
 
-    async def upload_mission(self, items: Iterable[MissionItem | tuple[float, float, float]]) -> int:
+    async def upload_mission(
+        self, items: Iterable[MissionItem | tuple[float, float, float]]
+    ) -> int:
         """Upload waypoints ((lat, lon, alt_rel) tuples or MissionItem); returns the count
         the vehicle accepted (including ArduPilot's home item at seq 0)."""
         checked = as_mission_items(items)
@@ -404,8 +525,10 @@ class PymavlinkAutopilot:
         return await self.set_mode(self.flavour.auto_mode)
 
     def __repr__(self) -> str:
-        return (f"PymavlinkAutopilot(sysid={self.sysid}, flavour={self.flavour.name}, "
-                f"link_ok={self.link_ok}, mode={self.telemetry.mode})")
+        return (
+            f"PymavlinkAutopilot(sysid={self.sysid}, flavour={self.flavour.name}, "
+            f"link_ok={self.link_ok}, mode={self.telemetry.mode})"
+        )
 
 
 __all__ = ["PymavlinkAutopilot", "command_name"]

@@ -57,5 +57,6 @@ def setup(conn: Any, key: bytes, *, accept_unsigned: bool = False, link_id: int 
     def allow_unsigned(_mav: Any, msg_id: int) -> bool:
         return accept_unsigned or msg_id in _ALWAYS_ACCEPT_UNSIGNED
 
-    conn.setup_signing(parse_key(key), sign_outgoing=True, allow_unsigned_callback=allow_unsigned,
-                       link_id=link_id)
+    conn.setup_signing(
+        parse_key(key), sign_outgoing=True, allow_unsigned_callback=allow_unsigned, link_id=link_id
+    )

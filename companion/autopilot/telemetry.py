@@ -29,22 +29,22 @@ REBOOT_BACKSTEP_MS = 1000  # time_boot_ms going back by more than this: the auto
 
 # message id -> rate in Hz
 STREAMS: dict[int, float] = {
-    33: 10.0,   # GLOBAL_POSITION_INT
-    30: 10.0,   # ATTITUDE
-    1: 2.0,     # SYS_STATUS
-    24: 2.0,    # GPS_RAW_INT
-    147: 1.0,   # BATTERY_STATUS
-    245: 1.0,   # EXTENDED_SYS_STATE
-    87: 2.0,    # POSITION_TARGET_GLOBAL_INT (goto confirmation)
-    242: 0.5,   # HOME_POSITION
-    193: 1.0,   # EKF_STATUS_REPORT (ardupilotmega; PX4 refuses it, harmlessly)
+    33: 10.0,  # GLOBAL_POSITION_INT
+    30: 10.0,  # ATTITUDE
+    1: 2.0,  # SYS_STATUS
+    24: 2.0,  # GPS_RAW_INT
+    147: 1.0,  # BATTERY_STATUS
+    245: 1.0,  # EXTENDED_SYS_STATE
+    87: 2.0,  # POSITION_TARGET_GLOBAL_INT (goto confirmation)
+    242: 0.5,  # HOME_POSITION
+    193: 1.0,  # EKF_STATUS_REPORT (ardupilotmega; PX4 refuses it, harmlessly)
 }
 # REQUEST_DATA_STREAM fallback: (MAV_DATA_STREAM, rate Hz)
 DATA_STREAMS: tuple[tuple[int, int], ...] = (
-    (2, 2),    # EXTENDED_STATUS: SYS_STATUS, GPS_RAW_INT, POSITION_TARGET_GLOBAL_INT
-    (6, 10),   # POSITION: GLOBAL_POSITION_INT
+    (2, 2),  # EXTENDED_STATUS: SYS_STATUS, GPS_RAW_INT, POSITION_TARGET_GLOBAL_INT
+    (6, 10),  # POSITION: GLOBAL_POSITION_INT
     (10, 10),  # EXTRA1: ATTITUDE
-    (12, 1),   # EXTRA3: BATTERY_STATUS, EXTENDED_SYS_STATE
+    (12, 1),  # EXTRA3: BATTERY_STATUS, EXTENDED_SYS_STATE
 )
 
 
@@ -89,6 +89,7 @@ class Snapshots:
     async def wait_for(self, predicate: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
         """The first snapshot satisfying ``predicate`` (re-checked on every change or poke);
         TimeoutError after ``timeout`` seconds."""
+
         async def first() -> Telemetry:
             while not predicate(self.current):
                 await self._changed.wait()
@@ -96,13 +97,25 @@ class Snapshots:
 
         return await asyncio.wait_for(first(), timeout)
 
-    async def wait_reached(self, lat: float, lon: float, alt_rel: float, *, radius_m: float = 1.0,
-                           timeout: float = 60.0) -> Telemetry:
+    async def wait_reached(
+        self,
+        lat: float,
+        lon: float,
+        alt_rel: float,
+        *,
+        radius_m: float = 1.0,
+        timeout: float = 60.0,
+    ) -> Telemetry:
         """Wait until the vehicle is within ``radius_m`` of the target horizontally and
         vertically; TimeoutError after ``timeout`` seconds."""
         return await self.wait_for(
-            lambda t: t.has_position and distance_m(t.lat, t.lon, lat, lon) <= radius_m
-            and abs(t.alt_rel - alt_rel) <= radius_m, timeout)
+            lambda t: (
+                t.has_position
+                and distance_m(t.lat, t.lon, lat, lon) <= radius_m
+                and abs(t.alt_rel - alt_rel) <= radius_m
+            ),
+            timeout,
+        )
 
 
 class TelemetryTracker(Snapshots):
@@ -121,8 +134,12 @@ class TelemetryTracker(Snapshots):
         """Fold one message of the vehicle into a new snapshot (link handler)."""
         if msg.get_type() == "STATUSTEXT":
             self._text_seq += 1
-            text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
-            self.texts.append(StatusText(self._text_seq, stamp, int(msg.severity), text.rstrip("\x00").strip()))
+            text = (
+                msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
+            )
+            self.texts.append(
+                StatusText(self._text_seq, stamp, int(msg.severity), text.rstrip("\x00").strip())
+            )
             self.poke()
             return
         changes = self._changes(msg)
@@ -133,7 +150,11 @@ class TelemetryTracker(Snapshots):
         mtype = msg.get_type()
         changes = self._fields(msg, mtype)
         boot = getattr(msg, "time_boot_ms", None)
-        if mtype in ("GLOBAL_POSITION_INT", "ATTITUDE", "SYSTEM_TIME") and isinstance(boot, int) and boot > 0:
+        if (
+            mtype in ("GLOBAL_POSITION_INT", "ATTITUDE", "SYSTEM_TIME")
+            and isinstance(boot, int)
+            and boot > 0
+        ):
             changes = dict(changes or {}, time_boot_ms=boot)
             if boot < self.current.time_boot_ms - REBOOT_BACKSTEP_MS:
                 changes["reboots"] = self.current.reboots + 1
@@ -143,15 +164,24 @@ class TelemetryTracker(Snapshots):
         if mtype == "EKF_STATUS_REPORT":
             return {"ekf_flags": int(msg.flags)}
         if mtype == "HEARTBEAT":
-            return {"mode": self.flavour.mode_name(msg.custom_mode),
-                    "armed": bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
-                    "system_status": int(msg.system_status)}
+            return {
+                "mode": self.flavour.mode_name(msg.custom_mode),
+                "armed": bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+                "system_status": int(msg.system_status),
+            }
         if mtype == "GLOBAL_POSITION_INT":
             lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
             if abs(lat) > 90 or abs(lon) > 180 or (msg.lat == 0 and msg.lon == 0):
                 return self._reject()
-            return {"lat": lat, "lon": lon, "alt_amsl": msg.alt * 1e-3, "alt_rel": msg.relative_alt * 1e-3,
-                    "vn": msg.vx * 0.01, "ve": msg.vy * 0.01, "vd": msg.vz * 0.01}
+            return {
+                "lat": lat,
+                "lon": lon,
+                "alt_amsl": msg.alt * 1e-3,
+                "alt_rel": msg.relative_alt * 1e-3,
+                "vn": msg.vx * 0.01,
+                "ve": msg.vy * 0.01,
+                "vd": msg.vz * 0.01,
+            }
         if mtype == "ATTITUDE":
             if not _finite(msg.roll, msg.pitch, msg.yaw):
                 return self._reject()
@@ -159,7 +189,9 @@ class TelemetryTracker(Snapshots):
         if mtype == "SYS_STATUS":
             out: dict[str, Any] = {}
             if msg.onboard_control_sensors_present & MAV_SYS_STATUS_PREARM_CHECK:
-                out["prearm_ok"] = bool(msg.onboard_control_sensors_health & MAV_SYS_STATUS_PREARM_CHECK)
+                out["prearm_ok"] = bool(
+                    msg.onboard_control_sensors_health & MAV_SYS_STATUS_PREARM_CHECK
+                )
             if msg.voltage_battery not in (0, 0xFFFF):
                 out["battery_v"] = msg.voltage_battery * 1e-3
             if 0 <= msg.battery_remaining <= 100:

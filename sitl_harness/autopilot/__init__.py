@@ -15,5 +15,13 @@ from sitl_harness.autopilot.swarm import MockSwarm
 from sitl_harness.autopilot.vehicle import MockVehicle, VehicleState
 from sitl_harness.autopilot.warmup import Warmup
 
-__all__ = ["COPTER_MODES", "MODE_NAMES", "Counters", "Faults", "MockSwarm", "MockVehicle", "VehicleState",
-           "Warmup"]
+__all__ = [
+    "COPTER_MODES",
+    "MODE_NAMES",
+    "Counters",
+    "Faults",
+    "MockSwarm",
+    "MockVehicle",
+    "VehicleState",
+    "Warmup",
+]

@@ -47,11 +47,31 @@ class Cmd:
     @classmethod
     def from_msg(cls, msg: mavlink.MAVLink_message, peer: Peer) -> Cmd:
         if msg.get_type() == "COMMAND_INT":
-            return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
-                       msg.x * 1e-7, msg.y * 1e-7, msg.z, msg.frame, peer)
+            return cls(
+                msg.command,
+                msg.param1,
+                msg.param2,
+                msg.param3,
+                msg.param4,
+                msg.x * 1e-7,
+                msg.y * 1e-7,
+                msg.z,
+                msg.frame,
+                peer,
+            )
         # COMMAND_LONG: params 5-7 are lat, lon (degrees) and an altitude relative to home
-        return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
-                   msg.param5, msg.param6, msg.param7, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, peer)
+        return cls(
+            msg.command,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.param5,
+            msg.param6,
+            msg.param7,
+            M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            peer,
+        )
 
 
 def finite(*xs: float) -> bool:
@@ -144,13 +164,17 @@ class CommandHandlers:
             self.counters.invalid_values += 1
             return M.MAV_RESULT_DENIED, None
         msg_id, us = int(cmd.p1), cmd.p2
-        if msg_id not in telemetry.BUILDERS:  # ArduPilot's words and result for a message it cannot stream
+        if (
+            msg_id not in telemetry.BUILDERS
+        ):  # ArduPilot's words and result for a message it cannot stream
             self.text(M.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({msg_id})")
             return M.MAV_RESULT_DENIED, None
         if us < 0:
             cmd.peer.streams.set_interval(msg_id, None)
         elif us == 0:
-            cmd.peer.streams.set_interval(msg_id, telemetry.DEFAULT_INTERVAL_S.get(msg_id, 1.0 / telemetry.DEFAULT_RATE_HZ))
+            cmd.peer.streams.set_interval(
+                msg_id, telemetry.DEFAULT_INTERVAL_S.get(msg_id, 1.0 / telemetry.DEFAULT_RATE_HZ)
+            )
         else:
             cmd.peer.streams.set_interval(msg_id, us * 1e-6)
         return M.MAV_RESULT_ACCEPTED, None
@@ -159,7 +183,9 @@ class CommandHandlers:
         if not finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
             return M.MAV_RESULT_FAILED, None
         msg_id = int(cmd.p1)
-        return M.MAV_RESULT_ACCEPTED, self.mav.message_interval_encode(msg_id, cmd.peer.streams.interval_us(msg_id))
+        return M.MAV_RESULT_ACCEPTED, self.mav.message_interval_encode(
+            msg_id, cmd.peer.streams.interval_us(msg_id)
+        )
 
     def _cmd_request_message(self, cmd: Cmd) -> tuple[int, mavlink.MAVLink_message | None]:
         if not finite(cmd.p1) or int(cmd.p1) not in telemetry.BUILDERS:
@@ -189,14 +215,21 @@ class CommandHandlers:
                 return M.MAV_RESULT_FAILED, None  # no position to take
             self._set_home(*self.latlon(), self.alt_amsl(), lock=True)
         else:
-            if not (finite(cmd.lat, cmd.lon, cmd.z) and -90 <= cmd.lat <= 90 and -180 <= cmd.lon <= 180
-                    and abs(cmd.z) <= 20000 and math.hypot(*self.frame.to_ne(cmd.lat, cmd.lon)) <= MAX_RANGE_M):
+            if not (
+                finite(cmd.lat, cmd.lon, cmd.z)
+                and -90 <= cmd.lat <= 90
+                and -180 <= cmd.lon <= 180
+                and abs(cmd.z) <= 20000
+                and math.hypot(*self.frame.to_ne(cmd.lat, cmd.lon)) <= MAX_RANGE_M
+            ):
                 self.counters.invalid_values += 1
                 return M.MAV_RESULT_FAILED, None
             self._set_home(cmd.lat, cmd.lon, cmd.z, lock=True)  # DO_SET_HOME's altitude is AMSL
         return M.MAV_RESULT_ACCEPTED, None
 
-    _COMMANDS: dict[int, Callable[[CommandHandlers, Cmd], tuple[int, mavlink.MAVLink_message | None]]] = {
+    _COMMANDS: dict[
+        int, Callable[[CommandHandlers, Cmd], tuple[int, mavlink.MAVLink_message | None]]
+    ] = {
         M.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
         M.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
         M.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,

@@ -45,7 +45,9 @@ def _duration(seconds: float) -> float:
 class Faults:
     """The fault API of one vehicle: ``swarm.faults(i).link_drop(5.0)``."""
 
-    def __init__(self, clock: Callable[[], float], lock: threading.RLock, vehicle: MockVehicle | None = None) -> None:
+    def __init__(
+        self, clock: Callable[[], float], lock: threading.RLock, vehicle: MockVehicle | None = None
+    ) -> None:
         self._clock = clock
         self._lock = lock
         self._vehicle = vehicle  # for the external commands
@@ -119,7 +121,9 @@ class Faults:
         """Remove every injected fault (a battery failsafe already taken is not undone;
         a reboot under way completes)."""
         with self._lock:
-            self.state = FaultState(reboot_until=self.state.reboot_until, reboot_pending=self.state.reboot_pending)
+            self.state = FaultState(
+                reboot_until=self.state.reboot_until, reboot_pending=self.state.reboot_pending
+            )
 
     def _target(self) -> MockVehicle:
         if self._vehicle is None:

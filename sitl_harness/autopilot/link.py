@@ -74,8 +74,16 @@ class Counters:
     @property
     def rejected_input(self) -> int:
         """Every kind of bad or refused input together."""
-        return (self.bad_prefix + self.bad_crc + self.bad_length + self.bad_signature
-                + self.bad_other + self.wrong_target + self.spoofed_source + self.invalid_values)
+        return (
+            self.bad_prefix
+            + self.bad_crc
+            + self.bad_length
+            + self.bad_signature
+            + self.bad_other
+            + self.wrong_target
+            + self.spoofed_source
+            + self.invalid_values
+        )
 
 
 @dataclass(eq=False)
@@ -127,7 +135,9 @@ class Link:
         self.signing_key = signing_key
         self.rng = rng or random.Random(sysid)
         self._capture = _Capture()
-        self.mav = mavlink.MAVLink(self._capture, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+        self.mav = mavlink.MAVLink(
+            self._capture, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1
+        )
         if signing_key is not None:
             self.mav.signing.secret_key = signing_key
             self.mav.signing.sign_outgoing = True
@@ -175,7 +185,9 @@ class Link:
         self.stop_tlog()
 
     def _new_parser(self) -> mavlink.MAVLink:
-        parser = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+        parser = mavlink.MAVLink(
+            None, srcSystem=self.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1
+        )
         parser.robust_parsing = True
         if self.signing_key is not None:
             parser.signing.secret_key = self.signing_key
@@ -195,11 +207,16 @@ class Link:
                 peer = self.peers.get(("udp", addr))
                 if peer is None:
                     if sum(p.kind == "udp" for p in self.peers.values()) >= MAX_UDP_PEERS:
-                        oldest = min((p for p in self.peers.values() if p.kind == "udp"), key=lambda p: p.last_rx)
+                        oldest = min(
+                            (p for p in self.peers.values() if p.kind == "udp"),
+                            key=lambda p: p.last_rx,
+                        )
                         self._drop_peer(oldest)
                     peer = Peer("udp", addr, self._new_parser())
                     self.peers[("udp", addr)] = peer
-                    log.debug("udp peer", extra={"sysid": self.sysid, "peer": f"{addr[0]}:{addr[1]}"})
+                    log.debug(
+                        "udp peer", extra={"sysid": self.sysid, "peer": f"{addr[0]}:{addr[1]}"}
+                    )
                 self._receive(peer, data, now, datagram=True)
         elif what == "accept":
             try:
@@ -314,7 +331,9 @@ class Link:
         self.mav.send(msg)
         return self._capture.data
 
-    def send(self, msg: mavlink.MAVLink_message, now: float, to: Peer | list[Peer] | None = None) -> None:
+    def send(
+        self, msg: mavlink.MAVLink_message, now: float, to: Peer | list[Peer] | None = None
+    ) -> None:
         """Send to one peer (a reply), to a list of peers (a stream), or to every peer."""
         if self.faults.silent(now):
             return
@@ -345,7 +364,10 @@ class Link:
                 return
         else:
             if len(peer.outbuf) + len(buf) > TCP_MAX_BACKLOG:
-                log.warning("dropping slow tcp client", extra={"sysid": self.sysid, "peer": f"{peer.addr[0]}:{peer.addr[1]}"})
+                log.warning(
+                    "dropping slow tcp client",
+                    extra={"sysid": self.sysid, "peer": f"{peer.addr[0]}:{peer.addr[1]}"},
+                )
                 self._drop_peer(peer)
                 return
             peer.outbuf += buf
@@ -404,5 +426,7 @@ class Link:
     def _tlog_failed(self, exc: OSError) -> None:
         """The tlog is given up (logged once, counted); the vehicle carries on without it."""
         self.counters.tlog_errors += 1
-        log.error("tlog write failed, tlog stopped", extra={"sysid": self.sysid, "path": self._tlog_path,
-                                                            "error": str(exc)})
+        log.error(
+            "tlog write failed, tlog stopped",
+            extra={"sysid": self.sysid, "path": self._tlog_path, "error": str(exc)},
+        )

@@ -26,15 +26,21 @@ REQUEST_RESEND_S = 1.0  # wall seconds: ask again for an item that did not come
 UPLOAD_TIMEOUT_S = 8.0  # wall seconds without progress abort an upload
 
 GLOBAL_FRAMES = {
-    mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT,
-    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL,
+    mavlink.MAV_FRAME_GLOBAL_INT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
 }
 SUPPORTED_FRAMES = GLOBAL_FRAMES | {mavlink.MAV_FRAME_MISSION}
 # commands AUTO flies; others are stored and skipped, like unhandled DO_ commands
 NAV_COMMANDS = {
-    mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND,
-    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_NAV_LOITER_TIME,
+    mavlink.MAV_CMD_NAV_WAYPOINT,
+    mavlink.MAV_CMD_NAV_TAKEOFF,
+    mavlink.MAV_CMD_NAV_LAND,
+    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    mavlink.MAV_CMD_NAV_LOITER_TIME,
     mavlink.MAV_CMD_NAV_LOITER_UNLIM,
 }
 MAX_ABS_ALT_M = 20000.0
@@ -67,18 +73,40 @@ class MissionItem:
     @classmethod
     def from_msg(cls, msg: mavlink.MAVLink_message) -> MissionItem:
         if msg.get_type() == "MISSION_ITEM":  # float degrees
-            x = int(round(msg.x * 1e7)) if math.isfinite(msg.x) and abs(msg.x) <= 1000 else 2**31 - 1
-            y = int(round(msg.y * 1e7)) if math.isfinite(msg.y) and abs(msg.y) <= 1000 else 2**31 - 1
+            x = (
+                int(round(msg.x * 1e7))
+                if math.isfinite(msg.x) and abs(msg.x) <= 1000
+                else 2**31 - 1
+            )
+            y = (
+                int(round(msg.y * 1e7))
+                if math.isfinite(msg.y) and abs(msg.y) <= 1000
+                else 2**31 - 1
+            )
         else:
             x, y = msg.x, msg.y
-        return cls(msg.seq, msg.frame, msg.command, msg.param1, msg.param2, msg.param3,
-                   msg.param4, x, y, msg.z, msg.autocontinue)
+        return cls(
+            msg.seq,
+            msg.frame,
+            msg.command,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            x,
+            y,
+            msg.z,
+            msg.autocontinue,
+        )
 
     def validate(self) -> int:
         """MAV_MISSION_ACCEPTED or the MAV_MISSION_RESULT that rejects this item."""
         if self.frame not in SUPPORTED_FRAMES:
             return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
-        if not all(math.isfinite(p) or math.isnan(p) for p in (self.param1, self.param2, self.param3, self.param4)):
+        if not all(
+            math.isfinite(p) or math.isnan(p)
+            for p in (self.param1, self.param2, self.param3, self.param4)
+        ):
             return mavlink.MAV_MISSION_INVALID_PARAM1
         if self.command in NAV_COMMANDS and self.frame in GLOBAL_FRAMES:
             if abs(self.x) > 900_000_000:
@@ -133,8 +161,15 @@ class MissionProtocol:
         kind = msg.get_type()
         mission_type = getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if kind in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
-                    "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL"):
+        if kind in (
+            "MISSION_COUNT",
+            "MISSION_ITEM_INT",
+            "MISSION_ITEM",
+            "MISSION_REQUEST_LIST",
+            "MISSION_REQUEST_INT",
+            "MISSION_REQUEST",
+            "MISSION_CLEAR_ALL",
+        ):
             if mission_type not in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
                 if kind == "MISSION_REQUEST_LIST":  # no fences or rally points here: none stored
                     self._send(self._mav.mission_count_encode(*src, 0, mission_type), peer)
@@ -188,7 +223,11 @@ class MissionProtocol:
 
     def _request(self, up: _Upload) -> None:
         seq = len(up.items)
-        encode = self._mav.mission_request_encode if up.float_items else self._mav.mission_request_int_encode
+        encode = (
+            self._mav.mission_request_encode
+            if up.float_items
+            else self._mav.mission_request_int_encode
+        )
         self._send(encode(up.src[0], up.src[1], seq, 0), up.peer)
         up.last_request = time.monotonic()
 
@@ -242,19 +281,53 @@ class MissionProtocol:
             return
         if seq == 0:
             lat, lon, alt = self._home()
-            item = MissionItem(0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT,
-                               x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=alt)
+            item = MissionItem(
+                0,
+                mavlink.MAV_FRAME_GLOBAL,
+                mavlink.MAV_CMD_NAV_WAYPOINT,
+                x=int(round(lat * 1e7)),
+                y=int(round(lon * 1e7)),
+                z=alt,
+            )
         else:
             item = self.items[seq]
         current = int(seq == self.current)
         if as_int:
             out = self._mav.mission_item_int_encode(
-                src[0], src[1], seq, item.frame, item.command, current, item.autocontinue,
-                item.param1, item.param2, item.param3, item.param4, item.x, item.y, item.z, 0)
+                src[0],
+                src[1],
+                seq,
+                item.frame,
+                item.command,
+                current,
+                item.autocontinue,
+                item.param1,
+                item.param2,
+                item.param3,
+                item.param4,
+                item.x,
+                item.y,
+                item.z,
+                0,
+            )
         else:
             out = self._mav.mission_item_encode(
-                src[0], src[1], seq, item.frame, item.command, current, item.autocontinue,
-                item.param1, item.param2, item.param3, item.param4, item.lat, item.lon, item.z, 0)
+                src[0],
+                src[1],
+                seq,
+                item.frame,
+                item.command,
+                current,
+                item.autocontinue,
+                item.param1,
+                item.param2,
+                item.param3,
+                item.param4,
+                item.lat,
+                item.lon,
+                item.z,
+                0,
+            )
         self._send(out, peer)
 
     def poll(self) -> None:

@@ -70,7 +70,9 @@ class MockSwarm:
     ) -> None:
         if not isinstance(count, int) or not 1 <= count <= 250:
             raise ValueError(f"count must be an integer in 1..250, got {count!r}")
-        if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and 0 < speedup <= 1000):
+        if not (
+            isinstance(speedup, (int, float)) and math.isfinite(speedup) and 0 < speedup <= 1000
+        ):
             raise ValueError(f"speedup must be in (0, 1000], got {speedup!r}")
         if not (isinstance(rate_hz, (int, float)) and 1 <= rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in [1, 1000], got {rate_hz!r}")
@@ -101,9 +103,22 @@ class MockSwarm:
         try:
             for i in range(count):
                 vhome = homes[i] if homes is not None else _spaced_home(home, spacing_m * i)
-                udp, tcp = (0, 0) if base_port is None else (base_port + 10 * i, base_port + 10 * i + 1)
-                v = MockVehicle(sysid_base + i, vhome, self.sim_time, self._lock, host, udp, tcp,
-                                keys[i], params, seed, warmup=profile)
+                udp, tcp = (
+                    (0, 0) if base_port is None else (base_port + 10 * i, base_port + 10 * i + 1)
+                )
+                v = MockVehicle(
+                    sysid_base + i,
+                    vhome,
+                    self.sim_time,
+                    self._lock,
+                    host,
+                    udp,
+                    tcp,
+                    keys[i],
+                    params,
+                    seed,
+                    warmup=profile,
+                )
                 v.link.register(self._selector)
                 self.vehicles.append(v)
         except Exception:
@@ -127,7 +142,9 @@ class MockSwarm:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="mock-autopilots", daemon=True)
             self._thread.start()
-            log.info("mock swarm started", extra={"count": len(self.vehicles), "speedup": self.speedup})
+            log.info(
+                "mock swarm started", extra={"count": len(self.vehicles), "speedup": self.speedup}
+            )
         return self
 
     def stop(self) -> None:
@@ -218,7 +235,9 @@ class MockSwarm:
                     for key, _ in events:
                         link, what = key.data
                         try:
-                            link.on_event(what, key.fileobj if what == "tcp" else None, self._sim_time)
+                            link.on_event(
+                                what, key.fileobj if what == "tcp" else None, self._sim_time
+                            )
                         except Exception:  # never let one socket stop the loop
                             self.errors += 1
                             log.exception("socket event failed", extra={"sysid": link.sysid})

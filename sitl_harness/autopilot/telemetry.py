@@ -25,31 +25,52 @@ Builder = Callable[["MockVehicle"], "mavlink.MAVLink_message | None"]
 
 FLIGHT_SW_VERSION = (4 << 24) | (7 << 16) | (0 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL  # "4.7.0"
 CAPABILITIES = (
-    M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 )
 SENSORS = (
-    M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS
-    | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_SENSOR_BATTERY
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+    | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY
 )
 UINT16_MAX = 65535
 CELLS = 3
 # POSITION_TARGET_GLOBAL_INT as ArduCopter sends it (GCS_MAVLINK_Copter::send_position_target_global_int):
 # only the position is valid; its upper 4 bits are set too, 0xFDF8 in all
 TARGET_TYPE_MASK = (
-    M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
-    | M.POSITION_TARGET_TYPEMASK_AX_IGNORE | M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-    | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE | 0xF000
+    M.POSITION_TARGET_TYPEMASK_VX_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    | 0xF000
 )
 # EKF_STATUS_REPORT flags of a converged EKF3 with GPS (831), and without a horizontal position
 EKF_GOOD = (
-    M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_VELOCITY_VERT | M.EKF_POS_HORIZ_REL | M.EKF_POS_HORIZ_ABS
-    | M.EKF_POS_VERT_ABS | M.EKF_PRED_POS_HORIZ_REL | M.EKF_PRED_POS_HORIZ_ABS
+    M.EKF_ATTITUDE
+    | M.EKF_VELOCITY_HORIZ
+    | M.EKF_VELOCITY_VERT
+    | M.EKF_POS_HORIZ_REL
+    | M.EKF_POS_HORIZ_ABS
+    | M.EKF_POS_VERT_ABS
+    | M.EKF_PRED_POS_HORIZ_REL
+    | M.EKF_PRED_POS_HORIZ_ABS
 )
 EKF_NO_GPS = M.EKF_ATTITUDE | M.EKF_VELOCITY_VERT | M.EKF_POS_VERT_ABS | M.EKF_CONST_POS_MODE
 
@@ -59,8 +80,14 @@ def _e7(deg: float) -> int:
 
 
 def heartbeat(v: MockVehicle) -> mavlink.MAVLink_message:
-    return v.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                  v.base_mode(), v.mode, v.system_status(), 3)
+    return v.mav.heartbeat_encode(
+        M.MAV_TYPE_QUADROTOR,
+        M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        v.base_mode(),
+        v.mode,
+        v.system_status(),
+        3,
+    )
 
 
 def sys_status(v: MockVehicle) -> mavlink.MAVLink_message:
@@ -72,8 +99,21 @@ def sys_status(v: MockVehicle) -> mavlink.MAVLink_message:
     if not v.armable():
         health &= ~M.MAV_SYS_STATUS_PREARM_CHECK
     b = v.battery
-    return v.mav.sys_status_encode(present, present, health, 150, int(b.voltage * 1000),
-                                   int(b.current * 100), int(round(b.remaining * 100)), 0, 0, 0, 0, 0, 0)
+    return v.mav.sys_status_encode(
+        present,
+        present,
+        health,
+        150,
+        int(b.voltage * 1000),
+        int(b.current * 100),
+        int(round(b.remaining * 100)),
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
 
 
 def system_time(v: MockVehicle) -> mavlink.MAVLink_message:
@@ -85,8 +125,16 @@ def global_position_int(v: MockVehicle) -> mavlink.MAVLink_message:
     p = v.pm
     hdg = int(round(math.degrees(p.yaw) * 100)) % 36000
     return v.mav.global_position_int_encode(
-        v.time_boot_ms(), _e7(lat), _e7(lon), int(round(v.alt_amsl() * 1000)), int(round(v.alt_rel() * 1000)),
-        int(round(p.vn * 100)), int(round(p.ve * 100)), int(round(p.vd * 100)), hdg)
+        v.time_boot_ms(),
+        _e7(lat),
+        _e7(lon),
+        int(round(v.alt_amsl() * 1000)),
+        int(round(v.alt_rel() * 1000)),
+        int(round(p.vn * 100)),
+        int(round(p.ve * 100)),
+        int(round(p.vd * 100)),
+        hdg,
+    )
 
 
 def local_position_ned(v: MockVehicle) -> mavlink.MAVLink_message:
@@ -100,9 +148,17 @@ def gps_raw_int(v: MockVehicle) -> mavlink.MAVLink_message:
     fix = v.gps_fix
     cog = int(round(math.degrees(math.atan2(p.ve, p.vn)) * 100)) % 36000
     return v.mav.gps_raw_int_encode(
-        v.time_boot_ms() * 1000, fix, _e7(lat) if fix else 0, _e7(lon) if fix else 0,
-        int(round(v.alt_amsl() * 1000)) if fix else 0, 70 if fix else UINT16_MAX, 120 if fix else UINT16_MAX,
-        int(round(math.hypot(p.vn, p.ve) * 100)), cog, 12 if fix else 0)
+        v.time_boot_ms() * 1000,
+        fix,
+        _e7(lat) if fix else 0,
+        _e7(lon) if fix else 0,
+        int(round(v.alt_amsl() * 1000)) if fix else 0,
+        70 if fix else UINT16_MAX,
+        120 if fix else UINT16_MAX,
+        int(round(math.hypot(p.vn, p.ve) * 100)),
+        cog,
+        12 if fix else 0,
+    )
 
 
 def attitude(v: MockVehicle) -> mavlink.MAVLink_message:
@@ -130,8 +186,21 @@ def position_target_global_int(v: MockVehicle) -> mavlink.MAVLink_message | None
         return None
     lat, lon = v.frame.to_latlon(tgt[0], tgt[1])
     return v.mav.position_target_global_int_encode(
-        v.time_boot_ms(), M.MAV_FRAME_GLOBAL, TARGET_TYPE_MASK, _e7(lat), _e7(lon), v.frame.alt0 - tgt[2],
-        0, 0, 0, 0, 0, 0, 0, 0)
+        v.time_boot_ms(),
+        M.MAV_FRAME_GLOBAL,
+        TARGET_TYPE_MASK,
+        _e7(lat),
+        _e7(lon),
+        v.frame.alt0 - tgt[2],
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
 
 
 def battery_status(v: MockVehicle) -> mavlink.MAVLink_message:
@@ -139,10 +208,18 @@ def battery_status(v: MockVehicle) -> mavlink.MAVLink_message:
     cell = int(b.voltage * 1000 / CELLS)
     voltages = [cell] * CELLS + [UINT16_MAX] * (10 - CELLS)
     return v.mav.battery_status_encode(
-        0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, voltages,
-        int(b.current * 100), int(b.consumed_mah), int(b.consumed_mah * b.nominal_v * 3.6 / 100),
-        int(round(b.remaining * 100)), 0,
-        M.MAV_BATTERY_CHARGE_STATE_LOW if v.battery_low else M.MAV_BATTERY_CHARGE_STATE_OK)
+        0,
+        M.MAV_BATTERY_FUNCTION_ALL,
+        M.MAV_BATTERY_TYPE_LIPO,
+        32767,
+        voltages,
+        int(b.current * 100),
+        int(b.consumed_mah),
+        int(b.consumed_mah * b.nominal_v * 3.6 / 100),
+        int(round(b.remaining * 100)),
+        0,
+        M.MAV_BATTERY_CHARGE_STATE_LOW if v.battery_low else M.MAV_BATTERY_CHARGE_STATE_OK,
+    )
 
 
 def home_position(v: MockVehicle) -> mavlink.MAVLink_message | None:
@@ -150,8 +227,19 @@ def home_position(v: MockVehicle) -> mavlink.MAVLink_message | None:
         return None  # ArduPilot has no home to send yet
     lat, lon, alt = v.home
     hn, he = v.home_ne()
-    return v.mav.home_position_encode(_e7(lat), _e7(lon), int(round(alt * 1000)), hn, he, 0.0,
-                                      [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(time.time() * 1e6))
+    return v.mav.home_position_encode(
+        _e7(lat),
+        _e7(lon),
+        int(round(alt * 1000)),
+        hn,
+        he,
+        0.0,
+        [1.0, 0.0, 0.0, 0.0],
+        0.0,
+        0.0,
+        0.0,
+        int(time.time() * 1e6),
+    )
 
 
 def extended_sys_state(v: MockVehicle) -> mavlink.MAVLink_message:
@@ -172,7 +260,8 @@ def ekf_status_report(v: MockVehicle) -> mavlink.MAVLink_message:
 
 def autopilot_version(v: MockVehicle) -> mavlink.MAVLink_message:
     return v.mav.autopilot_version_encode(
-        CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5740, v.sysid)
+        CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5740, v.sysid
+    )
 
 
 BUILDERS: dict[int, Builder] = {
@@ -197,15 +286,24 @@ BUILDERS: dict[int, Builder] = {
 STREAM_GROUPS: dict[int, tuple[int, ...]] = {
     M.MAV_DATA_STREAM_RAW_SENSORS: (),
     M.MAV_DATA_STREAM_EXTENDED_STATUS: (
-        M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_MISSION_CURRENT, M.MAVLINK_MSG_ID_GPS_RAW_INT,
-        M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT),
+        M.MAVLINK_MSG_ID_SYS_STATUS,
+        M.MAVLINK_MSG_ID_MISSION_CURRENT,
+        M.MAVLINK_MSG_ID_GPS_RAW_INT,
+        M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+    ),
     M.MAV_DATA_STREAM_RC_CHANNELS: (),
     M.MAV_DATA_STREAM_RAW_CONTROLLER: (),
-    M.MAV_DATA_STREAM_POSITION: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    M.MAV_DATA_STREAM_POSITION: (
+        M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    ),
     M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
     M.MAV_DATA_STREAM_EXTRA2: (M.MAVLINK_MSG_ID_VFR_HUD,),
     M.MAV_DATA_STREAM_EXTRA3: (
-        M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_BATTERY_STATUS, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT),
+        M.MAVLINK_MSG_ID_SYSTEM_TIME,
+        M.MAVLINK_MSG_ID_BATTERY_STATUS,
+        M.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    ),
 }  # EXTENDED_SYS_STATE and HOME_POSITION are in no group: SET_MESSAGE_INTERVAL / REQUEST_MESSAGE only
 STREAM_GROUPS[M.MAV_DATA_STREAM_ALL] = tuple(m for g in STREAM_GROUPS.values() for m in g)
 DEFAULT_INTERVAL_S = {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}

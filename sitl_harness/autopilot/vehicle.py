@@ -61,7 +61,9 @@ GUIDED_VELOCITY_TIMEOUT_S = 3.0
 LAND_SLOW_BELOW_M = 10.0
 SUBSTEP_S = 0.05
 REACHED_ALT_M = 0.1
-PREARM_DISPLAY_S = 30.0  # ArduPilot's PREARM_DISPLAY_PERIOD: failing pre-arm checks are shown this often
+PREARM_DISPLAY_S = (
+    30.0  # ArduPilot's PREARM_DISPLAY_PERIOD: failing pre-arm checks are shown this often
+)
 PREARM_REPORT_SOON_S = 4.0  # ... and at most this long after they start failing
 
 
@@ -89,7 +91,9 @@ class VehicleState:
     mission_current: int
     sim_time: float  # simulated seconds since the swarm started
     home_set: bool = True
-    armable: bool = True  # every pre-arm check passes (SYS_STATUS MAV_SYS_STATUS_PREARM_CHECK healthy)
+    armable: bool = (
+        True  # every pre-arm check passes (SYS_STATUS MAV_SYS_STATUS_PREARM_CHECK healthy)
+    )
     rebooting: bool = False  # powered off by faults.reboot, silent
     boots: int = 1  # how often the autopilot has booted (1 + reboots)
     time_boot_s: float = 0.0  # simulated seconds since the last boot (time_boot_ms / 1000)
@@ -126,10 +130,20 @@ class MockVehicle(CommandHandlers):
         self.params = Params({"SYSID_THISMAV": sysid, **(params or {})})
         self.counters = Counters()
         self.faults = Faults(clock, lock, self)
-        self.link = Link(sysid, self.faults, self.counters, host, udp_port, tcp_port, signing_key,
-                         random.Random(seed * 1000 + sysid))
+        self.link = Link(
+            sysid,
+            self.faults,
+            self.counters,
+            host,
+            udp_port,
+            tcp_port,
+            signing_key,
+            random.Random(seed * 1000 + sysid),
+        )
         self.mav = self.link.mav
-        self.mission = MissionProtocol(sysid, self._send, lambda: self.home, self.counters, self._mission_changed)
+        self.mission = MissionProtocol(
+            sysid, self._send, lambda: self.home, self.counters, self._mission_changed
+        )
         self.battery = Battery(capacity_mah=self.params["BATT_CAPACITY"])
         self.pm = PointMass()
         self.boots = 0
@@ -169,7 +183,9 @@ class MockVehicle(CommandHandlers):
         self._batt_fs_taken = False
         self._gps_lost_since: float | None = None
         self._ekf_failsafe = False
-        self._gcs_seen: float | None = None  # last HEARTBEAT from SYSID_MYGCS (None: none since boot)
+        self._gcs_seen: float | None = (
+            None  # last HEARTBEAT from SYSID_MYGCS (None: none since boot)
+        )
         self._gcs_failsafe = False
         self._announce: set[int] = set()  # messages to send to every peer at the next flush
         self._prearm_next = self.now  # the pre-arm checks run at 1 Hz ...
@@ -256,7 +272,11 @@ class MockVehicle(CommandHandlers):
         return self.frame.alt0 - (self.home[2] + alt_rel)
 
     def base_mode(self) -> int:
-        bm = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        bm = (
+            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+            | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        )
         if self.mode in GUIDED_FLAG_MODES:
             bm |= M.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.armed:
@@ -284,8 +304,14 @@ class MockVehicle(CommandHandlers):
         every other case (takeoff, velocity control, LAND, LOITER, hold...)."""
         if self.mode == GUIDED:
             return self._guided_target
-        item = self._auto_item() if self.mode == AUTO and self._auto_gen == self.mission.generation else None
-        if self.mode == RTL or (item is not None and item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+        item = (
+            self._auto_item()
+            if self.mode == AUTO and self._auto_gen == self.mission.generation
+            else None
+        )
+        if self.mode == RTL or (
+            item is not None and item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH
+        ):
             return self._rtl_goal(0.0) if self._rtl_stage in ("climb", "return", "loiter") else None
         if item is not None and item.command == M.MAV_CMD_NAV_WAYPOINT:
             return self._hold
@@ -296,11 +322,32 @@ class MockVehicle(CommandHandlers):
         with self._lock:
             lat, lon = self.latlon()
             p = self.pm
-            return VehicleState(self.sysid, lat, lon, self.alt_rel(), self.alt_amsl(), p.vn, p.ve, p.vd,
-                                p.roll, p.pitch, p.yaw, self.mode_name, self.armed, self.landed,
-                                self.battery.remaining * 100.0, self.battery.voltage, self.gps_fix,
-                                self.mission.current, self.now, self.home_set, self.armable(),
-                                not self.powered, self.boots, self.since_boot())
+            return VehicleState(
+                self.sysid,
+                lat,
+                lon,
+                self.alt_rel(),
+                self.alt_amsl(),
+                p.vn,
+                p.ve,
+                p.vd,
+                p.roll,
+                p.pitch,
+                p.yaw,
+                self.mode_name,
+                self.armed,
+                self.landed,
+                self.battery.remaining * 100.0,
+                self.battery.voltage,
+                self.gps_fix,
+                self.mission.current,
+                self.now,
+                self.home_set,
+                self.armable(),
+                not self.powered,
+                self.boots,
+                self.since_boot(),
+            )
 
     # ------------------------------------------------------------------ output
     def _send(self, msg: mavlink.MAVLink_message, to: Peer | None = None) -> None:
@@ -314,7 +361,12 @@ class MockVehicle(CommandHandlers):
     def _ack(self, cmd: int, result: int, msg: mavlink.MAVLink_message, peer: Peer) -> None:
         if result in (M.MAV_RESULT_DENIED, M.MAV_RESULT_FAILED):
             self.counters.denied_commands += 1
-        self._send(self.mav.command_ack_encode(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()), peer)
+        self._send(
+            self.mav.command_ack_encode(
+                cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            ),
+            peer,
+        )
 
     # ------------------------------------------------------------------ input
     def process_input(self) -> None:
@@ -326,7 +378,9 @@ class MockVehicle(CommandHandlers):
                 self.handle(msg, peer)
             except Exception:  # a message that trips a bug must not stop the swarm
                 self.counters.bad_other += 1
-                log.exception("message handler failed", extra={"sysid": self.sysid, "type": msg.get_type()})
+                log.exception(
+                    "message handler failed", extra={"sysid": self.sysid, "type": msg.get_type()}
+                )
         self._flush_announcements()
 
     def announce(self, msg_id: int) -> None:
@@ -361,7 +415,12 @@ class MockVehicle(CommandHandlers):
             self._set_position_target(msg)
         elif kind == "SET_MODE":
             # acknowledged with the message id in the command field, as ArduPilot does
-            self._ack(M.MAVLINK_MSG_ID_SET_MODE, self.set_mode_result(msg.base_mode, msg.custom_mode), msg, peer)
+            self._ack(
+                M.MAVLINK_MSG_ID_SET_MODE,
+                self.set_mode_result(msg.base_mode, msg.custom_mode),
+                msg,
+                peer,
+            )
         elif kind == "REQUEST_DATA_STREAM":
             self._request_data_stream(msg, peer)
         elif kind.startswith("PARAM_"):
@@ -389,7 +448,11 @@ class MockVehicle(CommandHandlers):
                 self._send(self._param_value(name), peer)
         elif kind == "PARAM_REQUEST_READ":
             names = p.names()
-            name = msg.param_id if msg.param_index < 0 else (names[msg.param_index] if msg.param_index < len(names) else None)
+            name = (
+                msg.param_id
+                if msg.param_index < 0
+                else (names[msg.param_index] if msg.param_index < len(names) else None)
+            )
             if name in names:
                 self._send(self._param_value(name), peer)
             else:
@@ -402,7 +465,9 @@ class MockVehicle(CommandHandlers):
 
     def _param_value(self, name: str) -> mavlink.MAVLink_message:
         p = self.params
-        return self.mav.param_value_encode(name.encode(), p[name], p.type_of(name), len(p), p.index(name))
+        return self.mav.param_value_encode(
+            name.encode(), p[name], p.type_of(name), len(p), p.index(name)
+        )
 
     def set_param(self, name: str, value: float) -> bool:
         """Set a parameter and apply it; False for unknown names or bad values."""
@@ -532,8 +597,12 @@ class MockVehicle(CommandHandlers):
         kind = int(kind)
         if kind == M.SPEED_TYPE_ENUM_END:
             return M.MAV_RESULT_DENIED
-        if kind not in (M.SPEED_TYPE_AIRSPEED, M.SPEED_TYPE_GROUNDSPEED, M.SPEED_TYPE_CLIMB_SPEED,
-                        M.SPEED_TYPE_DESCENT_SPEED) or self.mode not in (GUIDED, AUTO):
+        if kind not in (
+            M.SPEED_TYPE_AIRSPEED,
+            M.SPEED_TYPE_GROUNDSPEED,
+            M.SPEED_TYPE_CLIMB_SPEED,
+            M.SPEED_TYPE_DESCENT_SPEED,
+        ) or self.mode not in (GUIDED, AUTO):
             return M.MAV_RESULT_FAILED
         if kind == M.SPEED_TYPE_CLIMB_SPEED:
             self._speed_up = speed
@@ -552,15 +621,22 @@ class MockVehicle(CommandHandlers):
         for item in self.mission.items[1:]:
             if item.command == M.MAV_CMD_NAV_TAKEOFF:
                 return True
-            if item.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_LOITER_TIME,
-                                M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+            if item.command in (
+                M.MAV_CMD_NAV_WAYPOINT,
+                M.MAV_CMD_NAV_LAND,
+                M.MAV_CMD_NAV_LOITER_TIME,
+                M.MAV_CMD_NAV_LOITER_UNLIM,
+                M.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+            ):
                 return False
         return False
 
     def _mission_changed(self) -> None:
         self._auto_gen = -1
 
-    def target_from_global(self, lat: float, lon: float, alt: float, frame: int) -> tuple[float, float, float] | None:
+    def target_from_global(
+        self, lat: float, lon: float, alt: float, frame: int
+    ) -> tuple[float, float, float] | None:
         """A global target -> local NED, or None if it is out of range or in an unknown frame."""
         if not finite(lat, lon, alt) or not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
             return None
@@ -582,7 +658,9 @@ class MockVehicle(CommandHandlers):
         use_pos = not mask & M.POSITION_TARGET_TYPEMASK_X_IGNORE
         use_vel = not mask & M.POSITION_TARGET_TYPEMASK_VX_IGNORE
         if use_pos:
-            target = self.target_from_global(msg.lat_int * 1e-7, msg.lon_int * 1e-7, msg.alt, msg.coordinate_frame)
+            target = self.target_from_global(
+                msg.lat_int * 1e-7, msg.lon_int * 1e-7, msg.alt, msg.coordinate_frame
+            )
             if target is None:
                 self.counters.invalid_values += 1
                 return
@@ -641,7 +719,9 @@ class MockVehicle(CommandHandlers):
     def _power_off(self) -> None:
         """faults.reboot: the autopilot stops. Flying, it would fall: it is put on the
         ground where it is, motors off (the mock does not simulate the crash)."""
-        log.info("rebooting", extra={"sysid": self.sysid, "armed": self.armed, "landed": self.landed})
+        log.info(
+            "rebooting", extra={"sysid": self.sysid, "armed": self.armed, "landed": self.landed}
+        )
         self.powered = False
         self.armed = False
         self.landed = True
@@ -652,8 +732,11 @@ class MockVehicle(CommandHandlers):
     def _warmup_update(self) -> None:
         """Home is set once the warm-up has come that far and there is a fix (ArduPilot
         sets it from the EKF origin at the first good position)."""
-        if (not self.home_set and self.since_boot() >= self.warmup.home_s
-                and self.gps_fix >= M.GPS_FIX_TYPE_3D_FIX):
+        if (
+            not self.home_set
+            and self.since_boot() >= self.warmup.home_s
+            and self.gps_fix >= M.GPS_FIX_TYPE_3D_FIX
+        ):
             self._set_home(*self.latlon(), self.alt_amsl())
 
     def _prearm_report(self) -> None:
@@ -667,7 +750,9 @@ class MockVehicle(CommandHandlers):
             self._prearm_passed = True  # not run while armed: count as passed
             return
         since_shown = self.now - self._prearm_shown
-        show = since_shown > PREARM_DISPLAY_S or (self._prearm_soon and since_shown > PREARM_REPORT_SOON_S)
+        show = since_shown > PREARM_DISPLAY_S or (
+            self._prearm_soon and since_shown > PREARM_REPORT_SOON_S
+        )
         fails = self.prearm_failures()
         if show:
             self._prearm_soon = False
@@ -692,9 +777,16 @@ class MockVehicle(CommandHandlers):
         )
 
     def _descending_to_land(self) -> bool:
-        return self.mode == LAND or self._rtl_stage == "land" or (
-            self.mode == AUTO and self._auto_item() is not None and self._auto_item().command == M.MAV_CMD_NAV_LAND
-            and self._auto_reached)
+        return (
+            self.mode == LAND
+            or self._rtl_stage == "land"
+            or (
+                self.mode == AUTO
+                and self._auto_item() is not None
+                and self._auto_item().command == M.MAV_CMD_NAV_LAND
+                and self._auto_reached
+            )
+        )
 
     def _goal(self) -> tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]:
         """(position target, velocity target) for the current mode and stage."""
@@ -767,8 +859,13 @@ class MockVehicle(CommandHandlers):
                 return self._rtl_goal(ground)
             if item.command == M.MAV_CMD_NAV_LAND and self._auto_reached:
                 return self._hold[0], self._hold[1], ground
-            if item.command in (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND,
-                                M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM):
+            if item.command in (
+                M.MAV_CMD_NAV_TAKEOFF,
+                M.MAV_CMD_NAV_WAYPOINT,
+                M.MAV_CMD_NAV_LAND,
+                M.MAV_CMD_NAV_LOITER_TIME,
+                M.MAV_CMD_NAV_LOITER_UNLIM,
+            ):
                 return self._hold
             if item.command == M.MAV_CMD_DO_CHANGE_SPEED:
                 self.change_speed(item.param1, item.param2)
@@ -782,7 +879,9 @@ class MockVehicle(CommandHandlers):
         self._auto_hold_until = math.inf
         self._rtl_stage = None
         if item.command == M.MAV_CMD_NAV_TAKEOFF:
-            alt = item.z - (self.home[2] if item.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT) else 0.0)
+            alt = item.z - (
+                self.home[2] if item.frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT) else 0.0
+            )
             alt = max(alt, self.alt_rel(), 1.0)
             if self.landed and self.armed:
                 self.takeoff(alt)
@@ -790,8 +889,12 @@ class MockVehicle(CommandHandlers):
                 self._hold = (self.pm.n, self.pm.e, self._d_of(alt))
         elif item.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             self._start_rtl()
-        elif item.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_LOITER_TIME,
-                              M.MAV_CMD_NAV_LOITER_UNLIM):
+        elif item.command in (
+            M.MAV_CMD_NAV_WAYPOINT,
+            M.MAV_CMD_NAV_LAND,
+            M.MAV_CMD_NAV_LOITER_TIME,
+            M.MAV_CMD_NAV_LOITER_UNLIM,
+        ):
             self._hold = self._item_target(item)
 
     def _next_item(self) -> None:
@@ -816,14 +919,22 @@ class MockVehicle(CommandHandlers):
         elif item.command == M.MAV_CMD_NAV_LAND:
             if not self._auto_reached and p.distance_xy(self._hold[0], self._hold[1]) < 1.0:
                 self._auto_reached = True
-        elif item.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM):
+        elif item.command in (
+            M.MAV_CMD_NAV_WAYPOINT,
+            M.MAV_CMD_NAV_LOITER_TIME,
+            M.MAV_CMD_NAV_LOITER_UNLIM,
+        ):
             radius = max(self.params["WPNAV_RADIUS"] / 100.0, 0.5)
             if not self._auto_reached:
                 h = self._hold
                 if math.dist((p.n, p.e, p.d), h) < radius:
                     self._reached(item)
                     hold_s = item.param1 if math.isfinite(item.param1) and item.param1 > 0 else 0.0
-                    self._auto_hold_until = math.inf if item.command == M.MAV_CMD_NAV_LOITER_UNLIM else self.now + hold_s
+                    self._auto_hold_until = (
+                        math.inf
+                        if item.command == M.MAV_CMD_NAV_LOITER_UNLIM
+                        else self.now + hold_s
+                    )
             if self._auto_reached and self.now >= self._auto_hold_until:
                 self._next_item()
 
@@ -881,8 +992,12 @@ class MockVehicle(CommandHandlers):
             if self._gps_lost_since is None:
                 self._gps_lost_since = self.now
                 self.text(M.MAV_SEVERITY_CRITICAL, "GPS 1: lost fix")
-            if (self.armed and not self.landed and self.mode in POSITION_MODES
-                    and self.now - self._gps_lost_since >= EKF_FAILSAFE_S):
+            if (
+                self.armed
+                and not self.landed
+                and self.mode in POSITION_MODES
+                and self.now - self._gps_lost_since >= EKF_FAILSAFE_S
+            ):
                 self.text(M.MAV_SEVERITY_CRITICAL, "EKF Failsafe: changed to LAND Mode")
                 self._ekf_failsafe = True
                 self._enter_mode(LAND)  # LAND needs no position
@@ -894,7 +1009,9 @@ class MockVehicle(CommandHandlers):
         # battery
         if self.faults.state.battery_failsafe:
             self.faults.state.battery_failsafe = False
-            self.battery.consumed_mah = max(self.battery.consumed_mah, 0.9 * self.battery.capacity_mah)
+            self.battery.consumed_mah = max(
+                self.battery.consumed_mah, 0.9 * self.battery.capacity_mah
+            )
             self._battery_failsafe()
             return
         if self._batt_fs_taken:
@@ -958,7 +1075,10 @@ class MockVehicle(CommandHandlers):
             return
         self._batt_fs_taken = True
         b = self.battery
-        self.text(M.MAV_SEVERITY_CRITICAL, f"Battery 1 is low {b.voltage:.2f}V used {b.consumed_mah:.0f} mAh")
+        self.text(
+            M.MAV_SEVERITY_CRITICAL,
+            f"Battery 1 is low {b.voltage:.2f}V used {b.consumed_mah:.0f} mAh",
+        )
         if not self.armed:
             return
         if self.landed:

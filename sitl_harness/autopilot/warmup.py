@@ -32,7 +32,9 @@ class Warmup:
         for f in fields(self):
             value = getattr(self, f.name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"warm-up {f.name} must be a finite number of seconds >= 0, got {value!r}")
+                raise ValueError(
+                    f"warm-up {f.name} must be a finite number of seconds >= 0, got {value!r}"
+                )
         if not self.fix_s <= self.home_s <= self.ready_s:
             raise ValueError("warm-up times must satisfy fix_s <= home_s <= ready_s")
 

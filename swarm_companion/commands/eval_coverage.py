@@ -29,15 +29,24 @@ DEFAULT_GRID = 10
 def add_instance_arguments(parser: argparse.ArgumentParser, count: int = 200) -> None:
     """The options that choose the instances (shared with `swarm-companion plot`)."""
     g = parser.add_argument_group("instances")
-    g.add_argument("--grid", type=int, metavar="N", help=f"square N x N grid (default {DEFAULT_GRID})")
+    g.add_argument(
+        "--grid", type=int, metavar="N", help=f"square N x N grid (default {DEFAULT_GRID})"
+    )
     g.add_argument("--rows", type=int, help="grid rows (with --cols, instead of --grid)")
     g.add_argument("--cols", type=int, help="grid columns (with --rows)")
     g.add_argument("--agents", type=int, help="agents per instance (default 5)")
     g.add_argument("--points", type=int, help="interest points per instance (default 5)")
     g.add_argument("--seed", type=int, default=0, help="random seed of the instances (default 0)")
-    g.add_argument("--count", type=int, default=count, help=f"number of random instances (default {count})")
+    g.add_argument(
+        "--count", type=int, default=count, help=f"number of random instances (default {count})"
+    )
     g.add_argument("--max-steps", type=int, help="step limit per episode (default rows * cols)")
-    g.add_argument("--instances", type=Path, metavar="FILE", help="read instances from a JSON file (docs/world.md)")
+    g.add_argument(
+        "--instances",
+        type=Path,
+        metavar="FILE",
+        help="read instances from a JSON file (docs/world.md)",
+    )
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -72,9 +81,15 @@ def instance_set(args: argparse.Namespace) -> InstanceSet:
 
     try:
         if args.instances is not None:
-            given = [f"--{k}" for k in ("grid", "rows", "cols", "agents", "points") if getattr(args, k) is not None]
+            given = [
+                f"--{k}"
+                for k in ("grid", "rows", "cols", "agents", "points")
+                if getattr(args, k) is not None
+            ]
             if given:
-                raise UsageError(f"--instances sets the grid, agents and points; drop {', '.join(given)}")
+                raise UsageError(
+                    f"--instances sets the grid, agents and points; drop {', '.join(given)}"
+                )
             return load_instances(args.instances, args.max_steps)
         rows, cols = grid_size(args)
         spec = WorldSpec(
@@ -129,5 +144,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"cannot write {args.json}: {exc.strerror or exc}") from None
     for s in summaries:
         keys = ("policy", "instances", "mean", "ratio_maxmin", "ratio_optimum")
-        log.info("evaluated", extra={k: round(s[k], 4) if isinstance(s[k], float) else s[k] for k in keys})
+        log.info(
+            "evaluated",
+            extra={k: round(s[k], 4) if isinstance(s[k], float) else s[k] for k in keys},
+        )
     return 0

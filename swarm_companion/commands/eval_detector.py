@@ -26,32 +26,67 @@ DEFAULT_MAX_DETECTIONS = 1000
 
 def add_data_arguments(parser: argparse.ArgumentParser, what: str = "labelled images") -> None:
     """The labelled-data options shared by `train detector` and `eval detector`."""
-    parser.add_argument("--data", action="append", default=[], metavar="FORMAT:PATH",
-                        help=f"{what}: via:PROJECT.json, coco:FILE.json or xbd:LABELS (a label JSON "
-                             "or a folder of them); repeatable")
-    parser.add_argument("--images", action="append", default=[], metavar="DIR",
-                        help="images folder (once for every --data, or once per --data; default: "
-                             "per format, see docs/perception.md)")
-    parser.add_argument("--mpp", type=float, default=None,
-                        help="metres per pixel of the images (default: the labels' own, e.g. xBD gsd, "
-                             "or --altitude and --hfov)")
-    parser.add_argument("--altitude", type=float, default=None,
-                        help="flight height in metres above ground: metres per pixel from the camera (--hfov)")
-    parser.add_argument("--hfov", type=float, default=None,
-                        help="camera horizontal field of view in degrees (with --altitude)")
-    parser.add_argument("--class-map", default=None, metavar="NAME=CLASS,...",
-                        help="map labels onto healthy|damaged|ignore|skip, e.g. building=healthy,car=skip")
-    parser.add_argument("--class-attr", default="class",
-                        help="VIA region attribute holding the class (default class)")
+    parser.add_argument(
+        "--data",
+        action="append",
+        default=[],
+        metavar="FORMAT:PATH",
+        help=f"{what}: via:PROJECT.json, coco:FILE.json or xbd:LABELS (a label JSON "
+        "or a folder of them); repeatable",
+    )
+    parser.add_argument(
+        "--images",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="images folder (once for every --data, or once per --data; default: "
+        "per format, see docs/perception.md)",
+    )
+    parser.add_argument(
+        "--mpp",
+        type=float,
+        default=None,
+        help="metres per pixel of the images (default: the labels' own, e.g. xBD gsd, "
+        "or --altitude and --hfov)",
+    )
+    parser.add_argument(
+        "--altitude",
+        type=float,
+        default=None,
+        help="flight height in metres above ground: metres per pixel from the camera (--hfov)",
+    )
+    parser.add_argument(
+        "--hfov",
+        type=float,
+        default=None,
+        help="camera horizontal field of view in degrees (with --altitude)",
+    )
+    parser.add_argument(
+        "--class-map",
+        default=None,
+        metavar="NAME=CLASS,...",
+        help="map labels onto healthy|damaged|ignore|skip, e.g. building=healthy,car=skip",
+    )
+    parser.add_argument(
+        "--class-attr",
+        default="class",
+        help="VIA region attribute holding the class (default class)",
+    )
 
 
 def add_inference_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tile", default=None, metavar="WxH",
-                        help="tile size in model pixels (default 512x512)")
-    parser.add_argument("--overlap", type=int, default=None,
-                        help="tile overlap in model pixels (default 128)")
-    parser.add_argument("--max-detections", type=int, default=DEFAULT_MAX_DETECTIONS,
-                        help=f"most detections per image (default {DEFAULT_MAX_DETECTIONS})")
+    parser.add_argument(
+        "--tile", default=None, metavar="WxH", help="tile size in model pixels (default 512x512)"
+    )
+    parser.add_argument(
+        "--overlap", type=int, default=None, help="tile overlap in model pixels (default 128)"
+    )
+    parser.add_argument(
+        "--max-detections",
+        type=int,
+        default=DEFAULT_MAX_DETECTIONS,
+        help=f"most detections per image (default {DEFAULT_MAX_DETECTIONS})",
+    )
 
 
 def finite_positive(name: str, value: float | None) -> None:
@@ -85,7 +120,9 @@ def load_sets(args: argparse.Namespace, specs: list[str], images: list[str]) -> 
     from models.labelled import load_labelled, parse_class_map
 
     if images and len(images) not in (1, len(specs)):
-        raise UsageError(f"give --images once, or once per --data ({len(specs)}), not {len(images)} times")
+        raise UsageError(
+            f"give --images once, or once per --data ({len(specs)}), not {len(images)} times"
+        )
     finite_positive("--mpp", args.mpp)
     finite_positive("--altitude", args.altitude)
     if (args.altitude is None) != (args.hfov is None):
@@ -95,7 +132,9 @@ def load_sets(args: argparse.Namespace, specs: list[str], images: list[str]) -> 
     out = []
     for i, spec in enumerate(specs):
         folder = images[i] if len(images) == len(specs) else (images[0] if images else None)
-        out.append(load_labelled(spec, folder, class_map, args.mpp, camera, class_attr=args.class_attr))
+        out.append(
+            load_labelled(spec, folder, class_map, args.mpp, camera, class_attr=args.class_attr)
+        )
     return out
 
 
@@ -104,8 +143,10 @@ def require_scale(sets: list) -> None:
     for s in sets:
         for item in s.images:
             if s.mpp is None and item.mpp is None and s.camera is None:
-                raise UsageError(f"{s.format}: {s.path.name}: image {item.filename} has no metres per "
-                                 "pixel: give --mpp, or --altitude and --hfov")
+                raise UsageError(
+                    f"{s.format}: {s.path.name}: image {item.filename} has no metres per "
+                    "pixel: give --mpp, or --altitude and --hfov"
+                )
 
 
 def load_weights(path: str | None):
@@ -123,20 +164,40 @@ def load_weights(path: str | None):
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser, "labelled images to score")
-    parser.add_argument("--seeds", default=None,
-                        help="generated sequence seeds to score instead (e.g. 1000-1001)")
-    parser.add_argument("--frames", type=int, default=30, help="frames per generated sequence (default 30)")
-    parser.add_argument("--modes", default="normal", help="generated sequence modes (default normal)")
-    parser.add_argument("--allow-training-seeds", action="store_true",
-                        help="allow generated seeds the weights were trained on")
+    parser.add_argument(
+        "--seeds", default=None, help="generated sequence seeds to score instead (e.g. 1000-1001)"
+    )
+    parser.add_argument(
+        "--frames", type=int, default=30, help="frames per generated sequence (default 30)"
+    )
+    parser.add_argument(
+        "--modes", default="normal", help="generated sequence modes (default normal)"
+    )
+    parser.add_argument(
+        "--allow-training-seeds",
+        action="store_true",
+        help="allow generated seeds the weights were trained on",
+    )
     parser.add_argument("--detector", default=None, help="detector weights (default: shipped)")
-    parser.add_argument("--threshold", type=float, default=None,
-                        help="score threshold (default: the one stored with the weights)")
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="score threshold (default: the one stored with the weights)",
+    )
     add_inference_arguments(parser)
-    parser.add_argument("--overlay", default=None, metavar="PNG",
-                        help="write labels and detections drawn over the first image to this PNG")
-    parser.add_argument("--overlay-count", type=int, default=1,
-                        help="overlay this many images (PNG, PNG-2, ...; default 1)")
+    parser.add_argument(
+        "--overlay",
+        default=None,
+        metavar="PNG",
+        help="write labels and detections drawn over the first image to this PNG",
+    )
+    parser.add_argument(
+        "--overlay-count",
+        type=int,
+        default=1,
+        help="overlay this many images (PNG, PNG-2, ...; default 1)",
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
 
@@ -174,8 +235,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.data:
         seen = training_seeds(meta) & set(seeds)
         if seen and not args.allow_training_seeds:
-            raise UsageError(f"seeds {sorted(seen)} were used in training; pick held-out seeds "
-                             "(or --allow-training-seeds)")
+            raise UsageError(
+                f"seeds {sorted(seen)} were used in training; pick held-out seeds "
+                "(or --allow-training-seeds)"
+            )
         from sitl_harness.sequences import make_sequences
 
         data = make_sequences(seeds, args.frames, modes)
@@ -183,11 +246,25 @@ def run(args: argparse.Namespace) -> int:
     from models.detector import model_mpp
     from models.detector_eval import evaluate
 
-    result, overlays = evaluate(model, meta, data, args.threshold, max_det, tile, overlap,
-                                overlays=args.overlay_count if args.overlay else 0)
-    result.update(detector=args.detector or "shipped", model_mpp=model_mpp(meta),
-                  threshold_from="argument" if args.threshold is not None else "weights",
-                  tile=list(tile), overlap=overlap, max_detections=max_det, data=source)
+    result, overlays = evaluate(
+        model,
+        meta,
+        data,
+        args.threshold,
+        max_det,
+        tile,
+        overlap,
+        overlays=args.overlay_count if args.overlay else 0,
+    )
+    result.update(
+        detector=args.detector or "shipped",
+        model_mpp=model_mpp(meta),
+        threshold_from="argument" if args.threshold is not None else "weights",
+        tile=list(tile),
+        overlap=overlap,
+        max_detections=max_det,
+        data=source,
+    )
     written = []
     if args.overlay:
         import cv2
@@ -202,14 +279,28 @@ def run(args: argparse.Namespace) -> int:
 
 
 def format_table(result: dict) -> str:
-    keys = ["precision", "recall", "class_accuracy", "damaged_recall", "damaged_precision",
-            "tp", "fp", "fn", "damaged", "damaged_found"]
-    lines = [f"{result['images']} images, {result['buildings']} buildings, {result['detections']} "
-             f"detections at threshold {result['threshold']} ({result['threshold_from']}), "
-             f"model scale {result['model_mpp']} m/px",
-             f"  {'metric':20s} {'IoU 0.5':>10s} {'centre-in-polygon':>18s}"]
+    keys = [
+        "precision",
+        "recall",
+        "class_accuracy",
+        "damaged_recall",
+        "damaged_precision",
+        "tp",
+        "fp",
+        "fn",
+        "damaged",
+        "damaged_found",
+    ]
+    lines = [
+        f"{result['images']} images, {result['buildings']} buildings, {result['detections']} "
+        f"detections at threshold {result['threshold']} ({result['threshold_from']}), "
+        f"model scale {result['model_mpp']} m/px",
+        f"  {'metric':20s} {'IoU 0.5':>10s} {'centre-in-polygon':>18s}",
+    ]
     for k in keys:
-        lines.append(f"  {k:20s} {result['iou50'][k]!s:>10s} {result['centre_in_polygon'][k]!s:>18s}")
+        lines.append(
+            f"  {k:20s} {result['iou50'][k]!s:>10s} {result['centre_in_polygon'][k]!s:>18s}"
+        )
     for path in result.get("overlays", []):
         lines.append(f"overlay: {path}")
     return "\n".join(lines)

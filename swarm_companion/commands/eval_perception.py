@@ -31,7 +31,7 @@ DEFAULT_SEEDS = "1000-1003"
 
 
 def parse_seeds(text: str) -> list[int]:
-    """"1000-1003,1010" -> [1000, 1001, 1002, 1003, 1010] (non-negative integers)."""
+    """ "1000-1003,1010" -> [1000, 1001, 1002, 1003, 1010] (non-negative integers)."""
     seeds: list[int] = []
     try:
         for part in filter(None, (p.strip() for p in text.split(","))):
@@ -56,17 +56,30 @@ def training_seeds(*metas: dict) -> set[int]:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seeds", default=DEFAULT_SEEDS,
-                        help=f"held-out sequence seeds, e.g. 1000-1003,1010 (default {DEFAULT_SEEDS})")
+    parser.add_argument(
+        "--seeds",
+        default=DEFAULT_SEEDS,
+        help=f"held-out sequence seeds, e.g. 1000-1003,1010 (default {DEFAULT_SEEDS})",
+    )
     parser.add_argument("--frames", type=int, default=100, help="frames per sequence (default 100)")
-    parser.add_argument("--modes", default=",".join(MODES),
-                        help=f"settings to evaluate, comma-separated (default {','.join(MODES)})")
-    parser.add_argument("--allow-training-seeds", action="store_true",
-                        help="allow seeds the weights were trained on (not a held-out evaluation)")
+    parser.add_argument(
+        "--modes",
+        default=",".join(MODES),
+        help=f"settings to evaluate, comma-separated (default {','.join(MODES)})",
+    )
+    parser.add_argument(
+        "--allow-training-seeds",
+        action="store_true",
+        help="allow seeds the weights were trained on (not a held-out evaluation)",
+    )
     parser.add_argument("--detector", default=None, help="detector weights (default: shipped)")
     parser.add_argument("--dan", default=None, help="DAN weights (default: shipped)")
-    parser.add_argument("--cell-size", type=float, default=20.0,
-                        help="coverage grid cell size in metres for interest points (default 20)")
+    parser.add_argument(
+        "--cell-size",
+        type=float,
+        default=20.0,
+        help="coverage grid cell size in metres for interest points (default 20)",
+    )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
 
@@ -85,8 +98,10 @@ def run(args: argparse.Namespace) -> int:
     pipeline = load_pipeline(args.detector, args.dan, args.threads)
     seen = training_seeds(pipeline.detector_meta, pipeline.dan_meta) & set(seeds)
     if seen and not args.allow_training_seeds:
-        raise UsageError(f"seeds {sorted(seen)} were used in training; pick held-out seeds "
-                         "(or --allow-training-seeds)")
+        raise UsageError(
+            f"seeds {sorted(seen)} were used in training; pick held-out seeds "
+            "(or --allow-training-seeds)"
+        )
     from companion.perception_eval import evaluate
 
     result = evaluate(pipeline, make_sequences(seeds, args.frames, modes), cell_size=args.cell_size)
@@ -106,9 +121,19 @@ def load_pipeline(detector: str | None, dan: str | None, threads: int | None):
 
 
 def format_table(result: dict) -> str:
-    keys = ["mota", "idf1", "id_switches", "precision", "recall", "class_accuracy",
-            "interest_points", "false_interest_points", "damaged_found", "geo_error_median_m",
-            "geo_error_p90_m"]
+    keys = [
+        "mota",
+        "idf1",
+        "id_switches",
+        "precision",
+        "recall",
+        "class_accuracy",
+        "interest_points",
+        "false_interest_points",
+        "damaged_found",
+        "geo_error_median_m",
+        "geo_error_p90_m",
+    ]
     lines = []
     for name, per in result["settings"].items():
         lines.append(f"setting {name}")

@@ -14,12 +14,21 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", "-c", help="a TOML file with a [bus] table (as in drone.toml)")
     p.add_argument("--host", help="broker host (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="broker port (default 1883)")
-    p.add_argument("--mission-id", help="topic prefix swarm/<id>/ (default: the config's, or 'default')")
+    p.add_argument(
+        "--mission-id", help="topic prefix swarm/<id>/ (default: the config's, or 'default')"
+    )
     p.add_argument("--drone", default="", help="address one drone only (default: all)")
-    p.add_argument("--action", dest="abort_action", choices=["rtl", "land", "hold"], default="rtl",
-                   help="what `abort` makes the drones do (default rtl)")
+    p.add_argument(
+        "--action",
+        dest="abort_action",
+        choices=["rtl", "land", "hold"],
+        default="rtl",
+        help="what `abort` makes the drones do (default rtl)",
+    )
     p.add_argument("--watch", action="store_true", help="`status`: refresh until Ctrl-C")
-    p.add_argument("--wait", type=float, default=3.0, help="`status`: seconds to listen (default 3)")
+    p.add_argument(
+        "--wait", type=float, default=3.0, help="`status`: seconds to listen (default 3)"
+    )
 
 
 def bus_config(args: argparse.Namespace):
@@ -56,8 +65,10 @@ def render_table(reports: dict, now: float) -> str:
         cell = "-" if st.cell is None else f"{st.cell[0]},{st.cell[1]}"
         batt = "-" if not math.isfinite(st.battery_pct) else f"{st.battery_pct:.0f}"
         link = "-" if not math.isfinite(st.link_age_s) else f"{st.link_age_s:.1f}"
-        lines.append(f"{drone:<10} {st.state:<16} {st.mode:<10} {cell:<9} {batt:>6} {link:>7} "
-                     f"{st.found:>6} {st.visited:>8} {max(0.0, now - rep.stamp):>6.1f}")
+        lines.append(
+            f"{drone:<10} {st.state:<16} {st.mode:<10} {cell:<9} {batt:>6} {link:>7} "
+            f"{st.found:>6} {st.visited:>8} {max(0.0, now - rep.stamp):>6.1f}"
+        )
         found, visited = max(found, st.found), max(visited, st.visited)
     width = 30
     frac = visited / found if found else 0.0
@@ -93,14 +104,19 @@ def run(args: argparse.Namespace) -> int:
     async def main() -> int:
         async with OperatorClient(cfg) as op:
             if not await op.wait_connected(cfg.connect_timeout_s):
-                raise UsageError(op.refused or f"no broker at {cfg.host}:{cfg.port} ({op.last_error or 'timeout'})")
+                raise UsageError(
+                    op.refused
+                    or f"no broker at {cfg.host}:{cfg.port} ({op.last_error or 'timeout'})"
+                )
             if args.action == "start":
                 await op.start(text, drones=args.drone)
                 print(f"mission start sent to {args.drone or 'all drones'} on {cfg.prefix}")
                 return 0
             if args.action == "abort":
                 await op.abort(args.abort_action, drones=args.drone)
-                print(f"abort ({args.abort_action}) sent to {args.drone or 'all drones'} on {cfg.prefix}")
+                print(
+                    f"abort ({args.abort_action}) sent to {args.drone or 'all drones'} on {cfg.prefix}"
+                )
                 return 0
             reports: dict = {}
             deadline = time.time() + args.wait
@@ -112,9 +128,13 @@ def run(args: argparse.Namespace) -> int:
             task = asyncio.create_task(collect())
             try:
                 while args.watch or time.time() < deadline:
-                    await asyncio.sleep(min(1.0, max(0.0, deadline - time.time())) if not args.watch else 1.0)
+                    await asyncio.sleep(
+                        min(1.0, max(0.0, deadline - time.time())) if not args.watch else 1.0
+                    )
                     if args.watch:
-                        sys.stdout.write("\x1b[2J\x1b[H" + render_table(reports, time.time()) + "\n")
+                        sys.stdout.write(
+                            "\x1b[2J\x1b[H" + render_table(reports, time.time()) + "\n"
+                        )
                         sys.stdout.flush()
             finally:
                 task.cancel()

@@ -25,8 +25,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     sub.required = True
     ck = sub.add_parser("check", help="validate a mission file and summarise it")
     ck.add_argument("file", type=Path, help="mission TOML")
-    ck.add_argument("--config", "-c", type=Path,
-                    help="a drone's drone.toml: check as `run` with it would (its drone id, bus.summary_k)")
+    ck.add_argument(
+        "--config",
+        "-c",
+        type=Path,
+        help="a drone's drone.toml: check as `run` with it would (its drone id, bus.summary_k)",
+    )
     il = sub.add_parser("inline", help="print a self-contained copy (area inlined) to stdout")
     il.add_argument("file", type=Path, help="mission TOML")
     gr = sub.add_parser("grid", help="write the coverage grid's cells as GeoJSON (row, col, nogo)")
@@ -34,11 +38,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     gr.add_argument("-o", "--out", type=Path, required=True, help="output .geojson")
     ex = sub.add_parser("export", help="write a drone's route as a QGC .plan or QGC WPL 110 file")
     ex.add_argument("file", type=Path, help="mission TOML")
-    ex.add_argument("--drone", required=True, help="drone id from the mission (its altitude layer is used)")
+    ex.add_argument(
+        "--drone", required=True, help="drone id from the mission (its altitude layer is used)"
+    )
     src = ex.add_mutually_exclusive_group()
-    src.add_argument("--cells", help='cells to visit, "row,col row,col ..." (default: a lawn-mower sweep)')
+    src.add_argument(
+        "--cells", help='cells to visit, "row,col row,col ..." (default: a lawn-mower sweep)'
+    )
     src.add_argument("--track", type=Path, help="a flown track: CSV of lat,lon,alt rows")
-    ex.add_argument("-o", "--out", type=Path, required=True, help="output .plan, .waypoints or .txt")
+    ex.add_argument(
+        "-o", "--out", type=Path, required=True, help="output .plan, .waypoints or .txt"
+    )
     ex.add_argument("--firmware", choices=["ardupilot", "px4", "generic"], default="ardupilot")
     ex.add_argument("--no-takeoff", action="store_true", help="no takeoff item first")
     ex.add_argument("--no-rtl", action="store_true", help="no return-to-launch item last")
@@ -119,14 +129,20 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "check":
         print(f"{args.file}: mission {m.id!r} is valid")
         lat, lon = m.area.centre
-        print(f"  area {m.area.name or '(unnamed)'}: {m.area.area_m2:,.0f} m2 around ({lat:.6f}, {lon:.6f}), "
-              f"{len(m.area.include)} polygon(s), {len(m.area.exclude)} exclusion(s)")
-        print(f"  grid {grid.rows} x {grid.cols} cells of {grid.cell_size:g} m, rotated {grid.rotation_deg:g} deg, "
-              f"{int(grid.nogo.sum())} no-go; origin ({grid.origin[0]:.6f}, {grid.origin[1]:.6f})")
+        print(
+            f"  area {m.area.name or '(unnamed)'}: {m.area.area_m2:,.0f} m2 around ({lat:.6f}, {lon:.6f}), "
+            f"{len(m.area.include)} polygon(s), {len(m.area.exclude)} exclusion(s)"
+        )
+        print(
+            f"  grid {grid.rows} x {grid.cols} cells of {grid.cell_size:g} m, rotated {grid.rotation_deg:g} deg, "
+            f"{int(grid.nogo.sum())} no-go; origin ({grid.origin[0]:.6f}, {grid.origin[1]:.6f})"
+        )
         for d in m.drones:
             link = f", {d.endpoint}" if d.endpoint else ""
-            print(f"  drone {d.id}: cover {d.cover_alt:g} m, transit {d.transit_alt:g} m"
-                  f"{f', sysid {d.sysid}' if d.sysid else ''}{link}")
+            print(
+                f"  drone {d.id}: cover {d.cover_alt:g} m, transit {d.transit_alt:g} m"
+                f"{f', sysid {d.sysid}' if d.sysid else ''}{link}"
+            )
         print(f"  interest points known: {len(m.interest_points)} at cells {m.interest_cells()}")
         return 0
     try:
@@ -139,12 +155,22 @@ def run(args: argparse.Namespace) -> int:
         cells = _parse_cells(args.cells, grid) if args.cells else qgc.sweep_cells(grid)
         route = qgc.route_from_cells(grid, cells, drone.cover_alt)
     try:
-        items, home = qgc.mission_plan(m, drone.id, route, firmware=args.firmware,
-                                       takeoff=not args.no_takeoff, rtl=not args.no_rtl)
+        items, home = qgc.mission_plan(
+            m,
+            drone.id,
+            route,
+            firmware=args.firmware,
+            takeoff=not args.no_takeoff,
+            rtl=not args.no_rtl,
+        )
         plan_kw = {}
         if args.out.suffix.lower() == ".plan":
-            plan_kw = {"firmware": args.firmware, "cruise_speed": m.speeds.transit,
-                       "hover_speed": m.speeds.cover, "fence": m.area}
+            plan_kw = {
+                "firmware": args.firmware,
+                "cruise_speed": m.speeds.transit,
+                "hover_speed": m.speeds.cover,
+                "fence": m.area,
+            }
         path = qgc.write_route(args.out, items, home, **plan_kw)
     except GeoError as exc:
         raise UsageError(str(exc)) from None

@@ -1,10 +1,10 @@
 """`swarm-companion plot`: PNG plots of the coverage world.
 
-    swarm-companion plot episode [--grid 10 --agents 5 --points 5 --seed 0 --index 0]
-                                 [--policy greedy] [--panels 4] [--out episode.png]
-    swarm-companion plot bounds  [--grids 10,12,14 --agents 5 --points 5 --count 200]
-                                 [--policy greedy,insertion,bottleneck] [--out bounds.png]
-    swarm-companion plot bounds  --from figures.json [--from more.json] [--out bounds.png]
+swarm-companion plot episode [--grid 10 --agents 5 --points 5 --seed 0 --index 0]
+                             [--policy greedy] [--panels 4] [--out episode.png]
+swarm-companion plot bounds  [--grids 10,12,14 --agents 5 --points 5 --count 200]
+                             [--policy greedy,insertion,bottleneck] [--out bounds.png]
+swarm-companion plot bounds  --from figures.json [--from more.json] [--out bounds.png]
 """
 
 from __future__ import annotations
@@ -26,23 +26,41 @@ PLOT_POLICIES = "greedy,insertion,bottleneck"
 def configure(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="kind", metavar="KIND")
     sub.required = True
-    ep = sub.add_parser("episode", help="one episode's trajectories (paper Fig. 2) and an optimal plan")
+    ep = sub.add_parser(
+        "episode", help="one episode's trajectories (paper Fig. 2) and an optimal plan"
+    )
     add_instance_arguments(ep, count=1)
     ep.add_argument("--index", type=int, default=0, help="which instance of the set (default 0)")
     ep.add_argument("--policy", default="greedy", help="policy to play (default greedy)")
     ep.add_argument("--panels", type=int, default=4, help="number of snapshots (default 4)")
-    ep.add_argument("--out", type=Path, default=Path("episode.png"), help="PNG to write (default episode.png)")
+    ep.add_argument(
+        "--out", type=Path, default=Path("episode.png"), help="PNG to write (default episode.png)"
+    )
     bd = sub.add_parser("bounds", help="mean completion time vs bounds and optimum per grid size")
-    bd.add_argument("--grids", default="10,12,14", help="square grid sizes, comma-separated (default 10,12,14)")
+    bd.add_argument(
+        "--grids", default="10,12,14", help="square grid sizes, comma-separated (default 10,12,14)"
+    )
     bd.add_argument("--agents", type=int, default=5, help="agents (default 5)")
     bd.add_argument("--points", type=int, default=5, help="interest points (default 5)")
     bd.add_argument("--count", type=int, default=200, help="instances per grid (default 200)")
     bd.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    bd.add_argument("--policy", action="append", help=f"policies, repeatable or comma-separated (default {PLOT_POLICIES})")
-    bd.add_argument("--from", dest="sources", type=Path, action="append", metavar="JSON",
-                    help="plot figures from `eval --json` (or bench_world --json) files instead of "
-                    "evaluating (--policy then filters them)")
-    bd.add_argument("--out", type=Path, default=Path("bounds.png"), help="PNG to write (default bounds.png)")
+    bd.add_argument(
+        "--policy",
+        action="append",
+        help=f"policies, repeatable or comma-separated (default {PLOT_POLICIES})",
+    )
+    bd.add_argument(
+        "--from",
+        dest="sources",
+        type=Path,
+        action="append",
+        metavar="JSON",
+        help="plot figures from `eval --json` (or bench_world --json) files instead of "
+        "evaluating (--policy then filters them)",
+    )
+    bd.add_argument(
+        "--out", type=Path, default=Path("bounds.png"), help="PNG to write (default bounds.png)"
+    )
     bd.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -59,14 +77,25 @@ def _episode(args: argparse.Namespace) -> int:
     if args.panels < 1:
         raise UsageError(f"--panels must be at least 1, got {args.panels}")
     (policy,) = make_policies([args.policy])
-    path, traj = plot_policy_episode(policy, iset.instance(args.index), args.out, args.panels,
-                                     iset.spec.max_steps)
+    path, traj = plot_policy_episode(
+        policy, iset.instance(args.index), args.out, args.panels, iset.spec.max_steps
+    )
     print(f"wrote {path} ({policy.name}: completion {traj.completion})")
     return 0
 
 
-_NEEDED = ("policy", "rows", "cols", "agents", "points", "instances", "mean", "mean_maxmin", "mean_tight",
-           "mean_optimum")
+_NEEDED = (
+    "policy",
+    "rows",
+    "cols",
+    "agents",
+    "points",
+    "instances",
+    "mean",
+    "mean_maxmin",
+    "mean_tight",
+    "mean_optimum",
+)
 
 
 def _read_summaries(paths: list[Path]) -> list[dict]:
@@ -117,8 +146,12 @@ def _bounds(args: argparse.Namespace) -> int:
     summaries = []
     try:
         for g in grids:
-            iset = InstanceSet.random(WorldSpec(g, g, args.agents, args.points), args.count, args.seed)
-            summaries += [evaluate(p, iset, progress=not args.no_progress).summary() for p in policies]
+            iset = InstanceSet.random(
+                WorldSpec(g, g, args.agents, args.points), args.count, args.seed
+            )
+            summaries += [
+                evaluate(p, iset, progress=not args.no_progress).summary() for p in policies
+            ]
     except WorldError as exc:
         raise UsageError(str(exc)) from None
     print(f"wrote {plot_completion_vs_bounds(summaries, args.out)}")

@@ -10,27 +10,62 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", type=int, default=10, help="grid size, cells a side (default 10)")
     p.add_argument("--cell-size", type=float, default=20.0, help="metres (default 20)")
     p.add_argument("--seed", type=int, default=0, help="scene and simulation seed (default 0)")
-    p.add_argument("--policy", default="auto",
-                   help="coverage policy: a shipped DDQN (ddqn:10x10), a baseline (greedy, insertion, "
-                        "bottleneck) or auto (the DDQN for the grid if shipped, else bottleneck)")
-    p.add_argument("--speedup", type=float, default=4.0, help="simulated seconds per wall second (default 4)")
-    p.add_argument("--camera-fps", type=float, default=4.0, help="simulated camera frame rate (default 4)")
-    p.add_argument("--damaged", type=int, default=5, help="damaged buildings in the scene (default 5)")
-    p.add_argument("--broker", default="", metavar="HOST:PORT", help="use this MQTT broker instead of the embedded one")
-    p.add_argument("--bus-scheme", choices=["delta", "naive"], default="delta",
-                   help="peer-bus scheme: delta (ours, default) or naive (full map every tick, for comparison)")
-    p.add_argument("--autopilot", action="append", default=[], metavar="URL",
-                   help="fly these autopilots (one per drone, e.g. ArduPilot SITL tcp:127.0.0.1:5760) instead of the mock")
-    p.add_argument("--no-perception", action="store_true",
-                   help="give the drones the scene's damaged cells as known points instead of finding them")
+    p.add_argument(
+        "--policy",
+        default="auto",
+        help="coverage policy: a shipped DDQN (ddqn:10x10), a baseline (greedy, insertion, "
+        "bottleneck) or auto (the DDQN for the grid if shipped, else bottleneck)",
+    )
+    p.add_argument(
+        "--speedup", type=float, default=4.0, help="simulated seconds per wall second (default 4)"
+    )
+    p.add_argument(
+        "--camera-fps", type=float, default=4.0, help="simulated camera frame rate (default 4)"
+    )
+    p.add_argument(
+        "--damaged", type=int, default=5, help="damaged buildings in the scene (default 5)"
+    )
+    p.add_argument(
+        "--broker",
+        default="",
+        metavar="HOST:PORT",
+        help="use this MQTT broker instead of the embedded one",
+    )
+    p.add_argument(
+        "--bus-scheme",
+        choices=["delta", "naive"],
+        default="delta",
+        help="peer-bus scheme: delta (ours, default) or naive (full map every tick, for comparison)",
+    )
+    p.add_argument(
+        "--autopilot",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="fly these autopilots (one per drone, e.g. ArduPilot SITL tcp:127.0.0.1:5760) instead of the mock",
+    )
+    p.add_argument(
+        "--no-perception",
+        action="store_true",
+        help="give the drones the scene's damaged cells as known points instead of finding them",
+    )
     p.add_argument("--out", default="", help="output folder (default runs/sim-<time>)")
-    p.add_argument("--timeout", type=float, default=900.0, help="wall seconds before giving up (default 900)")
+    p.add_argument(
+        "--timeout", type=float, default=900.0, help="wall seconds before giving up (default 900)"
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--cold", action="store_true",
-                   help="mock autopilots boot cold, as ArduCopter 4.7 does (home ~18 s, armable ~40 s after "
-                        "boot, simulated); the sim waits until every vehicle is armable")
-    p.add_argument("--rotation", type=float, default=0.0,
-                   help="grid rotation, degrees clockwise from north (default 0)")
+    p.add_argument(
+        "--cold",
+        action="store_true",
+        help="mock autopilots boot cold, as ArduCopter 4.7 does (home ~18 s, armable ~40 s after "
+        "boot, simulated); the sim waits until every vehicle is armable",
+    )
+    p.add_argument(
+        "--rotation",
+        type=float,
+        default=0.0,
+        help="grid rotation, degrees clockwise from north (default 0)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,8 +84,17 @@ def run(args: argparse.Namespace) -> int:
     from geo.schema import Rule, check_args
 
     positive = (float, Rule(gt=0.0))  # finite too: nan and inf are refused like in the files
-    check_args(args, {"speedup": positive, "camera_fps": positive, "cell_size": positive,
-                      "timeout": positive, "rotation": (float, Rule(gt=-360.0, lt=360.0))}, error=UsageError)
+    check_args(
+        args,
+        {
+            "speedup": positive,
+            "camera_fps": positive,
+            "cell_size": positive,
+            "timeout": positive,
+            "rotation": (float, Rule(gt=-360.0, lt=360.0)),
+        },
+        error=UsageError,
+    )
     if args.policy != "auto":  # the reference the drones will parse, checked before anything starts
         from models.registry import parse_policy
 
@@ -61,16 +105,31 @@ def run(args: argparse.Namespace) -> int:
         try:
             Path(args.out).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise UsageError(f"--out: {args.out}: cannot create the output folder ({exc.strerror or exc})") from None
+            raise UsageError(
+                f"--out: {args.out}: cannot create the output folder ({exc.strerror or exc})"
+            ) from None
     if args.broker and not args.broker.rpartition(":")[2].isdigit():
         raise UsageError(f"--broker must be HOST:PORT, got {args.broker!r}")
     if args.autopilot and len(args.autopilot) != args.drones:
         raise UsageError(f"{len(args.autopilot)} --autopilot endpoints for {args.drones} drones")
-    opts = SimOptions(drones=args.drones, grid=args.grid, cell_size=args.cell_size, seed=args.seed,
-                      policy=args.policy, speedup=args.speedup, camera_fps=args.camera_fps,
-                      broker=args.broker, bus_scheme=args.bus_scheme, autopilots=args.autopilot, out=args.out, timeout_s=args.timeout,
-                      damaged=args.damaged, perception=not args.no_perception,
-                      cold=args.cold, rotation=args.rotation)
+    opts = SimOptions(
+        drones=args.drones,
+        grid=args.grid,
+        cell_size=args.cell_size,
+        seed=args.seed,
+        policy=args.policy,
+        speedup=args.speedup,
+        camera_fps=args.camera_fps,
+        broker=args.broker,
+        bus_scheme=args.bus_scheme,
+        autopilots=args.autopilot,
+        out=args.out,
+        timeout_s=args.timeout,
+        damaged=args.damaged,
+        perception=not args.no_perception,
+        cold=args.cold,
+        rotation=args.rotation,
+    )
     try:
         report = run_simulation(opts)
     except (RuntimeError, TimeoutError) as exc:

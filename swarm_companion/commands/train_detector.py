@@ -23,55 +23,109 @@ import sys
 from swarm_companion.errors import UsageError
 
 DEFAULT_OUT = "models/weights/detector.pt"
-DEFAULT_OUT_LABELLED = "runs/detector/detector.pt"  # --data never overwrites the shipped weights by default
+DEFAULT_OUT_LABELLED = (
+    "runs/detector/detector.pt"  # --data never overwrites the shipped weights by default
+)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     from swarm_companion.commands.eval_detector import add_data_arguments, add_inference_arguments
 
     add_data_arguments(parser, "labelled training images")
-    parser.add_argument("--val", action="append", default=[], metavar="FORMAT:PATH",
-                        help="labelled validation images for the threshold (default: --val-split of --data)")
-    parser.add_argument("--val-images", action="append", default=[], metavar="DIR",
-                        help="images folder of --val (once, or once per --val)")
-    parser.add_argument("--val-split", type=float, default=None,
-                        help="share of the --data images held out for the threshold (default 0.2 "
-                             "without --val)")
-    parser.add_argument("--balance", default="auto",
-                        help="probability of a training crop around a damaged building, or auto "
-                             "(0.5 when damaged buildings are under 25%% of the labels; default auto)")
-    parser.add_argument("--threshold-rule", choices=["iou50", "centre_in_polygon"], default="iou50",
-                        help="F1 the threshold is chosen for on labelled validation (default iou50)")
-    parser.add_argument("--model-mpp", type=float, default=None,
-                        help="metres per pixel of a model trained from scratch (default: that of "
-                             "the generated data, 0.175)")
+    parser.add_argument(
+        "--val",
+        action="append",
+        default=[],
+        metavar="FORMAT:PATH",
+        help="labelled validation images for the threshold (default: --val-split of --data)",
+    )
+    parser.add_argument(
+        "--val-images",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="images folder of --val (once, or once per --val)",
+    )
+    parser.add_argument(
+        "--val-split",
+        type=float,
+        default=None,
+        help="share of the --data images held out for the threshold (default 0.2 without --val)",
+    )
+    parser.add_argument(
+        "--balance",
+        default="auto",
+        help="probability of a training crop around a damaged building, or auto "
+        "(0.5 when damaged buildings are under 25%% of the labels; default auto)",
+    )
+    parser.add_argument(
+        "--threshold-rule",
+        choices=["iou50", "centre_in_polygon"],
+        default="iou50",
+        help="F1 the threshold is chosen for on labelled validation (default iou50)",
+    )
+    parser.add_argument(
+        "--model-mpp",
+        type=float,
+        default=None,
+        help="metres per pixel of a model trained from scratch (default: that of "
+        "the generated data, 0.175)",
+    )
     add_inference_arguments(parser)
-    parser.add_argument("--seeds", default=None,
-                        help="training sequence seeds (default 0-15; none with --data unless given)")
+    parser.add_argument(
+        "--seeds",
+        default=None,
+        help="training sequence seeds (default 0-15; none with --data unless given)",
+    )
     parser.add_argument("--frames", type=int, default=30, help="frames per sequence (default 30)")
-    parser.add_argument("--modes", default="low_fps,fast_turn",
-                        help="sequence modes flown per seed (default low_fps,fast_turn)")
-    parser.add_argument("--steps", type=int, default=600,
-                        help="optimiser steps (default 600; 0 with --init: only re-pick the "
-                             "threshold and re-evaluate)")
-    parser.add_argument("--crop", default=None,
-                        help="training crop WxH of the 320x240 network input (default 160x128; "
-                             "with --data, of the resampled images, default 256x256)")
+    parser.add_argument(
+        "--modes",
+        default="low_fps,fast_turn",
+        help="sequence modes flown per seed (default low_fps,fast_turn)",
+    )
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=600,
+        help="optimiser steps (default 600; 0 with --init: only re-pick the "
+        "threshold and re-evaluate)",
+    )
+    parser.add_argument(
+        "--crop",
+        default=None,
+        help="training crop WxH of the 320x240 network input (default 160x128; "
+        "with --data, of the resampled images, default 256x256)",
+    )
     parser.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
     parser.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
-    parser.add_argument("--threshold", default="auto",
-                        help="detection threshold stored with the weights, or auto: the best F1 "
-                             "(IoU 0.5) on --val-seeds (default auto)")
-    parser.add_argument("--val-seeds", default=None,
-                        help="validation seeds for --threshold auto without --data (default 900-901)")
-    parser.add_argument("--init", default=None,
-                        help="shipped, scratch or a weights file to start from (default: scratch; "
-                             "shipped with --data)")
-    parser.add_argument("--eval-seeds", default=None,
-                        help="held-out seeds for the evaluation in the metadata (default 1000-1001; "
-                             "none with --data unless given)")
-    parser.add_argument("--out", default=None,
-                        help=f"weights file (default {DEFAULT_OUT}; with --data {DEFAULT_OUT_LABELLED})")
+    parser.add_argument(
+        "--threshold",
+        default="auto",
+        help="detection threshold stored with the weights, or auto: the best F1 "
+        "(IoU 0.5) on --val-seeds (default auto)",
+    )
+    parser.add_argument(
+        "--val-seeds",
+        default=None,
+        help="validation seeds for --threshold auto without --data (default 900-901)",
+    )
+    parser.add_argument(
+        "--init",
+        default=None,
+        help="shipped, scratch or a weights file to start from (default: scratch; "
+        "shipped with --data)",
+    )
+    parser.add_argument(
+        "--eval-seeds",
+        default=None,
+        help="held-out seeds for the evaluation in the metadata (default 1000-1001; "
+        "none with --data unless given)",
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        help=f"weights file (default {DEFAULT_OUT}; with --data {DEFAULT_OUT_LABELLED})",
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="training RNG seed (default 0)")
 
@@ -102,7 +156,10 @@ def run(args: argparse.Namespace) -> int:
         from models.detector import WEIGHTS_DIR
 
         args.init = str(WEIGHTS_DIR / "detector.pt")
-    seeds, eval_seeds = parse_seeds(args.seeds or "0-15"), parse_seeds(args.eval_seeds or "1000-1001")
+    seeds, eval_seeds = (
+        parse_seeds(args.seeds or "0-15"),
+        parse_seeds(args.eval_seeds or "1000-1001"),
+    )
     val_seeds = parse_seeds(args.val_seeds or "900-901")
     modes = check_modes(args.modes)
     if set(seeds) & set(eval_seeds) or set(val_seeds) & (set(seeds) | set(eval_seeds)):
@@ -117,10 +174,15 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError
     except ValueError:
         raise UsageError(f"--crop must be WxH within 320x240, got {args.crop!r}") from None
-    if args.steps < (0 if args.init else 1) or args.batch < 1 or args.frames < 1 \
-            or not 0 < (threshold or 0.5) < 1:
-        raise UsageError("--steps (0 only with --init), --batch, --frames must be >= 1 "
-                         "and --threshold in (0, 1)")
+    if (
+        args.steps < (0 if args.init else 1)
+        or args.batch < 1
+        or args.frames < 1
+        or not 0 < (threshold or 0.5) < 1
+    ):
+        raise UsageError(
+            "--steps (0 only with --init), --batch, --frames must be >= 1 and --threshold in (0, 1)"
+        )
     import numpy as np
     import torch
 
@@ -141,16 +203,25 @@ def run(args: argparse.Namespace) -> int:
         model, stats = init.eval(), {"steps": 0, "wall_s": 0.0}
     else:
         train = make_sequences(seeds, args.frames, modes)
-        model, stats = train_detector(train, steps=args.steps, batch=args.batch,
-                                      input_size=input_size, crop=crop, lr=args.lr, seed=args.seed,
-                                      model=init)
+        model, stats = train_detector(
+            train,
+            steps=args.steps,
+            batch=args.batch,
+            input_size=input_size,
+            crop=crop,
+            lr=args.lr,
+            seed=args.seed,
+            model=init,
+        )
         del train
     if threshold is None:
         val = make_sequences(val_seeds, args.frames, ("normal",))
         f1 = {}
         for th in np.arange(0.1, 0.55, 0.05).round(2):
             r = evaluate_detector(model, val, input_size, float(th))
-            f1[float(th)] = 2 * r["precision"] * r["recall"] / max(r["precision"] + r["recall"], 1e-9)
+            f1[float(th)] = (
+                2 * r["precision"] * r["recall"] / max(r["precision"] + r["recall"], 1e-9)
+            )
         threshold = max(f1, key=f1.get)
         del val
     held_out = make_sequences(eval_seeds, args.frames, ("normal",))
@@ -158,26 +229,42 @@ def run(args: argparse.Namespace) -> int:
     meta = {
         "model": "CenterNet-style detector (models/detector.py)",
         "arch": {"widths": list(model.widths), "neck": model.neck},
-        "classes": ["healthy", "damaged"], "input_size": list(input_size),
+        "classes": ["healthy", "damaged"],
+        "input_size": list(input_size),
         "mpp": GENERATED_MPP,
         "threshold": threshold,
-        "threshold_from": "argument" if args.threshold != "auto" else
-                          {"rule": "best F1 at IoU 0.5", "val_seeds": val_seeds},
-        "data": {"generator": "sitl_harness.sequences.generate_sequence", "seeds": seeds,
-                 "modes": modes, "frames_per_sequence": args.frames},
-        "budget": stats, "command": command_line(),
-        "continued_from": init_meta and {"budget": init_meta.get("budget"),
-                                         "command": init_meta.get("command"),
-                                         "continued_from": init_meta.get("continued_from")},
-        "evaluation": {"seeds": eval_seeds, "mode": "normal", "frames_per_sequence": args.frames,
-                       **{k: round(v, 4) if isinstance(v, float) else v for k, v in evaluation.items()}},
+        "threshold_from": "argument"
+        if args.threshold != "auto"
+        else {"rule": "best F1 at IoU 0.5", "val_seeds": val_seeds},
+        "data": {
+            "generator": "sitl_harness.sequences.generate_sequence",
+            "seeds": seeds,
+            "modes": modes,
+            "frames_per_sequence": args.frames,
+        },
+        "budget": stats,
+        "command": command_line(),
+        "continued_from": init_meta
+        and {
+            "budget": init_meta.get("budget"),
+            "command": init_meta.get("command"),
+            "continued_from": init_meta.get("continued_from"),
+        },
+        "evaluation": {
+            "seeds": eval_seeds,
+            "mode": "normal",
+            "frames_per_sequence": args.frames,
+            **{k: round(v, 4) if isinstance(v, float) else v for k, v in evaluation.items()},
+        },
         "trained": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "torch": torch.__version__,
     }
     save(model, args.out, meta)
-    print(f"wrote {args.out}: held-out precision {evaluation['precision']:.3f} "
-          f"recall {evaluation['recall']:.3f} class accuracy {evaluation['class_accuracy']:.3f} "
-          f"({stats['wall_s']} s training)")
+    print(
+        f"wrote {args.out}: held-out precision {evaluation['precision']:.3f} "
+        f"recall {evaluation['recall']:.3f} class accuracy {evaluation['class_accuracy']:.3f} "
+        f"({stats['wall_s']} s training)"
+    )
     return 0
 
 
@@ -257,10 +344,15 @@ def run_labelled(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     model, init_meta, init_name = _init(args)
-    if init_meta is not None and args.model_mpp is not None \
-            and abs(args.model_mpp - model_mpp(init_meta)) > 1e-9:
-        raise UsageError(f"--model-mpp {args.model_mpp}: the --init weights work at "
-                         f"{model_mpp(init_meta)} m/px (a model's scale is fixed by its weights)")
+    if (
+        init_meta is not None
+        and args.model_mpp is not None
+        and abs(args.model_mpp - model_mpp(init_meta)) > 1e-9
+    ):
+        raise UsageError(
+            f"--model-mpp {args.model_mpp}: the --init weights work at "
+            f"{model_mpp(init_meta)} m/px (a model's scale is fixed by its weights)"
+        )
     mpp = model_mpp(init_meta) if init_meta is not None else (args.model_mpp or GENERATED_MPP)
     input_size = tuple(init_meta.get("input_size", (320, 240))) if init_meta else (320, 240)
     train_data: list = list(sets)
@@ -273,54 +365,99 @@ def run_labelled(args: argparse.Namespace) -> int:
         stats = {"steps": 0, "wall_s": 0.0}
     else:
         try:
-            model, stats = train_detector(train_data, steps=args.steps, batch=args.batch,
-                                          input_size=input_size, crop=crop, lr=args.lr,
-                                          seed=args.seed, model=model, model_mpp=mpp,
-                                          damaged_p=balance)
+            model, stats = train_detector(
+                train_data,
+                steps=args.steps,
+                batch=args.batch,
+                input_size=input_size,
+                crop=crop,
+                lr=args.lr,
+                seed=args.seed,
+                model=model,
+                model_mpp=mpp,
+                damaged_p=balance,
+            )
         except ValueError as exc:
             raise UsageError(f"train detector: {exc}") from None
     del train_data
     meta_now = {"mpp": mpp, "input_size": list(input_size)}
     if threshold is None:
-        threshold, sweep = select_threshold(model, meta_now, val_sets, args.threshold_rule,
-                                            max_detections=max_det, tile=tile, overlap=overlap)
-        threshold_from = {"rule": sweep["rule"], "validation": [s.summary() for s in val_sets],
-                          "split": val_split, "f1": sweep["f1"]}
+        threshold, sweep = select_threshold(
+            model,
+            meta_now,
+            val_sets,
+            args.threshold_rule,
+            max_detections=max_det,
+            tile=tile,
+            overlap=overlap,
+        )
+        threshold_from = {
+            "rule": sweep["rule"],
+            "validation": [s.summary() for s in val_sets],
+            "split": val_split,
+            "f1": sweep["f1"],
+        }
         validation = sweep["at_threshold"]
     else:
         from models.detector_eval import evaluate
 
         threshold_from = "argument"
-        validation, _ = evaluate(model, {**meta_now, "threshold": threshold}, val_sets,
-                                 max_detections=max_det, tile=tile, overlap=overlap)
+        validation, _ = evaluate(
+            model,
+            {**meta_now, "threshold": threshold},
+            val_sets,
+            max_detections=max_det,
+            tile=tile,
+            overlap=overlap,
+        )
     evaluation = None
     if eval_seeds:
         from sitl_harness.sequences import make_sequences
 
-        r = evaluate_detector(model, make_sequences(eval_seeds, args.frames, ("normal",)),
-                              input_size, threshold)
-        evaluation = {"seeds": eval_seeds, "mode": "normal", "frames_per_sequence": args.frames,
-                      **{k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}}
+        r = evaluate_detector(
+            model, make_sequences(eval_seeds, args.frames, ("normal",)), input_size, threshold
+        )
+        evaluation = {
+            "seeds": eval_seeds,
+            "mode": "normal",
+            "frames_per_sequence": args.frames,
+            **{k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()},
+        }
     meta = {
         "model": "CenterNet-style detector (models/detector.py)",
         "arch": {"widths": list(model.widths), "neck": model.neck},
-        "classes": ["healthy", "damaged"], "input_size": list(input_size),
-        "mpp": mpp, "threshold": threshold, "threshold_from": threshold_from,
+        "classes": ["healthy", "damaged"],
+        "input_size": list(input_size),
+        "mpp": mpp,
+        "threshold": threshold,
+        "threshold_from": threshold_from,
         "inference": {"tile": list(tile), "overlap": overlap, "max_detections": max_det},
-        "data": {"labelled": [s.summary() for s in sets], "seeds": seeds, "modes": modes,
-                 "frames_per_sequence": args.frames if seeds else None},
-        "init": init_name, "budget": stats, "command": command_line(),
-        "continued_from": init_meta and {"budget": init_meta.get("budget"),
-                                         "command": init_meta.get("command"),
-                                         "continued_from": init_meta.get("continued_from")},
-        "validation": validation, "evaluation": evaluation,
+        "data": {
+            "labelled": [s.summary() for s in sets],
+            "seeds": seeds,
+            "modes": modes,
+            "frames_per_sequence": args.frames if seeds else None,
+        },
+        "init": init_name,
+        "budget": stats,
+        "command": command_line(),
+        "continued_from": init_meta
+        and {
+            "budget": init_meta.get("budget"),
+            "command": init_meta.get("command"),
+            "continued_from": init_meta.get("continued_from"),
+        },
+        "validation": validation,
+        "evaluation": evaluation,
         "trained": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "torch": torch.__version__,
     }
     save(model, args.out, meta)
     v = validation["iou50"], validation["centre_in_polygon"]
-    print(f"wrote {args.out}: threshold {threshold} ({'validation' if threshold_from != 'argument' else 'argument'}); "
-          f"validation precision/recall IoU 0.5 {v[0]['precision']:.3f}/{v[0]['recall']:.3f}, "
-          f"centre-in-polygon {v[1]['precision']:.3f}/{v[1]['recall']:.3f}, damaged recall "
-          f"{v[1]['damaged_recall']:.3f} ({stats['wall_s']} s training)")
+    print(
+        f"wrote {args.out}: threshold {threshold} ({'validation' if threshold_from != 'argument' else 'argument'}); "
+        f"validation precision/recall IoU 0.5 {v[0]['precision']:.3f}/{v[0]['recall']:.3f}, "
+        f"centre-in-polygon {v[1]['precision']:.3f}/{v[1]['recall']:.3f}, damaged recall "
+        f"{v[1]['damaged_recall']:.3f} ({stats['wall_s']} s training)"
+    )
     return 0

@@ -14,14 +14,18 @@ GEOD = Geod(ellps="WGS84")
 
 
 def local_ring(proj: LocalProjection, pts) -> list[tuple[float, float]]:
-    lat, lon = proj.inverse(np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float))
+    lat, lon = proj.inverse(
+        np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
+    )
     return list(zip(lat.tolist(), lon.tolist(), strict=True))
 
 
 def geojson_polygon(rings_latlon) -> dict:
     return {
         "type": "Polygon",
-        "coordinates": [[[lon, lat] for lat, lon in r] + [[r[0][1], r[0][0]]] for r in rings_latlon],
+        "coordinates": [
+            [[lon, lat] for lat, lon in r] + [[r[0][1], r[0][0]]] for r in rings_latlon
+        ],
     }
 
 
@@ -43,15 +47,24 @@ def test_geojson_polygon_with_hole_is_lon_lat_and_excludes_the_hole() -> None:
     assert area.area_m2 == pytest.approx(abs(geod_area) - 40 * 40, rel=1e-3)
 
 
-@pytest.mark.parametrize("wrap", ["feature", "collection", "multipolygon", "string", "geometrycollection"])
+@pytest.mark.parametrize(
+    "wrap", ["feature", "collection", "multipolygon", "string", "geometrycollection"]
+)
 def test_geojson_containers(wrap: str) -> None:
     poly = geojson_polygon([SQUARE])
     doc: object = {
         "feature": {"type": "Feature", "properties": {}, "geometry": poly},
-        "collection": {"type": "FeatureCollection", "features": [
-            {"type": "Feature", "properties": {}, "geometry": poly},
-            {"type": "Feature", "properties": {}, "geometry": {"type": "Point", "coordinates": [0, 0]}},
-        ]},
+        "collection": {
+            "type": "FeatureCollection",
+            "features": [
+                {"type": "Feature", "properties": {}, "geometry": poly},
+                {
+                    "type": "Feature",
+                    "properties": {},
+                    "geometry": {"type": "Point", "coordinates": [0, 0]},
+                },
+            ],
+        },
         "multipolygon": {"type": "MultiPolygon", "coordinates": [poly["coordinates"]]},
         "string": json.dumps(poly),
         "geometrycollection": {"type": "GeometryCollection", "geometries": [poly]},
@@ -108,8 +121,11 @@ def test_kml_polygon_with_inner_boundary() -> None:
 
 
 def test_kml_without_namespace_and_2d_coordinates() -> None:
-    text = "<kml><Placemark><Polygon><outerBoundaryIs><LinearRing><coordinates>" + " ".join(
-        f"{lon},{lat}" for lat, lon in SQUARE) + "</coordinates></LinearRing></outerBoundaryIs></Polygon></Placemark></kml>"
+    text = (
+        "<kml><Placemark><Polygon><outerBoundaryIs><LinearRing><coordinates>"
+        + " ".join(f"{lon},{lat}" for lat, lon in SQUARE)
+        + "</coordinates></LinearRing></outerBoundaryIs></Polygon></Placemark></kml>"
+    )
     assert MissionArea.from_kml(text).area_m2 == pytest.approx(40000.0, rel=1e-3)
 
 
@@ -149,7 +165,10 @@ def test_antimeridian_area() -> None:
         ({"type": "Polygon"}, "coordinates"),
         ({"type": "Polygon", "coordinates": [[[0, 0], [1, 0]]]}, "3 distinct"),
         ({"type": "Polygon", "coordinates": [[[0, 0], ["a", 1], [1, 1]]]}, "position 1"),
-        ({"type": "Polygon", "coordinates": [[[0, 0], [0, 0.001], [0, 0.002], [0, 0]]]}, "zero area"),
+        (
+            {"type": "Polygon", "coordinates": [[[0, 0], [0, 0.001], [0, 0.002], [0, 0]]]},
+            "zero area",
+        ),
         ({"type": "Polygon", "coordinates": [[[0, 89], [1, 89], [1, 89.1]]]}, "pole"),
         ({"type": "Polygon", "coordinates": [[[0, 0], [6, 0], [6, 6]]]}, "km"),
         ({"type": "Polygon", "coordinates": [[[0, 95], [1, 0], [1, 1]]]}, "latitude"),
@@ -166,8 +185,11 @@ def test_malformed_geojson_is_refused_precisely(doc, message: str) -> None:
     [
         ("<kml><Polygon>", "not well-formed"),
         ("<kml><Placemark/></kml>", "no Polygon"),
-        ("<kml><Polygon><outerBoundaryIs><LinearRing><coordinates>1,2 x,y 3,4</coordinates>"
-         "</LinearRing></outerBoundaryIs></Polygon></kml>", "bad coordinate"),
+        (
+            "<kml><Polygon><outerBoundaryIs><LinearRing><coordinates>1,2 x,y 3,4</coordinates>"
+            "</LinearRing></outerBoundaryIs></Polygon></kml>",
+            "bad coordinate",
+        ),
     ],
 )
 def test_malformed_kml_is_refused_precisely(text: str, message: str) -> None:
@@ -190,7 +212,9 @@ def test_contains_points_is_vectorised_and_matches_scalar() -> None:
     near_edge = (np.abs(np.abs(e) - 100) < 0.05) | (np.abs(np.abs(n) - 100) < 0.05)
     near_edge |= (np.abs(np.abs(e) - 20) < 0.05) | (np.abs(np.abs(n) - 20) < 0.05)
     assert np.array_equal(vec[~near_edge], expected[~near_edge])
-    assert [area.contains(a, b) for a, b in zip(lat[:50], lon[:50], strict=True)] == vec[:50].tolist()
+    assert [area.contains(a, b) for a, b in zip(lat[:50], lon[:50], strict=True)] == vec[
+        :50
+    ].tolist()
 
 
 def test_self_intersecting_ring_is_refused() -> None:
@@ -201,5 +225,7 @@ def test_self_intersecting_ring_is_refused() -> None:
     with pytest.raises(GeoError, match="exclusion 0: edges 0 and 2 cross"):
         MissionArea([SQUARE], [bad_hole])
     # a concave (but simple) ring is fine, including touching-free spikes
-    comb = local_ring(PROJ, [(0, 0), (100, 0), (100, 50), (60, 50), (60, 10), (40, 10), (40, 50), (0, 50)])
+    comb = local_ring(
+        PROJ, [(0, 0), (100, 0), (100, 50), (60, 50), (60, 10), (40, 10), (40, 50), (0, 50)]
+    )
     assert MissionArea([comb]).area_m2 == pytest.approx(100 * 50 - 20 * 40, rel=1e-3)

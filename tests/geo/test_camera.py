@@ -28,7 +28,12 @@ def test_nadir_footprint_matches_fov_and_height() -> None:
     half_w = h * math.tan(math.radians(45.0))
     half_h = h * 240.0 / CAM.K[0, 0]
     corners = [(-0.5, -0.5), (639.5, -0.5), (639.5, 479.5), (-0.5, 479.5)]
-    expected = [(-half_w, half_h), (half_w, half_h), (half_w, -half_h), (-half_w, -half_h)]  # NW NE SE SW
+    expected = [
+        (-half_w, half_h),
+        (half_w, half_h),
+        (half_w, -half_h),
+        (-half_w, -half_h),
+    ]  # NW NE SE SW
     for (u, v), (e, n) in zip(corners, expected, strict=True):
         assert CAM.pixel_to_offset(u, v, 0.0, 0.0, 0.0, h) == pytest.approx((e, n), abs=1e-9)
     assert CAM.pixel_to_offset(*CENTRE, 0.0, 0.0, 0.0, h) == pytest.approx((0.0, 0.0), abs=1e-12)
@@ -61,9 +66,13 @@ def test_attitude_conventions() -> None:
     assert e > 25 and abs(n) < 1e-9
     # nose up (pitch > 0) makes a belly camera look forward; right wing down, to the left
     assert CAM.pixel_to_offset(*CENTRE, 0.0, 0.2, 0.0, h) == pytest.approx((0.0, h * math.tan(0.2)))
-    assert CAM.pixel_to_offset(*CENTRE, 0.2, 0.0, 0.0, h) == pytest.approx((-h * math.tan(0.2), 0.0))
+    assert CAM.pixel_to_offset(*CENTRE, 0.2, 0.0, 0.0, h) == pytest.approx(
+        (-h * math.tan(0.2), 0.0)
+    )
     # yaw is clockwise from north: yaw 90 + pitch up looks east
-    assert CAM.pixel_to_offset(*CENTRE, 0.0, 0.2, math.pi / 2, h) == pytest.approx((h * math.tan(0.2), 0.0))
+    assert CAM.pixel_to_offset(*CENTRE, 0.0, 0.2, math.pi / 2, h) == pytest.approx(
+        (h * math.tan(0.2), 0.0)
+    )
 
 
 def test_rays_at_or_above_the_horizon_miss() -> None:
@@ -72,7 +81,9 @@ def test_rays_at_or_above_the_horizon_miss() -> None:
     assert CAM.pixel_to_offset(319.5, 0.0, pose.roll, pose.pitch, pose.yaw, h) is None
     assert CAM.pixel_to_ground(319.5, 0.0, pose) is None
     assert CAM.pixel_to_offset(319.5, 479.0, pose.roll, pose.pitch, pose.yaw, h) is not None
-    e, _ = CAM.pixels_to_offsets(np.array([319.5, 319.5]), np.array([0.0, 479.0]), 0, pose.pitch, 0, h)
+    e, _ = CAM.pixels_to_offsets(
+        np.array([319.5, 319.5]), np.array([0.0, 479.0]), 0, pose.pitch, 0, h
+    )
     assert np.isnan(e[0]) and np.isfinite(e[1])
     assert CAM.footprint(pose) == []  # unbounded without a range limit
     fp = CAM.footprint(pose, max_range_m=500.0, samples_per_edge=8)
@@ -113,7 +124,9 @@ def test_mounting_orientation_and_offset() -> None:
 
 def test_distortion_matches_opencv() -> None:
     rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(-8, 8, 200), rng.uniform(-6, 6, 200), rng.uniform(15, 30, 200)])
+    pts = np.column_stack(
+        [rng.uniform(-8, 8, 200), rng.uniform(-6, 6, 200), rng.uniform(15, 30, 200)]
+    )
     uv_cv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, DIST)
     xd, yd = CAL.distort(pts[:, 0] / pts[:, 2], pts[:, 1] / pts[:, 2])
     u = K[0, 0] * xd + K[0, 2]
@@ -174,8 +187,14 @@ attitude = st.tuples(
 
 
 @settings(max_examples=300, deadline=None)
-@given(att=attitude, fu=st.floats(0.0, 1.0), fv=st.floats(0.0, 1.0), calibrated=st.booleans(),
-       lat=st.floats(-80.0, 80.0), lon=st.floats(-180.0, 179.999))
+@given(
+    att=attitude,
+    fu=st.floats(0.0, 1.0),
+    fv=st.floats(0.0, 1.0),
+    calibrated=st.booleans(),
+    lat=st.floats(-80.0, 80.0),
+    lon=st.floats(-180.0, 179.999),
+)
 def test_property_pixel_ground_pixel_round_trip(att, fu, fv, calibrated, lat, lon) -> None:
     cam = CAL if calibrated else CAM
     roll, pitch, yaw, h = att

@@ -43,7 +43,20 @@ def test_export_sweep_plan_and_cells_wpl(tmp_path) -> None:
     assert len(items) == 102  # takeoff + 100 free cells + RTL
     assert items[1]["params"][6] == 35.0 and doc["geoFence"]["polygons"]
     wpl = tmp_path / "r.waypoints"
-    assert run("export", str(EXAMPLE), "--drone", "uav1", "--cells", "0,0 0,1", "--no-rtl", "-o", str(wpl)) == 0
+    assert (
+        run(
+            "export",
+            str(EXAMPLE),
+            "--drone",
+            "uav1",
+            "--cells",
+            "0,0 0,1",
+            "--no-rtl",
+            "-o",
+            str(wpl),
+        )
+        == 0
+    )
     home, its = read_wpl(wpl.read_text())
     assert home == (42.6283, 13.2893, 955.0) and [i.command for i in its] == [22, 16, 16]
 
@@ -52,17 +65,39 @@ def test_export_flown_track(tmp_path) -> None:
     track = tmp_path / "t.csv"
     track.write_text("lat,lon,alt\n42.629,13.289,31.5\n42.6291,13.2891,32\n")
     out = tmp_path / "flown.plan"
-    assert run("export", str(EXAMPLE), "--drone", "uav1", "--track", str(track), "--no-takeoff", "-o", str(out)) == 0
+    assert (
+        run(
+            "export",
+            str(EXAMPLE),
+            "--drone",
+            "uav1",
+            "--track",
+            str(track),
+            "--no-takeoff",
+            "-o",
+            str(out),
+        )
+        == 0
+    )
     items = json.loads(out.read_text())["mission"]["items"]
-    assert [it["params"][4:] for it in items[:2]] == [[42.629, 13.289, 31.5], [42.6291, 13.2891, 32.0]]
+    assert [it["params"][4:] for it in items[:2]] == [
+        [42.629, 13.289, 31.5],
+        [42.6291, 13.2891, 32.0],
+    ]
 
 
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
         (["export", str(EXAMPLE), "--drone", "nope", "-o", "x.plan"], "no drone 'nope'"),
-        (["export", str(EXAMPLE), "--drone", "uav1", "--cells", "0,0 10,1", "-o", "x.plan"], "off the 10 x 10"),
-        (["export", str(EXAMPLE), "--drone", "uav1", "--cells", "a,b", "-o", "x.plan"], "not row,col"),
+        (
+            ["export", str(EXAMPLE), "--drone", "uav1", "--cells", "0,0 10,1", "-o", "x.plan"],
+            "off the 10 x 10",
+        ),
+        (
+            ["export", str(EXAMPLE), "--drone", "uav1", "--cells", "a,b", "-o", "x.plan"],
+            "not row,col",
+        ),
         (["export", str(EXAMPLE), "--drone", "uav1", "-o", "x.kml"], "unknown route file type"),
         (["check", "/nonexistent/m.toml"], "cannot read"),
     ],
@@ -77,7 +112,16 @@ def test_bad_track_is_a_usage_error(tmp_path) -> None:
     track = tmp_path / "t.csv"
     track.write_text("42.629,13.289,31.5\n42.6291,x,32\n")
     with pytest.raises(UsageError, match="line 2"):
-        run("export", str(EXAMPLE), "--drone", "uav1", "--track", str(track), "-o", str(tmp_path / "o.plan"))
+        run(
+            "export",
+            str(EXAMPLE),
+            "--drone",
+            "uav1",
+            "--track",
+            str(track),
+            "-o",
+            str(tmp_path / "o.plan"),
+        )
 
 
 def test_grid_geojson(tmp_path) -> None:

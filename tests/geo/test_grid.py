@@ -36,7 +36,9 @@ def all_cells(grid: CoverageGrid) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize(("name", "lat", "lon"), PLACES, ids=[p[0] for p in PLACES])
 @pytest.mark.parametrize("rotation", [0.0, 33.0, -120.0])
-def test_round_trip_and_geodesic_distances(name: str, lat: float, lon: float, rotation: float) -> None:
+def test_round_trip_and_geodesic_distances(
+    name: str, lat: float, lon: float, rotation: float
+) -> None:
     grid = CoverageGrid.from_origin(lat, lon, 40, 50, 25.0, rotation_deg=rotation)
     rows, cols = all_cells(grid)
     lats, lons = grid.cell_centers(rows, cols)
@@ -81,7 +83,9 @@ def test_rotation_is_clockwise_from_true_north() -> None:
         c = g.cell_center(20, 0)
         d = g.cell_center(20, 40)
         az2, _, _ = GEOD.inv(c[1], c[0], d[1], d[0])
-        assert (az2 - rotation - 90 + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-3)  # cols: grid east
+        assert (az2 - rotation - 90 + 180) % 360 - 180 == pytest.approx(
+            0.0, abs=1e-3
+        )  # cols: grid east
 
 
 def test_row_zero_is_south_and_col_zero_west_without_rotation() -> None:
@@ -148,7 +152,14 @@ def test_large_grid_near_the_size_limit_keeps_distances_within_0_1_percent() -> 
     ],
 )
 def test_refused_grids_name_the_problem(kwargs: dict, message: str) -> None:
-    args = {"lat": 40.0, "lon": 10.0, "rows": 10, "cols": 10, "cell_size_m": 10.0, "rotation_deg": 0.0}
+    args = {
+        "lat": 40.0,
+        "lon": 10.0,
+        "rows": 10,
+        "cols": 10,
+        "cell_size_m": 10.0,
+        "rotation_deg": 0.0,
+    }
     args.update(kwargs)
     with pytest.raises(GeoError, match=message) as err:
         CoverageGrid.from_origin(**args)
@@ -169,7 +180,9 @@ def test_off_grid_points_and_cells() -> None:
     g = CoverageGrid.from_origin(40.0, 10.0, 3, 4, 10.0)
     far = GEOD.fwd(10.0, 40.0, 225.0, 5000.0)
     assert g.to_cell(far[1], far[0]) is None
-    r, c, inside = g.to_cells(np.array([far[1], np.nan, 40.0001]), np.array([far[0], 10.0, 10.0001]))
+    r, c, inside = g.to_cells(
+        np.array([far[1], np.nan, 40.0001]), np.array([far[0], 10.0, 10.0001])
+    )
     assert inside.tolist() == [False, False, True]
     assert r[0] == -1 and c[0] == -1 and r[1] == -1
     with pytest.raises(GeoError):
@@ -252,7 +265,14 @@ def test_from_area_rotated_grid_covers_the_polygon() -> None:
 
 def test_from_area_refuses_cells_larger_than_the_area() -> None:
     proj = LocalProjection(0.5, 0.5)
-    thin_l = [(0, 0), (100, 0), (100, 5), (5, 5), (5, 100), (0, 100)]  # one 200 m cell, centre outside
+    thin_l = [
+        (0, 0),
+        (100, 0),
+        (100, 5),
+        (5, 5),
+        (5, 100),
+        (0, 100),
+    ]  # one 200 m cell, centre outside
     with pytest.raises(GeoError, match="smaller cells"):
         CoverageGrid.from_area(square_area(proj, thin_l), 200.0)
 
@@ -313,10 +333,14 @@ def test_to_geojson_cells_match_cell_corners() -> None:
     g = CoverageGrid.from_area(square_area(proj, L), 20.0, 10.0)
     doc = g.to_geojson()
     assert len(doc["features"]) == g.rows * g.cols
-    f = next(f for f in doc["features"] if (f["properties"]["row"], f["properties"]["col"]) == (3, 4))
+    f = next(
+        f for f in doc["features"] if (f["properties"]["row"], f["properties"]["col"]) == (3, 4)
+    )
     ring = f["geometry"]["coordinates"][0]
     assert ring[0] == ring[-1] and len(ring) == 5
-    np.testing.assert_allclose([(lat, lon) for lon, lat in ring[:4]], g.cell_corners(3, 4), rtol=1e-9)
+    np.testing.assert_allclose(
+        [(lat, lon) for lon, lat in ring[:4]], g.cell_corners(3, 4), rtol=1e-9
+    )
     assert sum(f["properties"]["nogo"] for f in doc["features"]) == int(g.nogo.sum())
     # the polygons are valid areas (counter-clockwise, the cell's size)
     assert MissionArea.from_geojson(f["geometry"]).area_m2 == pytest.approx(400.0, rel=1e-4)

@@ -49,15 +49,22 @@ def test_route_from_cells_uses_the_cell_centres(mission) -> None:
 def test_plan_document_structure(mission) -> None:
     route = route_from_cells(mission.grid(), CELLS, mission.drone("uav2").cover_alt)
     items, home = mission_plan(mission, "uav2", route)
-    doc = plan_document(items, home, fence=mission.area, cruise_speed=mission.speeds.transit,
-                        hover_speed=mission.speeds.cover)
+    doc = plan_document(
+        items,
+        home,
+        fence=mission.area,
+        cruise_speed=mission.speeds.transit,
+        hover_speed=mission.speeds.cover,
+    )
     text = json.dumps(doc, allow_nan=False)  # strict JSON, as QGC writes it
     doc = json.loads(text)
     assert doc["fileType"] == "Plan" and doc["groundStation"] == "QGroundControl"
     m = doc["mission"]
     assert m["firmwareType"] == 3 and m["plannedHomePosition"] == [42.6283, 13.2893, 955.0]
     cmds = [it["command"] for it in m["items"]]
-    assert cmds == [MAV_CMD_NAV_TAKEOFF] + [MAV_CMD_NAV_WAYPOINT] * 5 + [MAV_CMD_NAV_RETURN_TO_LAUNCH]
+    assert cmds == [MAV_CMD_NAV_TAKEOFF] + [MAV_CMD_NAV_WAYPOINT] * 5 + [
+        MAV_CMD_NAV_RETURN_TO_LAUNCH
+    ]
     assert [it["doJumpId"] for it in m["items"]] == list(range(1, 8))
     take = m["items"][0]
     assert take["frame"] == 3 and take["params"][6] == 45.0  # uav2's transit layer
@@ -73,7 +80,9 @@ def test_plan_document_structure(mission) -> None:
 
 
 def test_px4_yaw_is_null_in_plan_and_nan_in_wpl() -> None:
-    items = mission_items([Waypoint(10.0, 20.0, 30.0)], (10.0, 20.0, 5.0), firmware="px4", rtl=False)
+    items = mission_items(
+        [Waypoint(10.0, 20.0, 30.0)], (10.0, 20.0, 5.0), firmware="px4", rtl=False
+    )
     doc = plan_document(items, (10.0, 20.0, 5.0), firmware="px4")
     assert doc["mission"]["firmwareType"] == 12
     assert doc["mission"]["items"][0]["params"][3] is None
@@ -113,7 +122,9 @@ def test_write_route_plan_file_and_unknown_suffix(mission, tmp_path) -> None:
 
 
 def plan(fence: dict) -> str:
-    return json.dumps({"fileType": "Plan", "version": 1, "geoFence": fence, "mission": {"items": []}})
+    return json.dumps(
+        {"fileType": "Plan", "version": 1, "geoFence": fence, "mission": {"items": []}}
+    )
 
 
 SQ = [[-35.36, 149.16], [-35.36, 149.17], [-35.35, 149.17], [-35.35, 149.16]]
@@ -121,10 +132,24 @@ HOLE = [[-35.357, 149.163], [-35.357, 149.167], [-35.353, 149.167], [-35.353, 14
 
 
 def test_geofence_import_inclusion_exclusion_and_circle() -> None:
-    area = read_plan_geofence(plan({"version": 2, "polygons": [
-        {"inclusion": True, "polygon": SQ, "version": 1},
-        {"inclusion": False, "polygon": HOLE, "version": 1},
-    ], "circles": [{"circle": {"center": [-35.30, 149.16], "radius": 300.0}, "inclusion": True, "version": 1}]}))
+    area = read_plan_geofence(
+        plan(
+            {
+                "version": 2,
+                "polygons": [
+                    {"inclusion": True, "polygon": SQ, "version": 1},
+                    {"inclusion": False, "polygon": HOLE, "version": 1},
+                ],
+                "circles": [
+                    {
+                        "circle": {"center": [-35.30, 149.16], "radius": 300.0},
+                        "inclusion": True,
+                        "version": 1,
+                    }
+                ],
+            }
+        )
+    )
     assert len(area.include) == 2 and len(area.exclude) == 1
     assert area.contains(-35.358, 149.161) and not area.contains(-35.355, 149.165)
     assert area.contains(-35.30, 149.16)
@@ -133,7 +158,9 @@ def test_geofence_import_inclusion_exclusion_and_circle() -> None:
     lon, lat, _ = GEOD.fwd(149.16, -35.30, 90.0, 310.0)
     assert not area.contains(lat, lon)
     circle_area = math.pi * 300.0**2
-    sq_only = read_plan_geofence(plan({"polygons": [{"polygon": SQ}, {"inclusion": False, "polygon": HOLE}]}))
+    sq_only = read_plan_geofence(
+        plan({"polygons": [{"polygon": SQ}, {"inclusion": False, "polygon": HOLE}]})
+    )
     assert area.area_m2 - sq_only.area_m2 == pytest.approx(circle_area, rel=0.01)
 
 

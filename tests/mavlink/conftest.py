@@ -10,7 +10,9 @@ from tests.mavlink.mockclient import HOME, SPEEDUP, Client
 
 @pytest.fixture
 def swarm(request):
-    s = MockSwarm(count=getattr(request.module, "SWARM_COUNT", 1), home=HOME, speedup=SPEEDUP).start()
+    s = MockSwarm(
+        count=getattr(request.module, "SWARM_COUNT", 1), home=HOME, speedup=SPEEDUP
+    ).start()
     yield s
     s.stop()
     assert s.errors == 0  # nothing raised inside the mock's loop

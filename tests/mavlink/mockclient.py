@@ -21,7 +21,9 @@ HOME = (47.397742, 8.545594, 488.0)
 SPEEDUP = 20.0
 
 
-def offset(north_m: float, east_m: float, home: tuple[float, float, float] = HOME) -> tuple[float, float]:
+def offset(
+    north_m: float, east_m: float, home: tuple[float, float, float] = HOME
+) -> tuple[float, float]:
     lat = home[0] + math.degrees(north_m / 6378137.0)
     lon = home[1] + math.degrees(east_m / (6378137.0 * math.cos(math.radians(home[0]))))
     return lat, lon
@@ -36,8 +38,12 @@ def ground_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
 class Client:
     """A GCS (sysid 255) on one vehicle, with the few helpers the tests need."""
 
-    def __init__(self, url: str, target: int = 1, key: bytes | None = None, sysid: int = 255) -> None:
-        self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=190, autoreconnect=False)
+    def __init__(
+        self, url: str, target: int = 1, key: bytes | None = None, sysid: int = 255
+    ) -> None:
+        self.conn = mavutil.mavlink_connection(
+            url, source_system=sysid, source_component=190, autoreconnect=False
+        )
         self.target = target
         if key is not None:
             self.conn.setup_signing(key, sign_outgoing=True)
@@ -96,16 +102,39 @@ class Client:
         return None if ack is None else ack.result
 
     def stream(self, msg_id: int, hz: float) -> None:
-        assert self.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz) == M.MAV_RESULT_ACCEPTED
+        assert (
+            self.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz) == M.MAV_RESULT_ACCEPTED
+        )
 
     def set_mode(self, name: str, timeout: float = 5.0) -> int | None:
-        return self.result(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[name],
-                           timeout=timeout)
+        return self.result(
+            M.MAV_CMD_DO_SET_MODE,
+            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            COPTER_MODES[name],
+            timeout=timeout,
+        )
 
-    def goto(self, lat: float, lon: float, alt: float, frame: int = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT) -> None:
+    def goto(
+        self, lat: float, lon: float, alt: float, frame: int = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    ) -> None:
         self.mav.set_position_target_global_int_send(
-            0, self.target, 1, frame, 0b110111111000, int(round(lat * 1e7)), int(round(lon * 1e7)), alt,
-            0, 0, 0, 0, 0, 0, 0, 0)
+            0,
+            self.target,
+            1,
+            frame,
+            0b110111111000,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            alt,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
 
     def takeoff(self, alt: float) -> None:
         assert self.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
@@ -113,8 +142,12 @@ class Client:
         assert self.result(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt) == M.MAV_RESULT_ACCEPTED
 
 
-def upload(gcs: Client, items: list[tuple[int, int, float, float, float, float]], use_int: bool = True,
-            seen: list[str] | None = None) -> int | None:
+def upload(
+    gcs: Client,
+    items: list[tuple[int, int, float, float, float, float]],
+    use_int: bool = True,
+    seen: list[str] | None = None,
+) -> int | None:
     """Upload (command, frame, param1, lat, lon, alt) items after a dummy home; returns the MISSION_ACK type.
 
     `seen`, when given, collects the request types the vehicle used."""
@@ -131,7 +164,24 @@ def upload(gcs: Client, items: list[tuple[int, int, float, float, float, float]]
             item = items[req.seq - 1]
         cmd, frame, p1, lat, lon, alt = item
         if use_int:
-            gcs.mav.mission_item_int_send(1, 1, req.seq, frame, cmd, 0, 1, p1, 0, 0, 0,
-                                          int(round(lat * 1e7)), int(round(lon * 1e7)), alt, 0)
+            gcs.mav.mission_item_int_send(
+                1,
+                1,
+                req.seq,
+                frame,
+                cmd,
+                0,
+                1,
+                p1,
+                0,
+                0,
+                0,
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                alt,
+                0,
+            )
         else:
-            gcs.mav.mission_item_send(1, 1, req.seq, frame, cmd, 0, 1, p1, 0, 0, 0, lat, lon, alt, 0)
+            gcs.mav.mission_item_send(
+                1, 1, req.seq, frame, cmd, 0, 1, p1, 0, 0, 0, lat, lon, alt, 0
+            )

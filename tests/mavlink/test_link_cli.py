@@ -22,12 +22,15 @@ def test_link_command_shows_telemetry(capsys):
     assert "bad_data=0" in out
 
 
-@pytest.mark.parametrize("argv,needle", [
-    (["link", "udpout:localhost"], "expected udpout:HOST:PORT"),
-    (["link", "udpout:127.0.0.1:14550", "--flavour", "inav"], "unknown autopilot flavour"),
-    (["link", "udpout:127.0.0.1:14550", "--signing-key", "abc"], "64 hex digits"),
-    (["link", "udpout:127.0.0.1:14550", "--seconds", "-1"], "--seconds"),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["link", "udpout:localhost"], "expected udpout:HOST:PORT"),
+        (["link", "udpout:127.0.0.1:14550", "--flavour", "inav"], "unknown autopilot flavour"),
+        (["link", "udpout:127.0.0.1:14550", "--signing-key", "abc"], "64 hex digits"),
+        (["link", "udpout:127.0.0.1:14550", "--seconds", "-1"], "--seconds"),
+    ],
+)
 def test_link_command_bad_input(argv, needle, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err

@@ -68,7 +68,9 @@ async def test_arm_takeoff_gotos_rtl(swarm, kind):
         t = ap.telemetry
         assert isinstance(ap, Autopilot)
         assert ap.sysid == swarm.vehicles[0].sysid and t.mode != "UNKNOWN"
-        assert t.home[0] == pytest.approx(HOME[0], abs=1e-6) and t.home[2] == pytest.approx(HOME[2], abs=0.1)
+        assert t.home[0] == pytest.approx(HOME[0], abs=1e-6) and t.home[2] == pytest.approx(
+            HOME[2], abs=0.1
+        )
         await take_off(ap, 10.0)
         assert ap.telemetry.armed and ap.telemetry.mode == "GUIDED"
         for north, east, alt in [(20, 0, 10), (20, 20, 12), (0, 20, 10)]:
@@ -98,8 +100,11 @@ async def test_refusals_come_back_named(swarm):
 
         with pytest.raises(CommandRejected) as info:  # NAV_TAKEOFF needs the vehicle armed
             await ap.takeoff(10.0)
-        assert info.value.result_name in ("MAV_RESULT_DENIED", "MAV_RESULT_FAILED",
-                                          "MAV_RESULT_TEMPORARILY_REJECTED")
+        assert info.value.result_name in (
+            "MAV_RESULT_DENIED",
+            "MAV_RESULT_FAILED",
+            "MAV_RESULT_TEMPORARILY_REJECTED",
+        )
         with pytest.raises(CommandRejected) as info:
             await ap.command_long(31337)  # no such command: UNSUPPORTED, not silence
         assert info.value.result_name == "MAV_RESULT_UNSUPPORTED"
@@ -185,8 +190,9 @@ async def test_signing_on():
         # Without the key we still hear the vehicle (an unkeyed pymavlink does not check
         # signatures), but every command we send is dropped by the vehicle.
         rejected_before = swarm.counters(0).bad_signature
-        ap = await connect(swarm.endpoint(0), connect_timeout=5.0, command_timeout=0.3,
-                           command_retries=1)
+        ap = await connect(
+            swarm.endpoint(0), connect_timeout=5.0, command_timeout=0.3, command_retries=1
+        )
         try:
             with pytest.raises(CommandTimeout):
                 await ap.set_mode("LOITER")
@@ -232,8 +238,9 @@ async def test_mavsdk_backend_same_interface(swarm):
 
 
 async def test_mavsdk_backend_link_loss_and_recovery(swarm):
-    ap = await connect(swarm.endpoint(0), backend="mavsdk", connect_timeout=10.0,
-                       heartbeat_timeout=1.0)
+    ap = await connect(
+        swarm.endpoint(0), backend="mavsdk", connect_timeout=10.0, heartbeat_timeout=1.0
+    )
     try:
         await ready(ap)
         swarm.faults(0).link_drop(3.0 * SPEEDUP)

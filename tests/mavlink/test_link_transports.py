@@ -206,8 +206,12 @@ async def test_tcp_reconnects_after_the_vehicle_closes():
     responder = Responder(recv, send)
     responder.start()
     try:
-        ap = await connect(f"tcp:127.0.0.1:{server.getsockname()[1]}", connect_timeout=5.0,
-                           command_timeout=0.5, heartbeat_timeout=0.8)
+        ap = await connect(
+            f"tcp:127.0.0.1:{server.getsockname()[1]}",
+            connect_timeout=5.0,
+            command_timeout=0.5,
+            heartbeat_timeout=0.8,
+        )
         try:
             await ap.rtl()
             old = conn.pop()  # the vehicle drops the connection

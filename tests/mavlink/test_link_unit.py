@@ -42,8 +42,14 @@ LAT, LON = 47.3977419, 8.5455938
 class Peer:
     """A scripted MAVLink 2 peer on a loopback UDP port (the link connects with udpout:)."""
 
-    def __init__(self, sysid: int = 7, *, custom_mode: int = 4, autopilot: int = 3,
-                 signing_key: bytes | None = None):
+    def __init__(
+        self,
+        sysid: int = 7,
+        *,
+        custom_mode: int = 4,
+        autopilot: int = 3,
+        signing_key: bytes | None = None,
+    ):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.02)
@@ -98,10 +104,16 @@ class Peer:
             now = time.monotonic()
             if self.heartbeats and now - last_hb > 0.2:
                 last_hb = now
-                self.send(mavlink.MAVLink_heartbeat_message(
-                    2, self.autopilot, 1 | (128 if self.armed else 0), self.custom_mode, 4, 3))
-                self.send(mavlink.MAVLink_global_position_int_message(
-                    0, int(LAT * 1e7), int(LON * 1e7), 500_000, 10_000, 0, 0, 0, 0))
+                self.send(
+                    mavlink.MAVLink_heartbeat_message(
+                        2, self.autopilot, 1 | (128 if self.armed else 0), self.custom_mode, 4, 3
+                    )
+                )
+                self.send(
+                    mavlink.MAVLink_global_position_int_message(
+                        0, int(LAT * 1e7), int(LON * 1e7), 500_000, 10_000, 0, 0, 0, 0
+                    )
+                )
             try:
                 data, addr = self.sock.recvfrom(4096)
             except (TimeoutError, OSError):
@@ -118,9 +130,16 @@ class Peer:
                 if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
                     result = self.on_command(msg)
                     if result is not None:
-                        self.send(mavlink.MAVLink_command_ack_message(msg.command, result, 0, 0,
-                                                                      msg.get_srcSystem(),
-                                                                      msg.get_srcComponent()))
+                        self.send(
+                            mavlink.MAVLink_command_ack_message(
+                                msg.command,
+                                result,
+                                0,
+                                0,
+                                msg.get_srcSystem(),
+                                msg.get_srcComponent(),
+                            )
+                        )
 
 
 async def open_link(peer: Peer, **kw):
@@ -132,13 +151,16 @@ async def open_link(peer: Peer, **kw):
 # ------------------------------------------------------------------ connection strings
 
 
-@pytest.mark.parametrize("url,kind,host,port", [
-    ("udpin:0.0.0.0:14550", "udpin", "0.0.0.0", 14550),
-    ("udp::14550", "udpin", "0.0.0.0", 14550),
-    ("udpout:127.0.0.1:14551", "udpout", "127.0.0.1", 14551),
-    ("tcp:localhost:5760", "tcp", "localhost", 5760),
-    ("tcpin:0.0.0.0:5762", "tcpin", "0.0.0.0", 5762),
-])
+@pytest.mark.parametrize(
+    "url,kind,host,port",
+    [
+        ("udpin:0.0.0.0:14550", "udpin", "0.0.0.0", 14550),
+        ("udp::14550", "udpin", "0.0.0.0", 14550),
+        ("udpout:127.0.0.1:14551", "udpout", "127.0.0.1", 14551),
+        ("tcp:localhost:5760", "tcp", "localhost", 5760),
+        ("tcpin:0.0.0.0:5762", "tcpin", "0.0.0.0", 5762),
+    ],
+)
 def test_parse_network_urls(url, kind, host, port):
     spec = connection.parse(url)
     assert (spec.kind, spec.host, spec.port) == (kind, host, port)
@@ -154,19 +176,36 @@ def test_parse_serial_and_mavsdk_urls():
     assert connection.parse("udpin:0.0.0.0:14540").mavsdk_url == "udpin://0.0.0.0:14540"
 
 
-@pytest.mark.parametrize("bad", ["", "udpout:127.0.0.1", "udpout:127.0.0.1:99999", "tcp::5760",
-                                 "http://x:1", "/dev/ttyUSB0,12345", "udpin:host:port"])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "",
+        "udpout:127.0.0.1",
+        "udpout:127.0.0.1:99999",
+        "tcp::5760",
+        "http://x:1",
+        "/dev/ttyUSB0,12345",
+        "udpin:host:port",
+    ],
+)
 def test_parse_rejects_malformed(bad):
     with pytest.raises(ValueError):
         connection.parse(bad)
 
 
 def test_link_config_validation():
-    cfg = LinkConfig.from_mapping({"url": "tcp:127.0.0.1:5760", "flavour": "px4",
-                                   "signing_key": KEY.hex()})
+    cfg = LinkConfig.from_mapping(
+        {"url": "tcp:127.0.0.1:5760", "flavour": "px4", "signing_key": KEY.hex()}
+    )
     assert cfg.flavour == "px4" and cfg.signing_key == KEY.hex()
-    for bad in ({"url": "nonsense"}, {"flavour": "inav"}, {"signing_key": "abc"},
-                {"command_timeout": -1}, {"colour": "red"}, {"backend": "grpc"}):
+    for bad in (
+        {"url": "nonsense"},
+        {"flavour": "inav"},
+        {"signing_key": "abc"},
+        {"command_timeout": -1},
+        {"colour": "red"},
+        {"backend": "grpc"},
+    ):
         with pytest.raises(ConfigError):
             LinkConfig.from_mapping(bad)
 
@@ -187,7 +226,9 @@ def test_signing_keys():
 
 def test_flavour_mode_tables():
     ap = flavours.ARDUPILOT
-    assert ap.mode_name(4) == "GUIDED" and ap.mode_name(6) == "RTL" and ap.mode_name(99) == "MODE(99)"
+    assert (
+        ap.mode_name(4) == "GUIDED" and ap.mode_name(6) == "RTL" and ap.mode_name(99) == "MODE(99)"
+    )
     assert ap.set_mode_params("guided") == (1.0, 4.0, 0.0)
     assert ap.resolve("hold") == "LOITER"
     px4 = flavours.PX4
@@ -220,8 +261,11 @@ async def test_identity_heartbeat_and_telemetry():
             assert hb.get_srcComponent() == mavlink.MAV_COMP_ID_ONBOARD_COMPUTER == 191
             assert hb.get_srcSystem() == 7
             # streams were requested by SET_MESSAGE_INTERVAL
-            intervals = {int(m.param1): m.param2 for m in peer.of_type("COMMAND_LONG")
-                         if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+            intervals = {
+                int(m.param1): m.param2
+                for m in peer.of_type("COMMAND_LONG")
+                if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+            }
             assert intervals[33] == pytest.approx(1e5) and 30 in intervals and 87 in intervals
         finally:
             await ap.close()
@@ -323,9 +367,11 @@ async def test_in_progress_extends_the_wait():
 
         def answer(m):
             if m.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+
                 def later():
                     time.sleep(0.5)  # longer than the 0.3 s command timeout
                     peer.send(mavlink.MAVLink_command_ack_message(m.command, 0, 0, 0, 7, 191))
+
                 threading.Thread(target=later, daemon=True).start()
                 return 5  # MAV_RESULT_IN_PROGRESS
             return 0
@@ -334,7 +380,9 @@ async def test_in_progress_extends_the_wait():
         try:
             res = await ap.takeoff(10.0)
             assert res.attempts == 1 and res.result_name == "MAV_RESULT_ACCEPTED"
-            assert len([m for m in peer.of_type("COMMAND_LONG") if m.command == 22]) == 1  # no resend
+            assert (
+                len([m for m in peer.of_type("COMMAND_LONG") if m.command == 22]) == 1
+            )  # no resend
         finally:
             await ap.close()
 
@@ -370,19 +418,46 @@ async def test_goto_confirmed_by_position_target_echo():
 
         def on_msg(m):
             if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT":
-                target.update(lat=m.lat_int, lon=m.lon_int, alt=m.alt, frame=m.coordinate_frame,
-                              mask=m.type_mask)
-            if m.get_type() == "COMMAND_LONG" and m.command == 512 and int(m.param1) == 87 and target:
-                peer.send(mavlink.MAVLink_position_target_global_int_message(
-                    0, 6, target["mask"], target["lat"], target["lon"], target["alt"], 0, 0, 0, 0, 0, 0,
-                    0, 0))
+                target.update(
+                    lat=m.lat_int,
+                    lon=m.lon_int,
+                    alt=m.alt,
+                    frame=m.coordinate_frame,
+                    mask=m.type_mask,
+                )
+            if (
+                m.get_type() == "COMMAND_LONG"
+                and m.command == 512
+                and int(m.param1) == 87
+                and target
+            ):
+                peer.send(
+                    mavlink.MAVLink_position_target_global_int_message(
+                        0,
+                        6,
+                        target["mask"],
+                        target["lat"],
+                        target["lon"],
+                        target["alt"],
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    )
+                )
 
         peer.on_message = on_msg
         try:
             res = await ap.goto(LAT + 0.001, LON, 25.0)
             assert res.confirmed and res.how == "position_target_echo" and res.rtt_s is not None
             assert target["frame"] == mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-            assert target["lat"] == round((LAT + 0.001) * 1e7) and target["alt"] == pytest.approx(25.0)
+            assert target["lat"] == round((LAT + 0.001) * 1e7) and target["alt"] == pytest.approx(
+                25.0
+            )
             assert target["mask"] & 0b111 == 0 and target["mask"] & 0b111111000 == 0b111111000
         finally:
             await ap.close()
@@ -398,16 +473,26 @@ async def test_goto_unconfirmed_when_no_echo():
             assert second.how == "sent" and second.attempts == 1
             await asyncio.sleep(0.1)
             assert len(peer.of_type("SET_POSITION_TARGET_GLOBAL_INT")) == 2
-            echo_requests = [m for m in peer.of_type("COMMAND_LONG") if m.command == 512 and int(m.param1) == 87]
+            echo_requests = [
+                m for m in peer.of_type("COMMAND_LONG") if m.command == 512 and int(m.param1) == 87
+            ]
             assert len(echo_requests) == 1  # asked once; the second goto no longer waits for one
         finally:
             await ap.close()
 
 
-@pytest.mark.parametrize("lat,lon,alt", [
-    (math.nan, LON, 10), (LAT, math.inf, 10), (91.0, LON, 10), (LAT, -180.5, 10),
-    (LAT, LON, -5.0), (LAT, LON, 1e6), (LAT, LON, math.nan),
-])
+@pytest.mark.parametrize(
+    "lat,lon,alt",
+    [
+        (math.nan, LON, 10),
+        (LAT, math.inf, 10),
+        (91.0, LON, 10),
+        (LAT, -180.5, 10),
+        (LAT, LON, -5.0),
+        (LAT, LON, 1e6),
+        (LAT, LON, math.nan),
+    ],
+)
 async def test_goto_rejects_bad_targets_before_sending(lat, lon, alt):
     with Peer() as peer:
         ap = await open_link(peer)
@@ -425,9 +510,16 @@ async def test_goto_rejects_bad_targets_before_sending(lat, lon, alt):
 async def test_px4_flavour_encodings():
     hold = (4 << 16) | (3 << 24)
     with Peer(custom_mode=hold, autopilot=mavlink.MAV_AUTOPILOT_PX4) as peer:
-        peer.on_message = lambda m: m.get_type() == "COMMAND_LONG" and m.command == 512 and \
-            int(m.param1) == 242 and peer.send(mavlink.MAVLink_home_position_message(
-                int(LAT * 1e7), int(LON * 1e7), 488_000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+        peer.on_message = lambda m: (
+            m.get_type() == "COMMAND_LONG"
+            and m.command == 512
+            and int(m.param1) == 242
+            and peer.send(
+                mavlink.MAVLink_home_position_message(
+                    int(LAT * 1e7), int(LON * 1e7), 488_000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0
+                )
+            )
+        )
         ap = await open_link(peer, flavour="px4")
         try:
             await ap.wait_for(lambda t: t.home is not None, 2.0)
@@ -484,7 +576,9 @@ async def test_hostile_input_is_counted_and_dropped():
             rng = random.Random(5)
             for _ in range(200):
                 peer.raw(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))))
-            good = mavlink.MAVLink_global_position_int_message(0, int(1e7), int(1e7), 0, 0, 0, 0, 0, 0)
+            good = mavlink.MAVLink_global_position_int_message(
+                0, int(1e7), int(1e7), 0, 0, 0, 0, 0, 0
+            )
             frame = bytearray(good.pack(peer.mav))
             for i in range(50):  # corrupted copies of a valid frame: CRC fails
                 bad = bytearray(frame)
@@ -492,11 +586,17 @@ async def test_hostile_input_is_counted_and_dropped():
                 peer.raw(bytes(bad))
             other = mavlink.MAVLink(None, srcSystem=99, srcComponent=1)
             for _ in range(20):  # a different vehicle: well-formed, but not ours
-                peer.send(mavlink.MAVLink_global_position_int_message(0, int(1e7), int(1e7), 0, 0, 0,
-                                                                     0, 0, 0), mav=other)
+                peer.send(
+                    mavlink.MAVLink_global_position_int_message(
+                        0, int(1e7), int(1e7), 0, 0, 0, 0, 0, 0
+                    ),
+                    mav=other,
+                )
                 peer.send(mavlink.MAVLink_command_ack_message(20, 0, 0, 0, 7, 191), mav=other)
             # an out-of-range position from our vehicle itself
-            peer.send(mavlink.MAVLink_global_position_int_message(0, int(95e7), 0, 0, 0, 0, 0, 0, 0))
+            peer.send(
+                mavlink.MAVLink_global_position_int_message(0, int(95e7), 0, 0, 0, 0, 0, 0, 0)
+            )
             await asyncio.sleep(0.5)
             s = ap.stats
             assert s.bad_data > 50 and s.foreign >= 40
@@ -571,23 +671,33 @@ async def test_tlog_records_both_directions(tmp_path):
     while (msg := log.recv_match()) is not None:
         seen.add((msg.get_srcComponent(), msg.get_type()))
     assert (191, "HEARTBEAT") in seen and (191, "COMMAND_LONG") in seen
-    assert (1, "HEARTBEAT") in seen and (1, "COMMAND_ACK") in seen and (1, "GLOBAL_POSITION_INT") in seen
+    assert (
+        (1, "HEARTBEAT") in seen
+        and (1, "COMMAND_ACK") in seen
+        and (1, "GLOBAL_POSITION_INT") in seen
+    )
 
 
-@given(lat=st.integers(-2**31, 2**31 - 1), lon=st.integers(-2**31, 2**31 - 1),
-       alt=st.integers(-2**31, 2**31 - 1),
-       att=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=3, max_size=3),
-       custom_mode=st.integers(0, 2**32 - 1), base_mode=st.integers(0, 255))
+@given(
+    lat=st.integers(-(2**31), 2**31 - 1),
+    lon=st.integers(-(2**31), 2**31 - 1),
+    alt=st.integers(-(2**31), 2**31 - 1),
+    att=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=3, max_size=3),
+    custom_mode=st.integers(0, 2**32 - 1),
+    base_mode=st.integers(0, 255),
+)
 @settings(max_examples=200, deadline=None)
 def test_tracker_keeps_sane_values_for_any_field_values(lat, lon, alt, att, custom_mode, base_mode):
     from companion.autopilot.telemetry import TelemetryTracker
 
     tracker = TelemetryTracker(flavours.ARDUPILOT)
     mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
-    msgs = [mavlink.MAVLink_global_position_int_message(0, lat, lon, alt, alt, 0, 0, 0, 0),
-            mavlink.MAVLink_attitude_message(0, *att, 0, 0, 0),
-            mavlink.MAVLink_heartbeat_message(2, 3, base_mode, custom_mode, 4, 3),
-            mavlink.MAVLink_home_position_message(lat, lon, alt, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)]
+    msgs = [
+        mavlink.MAVLink_global_position_int_message(0, lat, lon, alt, alt, 0, 0, 0, 0),
+        mavlink.MAVLink_attitude_message(0, *att, 0, 0, 0),
+        mavlink.MAVLink_heartbeat_message(2, 3, base_mode, custom_mode, 4, 3),
+        mavlink.MAVLink_home_position_message(lat, lon, alt, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0),
+    ]
     rx = mavlink.MAVLink(None)
     for m in msgs:  # through the wire format, as the link sees them
         (decoded,) = rx.parse_buffer(m.pack(mav))

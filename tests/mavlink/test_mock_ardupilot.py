@@ -33,7 +33,10 @@ def airborne(gcs: Client, swarm: MockSwarm, alt: float = 10.0) -> None:
 
 def no_heartbeat_stream(gcs: Client) -> None:
     """Stop the 1 Hz HEARTBEAT: any heartbeat after this was sent on an event."""
-    assert gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, -1) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, -1)
+        == M.MAV_RESULT_ACCEPTED
+    )
     time.sleep(0.1)
     while gcs.conn.recv_match(blocking=False) is not None:  # what was in flight
         pass
@@ -41,11 +44,18 @@ def no_heartbeat_stream(gcs: Client) -> None:
 
 def test_position_target_only_while_there_is_one(gcs, swarm):
     gcs.stream(M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, 5)
-    assert gcs.wait("POSITION_TARGET_GLOBAL_INT", timeout=0.5) is None  # on the ground in STABILIZE: none
-    assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.wait("POSITION_TARGET_GLOBAL_INT", timeout=0.5) is None
+    )  # on the ground in STABILIZE: none
+    assert (
+        gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)
+        == M.MAV_RESULT_ACCEPTED
+    )
     assert gcs.wait("POSITION_TARGET_GLOBAL_INT", timeout=0.3) is None  # accepted, nothing to send
     airborne(gcs, swarm, 6.0)
-    assert gcs.wait("POSITION_TARGET_GLOBAL_INT", timeout=0.5) is None  # GUIDED takeoff has no target
+    assert (
+        gcs.wait("POSITION_TARGET_GLOBAL_INT", timeout=0.5) is None
+    )  # GUIDED takeoff has no target
     lat, lon = offset(40.0, 10.0)
     gcs.goto(lat, lon, 12.0)  # relative altitude in; ArduPilot reports AMSL
     tgt = gcs.wait("POSITION_TARGET_GLOBAL_INT")
@@ -88,11 +98,16 @@ def test_home_is_reset_where_it_arms_unless_set_by_command(gcs, swarm):
     assert home is not None and ground_m(home.latitude * 1e-7, home.longitude * 1e-7, *there) < 0.3
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED
     # DO_SET_HOME locks it: arming keeps that one
-    assert gcs.result(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, *HOME[:2], HOME[2]) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, *HOME[:2], HOME[2]) == M.MAV_RESULT_ACCEPTED
+    )
     assert gcs.wait("HOME_POSITION", timeout=2.0) is not None
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("HOME_POSITION", timeout=0.5) is None
-    assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+        == M.MAV_RESULT_ACCEPTED
+    )
     home = gcs.wait("HOME_POSITION")
     assert ground_m(home.latitude * 1e-7, home.longitude * 1e-7, *HOME[:2]) < 0.3
 
@@ -116,17 +131,25 @@ def fly_leg(gcs: Client, north_m: float) -> float:
 
 def test_change_speed_is_flown_and_seen_in_vfr_hud(gcs, swarm):
     gcs.mav.param_request_read_send(1, 1, b"WPNAV_SPEED", -1)
-    assert gcs.wait("PARAM_VALUE", lambda m: m.param_id == "WPNAV_SPEED").param_value == 1000.0  # 4.7's default
+    assert (
+        gcs.wait("PARAM_VALUE", lambda m: m.param_id == "WPNAV_SPEED").param_value == 1000.0
+    )  # 4.7's default
     gcs.stream(M.MAVLINK_MSG_ID_VFR_HUD, 10)
     gcs.stream(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10)
     airborne(gcs, swarm)
-    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, 5.0, -1) == M.MAV_RESULT_ACCEPTED  # before any target ...
-    assert fly_leg(gcs, 120.0) > 9.0  # ... forgotten: the first target starts at WPNAV_SPEED (9.8 m/s measured)
+    assert (
+        gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, 5.0, -1) == M.MAV_RESULT_ACCEPTED
+    )  # before any target ...
+    assert (
+        fly_leg(gcs, 120.0) > 9.0
+    )  # ... forgotten: the first target starts at WPNAV_SPEED (9.8 m/s measured)
     assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, 5.0, -1) == M.MAV_RESULT_ACCEPTED
     assert 4.5 < fly_leg(gcs, -120.0) <= 5.0 + 1e-3  # now it holds, target after target
     assert 4.5 < fly_leg(gcs, 60.0) <= 5.0 + 1e-3
     assert gcs.set_mode("LOITER") == M.MAV_RESULT_ACCEPTED
-    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, 5.0, -1) == M.MAV_RESULT_FAILED  # LOITER takes no speed
+    assert (
+        gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, 5.0, -1) == M.MAV_RESULT_FAILED
+    )  # LOITER takes no speed
     assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
     assert fly_leg(gcs, -60.0) > 7.0  # a new mode starts at WPNAV_SPEED again
 
@@ -137,7 +160,9 @@ def test_change_speed_above_wpnav_speed_is_obeyed(gcs, swarm):
     gcs.stream(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10)
     airborne(gcs, swarm, 5.0)
     assert fly_leg(gcs, 30.0) <= 3.0 + 1e-3
-    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 0, 6.0, -1) == M.MAV_RESULT_ACCEPTED  # type 0 (airspeed): as ground
+    assert (
+        gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 0, 6.0, -1) == M.MAV_RESULT_ACCEPTED
+    )  # type 0 (airspeed): as ground
     assert fly_leg(gcs, -100.0) > 5.5  # ArduCopter does not cap it at WPNAV_SPEED
 
 
@@ -174,7 +199,9 @@ def test_gcs_failsafe_actions(swarm, action, mode):
         gcs.start_heartbeats()
         airborne(gcs, swarm, 5.0)
         gcs.stop_heartbeats()
-        assert gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES[mode], 10.0) is not None
+        assert (
+            gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES[mode], 10.0) is not None
+        )
     finally:
         gcs.close()
 
@@ -184,7 +211,9 @@ def test_gcs_failsafe_disarmed_blocks_arming_until_the_gcs_is_back(swarm):
     swarm.set_param(0, "FS_GCS_TIMEOUT", 2)
     gcs = Client(swarm.endpoint(0))
     try:
-        assert gcs.wait("STATUSTEXT", lambda m: m.text == "GCS Failsafe", 5.0) is not None  # on the ground too
+        assert (
+            gcs.wait("STATUSTEXT", lambda m: m.text == "GCS Failsafe", 5.0) is not None
+        )  # on the ground too
         assert swarm.state(0).mode == "STABILIZE" and not swarm.state(0).armed
         gcs.texts.clear()
         assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED
@@ -196,7 +225,9 @@ def test_gcs_failsafe_disarmed_blocks_arming_until_the_gcs_is_back(swarm):
         gcs.close()
 
 
-@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs Linux's /dev/full (ENOSPC on write)")
+@pytest.mark.skipif(
+    not os.path.exists("/dev/full"), reason="needs Linux's /dev/full (ENOSPC on write)"
+)
 def test_tlog_on_a_full_disk_is_dropped_once_and_the_vehicle_flies_on(gcs, swarm, caplog):
     caplog.set_level(logging.ERROR, logger="sitl_harness.autopilot")
     gcs.stream(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20)

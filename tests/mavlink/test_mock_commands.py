@@ -29,7 +29,9 @@ def airborne(gcs: Client, swarm: MockSwarm, alt: float = 5.0) -> None:
 
 def test_set_home_then_rtl_goes_to_the_new_home(gcs, swarm):
     new_home = offset(25.0, 25.0)
-    assert gcs.result(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, *new_home, HOME[2]) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, *new_home, HOME[2]) == M.MAV_RESULT_ACCEPTED
+    )
     home = gcs.wait("HOME_POSITION")  # follows the ACK
     # COMMAND_LONG carries float32 degrees: ~0.2 m resolution here
     assert abs(home.latitude - new_home[0] * 1e7) < 30 and home.altitude == 488000
@@ -47,9 +49,13 @@ def test_set_home_then_rtl_goes_to_the_new_home(gcs, swarm):
 
 def test_change_speed_and_velocity_targets(gcs, swarm):
     airborne(gcs, swarm)
-    gcs.goto(*offset(60.0, 0.0), 5.0)  # in position control first: a speed sent before would be forgotten
+    gcs.goto(
+        *offset(60.0, 0.0), 5.0
+    )  # in position control first: a speed sent before would be forgotten
     assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, 2.0, -1) == M.MAV_RESULT_ACCEPTED
-    assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan, -1) == M.MAV_RESULT_DENIED  # ArduCopter 4.7's answers
+    assert (
+        gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan, -1) == M.MAV_RESULT_DENIED
+    )  # ArduCopter 4.7's answers
     assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 1, -1.0, -1) == M.MAV_RESULT_DENIED
     assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 4, 2.0, -1) == M.MAV_RESULT_DENIED
     assert gcs.result(M.MAV_CMD_DO_CHANGE_SPEED, 9, 2.0, -1) == M.MAV_RESULT_FAILED
@@ -57,13 +63,32 @@ def test_change_speed_and_velocity_targets(gcs, swarm):
     until(lambda: top.append(math.hypot(swarm.state(0).vn, swarm.state(0).ve)) and False, 1.5)
     assert 1.9 < max(top) <= 2.0 + 1e-9
     # velocity-only target: east at 1.5 m/s, then it stops by itself after 3 simulated s
-    gcs.mav.set_position_target_global_int_send(0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111000111,
-                                                0, 0, 0, 0.0, 1.5, 0.0, 0, 0, 0, 0, 0)
+    gcs.mav.set_position_target_global_int_send(
+        0,
+        1,
+        1,
+        M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        0b110111000111,
+        0,
+        0,
+        0,
+        0.0,
+        1.5,
+        0.0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
     assert until(lambda: swarm.state(0).ve > 1.4, 5)
     t0 = swarm.sim_time()
     assert until(lambda: swarm.sim_time() - t0 > 5.0 and abs(swarm.state(0).ve) < 0.05, 10)
     # a mode change drops the override (ArduCopter re-initialises its waypoint controller)
-    assert gcs.set_mode("LOITER") == M.MAV_RESULT_ACCEPTED and gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.set_mode("LOITER") == M.MAV_RESULT_ACCEPTED
+        and gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+    )
     gcs.goto(*offset(-60.0, 0.0), 5.0)
     assert until(lambda: math.hypot(swarm.state(0).vn, swarm.state(0).ve) > 4.5, 5)
 
@@ -106,7 +131,9 @@ def test_mission_start_set_current_and_loiter(gcs, swarm):
     assert until(lambda: ground_m(swarm.state(0).lat, swarm.state(0).lon, *b) < 1.0, 20)
     time.sleep(1.0)  # LOITER_UNLIM: stays there
     assert swarm.state(0).mission_current == 3 and swarm.state(0).armed
-    assert gcs.result(M.MAV_CMD_DO_SET_MISSION_CURRENT, 4) == M.MAV_RESULT_ACCEPTED  # skip to the landing
+    assert (
+        gcs.result(M.MAV_CMD_DO_SET_MISSION_CURRENT, 4) == M.MAV_RESULT_ACCEPTED
+    )  # skip to the landing
     assert gcs.result(M.MAV_CMD_DO_SET_MISSION_CURRENT, 9) == M.MAV_RESULT_FAILED
     assert until(lambda: not swarm.state(0).armed, 30)
     assert ground_m(swarm.state(0).lat, swarm.state(0).lon, *b) < 1.0
@@ -132,8 +159,21 @@ def test_second_uploader_is_denied_and_stall_is_cancelled(swarm, gcs, monkeypatc
         # the first uploader goes silent: the vehicle asks again after 1 s, then gives up (wall clock)
         assert gcs.wait("MISSION_REQUEST_INT", lambda m: m.seq == 0, 2.0) is not None
         assert gcs.wait("MISSION_ACK", timeout=6.0).type == M.MAV_MISSION_OPERATION_CANCELLED
-        assert upload(other, [(M.MAV_CMD_NAV_WAYPOINT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0, *offset(5, 5), 5.0)]) \
+        assert (
+            upload(
+                other,
+                [
+                    (
+                        M.MAV_CMD_NAV_WAYPOINT,
+                        M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                        0,
+                        *offset(5, 5),
+                        5.0,
+                    )
+                ],
+            )
             == M.MAV_MISSION_ACCEPTED
+        )
     finally:
         other.close()
 
@@ -149,20 +189,34 @@ def test_stopped_swarm_cannot_restart():
 def test_force_arm_uses_ardupilots_magic(gcs, swarm):
     swarm.faults(0).battery_failsafe()  # a failing pre-arm check the magic skips
     assert until(lambda: swarm.state(0).battery_pct <= 10.0)
-    assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196) == M.MAV_RESULT_FAILED  # PX4's; ArduPilot checks anyway
+    assert (
+        gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196) == M.MAV_RESULT_FAILED
+    )  # PX4's; ArduPilot checks anyway
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 2989) == M.MAV_RESULT_ACCEPTED
     assert swarm.state(0).armed
-    assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED  # on the ground: fine
+    assert (
+        gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED
+    )  # on the ground: fine
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 7) == M.MAV_RESULT_UNSUPPORTED
 
 
 def test_takeoff_frames(gcs, swarm):
     assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
-    gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 500.0)
-    assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF).result == M.MAV_RESULT_DENIED
-    gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 4.0)
-    assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF).result == M.MAV_RESULT_ACCEPTED
+    gcs.mav.command_int_send(
+        1, 1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 500.0
+    )
+    assert (
+        gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF).result
+        == M.MAV_RESULT_DENIED
+    )
+    gcs.mav.command_int_send(
+        1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, 4.0
+    )
+    assert (
+        gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF).result
+        == M.MAV_RESULT_ACCEPTED
+    )
     assert until(lambda: swarm.state(0).alt_rel > 3.9)
 
 
@@ -170,12 +224,21 @@ def test_boot_without_fix_sets_home_at_first_fix():
     with MockSwarm(count=1, home=HOME, speedup=SPEEDUP, gps_lock_s=3.0 * SPEEDUP) as swarm:
         gcs = Client(swarm.endpoint(0))
         try:
-            assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED  # disarmed: any mode (ArduCopter)
-            assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED  # ... but no arming
+            assert (
+                gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+            )  # disarmed: any mode (ArduCopter)
+            assert (
+                gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_FAILED
+            )  # ... but no arming
             assert "Arm: GPS 1: Bad fix" in gcs.texts
-            assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+            assert (
+                gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+                == M.MAV_RESULT_ACCEPTED
+            )
             assert gcs.wait("HOME_POSITION", timeout=0.5) is None  # nothing to send yet
-            assert gcs.result(M.MAV_CMD_DO_SET_HOME, 1) == M.MAV_RESULT_FAILED  # no current position either
+            assert (
+                gcs.result(M.MAV_CMD_DO_SET_HOME, 1) == M.MAV_RESULT_FAILED
+            )  # no current position either
             home = gcs.wait("HOME_POSITION", timeout=10.0)  # announced at the first fix
             assert home is not None and swarm.sim_time() >= 3.0 * SPEEDUP
             assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED

@@ -113,7 +113,9 @@ def test_low_voltage_failsafe_from_drain(swarm):
     gcs = Client(swarm.endpoint(0))
     try:
         _flying(gcs, swarm, 3.0)
-        assert gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["LAND"], 20.0) is not None
+        assert (
+            gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["LAND"], 20.0) is not None
+        )
         assert swarm.state(0).battery_v < 10.5
     finally:
         gcs.close()

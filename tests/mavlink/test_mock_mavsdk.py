@@ -69,7 +69,9 @@ class Drone:
 
 @pytest.fixture(params=["udp", "tcp"])
 async def drone(request, swarm):
-    config = mavsdk_asyncio.Configuration.create_with_component_type(mavsdk_asyncio.ComponentType.GROUND_STATION)
+    config = mavsdk_asyncio.Configuration.create_with_component_type(
+        mavsdk_asyncio.ComponentType.GROUND_STATION
+    )
     async with mavsdk_asyncio.Mavsdk(config) as mavsdk:
         await mavsdk.add_any_connection(swarm.endpoint(0, request.param, scheme="mavsdk"))
         system = await mavsdk.first_autopilot(timeout_s=15.0)
@@ -87,8 +89,13 @@ async def test_connect_identifies_an_ardupilot_copter(drone, swarm):
     assert await drone.system.vehicle_type() == mavsdk_asyncio.Vehicle.MULTICOPTER
     tel = drone.plugin(TelemetryAsync)
     await tel.set_rate_position(10.0)
-    assert await until(lambda: [p.get(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) for p in swarm.stream_intervals(0)]
-                       == [pytest.approx(0.1)], 10)
+    assert await until(
+        lambda: (
+            [p.get(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) for p in swarm.stream_intervals(0)]
+            == [pytest.approx(0.1)]
+        ),
+        10,
+    )
     pos = None
     for _ in range(100):
         pos = await tel.position()
@@ -109,8 +116,12 @@ async def test_arm_takeoff_goto_rtl(drone, swarm):
     assert swarm.state(0).mode == "GUIDED"
     lat, lon = offset(30.0, 20.0)
     await action.goto_location(lat, lon, HOME[2] + 15.0, 0.0)  # DO_REPOSITION, AMSL altitude
-    assert await until(lambda: ground_m(swarm.state(0).lat, swarm.state(0).lon, lat, lon) < 0.5
-                       and abs(swarm.state(0).alt_rel - 15.0) < 0.2)
+    assert await until(
+        lambda: (
+            ground_m(swarm.state(0).lat, swarm.state(0).lon, lat, lon) < 0.5
+            and abs(swarm.state(0).alt_rel - 15.0) < 0.2
+        )
+    )
     await action.hold()  # MAVSDK's Hold on ArduCopter: a position-holding mode
     assert await until(lambda: swarm.state(0).mode in ("LOITER", "BRAKE"), 5)
     await action.return_to_launch()
@@ -135,11 +146,26 @@ async def test_mission_raw_upload_download_and_fly(drone, swarm):
     wp = offset(12.0, -8.0)
 
     def item(seq, cmd, frame=rel, lat=0.0, lon=0.0, alt=0.0, p1=0.0):
-        return MissionItem(seq, frame, cmd, int(seq == 1), 1, p1, 0.0, 0.0, 0.0,
-                           int(round(lat * 1e7)), int(round(lon * 1e7)), alt, 0)
+        return MissionItem(
+            seq,
+            frame,
+            cmd,
+            int(seq == 1),
+            1,
+            p1,
+            0.0,
+            0.0,
+            0.0,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            alt,
+            0,
+        )
 
     items = [
-        item(0, M.MAV_CMD_NAV_WAYPOINT, M.MAV_FRAME_GLOBAL, HOME[0], HOME[1], HOME[2]),  # home, ArduPilot style
+        item(
+            0, M.MAV_CMD_NAV_WAYPOINT, M.MAV_FRAME_GLOBAL, HOME[0], HOME[1], HOME[2]
+        ),  # home, ArduPilot style
         item(1, M.MAV_CMD_NAV_TAKEOFF, alt=6.0),
         item(2, M.MAV_CMD_NAV_WAYPOINT, lat=wp[0], lon=wp[1], alt=8.0),
         item(3, M.MAV_CMD_NAV_RETURN_TO_LAUNCH),
@@ -148,7 +174,9 @@ async def test_mission_raw_upload_download_and_fly(drone, swarm):
     await mission.upload_mission(items)
     assert [i.command for i in swarm.vehicles[0].mission.items] == [i.command for i in items]
     down = await mission.download_mission()
-    assert [(i.seq, i.command, i.x, i.y) for i in down][1:] == [(i.seq, i.command, i.x, i.y) for i in items][1:]
+    assert [(i.seq, i.command, i.x, i.y) for i in down][1:] == [
+        (i.seq, i.command, i.x, i.y) for i in items
+    ][1:]
     action = drone.plugin(ActionAsync)
     await action.arm()  # in STABILIZE; AUTO then starts with the takeoff item
     await mission.start_mission()  # AUTO
@@ -159,4 +187,3 @@ async def test_mission_raw_upload_download_and_fly(drone, swarm):
     assert ground_m(st.lat, st.lon, HOME[0], HOME[1]) < 1.0
     await mission.clear_mission()
     assert swarm.vehicles[0].mission.count == 1
-

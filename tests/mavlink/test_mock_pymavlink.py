@@ -34,13 +34,21 @@ def test_heartbeat_identity_and_only_requested_streams(swarm, gcs):
     hb = gcs.wait("HEARTBEAT")
     assert (hb.type, hb.autopilot) == (M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA)
     assert hb.custom_mode == COPTER_MODES["STABILIZE"] and hb.system_status == M.MAV_STATE_STANDBY
-    assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert (
+        hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    )
     assert hb.get_header().srcComponent == M.MAV_COMP_ID_AUTOPILOT1
     # nothing but heartbeats until asked
     assert gcs.wait(["GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS"], timeout=1.0) is None
     gcs.stream(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5)
     pos = gcs.wait("GLOBAL_POSITION_INT")
-    assert pos is not None and abs(pos.lat * 1e-7 - HOME[0]) < 1e-6 and pos.alt == 488000 and pos.relative_alt == 0
+    assert (
+        pos is not None
+        and abs(pos.lat * 1e-7 - HOME[0]) < 1e-6
+        and pos.alt == 488000
+        and pos.relative_alt == 0
+    )
     ack = gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
     assert ack.result == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("MESSAGE_INTERVAL").interval_us == 200000
@@ -59,15 +67,27 @@ def test_heartbeat_identity_and_only_requested_streams(swarm, gcs):
         pass
     assert gcs.wait(["GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS"], timeout=1.0) is None
     # one-shot requests
-    assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        == M.MAV_RESULT_ACCEPTED
+    )
     ver = gcs.wait("AUTOPILOT_VERSION")
-    assert ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 and ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+    assert (
+        ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        and ver.capabilities & M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    )
+    assert (
+        gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+        == M.MAV_RESULT_ACCEPTED
+    )
     assert gcs.wait("HOME_POSITION").altitude == 488000
     assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, 9999) == M.MAV_RESULT_FAILED
     assert gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 100000) == M.MAV_RESULT_DENIED
-    assert "No ap_message for mavlink id (9999)" in gcs.texts or gcs.wait(
-        "STATUSTEXT", lambda m: m.text == "No ap_message for mavlink id (9999)", 2.0) is not None
+    assert (
+        "No ap_message for mavlink id (9999)" in gcs.texts
+        or gcs.wait("STATUSTEXT", lambda m: m.text == "No ap_message for mavlink id (9999)", 2.0)
+        is not None
+    )
 
 
 def test_every_command_is_acknowledged(gcs, swarm):
@@ -75,9 +95,27 @@ def test_every_command_is_acknowledged(gcs, swarm):
     assert gcs.result(M.MAV_CMD_DO_FLIGHTTERMINATION, 1) == M.MAV_RESULT_UNSUPPORTED
     assert swarm.counters(0).unsupported_commands == 2
     # COMMAND_INT too
-    gcs.mav.command_int_send(1, 1, 0, M.MAV_CMD_REQUEST_MESSAGE, 0, 0, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 0, 0, 0, 0, 0, 0)
+    gcs.mav.command_int_send(
+        1,
+        1,
+        0,
+        M.MAV_CMD_REQUEST_MESSAGE,
+        0,
+        0,
+        M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
     ack = gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_REQUEST_MESSAGE)
-    assert ack.result == M.MAV_RESULT_ACCEPTED and ack.target_system == 255 and ack.target_component == 190
+    assert (
+        ack.result == M.MAV_RESULT_ACCEPTED
+        and ack.target_system == 255
+        and ack.target_component == 190
+    )
     assert gcs.wait("EXTENDED_SYS_STATE").landed_state == M.MAV_LANDED_STATE_ON_GROUND
     # SET_MODE (the message) is acknowledged with its message id, as ArduPilot does
     gcs.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES["LOITER"])
@@ -85,7 +123,9 @@ def test_every_command_is_acknowledged(gcs, swarm):
     assert ack.result == M.MAV_RESULT_ACCEPTED
     assert gcs.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["LOITER"]) is not None
     assert gcs.set_mode("FLIP") == M.MAV_RESULT_FAILED  # a mode the mock does not fly
-    assert gcs.result(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_SAFETY_ARMED, 4) == M.MAV_RESULT_DENIED  # no custom flag
+    assert (
+        gcs.result(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_SAFETY_ARMED, 4) == M.MAV_RESULT_DENIED
+    )  # no custom flag
 
 
 def test_prearm_checks_and_takeoff_rules(gcs, swarm):
@@ -102,7 +142,9 @@ def test_prearm_checks_and_takeoff_rules(gcs, swarm):
     assert "Arm: GPS 1: Bad fix" in gcs.texts
     swarm.faults(0).clear()
     assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
-    assert gcs.result(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == M.MAV_RESULT_FAILED  # not armed
+    assert (
+        gcs.result(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10) == M.MAV_RESULT_FAILED
+    )  # not armed
     assert gcs.result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
     assert gcs.result(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, math.nan) == M.MAV_RESULT_FAILED
     assert gcs.result(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 8) == M.MAV_RESULT_ACCEPTED
@@ -124,7 +166,10 @@ def test_guided_goto_kinematics_and_rtl(gcs, swarm):
 
     def arrived(m) -> bool:
         speeds.append(math.hypot(m.vx, m.vy) / 100.0)
-        return ground_m(m.lat * 1e-7, m.lon * 1e-7, lat, lon) < 0.5 and abs(m.relative_alt - 20000) < 200
+        return (
+            ground_m(m.lat * 1e-7, m.lon * 1e-7, lat, lon) < 0.5
+            and abs(m.relative_alt - 20000) < 200
+        )
 
     assert gcs.wait("GLOBAL_POSITION_INT", arrived, 20.0) is not None
     assert max(speeds) <= 10.0 + 1e-6  # WPNAV_SPEED 1000 cm/s (ArduCopter 4.7 default)
@@ -132,15 +177,35 @@ def test_guided_goto_kinematics_and_rtl(gcs, swarm):
     # AMSL frame and the deprecated non-INT synonym both work
     lat2, lon2 = offset(60.0, 0.0)
     gcs.goto(lat2, lon2, HOME[2] + 15.0, M.MAV_FRAME_GLOBAL_INT)
-    assert gcs.wait("GLOBAL_POSITION_INT", lambda m: ground_m(m.lat * 1e-7, m.lon * 1e-7, lat2, lon2) < 0.5
-                    and abs(m.alt - 503000) < 200, 20.0) is not None
+    assert (
+        gcs.wait(
+            "GLOBAL_POSITION_INT",
+            lambda m: (
+                ground_m(m.lat * 1e-7, m.lon * 1e-7, lat2, lon2) < 0.5 and abs(m.alt - 503000) < 200
+            ),
+            20.0,
+        )
+        is not None
+    )
     gcs.goto(lat2, lon2, 12.0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT)
-    assert gcs.wait("GLOBAL_POSITION_INT", lambda m: abs(m.relative_alt - 12000) < 200, 20.0) is not None
+    assert (
+        gcs.wait("GLOBAL_POSITION_INT", lambda m: abs(m.relative_alt - 12000) < 200, 20.0)
+        is not None
+    )
     # RTL: climbs to RTL_ALT (15 m) first, then returns, lands and disarms
     assert gcs.result(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
     peak = []
-    assert gcs.wait("GLOBAL_POSITION_INT", lambda m: peak.append(m.relative_alt) or
-                    ground_m(m.lat * 1e-7, m.lon * 1e-7, HOME[0], HOME[1]) < 1.5, 30.0) is not None
+    assert (
+        gcs.wait(
+            "GLOBAL_POSITION_INT",
+            lambda m: (
+                peak.append(m.relative_alt)
+                or ground_m(m.lat * 1e-7, m.lon * 1e-7, HOME[0], HOME[1]) < 1.5
+            ),
+            30.0,
+        )
+        is not None
+    )
     assert max(peak) >= 14800
     hb = gcs.wait("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 40.0)
     assert hb is not None and hb.custom_mode == COPTER_MODES["RTL"]
@@ -152,18 +217,53 @@ def test_guided_goto_kinematics_and_rtl(gcs, swarm):
 def test_do_reposition_and_land(gcs, swarm):
     gcs.takeoff(5.0)
     lat, lon = offset(20.0, -10.0)
-    gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_DO_REPOSITION, 0, 0,
-                             -1, M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, 0, int(lat * 1e7), int(lon * 1e7), 6.0)
-    assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_DO_REPOSITION).result == M.MAV_RESULT_ACCEPTED
+    gcs.mav.command_int_send(
+        1,
+        1,
+        M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        M.MAV_CMD_DO_REPOSITION,
+        0,
+        0,
+        -1,
+        M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE,
+        0,
+        0,
+        int(lat * 1e7),
+        int(lon * 1e7),
+        6.0,
+    )
+    assert (
+        gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_DO_REPOSITION).result
+        == M.MAV_RESULT_ACCEPTED
+    )
     deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and ground_m(swarm.state(0).lat, swarm.state(0).lon, lat, lon) > 0.5:
+    while (
+        time.monotonic() < deadline
+        and ground_m(swarm.state(0).lat, swarm.state(0).lon, lat, lon) > 0.5
+    ):
         time.sleep(0.1)
     assert ground_m(swarm.state(0).lat, swarm.state(0).lon, lat, lon) <= 0.5
     assert gcs.set_mode("LOITER") == M.MAV_RESULT_ACCEPTED
     # outside GUIDED, DO_REPOSITION without the change-mode flag is denied
-    gcs.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_DO_REPOSITION, 0, 0,
-                             -1, 0, 0, 0, int(lat * 1e7), int(lon * 1e7), 6.0)
-    assert gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_DO_REPOSITION).result == M.MAV_RESULT_DENIED
+    gcs.mav.command_int_send(
+        1,
+        1,
+        M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        M.MAV_CMD_DO_REPOSITION,
+        0,
+        0,
+        -1,
+        0,
+        0,
+        0,
+        int(lat * 1e7),
+        int(lon * 1e7),
+        6.0,
+    )
+    assert (
+        gcs.wait("COMMAND_ACK", lambda m: m.command == M.MAV_CMD_DO_REPOSITION).result
+        == M.MAV_RESULT_DENIED
+    )
     assert gcs.result(M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
     hb = gcs.wait("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 30.0)
     assert hb is not None and hb.custom_mode == COPTER_MODES["LAND"]
@@ -187,7 +287,9 @@ def test_mission_upload_download_and_auto(gcs, swarm):
     assert gcs.wait("MISSION_COUNT").count == len(items) + 1
     gcs.mav.mission_request_int_send(1, 1, 0, 0)
     home = gcs.wait("MISSION_ITEM_INT")
-    assert home.seq == 0 and home.x == int(round(HOME[0] * 1e7)) and home.z == pytest.approx(HOME[2])
+    assert (
+        home.seq == 0 and home.x == int(round(HOME[0] * 1e7)) and home.z == pytest.approx(HOME[2])
+    )
     gcs.mav.mission_request_send(1, 1, 2, 0)
     it = gcs.wait("MISSION_ITEM")
     assert it.seq == 2 and it.x == pytest.approx(wp1[0], abs=1e-6) and it.z == pytest.approx(10.0)
@@ -207,7 +309,9 @@ def test_mission_upload_download_and_auto(gcs, swarm):
             currents.append(m.seq)
         return m.get_type() == "HEARTBEAT" and not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
 
-    assert gcs.wait(["MISSION_ITEM_REACHED", "MISSION_CURRENT", "HEARTBEAT"], landed, 40.0) is not None
+    assert (
+        gcs.wait(["MISSION_ITEM_REACHED", "MISSION_CURRENT", "HEARTBEAT"], landed, 40.0) is not None
+    )
     assert reached[:3] == [1, 2, 4]
     assert {1, 2, 3, 4, 5} <= set(currents)
     st = swarm.state(0)
@@ -221,14 +325,34 @@ def test_mission_upload_download_and_auto(gcs, swarm):
 
 def test_mission_rejects_bad_items_and_float_items(gcs, swarm):
     rel = M.MAV_FRAME_GLOBAL_RELATIVE_ALT
-    assert upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, 95.0, 8.5, 10.0)], use_int=False) == M.MAV_MISSION_INVALID_PARAM5_X
-    assert upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, 47.0, 8.5, math.nan)]) == M.MAV_MISSION_INVALID_PARAM7
-    assert upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, 99, 0, 47.0, 8.5, 10)]) == M.MAV_MISSION_UNSUPPORTED_FRAME
+    assert (
+        upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, 95.0, 8.5, 10.0)], use_int=False)
+        == M.MAV_MISSION_INVALID_PARAM5_X
+    )
+    assert (
+        upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, 47.0, 8.5, math.nan)])
+        == M.MAV_MISSION_INVALID_PARAM7
+    )
+    assert (
+        upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, 99, 0, 47.0, 8.5, 10)])
+        == M.MAV_MISSION_UNSUPPORTED_FRAME
+    )
     assert swarm.counters(0).invalid_values == 3
     kinds: list[str] = []
-    assert upload(gcs, [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, *offset(5, 5), 10.0)] * 2, use_int=False,
-                   seen=kinds) == M.MAV_MISSION_ACCEPTED
-    assert kinds == ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_REQUEST"]  # falls back after a float item
+    assert (
+        upload(
+            gcs,
+            [(M.MAV_CMD_NAV_WAYPOINT, rel, 0, *offset(5, 5), 10.0)] * 2,
+            use_int=False,
+            seen=kinds,
+        )
+        == M.MAV_MISSION_ACCEPTED
+    )
+    assert kinds == [
+        "MISSION_REQUEST_INT",
+        "MISSION_REQUEST",
+        "MISSION_REQUEST",
+    ]  # falls back after a float item
     gcs.mav.mission_request_list_send(1, 1, 0)
     assert gcs.wait("MISSION_COUNT").count == 3
     # MISSION_SET_CURRENT -> MISSION_CURRENT
@@ -243,7 +367,9 @@ def test_params(gcs, swarm):
         seen[m.param_id] = m
         if len(seen) == m.param_count:
             break
-    assert {"WPNAV_SPEED", "WPNAV_SPEED_UP", "RTL_ALT", "BATT_LOW_VOLT", "SYSID_THISMAV"} <= set(seen)
+    assert {"WPNAV_SPEED", "WPNAV_SPEED_UP", "RTL_ALT", "BATT_LOW_VOLT", "SYSID_THISMAV"} <= set(
+        seen
+    )
     assert seen["SYSID_THISMAV"].param_value == 1 and seen["RTL_ALT"].param_value == 1500
     gcs.mav.param_set_send(1, 1, b"WPNAV_SPEED", 300.0, M.MAV_PARAM_TYPE_REAL32)
     assert gcs.wait("PARAM_VALUE", lambda m: m.param_id == "WPNAV_SPEED").param_value == 300.0
@@ -274,14 +400,26 @@ def test_hostile_input_is_counted_and_survived(gcs, swarm):
     spoof = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.sendto(b"\x00\x01garbage that is not mavlink" * 3, addr)
-        good = other.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(other)
+        good = other.command_long_encode(
+            1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+        ).pack(other)
         bad = bytearray(good)
         bad[-1] ^= 0xFF  # corrupt the CRC
         s.sendto(bytes(bad), addr)
         s.sendto(good[: len(good) // 2], addr)  # truncated frame
         # addressed to another system, and one claiming to be the autopilot itself
-        s.sendto(other.command_long_encode(7, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(other), addr)
-        s.sendto(spoof.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(spoof), addr)
+        s.sendto(
+            other.command_long_encode(
+                7, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+            ).pack(other),
+            addr,
+        )
+        s.sendto(
+            spoof.command_long_encode(
+                1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+            ).pack(spoof),
+            addr,
+        )
     time.sleep(0.5)
     c = swarm.counters(0)
     assert c.bad_prefix >= 1 and c.bad_crc == 1 and c.bad_length >= 1
@@ -299,8 +437,24 @@ def test_hostile_input_is_counted_and_survived(gcs, swarm):
     gcs.goto(HOME[0], HOME[1], math.nan)
     gcs.goto(HOME[0], HOME[1], 1e7)
     gcs.goto(HOME[0] + 5.0, HOME[1], 10.0)  # 550 km away
-    gcs.mav.set_position_target_global_int_send(0, 1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111000111,
-                                                0, 0, 0, math.nan, 0, 0, 0, 0, 0, 0, 0)
+    gcs.mav.set_position_target_global_int_send(
+        0,
+        1,
+        1,
+        M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        0b110111000111,
+        0,
+        0,
+        0,
+        math.nan,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
     assert gcs.result(M.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 123.0, 8.5, 10) == M.MAV_RESULT_DENIED
     deadline = time.monotonic() + 5
     while swarm.counters(0).invalid_values < before + 7 and time.monotonic() < deadline:
@@ -309,7 +463,10 @@ def test_hostile_input_is_counted_and_survived(gcs, swarm):
     st = swarm.state(0)
     assert ground_m(st.lat, st.lon, HOME[0], HOME[1]) < 0.5 and abs(st.alt_rel - 5.0) < 0.2
     # still answering
-    assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+        == M.MAV_RESULT_ACCEPTED
+    )
 
 
 def test_mavlink1_input_is_understood_and_answered_in_mavlink2(swarm):
@@ -319,15 +476,21 @@ def test_mavlink1_input_is_understood_and_answered_in_mavlink2(swarm):
     host, port = swarm.endpoint(0).split(":")[1:]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.settimeout(5.0)
-        s.sendto(old.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_HOME_POSITION,
-                                         0, 0, 0, 0, 0, 0).pack(old), (host, int(port)))
+        s.sendto(
+            old.command_long_encode(
+                1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0
+            ).pack(old),
+            (host, int(port)),
+        )
         parser = mavlink.MAVLink(None)
         deadline = time.monotonic() + 5.0
         ack = None
         while ack is None and time.monotonic() < deadline:
             data = s.recv(2048)
             assert data[0] == 0xFD  # MAVLink 2, like SERIALn_PROTOCOL = 2
-            ack = next((m for m in parser.parse_buffer(data) or [] if m.get_type() == "COMMAND_ACK"), None)
+            ack = next(
+                (m for m in parser.parse_buffer(data) or [] if m.get_type() == "COMMAND_ACK"), None
+            )
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED and ack.target_system == 250
 
 
@@ -343,7 +506,9 @@ def test_several_clients_and_vehicles(swarm):
         # a reply goes to the one who asked; a state change is seen by all
         assert b.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
         for c in (a, t):
-            assert c.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["GUIDED"]) is not None
+            assert (
+                c.wait("HEARTBEAT", lambda m: m.custom_mode == COPTER_MODES["GUIDED"]) is not None
+            )
         assert other.wait("HEARTBEAT").custom_mode == COPTER_MODES["STABILIZE"]
         # stream rates are per client (one MAVLink channel each): a's request is a's alone
         a.stream(M.MAVLINK_MSG_ID_ATTITUDE, 10)
@@ -352,7 +517,9 @@ def test_several_clients_and_vehicles(swarm):
         assert {v.sysid for v in swarm.vehicles} == {1, 2}
         assert len({v.udp_port for v in swarm.vehicles} | {v.tcp_port for v in swarm.vehicles}) == 4
         # commands for vehicle 2 sent to vehicle 1's port are not obeyed there
-        a.mav.command_long_send(2, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, COPTER_MODES["LAND"], 0, 0, 0, 0, 0)
+        a.mav.command_long_send(
+            2, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, COPTER_MODES["LAND"], 0, 0, 0, 0, 0
+        )
         time.sleep(0.3)
         assert swarm.state(0).mode == "GUIDED" and swarm.state(1).mode == "STABILIZE"
         assert swarm.counters(0).wrong_target >= 1
@@ -367,11 +534,16 @@ def test_fixed_base_port_and_tlog(tmp_path):
         base = probe.getsockname()[1]
     base = min(base, 60000)
     try:
-        swarm = MockSwarm(count=2, home=HOME, speedup=SPEEDUP, base_port=base, tlog_dir=str(tmp_path)).start()
+        swarm = MockSwarm(
+            count=2, home=HOME, speedup=SPEEDUP, base_port=base, tlog_dir=str(tmp_path)
+        ).start()
     except OSError:
         pytest.skip("the probed ports were taken meanwhile")
     try:
-        assert [(v.udp_port, v.tcp_port) for v in swarm.vehicles] == [(base, base + 1), (base + 10, base + 11)]
+        assert [(v.udp_port, v.tcp_port) for v in swarm.vehicles] == [
+            (base, base + 1),
+            (base + 10, base + 11),
+        ]
         c = Client(f"udpout:127.0.0.1:{base + 10}", target=2)
         c.stream(M.MAVLINK_MSG_ID_ATTITUDE, 10)
         assert c.wait("ATTITUDE") is not None

@@ -52,20 +52,33 @@ def test_reboot_comes_back_as_a_fresh_autopilot(swarm, seconds):
             assert until(lambda: swarm.state(0).rebooting, 2.0)
         drain(gcs)  # what was in flight
         gcs.heartbeat()  # lost: nothing is read while it reboots
-        first = gcs.wait(["HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "HOME_POSITION"], timeout=10.0)
+        first = gcs.wait(
+            ["HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "HOME_POSITION"], timeout=10.0
+        )
         assert first is not None and swarm.sim_time() - t0 >= seconds - 0.5  # silent meanwhile
-        assert first.get_type() != "GLOBAL_POSITION_INT" and first.get_seq() < 5 < seq_before  # sequence restarts
+        assert (
+            first.get_type() != "GLOBAL_POSITION_INT" and first.get_seq() < 5 < seq_before
+        )  # sequence restarts
         hb = gcs.wait("HEARTBEAT")
-        assert hb.custom_mode == COPTER_MODES["STABILIZE"] and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        assert (
+            hb.custom_mode == COPTER_MODES["STABILIZE"]
+            and not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+        )
         assert hb.system_status == M.MAV_STATE_STANDBY
-        assert gcs.wait(["GLOBAL_POSITION_INT", "ATTITUDE"], timeout=0.5) is None  # streams forgotten
-        assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME) == M.MAV_RESULT_ACCEPTED
-
+        assert (
+            gcs.wait(["GLOBAL_POSITION_INT", "ATTITUDE"], timeout=0.5) is None
+        )  # streams forgotten
+        assert (
+            gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME)
+            == M.MAV_RESULT_ACCEPTED
+        )
 
         def since_reboot() -> float:
             return swarm.sim_time() - (t0 + seconds)
 
-        assert abs(gcs.wait("SYSTEM_TIME").time_boot_ms / 1000 - since_reboot()) < 1.0  # time_boot_ms from 0 again
+        assert (
+            abs(gcs.wait("SYSTEM_TIME").time_boot_ms / 1000 - since_reboot()) < 1.0
+        )  # time_boot_ms from 0 again
         gcs.stream(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10)  # asked again: they come back
         pos = gcs.wait("GLOBAL_POSITION_INT")
         assert abs(pos.time_boot_ms / 1000 - since_reboot()) < 1.0 and pos.relative_alt == 0
@@ -75,7 +88,10 @@ def test_reboot_comes_back_as_a_fresh_autopilot(swarm, seconds):
         # a reboot in the air would crash it: the mock sets it down, motors off, where it was
         assert st.landed and not st.armed and abs(st.alt_rel) < 0.01
         assert ground_m(st.lat, st.lon, *there) < 0.5
-        assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+        assert (
+            gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+            == M.MAV_RESULT_ACCEPTED
+        )
         home = gcs.wait("HOME_POSITION")  # no warm-up here: home at once, where it now stands
         assert ground_m(home.latitude * 1e-7, home.longitude * 1e-7, st.lat, st.lon) < 0.1
         assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED  # and it can fly again
@@ -93,7 +109,10 @@ def test_reboot_with_warmup_unsets_home_until_it_warms_up_again():
             swarm.faults(0).reboot(2.0)
             assert until(lambda: swarm.state(0).boots == 2, 5.0)
             assert not swarm.state(0).home_set
-            assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+            assert (
+                gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+                == M.MAV_RESULT_ACCEPTED
+            )
             assert gcs.wait("HOME_POSITION", timeout=0.05) is None
             home = gcs.wait("HOME_POSITION", timeout=5.0)  # announced when the new warm-up sets it
             assert home is not None and swarm.state(0).time_boot_s >= 3.0
@@ -117,11 +136,18 @@ def test_reboot_argument_and_clear():
 
 def test_failsafe_land_from_gps_loss_is_announced_at_once(gcs, swarm):
     airborne(gcs, swarm)
-    assert gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, -1) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, -1)
+        == M.MAV_RESULT_ACCEPTED
+    )
     drain(gcs)
     swarm.faults(0).gps_loss(60.0)
     hb = gcs.wait("HEARTBEAT", timeout=5.0)  # the 1 Hz stream is off: this one is the mode change's
-    assert hb is not None and hb.custom_mode == COPTER_MODES["LAND"] and hb.system_status == M.MAV_STATE_CRITICAL
+    assert (
+        hb is not None
+        and hb.custom_mode == COPTER_MODES["LAND"]
+        and hb.system_status == M.MAV_STATE_CRITICAL
+    )
     assert "EKF Failsafe: changed to LAND Mode" in gcs.texts
     assert until(lambda: not swarm.state(0).armed, 20.0)
 
@@ -132,7 +158,10 @@ def test_external_mode_change(gcs, swarm):
         f.external_mode("HOVER")
     assert not f.external_mode("AUTO")  # refused as ArduCopter would: no mission
     airborne(gcs, swarm)
-    assert gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, -1) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, -1)
+        == M.MAV_RESULT_ACCEPTED
+    )
     drain(gcs)
     assert f.external_mode("LOITER")  # a pilot's mode switch
     hb = gcs.wait("HEARTBEAT", timeout=5.0)
@@ -155,5 +184,8 @@ def test_external_land_and_disarm(gcs, swarm):
     assert swarm.state(0).landed
     airborne(gcs, swarm)
     assert f.external_disarm(force=True)  # the force magic: motors off in the air
-    assert gcs.wait("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 5.0) is not None
+    assert (
+        gcs.wait("HEARTBEAT", lambda m: not m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 5.0)
+        is not None
+    )
     assert until(lambda: swarm.state(0).landed, 10.0)  # it fell

@@ -53,7 +53,9 @@ def test_profile_is_the_measured_one():
     assert (w.fix_s, w.home_s, w.ready_s) == (10.0, 18.0, 40.0)
     assert w.fix_s < w.gyros_s < w.home_s  # "Gyros inconsistent" was still seen after the fix
     assert Warmup() == Warmup.of(None) == Warmup.of(False)
-    assert Warmup.of(True) == w and Warmup.of(None, 3.0) == Warmup.gps_lock(3.0) == Warmup(0, 3, 3, 3)
+    assert Warmup.of(True) == w and Warmup.of(None, 3.0) == Warmup.gps_lock(3.0) == Warmup(
+        0, 3, 3, 3
+    )
     with pytest.raises(ValueError):
         Warmup(fix_s=20.0, home_s=10.0)
     with pytest.raises(ValueError):
@@ -64,7 +66,9 @@ def test_profile_is_the_measured_one():
 
 def test_arming_is_refused_phase_by_phase_until_40_s(cold):
     swarm, gcs = cold
-    assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED  # disarmed: accepted at once, as ArduCopter
+    assert (
+        gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+    )  # disarmed: accepted at once, as ArduCopter
     phases = [  # (arm at this time since boot, the refusals expected then)
         (5.0, ["Arm: Gyros inconsistent", "Arm: GPS 1: Bad fix"]),
         (11.0, ["Arm: Gyros inconsistent", "Arm: AHRS: waiting for home"]),
@@ -86,8 +90,13 @@ def test_fix_home_and_estimate_arrive_on_time(cold):
     swarm, gcs = cold
     gcs.stream(M.MAVLINK_MSG_ID_GPS_RAW_INT, 5)
     gcs.stream(M.MAVLINK_MSG_ID_SYS_STATUS, 5)
-    gcs.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_EXTRA3, 5, 1)  # EKF_STATUS_REPORT is in EXTRA3
-    assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == M.MAV_RESULT_ACCEPTED
+    gcs.mav.request_data_stream_send(
+        1, 1, M.MAV_DATA_STREAM_EXTRA3, 5, 1
+    )  # EKF_STATUS_REPORT is in EXTRA3
+    assert (
+        gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+        == M.MAV_RESULT_ACCEPTED
+    )
     assert gcs.wait("HOME_POSITION", timeout=0.3) is None  # no home yet: nothing to send
     ekf = gcs.wait("EKF_STATUS_REPORT")
     assert ekf.flags == M.EKF_CONST_POS_MODE  # no estimate yet
@@ -96,16 +105,26 @@ def test_fix_home_and_estimate_arrive_on_time(cold):
     assert sys_status.onboard_control_sensors_enabled & M.MAV_SYS_STATUS_PREARM_CHECK
     assert not sys_status.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
     fix = gcs.wait("GPS_RAW_INT", lambda m: m.fix_type >= M.GPS_FIX_TYPE_3D_FIX, 10.0)
-    assert fix is not None and 10.0 <= fix.time_usec / 1e6 < 10.0 + 1.0  # time_usec: since boot here
+    assert (
+        fix is not None and 10.0 <= fix.time_usec / 1e6 < 10.0 + 1.0
+    )  # time_usec: since boot here
     home = gcs.wait("HOME_POSITION", timeout=10.0)  # announced, unasked, when home is set
     assert home is not None and 18.0 <= boot_s(swarm) < 18.0 + 1.5
     assert home.altitude == 488000
-    assert gcs.wait("EKF_STATUS_REPORT", lambda m: m.flags & M.EKF_POS_HORIZ_ABS, 0.5) is None  # home is not enough
-    assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED  # the pre-arm bit is about this mode's checks
+    assert (
+        gcs.wait("EKF_STATUS_REPORT", lambda m: m.flags & M.EKF_POS_HORIZ_ABS, 0.5) is None
+    )  # home is not enough
+    assert (
+        gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
+    )  # the pre-arm bit is about this mode's checks
     ready = gcs.wait("EKF_STATUS_REPORT", lambda m: m.flags & EKF_NAV == EKF_NAV, 10.0)
     assert ready is not None and not ready.flags & M.EKF_CONST_POS_MODE
     assert 40.0 <= boot_s(swarm) < 40.0 + 1.5
-    healthy = gcs.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK, 5.0)
+    healthy = gcs.wait(
+        "SYS_STATUS",
+        lambda m: m.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK,
+        5.0,
+    )
     assert healthy is not None and boot_s(swarm) >= 40.0
     assert swarm.state(0).armable and swarm.state(0).home_set
 
@@ -113,7 +132,9 @@ def test_fix_home_and_estimate_arrive_on_time(cold):
 def test_prearm_report_every_30_s_while_failing(cold):
     swarm, gcs = cold
     assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
-    report = gcs.wait("STATUSTEXT", lambda m: m.text.startswith("PreArm: "), 10.0)  # the first one, 30 s after boot
+    report = gcs.wait(
+        "STATUSTEXT", lambda m: m.text.startswith("PreArm: "), 10.0
+    )  # the first one, 30 s after boot
     assert report is not None and report.text == "PreArm: Need Position Estimate"
     assert report.severity == M.MAV_SEVERITY_CRITICAL and 30.0 <= boot_s(swarm) < 30.0 + 2.0
     assert not any(t.startswith("PreArm: ") for t in gcs.texts[:-1])  # nothing before it
@@ -131,7 +152,10 @@ def test_prearm_failing_again_is_reported_within_seconds(gcs, swarm):
 
 
 def test_ekf_status_report_on_request(gcs, swarm):
-    assert gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT) == M.MAV_RESULT_ACCEPTED
+    assert (
+        gcs.result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_EKF_STATUS_REPORT)
+        == M.MAV_RESULT_ACCEPTED
+    )
     ekf = gcs.wait("EKF_STATUS_REPORT")
     assert ekf.flags & EKF_NAV == EKF_NAV and ekf.get_msgId() == 193  # no warm-up: good at once
     gcs.stream(M.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 4)
@@ -141,14 +165,21 @@ def test_ekf_status_report_on_request(gcs, swarm):
 
 
 def test_warmup_runs_on_the_simulated_clock():
-    with MockSwarm(count=1, home=HOME, speedup=4 * SPEEDUP, rate_hz=100,
-                   warmup=Warmup(fix_s=1.0, home_s=2.0, ready_s=60.0)) as swarm:
+    with MockSwarm(
+        count=1,
+        home=HOME,
+        speedup=4 * SPEEDUP,
+        rate_hz=100,
+        warmup=Warmup(fix_s=1.0, home_s=2.0, ready_s=60.0),
+    ) as swarm:
         gcs = Client(swarm.endpoint(0))
         try:
             assert gcs.set_mode("GUIDED") == M.MAV_RESULT_ACCEPTED
             result, texts = arm_texts(gcs)
             assert boot_s(swarm) < 60.0 and result == M.MAV_RESULT_FAILED
-            assert until(lambda: boot_s(swarm) > 60.5, 5.0)  # 60 simulated s: under a wall second at x80
+            assert until(
+                lambda: boot_s(swarm) > 60.5, 5.0
+            )  # 60 simulated s: under a wall second at x80
             assert arm_texts(gcs) == (M.MAV_RESULT_ACCEPTED, [])
         finally:
             gcs.close()

@@ -35,7 +35,7 @@ def test_zero_attitude_render_is_the_orthophoto_crop(scene):
     sim = SimCamera(scene, cam, **CLEAN)
     # the principal point (w-1)/2, (h-1)/2 looks straight down at this scene pixel
     frame = sim.render(pose_over_pixel(scene, x0 + (w - 1) / 2, y0 + (h - 1) / 2, 30.0))
-    crop = scene.image[y0:y0 + h, x0:x0 + w].astype(int)
+    crop = scene.image[y0 : y0 + h, x0 : x0 + w].astype(int)
     diff = np.abs(frame.image.astype(int) - crop)
     assert diff.mean() < 1.0 and np.percentile(diff, 99) <= 3
 
@@ -45,8 +45,10 @@ def test_yaw_turns_the_view(scene):
     s, x0, y0 = 120, 280, 300
     cam = nadir_camera(s, s, 30.0, scene.gsd)
     sim = SimCamera(scene, cam, **CLEAN)
-    frame = sim.render(pose_over_pixel(scene, x0 + (s - 1) / 2, y0 + (s - 1) / 2, 30.0, yaw=math.pi / 2))
-    crop = np.rot90(scene.image[y0:y0 + s, x0:x0 + s], 1).astype(int)
+    frame = sim.render(
+        pose_over_pixel(scene, x0 + (s - 1) / 2, y0 + (s - 1) / 2, 30.0, yaw=math.pi / 2)
+    )
+    crop = np.rot90(scene.image[y0 : y0 + s, x0 : x0 + s], 1).astype(int)
     diff = np.abs(frame.image.astype(int) - crop)
     assert diff.mean() < 1.5
 
@@ -59,13 +61,21 @@ def test_tilted_views_sample_the_ground_geo_says_they_see(scene):
     rng = np.random.default_rng(0)
     errs = []
     for _ in range(6):
-        pose = pose_over_pixel(scene, *rng.uniform(300, 500, 2), 25.0, roll=rng.uniform(-0.25, 0.25),
-                               pitch=rng.uniform(-0.25, 0.25), yaw=rng.uniform(-math.pi, math.pi))
+        pose = pose_over_pixel(
+            scene,
+            *rng.uniform(300, 500, 2),
+            25.0,
+            roll=rng.uniform(-0.25, 0.25),
+            pitch=rng.uniform(-0.25, 0.25),
+            yaw=rng.uniform(-math.pi, math.pi),
+        )
         img = sim.render(pose).image.astype(np.float32)
         for u, v in rng.uniform([10, 10], [190, 140], (30, 2)):
             lat, lon = cam.pixel_to_ground(u, v, pose)
             x, y = scene.local_to_pixel(*scene.to_local(lat, lon))
-            ref = cv2.getRectSubPix(scene.image, (1, 1), (float(x), float(y)))[0, 0].astype(np.float32)
+            ref = cv2.getRectSubPix(scene.image, (1, 1), (float(x), float(y)))[0, 0].astype(
+                np.float32
+            )
             got = cv2.getRectSubPix(img, (1, 1), (float(u), float(v)))[0, 0]
             errs.append(np.abs(ref - got).mean())
     assert np.median(errs) < 4.0
@@ -77,9 +87,14 @@ def test_gt_boxes_contain_projected_centres_and_stay_in_the_image(scene):
     rng = np.random.default_rng(1)
     seen = 0
     for _ in range(20):
-        pose = pose_over_pixel(scene, *rng.uniform(150, 650, 2), rng.uniform(20, 45),
-                               roll=rng.normal(0, 0.08), pitch=rng.normal(0, 0.08),
-                               yaw=rng.uniform(-math.pi, math.pi))
+        pose = pose_over_pixel(
+            scene,
+            *rng.uniform(150, 650, 2),
+            rng.uniform(20, 45),
+            roll=rng.normal(0, 0.08),
+            pitch=rng.normal(0, 0.08),
+            yaw=rng.uniform(-math.pi, math.pi),
+        )
         gt = sim.render(pose).gt
         assert gt == sim.ground_truth(pose)
         for g in gt:
@@ -94,8 +109,13 @@ def test_gt_boxes_contain_projected_centres_and_stay_in_the_image(scene):
                 cx, cy = uv[0] + 0.5, uv[1] + 0.5  # OpenCV pixel centres -> box coordinates
                 assert g.x <= cx <= g.x + g.w and g.y <= cy <= g.y + g.h
                 # a fully visible box is the footprint's bounding box
-                u, v = cam.offsets_to_pixels(*(b.footprint - np.array(scene.to_local(pose.lat, pose.lon))).T,
-                                             pose.roll, pose.pitch, pose.yaw, pose.height)
+                u, v = cam.offsets_to_pixels(
+                    *(b.footprint - np.array(scene.to_local(pose.lat, pose.lon))).T,
+                    pose.roll,
+                    pose.pitch,
+                    pose.yaw,
+                    pose.height,
+                )
                 assert g.x == pytest.approx(u.min() + 0.5, abs=0.05)
                 assert g.w == pytest.approx(u.max() - u.min(), abs=0.05)
                 assert g.h == pytest.approx(v.max() - v.min(), abs=0.05)
@@ -148,12 +168,20 @@ def test_motion_blur_follows_speed_and_yaw_rate(scene):
     moving = SimCamera(scene, cam, **opts).render(pose, velocity=(12.0, 0.0, 0.0)).image
     assert sharpness(moving) < 0.6 * sharpness(still)
     # blur along the flight (north = image up) smears rows, not columns
-    gy = np.abs(np.diff(moving.astype(float), axis=0)).mean() / np.abs(np.diff(still.astype(float), axis=0)).mean()
-    gx = np.abs(np.diff(moving.astype(float), axis=1)).mean() / np.abs(np.diff(still.astype(float), axis=1)).mean()
+    gy = (
+        np.abs(np.diff(moving.astype(float), axis=0)).mean()
+        / np.abs(np.diff(still.astype(float), axis=0)).mean()
+    )
+    gx = (
+        np.abs(np.diff(moving.astype(float), axis=1)).mean()
+        / np.abs(np.diff(still.astype(float), axis=1)).mean()
+    )
     assert gy < gx
     spin = SimCamera(scene, cam, **opts).render(pose, yaw_rate=3.0).image
     c, r = slice(60, 100), slice(0, 30)
-    assert sharpness(spin[r, r]) / sharpness(still[r, r]) < sharpness(spin[c, c]) / sharpness(still[c, c])
+    assert sharpness(spin[r, r]) / sharpness(still[r, r]) < sharpness(spin[c, c]) / sharpness(
+        still[c, c]
+    )
 
 
 def test_exposure_noise_and_jpeg(scene):
@@ -169,7 +197,9 @@ def test_exposure_noise_and_jpeg(scene):
     assert 1.0 < np.abs(noisy - clean).mean() < 12.0
     jp = SimCamera(scene, cam, **dict(CLEAN, jpeg_quality=30)).render(pose)
     assert jp.jpeg[:2] == b"\xff\xd8"
-    assert np.array_equal(cv2.imdecode(np.frombuffer(jp.jpeg, np.uint8), cv2.IMREAD_COLOR), jp.image)
+    assert np.array_equal(
+        cv2.imdecode(np.frombuffer(jp.jpeg, np.uint8), cv2.IMREAD_COLOR), jp.image
+    )
     assert 0.5 < np.abs(jp.image.astype(float) - clean).mean() < 15.0
 
 
@@ -181,7 +211,9 @@ def test_high_altitude_uses_a_downsampled_level(scene):
     sim = SimCamera(scene, cam, **CLEAN)
     x0, y0 = 160, 200
     frame = sim.render(pose_over_pixel(scene, x0 + (w * 8 - 1) / 2, y0 + (h * 8 - 1) / 2, 80.0))
-    ref = cv2.resize(scene.image[y0:y0 + h * 8, x0:x0 + w * 8], (w, h), interpolation=cv2.INTER_AREA)
+    ref = cv2.resize(
+        scene.image[y0 : y0 + h * 8, x0 : x0 + w * 8], (w, h), interpolation=cv2.INTER_AREA
+    )
     assert np.abs(frame.image.astype(int) - ref.astype(int)).mean() < 3.0
 
 
@@ -195,24 +227,44 @@ def test_lens_distortion_follows_the_calibration(scene):
     rng = np.random.default_rng(3)
     errs, moved = [], []
     for _ in range(4):
-        pose = pose_over_pixel(scene, *rng.uniform(300, 500, 2), 25.0, roll=rng.uniform(-0.1, 0.1),
-                               yaw=rng.uniform(-math.pi, math.pi))
+        pose = pose_over_pixel(
+            scene,
+            *rng.uniform(300, 500, 2),
+            25.0,
+            roll=rng.uniform(-0.1, 0.1),
+            yaw=rng.uniform(-math.pi, math.pi),
+        )
         img = sim.render(pose).image.astype(np.float32)
         moved.append(np.abs(img - ideal.render(pose).image.astype(np.float32)).mean())
         for u, v in rng.uniform([5, 5], [195, 145], (40, 2)):
             lat, lon = cam.pixel_to_ground(u, v, pose)
             x, y = scene.local_to_pixel(*scene.to_local(lat, lon))
-            ref = cv2.getRectSubPix(scene.image, (1, 1), (float(x), float(y)))[0, 0].astype(np.float32)
-            errs.append(np.abs(ref - cv2.getRectSubPix(img, (1, 1), (float(u), float(v)))[0, 0]).mean())
+            ref = cv2.getRectSubPix(scene.image, (1, 1), (float(x), float(y)))[0, 0].astype(
+                np.float32
+            )
+            errs.append(
+                np.abs(ref - cv2.getRectSubPix(img, (1, 1), (float(u), float(v)))[0, 0]).mean()
+            )
         for g in sim.ground_truth(pose):
             b = scene.building(g.id)
             e0, n0 = scene.to_local(pose.lat, pose.lon)
             t = np.linspace(0, 1, 20)[:, None]
-            edge = np.concatenate([a + (c - a) * t for a, c in zip(b.footprint, np.roll(b.footprint, -1, 0), strict=True)])
-            u, v = cam.offsets_to_pixels(edge[:, 0] - e0, edge[:, 1] - n0, pose.roll, pose.pitch, pose.yaw, pose.height)
+            edge = np.concatenate(
+                [
+                    a + (c - a) * t
+                    for a, c in zip(b.footprint, np.roll(b.footprint, -1, 0), strict=True)
+                ]
+            )
+            u, v = cam.offsets_to_pixels(
+                edge[:, 0] - e0, edge[:, 1] - n0, pose.roll, pose.pitch, pose.yaw, pose.height
+            )
             inside = (u >= -0.5) & (u <= 199.5) & (v >= -0.5) & (v <= 149.5)
-            assert np.all(u[inside] + 0.5 >= g.x - 0.05) and np.all(u[inside] + 0.5 <= g.x + g.w + 0.05)
-            assert np.all(v[inside] + 0.5 >= g.y - 0.05) and np.all(v[inside] + 0.5 <= g.y + g.h + 0.05)
+            assert np.all(u[inside] + 0.5 >= g.x - 0.05) and np.all(
+                u[inside] + 0.5 <= g.x + g.w + 0.05
+            )
+            assert np.all(v[inside] + 0.5 >= g.y - 0.05) and np.all(
+                v[inside] + 0.5 <= g.y + g.h + 0.05
+            )
     assert np.median(errs) < 4.0
     assert np.mean(moved) > 5.0  # the distortion really changes the picture
 

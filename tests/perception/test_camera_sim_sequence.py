@@ -24,8 +24,9 @@ def cam():
 
 @pytest.fixture(scope="module")
 def seq(scene, cam):
-    return generate_sequence(7, 40, fps=10.0, altitude=25.0, speed=8.0, scene=scene, camera=cam,
-                             drop_prob=0.1)
+    return generate_sequence(
+        7, 40, fps=10.0, altitude=25.0, speed=8.0, scene=scene, camera=cam, drop_prob=0.1
+    )
 
 
 def test_sequence_shape_stamps_and_motion(seq, scene):
@@ -74,8 +75,14 @@ def test_mot_directory_round_trip(seq, tmp_path):
     info = configparser.ConfigParser()
     info.read(out / "seqinfo.ini")
     s = info["Sequence"]
-    assert (s["imDir"], s["seqLength"], s["frameRate"], s["imWidth"], s["imHeight"], s["imExt"]) == \
-        ("img1", "40", "10", "160", "120", ".jpg")
+    assert (
+        s["imDir"],
+        s["seqLength"],
+        s["frameRate"],
+        s["imWidth"],
+        s["imHeight"],
+        s["imExt"],
+    ) == ("img1", "40", "10", "160", "120", ".jpg")
     images = sorted(p.name for p in (out / "img1").iterdir())
     assert images == [f"{f.index + 1:06d}.jpg" for f in seq.frames if not f.dropped]
     lines = (out / "gt" / "gt.txt").read_text().splitlines()
@@ -92,8 +99,12 @@ def test_mot_directory_round_trip(seq, tmp_path):
         assert np.array_equal(a.image, b.image)  # the JPEG bytes are written as they are
         assert [(g.id, g.cls) for g in a.gt] == [(g.id, g.cls) for g in b.gt]
         for g, h in zip(a.gt, b.gt, strict=True):
-            assert (g.x, g.y, g.w, g.h, g.visibility) == pytest.approx((h.x, h.y, h.w, h.h, h.visibility), abs=0.01)
-        assert (a.pose.lat, a.pose.lon, a.pose.yaw) == pytest.approx((b.pose.lat, b.pose.lon, b.pose.yaw), abs=1e-6)
+            assert (g.x, g.y, g.w, g.h, g.visibility) == pytest.approx(
+                (h.x, h.y, h.w, h.h, h.visibility), abs=0.01
+            )
+        assert (a.pose.lat, a.pose.lon, a.pose.yaw) == pytest.approx(
+            (b.pose.lat, b.pose.lon, b.pose.yaw), abs=1e-6
+        )
 
 
 @pytest.mark.filterwarnings("ignore:Operation with tuple is deprecated")  # motmetrics vs pandas 3
@@ -104,7 +115,9 @@ def test_gt_is_readable_by_motmetrics(seq, tmp_path):
     first = next(f for f in seq.frames if f.gt)
     g = first.gt[0]
     row = df.loc[(first.index + 1, g.id)]  # motmetrics turns MOT's 1-based X, Y 0-based
-    assert (row["X"], row["Y"], row["Width"], row["Height"]) == pytest.approx((g.x, g.y, g.w, g.h), abs=0.01)
+    assert (row["X"], row["Y"], row["Width"], row["Height"]) == pytest.approx(
+        (g.x, g.y, g.w, g.h), abs=0.01
+    )
     assert len(df) == sum(len(f.gt) for f in seq.frames)
 
 
@@ -112,11 +125,15 @@ def test_malformed_mot_and_bad_arguments(tmp_path, scene):
     with pytest.raises(HarnessError, match="seqinfo"):
         read_mot(tmp_path)
     (tmp_path / "gt").mkdir()
-    (tmp_path / "seqinfo.ini").write_text("[Sequence]\nname=x\nseqLength=2\nframeRate=5\nimWidth=4\nimHeight=4\n")
+    (tmp_path / "seqinfo.ini").write_text(
+        "[Sequence]\nname=x\nseqLength=2\nframeRate=5\nimWidth=4\nimHeight=4\n"
+    )
     (tmp_path / "gt" / "gt.txt").write_text("1,2,3\n")
     with pytest.raises(HarnessError, match="gt.txt:1"):
         read_mot(tmp_path)
-    (tmp_path / "seqinfo.ini").write_text("[Sequence]\nseqLength=1000000000\nframeRate=5\nimWidth=4\nimHeight=4\n")
+    (tmp_path / "seqinfo.ini").write_text(
+        "[Sequence]\nseqLength=1000000000\nframeRate=5\nimWidth=4\nimHeight=4\n"
+    )
     with pytest.raises(HarnessError, match="implausible"):
         read_mot(tmp_path)
     with pytest.raises(HarnessError, match="mode"):

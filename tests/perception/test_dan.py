@@ -24,12 +24,15 @@ def test_sample_reads_the_map_cell_under_the_centre():
 
 def test_match_matrix_has_leave_and_appear_slots():
     t = match_matrix(np.array([5, 6, 7]), np.array([7, 8]))
-    expected = np.array([
-        [0, 0, 1],   # 5 leaves
-        [0, 0, 1],   # 6 leaves
-        [1, 0, 0],   # 7 -> 7
-        [0, 1, 0],   # 8 appears
-    ], np.float32)
+    expected = np.array(
+        [
+            [0, 0, 1],  # 5 leaves
+            [0, 0, 1],  # 6 leaves
+            [1, 0, 0],  # 7 -> 7
+            [0, 1, 0],  # 8 appears
+        ],
+        np.float32,
+    )
     np.testing.assert_array_equal(t, expected)
 
 
@@ -64,7 +67,9 @@ def test_losses_prefer_the_true_assignment():
 def test_loss_handles_frames_without_objects():
     dan = DAN((4,), part_dim=4, feat_dim=8, hidden=8)
     f = torch.randn(3, 8)
-    loss, _ = dan_loss(dan, f, torch.zeros(0, 8), torch.from_numpy(match_matrix(np.arange(3), np.zeros(0))))
+    loss, _ = dan_loss(
+        dan, f, torch.zeros(0, 8), torch.from_numpy(match_matrix(np.arange(3), np.zeros(0)))
+    )
     assert torch.isfinite(loss)
     loss.backward()
 
@@ -74,13 +79,15 @@ def _toy_sequences() -> list:
     seqs = []
     for s in range(2):
         rng = np.random.default_rng(s)
-        objs = [(rng.uniform(20, 200), rng.uniform(20, 140), rng.integers(60, 255, 3)) for _ in range(4)]
+        objs = [
+            (rng.uniform(20, 200), rng.uniform(20, 140), rng.integers(60, 255, 3)) for _ in range(4)
+        ]
         frames = []
         for t in range(6):
             img = np.zeros((240, 320, 3), np.uint8)
             gt = []
             for k, (x, y, col) in enumerate(objs):
-                img[int(y):int(y) + 40, int(x + 4 * t):int(x + 4 * t) + 40] = col
+                img[int(y) : int(y) + 40, int(x + 4 * t) : int(x + 4 * t) + 40] = col
                 gt.append(NS(id=k, cls="healthy", x=x + 4 * t, y=y, w=40, h=40, visibility=1.0))
             frames.append(NS(image=img if t != 2 else None, gt=gt))  # frame 2 dropped
         seqs.append(NS(frames=frames))
@@ -88,7 +95,9 @@ def _toy_sequences() -> list:
 
 
 def test_gt_features_skip_dropped_frames():
-    rows = sample_gt_features(Detector().eval(), _toy_sequences(), (160, 120), jitter=2, progress=False)
+    rows = sample_gt_features(
+        Detector().eval(), _toy_sequences(), (160, 120), jitter=2, progress=False
+    )
     assert [r[0] for r in rows[0]] == [0, 1, 3, 4, 5]
     idx, ids, raw = rows[0][0]
     assert list(ids) == [0, 1, 2, 3] and raw.shape == (3, 4, 32 + 64 + 64)
@@ -97,13 +106,15 @@ def test_gt_features_skip_dropped_frames():
 def test_short_dan_training_runs_and_round_trips(tmp_path):
     torch.manual_seed(0)
     det = Detector().eval()
-    dan, stats = train_dan(det, _toy_sequences(), steps=20, pairs=4, max_gap=3,
-                           input_size=(160, 120), progress=False)
+    dan, stats = train_dan(
+        det, _toy_sequences(), steps=20, pairs=4, max_gap=3, input_size=(160, 120), progress=False
+    )
     assert stats["steps"] == 20 and np.isfinite(stats["final_loss"]["forward"])
     path = tmp_path / "dan.pt"
     torch.save(dan.state_dict(), path)
     path.with_suffix(".json").write_text(
-        '{"arch": {"channels": [32, 64, 64], "part_dim": 32, "feat_dim": 64, "hidden": 64}}')
+        '{"arch": {"channels": [32, 64, 64], "part_dim": 32, "feat_dim": 64, "hidden": 64}}'
+    )
     loaded, _ = load_dan(path)
     f = torch.randn(2, 64)
     torch.testing.assert_close(loaded.affinity(f, f), dan.affinity(f, f))

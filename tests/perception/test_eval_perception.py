@@ -44,8 +44,9 @@ class Oracle:
         boxes = np.array([[g.x, g.y, g.w, g.h] for g in gts], np.float32).reshape(-1, 4)
         cls = np.array([CLASSES.index(g.cls) for g in gts], np.int64)
         probs = np.eye(2, dtype=np.float32)[cls].reshape(-1, 2)
-        dets = Detections(boxes, np.ones(len(gts), np.float32), cls, probs,
-                          boxes[:, :2] + boxes[:, 2:] / 2)
+        dets = Detections(
+            boxes, np.ones(len(gts), np.float32), cls, probs, boxes[:, :2] + boxes[:, 2:] / 2
+        )
         dets.ids = [g.id for g in gts]
         dets.frame = f.index
         return dets, None
@@ -58,8 +59,11 @@ class Oracle:
                 ids = list(dets.ids)
                 if oracle.swap_at is not None and dets.frame >= oracle.swap_at and len(ids) >= 2:
                     ids[0], ids[1] = ids[1], ids[0]
-                return [Track(i, b, p * 10, 1.0, hits=10, confirmed=True)
-                        for i, b, p in zip(ids, dets.boxes, dets.class_probs, strict=True)]
+                return [
+                    Track(i, b, p * 10, 1.0, hits=10, confirmed=True)
+                    for i, b, p in zip(ids, dets.boxes, dets.class_probs, strict=True)
+                ]
+
         return T()
 
 
@@ -115,7 +119,7 @@ def test_hypotheses_on_barely_visible_buildings_are_ignored():
     from models.perception_train import ignore_mask
 
     scored = np.array([[0, 0, 10, 10]], np.float32)
-    ignored = np.array([[100, 0, 10, 20]], np.float32)        # cut by the frame edge
+    ignored = np.array([[100, 0, 10, 20]], np.float32)  # cut by the frame edge
     hyps = np.array([[0, 0, 10, 10], [100, 2, 10, 16], [50, 50, 10, 10]], np.float32)
     assert ignore_mask(hyps, scored, ignored).tolist() == [False, True, False]
     assert ignore_mask(hyps, scored, np.zeros((0, 4))).tolist() == [False, False, False]

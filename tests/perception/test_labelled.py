@@ -50,16 +50,22 @@ def test_coco_boxes_polygons_classes_scale_and_default_images_folder(coco):
 def test_coco_class_map_iscrowd_and_mpp_override(tmp_path):
     images = draw_images(2, seed=2)
     names = write_images(tmp_path, images)
-    path = write_coco(tmp_path / "c.json", images, names, classes={"healthy": "building", "damaged": "collapsed"})
+    path = write_coco(
+        tmp_path / "c.json", images, names, classes={"healthy": "building", "damaged": "collapsed"}
+    )
     doc = json.loads(path.read_text())
     doc["annotations"][0]["iscrowd"] = 1
     path.write_text(json.dumps(doc))
-    with pytest.raises(ModelError, match="class 'building' is neither healthy nor damaged; map it with --class-map"):
+    with pytest.raises(
+        ModelError, match="class 'building' is neither healthy nor damaged; map it with --class-map"
+    ):
         load_labelled(f"coco:{path}")
     s = load_labelled(f"coco:{path}", class_map=parse_class_map("Building=healthy"), mpp=0.5)
     assert s.images[0].classes[0] == "ignore" and s.images[0].mpp is None
     frame = next(s.frames())
-    assert frame.mpp == 0.5 and frame.gt[0].visibility == 0.0  # ignore region: neither taught nor scored
+    assert (
+        frame.mpp == 0.5 and frame.gt[0].visibility == 0.0
+    )  # ignore region: neither taught nor scored
     dropped = load_labelled(f"coco:{path}", class_map={"building": "skip"}, mpp=0.5)
     assert all(c in ("damaged", "ignore") for i in dropped.images for c in i.classes)
     assert dropped.skipped["class:building"] > 0
@@ -103,7 +109,12 @@ def test_wkt_polygons():
     parts = parse_wkt("MULTIPOLYGON (((1 2, 3 4, 5 6)), ((7 8, 9 10, 11 12), (0 0, 1 1, 2 2)))")
     assert [p[0].tolist() for p in parts] == [[1, 2], [7, 8]]
     assert parse_wkt("POLYGON EMPTY") is None
-    for bad in ("POLYGON ((1 2, 3 4))", "POINT (1 2)", "POLYGON ((1 2, 3 4, 5 6)", "POLYGON ((a b, 1 2, 3 4))"):
+    for bad in (
+        "POLYGON ((1 2, 3 4))",
+        "POINT (1 2)",
+        "POLYGON ((1 2, 3 4, 5 6)",
+        "POLYGON ((a b, 1 2, 3 4))",
+    ):
         with pytest.raises(ValueError):
             parse_wkt(bad)
 
@@ -130,24 +141,33 @@ def _break(kind, tmp_path):
     return f"coco:{path}"
 
 
-@pytest.mark.parametrize("kind, message", [
-    ("missing image", "coco: c.json: image not found: .*nope.png"),
-    ("bad polygon", r"coco: c.json: annotations\[2\]: bad polygon"),
-    ("bad bbox", r"coco: c.json: annotations\[2\]: bad bbox"),
-    ("unknown class", "coco: c.json: annotations.*class 'car' is neither healthy nor damaged"),
-    ("unknown image", "unknown image_id 99"),
-    ("not coco", "not a COCO file"),
-])
+@pytest.mark.parametrize(
+    "kind, message",
+    [
+        ("missing image", "coco: c.json: image not found: .*nope.png"),
+        ("bad polygon", r"coco: c.json: annotations\[2\]: bad polygon"),
+        ("bad bbox", r"coco: c.json: annotations\[2\]: bad bbox"),
+        ("unknown class", "coco: c.json: annotations.*class 'car' is neither healthy nor damaged"),
+        ("unknown image", "unknown image_id 99"),
+        ("not coco", "not a COCO file"),
+    ],
+)
 def test_malformed_coco_is_one_line(tmp_path, kind, message):
     with pytest.raises(ModelError, match=message) as err:
         load_labelled(_break(kind, tmp_path))
     assert "\n" not in str(err.value)
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda f: f.update(wkt="POLYGON ((1 2, 3 4))"), r"xbd: .*features.xy\[0\]: bad polygon"),
-    (lambda f: f["properties"].update(subtype="flooded"), "class 'flooded' is neither healthy nor damaged"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda f: f.update(wkt="POLYGON ((1 2, 3 4))"), r"xbd: .*features.xy\[0\]: bad polygon"),
+        (
+            lambda f: f["properties"].update(subtype="flooded"),
+            "class 'flooded' is neither healthy nor damaged",
+        ),
+    ],
+)
 def test_malformed_xbd_is_one_line(tmp_path, edit, message):
     labels = write_xbd(tmp_path, draw_images(1, seed=6))
     f0 = next(labels.glob("*.json"))
@@ -169,7 +189,10 @@ def test_other_bad_inputs(tmp_path):
         load_labelled(f"coco:{tmp_path / 'bad.json'}")
     with pytest.raises(ModelError, match="images folder not found"):
         images = draw_images(1)
-        load_labelled(f"coco:{write_coco(tmp_path / 'c.json', images, ['a.png'])}", images=tmp_path / "nowhere")
+        load_labelled(
+            f"coco:{write_coco(tmp_path / 'c.json', images, ['a.png'])}",
+            images=tmp_path / "nowhere",
+        )
     with pytest.raises(ModelError, match="class map"):
         parse_class_map("building=roof")
 
@@ -178,7 +201,9 @@ def test_split_is_deterministic_and_needs_two_images(coco, tmp_path):
     s = load_labelled(f"coco:{coco[0]}")
     train, val = s.split(0.34, seed=0)
     assert len(train) == 2 and len(val) == 1
-    assert {i.filename for i in train.images} | {i.filename for i in val.images} == {i.filename for i in s.images}
+    assert {i.filename for i in train.images} | {i.filename for i in val.images} == {
+        i.filename for i in s.images
+    }
     assert [i.filename for i in s.split(0.34, seed=0)[1].images] == [i.filename for i in val.images]
     with pytest.raises(ModelError, match="at least 2 images"):
         val.split(0.5)
@@ -193,8 +218,15 @@ def test_via_project_goes_straight_into_train_and_evaluate_detector(tmp_path):
     images = draw_images(2, seed=7)
     names = write_images(tmp_path, images)
     project = load_via(write_via2(tmp_path / "via.json", images, names))
-    model, stats = train_detector(project, steps=2, batch=2, input_size=(160, 120), crop=(96, 96),
-                                  model=Detector((8, 8, 8, 8), 8), progress=False)
+    model, stats = train_detector(
+        project,
+        steps=2,
+        batch=2,
+        input_size=(160, 120),
+        crop=(96, 96),
+        model=Detector((8, 8, 8, 8), 8),
+        progress=False,
+    )
     assert stats["frames"] == 2
     scores = evaluate_detector(model, project, (160, 120), threshold=0.99)
     assert scores["tp"] + scores["fn"] == sum(len(b) for _, b in images)

@@ -156,8 +156,19 @@ def test_camera_feed_serves_the_simulated_camera():
     finally:
         feed.stop()
     assert ok and img.shape == (120, 160, 3)
-    ref = SimCamera(scene, sim.camera, blur=False, noise=False, exposure=False, jpeg_quality=None,
-                    drop_prob=0.0).render(Pose(lat, lon, 30.0)).image
+    ref = (
+        SimCamera(
+            scene,
+            sim.camera,
+            blur=False,
+            noise=False,
+            exposure=False,
+            jpeg_quality=None,
+            drop_prob=0.0,
+        )
+        .render(Pose(lat, lon, 30.0))
+        .image
+    )
     # same view, up to noise, exposure drift and JPEG
     assert np.corrcoef(img.reshape(-1).astype(float), ref.reshape(-1).astype(float))[0, 1] > 0.8
     assert feed.rendered >= 1 and feed.errors == 0
@@ -167,8 +178,12 @@ def test_garbage_from_the_network_does_not_stop_the_server():
     import socket
 
     with MjpegServer(Source(), fps=30) as srv:
-        for junk in (b"\x00\xff" * 300 + b"\r\n\r\n", b"GET\r\n\r\n", b"POST /x HTTP/1.1\r\n\r\n",
-                     b"GET /" + b"a" * 70000 + b" HTTP/1.1\r\n\r\n"):
+        for junk in (
+            b"\x00\xff" * 300 + b"\r\n\r\n",
+            b"GET\r\n\r\n",
+            b"POST /x HTTP/1.1\r\n\r\n",
+            b"GET /" + b"a" * 70000 + b" HTTP/1.1\r\n\r\n",
+        ):
             with socket.create_connection(("127.0.0.1", srv.port), timeout=5) as s:
                 s.sendall(junk)
                 try:

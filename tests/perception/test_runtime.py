@@ -46,8 +46,9 @@ async def test_file_source_drops_what_the_worker_cannot_take(tmp_path):
     frames = [np.full((48, 64, 3), i, np.uint8) for i in range(60)]
     src = write_video(tmp_path / "v.avi", frames, fps=200.0)
     slow = SlowPipeline()
-    p = Perception(src, Camera.from_fov(64, 48, 70.0), grid_around(37.0, 37.0),
-                   lambda s: None, pipeline=slow)
+    p = Perception(
+        src, Camera.from_fov(64, 48, 70.0), grid_around(37.0, 37.0), lambda s: None, pipeline=slow
+    )
     ticks = 0
 
     async def ticker():
@@ -57,7 +58,7 @@ async def test_file_source_drops_what_the_worker_cannot_take(tmp_path):
             ticks += 1
 
     t = asyncio.create_task(ticker())
-    points = [ip async for ip in p.points()]   # a file source ends at EOF
+    points = [ip async for ip in p.points()]  # a file source ends at EOF
     t.cancel()
     assert points == []
     s = p.stats
@@ -74,9 +75,15 @@ async def test_unreachable_camera_is_counted_and_retried_not_fatal():
     with socket.socket() as sock:  # a port nobody listens on
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    p = Perception(f"http://127.0.0.1:{port}/stream.mjpg", Camera.from_fov(64, 48, 70.0),
-                   grid_around(37.0, 37.0), lambda s: None, pipeline=SlowPipeline(),
-                   stall_s=0.5, backoff_s=(0.05, 0.2))
+    p = Perception(
+        f"http://127.0.0.1:{port}/stream.mjpg",
+        Camera.from_fov(64, 48, 70.0),
+        grid_around(37.0, 37.0),
+        lambda s: None,
+        pipeline=SlowPipeline(),
+        stall_s=0.5,
+        backoff_s=(0.05, 0.2),
+    )
 
     async def consume():
         async for _ in p.points():
@@ -103,8 +110,14 @@ def test_reader_keeps_only_the_latest_frame():
 
 
 def _track(tid, box, cls=1, hits=5):
-    return NS(id=tid, box=np.array(box, np.float32), cls=cls, hits=hits, confidence=0.8,
-              centre=(box[0] + box[2] / 2, box[1] + box[3] / 2))
+    return NS(
+        id=tid,
+        box=np.array(box, np.float32),
+        cls=cls,
+        hits=hits,
+        confidence=0.8,
+        centre=(box[0] + box[2] / 2, box[1] + box[3] / 2),
+    )
 
 
 def test_geolocation_rules():
@@ -114,10 +127,19 @@ def test_geolocation_rules():
     pose = Pose(37.0, 37.0, 40.0)
     grid = grid_around(37.0, 37.0)
     p = Perception("unused", cam, grid, lambda s: pose)
-    centre_box = [300, 220, 40, 40]          # centre pixel (320, 240): right below the drone
-    out = p.geolocate([_track(1, centre_box), _track(2, centre_box, cls=0),
-                        _track(3, centre_box, hits=1), _track(4, [0, 100, 50, 50])], 640, 480, 1.0)
-    assert [ip.track_id for ip in out] == [1]           # healthy, too young, cut by the edge: no
+    centre_box = [300, 220, 40, 40]  # centre pixel (320, 240): right below the drone
+    out = p.geolocate(
+        [
+            _track(1, centre_box),
+            _track(2, centre_box, cls=0),
+            _track(3, centre_box, hits=1),
+            _track(4, [0, 100, 50, 50]),
+        ],
+        640,
+        480,
+        1.0,
+    )
+    assert [ip.track_id for ip in out] == [1]  # healthy, too young, cut by the edge: no
     ip = out[0]
     assert isinstance(ip, InterestPoint) and ip.cell == grid.to_cell(ip.lat, ip.lon)
     assert math.isclose(ip.lat, 37.0, abs_tol=1e-6) and math.isclose(ip.lon, 37.0, abs_tol=1e-6)
@@ -143,16 +165,27 @@ async def test_hovering_over_damage_yields_accurate_points(tmp_path):
     sim = SimCamera(scene, cam, seed=3, drop_prob=0.0)
     frames = [sim.render(pose) for _ in range(10)]
     src = write_video(tmp_path / "hover.avi", [f.image for f in frames], fps=10.0)
-    p = Perception(src, cam, grid_around(pose.lat, pose.lon), lambda s: pose,
-                   pipeline=Pipeline(threads=1), emit_hits=2)
+    p = Perception(
+        src,
+        cam,
+        grid_around(pose.lat, pose.lon),
+        lambda s: pose,
+        pipeline=Pipeline(threads=1),
+        emit_hits=2,
+    )
     points = [ip async for ip in p.points()]
     assert target.id in {g.id for g in frames[0].gt}
     assert points, "no interest points"
     near = []
     for ip in points:
         e, n = scene.to_local(ip.lat, ip.lon)
-        near.append(min(math.hypot(e - b.centre[0], n - b.centre[1])
-                        for b in scene.buildings if b.cls == "damaged"))
+        near.append(
+            min(
+                math.hypot(e - b.centre[0], n - b.centre[1])
+                for b in scene.buildings
+                if b.cls == "damaged"
+            )
+        )
         assert ip.cell is not None and 0 < ip.confidence <= 1
     assert max(near) < 6.0
     local = [scene.to_local(ip.lat, ip.lon) for ip in points]
@@ -165,8 +198,15 @@ async def test_mjpeg_stream_survives_a_camera_outage():
 
     rng = np.random.default_rng(0)
     server = MjpegServer(lambda: rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), fps=20).start()
-    p = Perception(server.url, Camera.from_fov(64, 48, 70.0), grid_around(37.0, 37.0),
-                   lambda s: None, pipeline=SlowPipeline(), stall_s=1.0, backoff_s=(0.1, 0.4))
+    p = Perception(
+        server.url,
+        Camera.from_fov(64, 48, 70.0),
+        grid_around(37.0, 37.0),
+        lambda s: None,
+        pipeline=SlowPipeline(),
+        stall_s=1.0,
+        backoff_s=(0.1, 0.4),
+    )
 
     async def consume():
         async for _ in p.points():

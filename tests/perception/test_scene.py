@@ -67,7 +67,9 @@ def test_building_ground_truth(scenes):
         for b in s.buildings:
             assert b.cls in ("healthy", "damaged")
             assert b.footprint.ndim == 2 and b.footprint.shape[1] == 2 and len(b.footprint) >= 4
-            assert np.all(np.abs(b.footprint[:, 0]) <= w_m / 2) and np.all(np.abs(b.footprint[:, 1]) <= h_m / 2)
+            assert np.all(np.abs(b.footprint[:, 0]) <= w_m / 2) and np.all(
+                np.abs(b.footprint[:, 1]) <= h_m / 2
+            )
             assert b.centre == pytest.approx(tuple(b.footprint.mean(axis=0)))
             inside = s.labels[footprint_mask(s, b)]
             if b.cls == "healthy":
@@ -82,7 +84,10 @@ def test_damaged_fraction_and_count():
     s = generate_scene(3, size_m=(120.0, 120.0), n_buildings=10, damaged_fraction=0.3)
     assert len(s.buildings) == 10
     assert sum(b.cls == "damaged" for b in s.buildings) == 3
-    assert all(b.cls == "healthy" for b in generate_scene(3, size_m=(80.0, 80.0), damaged_fraction=0.0).buildings)
+    assert all(
+        b.cls == "healthy"
+        for b in generate_scene(3, size_m=(80.0, 80.0), damaged_fraction=0.0).buildings
+    )
 
 
 def test_damaged_buildings_have_debris_outside_the_footprint(scenes):
@@ -136,7 +141,12 @@ def test_bad_arguments_are_usage_errors():
 
 def test_buildings_vary_in_shape_size_roof_and_orientation(scenes):
     bs = [b for s in scenes for b in s.buildings]
-    assert {b.shape for b in bs} == {"rect", "L"} and {b.roof for b in bs} == {"flat", "gable", "hip"}
+    assert {b.shape for b in bs} == {"rect", "L"} and {b.roof for b in bs} == {
+        "flat",
+        "gable",
+        "hip",
+    }
+
     def area(p):
         x, y = p[:, 0], p[:, 1]
         return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))

@@ -16,26 +16,47 @@ from swarm_companion.cli import main
 
 def test_harness_scene_writes_image_and_ground_truth(tmp_path, capsys):
     out = tmp_path / "town" / "scene.png"
-    assert main(["harness", "scene", "--seed", "4", "--size", "60,40", "--gsd", "0.2", "--overlay",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "harness",
+                "scene",
+                "--seed",
+                "4",
+                "--size",
+                "60,40",
+                "--gsd",
+                "0.2",
+                "--overlay",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     img = cv2.imread(str(out))
     assert img.shape == (200, 300, 3)
     doc = json.loads(out.with_suffix(".json").read_text())
     assert doc["gsd"] == 0.2 and doc["size_m"] == [60.0, 40.0] and doc["buildings"]
     b = doc["buildings"][0]
-    assert b["class"] in ("healthy", "damaged") and len(b["footprint_latlon"]) == len(b["footprint_en"])
+    assert b["class"] in ("healthy", "damaged") and len(b["footprint_latlon"]) == len(
+        b["footprint_en"]
+    )
     assert (tmp_path / "town" / "scene_overlay.png").exists()
     assert f"{len(doc['buildings'])} buildings" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("argv", [
-    ["harness", "scene", "--size", "10,x"],
-    ["harness", "scene", "--gsd", "-1"],
-    ["harness", "scene", "--out", "scene.tiff"],
-    ["harness", "sequence", "--size", "big"],
-    ["harness", "sequence", "--count", "0"],
-    ["harness", "camera", "--fps", "0"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["harness", "scene", "--size", "10,x"],
+        ["harness", "scene", "--gsd", "-1"],
+        ["harness", "scene", "--out", "scene.tiff"],
+        ["harness", "sequence", "--size", "big"],
+        ["harness", "sequence", "--count", "0"],
+        ["harness", "camera", "--fps", "0"],
+    ],
+)
 def test_bad_input_exits_2(argv, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2
@@ -44,8 +65,31 @@ def test_bad_input_exits_2(argv, tmp_path, monkeypatch, capsys):
 
 
 def test_harness_sequence_writes_mot_folders(tmp_path):
-    assert main(["harness", "sequence", "--seed", "5", "--count", "2", "--frames", "6", "--size", "128,96",
-                 "--mode", "low_fps", "--drop-prob", "0", "--scene-size", "70,70", "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "harness",
+                "sequence",
+                "--seed",
+                "5",
+                "--count",
+                "2",
+                "--frames",
+                "6",
+                "--size",
+                "128,96",
+                "--mode",
+                "low_fps",
+                "--drop-prob",
+                "0",
+                "--scene-size",
+                "70,70",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     dirs = sorted(p.name for p in tmp_path.iterdir())
     assert dirs == ["SYN-0005-low_fps", "SYN-0006-low_fps"]
     seq = read_mot(tmp_path / dirs[0])
@@ -55,8 +99,25 @@ def test_harness_sequence_writes_mot_folders(tmp_path):
 
 def test_harness_camera_serves_mjpeg(capsys):
     result = {}
-    t = threading.Thread(target=lambda: result.setdefault("rc", main(
-        ["harness", "camera", "--seed", "2", "--fps", "10", "--duration", "3", "--scene-size", "90,90"])))
+    t = threading.Thread(
+        target=lambda: result.setdefault(
+            "rc",
+            main(
+                [
+                    "harness",
+                    "camera",
+                    "--seed",
+                    "2",
+                    "--fps",
+                    "10",
+                    "--duration",
+                    "3",
+                    "--scene-size",
+                    "90,90",
+                ]
+            ),
+        )
+    )
     t.start()
     url = None
     deadline = time.monotonic() + 30

@@ -41,14 +41,18 @@ class BrightSquares(nn.Module):
             b = F.avg_pool2d(b, self.k, 1, self.k // 2, count_include_pad=False)
         heat = torch.cat([30 * (b - 0.2), torch.full_like(b, -10.0)], 1)
         n, _, h, w = b.shape
-        return {"heatmap": heat, "size": self.log_size.view(1, 2, 1, 1).expand(n, 2, h, w),
-                "offset": torch.full((n, 2, h, w), 0.5), "features": []}
+        return {
+            "heatmap": heat,
+            "size": self.log_size.view(1, 2, 1, 1).expand(n, 2, h, w),
+            "offset": torch.full((n, 2, h, w), 0.5),
+            "features": [],
+        }
 
 
 def square_image(size=(2000, 1500), boxes=((1000, 600, 40, 30),)) -> np.ndarray:
     img = np.full((size[1], size[0], 3), 90, np.uint8)
     for x, y, w, h in boxes:
-        img[y:y + h, x:x + w] = 255
+        img[y : y + h, x : x + w] = 255
     return img
 
 
@@ -64,10 +68,15 @@ def test_resample_round_trip_of_a_box_in_a_large_image():
     assert small.shape[:2] == (round(1500 * 0.3 / GENERATED_MPP), round(2000 * 0.3 / GENERATED_MPP))
     ys, xs = np.nonzero(small[:, :, 0] > 170)
     # the square at the model's scale, to within a resampled pixel
-    np.testing.assert_allclose([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1],
-                               [1000 * sx, 600 * sy, 1040 * sx, 630 * sy], atol=1.5)
+    np.testing.assert_allclose(
+        [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1],
+        [1000 * sx, 600 * sy, 1040 * sx, 630 * sy],
+        atol=1.5,
+    )
     # metres are kept: 40 px * 0.3 m = 12 m = that many model pixels * the model's mpp
-    assert (xs.max() + 1 - xs.min()) * GENERATED_MPP == pytest.approx(40 * 0.3, abs=2 * GENERATED_MPP)
+    assert (xs.max() + 1 - xs.min()) * GENERATED_MPP == pytest.approx(
+        40 * 0.3, abs=2 * GENERATED_MPP
+    )
 
 
 def test_tiles_cover_the_image_with_overlap():
@@ -78,9 +87,11 @@ def test_tiles_cover_the_image_with_overlap():
     grid = tile_grid(3427, 2570, (512, 512), 128)
     cover = np.zeros((2570, 3427), bool)
     for x0, y0, w, h in grid:
-        cover[y0:y0 + h, x0:x0 + w] = True
+        cover[y0 : y0 + h, x0 : x0 + w] = True
     assert cover.all()
-    np.testing.assert_allclose(clip_boxes(np.array([[-5.0, 10, 20, 600]]), 0, 0, 512, 512), [[0, 10, 15, 502]])
+    np.testing.assert_allclose(
+        clip_boxes(np.array([[-5.0, 10, 20, 600]]), 0, 0, 512, 512), [[0, 10, 15, 502]]
+    )
 
 
 def test_detect_finds_the_box_in_image_pixels():
@@ -117,14 +128,20 @@ def test_merge_prefers_whole_boxes_then_scores():
     boxes = np.array([[0, 0, 10, 10], [2, 0, 20, 10], [100, 100, 10, 10]], np.float32)
     scores = np.array([0.9, 0.6, 0.5], np.float32)
     cut = np.array([True, False, False])
-    assert sorted(merge(boxes, scores, cut).tolist()) == [1, 2]   # the cut box goes, though it scored best
+    assert sorted(merge(boxes, scores, cut).tolist()) == [
+        1,
+        2,
+    ]  # the cut box goes, though it scored best
     assert sorted(merge(boxes, scores, np.zeros(3, bool)).tolist()) == [0, 2]
 
 
 def test_no_fixed_detection_cap():
     hh, ww = 120, 160
-    out = {"heatmap": torch.full((1, 2, hh, ww), -10.0), "size": torch.zeros(1, 2, hh, ww),
-           "offset": torch.zeros(1, 2, hh, ww)}
+    out = {
+        "heatmap": torch.full((1, 2, hh, ww), -10.0),
+        "size": torch.zeros(1, 2, hh, ww),
+        "offset": torch.zeros(1, 2, hh, ww),
+    }
     out["heatmap"][0, 0, 1::3, 1::3] = 3.0  # 40 x 53 = 2120 isolated peaks
     size = (ww * STRIDE, hh * STRIDE)
     assert MAX_DETECTIONS >= 1000
@@ -134,7 +151,7 @@ def test_no_fixed_detection_cap():
     model = BrightSquares((12 / STRIDE, 12 / STRIDE), k=3)
     img = np.full((1500, 2000, 3), 90, np.uint8)
     for x, y, w, h in boxes:
-        img[y:y + h, x:x + w] = 255
+        img[y : y + h, x : x + w] = 255
     meta = {**META, "threshold": 0.05}
     assert len(detect(model, img, GENERATED_MPP, meta, max_detections=5000)) == len(boxes)
     assert len(detect(model, img, GENERATED_MPP, meta, max_detections=100)) == 100

@@ -17,7 +17,11 @@ class CosineDAN(DAN):
         self.extra.data.fill_(2.0)
 
     def affinity(self, f1, f2):
-        return 10 * torch.nn.functional.normalize(f1, dim=1) @ torch.nn.functional.normalize(f2, dim=1).T
+        return (
+            10
+            * torch.nn.functional.normalize(f1, dim=1)
+            @ torch.nn.functional.normalize(f2, dim=1).T
+        )
 
 
 APPEAR = torch.eye(4)  # four perfectly distinct appearances
@@ -28,8 +32,9 @@ def dets(boxes, cls=None) -> Detections:
     n = len(boxes)
     cls = np.zeros(n, np.int64) if cls is None else np.asarray(cls)
     probs = np.stack([1.0 - cls, cls.astype(float)], 1).astype(np.float32) * 0.8 + 0.1
-    return Detections(boxes, np.full(n, 0.9, np.float32), cls, probs,
-                      boxes[:, :2] + boxes[:, 2:] / 2)
+    return Detections(
+        boxes, np.full(n, 0.9, np.float32), cls, probs, boxes[:, :2] + boxes[:, 2:] / 2
+    )
 
 
 def test_assign_respects_threshold():
@@ -41,7 +46,7 @@ def test_assign_respects_threshold():
 def test_ids_follow_appearance_not_position():
     tr = DANTracker(CosineDAN(), memory=3, min_hits=2, max_misses=2, max_shift=None)
     box = [[0, 0, 10, 10], [100, 0, 10, 10], [200, 0, 10, 10]]
-    assert tr.update(dets(box), APPEAR[:3]) == []          # tentative after one hit
+    assert tr.update(dets(box), APPEAR[:3]) == []  # tentative after one hit
     first = {t.id: t.box[0] for t in tr.update(dets(box), APPEAR[:3])}
     assert sorted(first) == [1, 2, 3]
     # objects swap places wildly (a fast turn): appearance keeps the ids
@@ -81,7 +86,7 @@ def test_memory_bridges_an_occlusion():
 def test_unlike_detection_starts_a_new_track():
     tr = DANTracker(CosineDAN(), memory=3, min_hits=1)
     tr.update(dets([[0, 0, 10, 10]]), APPEAR[:1])
-    out = tr.update(dets([[0, 0, 10, 10]]), APPEAR[1:2])   # same place, other appearance
+    out = tr.update(dets([[0, 0, 10, 10]]), APPEAR[1:2])  # same place, other appearance
     assert [t.id for t in out] == [2]
 
 
@@ -97,9 +102,9 @@ def test_class_is_voted_over_the_track():
 def test_motion_gate_rules_out_a_look_alike_across_the_frame():
     tr = DANTracker(CosineDAN(), memory=3, min_hits=1, max_shift=3.0)
     tr.update(dets([[0, 0, 10, 10]]), APPEAR[:1])
-    near = tr.update(dets([[25, 0, 10, 10]]), APPEAR[:1])       # 2.5 box sizes: same track
+    near = tr.update(dets([[25, 0, 10, 10]]), APPEAR[:1])  # 2.5 box sizes: same track
     assert [t.id for t in near] == [1]
-    far = tr.update(dets([[200, 0, 10, 10]]), APPEAR[:1])       # 17.5 box sizes: a new one
+    far = tr.update(dets([[200, 0, 10, 10]]), APPEAR[:1])  # 17.5 box sizes: a new one
     assert [t.id for t in far] == [2]
 
 
@@ -133,8 +138,10 @@ def test_a_building_back_in_view_gets_its_old_id():
 
 def test_far_look_alikes_do_not_dilute_a_near_match():
     tr = DANTracker(CosineDAN(), memory=1, min_hits=1, max_shift=3.0)
-    tr.update(dets([[0, 0, 10, 10], [200, 0, 10, 10], [400, 0, 10, 10], [600, 0, 10, 10]]),
-              APPEAR[[0, 0, 0, 0]])
+    tr.update(
+        dets([[0, 0, 10, 10], [200, 0, 10, 10], [400, 0, 10, 10], [600, 0, 10, 10]]),
+        APPEAR[[0, 0, 0, 0]],
+    )
     near = dets([[5, 0, 10, 10]])
     gate = tr.gate(near.boxes)
     assert gate[:, 0].tolist() == [True, False, False, False]

@@ -25,7 +25,10 @@ def test_variants_give_four_q_values_per_episode(variant):
 
 
 def test_maxpool_pools_the_conv_output_and_none_keeps_full_resolution():
-    mp, none = QNet(NetConfig(14, 14, variant="maxpool", k=2)), QNet(NetConfig(14, 14, variant="none"))
+    mp, none = (
+        QNet(NetConfig(14, 14, variant="maxpool", k=2)),
+        QNet(NetConfig(14, 14, variant="none")),
+    )
     assert any(isinstance(m, torch.nn.MaxPool2d) for m in mp.glob)
     assert not any(isinstance(m, torch.nn.MaxPool2d) for m in none.glob)
     assert mp.trunk[0].in_features < none.trunk[0].in_features
@@ -49,8 +52,12 @@ def test_extent_model_serves_any_grid_and_counts_up_to_its_extent():
 
 
 def test_glimpse_model_has_a_fixed_input_for_any_grid_and_survives_its_file(tmp_path):
-    net = QNet(NetConfig(10, 10, variant="none", local_size=7, extent=32, glimpse=11, scales=(3, 9)))
-    assert net.trunk[0].in_features == net.cfg.width * 7 * 7 + net.cfg.global_width * 11 * 11  # any grid
+    net = QNet(
+        NetConfig(10, 10, variant="none", local_size=7, extent=32, glimpse=11, scales=(3, 9))
+    )
+    assert (
+        net.trunk[0].in_features == net.cfg.width * 7 * 7 + net.cfg.global_width * 11 * 11
+    )  # any grid
     rng = np.random.default_rng(4)
     path = save_model(net, tmp_path / "g.pt", {})
     loaded = DDQNPolicy(load_net(str(path)))
@@ -111,7 +118,9 @@ def test_symmetry_averaged_policy_is_invariant_under_the_grid_symmetries(tmp_pat
     p8 = DDQNPolicy(net, symmetries=8)
     q = p8.q_values(b)
     for sym in SYMMETRIES[1:]:
-        mirrored = CoverageBatch(b.spec, transform_cells(b.agents, 8, 8, sym), transform_cells(b.points, 8, 8, sym))
+        mirrored = CoverageBatch(
+            b.spec, transform_cells(b.agents, 8, 8, sym), transform_cells(b.points, 8, 8, sym)
+        )
         # the averaged value of action a here is the value of a's image in the mirrored grid
         assert np.allclose(p8.q_values(mirrored)[:, symmetric_actions(sym)], q, atol=1e-5)
     assert not np.allclose(DDQNPolicy(net).q_values(b), q)  # averaging changes the values

@@ -20,13 +20,16 @@ def test_parse_baselines_models_and_symmetry_counts():
     assert parse_policy(" ddqn:10x10 ").symmetries is None
 
 
-@pytest.mark.parametrize("text, message", [
-    ("", "non-empty"),
-    ("bogus", "unknown policy 'bogus'"),
-    ("ddqn:nope", "no DDQN model 'nope'"),
-    ("ddqn:10x10@3", "symmetry count"),
-    ("greedy@x", "symmetry count"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("", "non-empty"),
+        ("bogus", "unknown policy 'bogus'"),
+        ("ddqn:nope", "no DDQN model 'nope'"),
+        ("ddqn:10x10@3", "symmetry count"),
+        ("greedy@x", "symmetry count"),
+    ],
+)
 def test_bad_references_are_refused_when_parsed(text, message):
     with pytest.raises(ModelError, match=message):
         parse_policy(text)
@@ -44,7 +47,9 @@ def test_the_service_refuses_a_policy_that_does_not_serve_the_mission_grid():
     mission = load_mission(MISSION)
     rows, cols = mission.grid().rows, mission.grid().cols
     assert (rows, cols) != (12, 12)
-    cfg = parse_config(f'[drone]\nid = "{mission.drone_ids[0]}"\n[planner]\npolicy = "ddqn:12x12"\n')
+    cfg = parse_config(
+        f'[drone]\nid = "{mission.drone_ids[0]}"\n[planner]\npolicy = "ddqn:12x12"\n'
+    )
     with pytest.raises(ConfigError, match=f"planner.policy: .*not {rows} x {cols}"):
         Companion(cfg)._use_mission(mission)
     with pytest.raises(ConfigError, match=f"planner.policy: .*not {rows} x {cols}"):

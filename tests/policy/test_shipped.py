@@ -67,7 +67,11 @@ def test_every_issue_model_is_shipped_with_metadata():
         assert name in shipped_models()
         meta = load_metadata(name)
         assert meta["command"].startswith("python -m models.train_ddqn")
-        assert meta["seed"] is not None and meta["training"]["wall_s"] > 0 and meta["training"]["evals"]
+        assert (
+            meta["seed"] is not None
+            and meta["training"]["wall_s"] > 0
+            and meta["training"]["evals"]
+        )
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
@@ -80,11 +84,21 @@ def test_shipped_model_keeps_its_measured_quality(name, results):
         assert ddqn["mean"] < results(name, baseline)["mean"], baseline
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=() if SHIPPED[n][4] else pytest.mark.xfail(
-        strict=True, reason="issue 8 target not reached by this shipped model (docs/policy.md)"))
-    for n in sorted(SHIPPED)
-])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(
+            n,
+            marks=()
+            if SHIPPED[n][4]
+            else pytest.mark.xfail(
+                strict=True,
+                reason="issue 8 target not reached by this shipped model (docs/policy.md)",
+            ),
+        )
+        for n in sorted(SHIPPED)
+    ],
+)
 def test_issue_targets(name, results):
     target = SHIPPED[name][3]
     ddqn = results(name, "ddqn")

@@ -18,8 +18,20 @@ from world.policies import nearest_unvisited
 
 torch.set_num_threads(1)
 
-TINY = dict(world=["5x5:2:2"], num_envs=16, batch_size=32, buffer_size=4000, learning_starts=100,
-            eval_every=300, eval_instances=10, eval_max_steps=12, hidden=32, width=8, global_width=4, threads=1)
+TINY = dict(
+    world=["5x5:2:2"],
+    num_envs=16,
+    batch_size=32,
+    buffer_size=4000,
+    learning_starts=100,
+    eval_every=300,
+    eval_instances=10,
+    eval_max_steps=12,
+    hidden=32,
+    width=8,
+    global_width=4,
+    threads=1,
+)
 
 
 @pytest.mark.parametrize("scale", [1.0, 1 / 3])  # 1/3: --per-agent-reward with 3 agents
@@ -42,7 +54,9 @@ def test_experiences_follow_each_agent_one_time_step_with_the_system_reward(scal
             continue  # truncated: windows cut by the step limit are dropped
         a, n = spec.n_agents, len(moves)
         # agent d's experience from move m sums the system reward of moves m .. m + A - 1
-        want = sorted((round(scale * sum(moves[m : m + a]), 5), float(m + a >= n)) for m in range(n))
+        want = sorted(
+            (round(scale * sum(moves[m : m + a]), 5), float(m + a >= n)) for m in range(n)
+        )
         assert sorted(got) == want
         checked += 1
     assert checked >= 3
@@ -112,7 +126,9 @@ def test_teacher_labels_never_step_into_a_no_go_cell():
         near_wall += int(into[live].any(1).sum())
         batch.move((mask * rng.random(mask.shape)).argmax(1))
     assert np.array_equal(batch.completion, iset.optimum)
-    assert near_wall > 50  # the labels were tested next to the wall, where Manhattan would walk into it
+    assert (
+        near_wall > 50
+    )  # the labels were tested next to the wall, where Manhattan would walk into it
 
 
 def test_teacher_labels_are_stored_with_the_experience_of_their_state(tmp_path):
@@ -128,7 +144,9 @@ def test_teacher_labels_are_stored_with_the_experience_of_their_state(tmp_path):
         labels.update(zip(marker.tolist(), mask, strict=True))
         exps, _ = ro.advance(local, glob, tr.rng.integers(0, 4, n), tr.rng, mask)
         for e in exps:
-            for tag, stored in zip(e["local"][:, 0, 0, 0].astype(int).tolist(), e["expert"], strict=True):
+            for tag, stored in zip(
+                e["local"][:, 0, 0, 0].astype(int).tolist(), e["expert"], strict=True
+            ):
                 assert np.array_equal(stored, labels[tag]) and stored.any()
                 checked += 1
     assert checked > 100
@@ -161,10 +179,16 @@ def test_margin_term_lifts_the_labelled_moves_above_the_others(tmp_path):
     expert = np.zeros((n, 4), bool)
     expert[np.arange(n), rng.integers(0, 4, n)] = True
     expert[: n // 2, 0] = True  # some states with two optimal moves
-    exp = {"local": rng.random((n, *ls)).astype(np.float32), "glob": rng.random((n, *gs)).astype(np.float32),
-           "next_local": rng.random((n, *ls)).astype(np.float32), "next_glob": rng.random((n, *gs)).astype(np.float32),
-           "action": rng.integers(0, 4, n), "reward": np.zeros(n, np.float32), "done": np.ones(n, np.float32),
-           "expert": expert}
+    exp = {
+        "local": rng.random((n, *ls)).astype(np.float32),
+        "glob": rng.random((n, *gs)).astype(np.float32),
+        "next_local": rng.random((n, *ls)).astype(np.float32),
+        "next_glob": rng.random((n, *gs)).astype(np.float32),
+        "action": rng.integers(0, 4, n),
+        "reward": np.zeros(n, np.float32),
+        "done": np.ones(n, np.float32),
+        "expert": expert,
+    }
     tr.replay.add(exp)
     for _ in range(300):
         tr.update()
@@ -178,9 +202,17 @@ def test_learning_rate_anneals_to_lr_end_over_the_run(tmp_path):
     tr = Trainer(Args(out=str(tmp_path), lr=1e-3, lr_end=1e-4, total_steps=1000, **TINY))
     ls, gs = tr.obs_spec.shapes(5, 5)
     n = 64
-    tr.replay.add({"local": np.zeros((n, *ls), np.float32), "glob": np.zeros((n, *gs), np.float32),
-                   "next_local": np.zeros((n, *ls), np.float32), "next_glob": np.zeros((n, *gs), np.float32),
-                   "action": np.zeros(n, np.int64), "reward": np.zeros(n, np.float32), "done": np.ones(n, np.float32)})
+    tr.replay.add(
+        {
+            "local": np.zeros((n, *ls), np.float32),
+            "glob": np.zeros((n, *gs), np.float32),
+            "next_local": np.zeros((n, *ls), np.float32),
+            "next_glob": np.zeros((n, *gs), np.float32),
+            "action": np.zeros(n, np.int64),
+            "reward": np.zeros(n, np.float32),
+            "done": np.ones(n, np.float32),
+        }
+    )
     for steps, want in ((0, 1e-3), (500, 5.5e-4), (1000, 1e-4), (5000, 1e-4)):
         tr.steps = steps
         tr.update()
@@ -193,17 +225,33 @@ def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path, gamma):
     ls, gs = tr.obs_spec.shapes(5, 5)
     rng = np.random.default_rng(0)
     n = 64
-    exp = {"local": rng.random((n, *ls)).astype(np.float32), "glob": rng.random((n, *gs)).astype(np.float32),
-           "next_local": rng.random((n, *ls)).astype(np.float32), "next_glob": rng.random((n, *gs)).astype(np.float32),
-           "action": rng.integers(0, 4, n), "reward": rng.random(n).astype(np.float32),
-           "done": (rng.random(n) < 0.3).astype(np.float32)}
+    exp = {
+        "local": rng.random((n, *ls)).astype(np.float32),
+        "glob": rng.random((n, *gs)).astype(np.float32),
+        "next_local": rng.random((n, *ls)).astype(np.float32),
+        "next_glob": rng.random((n, *gs)).astype(np.float32),
+        "action": rng.integers(0, 4, n),
+        "reward": rng.random(n).astype(np.float32),
+        "done": (rng.random(n) < 0.3).astype(np.float32),
+    }
     tr.replay.add(exp)
     torch.nn.init.normal_(tr.target.adv.weight)  # make online and target differ
-    d = {k: torch.from_numpy(v[:n].astype(np.float32)) for k, v in tr.replay.data.items() if k != "action"}
+    d = {
+        k: torch.from_numpy(v[:n].astype(np.float32))
+        for k, v in tr.replay.data.items()
+        if k != "action"
+    }
     with torch.no_grad():
         a_next = tr.net(d["next_local"], d["next_glob"]).argmax(1)
-        expect = d["reward"] + tr.args.gamma * (1 - d["done"]) * tr.target(d["next_local"], d["next_glob"])[torch.arange(n), a_next]
-        q = tr.net(d["local"], d["glob"])[torch.arange(n), torch.from_numpy(tr.replay.data["action"][:n])]
+        expect = (
+            d["reward"]
+            + tr.args.gamma
+            * (1 - d["done"])
+            * tr.target(d["next_local"], d["next_glob"])[torch.arange(n), a_next]
+        )
+        q = tr.net(d["local"], d["glob"])[
+            torch.arange(n), torch.from_numpy(tr.replay.data["action"][:n])
+        ]
     tr.rng = np.random.default_rng(1)  # update() samples its batch with the trainer's generator
     idx = np.random.default_rng(1).integers(0, n, tr.args.batch_size)
     want = torch.mean((q[idx] - expect[idx]) ** 2)
@@ -212,7 +260,9 @@ def test_double_dqn_target_uses_online_argmax_and_target_value(tmp_path, gamma):
 
 def test_training_logs_evaluations_and_exports_a_model(tmp_path):
     save = tmp_path / "ddqn_tiny.pt"
-    summary = train(Args(out=str(tmp_path / "run"), total_steps=900, save=str(save), **TINY), progress=False)
+    summary = train(
+        Args(out=str(tmp_path / "run"), total_steps=900, save=str(save), **TINY), progress=False
+    )
     lines = [json.loads(x) for x in (tmp_path / "run" / "evals.jsonl").read_text().splitlines()]
     assert len(lines) >= 3 and lines[0]["steps"] == 0 and lines[-1]["steps"] >= 900
     assert all(0 < x["ratio"] for x in lines) and summary["grad_steps"] > 0
@@ -233,11 +283,16 @@ def test_checkpoint_resumes_exactly(tmp_path):
                 self._on_sigint()
             return super().update(demo_only)
 
-    assert CtrlCHalfWay(Args(out=str(tmp_path / "b"), total_steps=800, **common)).run(progress=False)["interrupted"]
+    assert CtrlCHalfWay(Args(out=str(tmp_path / "b"), total_steps=800, **common)).run(
+        progress=False
+    )["interrupted"]
     train(Args(out=str(tmp_path / "b"), total_steps=800, resume=True, **common), progress=False)
     a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
-    assert a["counters"]["steps"] == b["counters"]["steps"] and a["counters"]["grad_steps"] == b["counters"]["grad_steps"]
+    assert (
+        a["counters"]["steps"] == b["counters"]["steps"]
+        and a["counters"]["grad_steps"] == b["counters"]["grad_steps"]
+    )
     for k in a["net"]:
         assert torch.equal(a["net"][k], b["net"][k]), k
     assert np.array_equal(a["replay"]["data"]["action"], b["replay"]["data"]["action"])
@@ -250,14 +305,17 @@ def test_interrupt_saves_a_checkpoint(tmp_path):
     assert summary["interrupted"] and (tmp_path / "checkpoint.pt").is_file()
 
 
-@pytest.mark.parametrize("argv", [
-    ["train", "policy", "--world", "10x10"],
-    ["train", "policy", "--variant", "median"],
-    ["train", "policy", "--world", "10x10:5:5", "--world", "12x12:5:5"],
-    ["train", "policy", "--demos", "10"],
-    ["train", "policy", "--gamma", "1.5"],
-    ["train", "policy", "--teacher", "oracle"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "policy", "--world", "10x10"],
+        ["train", "policy", "--variant", "median"],
+        ["train", "policy", "--world", "10x10:5:5", "--world", "12x12:5:5"],
+        ["train", "policy", "--demos", "10"],
+        ["train", "policy", "--gamma", "1.5"],
+        ["train", "policy", "--teacher", "oracle"],
+    ],
+)
 def test_bad_options_exit_2(argv, tmp_path, capsys):
     assert cli_main([*argv, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
@@ -292,14 +350,45 @@ def test_ctrl_c_on_the_command_line_saves_a_checkpoint_and_exits_cleanly(tmp_pat
 
     root = Path(__file__).resolve().parents[2]
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "swarm_companion.cli", "train", "policy", "--world", "5x5:2:2", "--out", str(out),
-           "--total-steps", "100000000", "--num-envs", "8", "--eval-instances", "5", "--eval-every", "200",
-           "--hidden", "16", "--width", "4", "--global-width", "4", "--quiet"]
-    proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    cmd = [
+        sys.executable,
+        "-m",
+        "swarm_companion.cli",
+        "train",
+        "policy",
+        "--world",
+        "5x5:2:2",
+        "--out",
+        str(out),
+        "--total-steps",
+        "100000000",
+        "--num-envs",
+        "8",
+        "--eval-instances",
+        "5",
+        "--eval-every",
+        "200",
+        "--hidden",
+        "16",
+        "--width",
+        "4",
+        "--global-width",
+        "4",
+        "--quiet",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=root,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     try:
         for _ in range(600):  # wait (up to ~2 min) until training is under way
-            if (out / "evals.jsonl").is_file() and len((out / "evals.jsonl").read_text().splitlines()) >= 2:
+            if (out / "evals.jsonl").is_file() and len(
+                (out / "evals.jsonl").read_text().splitlines()
+            ) >= 2:
                 break
             time.sleep(0.2)
         proc.send_signal(signal.SIGINT)

@@ -38,8 +38,15 @@ def offset(east_m: float, north_m: float, origin=HOME) -> tuple[float, float]:
     return lat + north_m / M_PER_DEG, lon + east_m / (M_PER_DEG * math.cos(math.radians(lat)))
 
 
-def mission_toml(grid: int = 6, cell: float = 20.0, points=((1.5, 2.5), (4.5, 3.5)), cover_alt: float = 20.0,
-                 transit_speed: float = 8.0, cover_speed: float = 5.0, mission_id: str = "faults") -> str:
+def mission_toml(
+    grid: int = 6,
+    cell: float = 20.0,
+    points=((1.5, 2.5), (4.5, 3.5)),
+    cover_alt: float = 20.0,
+    transit_speed: float = 8.0,
+    cover_speed: float = 5.0,
+    mission_id: str = "faults",
+) -> str:
     """A grid x grid area of `cell` m cells whose south-west corner is 10 m north and
     half the area west of HOME (the launch point is outside it, as in the sim), with
     known interest points at `points` (cell units east, north of that corner)."""
@@ -47,13 +54,39 @@ def mission_toml(grid: int = 6, cell: float = 20.0, points=((1.5, 2.5), (4.5, 3.
     sw = (-w / 2, 10.0)
     corners = [offset(sw[0] + e, sw[1] + n) for e, n in ((0, 0), (w, 0), (w, w), (0, w))]
     poly = ", ".join(f"[{lat:.8f}, {lon:.8f}]" for lat, lon in corners)
-    lines = ["[mission]", f'id = "{mission_id}"', "", "[area]", f"polygon = [{poly}]", "",
-             "[grid]", f"cell_size = {cell}", "rotation = 0.0", "",
-             "[altitudes]", f"transit = {cover_alt + 10}", f"cover = {cover_alt}", "layer_spacing = 3.0", "",
-             "[speeds]", f"transit = {transit_speed}", f"cover = {cover_speed}", "",
-             "[navigation]", "acceptance_radius = 2.0", "",
-             "[home]", f"lat = {HOME[0]}", f"lon = {HOME[1]}", f"alt_amsl = {HOME[2]}", "",
-             "[[drones]]", 'id = "d1"', "sysid = 1", ""]
+    lines = [
+        "[mission]",
+        f'id = "{mission_id}"',
+        "",
+        "[area]",
+        f"polygon = [{poly}]",
+        "",
+        "[grid]",
+        f"cell_size = {cell}",
+        "rotation = 0.0",
+        "",
+        "[altitudes]",
+        f"transit = {cover_alt + 10}",
+        f"cover = {cover_alt}",
+        "layer_spacing = 3.0",
+        "",
+        "[speeds]",
+        f"transit = {transit_speed}",
+        f"cover = {cover_speed}",
+        "",
+        "[navigation]",
+        "acceptance_radius = 2.0",
+        "",
+        "[home]",
+        f"lat = {HOME[0]}",
+        f"lon = {HOME[1]}",
+        f"alt_amsl = {HOME[2]}",
+        "",
+        "[[drones]]",
+        'id = "d1"',
+        "sysid = 1",
+        "",
+    ]
     for e, n in points:
         lat, lon = offset(sw[0] + e * cell, sw[1] + n * cell)
         lines += ["[[interest_points]]", f"lat = {lat:.8f}", f"lon = {lon:.8f}", ""]
@@ -61,9 +94,18 @@ def mission_toml(grid: int = 6, cell: float = 20.0, points=((1.5, 2.5), (4.5, 3.
 
 
 class FaultRig:
-    def __init__(self, tmp_path: Path, safety: SafetySection | None = None, *, speedup: float = SPEEDUP,
-                 warmup=None, params: dict | None = None, mission: str | None = None,
-                 companion_cls=Companion, exit_when_done: bool = False) -> None:
+    def __init__(
+        self,
+        tmp_path: Path,
+        safety: SafetySection | None = None,
+        *,
+        speedup: float = SPEEDUP,
+        warmup=None,
+        params: dict | None = None,
+        mission: str | None = None,
+        companion_cls=Companion,
+        exit_when_done: bool = False,
+    ) -> None:
         self.dir = Path(tmp_path)
         self.safety = safety or SafetySection()
         self.speedup = speedup
@@ -79,17 +121,27 @@ class FaultRig:
     async def __aenter__(self) -> FaultRig:
         (self.dir / "mq").mkdir(parents=True, exist_ok=True)
         self.mq = Mosquitto(self.dir / "mq").start()
-        self.swarm = MockSwarm(1, HOME, speedup=self.speedup, homes=[HOME], warmup=self.warmup,
-                               params=self.params).start()
+        self.swarm = MockSwarm(
+            1, HOME, speedup=self.speedup, homes=[HOME], warmup=self.warmup, params=self.params
+        ).start()
         self.bus = BusConfig(port=self.mq.port, mission="faults")
         cfg = ServiceConfig(base_dir=str(self.dir), bus=self.bus, safety=self.safety)
-        cfg = dataclasses.replace(cfg, drone=dataclasses.replace(cfg.drone, id="d1"),
-                                  autopilot=dataclasses.replace(cfg.autopilot, url=self.swarm.endpoint(0, "udp")))
+        cfg = dataclasses.replace(
+            cfg,
+            drone=dataclasses.replace(cfg.drone, id="d1"),
+            autopilot=dataclasses.replace(cfg.autopilot, url=self.swarm.endpoint(0, "udp")),
+        )
         self.comp = self.companion_cls(cfg, exit_when_done=self.exit_when_done)
         self.task = asyncio.create_task(self.comp.run())
         self.op = await OperatorClient(self.bus).__aenter__()
-        await self.until(lambda: self.comp.ap is not None and self.comp.bus is not None
-                         and self.comp.bus.connected.is_set(), 30.0)
+        await self.until(
+            lambda: (
+                self.comp.ap is not None
+                and self.comp.bus is not None
+                and self.comp.bus.connected.is_set()
+            ),
+            30.0,
+        )
         return self
 
     async def __aexit__(self, *exc) -> None:
@@ -130,8 +182,10 @@ class FaultRig:
                 self.task.result()  # raise what killed the companion
                 raise AssertionError(f"companion exited while waiting for {what}")
             if time.monotonic() - t0 > timeout:
-                raise TimeoutError(f"{what} not met; state {self.comp.sm.state} ({self.comp.sm.reason}), "
-                                   f"vehicle {self.state.mode} armed={self.state.armed}")
+                raise TimeoutError(
+                    f"{what} not met; state {self.comp.sm.state} ({self.comp.sm.reason}), "
+                    f"vehicle {self.state.mode} armed={self.state.armed}"
+                )
             await asyncio.sleep(0.05)
 
     async def add_peer(self, grid: int = 6):

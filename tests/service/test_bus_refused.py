@@ -17,12 +17,17 @@ pytestmark = pytest.mark.skipif(not have_mosquitto(), reason="mosquitto not inst
 
 
 async def test_refused_credentials_stop_a_grounded_companion(tmp_path, caplog):
-    with Mosquitto(tmp_path, passwords={"d1": "right"}) as mq, \
-            MockSwarm(1, HOME, speedup=4.0, homes=[HOME]) as swarm:
+    with (
+        Mosquitto(tmp_path, passwords={"d1": "right"}) as mq,
+        MockSwarm(1, HOME, speedup=4.0, homes=[HOME]) as swarm,
+    ):
         bus = BusConfig(port=mq.port, mission="faults", username="d1", password="wrong")
         cfg = ServiceConfig(base_dir=str(tmp_path), bus=bus)
-        cfg = dataclasses.replace(cfg, drone=dataclasses.replace(cfg.drone, id="d1"),
-                                  autopilot=dataclasses.replace(cfg.autopilot, url=swarm.endpoint(0, "udp")))
+        cfg = dataclasses.replace(
+            cfg,
+            drone=dataclasses.replace(cfg.drone, id="d1"),
+            autopilot=dataclasses.replace(cfg.autopilot, url=swarm.endpoint(0, "udp")),
+        )
         comp = Companion(cfg)
         assert await asyncio.wait_for(comp.run(), 60) == 2
         assert not swarm.state(0).armed

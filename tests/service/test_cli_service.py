@@ -24,7 +24,10 @@ def test_example_config_and_mission_load():
 @pytest.mark.parametrize(
     "argv,needle",
     [
-        (["run", "--config", "/nonexistent/drone.toml"], "/nonexistent/drone.toml: cannot read (No such file"),
+        (
+            ["run", "--config", "/nonexistent/drone.toml"],
+            "/nonexistent/drone.toml: cannot read (No such file",
+        ),
         (["mission", "start"], "needs a mission file"),
         (["mission", "start", "/nonexistent.toml"], "cannot read"),
         (["sim", "--drones", "0"], "--drones must be in 1..50"),
@@ -40,11 +43,17 @@ def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
 def test_bad_config_field_via_subprocess(tmp_path):
     bad = tmp_path / "drone.toml"
     bad.write_text('[safety]\nabort_action = "explode"\n')
-    p = subprocess.run([sys.executable, "-m", "swarm_companion.cli", "run", "--config", str(bad)],
-                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "swarm_companion.cli", "run", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert p.returncode == 2
     assert p.stderr.strip().splitlines() == [
-        "swarm-companion: error: drone.toml: safety.abort_action: must be one of rtl, land, hold, got 'explode'"]
+        "swarm-companion: error: drone.toml: safety.abort_action: must be one of rtl, land, hold, got 'explode'"
+    ]
 
 
 def test_status_table_shows_drones_and_progress():
@@ -53,7 +62,9 @@ def test_status_table_shows_drones_and_progress():
 
     reports = {
         "d1": StatusReport("d1", 100.0, Status("cover:cover", "GUIDED", (3, 4), 87.0, 0.2, 4, 2)),
-        "d2": StatusReport("d2", 99.0, Status("landed", "LAND", None, float("nan"), float("nan"), 4, 3)),
+        "d2": StatusReport(
+            "d2", 99.0, Status("landed", "LAND", None, float("nan"), float("nan"), 4, 3)
+        ),
     }
     text = render_table(reports, now=101.0)
     lines = text.splitlines()

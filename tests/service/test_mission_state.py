@@ -5,13 +5,26 @@ from companion.mission import MissionStateMachine, State, TransitionError
 
 def test_nominal_mission_path():
     m = MissionStateMachine("d1")
-    for event, state in [("start", State.PREFLIGHT), ("ready", State.TAKEOFF), ("airborne", State.COVER),
-                         ("complete", State.RETURNING), ("landed", State.LANDED)]:
+    for event, state in [
+        ("start", State.PREFLIGHT),
+        ("ready", State.TAKEOFF),
+        ("airborne", State.COVER),
+        ("complete", State.RETURNING),
+        ("landed", State.LANDED),
+    ]:
         assert m.fire(event) == state
-    assert [h[1] for h in m.history] == [State.PREFLIGHT, State.TAKEOFF, State.COVER, State.RETURNING, State.LANDED]
+    assert [h[1] for h in m.history] == [
+        State.PREFLIGHT,
+        State.TAKEOFF,
+        State.COVER,
+        State.RETURNING,
+        State.LANDED,
+    ]
 
 
-@pytest.mark.parametrize("action,expected", [("rtl", State.RETURNING), ("land", State.LANDING), ("hold", State.HOLDING)])
+@pytest.mark.parametrize(
+    "action,expected", [("rtl", State.RETURNING), ("land", State.LANDING), ("hold", State.HOLDING)]
+)
 def test_abort_from_cover_goes_to_configured_state(action, expected):
     m = MissionStateMachine("d1", state=State.COVER)
     assert m.fire(f"abort:{action}") == expected

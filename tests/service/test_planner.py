@@ -39,7 +39,10 @@ class ScriptedPolicy:
 def polygon_area(points_m, centre=CENTRE):
     """A MissionArea from (east, north) metre vertices around centre (flat-earth offsets)."""
     lat0, lon0 = centre
-    ring = [(lat0 + n / 111_320.0, lon0 + e / (111_320.0 * math.cos(math.radians(lat0)))) for e, n in points_m]
+    ring = [
+        (lat0 + n / 111_320.0, lon0 + e / (111_320.0 * math.cos(math.radians(lat0))))
+        for e, n in points_m
+    ]
     return MissionArea([ring])
 
 
@@ -90,7 +93,9 @@ def test_survey_lanes_cover_every_band():
             assert all(c0 <= c < c1 for c in lanes)
             assert len(lanes) == -(-(c1 - c0) // swath)  # enough lanes for the band
             # every column of the band is within the swath of some lane
-            assert all(min(abs(c - lane) for lane in lanes) <= swath / 2 + 0.5 for c in range(c0, c1))
+            assert all(
+                min(abs(c - lane) for lane in lanes) <= swath / 2 + 0.5 for c in range(c0, c1)
+            )
             assert {r for r, _ in route} == {0, 9}  # each lane runs the whole length
 
 
@@ -134,7 +139,9 @@ def test_no_waypoint_ever_leaves_the_area(verts, actions, start):
     planner = Planner(grid.rows, grid.cols, grid.nogo, ScriptedPolicy(actions))
     cell = nearest_free_cell(grid.rows, grid.cols, grid.nogo, start)
     for _ in range(len(actions)):
-        d = planner.decide([cell], 0, {nearest_free_cell(grid.rows, grid.cols, grid.nogo, (0, 0)), (-1, -1)})
+        d = planner.decide(
+            [cell], 0, {nearest_free_cell(grid.rows, grid.cols, grid.nogo, (0, 0)), (-1, -1)}
+        )
         try:
             wp = waypoint_for(grid, d.cell, 30.0)
         except UnsafeTarget:
@@ -165,4 +172,12 @@ def _convex_hull(points):
 
 
 def _area(poly):
-    return abs(sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(poly, poly[1:] + poly[:1], strict=False))) / 2
+    return (
+        abs(
+            sum(
+                x0 * y1 - x1 * y0
+                for (x0, y0), (x1, y1) in zip(poly, poly[1:] + poly[:1], strict=False)
+            )
+        )
+        / 2
+    )

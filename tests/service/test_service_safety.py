@@ -37,15 +37,22 @@ async def fly_one(tmp_path, safety: SafetySection, during=None):
     swarm = MockSwarm(1, sim.home, speedup=4.0).start()
     bus = BusConfig(port=port, mission="safety")
     cfg = ServiceConfig(base_dir=str(tmp_path), bus=bus, safety=safety)
-    cfg = dataclasses.replace(cfg, drone=dataclasses.replace(cfg.drone, id="d1", mission="mission.toml"),
-                              autopilot=dataclasses.replace(cfg.autopilot, url=swarm.endpoint(0, "udp")))
+    cfg = dataclasses.replace(
+        cfg,
+        drone=dataclasses.replace(cfg.drone, id="d1", mission="mission.toml"),
+        autopilot=dataclasses.replace(cfg.autopilot, url=swarm.endpoint(0, "udp")),
+    )
     comp = Companion(cfg)
     task = asyncio.create_task(comp.run())
     try:
         async with OperatorClient(BusConfig(port=port, mission="safety")) as op:
-            await wait_for(lambda: comp.ap is not None and comp.bus is not None and comp.bus.connected.is_set())
+            await wait_for(
+                lambda: comp.ap is not None and comp.bus is not None and comp.bus.connected.is_set()
+            )
             await op.start(text)
-            await wait_for(lambda: comp.sm.state not in (State.IDLE, State.PREFLIGHT, State.TAKEOFF))
+            await wait_for(
+                lambda: comp.sm.state not in (State.IDLE, State.PREFLIGHT, State.TAKEOFF)
+            )
             if during is not None:
                 await during(broker)
             await wait_for(lambda: comp.sm.state in (State.RETURNING, State.LANDED), 90.0)
@@ -70,6 +77,8 @@ async def test_bus_lost_returns_when_configured(tmp_path):
     async def kill_broker(broker):
         await broker.stop()
 
-    comp, _ = await fly_one(tmp_path, SafetySection(bus_lost_action="rtl", bus_timeout_s=1.0), during=kill_broker)
+    comp, _ = await fly_one(
+        tmp_path, SafetySection(bus_lost_action="rtl", bus_timeout_s=1.0), during=kill_broker
+    )
     assert any(h[2] == "abort:rtl" for h in comp.sm.history)
     assert comp.sm.reason == "bus lost" or comp.sm.state == State.LANDED

@@ -42,7 +42,9 @@ def test_rotated_mission_places_points_and_drones(tmp_path, rotation):
         assert float(y) / g.cell_size == pytest.approx(-0.5, abs=1e-3)
         assert float(x) / g.cell_size == pytest.approx(2 * k + 1, abs=1e-3)
     hx, hy = g.to_grid_xy(m.home.lat, m.home.lon)
-    assert (float(hx) / g.cell_size, float(hy) / g.cell_size) == pytest.approx((5.0, -0.5), abs=1e-3)
+    assert (float(hx) / g.cell_size, float(hy) / g.cell_size) == pytest.approx(
+        (5.0, -0.5), abs=1e-3
+    )
     # the text sent to the drones is the mission's own serialisation, read back the same
     from geo.mission import loads_mission
 
@@ -76,7 +78,12 @@ def test_cells_entered_follows_the_track_between_samples(tmp_path):
 
 
 def test_vehicle_problem_is_the_autopilots_state():
-    assert vehicle_problem(VehicleView("mock", 1.0, 2.0, 0.0, armed=False, mode="LAND", landed=True, age_s=0.0)) is None
+    assert (
+        vehicle_problem(
+            VehicleView("mock", 1.0, 2.0, 0.0, armed=False, mode="LAND", landed=True, age_s=0.0)
+        )
+        is None
+    )
     flying = VehicleView("mock", 1.0, 2.0, 36.0, armed=True, mode="GUIDED", landed=False, age_s=0.0)
     assert vehicle_problem(flying) == "armed in GUIDED at 36.0 m"
     assert "no telemetry" in vehicle_problem(VehicleView("telemetry"))
@@ -96,7 +103,9 @@ async def test_a_crash_of_the_sim_still_writes_the_report(tmp_path, monkeypatch)
     assert rep.reason.startswith("simulation error")
     on_disk = json.loads((tmp_path / "run" / "report.json").read_text())
     assert on_disk["ok"] is False and "injected" in on_disk["error"]
-    assert set(on_disk["vehicles"]) == {f"d{i}" for i in range(1, 6)}  # read before the mock stopped
+    assert set(on_disk["vehicles"]) == {
+        f"d{i}" for i in range(1, 6)
+    }  # read before the mock stopped
     assert "RuntimeError" in (tmp_path / "run" / "sim-error.txt").read_text()
     assert sim.swarm is not None and sim.swarm._closed  # everything stopped
 
@@ -118,7 +127,9 @@ async def test_a_report_that_cannot_be_written_is_one_error_line(tmp_path, monke
 
     monkeypatch.setattr(simmod, "_write_text", full_disk)
     monkeypatch.setattr(Simulation, "start_broker", broken_broker)
-    rep = await Simulation(SimOptions(out=str(tmp_path / "run"), perception=False, plot=False)).run()
+    rep = await Simulation(
+        SimOptions(out=str(tmp_path / "run"), perception=False, plot=False)
+    ).run()
     assert rep.write_error.endswith("report.json: No space left on device")
     assert "\n" not in rep.write_error and "error: cannot write" in rep.text()
 
@@ -134,14 +145,26 @@ async def test_full_output_disk_the_sim_ends_with_its_report(tmp_path):
     for i in range(1, 4):
         (out / "tlogs" / f"vehicle_{i}.tlog").symlink_to("/dev/full")
     (out / "report.json").symlink_to("/dev/full")
-    sim = Simulation(SimOptions(out=str(out), drones=3, perception=False, policy="insertion", seed=3,
-                                speedup=8.0, timeout_s=200.0, plot=True))
+    sim = Simulation(
+        SimOptions(
+            out=str(out),
+            drones=3,
+            perception=False,
+            policy="insertion",
+            seed=3,
+            speedup=8.0,
+            timeout_s=200.0,
+            plot=True,
+        )
+    )
     rep = await sim.run()
     assert rep.ok, rep.text()  # the flight itself was fine ...
     assert "No space left on device" in rep.write_error  # ... its report.json was not written ...
     assert any("3 tlog(s) could not be written" in w for w in rep.warnings), rep.text()
     assert (out / "trajectories.png").stat().st_size > 0  # ... what could be written was
-    assert sum(sim.swarm.counters(i).tlog_errors for i in range(3)) == 3  # one line per tlog, not 38,000
+    assert (
+        sum(sim.swarm.counters(i).tlog_errors for i in range(3)) == 3
+    )  # one line per tlog, not 38,000
 
 
 @pytest.mark.slow
@@ -149,8 +172,18 @@ async def test_full_output_disk_the_sim_ends_with_its_report(tmp_path):
 async def test_cold_autopilots_the_sim_waits_for_armable_and_completes(tmp_path):
     """ArduCopter 4.7's warm-up (home ~18 s, armable ~40 s after boot): started at t = 0,
     the mission still completes; the sim started it when the autopilots allowed."""
-    rep = await Simulation(SimOptions(out=str(tmp_path / "run"), cold=True, perception=False, policy="insertion",
-                                      seed=3, speedup=16.0, timeout_s=200.0, plot=False)).run()
+    rep = await Simulation(
+        SimOptions(
+            out=str(tmp_path / "run"),
+            cold=True,
+            perception=False,
+            policy="insertion",
+            seed=3,
+            speedup=16.0,
+            timeout_s=200.0,
+            plot=False,
+        )
+    ).run()
     assert rep.ok, rep.text()
     assert rep.armable_after_s is not None and rep.armable_after_s >= 40.0, rep.armable_after_s
 
@@ -163,12 +196,24 @@ async def test_real_autopilot_endpoints_tracks_tlogs_and_verdict_from_telemetry(
     not depend on the companions; the camera is rendered from that telemetry."""
     from sitl_harness.mock_autopilot import MockSwarm
 
-    swarm = MockSwarm(3, (47.397742, 8.545594, 488.0), speedup=8.0, spacing_m=10.0,
-                      params={"WPNAV_SPEED": 500.0}).start()
+    swarm = MockSwarm(
+        3, (47.397742, 8.545594, 488.0), speedup=8.0, spacing_m=10.0, params={"WPNAV_SPEED": 500.0}
+    ).start()
     try:
         urls = [swarm.endpoint(i, "tcp") for i in range(3)]
-        sim = Simulation(SimOptions(out=str(tmp_path / "run"), drones=3, autopilots=urls, perception=False,
-                                    policy="insertion", seed=3, speedup=8.0, timeout_s=200.0, plot=True))
+        sim = Simulation(
+            SimOptions(
+                out=str(tmp_path / "run"),
+                drones=3,
+                autopilots=urls,
+                perception=False,
+                policy="insertion",
+                seed=3,
+                speedup=8.0,
+                timeout_s=200.0,
+                plot=True,
+            )
+        )
         rep = await sim.run()
         truth = [swarm.state(i) for i in range(3)]
     finally:
@@ -190,8 +235,15 @@ async def test_camera_is_rendered_from_the_relays_telemetry(tmp_path):
     from sitl_harness.mock_autopilot import MockSwarm
 
     swarm = MockSwarm(1, (47.397742, 8.545594, 488.0)).start()
-    sim = Simulation(SimOptions(out=str(tmp_path / "run"), drones=1, autopilots=[swarm.endpoint(0, "tcp")],
-                                plot=False, grid=4))
+    sim = Simulation(
+        SimOptions(
+            out=str(tmp_path / "run"),
+            drones=1,
+            autopilots=[swarm.endpoint(0, "tcp")],
+            plot=False,
+            grid=4,
+        )
+    )
     try:
         sim.out.mkdir(parents=True)
         await sim.start_relays()

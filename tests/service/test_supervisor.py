@@ -24,7 +24,9 @@ def faults_of(comp) -> list[Fault]:
 
 async def fly_to_cover(rig: FaultRig) -> None:
     await rig.start()
-    await rig.until(lambda: rig.comp.sm.state == State.COVER and rig.comp.target is not None, 90, "cover")
+    await rig.until(
+        lambda: rig.comp.sm.state == State.COVER and rig.comp.target is not None, 90, "cover"
+    )
 
 
 async def released(rig: FaultRig) -> None:
@@ -54,7 +56,9 @@ async def test_pilot_mode_switch_preempts_and_abort_is_still_obeyed(tmp_path, mo
         assert rig.state.mode == mode  # we did not fight the pilot
         # the operator's abort is obeyed in a preempted state too: the vehicle flies, so it is commanded
         await rig.op.abort("rtl")
-        await rig.until(lambda: rig.comp.sm.state in (State.RETURNING, State.LANDED), 20, "abort obeyed")
+        await rig.until(
+            lambda: rig.comp.sm.state in (State.RETURNING, State.LANDED), 20, "abort obeyed"
+        )
         await rig.until(lambda: rig.comp.sm.state == State.LANDED, 90, "landed")
     assert not rig.final.armed
 
@@ -111,8 +115,14 @@ async def test_reboot_is_noticed_streams_come_back_and_it_never_resumes(tmp_path
         await released(rig)
         # streams asked for again: fresh positions with the new boot's clock, home read again
         tel0 = rig.comp.ap.telemetry
-        await rig.until(lambda: rig.comp.ap.telemetry.position_stamp > tel0.position_stamp
-                        and rig.comp.ap.telemetry.home is not None, 20, "telemetry back")
+        await rig.until(
+            lambda: (
+                rig.comp.ap.telemetry.position_stamp > tel0.position_stamp
+                and rig.comp.ap.telemetry.home is not None
+            ),
+            20,
+            "telemetry back",
+        )
         assert rig.comp.ap.telemetry.time_boot_ms < rig.state.time_boot_s * 1000 + 5000
         # never resumes on its own: a while later still on the ground, disarmed, failed
         sim0 = rig.swarm.sim_time()
@@ -132,7 +142,9 @@ async def test_cold_autopilot_arms_when_armable_and_flies(tmp_path, caplog):
         await rig.until(lambda: rig.comp.sm.state == State.PREFLIGHT, 20, "preflight")
         await rig.until(lambda: "waiting for" in rig.comp.note, 20, "preflight note")
         await rig.until(lambda: rig.state.armed, 120, "armed")
-        assert rig.state.time_boot_s >= rig.swarm.vehicles[0].warmup.ready_s  # not before it was armable
+        assert (
+            rig.state.time_boot_s >= rig.swarm.vehicles[0].warmup.ready_s
+        )  # not before it was armable
         await rig.until(lambda: rig.comp.sm.state == State.LANDED, 150, "mission flown")
         assert rig.comp.cover.visited_by_me
     notes = [r.__dict__.get("note", "") for r in caplog.records if r.getMessage() == "preflight"]
@@ -141,7 +153,9 @@ async def test_cold_autopilot_arms_when_armable_and_flies(tmp_path, caplog):
 
 
 async def test_cold_autopilot_preflight_timeout_fails_with_the_reason(tmp_path):
-    async with FaultRig(tmp_path, warmup=True, safety=SafetySection(preflight_timeout_s=2.0)) as rig:
+    async with FaultRig(
+        tmp_path, warmup=True, safety=SafetySection(preflight_timeout_s=2.0)
+    ) as rig:
         await rig.start()
         await rig.until(lambda: rig.comp.sm.state == State.FAILED, 30, "failed")
         assert "not ready after 2 s" in rig.comp.sm.reason
@@ -155,7 +169,10 @@ async def test_dead_companion_its_vehicle_returns_by_itself(tmp_path):
         v = rig.swarm.vehicles[0]
         assert v.params["FS_GCS_ENABLE"] == 0  # ArduPilot's default: no GCS failsafe
         await fly_to_cover(rig)
-        assert v.params["FS_GCS_ENABLE"] == 1 and v.params["SYSID_MYGCS"] == rig.comp.ap.link.source_system
+        assert (
+            v.params["FS_GCS_ENABLE"] == 1
+            and v.params["SYSID_MYGCS"] == rig.comp.ap.link.source_system
+        )
         assert v.params["FS_GCS_TIMEOUT"] == 10.0
         await rig.kill()
         await rig.until(lambda: rig.state.mode == "RTL", 30, "vehicle RTL by its own failsafe")
@@ -181,7 +198,9 @@ async def test_two_missions_in_a_row_on_one_companion(tmp_path):
         await rig.until(lambda: not rig.state.armed, 30, "disarmed")
         await rig.start()
         await rig.until(lambda: rig.comp.sm.state == State.COVER, 60, "second mission airborne")
-        assert rig.comp.smap.unvisited() and not rig.comp._released  # fresh map, claims its points again
+        assert (
+            rig.comp.smap.unvisited() and not rig.comp._released
+        )  # fresh map, claims its points again
         await rig.until(lambda: rig.comp.sm.state == State.LANDED, 120, "second mission")
         assert sorted(rig.comp.cover.visited_by_me) == sorted(first)
         assert [e for _, _, e in rig.comp.sm.history].count("landed") == 2
@@ -215,7 +234,7 @@ async def test_mission_speed_is_commanded_not_wpnav_speed(tmp_path):
         while rig.comp.sm.state not in (State.RETURNING, State.LANDED) and len(speeds) < 100:
             st = rig.state
             if rig.comp.sm.state == State.COVER and rig.comp._speed_sent == 5.0:
-                speeds.append((st.vn ** 2 + st.ve ** 2) ** 0.5)
+                speeds.append((st.vn**2 + st.ve**2) ** 0.5)
             await asyncio.sleep(0.05)
         assert len(speeds) > 20
         settled = speeds[10:]  # the deceleration from the transit speed
@@ -268,7 +287,9 @@ async def test_link_drop_releases_then_the_gcs_failsafe_rtl_is_seen_as_the_autop
         await released(rig)
         assert rig.comp.sm.state == State.COVER  # released, the vehicle not yet judged
         await rig.until(lambda: rig.state.mode == "RTL", 30, "the vehicle's own GCS failsafe")
-        await rig.until(lambda: rig.comp.sm.state == State.FAILSAFE, 30, "failsafe once the link is back")
+        await rig.until(
+            lambda: rig.comp.sm.state == State.FAILSAFE, 30, "failsafe once the link is back"
+        )
         assert Fault.EXTERNAL_MODE not in faults_of(rig.comp)
         await rig.until(lambda: not rig.state.armed, 120, "landed by the failsafe")
     assert not rig.final.armed

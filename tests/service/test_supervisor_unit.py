@@ -5,8 +5,18 @@ import dataclasses
 from companion.autopilot.base import StatusText, Telemetry
 from companion.supervisor import REACTIONS, Fault, Supervisor
 
-FLYING = Telemetry(stamp=10.0, lat=47.0, lon=8.0, alt_rel=20.0, mode="GUIDED", armed=True, system_status=4,
-                   position_stamp=10.0, time_boot_ms=60_000, ekf_flags=831)
+FLYING = Telemetry(
+    stamp=10.0,
+    lat=47.0,
+    lon=8.0,
+    alt_rel=20.0,
+    mode="GUIDED",
+    armed=True,
+    system_status=4,
+    position_stamp=10.0,
+    time_boot_ms=60_000,
+    ekf_flags=831,
+)
 
 
 def sup_flying() -> Supervisor:
@@ -46,10 +56,24 @@ def test_mode_change_with_critical_status_or_failsafe_text_is_the_autopilots():
 def test_our_own_commands_and_unsupervised_states_are_not_faults():
     s = sup_flying()
     s.expect_mode("RTL")  # we commanded it
-    assert s.check(dataclasses.replace(FLYING, mode="RTL", position_stamp=10.1), True, 0.1, [], 10.1, True) == []
+    assert (
+        s.check(
+            dataclasses.replace(FLYING, mode="RTL", position_stamp=10.1), True, 0.1, [], 10.1, True
+        )
+        == []
+    )
     s = sup_flying()  # returning / landed: not supervising modes
-    assert s.check(dataclasses.replace(FLYING, mode="LOITER", position_stamp=10.1), True, 0.1, [], 10.1,
-                   False) == []
+    assert (
+        s.check(
+            dataclasses.replace(FLYING, mode="LOITER", position_stamp=10.1),
+            True,
+            0.1,
+            [],
+            10.1,
+            False,
+        )
+        == []
+    )
 
 
 def test_disarm_not_by_us():
@@ -61,8 +85,14 @@ def test_disarm_not_by_us():
 def test_heartbeat_gap_holds_judgement_until_the_boot_clock_says_reboot():
     s = sup_flying()
     for k in range(20):  # heartbeats every 0.25 s: that is the period
-        s.check(dataclasses.replace(FLYING, position_stamp=10 + k * 0.05), True, (k % 5) * 0.05, [],
-                10 + k * 0.05, True)
+        s.check(
+            dataclasses.replace(FLYING, position_stamp=10 + k * 0.05),
+            True,
+            (k % 5) * 0.05,
+            [],
+            10 + k * 0.05,
+            True,
+        )
     # 2 s silence, then a fresh autopilot: STABILIZE, disarmed (would read as a pilot's disarm)
     s.check(dataclasses.replace(FLYING, position_stamp=11.0), True, 2.0, [], 12.0, True)
     booted = dataclasses.replace(FLYING, mode="STABILIZE", armed=False, position_stamp=11.0)

@@ -29,7 +29,11 @@ def test_gymnasium_matches_the_batch():
             obs, reward, terminated, truncated, info = env.step(step)
             r, done = batch.step(step[None])
             assert (env.batch.agents == batch.agents).all()
-            assert reward == r[0] and terminated == batch.terminated[0] and truncated == batch.truncated[0]
+            assert (
+                reward == r[0]
+                and terminated == batch.terminated[0]
+                and truncated == batch.truncated[0]
+            )
             expected = [observe(batch, OBS, d) for d in range(SPEC.n_agents)]
             assert (obs["local"] == np.concatenate([e[0] for e in expected])).all()
             assert (obs["global"] == np.concatenate([e[1] for e in expected])).all()

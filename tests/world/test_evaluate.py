@@ -66,7 +66,11 @@ def test_instance_file_round_trip(tmp_path):
     path = tmp_path / "inst.json"
     save_instances(path, iset)
     back = load_instances(path)
-    assert back.spec == iset.spec and (back.agents == iset.agents).all() and (back.points == iset.points).all()
+    assert (
+        back.spec == iset.spec
+        and (back.agents == iset.agents).all()
+        and (back.points == iset.points).all()
+    )
     assert (back.blocked == blocked).all()
     assert load_instances(path, max_steps=30).spec.max_steps == 30
 
@@ -84,7 +88,10 @@ GOOD = {"rows": 4, "cols": 4, "instances": [{"agents": [[0, 0]], "points": [[3, 
         ({"instances": [{"agents": [[0, 4]], "points": [[1, 1]]}]}, "outside the 4 x 4 grid"),
         ({"instances": [{"agents": [[0, 0.5]], "points": [[1, 1]]}]}, "pair of integers"),
         ({"instances": [{"agents": [[0, 0]], "points": []}]}, "at least one agent and one point"),
-        ({"instances": GOOD["instances"] + [{"agents": [[0, 0]], "points": [[1, 1]]}]}, "all must match"),
+        (
+            {"instances": GOOD["instances"] + [{"agents": [[0, 0]], "points": [[1, 1]]}]},
+            "all must match",
+        ),
         ({"blocked": [[1, 2]]}, "is blocked"),
         ({"format": "other"}, "format must be"),
         ({"max_steps": 2}, "below the grid diameter"),

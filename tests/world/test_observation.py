@@ -118,8 +118,16 @@ def test_glimpses_sum_counts_and_average_blocked_cells_per_scale():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(local_size=4), dict(local_size=0), dict(downsample=0), dict(extent=0), dict(glimpse=4),
-     dict(glimpse=5, scales=(2,)), dict(glimpse=5, scales=()), dict(glimpse=5, downsample=2)],
+    [
+        dict(local_size=4),
+        dict(local_size=0),
+        dict(downsample=0),
+        dict(extent=0),
+        dict(glimpse=4),
+        dict(glimpse=5, scales=(2,)),
+        dict(glimpse=5, scales=()),
+        dict(glimpse=5, downsample=2),
+    ],
 )
 def test_bad_observation_specs(kwargs):
     with pytest.raises(WorldError):
@@ -164,6 +172,8 @@ def test_symmetric_copies_are_the_flipped_and_transposed_observations():
     assert transform_cells(np.array([0, 1]), 4, 5, SYMMETRIES[7]).tolist() == [3, 3]
     with pytest.raises(WorldError, match="1..8"):
         observe_symmetric(b, spec, 9)
-    with pytest.raises(WorldError, match="needs an observation extent"):  # 4 x 5 and 5 x 4 maps differ
+    with pytest.raises(
+        WorldError, match="needs an observation extent"
+    ):  # 4 x 5 and 5 x 4 maps differ
         observe_symmetric(b, ObservationSpec(), 8)
     assert observe_symmetric(b, ObservationSpec(), 4)[1].shape == (4, 3, 7, 9)

@@ -33,9 +33,13 @@ def brute_force(rows, cols, agents, points, blocked=None):
         for a in range(n_a):
             mine = [n_a + i for i, x in enumerate(assign) if x == a]
             if mine:
-                worst = max(worst, min(
-                    sum(d[u, v] for u, v in zip((a, *perm), perm, strict=False)) for perm in itertools.permutations(mine)
-                ))
+                worst = max(
+                    worst,
+                    min(
+                        sum(d[u, v] for u, v in zip((a, *perm), perm, strict=False))
+                        for perm in itertools.permutations(mine)
+                    ),
+                )
         best = min(best, worst)
     return best
 
@@ -45,7 +49,9 @@ def test_optimum_matches_brute_force(n_agents, n_points):
     spec = WorldSpec(6, 7, n_agents, n_points)
     agents, points = random_instances(spec, 12, np.random.default_rng(n_agents * 10 + n_points))
     got = optimal_times(6, 7, agents, points)
-    expected = [brute_force(6, 7, a.tolist(), p.tolist()) for a, p in zip(agents, points, strict=True)]
+    expected = [
+        brute_force(6, 7, a.tolist(), p.tolist()) for a, p in zip(agents, points, strict=True)
+    ]
     assert got.tolist() == expected
 
 
@@ -55,12 +61,17 @@ def test_optimum_around_blocked_cells():
     spec = WorldSpec(5, 5, 2, 3)
     agents, points = random_instances(spec, 10, np.random.default_rng(4), blocked)
     got = optimal_times(5, 5, agents, points, blocked)
-    expected = [brute_force(5, 5, a.tolist(), p.tolist(), blocked) for a, p in zip(agents, points, strict=True)]
+    expected = [
+        brute_force(5, 5, a.tolist(), p.tolist(), blocked)
+        for a, p in zip(agents, points, strict=True)
+    ]
     assert got.tolist() == expected
     cells = np.stack(np.divmod(np.arange(25), 5), -1)
     d = cell_distances(5, 5, cells, cells, blocked)
     free = ~blocked.ravel()
-    assert (d[np.ix_(free, free)] < 5 * 5).all()  # the wall has a gap: every free cell reaches every other
+    assert (
+        d[np.ix_(free, free)] < 5 * 5
+    ).all()  # the wall has a gap: every free cell reaches every other
     assert (d[np.ix_(free, ~free)] == UNREACHABLE).all()  # no move enters a blocked cell
 
 
@@ -99,7 +110,9 @@ def test_optimal_plan_is_a_real_solution():
     agents, points = random_instances(spec, 20, np.random.default_rng(7))
     times = optimal_times(9, 9, agents, points)
     for i in range(20):
-        inst = Instance(9, 9, tuple(map(tuple, agents[i].tolist())), tuple(map(tuple, points[i].tolist())))
+        inst = Instance(
+            9, 9, tuple(map(tuple, agents[i].tolist())), tuple(map(tuple, points[i].tolist()))
+        )
         plan = optimal_plan(inst)
         assert plan.time == times[i]
         assert sorted(j for route in plan.routes for j in route) == list(range(6))
@@ -134,14 +147,22 @@ def instances(draw):
     cells = rows * cols
     n_agents = draw(st.integers(1, min(3, cells - 1)))
     n_points = draw(st.integers(1, min(5, cells - n_agents)))
-    picks = draw(st.lists(st.integers(0, cells - 1), min_size=n_agents + n_points,
-                          max_size=n_agents + n_points, unique=True))
+    picks = draw(
+        st.lists(
+            st.integers(0, cells - 1),
+            min_size=n_agents + n_points,
+            max_size=n_agents + n_points,
+            unique=True,
+        )
+    )
     flat = np.array(picks)
     c = np.stack(np.divmod(flat, cols), -1)
     blocked = None
     if draw(st.booleans()):  # some no-go cells among the free ones
         free = sorted(set(range(cells)) - set(picks))
-        walls = draw(st.lists(st.sampled_from(free), unique=True, max_size=len(free))) if free else []
+        walls = (
+            draw(st.lists(st.sampled_from(free), unique=True, max_size=len(free))) if free else []
+        )
         if walls:
             blocked = np.zeros((rows, cols), bool)
             blocked.flat[walls] = True

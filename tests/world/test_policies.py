@@ -86,8 +86,10 @@ def test_bottleneck_assignment_is_optimal():
             r, c = bottleneck_assignment(cost)
             assert len(r) == min(n_rows, n_cols) == len(set(c.tolist()))
             best = min(
-                (max(cost[i, j] for i, j in zip(rows, cols, strict=True)),
-                 sum(cost[i, j] for i, j in zip(rows, cols, strict=True)))
+                (
+                    max(cost[i, j] for i, j in zip(rows, cols, strict=True)),
+                    sum(cost[i, j] for i, j in zip(rows, cols, strict=True)),
+                )
                 for rows in itertools.permutations(range(n_rows), min(n_rows, n_cols))
                 for cols in itertools.permutations(range(n_cols), min(n_rows, n_cols))
             )
@@ -123,8 +125,12 @@ def test_batched_play_equals_one_by_one(name):
     b = CoverageBatch.random(spec, 16, np.random.default_rng(11))
     agents, points = b.agents.copy(), b.points.copy()
     together = run_episodes(make_baseline(name), b)
-    single = [run_episodes(make_baseline(name), CoverageBatch(spec, agents[i : i + 1], points[i : i + 1]))[0]
-              for i in range(16)]
+    single = [
+        run_episodes(
+            make_baseline(name), CoverageBatch(spec, agents[i : i + 1], points[i : i + 1])
+        )[0]
+        for i in range(16)
+    ]
     assert together.tolist() == single
 
 

@@ -21,7 +21,9 @@ def test_moves_follow_array_convention():
         assert tuple(b.agents[0, 0]) == expected
 
 
-@pytest.mark.parametrize(("cell", "action"), [((0, 0), UP), ((0, 0), LEFT), ((3, 4), DOWN), ((3, 4), RIGHT)])
+@pytest.mark.parametrize(
+    ("cell", "action"), [((0, 0), UP), ((0, 0), LEFT), ((3, 4), DOWN), ((3, 4), RIGHT)]
+)
 def test_move_off_the_grid_stays(cell, action):
     b = one(4, 5, [cell], [(2, 2)])
     b.move(np.array([action]))
@@ -109,9 +111,13 @@ def test_bad_actions_rejected():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(rows=0, cols=5, n_agents=1, n_points=1), dict(rows=1, cols=1, n_agents=1, n_points=1),
-     dict(rows=3, cols=3, n_agents=5, n_points=5), dict(rows=5, cols=5, n_agents=0, n_points=1),
-     dict(rows=5, cols=5, n_agents=1, n_points=1, max_steps=7)],
+    [
+        dict(rows=0, cols=5, n_agents=1, n_points=1),
+        dict(rows=1, cols=1, n_agents=1, n_points=1),
+        dict(rows=3, cols=3, n_agents=5, n_points=5),
+        dict(rows=5, cols=5, n_agents=0, n_points=1),
+        dict(rows=5, cols=5, n_agents=1, n_points=1, max_steps=7),
+    ],
 )
 def test_impossible_specs_raise(kwargs):
     with pytest.raises(WorldError):
@@ -162,7 +168,12 @@ def reference_bfs(rows, cols, source, blocked):
         for r, c in frontier:
             for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
                 rr, cc = r + dr, c + dc
-                if 0 <= rr < rows and 0 <= cc < cols and not blocked[rr, cc] and dist[rr, cc] == far:
+                if (
+                    0 <= rr < rows
+                    and 0 <= cc < cols
+                    and not blocked[rr, cc]
+                    and dist[rr, cc] == far
+                ):
                     dist[rr, cc] = dist[r, c] + 1
                     nxt.append((rr, cc))
         frontier = nxt
@@ -182,5 +193,7 @@ def test_cell_distances_match_breadth_first_search():
         assert (cell_distances(rows, cols, cells, cells) == manhattan(cells, cells)).all()
         assert cell_distances(rows, cols, cells[:0], cells, blocked).shape == (0, rows * cols)
         # batched (..., n, 2) x (..., m, 2) -> (..., n, m), the same fields
-        batched = cell_distances(rows, cols, np.stack([cells[:3], cells[3:6]]), np.stack([cells, cells]), blocked)
+        batched = cell_distances(
+            rows, cols, np.stack([cells[:3], cells[3:6]]), np.stack([cells, cells]), blocked
+        )
         assert (batched == np.stack([got[:3], got[3:6]])).all()
