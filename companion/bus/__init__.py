@@ -6,6 +6,7 @@ One module per capability:
 * clock       hybrid logical clock for every stamp
 * codec       versioned binary codec (explicit schema, checked decoding)
 * security    per-sender HMAC keys, authentication, replay protection, drop counters
+* state       the state file: command replay state and the clock across restarts
 * sync        sans-IO protocol: deltas, digests (k x k downsampled map), repairs
 * config      BusConfig
 * transport   PeerBus over aiomqtt: presence, QoS per kind, reconnect + resync
@@ -21,10 +22,11 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from companion.bus.clock import HybridClock
-from companion.bus.codec import Command, DecodeError, Kind, Status
+from companion.bus.codec import Command, DecodeError, Kind, Status, Track
 from companion.bus.config import BusConfig
 from companion.bus.security import Counters, Keyring
 from companion.bus.shared_map import AgentState, PointInfo, SharedMap, VisitInfo
+from companion.bus.state import MemoryStore, StateStore
 from companion.bus.sync import Replicator
 
 if TYPE_CHECKING:
@@ -45,5 +47,5 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = ["AgentState", "BusConfig", "Command", "Counters", "DecodeError", "EmbeddedBroker",
-           "HybridClock", "Keyring", "Kind", "OperatorClient", "PeerBus", "PointInfo",
-           "Replicator", "SharedMap", "Status", "StatusReport", "VisitInfo"]
+           "HybridClock", "Keyring", "Kind", "MemoryStore", "OperatorClient", "PeerBus", "PointInfo",
+           "Replicator", "SharedMap", "StateStore", "Status", "StatusReport", "Track", "VisitInfo"]

@@ -116,6 +116,7 @@ PEER_LEAVES = ("state", "events", "digest", "repair", "presence", "track")
 MAX_RECORDS = 1500  # per frame: ~30 kB, well under max_payload
 LAG_HALF_LIFE_S = 10.0  # the lag estimate halves every 10 s without a slower echo
 LAG_CAP_S = 30.0
+COMMAND_REFUSALS = ("stale_command", "replayed", "clock_skew")  # of authentic operator commands
 
 
 @dataclass
@@ -200,6 +201,7 @@ class Replicator:
         self.offline = False  # said goodbye: no state heartbeat until the next tick
         self._peers: dict[str, float] = {}  # drone -> when last heard (any frame), until its goodbye
         self._lag_at = -math.inf
+        self._refusal_logged = -math.inf
         self.peer_summaries: dict[str, Digest] = {}
         self.on_merge: Callable[[Inbound], None] | None = None
 
@@ -420,7 +422,11 @@ class Replicator:
             kinds = ()
         try:
             head, body = self.verifier.open(payload, sender, kinds, retained)
-        except Rejected:
+        except Rejected as exc:
+            if leaf == "command" and exc.reason in COMMAND_REFUSALS and now - self._refusal_logged >= 5.0:
+                self._refusal_logged = now  # authentic but refused: say so (at most every 5 s)
+                log.warning("operator command refused", extra={"drone": self.me, "reason": exc.reason,
+                                                               "counters": self.counters.as_dict()})
             return None
         if not all(self.smap.in_grid(c) for c in cells_of(body)) or (
                 isinstance(body, Digest) and (body.k != self.k or any(b >= self.n_blocks for b in body.blocks))):

@@ -238,9 +238,10 @@ async def _inject(cfg: BusConfig, frame: bytes, retain: bool = False) -> None:
         await c.publish(command_topic(cfg.prefix), frame, qos=1, retain=retain)
 
 
-async def test_captured_start_replayed_to_a_restarted_companion_is_refused(make_cfg, until, tmp_path):
+async def test_captured_start_replayed_to_a_restarted_companion_is_refused(make_cfg, until, tmp_path, caplog):
     from companion.bus import OperatorClient
 
+    caplog.set_level(logging.WARNING, logger="companion.bus")
     cfg = make_cfg(state_dir=str(tmp_path / "state"))
     got: list[bytes] = []
     ready = asyncio.Event()
@@ -287,6 +288,8 @@ async def test_captured_start_replayed_to_a_restarted_companion_is_refused(make_
             await _inject(late, captured)
             await until(lambda: bus.counters.rejected["stale_command"] == 1, 5, "refused as stale")
             task.cancel()
+        assert any(r.getMessage() == "operator command refused" and r.reason == "stale_command"
+                   for r in caplog.records)
         assert commands == []
         assert not (tmp_path / "empty").exists() or all(
             json.loads(p.read_text())["start_us"] == 0 for p in (tmp_path / "empty").iterdir())

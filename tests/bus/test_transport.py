@@ -216,7 +216,7 @@ async def test_late_joiner_gets_positions_and_points(make_cfg, until):
         await until(lambda: {"d1", "d2"} <= set(maps["d3"].agents)
                     and maps["d3"].content()[1:] == maps["d1"].content()[1:], 5, "late joiner")
         assert maps["d3"].claimed_targets() == {"d1": (9, 9)}
-        assert late.counters.dropped == late.counters.rejected["duplicates"]
+        assert late.counters.dropped == late.counters.rejected["duplicates"], late.counters.as_dict()
     finally:
         for b in [late, *early.values()]:
             await b.close()
