@@ -34,8 +34,12 @@ if TYPE_CHECKING:
     from companion.bus.operator import OperatorClient, StatusReport
     from companion.bus.transport import PeerBus
 
-_LAZY = {"PeerBus": "transport", "OperatorClient": "operator", "StatusReport": "operator",
-         "EmbeddedBroker": "broker"}
+_LAZY = {
+    "PeerBus": "transport",
+    "OperatorClient": "operator",
+    "StatusReport": "operator",
+    "EmbeddedBroker": "broker",
+}
 
 
 def __getattr__(name: str) -> Any:
@@ -46,6 +50,25 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(name)
 
 
-__all__ = ["AgentState", "BusConfig", "Command", "Counters", "DecodeError", "EmbeddedBroker",
-           "HybridClock", "Keyring", "Kind", "MemoryStore", "OperatorClient", "PeerBus", "PointInfo",
-           "Replicator", "SharedMap", "StateStore", "Status", "StatusReport", "Track", "VisitInfo"]
+__all__ = [
+    "AgentState",
+    "BusConfig",
+    "Command",
+    "Counters",
+    "DecodeError",
+    "EmbeddedBroker",
+    "HybridClock",
+    "Keyring",
+    "Kind",
+    "MemoryStore",
+    "OperatorClient",
+    "PeerBus",
+    "PointInfo",
+    "Replicator",
+    "SharedMap",
+    "StateStore",
+    "Status",
+    "StatusReport",
+    "Track",
+    "VisitInfo",
+]

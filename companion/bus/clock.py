@@ -66,8 +66,13 @@ _DEFAULT = object()
 class HybridClock:
     """Monotonic hybrid logical clock: `now_us()` issues stamps, `update()` merges remote ones."""
 
-    def __init__(self, wall: Callable[[], float] = time.time, max_skew_s: float = 60.0,
-                 mono: Callable[[], float] | None | object = _DEFAULT, step_s: float = STEP_S) -> None:
+    def __init__(
+        self,
+        wall: Callable[[], float] = time.time,
+        max_skew_s: float = 60.0,
+        mono: Callable[[], float] | None | object = _DEFAULT,
+        step_s: float = STEP_S,
+    ) -> None:
         self._wall = wall
         if mono is _DEFAULT:
             mono = _MONO if wall is time.time else None
@@ -76,7 +81,9 @@ class HybridClock:
         self.step_us = to_us(step_s)
         self.last_us = 0
         self.steps = 0  # wall-clock steps absorbed so far
-        self._anchor: tuple[int, int] | None = None  # (physical us, monotonic us) of the last reading
+        self._anchor: tuple[int, int] | None = (
+            None  # (physical us, monotonic us) of the last reading
+        )
         self._wall_offset_us = 0  # wall clock minus physical clock at the last reading
 
     # ---- physical time --------------------------------------------------------------
@@ -97,10 +104,15 @@ class HybridClock:
                 p = predicted
             if abs((w - p) - self._wall_offset_us) > self.step_us:  # the wall clock jumped again
                 self.steps += 1
-                log.warning("wall clock stepped; the bus clock keeps running on the monotonic clock"
-                            if w != p else "wall clock back on the bus clock",
-                            extra={"step_s": round(to_s(w - p - self._wall_offset_us), 3),
-                                   "wall_minus_bus_s": round(to_s(w - p), 3)})
+                log.warning(
+                    "wall clock stepped; the bus clock keeps running on the monotonic clock"
+                    if w != p
+                    else "wall clock back on the bus clock",
+                    extra={
+                        "step_s": round(to_s(w - p - self._wall_offset_us), 3),
+                        "wall_minus_bus_s": round(to_s(w - p), 3),
+                    },
+                )
             self._wall_offset_us = w - p
         self._anchor = (p, m)
         return p, w

@@ -191,8 +191,11 @@ def _records(rec: Records) -> bytes:
         raise ValueError("too many records for one frame")
     out = [struct.pack("<H", len(rec.found))]
     for c, p in rec.found:
-        out += [_cell(c), struct.pack("<HQ", round(p.confidence * CONF_SCALE), to_us(p.stamp)),
-                _str(p.finder)]
+        out += [
+            _cell(c),
+            struct.pack("<HQ", round(p.confidence * CONF_SCALE), to_us(p.stamp)),
+            _str(p.finder),
+        ]
     out.append(struct.pack("<H", len(rec.visited)))
     for c, v in rec.visited:
         out += [_cell(c), struct.pack("<Q", to_us(v.stamp)), _str(v.by)]
@@ -226,17 +229,33 @@ def encode_body(body: Body) -> tuple[Kind | None, bytes]:
         case Command(action, mission, abort_action, target, not_after_us):
             text = mission.encode()
             if len(text) > MAX_MISSION_BYTES:
-                raise ValueError(f"mission text is {len(text)} bytes, the limit is {MAX_MISSION_BYTES}")
-            return Kind.COMMAND, (_str(target) + struct.pack("<BBQI", _ACTIONS[action], _ABORTS[abort_action],
-                                                             not_after_us, len(text)) + text)
+                raise ValueError(
+                    f"mission text is {len(text)} bytes, the limit is {MAX_MISSION_BYTES}"
+                )
+            return Kind.COMMAND, (
+                _str(target)
+                + struct.pack(
+                    "<BBQI", _ACTIONS[action], _ABORTS[abort_action], not_after_us, len(text)
+                )
+                + text
+            )
         case Track(cells):
             if len(cells) > MAX_TRACK:
                 raise ValueError(f"a track frame holds at most {MAX_TRACK} cells")
             return Kind.TRACK, struct.pack("<H", len(cells)) + b"".join(_cell(c) for c in cells)
         case Status():
-            return Kind.STATUS, (_str(body.state) + _str(body.mode) + _cell(body.cell)
-                                 + struct.pack("<ffHH", body.battery_pct, body.link_age_s,
-                                               min(body.found, 0xFFFF), min(body.visited, 0xFFFF)))
+            return Kind.STATUS, (
+                _str(body.state)
+                + _str(body.mode)
+                + _cell(body.cell)
+                + struct.pack(
+                    "<ffHH",
+                    body.battery_pct,
+                    body.link_age_s,
+                    min(body.found, 0xFFFF),
+                    min(body.visited, 0xFFFF),
+                )
+            )
     raise TypeError(f"cannot encode {type(body).__name__}")
 
 
@@ -257,7 +276,9 @@ class _Reader:
 
     def take(self, n: int) -> bytes:
         if self.pos + n > self.end:
-            raise DecodeError("truncated", f"need {n} bytes at {self.pos}, frame ends at {self.end}")
+            raise DecodeError(
+                "truncated", f"need {n} bytes at {self.pos}, frame ends at {self.end}"
+            )
         b = self.buf[self.pos : self.pos + n]
         self.pos += n
         return b
@@ -389,8 +410,11 @@ def cells_of(body: Body) -> list[Cell]:
         case Records(found, visited):
             return [c for c, _ in found] + [c for c, _ in visited]
         case Snapshot(agents, records):
-            return ([s.cell for _, s in agents] + [s.target for _, s in agents if s.target]
-                    + cells_of(records))
+            return (
+                [s.cell for _, s in agents]
+                + [s.target for _, s in agents if s.target]
+                + cells_of(records)
+            )
         case Status(cell=cell):
             return [cell] if cell is not None else []
         case Track(cells):

@@ -42,22 +42,34 @@ class BusConfig:
     secret: str = setting(SIM_SECRET, nonempty=True)
     keyring_file: str | None = setting(None, file=True)
     keyring: Keyring | None = internal(None)  # a live object, never read from a file
-    scheme: str = setting("delta", choices=("delta", "naive"))  # naive: full map every tick, for comparison
-    summary_k: int = setting(DEFAULT_SUMMARY_K, ge=1, le=MAX_SUMMARY_K)  # block size of the downsampled digest
+    scheme: str = setting(
+        "delta", choices=("delta", "naive")
+    )  # naive: full map every tick, for comparison
+    summary_k: int = setting(
+        DEFAULT_SUMMARY_K, ge=1, le=MAX_SUMMARY_K
+    )  # block size of the downsampled digest
     digest_period_s: float = setting(5.0, gt=0.0)  # at most this often, when the points changed
     digest_idle_s: float = setting(30.0, gt=0.0)  # at least this often
     stale_timeout_s: float = setting(5.0, gt=0.0)
     repair_jitter_s: float = setting(0.2, ge=0.0)
-    repair_grace_s: float = setting(2.0, ge=0.0)  # periodic digests: do not repair entries this young
+    repair_grace_s: float = setting(
+        2.0, ge=0.0
+    )  # periodic digests: do not repair entries this young
     max_payload: int = setting(70_000, ge=1024, le=268_435_455)  # MQTT's largest packet
     max_skew_s: float = setting(60.0, gt=0.0)
-    replay_window_s: float = setting(5.0, gt=0.0)  # frames reordered by less than this are still accepted
-    max_command_age_s: float = setting(30.0, gt=0.0)  # an operator start older than this (receiver's HLC) is refused
+    replay_window_s: float = setting(
+        5.0, gt=0.0
+    )  # frames reordered by less than this are still accepted
+    max_command_age_s: float = setting(
+        30.0, gt=0.0
+    )  # an operator start older than this (receiver's HLC) is refused
     state_dir: str = ""  # replay state + clock across restarts; "" = state.default_state_dir()
     persist_state: bool = True  # False: nothing survives a restart (tests, throwaway runs)
     keepalive_s: int = setting(5, ge=1, le=65535)
     connect_timeout_s: float = setting(5.0, gt=0.0)
-    flush_timeout_s: float = setting(5.0, ge=0.0)  # close(), commands: wait this long at most for the broker to confirm them
+    flush_timeout_s: float = setting(
+        5.0, ge=0.0
+    )  # close(), commands: wait this long at most for the broker to confirm them
     reconnect_min_s: float = setting(0.1, gt=0.0)
     reconnect_max_s: float = setting(5.0, gt=0.0)
 
@@ -91,7 +103,9 @@ class BusConfig:
             self.keyring = Keyring.from_toml(self.keyring_file)
         else:
             if self.secret == SIM_SECRET:
-                log.warning("bus payload keys derived from the public simulation secret",
-                            extra={"mission": self.mission})
+                log.warning(
+                    "bus payload keys derived from the public simulation secret",
+                    extra={"mission": self.mission},
+                )
             self.keyring = Keyring.from_secret(self.secret)
         return self.keyring

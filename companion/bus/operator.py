@@ -67,8 +67,9 @@ class OperatorClient(Connection):
         keys = cfg.keys()
         self.clock = HybridClock(max_skew_s=cfg.max_skew_s)
         self.sealer = Sealer(OPERATOR, keys, cfg.prefix, self.clock)
-        self.verifier = Verifier(keys, cfg.prefix, self.clock, cfg.max_payload,
-                                 window_s=cfg.replay_window_s)
+        self.verifier = Verifier(
+            keys, cfg.prefix, self.clock, cfg.max_payload, window_s=cfg.replay_window_s
+        )
         self.online: dict[str, bool] = {}  # presence of every drone heard of
         self._heard = asyncio.Event()  # a verified drone frame arrived (its stamp is in our clock)
         self.latest: dict[str, StatusReport] = {}
@@ -82,8 +83,11 @@ class OperatorClient(Connection):
     def subscriptions(self) -> list[tuple[str, int]]:
         p = self.cfg.prefix
         # its own commands too: their echo confirms that the broker has dealt with them
-        return [(drone_topic(p, "+", "status"), 1), (drone_topic(p, "+", "presence"), 1),
-                (command_topic(p), 1)]
+        return [
+            (drone_topic(p, "+", "status"), 1),
+            (drone_topic(p, "+", "presence"), 1),
+            (command_topic(p), 1),
+        ]
 
     def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
         where = parse_topic(self.cfg.prefix, topic)
@@ -111,8 +115,10 @@ class OperatorClient(Connection):
     async def _command(self, cmd: Command, ttl_s: float | None = None) -> None:
         self.ensure_started()
         if not await self.wait_connected(self.cfg.connect_timeout_s):
-            raise MissionError(f"cannot reach the broker at {self.cfg.host}:{self.cfg.port}"
-                               f" ({self.last_error or 'timeout'})")
+            raise MissionError(
+                f"cannot reach the broker at {self.cfg.host}:{self.cfg.port}"
+                f" ({self.last_error or 'timeout'})"
+            )
         if ttl_s is not None:
             # hear the swarm's clock first (retained status/presence arrive right after
             # subscribing): our HLC then stamps the start no earlier than the drones' time
@@ -133,8 +139,10 @@ class OperatorClient(Connection):
         if confirmed is None:
             raise MissionError("the command could not be published (link lost)")
         if not confirmed:
-            log.warning("command not confirmed by the broker", extra={"action": cmd.action,
-                                                                     "wait_s": self.cfg.flush_timeout_s})
+            log.warning(
+                "command not confirmed by the broker",
+                extra={"action": cmd.action, "wait_s": self.cfg.flush_timeout_s},
+            )
         log.info("command sent", extra={"action": cmd.action, "target": cmd.target or "all"})
 
     async def start(self, mission_toml: str, drones: str = "", ttl_s: float | None = None) -> None:
@@ -151,7 +159,9 @@ class OperatorClient(Connection):
     async def abort(self, action: str = "rtl", drones: str = "") -> None:
         """Abort: return to launch (rtl), land, or hold position."""
         if action not in ABORT_ACTIONS:
-            raise ConfigError(f"abort action must be one of {', '.join(ABORT_ACTIONS)}, not {action!r}")
+            raise ConfigError(
+                f"abort action must be one of {', '.join(ABORT_ACTIONS)}, not {action!r}"
+            )
         await self._command(Command("abort", abort_action=action, target=drones))
 
     async def status(self) -> AsyncIterator[StatusReport]:
@@ -166,4 +176,3 @@ class OperatorClient(Connection):
     async def close(self) -> None:
         await super().close()
         self._reports.put_nowait(None)
-

@@ -72,12 +72,16 @@ _DERIVE = b"swarm-companion/bus/v1/key/"
 class Keyring:
     """Per-sender HMAC keys: explicit ones, else derived from a mission secret."""
 
-    def __init__(self, keys: Mapping[str, bytes] | None = None, secret: bytes | None = None) -> None:
+    def __init__(
+        self, keys: Mapping[str, bytes] | None = None, secret: bytes | None = None
+    ) -> None:
         self._keys = dict(keys or {})
         self._secret = secret
         for ident, key in self._keys.items():
             if not valid_id(ident) or len(key) < 16:
-                raise ConfigError(f"keyring: bad entry for {ident!r} (ids [A-Za-z0-9_-], keys >= 16 bytes)")
+                raise ConfigError(
+                    f"keyring: bad entry for {ident!r} (ids [A-Za-z0-9_-], keys >= 16 bytes)"
+                )
         if secret is not None and len(secret) < 16:
             raise ConfigError("keyring: the mission secret must be at least 16 bytes")
 
@@ -135,7 +139,9 @@ class Sealer:
 
     def seal(self, kind: Kind, body: Body, stamp_us: int | None = None) -> bytes:
         """Frame + tag; stamped now on the sender's clock unless `stamp_us` is given."""
-        frame = encode(kind, self.sender, self.clock.now_us() if stamp_us is None else stamp_us, body)
+        frame = encode(
+            kind, self.sender, self.clock.now_us() if stamp_us is None else stamp_us, body
+        )
         return frame + mac(self._key, self._context, frame)
 
     def own_stamp(self, payload: bytes) -> int | None:
@@ -151,14 +157,26 @@ class Sealer:
         except DecodeError:
             return None
         if head.sender != self.sender or not hmac.compare_digest(
-                mac(self._key, self._context, payload[:end]), payload[end:]):
+            mac(self._key, self._context, payload[:end]), payload[end:]
+        ):
             return None
         return head.stamp_us
 
 
-REJECT_REASONS = ("oversized", "truncated", "malformed", "bad_version", "wrong_topic",
-                  "unauthenticated", "clock_skew", "replayed", "duplicates", "out_of_range",
-                  "stale_command", "implausible_visit")
+REJECT_REASONS = (
+    "oversized",
+    "truncated",
+    "malformed",
+    "bad_version",
+    "wrong_topic",
+    "unauthenticated",
+    "clock_skew",
+    "replayed",
+    "duplicates",
+    "out_of_range",
+    "stale_command",
+    "implausible_visit",
+)
 
 
 @dataclass
@@ -178,7 +196,12 @@ class Counters:
         return sum(self.rejected.values())
 
     def as_dict(self) -> dict[str, int]:
-        return {"received": self.received, "accepted": self.accepted, "own": self.own, **self.rejected}
+        return {
+            "received": self.received,
+            "accepted": self.accepted,
+            "own": self.own,
+            **self.rejected,
+        }
 
 
 class Rejected(Exception):
@@ -201,10 +224,17 @@ class Verifier:
     accepted command (before the command is handed on) and by `maybe_save`.
     """
 
-    def __init__(self, keyring: Keyring, context: str, clock: HybridClock,
-                 max_payload: int = 70_000, counters: Counters | None = None,
-                 window_s: float = 5.0, max_command_age_s: float = 30.0,
-                 store: object | None = None) -> None:
+    def __init__(
+        self,
+        keyring: Keyring,
+        context: str,
+        clock: HybridClock,
+        max_payload: int = 70_000,
+        counters: Counters | None = None,
+        window_s: float = 5.0,
+        max_command_age_s: float = 30.0,
+        store: object | None = None,
+    ) -> None:
         self.keyring, self._context, self.clock = keyring, context.encode(), clock
         self.max_payload = max_payload
         self.counters = counters or Counters()
@@ -231,25 +261,35 @@ class Verifier:
             start_us = int(doc.get("start_us", 0))
             aborts = [int(x) for x in doc.get("aborts_us", [])][-ABORT_MEMORY:]
         except (TypeError, ValueError, AttributeError):
-            log.warning("bus state file has bad values: ignored", extra={"path": str(getattr(self.store, "path", ""))})
+            log.warning(
+                "bus state file has bad values: ignored",
+                extra={"path": str(getattr(self.store, "path", ""))},
+            )
             return
         # Ahead of our clock: legitimate when the wall clock stepped back before the restart
         # (we continue from the saved clock, or our peers would take our frames for
         # replays); beyond RESTORE_AHEAD_S it is taken for garbage.
         limit = self.clock.ahead_limit_us() + to_us(RESTORE_AHEAD_S)
         if clock_us > limit or start_us > limit:
-            log.warning("bus state file is far ahead of this clock: ignored (refusing every start stamped before now)",
-                        extra={"path": str(getattr(self.store, "path", ""))})
+            log.warning(
+                "bus state file is far ahead of this clock: ignored (refusing every start stamped before now)",
+                extra={"path": str(getattr(self.store, "path", ""))},
+            )
             return
         if clock_us > 0:
-            self.clock.advance_to(clock_us)  # never issue a stamp below the ones sent before the restart
+            self.clock.advance_to(
+                clock_us
+            )  # never issue a stamp below the ones sent before the restart
         self.start_us = max(0, start_us)
         self._aborts = dict.fromkeys(aborts)
 
     def persistent(self) -> dict[str, object]:
         """What the state file holds."""
-        return {"clock_us": self.clock.last_us, "start_us": self.start_us,
-                "aborts_us": list(self._aborts)}
+        return {
+            "clock_us": self.clock.last_us,
+            "start_us": self.start_us,
+            "aborts_us": list(self._aborts),
+        }
 
     def save(self) -> bool:
         """Write the state file now (True: written, or nothing to write to)."""
@@ -264,8 +304,9 @@ class Verifier:
             self.save()
 
     # ---- checks -------------------------------------------------------------------------
-    def open(self, payload: bytes, sender: str | None, kinds: Iterable[Kind],
-             retained: bool = False) -> tuple[Header, Body]:
+    def open(
+        self, payload: bytes, sender: str | None, kinds: Iterable[Kind], retained: bool = False
+    ) -> tuple[Header, Body]:
         """Verify and decode; raises Rejected (counted) for anything to drop."""
         self.counters.received += 1
         try:
@@ -278,8 +319,9 @@ class Verifier:
             raise
         return head, body
 
-    def _open(self, payload: bytes, sender: str | None, kinds: tuple[Kind, ...],
-              retained: bool) -> tuple[Header, Body]:
+    def _open(
+        self, payload: bytes, sender: str | None, kinds: tuple[Kind, ...], retained: bool
+    ) -> tuple[Header, Body]:
         if len(payload) > self.max_payload:
             raise Rejected("oversized")
         if len(payload) < MAC_LEN + 2:
@@ -289,8 +331,9 @@ class Verifier:
         if head.kind not in kinds or (sender is not None and head.sender != sender):
             raise Rejected("wrong_topic")
         key = self.keyring.key(head.sender)
-        if key is None or not hmac.compare_digest(mac(key, self._context, payload[:end]),
-                                                  payload[end:]):
+        if key is None or not hmac.compare_digest(
+            mac(key, self._context, payload[:end]), payload[end:]
+        ):
             raise Rejected("unauthenticated")
         if head.kind == Kind.COMMAND:
             body = decode_body(head.kind, payload, head.size, end)  # authentic: safe to parse

@@ -112,8 +112,9 @@ def block_of(cell: Cell, k: int, cols: int) -> int:
 class SharedMap:
     """The merged map of one drone. See the module docstring for the merge rules."""
 
-    def __init__(self, rows: int, cols: int, owner: str | None = None,
-                 clock: HybridClock | None = None) -> None:
+    def __init__(
+        self, rows: int, cols: int, owner: str | None = None, clock: HybridClock | None = None
+    ) -> None:
         from geo.limits import MAX_GRID_SIDE  # the codec's u16 cells; mission files check it too
 
         if rows < 1 or cols < 1 or rows > MAX_GRID_SIDE or cols > MAX_GRID_SIDE:
@@ -154,16 +155,23 @@ class SharedMap:
         return self.clock.now() if stamp is None else quantize_stamp(stamp)
 
     # ---- local writes -------------------------------------------------------------
-    def set_agent(self, drone_id: str, cell: Cell, target: Cell | None = None,
-                  stamp: float | None = None, heard: float | None = None) -> bool:
+    def set_agent(
+        self,
+        drone_id: str,
+        cell: Cell,
+        target: Cell | None = None,
+        stamp: float | None = None,
+        heard: float | None = None,
+    ) -> bool:
         """Record a drone's cell and target (LWW by stamp). Returns True if the map changed."""
         cell = self._check(cell, "cell")
         target = self._check(target, "target")
         self.record_track(drone_id, [cell])
         return self.merge_agent(drone_id, AgentState(cell, target, self._stamp(stamp)), heard)
 
-    def add_point(self, cell: Cell, confidence: float, finder: str,
-                  stamp: float | None = None) -> bool:
+    def add_point(
+        self, cell: Cell, confidence: float, finder: str, stamp: float | None = None
+    ) -> bool:
         """Record an interest point found locally; it is queued for the peers if it is news."""
         cell = self._check(cell, "point")
         info = PointInfo(quantize_confidence(confidence), finder, self._stamp(stamp))
@@ -288,8 +296,10 @@ class SharedMap:
 
     def held_visits(self) -> list[tuple[Cell, VisitInfo]]:
         """Visits held back for want of the visitor's report, sorted."""
-        return sorted(((c, v) for c, by in self.held.items() for v in by.values()),
-                      key=lambda cv: (cv[0], cv[1].key()))
+        return sorted(
+            ((c, v) for c, by in self.held.items() for v in by.values()),
+            key=lambda cv: (cv[0], cv[1].key()),
+        )
 
     def merge_map(self, other: SharedMap) -> bool:
         """Join another map into this one (what a full-state exchange does).
@@ -318,8 +328,9 @@ class SharedMap:
         self._out_visited.clear()
         return found, visited
 
-    def return_outbox(self, found: list[tuple[Cell, PointInfo]],
-                      visited: list[tuple[Cell, VisitInfo]]) -> None:
+    def return_outbox(
+        self, found: list[tuple[Cell, PointInfo]], visited: list[tuple[Cell, VisitInfo]]
+    ) -> None:
         """Put back entries whose sending failed (only the current winners are kept)."""
         for c, _ in found:
             self._out_found[c] = self.found[c]
@@ -353,8 +364,11 @@ class SharedMap:
 
     def claimed_targets(self, exclude: str | None = None) -> dict[str, Cell]:
         """drone id -> claimed target cell, for live agents with a target."""
-        return {d: s.target for d, s in self.live_agents().items()
-                if s.target is not None and d != exclude}
+        return {
+            d: s.target
+            for d, s in self.live_agents().items()
+            if s.target is not None and d != exclude
+        }
 
     # ---- views for the planner ------------------------------------------------------
     def unvisited(self) -> set[Cell]:
@@ -371,8 +385,9 @@ class SharedMap:
         src = self.agents if include_stale else self.live_agents()
         return {d: s.cell for d, s in src.items()}
 
-    def world_arrays(self, me: str, include_stale: bool = False
-                     ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    def world_arrays(
+        self, me: str, include_stale: bool = False
+    ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
         """Inputs of ``world.observation.ObservationSpec.build`` for drone `me`.
 
         Returns (agents (A, 2), observer index of `me` in agents, points (P, 2),
@@ -411,13 +426,17 @@ class SharedMap:
         for cell, p in sorted(self.found.items()):
             b = block_of(cell, k, self.cols)
             parts.setdefault(b, []).append(
-                struct.pack("<BHHHq", 1, cell[0], cell[1], round(p.confidence * CONF_SCALE),
-                            to_us(p.stamp)) + p.finder.encode())
+                struct.pack(
+                    "<BHHHq", 1, cell[0], cell[1], round(p.confidence * CONF_SCALE), to_us(p.stamp)
+                )
+                + p.finder.encode()
+            )
             counts.setdefault(b, [0, 0])[0] += 1
         for cell, v in sorted(self.visited.items()):
             b = block_of(cell, k, self.cols)
             parts.setdefault(b, []).append(
-                struct.pack("<BHHq", 2, cell[0], cell[1], to_us(v.stamp)) + v.by.encode())
+                struct.pack("<BHHq", 2, cell[0], cell[1], to_us(v.stamp)) + v.by.encode()
+            )
             counts.setdefault(b, [0, 0])[1] += 1
         out = {}
         for b, chunks in parts.items():
@@ -426,15 +445,22 @@ class SharedMap:
         self._digest_cache[k] = (self.points_version, out)
         return out
 
-    def block_entries(self, k: int, blocks: set[int]
-                      ) -> tuple[list[tuple[Cell, PointInfo]], list[tuple[Cell, VisitInfo]]]:
+    def block_entries(
+        self, k: int, blocks: set[int]
+    ) -> tuple[list[tuple[Cell, PointInfo]], list[tuple[Cell, VisitInfo]]]:
         """All found and visited entries that lie in the given blocks."""
-        found = [(c, p) for c, p in sorted(self.found.items()) if block_of(c, k, self.cols) in blocks]
-        visited = [(c, v) for c, v in sorted(self.visited.items())
-                   if block_of(c, k, self.cols) in blocks]
+        found = [
+            (c, p) for c, p in sorted(self.found.items()) if block_of(c, k, self.cols) in blocks
+        ]
+        visited = [
+            (c, v) for c, v in sorted(self.visited.items()) if block_of(c, k, self.cols) in blocks
+        ]
         return found, visited
 
     def content(self) -> tuple:
         """Canonical, comparable form of the CRDT state (agents, found, visited)."""
-        return (tuple(sorted(self.agents.items())), tuple(sorted(self.found.items())),
-                tuple(sorted(self.visited.items())))
+        return (
+            tuple(sorted(self.agents.items())),
+            tuple(sorted(self.found.items())),
+            tuple(sorted(self.visited.items())),
+        )

@@ -37,7 +37,9 @@ def default_state_dir() -> Path:
     """systemd's $STATE_DIRECTORY, else $XDG_STATE_HOME/swarm-companion, else ~/.local/state/swarm-companion."""
     if os.environ.get("STATE_DIRECTORY"):
         return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
-    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(
+        os.path.expanduser("~"), ".local", "state"
+    )
     return Path(base) / "swarm-companion"
 
 
@@ -70,8 +72,10 @@ class StateStore:
 
     def _bad(self, why: str) -> None:
         self.corrupt = True
-        log.warning("bus state file unusable: refusing every start stamped before now",
-                    extra={"path": str(self.path), "error": why})
+        log.warning(
+            "bus state file unusable: refusing every start stamped before now",
+            extra={"path": str(self.path), "error": why},
+        )
         return None
 
     def save(self, doc: dict[str, Any]) -> bool:
@@ -92,8 +96,10 @@ class StateStore:
                 os.close(fd)
         except OSError as exc:
             if not self._save_failed:
-                log.error("bus state file not written: a restart may forget replay state",
-                          extra={"path": str(self.path), "error": str(exc)})
+                log.error(
+                    "bus state file not written: a restart may forget replay state",
+                    extra={"path": str(self.path), "error": str(exc)},
+                )
             self._save_failed = True
             try:
                 tmp.unlink(missing_ok=True)

@@ -146,7 +146,9 @@ class Inbound:
 class _Pending:
     repair: dict[int, float] = field(default_factory=dict)  # block -> due time
     digest_due: float | None = None
-    compare: dict[str, tuple[float, Digest, float]] = field(default_factory=dict)  # sender -> (due, digest, stamp)
+    compare: dict[str, tuple[float, Digest, float]] = field(
+        default_factory=dict
+    )  # sender -> (due, digest, stamp)
 
 
 def drone_topic(prefix: str, drone: str, leaf: str) -> str:
@@ -174,8 +176,14 @@ def parse_topic(prefix: str, topic: str) -> tuple[str | None, str] | None:
 class Replicator:
     """The protocol state machine of drone `me` over its SharedMap."""
 
-    def __init__(self, cfg: BusConfig, me: str, smap: SharedMap,
-                 rng: random.Random | None = None, store: object | None = None) -> None:
+    def __init__(
+        self,
+        cfg: BusConfig,
+        me: str,
+        smap: SharedMap,
+        rng: random.Random | None = None,
+        store: object | None = None,
+    ) -> None:
         if me == OPERATOR:
             raise ValueError("'operator' is reserved for the operator")
         self.cfg, self.me = cfg, me
@@ -187,9 +195,15 @@ class Replicator:
         self.smap = smap
         keys = cfg.keys()
         self.sealer = Sealer(me, keys, self.prefix, smap.clock)
-        self.verifier = Verifier(keys, self.prefix, smap.clock, cfg.max_payload,
-                                 window_s=cfg.replay_window_s,
-                                 max_command_age_s=cfg.max_command_age_s, store=store)
+        self.verifier = Verifier(
+            keys,
+            self.prefix,
+            smap.clock,
+            cfg.max_payload,
+            window_s=cfg.replay_window_s,
+            max_command_age_s=cfg.max_command_age_s,
+            store=store,
+        )
         self.counters = self.verifier.counters
         self._rng = rng or random.Random(me)
         self._pending = _Pending()
@@ -199,7 +213,9 @@ class Replicator:
         self._now = 0.0
         self.lag = 0.0  # broker lag seen on own frames, s (decaying maximum)
         self.offline = False  # said goodbye: no state heartbeat until the next tick
-        self._peers: dict[str, float] = {}  # drone -> when last heard (any frame), until its goodbye
+        self._peers: dict[
+            str, float
+        ] = {}  # drone -> when last heard (any frame), until its goodbye
         self._lag_at = -math.inf
         self._refusal_logged = -math.inf
         self.peer_summaries: dict[str, Digest] = {}
@@ -232,21 +248,31 @@ class Replicator:
             self._pending = _Pending()
             self._digest_version = -1
             self._want_request = True
-            self._track_sent = -1  # replace the old mission's retained track (maybe by an empty one)
+            self._track_sent = (
+                -1
+            )  # replace the old mission's retained track (maybe by an empty one)
         self._smap, self.n_blocks = new, n_blocks
 
     # ---- outgoing -----------------------------------------------------------------------
-    def _out(self, kind: Kind, body: Body, records: Records | None = None,
-             stamp_us: int | None = None) -> Outgoing:
+    def _out(
+        self, kind: Kind, body: Body, records: Records | None = None, stamp_us: int | None = None
+    ) -> Outgoing:
         leaf, qos, retain = ROUTES[kind]
-        return Outgoing(drone_topic(self.prefix, self.me, leaf),
-                        self.sealer.seal(kind, body, stamp_us), qos, retain, kind, records)
+        return Outgoing(
+            drone_topic(self.prefix, self.me, leaf),
+            self.sealer.seal(kind, body, stamp_us),
+            qos,
+            retain,
+            kind,
+            records,
+        )
 
     def subscriptions(self) -> list[tuple[str, int]]:
         """(topic filter, QoS) to subscribe to."""
         leaves = PEER_LEAVES + (("snapshot",) if self.cfg.scheme == "naive" else ())
-        return ([(drone_topic(self.prefix, "+", leaf), ROUTES_QOS[leaf]) for leaf in leaves]
-                + [(command_topic(self.prefix), 1)])
+        return [(drone_topic(self.prefix, "+", leaf), ROUTES_QOS[leaf]) for leaf in leaves] + [
+            (command_topic(self.prefix), 1)
+        ]
 
     def state(self) -> Outgoing:
         """Own STATE, stamped now (the stamp also becomes the map entry's LWW stamp)."""
@@ -298,9 +324,13 @@ class Replicator:
         if own is not None:
             self.smap.merge_agent(self.me, AgentState(own.cell, own.target, self.smap.clock.now()))
         self.smap.take_outbox()
-        return self._out(Kind.SNAPSHOT, Snapshot(
-            sorted(self.smap.agents.items()),
-            Records(sorted(self.smap.found.items()), sorted(self.smap.visited.items()))))
+        return self._out(
+            Kind.SNAPSHOT,
+            Snapshot(
+                sorted(self.smap.agents.items()),
+                Records(sorted(self.smap.found.items()), sorted(self.smap.visited.items())),
+            ),
+        )
 
     def birth(self) -> Outgoing:
         """Retained 'online' presence."""
@@ -374,12 +404,20 @@ class Replicator:
         if self.cfg.scheme == "naive":
             return out + self._track_due()
         out += self.events()  # new local entries go out at once, not at the next tick
-        if (self.me in self.smap.agents and not self.offline
-                and now - self._last_state >= self.cfg.stale_timeout_s / 2.5):
+        if (
+            self.me in self.smap.agents
+            and not self.offline
+            and now - self._last_state >= self.cfg.stale_timeout_s / 2.5
+        ):
             out.append(self.state())
         since = now - self._last_digest
-        if (self._pending.digest_due is None and since >= self.cfg.digest_period_s and (
-                self.smap.points_version != self._digest_version or since >= self.cfg.digest_idle_s)):
+        if (
+            self._pending.digest_due is None
+            and since >= self.cfg.digest_period_s
+            and (
+                self.smap.points_version != self._digest_version or since >= self.cfg.digest_idle_s
+            )
+        ):
             # in turns too: the timers of a converged swarm run in step (each restarts when
             # it hears the round's digest), and the first digest of the round quiets the rest
             self._pending.digest_due = now + self._turn(b"periodic", self.me, now)
@@ -401,8 +439,9 @@ class Replicator:
             self._track_sent = -1
 
     # ---- incoming -----------------------------------------------------------------------
-    def receive(self, topic: str, payload: bytes, retained: bool = False,
-                now: float = 0.0) -> Inbound | None:
+    def receive(
+        self, topic: str, payload: bytes, retained: bool = False, now: float = 0.0
+    ) -> Inbound | None:
         """Verify, range-check and merge one MQTT message. None when dropped or our own."""
         where = parse_topic(self.prefix, topic)
         if where is None or where[1] not in LEAF_KINDS and where[1] != "command":
@@ -423,13 +462,25 @@ class Replicator:
         try:
             head, body = self.verifier.open(payload, sender, kinds, retained)
         except Rejected as exc:
-            if leaf == "command" and exc.reason in COMMAND_REFUSALS and now - self._refusal_logged >= 5.0:
+            if (
+                leaf == "command"
+                and exc.reason in COMMAND_REFUSALS
+                and now - self._refusal_logged >= 5.0
+            ):
                 self._refusal_logged = now  # authentic but refused: say so (at most every 5 s)
-                log.warning("operator command refused", extra={"drone": self.me, "reason": exc.reason,
-                                                               "counters": self.counters.as_dict()})
+                log.warning(
+                    "operator command refused",
+                    extra={
+                        "drone": self.me,
+                        "reason": exc.reason,
+                        "counters": self.counters.as_dict(),
+                    },
+                )
             return None
         if not all(self.smap.in_grid(c) for c in cells_of(body)) or (
-                isinstance(body, Digest) and (body.k != self.k or any(b >= self.n_blocks for b in body.blocks))):
+            isinstance(body, Digest)
+            and (body.k != self.k or any(b >= self.n_blocks for b in body.blocks))
+        ):
             self.counters.reject("out_of_range")
             return None
         self.verifier.accept()
@@ -471,8 +522,13 @@ class Replicator:
         sm = self.smap
         match m.body:
             case State(cell, target):
-                changed = sm.record_track(m.sender, [cell])  # its own report: evidence for its visits
-                return sm.merge_agent(m.sender, AgentState(cell, target, m.stamp), heard=now) or changed
+                changed = sm.record_track(
+                    m.sender, [cell]
+                )  # its own report: evidence for its visits
+                return (
+                    sm.merge_agent(m.sender, AgentState(cell, target, m.stamp), heard=now)
+                    or changed
+                )
             case Track(cells):
                 return sm.record_track(m.sender, list(cells))
             case Records(found, visited):
@@ -554,12 +610,16 @@ class Replicator:
         """Delay of our answer: our place in an order of the peers fixed by `key` (the
         same at every drone), times `slot`, plus a random part below the jitter. Peers are
         the drones heard from in the last ``digest_idle_s`` that have not said goodbye."""
+
         def rank_key(d: str) -> bytes:
             return hashlib.blake2b(key + b"/" + d.encode(), digest_size=8).digest()
 
         mine = rank_key(self.me)
-        rank = sum(1 for d, heard in self._peers.items()
-                   if d != exclude and now - heard <= self.cfg.digest_idle_s and rank_key(d) < mine)
+        rank = sum(
+            1
+            for d, heard in self._peers.items()
+            if d != exclude and now - heard <= self.cfg.digest_idle_s and rank_key(d) < mine
+        )
         return rank * self.slot + self._rng.uniform(0, self.cfg.repair_jitter_s)
 
     def _echo(self, payload: bytes, now: float) -> None:
@@ -580,8 +640,9 @@ class Replicator:
     def _recent_blocks(self, since: float) -> set[int]:
         """Blocks holding an entry stamped after `since`."""
         k, cols = self.k, self.smap.cols
-        return ({block_of(c, k, cols) for c, p in self.smap.found.items() if p.stamp > since}
-                | {block_of(c, k, cols) for c, v in self.smap.visited.items() if v.stamp > since})
+        return {block_of(c, k, cols) for c, p in self.smap.found.items() if p.stamp > since} | {
+            block_of(c, k, cols) for c, v in self.smap.visited.items() if v.stamp > since
+        }
 
     def _suppress(self, rec: Records) -> None:
         """Drop pending repairs that another peer's repair has already covered."""
@@ -599,4 +660,3 @@ class Replicator:
 
 
 ROUTES_QOS = {leaf: max(q for k, (lf, q, _) in ROUTES.items() if lf == leaf) for leaf in LEAF_KINDS}
-

@@ -52,7 +52,9 @@ class Connection:
         self.connected = asyncio.Event()
         self.connects = 0  # successful connections so far
         self.last_error: str | None = None
-        self.refused: str | None = None  # the broker refused us for good (credentials...): not retried
+        self.refused: str | None = (
+            None  # the broker refused us for good (credentials...): not retried
+        )
         self._client: aiomqtt.Client | None = None
         self._task: asyncio.Task | None = None
         self._closing = False
@@ -113,9 +115,13 @@ class Connection:
             return
         if self.connected.is_set():
             try:
-                await asyncio.wait_for(self.last_words(), self.cfg.connect_timeout_s + self.cfg.flush_timeout_s)
+                await asyncio.wait_for(
+                    self.last_words(), self.cfg.connect_timeout_s + self.cfg.flush_timeout_s
+                )
             except (aiomqtt.MqttError, TimeoutError) as exc:
-                log.info("goodbye not delivered", extra={"client": self.client_id, "error": str(exc)})
+                log.info(
+                    "goodbye not delivered", extra={"client": self.client_id, "error": str(exc)}
+                )
         self._closing = True
         self._task.cancel()
         try:
@@ -128,13 +134,26 @@ class Connection:
         cfg = self.cfg
         tls = None
         if cfg.tls_ca:
-            tls = aiomqtt.TLSParameters(ca_certs=cfg.tls_ca, certfile=cfg.tls_cert,
-                                        keyfile=cfg.tls_key, cert_reqs=ssl.CERT_REQUIRED)
+            tls = aiomqtt.TLSParameters(
+                ca_certs=cfg.tls_ca,
+                certfile=cfg.tls_cert,
+                keyfile=cfg.tls_key,
+                cert_reqs=ssl.CERT_REQUIRED,
+            )
         return aiomqtt.Client(
-            cfg.host, cfg.port, identifier=self.client_id, username=cfg.username,
-            password=cfg.password, tls_params=tls, tls_insecure=cfg.tls_insecure if tls else None,
-            will=self.will(), keepalive=cfg.keepalive_s, timeout=cfg.connect_timeout_s,
-            clean_session=True, logger=logging.getLogger("companion.bus.mqtt"))
+            cfg.host,
+            cfg.port,
+            identifier=self.client_id,
+            username=cfg.username,
+            password=cfg.password,
+            tls_params=tls,
+            tls_insecure=cfg.tls_insecure if tls else None,
+            will=self.will(),
+            keepalive=cfg.keepalive_s,
+            timeout=cfg.connect_timeout_s,
+            clean_session=True,
+            logger=logging.getLogger("companion.bus.mqtt"),
+        )
 
     def backoff(self, attempt: int) -> float:
         """Delay before reconnect attempt `attempt` (0-based): exponential, capped, jittered."""
@@ -151,9 +170,14 @@ class Connection:
                         await client.subscribe(topic, qos=qos)
                     attempt = 0
                     self.connects += 1
-                    log.info("bus connected", extra={"client": self.client_id,
-                                                     "broker": f"{self.cfg.host}:{self.cfg.port}",
-                                                     "connects": self.connects})
+                    log.info(
+                        "bus connected",
+                        extra={
+                            "client": self.client_id,
+                            "broker": f"{self.cfg.host}:{self.cfg.port}",
+                            "connects": self.connects,
+                        },
+                    )
                     await self.on_connect()
                     self.connected.set()
                     bg = asyncio.create_task(self.background())
@@ -168,11 +192,17 @@ class Connection:
             except MqttConnectError as exc:
                 self.last_error = str(exc)
                 if getattr(exc.rc, "value", exc.rc) in REFUSED_FOR_GOOD:
-                    self.refused = f"broker {self.cfg.host}:{self.cfg.port} refused the connection ({exc})"
-                    log.error("bus connection refused, not retrying", extra={
-                        "client": self.client_id, "error": self.refused})
+                    self.refused = (
+                        f"broker {self.cfg.host}:{self.cfg.port} refused the connection ({exc})"
+                    )
+                    log.error(
+                        "bus connection refused, not retrying",
+                        extra={"client": self.client_id, "error": self.refused},
+                    )
                 else:
-                    log.warning("bus connect failed", extra={"client": self.client_id, "error": str(exc)})
+                    log.warning(
+                        "bus connect failed", extra={"client": self.client_id, "error": str(exc)}
+                    )
             except aiomqtt.MqttError as exc:
                 self.last_error = str(exc)
                 log.warning("bus disconnected", extra={"client": self.client_id, "error": str(exc)})
@@ -192,8 +222,9 @@ class Connection:
         try:
             self.on_message(topic, payload, retained)
         except Exception:  # a bug must not take the link down; hostile input is handled inside
-            log.exception("bus message handler failed", extra={"client": self.client_id,
-                                                               "topic": topic})
+            log.exception(
+                "bus message handler failed", extra={"client": self.client_id, "topic": topic}
+            )
 
     async def publish(self, outs: Iterable[Outgoing]) -> int:
         """Publish frames; returns how many went out. Failures are handed to `failed`.
@@ -214,7 +245,8 @@ class Connection:
             tasks = []
             for out in outs:
                 task = asyncio.ensure_future(
-                    client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain))
+                    client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain)
+                )
                 task.add_done_callback(lambda t, out=out: self._settle(out, t))
                 tasks.append(task)
             # Each task hands its packet to the client (which queues it in order) in its
@@ -229,8 +261,14 @@ class Connection:
         """A publish finished: hand a failure to `failed` (the exception is consumed)."""
         exc = None if task.cancelled() else task.exception()
         if task.cancelled() or exc is not None:
-            log.info("publish failed", extra={"client": self.client_id, "topic": out.topic,
-                                              "error": "cancelled" if exc is None else str(exc)})
+            log.info(
+                "publish failed",
+                extra={
+                    "client": self.client_id,
+                    "topic": out.topic,
+                    "error": "cancelled" if exc is None else str(exc),
+                },
+            )
             self.failed(out)
 
     async def publish_confirmed(self, out: Outgoing, timeout: float) -> bool | None:
@@ -267,8 +305,9 @@ class PeerBus(Connection):
     ...     async for cmd in bus.commands(): ...
     """
 
-    def __init__(self, cfg: BusConfig, drone_id: str, smap: SharedMap,
-                 store: object | None = None) -> None:
+    def __init__(
+        self, cfg: BusConfig, drone_id: str, smap: SharedMap, store: object | None = None
+    ) -> None:
         super().__init__(cfg, f"{cfg.mission}-{drone_id}")
         self.drone_id = drone_id
         if store is None:
@@ -351,16 +390,24 @@ class PeerBus(Connection):
         t0 = time.monotonic()
         await self.publish(self.replicator.unsent())
         ok = await self.publish_confirmed(self.replicator.goodbye(), self.cfg.flush_timeout_s)
-        log.info("bus closing", extra={"drone": self.drone_id, "flushed": bool(ok),
-                                       "flush_s": round(time.monotonic() - t0, 4),
-                                       "lag_s": round(self.replicator.lag, 4), **self.counters.as_dict()})
+        log.info(
+            "bus closing",
+            extra={
+                "drone": self.drone_id,
+                "flushed": bool(ok),
+                "flush_s": round(time.monotonic() - t0, 4),
+                "lag_s": round(self.replicator.lag, 4),
+                **self.counters.as_dict(),
+            },
+        )
 
     def failed(self, out: Outgoing) -> None:
         self.replicator.failed(out)
 
     # ---- the service's API ------------------------------------------------------------
-    async def publish_state(self, cell: Cell | None = None, target: Cell | None = None,
-                            stamp: float | None = None) -> int:
+    async def publish_state(
+        self, cell: Cell | None = None, target: Cell | None = None, stamp: float | None = None
+    ) -> int:
         """One planner tick: record own cell/target (if given) and send state + deltas.
 
         Without arguments the map's current own entry is re-sent. Returns the number of

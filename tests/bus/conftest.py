@@ -43,11 +43,21 @@ def mission(request) -> str:
 @pytest.fixture
 def make_cfg(mosquitto, keyring, mission) -> Callable[..., BusConfig]:
     def make(**kw) -> BusConfig:
-        base = dict(host="127.0.0.1", port=mosquitto.port, mission=mission, keyring=keyring,
-                    digest_period_s=0.5, stale_timeout_s=2.0, repair_jitter_s=0.05,
-                    reconnect_min_s=0.05, reconnect_max_s=0.5, connect_timeout_s=3.0)
+        base = dict(
+            host="127.0.0.1",
+            port=mosquitto.port,
+            mission=mission,
+            keyring=keyring,
+            digest_period_s=0.5,
+            stale_timeout_s=2.0,
+            repair_jitter_s=0.05,
+            reconnect_min_s=0.05,
+            reconnect_max_s=0.5,
+            connect_timeout_s=3.0,
+        )
         base.update(kw)
         return BusConfig(**base)
+
     return make
 
 
@@ -64,8 +74,9 @@ def secure_broker(tmp_path_factory):
         yield mq
 
 
-async def _until(pred: Callable[[], bool | Awaitable[bool]], timeout: float = 10.0,
-                 what: str = "condition") -> None:
+async def _until(
+    pred: Callable[[], bool | Awaitable[bool]], timeout: float = 10.0, what: str = "condition"
+) -> None:
     deadline = time.monotonic() + timeout
     while True:
         ok = pred()

@@ -16,8 +16,9 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def client(mq, user=None, password=None, **kw):
-    return aiomqtt.Client("127.0.0.1", kw.pop("port", mq.port), username=user, password=password,
-                          timeout=3, **kw)
+    return aiomqtt.Client(
+        "127.0.0.1", kw.pop("port", mq.port), username=user, password=password, timeout=3, **kw
+    )
 
 
 async def test_password_is_required(secure_broker):
@@ -60,8 +61,12 @@ async def _received(mq, publisher: str, topics: list[str], mission: str) -> list
 
 async def test_drone_cannot_publish_on_another_drones_topics(secure_broker, mission):
     own = [f"swarm/{mission}/drones/d1/events", f"swarm/{mission}/drones/d1/presence"]
-    foreign = [f"swarm/{mission}/drones/d2/state", f"swarm/{mission}/drones/d2/events",
-               f"swarm/{mission}/drones/d2/presence", f"swarm/{mission}/ops/command"]
+    foreign = [
+        f"swarm/{mission}/drones/d2/state",
+        f"swarm/{mission}/drones/d2/events",
+        f"swarm/{mission}/drones/d2/presence",
+        f"swarm/{mission}/ops/command",
+    ]
     seen = await _received(secure_broker, "d1", own + foreign, mission)
     assert seen == own  # the broker dropped every foreign publish; it never arrived
 
@@ -88,18 +93,32 @@ async def test_operator_may_command_but_not_impersonate(secure_broker, mission):
 async def test_tls_listener(secure_broker, make_cfg, until):
     tls = secure_broker.tls
     params = aiomqtt.TLSParameters(ca_certs=str(tls.ca), cert_reqs=ssl.CERT_REQUIRED)
-    async with client(secure_broker, "d1", PASSWORDS["d1"], port=secure_broker.tls_port,
-                      tls_params=params):
+    async with client(
+        secure_broker, "d1", PASSWORDS["d1"], port=secure_broker.tls_port, tls_params=params
+    ):
         pass
     # a client that does not trust our CA refuses the server
     with pytest.raises(aiomqtt.MqttError):
-        async with client(secure_broker, "d1", PASSWORDS["d1"], port=secure_broker.tls_port,
-                          tls_params=aiomqtt.TLSParameters(cert_reqs=ssl.CERT_REQUIRED)):
+        async with client(
+            secure_broker,
+            "d1",
+            PASSWORDS["d1"],
+            port=secure_broker.tls_port,
+            tls_params=aiomqtt.TLSParameters(cert_reqs=ssl.CERT_REQUIRED),
+        ):
             pass
     # two drones share their maps over TLS with passwords and the ACL in force
     maps = {d: SharedMap(8, 8, owner=d) for d in ("d1", "d2")}
-    buses = [PeerBus(make_cfg(port=secure_broker.tls_port, tls_ca=str(tls.ca), username=d,
-                              password=PASSWORDS[d]), d, maps[d]) for d in maps]
+    buses = [
+        PeerBus(
+            make_cfg(
+                port=secure_broker.tls_port, tls_ca=str(tls.ca), username=d, password=PASSWORDS[d]
+            ),
+            d,
+            maps[d],
+        )
+        for d in maps
+    ]
     for b in buses:
         await b.__aenter__()
     try:
@@ -108,7 +127,9 @@ async def test_tls_listener(secure_broker, make_cfg, until):
         maps["d1"].add_point((3, 3), 0.7, "d1")
         maps["d1"].set_agent("d1", (0, 0))
         await buses[0].publish_state()
-        await until(lambda: (3, 3) in maps["d2"].found and "d1" in maps["d2"].agents, 5, "tls share")
+        await until(
+            lambda: (3, 3) in maps["d2"].found and "d1" in maps["d2"].agents, 5, "tls share"
+        )
     finally:
         for b in buses:
             await b.close()

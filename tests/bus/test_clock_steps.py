@@ -130,7 +130,9 @@ def test_an_abort_is_obeyed_whatever_the_operators_clock_says(op_step):
     sw = Swarm()
     sw.tick()
     sw.offset[OPERATOR] = op_step
-    sw.clocks[OPERATOR] = sw._clock(OPERATOR)  # the CLI is a new process: its clock reads the stepped wall
+    sw.clocks[OPERATOR] = sw._clock(
+        OPERATOR
+    )  # the CLI is a new process: its clock reads the stepped wall
     sw.op = Sealer(OPERATOR, KEYS, sw.cfg.prefix, sw.clocks[OPERATOR])
     sw.command(Command("abort", abort_action="land"))
     assert all([c.abort_action for c in sw.commands[d]] == ["land"] for d in IDS)
@@ -145,7 +147,9 @@ def test_receivers_still_refuse_a_broken_clock_far_ahead():
     sw = Swarm()
     sw.tick()
     sw.offset["d2"] = 3600.0
-    sw.clocks["d2"].__init__(wall=lambda: sw.t + sw.offset["d2"], mono=None)  # restarted: adopts its wall
+    sw.clocks["d2"].__init__(
+        wall=lambda: sw.t + sw.offset["d2"], mono=None
+    )  # restarted: adopts its wall
     sw.tick()
     assert sw.reps["d0"].counters.rejected["clock_skew"] >= 1
     assert sw.clocks["d0"].peek_us() < int((sw.t + 61) * US)  # it did not drag d0 into the future
@@ -179,10 +183,16 @@ async def test_clock_steps_through_a_real_broker(make_cfg, until):
                 for cell in ((1, n), (2, n)):
                     await buses["d1"].publish_state(cell)
                     await buses["d2"].publish_state((cell[1], cell[0]))
-                await until(lambda n=n: maps["d2"].agents.get("d1") is not None
-                            and maps["d2"].agents["d1"].cell == (2, n)
-                            and maps["d1"].agents.get("d2") is not None
-                            and maps["d1"].agents["d2"].cell == (n, 2), 5, "states both ways")
+                await until(
+                    lambda n=n: (
+                        maps["d2"].agents.get("d1") is not None
+                        and maps["d2"].agents["d1"].cell == (2, n)
+                        and maps["d1"].agents.get("d2") is not None
+                        and maps["d1"].agents["d2"].cell == (n, 2)
+                    ),
+                    5,
+                    "states both ways",
+                )
                 await op.abort("rtl")
                 await op.start('name = "m"\n')
                 await until(lambda n=n: len(got) == 2 * (n + 1), 5, "abort and start at d1")

@@ -49,8 +49,15 @@ async def statuses_seen(cfg: BusConfig, n: int) -> list[str]:
         assert await bus.wait_connected(5)
         await asyncio.sleep(0.2)
         for i in range(n):
-            await bus.publish_status(state=f"s{i}", mode="GUIDED", cell=(0, 0), battery_pct=50.0,
-                                     link_age_s=0.0, found=0, visited=0)
+            await bus.publish_status(
+                state=f"s{i}",
+                mode="GUIDED",
+                cell=(0, 0),
+                battery_pct=50.0,
+                link_age_s=0.0,
+                found=0,
+                visited=0,
+            )
         await bus.close()
         await asyncio.sleep(0.5 + n * 0.05)  # everything the broker still has gets out
         task.cancel()
@@ -110,8 +117,15 @@ async def test_close_delivers_the_last_status_through_mosquitto(make_cfg):
 def _status():
     from companion.bus import Status
 
-    return Status(state="landed", mode="LAND", cell=(0, 0), battery_pct=40.0, link_age_s=0.1,
-                  found=0, visited=0)
+    return Status(
+        state="landed",
+        mode="LAND",
+        cell=(0, 0),
+        battery_pct=40.0,
+        link_age_s=0.1,
+        found=0,
+        visited=0,
+    )
 
 
 class SlowAckClient:

@@ -30,31 +30,76 @@ from companion.bus.shared_map import AgentState, PointInfo, VisitInfo
 cells = st.tuples(st.integers(0, 0xFFFE), st.integers(0, 0xFFFE))
 idents = st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True)
 stamps = st.integers(0, 2**62).map(lambda us: us / 1e6)
-points = st.tuples(cells, st.builds(PointInfo, st.integers(0, 65535).map(lambda q: q / 65535),
-                                    idents, stamps))
+points = st.tuples(
+    cells, st.builds(PointInfo, st.integers(0, 65535).map(lambda q: q / 65535), idents, stamps)
+)
 visits = st.tuples(cells, st.builds(VisitInfo, idents, stamps))
 records = st.builds(Records, st.lists(points, max_size=5), st.lists(visits, max_size=5))
 bodies = st.one_of(
     st.tuples(st.just(Kind.STATE), st.builds(State, cells, st.none() | cells)),
     st.tuples(st.sampled_from([Kind.EVENTS, Kind.REPAIR]), records),
-    st.tuples(st.just(Kind.SNAPSHOT), st.builds(
-        Snapshot, st.lists(st.tuples(idents, st.builds(AgentState, cells, st.none() | cells, stamps)),
-                           max_size=4), records)),
-    st.tuples(st.just(Kind.DIGEST), st.builds(
-        Digest, st.integers(1, 64), st.dictionaries(
-            st.integers(0, 0xFFFF), st.tuples(st.integers(0, 0xFFFF), st.integers(0, 0xFFFF),
-                                              st.integers(0, 2**32 - 1)), max_size=6), st.booleans())),
+    st.tuples(
+        st.just(Kind.SNAPSHOT),
+        st.builds(
+            Snapshot,
+            st.lists(
+                st.tuples(idents, st.builds(AgentState, cells, st.none() | cells, stamps)),
+                max_size=4,
+            ),
+            records,
+        ),
+    ),
+    st.tuples(
+        st.just(Kind.DIGEST),
+        st.builds(
+            Digest,
+            st.integers(1, 64),
+            st.dictionaries(
+                st.integers(0, 0xFFFF),
+                st.tuples(
+                    st.integers(0, 0xFFFF), st.integers(0, 0xFFFF), st.integers(0, 2**32 - 1)
+                ),
+                max_size=6,
+            ),
+            st.booleans(),
+        ),
+    ),
     st.tuples(st.sampled_from([Kind.BIRTH, Kind.WILL]), st.just(Empty())),
-    st.tuples(st.just(Kind.COMMAND), st.one_of(
-        st.builds(Command, st.just("start"), st.text(max_size=200), st.just(""), st.just("") | idents,
-                  st.integers(0, 2**64 - 1)),
-        st.builds(Command, st.just("abort"), st.just(""), st.sampled_from(["rtl", "land", "hold"]),
-                  st.just("") | idents, st.integers(0, 2**64 - 1)))),
+    st.tuples(
+        st.just(Kind.COMMAND),
+        st.one_of(
+            st.builds(
+                Command,
+                st.just("start"),
+                st.text(max_size=200),
+                st.just(""),
+                st.just("") | idents,
+                st.integers(0, 2**64 - 1),
+            ),
+            st.builds(
+                Command,
+                st.just("abort"),
+                st.just(""),
+                st.sampled_from(["rtl", "land", "hold"]),
+                st.just("") | idents,
+                st.integers(0, 2**64 - 1),
+            ),
+        ),
+    ),
     st.tuples(st.just(Kind.TRACK), st.builds(Track, st.lists(cells, max_size=8).map(tuple))),
-    st.tuples(st.just(Kind.STATUS), st.builds(
-        Status, st.text(max_size=20), st.text(max_size=20), st.none() | cells,
-        st.floats(0, 100, width=32), st.floats(0, 1e4, width=32), st.integers(0, 0xFFFF),
-        st.integers(0, 0xFFFF))),
+    st.tuples(
+        st.just(Kind.STATUS),
+        st.builds(
+            Status,
+            st.text(max_size=20),
+            st.text(max_size=20),
+            st.none() | cells,
+            st.floats(0, 100, width=32),
+            st.floats(0, 1e4, width=32),
+            st.integers(0, 0xFFFF),
+            st.integers(0, 0xFFFF),
+        ),
+    ),
 )
 
 
@@ -118,7 +163,7 @@ def test_specific_rejections():
     head = decode_header(frame)
     with pytest.raises(DecodeError, match="malformed"):
         decode_body(head.kind, frame + b"\0", head.size)  # trailing bytes
-    bad_id = struct.pack("<BBB", VERSION, Kind.STATE, 3) + b"a/b" + frame[head.size - 8:]
+    bad_id = struct.pack("<BBB", VERSION, Kind.STATE, 3) + b"a/b" + frame[head.size - 8 :]
     with pytest.raises(DecodeError, match="malformed"):
         decode_header(bad_id)  # '/' would break topics: not an id
     with pytest.raises(ValueError):
@@ -142,10 +187,10 @@ def test_new_fields_on_the_wire():
     head = decode_header(track)
     assert decode_body(head.kind, track, head.size) == Track(((1, 2), (3, 4)))
     with pytest.raises(DecodeError, match="truncated"):  # says 3 cells, carries 2
-        decode_body(head.kind, track[:head.size] + b"\x03\x00" + track[head.size + 2:], head.size)
+        decode_body(head.kind, track[: head.size] + b"\x03\x00" + track[head.size + 2 :], head.size)
     with pytest.raises(DecodeError, match="malformed"):  # longer than any sender may send
-        decode_body(head.kind, track[:head.size] + struct.pack("<H", MAX_TRACK + 1), head.size)
+        decode_body(head.kind, track[: head.size] + struct.pack("<H", MAX_TRACK + 1), head.size)
     with pytest.raises(DecodeError, match="malformed"):  # half-empty cell
-        decode_body(head.kind, track[:head.size] + struct.pack("<HHH", 1, 0xFFFF, 3), head.size)
+        decode_body(head.kind, track[: head.size] + struct.pack("<HHH", 1, 0xFFFF, 3), head.size)
     with pytest.raises(ValueError):
         encode(Kind.TRACK, "d1", 7, Track(((0, 0),) * (MAX_TRACK + 1)))

@@ -13,8 +13,9 @@ async def test_two_drones_and_operator_over_amqtt(until):
     keys = Keyring.generate(["a", "b"])
     async with EmbeddedBroker() as broker:
         assert broker.port > 0
-        cfg = BusConfig(port=broker.port, mission="emb", keyring=keys, digest_period_s=0.5,
-                        repair_jitter_s=0.05)
+        cfg = BusConfig(
+            port=broker.port, mission="emb", keyring=keys, digest_period_s=0.5, repair_jitter_s=0.05
+        )
         maps = {d: SharedMap(10, 10, owner=d) for d in ("a", "b")}
         buses = [PeerBus(cfg, d, maps[d]) for d in maps]
         for b in buses:

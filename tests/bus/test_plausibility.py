@@ -28,8 +28,12 @@ class Swarm:
         self.t = 1.75e9
         self.ids = IDS[:n]
         self.cfg = BusConfig(keyring=KEYS, mission="plaus", persist_state=False)
-        self.maps = {d: SharedMap(10, 10, owner=d, clock=HybridClock(wall=lambda: self.t)) for d in self.ids}
-        self.reps = {d: Replicator(self.cfg, d, self.maps[d], random.Random(seed)) for d in self.ids}
+        self.maps = {
+            d: SharedMap(10, 10, owner=d, clock=HybridClock(wall=lambda: self.t)) for d in self.ids
+        }
+        self.reps = {
+            d: Replicator(self.cfg, d, self.maps[d], random.Random(seed)) for d in self.ids
+        }
         for i, d in enumerate(self.ids):
             self.maps[d].set_agent(d, (0, i))
             for p in POINTS:  # the mission's points, the same stamp everywhere
@@ -53,8 +57,13 @@ class Swarm:
 
     def frame(self, sender: str, kind: Kind, body) -> Outgoing:
         leaf, qos, retain = ROUTES[kind]
-        return Outgoing(drone_topic(self.cfg.prefix, sender, leaf),
-                        self.reps[sender].sealer.seal(kind, body), qos, retain, kind)
+        return Outgoing(
+            drone_topic(self.cfg.prefix, sender, leaf),
+            self.reps[sender].sealer.seal(kind, body),
+            qos,
+            retain,
+            kind,
+        )
 
 
 def test_a_single_forged_events_frame_does_not_end_the_coverage():
@@ -64,8 +73,10 @@ def test_a_single_forged_events_frame_does_not_end_the_coverage():
     # and in its peers' names (a relay: REPAIR frames carry other drones' visits)
     claims = [(p, VisitInfo("d2", sw.t)) for p in POINTS]
     sw.deliver([sw.frame("d2", Kind.EVENTS, Records([], claims))], to=["d0", "d1"])
-    sw.deliver([sw.frame("d2", Kind.REPAIR, Records([], [(p, VisitInfo("d1", sw.t)) for p in POINTS]))],
-               to=["d0"])
+    sw.deliver(
+        [sw.frame("d2", Kind.REPAIR, Records([], [(p, VisitInfo("d1", sw.t)) for p in POINTS]))],
+        to=["d0"],
+    )
     for d in ("d0", "d1"):
         assert sw.maps[d].visited == {}
         assert sw.maps[d].unvisited() == set(POINTS)  # nobody goes home
@@ -104,13 +115,19 @@ def test_a_visit_counts_once_the_visitor_reported_the_cell_in_any_order():
 def test_a_state_frame_is_evidence_too():
     sw = Swarm(2)
     sw.deliver([sw.frame("d1", Kind.STATE, State((8, 4)))], to=["d0"])
-    sw.deliver([sw.frame("d1", Kind.EVENTS, Records([], [((8, 4), VisitInfo("d1", sw.t))]))], to=["d0"])
+    sw.deliver(
+        [sw.frame("d1", Kind.EVENTS, Records([], [((8, 4), VisitInfo("d1", sw.t))]))], to=["d0"]
+    )
     assert (8, 4) in sw.maps["d0"].visited
     sw.deliver([sw.frame("d1", Kind.TRACK, Track(((9, 8),)))], to=["d0"])
-    sw.deliver([sw.frame("d1", Kind.REPAIR, Records([], [((9, 8), VisitInfo("d1", sw.t))]))], to=["d0"])
+    sw.deliver(
+        [sw.frame("d1", Kind.REPAIR, Records([], [((9, 8), VisitInfo("d1", sw.t))]))], to=["d0"]
+    )
     assert (9, 8) in sw.maps["d0"].visited
     # a TRACK heard from d0's peer d1 says nothing about d2: relayed claims for d2 stay held
-    sw.deliver([sw.frame("d1", Kind.REPAIR, Records([], [((1, 1), VisitInfo("d2", sw.t))]))], to=["d0"])
+    sw.deliver(
+        [sw.frame("d1", Kind.REPAIR, Records([], [((1, 1), VisitInfo("d2", sw.t))]))], to=["d0"]
+    )
     assert (1, 1) not in sw.maps["d0"].visited
 
 
@@ -147,15 +164,30 @@ def test_convergence_with_reordering_and_duplicates(rnd, dup):
         sw.fly(d, cell)
         sw.t += 0.5
         frames += [o for o in sw.reps[d].tick(sw.t) if o.kind != Kind.DIGEST]
-    frames.append(sw.frame("d2", Kind.EVENTS, Records([], [(p, VisitInfo("d2", 1.0)) for p in POINTS])))
+    frames.append(
+        sw.frame("d2", Kind.EVENTS, Records([], [(p, VisitInfo("d2", 1.0)) for p in POINTS]))
+    )
 
     def receive(order) -> tuple:
         m = SharedMap(10, 10, owner="rx", clock=HybridClock(wall=lambda: sw.t))
         for p in POINTS:
             m.add_point(p, 1.0, "mission", stamp=0.0)
-        rep = Replicator(BusConfig(keyring=Keyring({**{d: KEYS.key(d) for d in IDS}, "rx": b"r" * 32,
-                                                    "operator": KEYS.key("operator")}),
-                                   mission="plaus", replay_window_s=3600.0, persist_state=False), "rx", m)
+        rep = Replicator(
+            BusConfig(
+                keyring=Keyring(
+                    {
+                        **{d: KEYS.key(d) for d in IDS},
+                        "rx": b"r" * 32,
+                        "operator": KEYS.key("operator"),
+                    }
+                ),
+                mission="plaus",
+                replay_window_s=3600.0,
+                persist_state=False,
+            ),
+            "rx",
+            m,
+        )
         for o in order:
             rep.receive(o.topic, o.payload, False, sw.t)
         return m.content()[1:], tuple(m.held_visits())
@@ -178,7 +210,9 @@ def test_held_claims_and_tracks_are_bounded():
     assert m.visited == {}
     m.record_track("walker", [(r, c) for r in range(100) for c in range(100)])
     assert len(m.tracks["walker"]) == TRACK_LIMIT
-    assert m.offer_visit((99, 99), VisitInfo("walker", 1.0)) == "merged"  # the latest cells are kept
+    assert (
+        m.offer_visit((99, 99), VisitInfo("walker", 1.0)) == "merged"
+    )  # the latest cells are kept
     assert m.offer_visit((0, 0), VisitInfo("walker", 1.0)) == "held"  # the oldest went
 
 
@@ -198,14 +232,26 @@ async def test_forged_visits_through_mosquitto_and_a_restart(make_cfg, until):
         await buses["d3"].publish_state((0, 0))
         rep3 = buses["d3"].replicator  # d3 claims everything in one frame, never having been there
         claims = Records([], [(p, VisitInfo("d3", maps["d3"].clock.now())) for p in POINTS])
-        await buses["d3"].publish([Outgoing(drone_topic(cfg.prefix, "d3", "events"),
-                                            rep3.sealer.seal(Kind.EVENTS, claims), 1, False, Kind.EVENTS)])
+        await buses["d3"].publish(
+            [
+                Outgoing(
+                    drone_topic(cfg.prefix, "d3", "events"),
+                    rep3.sealer.seal(Kind.EVENTS, claims),
+                    1,
+                    False,
+                    Kind.EVENTS,
+                )
+            ]
+        )
         maps["d1"].set_agent("d1", POINTS[0])
         maps["d1"].mark_visited(POINTS[0], "d1")
         await buses["d1"].publish_state()
         await until(lambda: POINTS[0] in maps["d2"].visited, 5, "d1's visit at d2")
-        await until(lambda: buses["d2"].counters.rejected["implausible_visit"] >= len(POINTS) - 1, 5,
-                    "d3's claims held at d2")
+        await until(
+            lambda: buses["d2"].counters.rejected["implausible_visit"] >= len(POINTS) - 1,
+            5,
+            "d3's claims held at d2",
+        )
         assert set(maps["d2"].visited) == {POINTS[0]}
         await buses["d1"].close()
         # d1 restarts with an empty map; the retained TRACK gives it back its own evidence

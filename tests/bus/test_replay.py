@@ -139,15 +139,23 @@ def test_a_corrupt_state_file_is_one_log_line_never_a_crash(tmp_path, caplog):
     path = tmp_path / "d1.json"
     op = operator(sim.hlc())
     early = start_frame(op)
-    for garbage in (b"\x00\xff not json", b'{"format": 1, "start_us": "soon"}', b"[1, 2]",
-                    b'{"format": 1, "start_us": 1e300}', b'{"format": 1, "clock_us": 99999999999999999999}'):
+    for garbage in (
+        b"\x00\xff not json",
+        b'{"format": 1, "start_us": "soon"}',
+        b"[1, 2]",
+        b'{"format": 1, "start_us": 1e300}',
+        b'{"format": 1, "clock_us": 99999999999999999999}',
+    ):
         path.write_bytes(garbage)
         caplog.clear()
         with caplog.at_level(logging.WARNING, logger="companion.bus"):
             v = receiver(sim.hlc(), StateStore(path))
         assert len([r for r in caplog.records if "state file" in r.getMessage()]) == 1, garbage
         sim.t += 1.0
-        assert verdict(v, early) in ("replayed", "stale_command")  # older than the receiver: refused
+        assert verdict(v, early) in (
+            "replayed",
+            "stale_command",
+        )  # older than the receiver: refused
         assert verdict(v, start_frame(op)) == "accepted"
         assert json.loads(path.read_text())["format"] == 1  # rewritten whole
         early = start_frame(op)
@@ -163,7 +171,9 @@ def test_a_state_file_that_cannot_be_written_does_not_block_commands(tmp_path, c
     with caplog.at_level(logging.ERROR, logger="companion.bus"):
         assert verdict(v, start_frame(op)) == "accepted"
         assert verdict(v, abort_frame(op)) == "accepted"
-    assert len([r for r in caplog.records if "not written" in r.getMessage()]) == 1  # once per streak
+    assert (
+        len([r for r in caplog.records if "not written" in r.getMessage()]) == 1
+    )  # once per streak
 
 
 def test_the_receivers_clock_survives_a_restart():
@@ -200,7 +210,9 @@ def test_abort_is_obeyed_whatever_its_age_and_copies_are_dropped():
     after_restart = receiver(sim.hlc(), store)
     assert verdict(after_restart, ancient) == "replayed"  # remembered across the restart
     assert verdict(after_restart, abort_frame(op)) == "accepted"
-    assert verdict(after_restart, start_frame(op, stamp_us=int((sim.t + 3600) * US))) == "clock_skew"
+    assert (
+        verdict(after_restart, start_frame(op, stamp_us=int((sim.t + 3600) * US))) == "clock_skew"
+    )
 
 
 def test_a_retained_start_is_a_replay():
@@ -213,8 +225,13 @@ def test_a_retained_start_is_a_replay():
 def test_state_options_are_checked():
     assert BusConfig(state_dir="/var/lib/x", mission="m").state_path("d1").name == "bus-m-d1.json"
     assert BusConfig(persist_state=False).state_path("d1") is None
-    for bad in ({"persist_state": "false"}, {"max_command_age_s": "30"}, {"max_command_age_s": 0},
-                {"state_dir": 3}, {"max_skew_s": True}):
+    for bad in (
+        {"persist_state": "false"},
+        {"max_command_age_s": "30"},
+        {"max_command_age_s": 0},
+        {"state_dir": 3},
+        {"max_skew_s": True},
+    ):
         with pytest.raises(ConfigError):
             BusConfig.from_dict(bad)
 
@@ -238,7 +255,9 @@ async def _inject(cfg: BusConfig, frame: bytes, retain: bool = False) -> None:
         await c.publish(command_topic(cfg.prefix), frame, qos=1, retain=retain)
 
 
-async def test_captured_start_replayed_to_a_restarted_companion_is_refused(make_cfg, until, tmp_path, caplog):
+async def test_captured_start_replayed_to_a_restarted_companion_is_refused(
+    make_cfg, until, tmp_path, caplog
+):
     from companion.bus import OperatorClient
 
     caplog.set_level(logging.WARNING, logger="companion.bus")
@@ -288,10 +307,13 @@ async def test_captured_start_replayed_to_a_restarted_companion_is_refused(make_
             await _inject(late, captured)
             await until(lambda: bus.counters.rejected["stale_command"] == 1, 5, "refused as stale")
             task.cancel()
-        assert any(r.getMessage() == "operator command refused" and r.reason == "stale_command"
-                   for r in caplog.records)
+        assert any(
+            r.getMessage() == "operator command refused" and r.reason == "stale_command"
+            for r in caplog.records
+        )
         assert commands == []
         assert not (tmp_path / "empty").exists() or all(
-            json.loads(p.read_text())["start_us"] == 0 for p in (tmp_path / "empty").iterdir())
+            json.loads(p.read_text())["start_us"] == 0 for p in (tmp_path / "empty").iterdir()
+        )
     finally:
         sniffer.cancel()

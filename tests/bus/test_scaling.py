@@ -31,10 +31,14 @@ class LaggyNet:
         self.rng = random.Random(seed)
         self.now = 1.7e9
         self.ids = IDS[:n]
-        self.maps = {d: SharedMap(32, 32, owner=d, clock=HybridClock(wall=lambda: self.now))
-                     for d in self.ids}
-        self.reps = {d: Replicator(self.cfg, d, self.maps[d], random.Random(seed * 100 + i))
-                     for i, d in enumerate(self.ids)}
+        self.maps = {
+            d: SharedMap(32, 32, owner=d, clock=HybridClock(wall=lambda: self.now))
+            for d in self.ids
+        }
+        self.reps = {
+            d: Replicator(self.cfg, d, self.maps[d], random.Random(seed * 100 + i))
+            for i, d in enumerate(self.ids)
+        }
         self.queue: list = []
         self.seq = 0
         self.sent: Counter = Counter()
@@ -156,8 +160,11 @@ def test_answer_turns_are_one_order_shared_by_every_drone():
         net.send(net.reps[d].resync(net.now))
     net.deliver()  # everybody has heard everybody
     key, requester = b"r7", "d3"
-    ranks = sorted(int(net.reps[d]._turn(key, requester, net.now) // net.reps[d].slot)
-                   for d in net.ids if d != requester)
+    ranks = sorted(
+        int(net.reps[d]._turn(key, requester, net.now) // net.reps[d].slot)
+        for d in net.ids
+        if d != requester
+    )
     assert ranks == list(range(len(net.ids) - 1))
 
 
@@ -204,4 +211,3 @@ def test_a_visit_goes_out_at_the_next_poll_not_the_next_tick():
     for o in outs:
         other.receive(o.topic, o.payload, False, net.now + 0.05)
     assert (4, 4) in net.maps["d1"].visited
-

@@ -96,8 +96,14 @@ def test_bus_config_rejects_bad_options():
 
     cfg = BusConfig.from_dict({"host": "broker.local", "port": 8883, "mission": "quake1"})
     assert cfg.prefix == "swarm/quake1"
-    for bad in ({"colour": "red"}, {"scheme": "gossip"}, {"mission": "a/b"}, {"port": 0},
-                {"digest_period_s": 0}, {"summary_k": 0}):
+    for bad in (
+        {"colour": "red"},
+        {"scheme": "gossip"},
+        {"mission": "a/b"},
+        {"port": 0},
+        {"digest_period_s": 0},
+        {"summary_k": 0},
+    ):
         with pytest.raises(ConfigError):
             BusConfig.from_dict(bad)
 

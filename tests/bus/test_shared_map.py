@@ -16,8 +16,11 @@ ids = st.sampled_from(["a", "b", "c"])
 stamps = st.integers(1, 50).map(lambda us: us / 1e6)
 ops = st.one_of(
     st.tuples(st.just("agent"), ids, st.builds(AgentState, cells, st.none() | cells, stamps)),
-    st.tuples(st.just("point"), cells,
-              st.builds(PointInfo, st.integers(0, 4).map(lambda q: q / 4), ids, stamps)),
+    st.tuples(
+        st.just("point"),
+        cells,
+        st.builds(PointInfo, st.integers(0, 4).map(lambda q: q / 4), ids, stamps),
+    ),
     st.tuples(st.just("visit"), cells, st.builds(VisitInfo, ids, stamps)),
 )
 
@@ -33,8 +36,11 @@ def apply(ops_list) -> SharedMap:
 @given(st.lists(ops, max_size=25), st.randoms(use_true_random=False), st.integers(0, 3))
 def test_merge_is_order_and_duplicate_insensitive(messages, rnd, dup):
     reference = apply(messages).content()
-    shuffled = messages + [messages[i % len(messages)] for i in range(dup * len(messages) // 2)] \
-        if messages else []
+    shuffled = (
+        messages + [messages[i % len(messages)] for i in range(dup * len(messages) // 2)]
+        if messages
+        else []
+    )
     rnd.shuffle(shuffled)
     assert apply(shuffled).content() == reference
 
@@ -73,7 +79,9 @@ def test_points_never_unvisited_and_confidence_max():
     m = SharedMap(R, C)
     m.add_point((2, 3), 0.4, "a", stamp=1.0)
     m.add_point((2, 3), 0.9, "b", stamp=2.0)
-    assert m.found[(2, 3)].finder == "b" and m.found[(2, 3)].confidence == pytest.approx(0.9, abs=1e-4)
+    assert m.found[(2, 3)].finder == "b" and m.found[(2, 3)].confidence == pytest.approx(
+        0.9, abs=1e-4
+    )
     assert m.unvisited() == {(2, 3)}
     m.mark_visited((2, 3), "c", stamp=5.0)
     m.mark_visited((2, 3), "a", stamp=3.0)  # an earlier visit is kept
@@ -161,7 +169,9 @@ def test_block_digest_detects_any_difference():
 remote_ops = st.one_of(
     st.tuples(st.just("track"), ids, cells),
     st.tuples(st.just("offer"), cells, st.builds(VisitInfo, ids, stamps)),
-    st.tuples(st.just("visit"), cells, st.builds(VisitInfo, ids, stamps)),  # trusted (local/full-state)
+    st.tuples(
+        st.just("visit"), cells, st.builds(VisitInfo, ids, stamps)
+    ),  # trusted (local/full-state)
 )
 
 
@@ -183,8 +193,11 @@ def test_plausibility_keeps_the_merge_order_and_duplicate_insensitive(messages, 
     """A visit that overtakes the report of its visitor is held, then counted: whatever the
     order, the same visits count and the same claims stay held."""
     ref = apply_remote(messages)
-    shuffled = messages + [messages[i % len(messages)] for i in range(dup * len(messages) // 2)] \
-        if messages else []
+    shuffled = (
+        messages + [messages[i % len(messages)] for i in range(dup * len(messages) // 2)]
+        if messages
+        else []
+    )
     rnd.shuffle(shuffled)
     got = apply_remote(shuffled)
     assert got.content() == ref.content()

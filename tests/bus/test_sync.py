@@ -25,10 +25,14 @@ class Net:
         self.ids = [f"d{i}" for i in range(n)]
         self.now = 1.7e9
         # every drone's HLC follows the simulated time
-        self.maps = {d: SharedMap(rows, cols, owner=d, clock=HybridClock(wall=lambda: self.now))
-                     for d in self.ids}
-        self.reps = {d: Replicator(self.cfg, d, self.maps[d], random.Random(seed + i))
-                     for i, d in enumerate(self.ids)}
+        self.maps = {
+            d: SharedMap(rows, cols, owner=d, clock=HybridClock(wall=lambda: self.now))
+            for d in self.ids
+        }
+        self.reps = {
+            d: Replicator(self.cfg, d, self.maps[d], random.Random(seed + i))
+            for i, d in enumerate(self.ids)
+        }
         self.queue: list = []
 
     def send(self, outs):
@@ -164,17 +168,28 @@ def _frames(net):
     return rep, sealer, good, topic
 
 
-@pytest.mark.parametrize("mutate, reason", [
-    (lambda s, g: g[: len(g) // 2], "truncated"),
-    (lambda s, g: bytes([1]) + g[1:], "bad_version"),  # a version-1 frame
-    (lambda s, g: g[:-1] + bytes([g[-1] ^ 0xFF]), "unauthenticated"),
-    (lambda s, g: encode(Kind.EVENTS, "d1", 10**15, Records([((2, 2), PointInfo(0.5, "d1", 1.0))]))
-     + b"\0" * MAC_LEN, "unauthenticated"),
-    (lambda s, g: b"\x01" * 80_000, "oversized"),
-    (lambda s, g: s.seal(Kind.EVENTS, Records([((99, 2), PointInfo(0.5, "d1", 1.0))])), "out_of_range"),
-    (lambda s, g: s.seal(Kind.STATE, State((1, 1))), "wrong_topic"),
-    (lambda s, g: g + b"x", "unauthenticated"),  # trailing garbage shifts the MAC
-])
+@pytest.mark.parametrize(
+    "mutate, reason",
+    [
+        (lambda s, g: g[: len(g) // 2], "truncated"),
+        (lambda s, g: bytes([1]) + g[1:], "bad_version"),  # a version-1 frame
+        (lambda s, g: g[:-1] + bytes([g[-1] ^ 0xFF]), "unauthenticated"),
+        (
+            lambda s, g: (
+                encode(Kind.EVENTS, "d1", 10**15, Records([((2, 2), PointInfo(0.5, "d1", 1.0))]))
+                + b"\0" * MAC_LEN
+            ),
+            "unauthenticated",
+        ),
+        (lambda s, g: b"\x01" * 80_000, "oversized"),
+        (
+            lambda s, g: s.seal(Kind.EVENTS, Records([((99, 2), PointInfo(0.5, "d1", 1.0))])),
+            "out_of_range",
+        ),
+        (lambda s, g: s.seal(Kind.STATE, State((1, 1))), "wrong_topic"),
+        (lambda s, g: g + b"x", "unauthenticated"),  # trailing garbage shifts the MAC
+    ],
+)
 def test_hostile_payloads_are_counted_and_never_merged(mutate, reason):
     net = Net(2)
     rep, sealer, good, topic = _frames(net)
@@ -210,13 +225,20 @@ _LEAVES = ["state", "events", "digest", "repair", "presence", "snapshot", "statu
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.sampled_from(_LEAVES), st.sampled_from(["d1", "d0", "operator", "zz"]),
-       st.binary(max_size=200), st.booleans())
+@given(
+    st.sampled_from(_LEAVES),
+    st.sampled_from(["d1", "d0", "operator", "zz"]),
+    st.binary(max_size=200),
+    st.booleans(),
+)
 def test_receive_never_raises_and_never_merges_garbage(leaf, sender, payload, retained):
     rep = _FUZZ.reps["d0"]
     before = _FUZZ.maps["d0"].content()
-    topic = (f"{_FUZZ.cfg.prefix}/ops/command" if sender == "operator" and leaf == "x"
-             else f"{_FUZZ.cfg.prefix}/drones/{sender}/{leaf}")
+    topic = (
+        f"{_FUZZ.cfg.prefix}/ops/command"
+        if sender == "operator" and leaf == "x"
+        else f"{_FUZZ.cfg.prefix}/drones/{sender}/{leaf}"
+    )
     assert rep.receive(topic, payload, retained, _FUZZ.now) is None
     assert _FUZZ.maps["d0"].content() == before
 
@@ -243,22 +265,51 @@ def test_swapping_in_the_mission_map_recovers_what_the_placeholder_dropped():
 
 
 _BODIES = st.one_of(
-    st.builds(Track, st.lists(st.tuples(st.integers(0, 0xFFFE), st.integers(0, 0xFFFE)), max_size=6)
-              .map(tuple)),
-    st.builds(Records, st.just([]), st.lists(st.tuples(
-        st.tuples(st.integers(0, 0xFFFE), st.integers(0, 0xFFFE)),
-        st.builds(VisitInfo, st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True),
-                  st.integers(0, 2**62).map(lambda us: us / 1e6))), max_size=6)),
-    st.builds(Command, st.sampled_from(["start", "abort"]), st.text(max_size=30), st.just(""),
-              st.just(""), st.integers(0, 2**64 - 1)).map(
-        lambda c: Command(c.action, c.mission if c.action == "start" else "",
-                          "rtl" if c.action == "abort" else "", "", c.not_after_us)),
+    st.builds(
+        Track,
+        st.lists(st.tuples(st.integers(0, 0xFFFE), st.integers(0, 0xFFFE)), max_size=6).map(tuple),
+    ),
+    st.builds(
+        Records,
+        st.just([]),
+        st.lists(
+            st.tuples(
+                st.tuples(st.integers(0, 0xFFFE), st.integers(0, 0xFFFE)),
+                st.builds(
+                    VisitInfo,
+                    st.from_regex(r"[A-Za-z0-9_-]{1,32}", fullmatch=True),
+                    st.integers(0, 2**62).map(lambda us: us / 1e6),
+                ),
+            ),
+            max_size=6,
+        ),
+    ),
+    st.builds(
+        Command,
+        st.sampled_from(["start", "abort"]),
+        st.text(max_size=30),
+        st.just(""),
+        st.just(""),
+        st.integers(0, 2**64 - 1),
+    ).map(
+        lambda c: Command(
+            c.action,
+            c.mission if c.action == "start" else "",
+            "rtl" if c.action == "abort" else "",
+            "",
+            c.not_after_us,
+        )
+    ),
 )
 
 
 @settings(max_examples=200, deadline=None)
-@given(_BODIES, st.sampled_from(["track", "events", "repair", "state", "command"]),
-       st.integers(0, 2**64 - 1), st.data())
+@given(
+    _BODIES,
+    st.sampled_from(["track", "events", "repair", "state", "command"]),
+    st.integers(0, 2**64 - 1),
+    st.data(),
+)
 def test_authentic_hostile_frames_are_counted_never_raise(body, leaf, stamp, data):
     """A compromised peer (or the operator key) sends well-signed nonsense: any stamp, cells
     outside the grid, a track or a command where it does not belong, mutated bytes."""
@@ -266,12 +317,17 @@ def test_authentic_hostile_frames_are_counted_never_raise(body, leaf, stamp, dat
     rep = net.reps["d0"]
     sender = "operator" if isinstance(body, Command) else "d1"
     kind = {Track: Kind.TRACK, Records: Kind.EVENTS, Command: Kind.COMMAND}[type(body)]
-    frame = bytearray(Sealer(sender, KEYS, net.cfg.prefix, HybridClock()).seal(kind, body, stamp_us=stamp))
+    frame = bytearray(
+        Sealer(sender, KEYS, net.cfg.prefix, HybridClock()).seal(kind, body, stamp_us=stamp)
+    )
     if data.draw(st.booleans()):
         i = data.draw(st.integers(0, len(frame) - 1))
         frame[i] ^= data.draw(st.integers(1, 255))
-    topic = (f"{net.cfg.prefix}/ops/command" if leaf == "command"
-             else f"{net.cfg.prefix}/drones/{sender}/{leaf}")
+    topic = (
+        f"{net.cfg.prefix}/ops/command"
+        if leaf == "command"
+        else f"{net.cfg.prefix}/drones/{sender}/{leaf}"
+    )
     before = net.maps["d0"].content()
     m = rep.receive(topic, bytes(frame), data.draw(st.booleans()), net.now)
     counted = rep.counters.accepted + rep.counters.dropped

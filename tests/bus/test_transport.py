@@ -70,9 +70,16 @@ async def test_forged_and_replayed_payloads_rejected_on_open_broker(make_cfg, un
             await attacker.publish(topic, b"\x01\x02garbage", qos=1)
             await attacker.publish(topic, b"\x01" * 100_000, qos=1)
         c = buses["d1"].counters
-        await until(lambda: c.rejected["unauthenticated"] >= 1 and c.rejected["replayed"] >= 1
-                    and c.rejected["malformed"] + c.rejected["truncated"] >= 1
-                    and c.rejected["oversized"] >= 1, 5, "rejections")
+        await until(
+            lambda: (
+                c.rejected["unauthenticated"] >= 1
+                and c.rejected["replayed"] >= 1
+                and c.rejected["malformed"] + c.rejected["truncated"] >= 1
+                and c.rejected["oversized"] >= 1
+            ),
+            5,
+            "rejections",
+        )
         assert maps["d1"].agents["d2"].cell != (15, 15)  # the forgery never merged
     finally:
         await stop_swarm(buses)
@@ -87,6 +94,7 @@ async def test_commands_and_status(make_cfg, until):
             got[d].append(cmd)
 
     import asyncio
+
     tasks = [asyncio.create_task(collect(d)) for d in DRONES]
     try:
         async with OperatorClient(cfg) as op:
@@ -104,8 +112,15 @@ async def test_commands_and_status(make_cfg, until):
                 await op.start("this is = = not toml")
             with pytest.raises(ConfigError):
                 await op.start("x = '" + "a" * 70_000 + "'")
-            await buses["d1"].publish_status(state="surveying", mode="GUIDED", cell=(1, 1),
-                                             battery_pct=76.5, link_age_s=0.2, found=3, visited=1)
+            await buses["d1"].publish_status(
+                state="surveying",
+                mode="GUIDED",
+                cell=(1, 1),
+                battery_pct=76.5,
+                link_age_s=0.2,
+                found=3,
+                visited=1,
+            )
             report = await asyncio.wait_for(anext(aiter(op.status())), 5)
             assert report.drone == "d1" and report.status.state == "surveying"
             assert report.status.cell == (1, 1) and report.status.battery_pct == pytest.approx(76.5)
@@ -121,9 +136,13 @@ async def test_forged_command_is_ignored(make_cfg, until, mosquitto):
     try:
         fake_op = Sealer("operator", Keyring.generate([]), cfg.prefix, maps["d1"].clock)
         from companion.bus.codec import Command
+
         async with aiomqtt.Client("127.0.0.1", mosquitto.port) as attacker:
-            await attacker.publish(f"{cfg.prefix}/ops/command",
-                                   fake_op.seal(Kind.COMMAND, Command("abort", abort_action="land")), qos=1)
+            await attacker.publish(
+                f"{cfg.prefix}/ops/command",
+                fake_op.seal(Kind.COMMAND, Command("abort", abort_action="land")),
+                qos=1,
+            )
         await until(lambda: buses["d1"].counters.rejected["unauthenticated"] >= 1, 5, "rejection")
         assert buses["d1"]._commands.empty()
     finally:
@@ -137,6 +156,7 @@ async def test_last_will_marks_peer_stale_and_releases_target(make_cfg, until):
         await until(lambda: maps["d1"].claimed_targets().get("d3") == (8, 8), 5, "claim seen")
         # kill d3's socket without a goodbye: the broker publishes its will
         import socket
+
         buses["d3"]._closing = True  # and do not come back
         buses["d3"]._client._client.socket().shutdown(socket.SHUT_RDWR)
         await until(lambda: "d3" not in maps["d1"].claimed_targets(), 10, "target released")
@@ -162,6 +182,7 @@ async def test_silent_peer_goes_stale_by_timeout(make_cfg, until):
 
 async def test_broker_restart_reconnect_and_converge(make_cfg, until, tmp_path):
     from tests.brokers import Mosquitto
+
     with Mosquitto(tmp_path) as mq:
         cfg, maps, buses = await start_swarm(make_cfg, port=mq.port)
         try:
@@ -169,7 +190,9 @@ async def test_broker_restart_reconnect_and_converge(make_cfg, until, tmp_path):
             await buses["d1"].publish_state()
             await until(lambda: all((1, 9) in m.found for m in maps.values()), 5, "before restart")
             mq.stop()
-            await until(lambda: not any(b.connected.is_set() for b in buses.values()), 10, "all down")
+            await until(
+                lambda: not any(b.connected.is_set() for b in buses.values()), 10, "all down"
+            )
             # news made while the broker is down
             maps["d2"].add_point((7, 7), 0.6, "d2")
             maps["d3"].mark_visited((1, 9), "d3")
@@ -178,8 +201,13 @@ async def test_broker_restart_reconnect_and_converge(make_cfg, until, tmp_path):
             mq.start()
             for b in buses.values():
                 assert await b.wait_connected(10)
-            await until(lambda: same_maps(maps) and (7, 7) in maps["d1"].found
-                        and (1, 9) in maps["d1"].visited, 10, "converged after restart")
+            await until(
+                lambda: (
+                    same_maps(maps) and (7, 7) in maps["d1"].found and (1, 9) in maps["d1"].visited
+                ),
+                10,
+                "converged after restart",
+            )
             assert all(b.connects >= 2 for b in buses.values())
         finally:
             await stop_swarm(buses)
@@ -213,10 +241,18 @@ async def test_late_joiner_gets_positions_and_points(make_cfg, until):
     await late.__aenter__()
     try:
         # positions from the retained states, points and visits from the repairs
-        await until(lambda: {"d1", "d2"} <= set(maps["d3"].agents)
-                    and maps["d3"].content()[1:] == maps["d1"].content()[1:], 5, "late joiner")
+        await until(
+            lambda: (
+                {"d1", "d2"} <= set(maps["d3"].agents)
+                and maps["d3"].content()[1:] == maps["d1"].content()[1:]
+            ),
+            5,
+            "late joiner",
+        )
         assert maps["d3"].claimed_targets() == {"d1": (9, 9)}
-        assert late.counters.dropped == late.counters.rejected["duplicates"], late.counters.as_dict()
+        assert late.counters.dropped == late.counters.rejected["duplicates"], (
+            late.counters.as_dict()
+        )
     finally:
         for b in [late, *early.values()]:
             await b.close()
@@ -224,6 +260,7 @@ async def test_late_joiner_gets_positions_and_points(make_cfg, until):
 
 async def test_status_stream_ends_when_the_operator_closes(make_cfg):
     import asyncio
+
     op = OperatorClient(make_cfg())
     reports = []
 
