@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 from companion.autopilot import LinkConfig
 from companion.bus.config import BusConfig
 from companion.errors import ConfigError
+from companion.mission import AbortAction
 from geo import schema
 from geo.limits import BUS_ID_PATTERN, MAX_TEXT_FILE_BYTES, RESERVED_IDS
 from geo.schema import setting
@@ -70,7 +71,7 @@ class PlannerSection(_Section):
 @dataclass(frozen=True)
 class SafetySection(_Section):
     section: ClassVar[str] = "safety"
-    abort_action: str = setting("rtl", choices=("rtl", "land", "hold"))
+    abort_action: str = setting("rtl", choices=tuple(AbortAction))
     bus_lost_action: str = setting(
         "continue", choices=("continue", "rtl")
     )  # continue: fly on the last map

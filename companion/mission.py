@@ -44,7 +44,21 @@ class State(StrEnum):
     FAILSAFE = "failsafe"  # the autopilot's own failsafe flies it
 
 
-ABORT_TARGETS = {"rtl": State.RETURNING, "land": State.LANDING, "hold": State.HOLDING}
+class AbortAction(StrEnum):
+    """What an abort does (config ``safety.abort_action``, the operator's ``--action``, the
+    bus's abort command): return to launch, land where it is, or hold in place. Each is
+    also the name of the autopilot call that performs it (``Autopilot.rtl`` ...)."""
+
+    RTL = "rtl"
+    LAND = "land"
+    HOLD = "hold"
+
+
+ABORT_TARGETS = {
+    AbortAction.RTL: State.RETURNING,
+    AbortAction.LAND: State.LANDING,
+    AbortAction.HOLD: State.HOLDING,
+}
 
 # (state, event) -> next state
 TRANSITIONS: dict[tuple[State, str], State] = {

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 from companion.config import ServiceConfig
 from companion.errors import ConfigError, MissionError
-from companion.mission import MissionStateMachine, State, TransitionError
+from companion.mission import AbortAction, MissionStateMachine, State, TransitionError
 from companion.planner import Planner, UnsafeTarget, canonical_agents, survey_route, waypoint_for
 from companion.supervisor import (
     EKF_PRED_POS_HORIZ_ABS,
@@ -1047,7 +1047,7 @@ class Companion:
         if not self.sm.airborne and self.sm.state != State.HOLDING:
             return
         await self._release()
-        ok = await self._command({"rtl": "rtl", "land": "land", "hold": "hold"}[action])
+        ok = await self._command(AbortAction(action).value)  # rtl, land, hold: Autopilot methods
         log.info(
             "abort commanded",
             extra={"drone": self.me, "action": action, "acknowledged": ok, "reason": reason},

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs everything the test suite needs on a fresh machine, then checks and runs it:
-# ruff (lint), the layer contracts (import-linter), mypy on geo/ and world/, then pytest.
+# ruff (lint and format), the layer contracts (import-linter), mypy on geo/ and world/, then pytest.
 # Debian packages (mosquitto) via apt-get when missing and we are root. Python packages at
 # the exact versions of constraints.txt, into the active Python (CI: a fresh venv).
 set -euo pipefail
@@ -19,8 +19,9 @@ fi
 python -m pip install -q torch==2.13.0
 python -m pip install -q -c constraints.txt -e '.[test]'
 
-echo "test.sh: ruff, import-linter, mypy"
+echo "test.sh: ruff (check, format), import-linter, mypy"
 python -m ruff check --quiet .
+python -m ruff format --check --quiet .
 lint-imports --no-cache >/dev/null || { lint-imports --no-cache; exit 1; }
 python -m mypy geo world
 

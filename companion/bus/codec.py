@@ -41,6 +41,7 @@ from enum import IntEnum
 
 from companion.bus.clock import to_s, to_us
 from companion.bus.shared_map import CONF_SCALE, AgentState, Cell, PointInfo, VisitInfo
+from companion.mission import AbortAction
 from geo.limits import BUS_ID_PATTERN, MAX_MISSION_BYTES  # shared with mission files: one rule
 
 VERSION = 2  # 2: COMMAND carries not_after, TRACK added
@@ -116,7 +117,7 @@ class Empty:
     """BIRTH and WILL carry no body."""
 
 
-ABORT_ACTIONS = ("rtl", "land", "hold")
+ABORT_ACTIONS = tuple(AbortAction)
 
 
 @dataclass(frozen=True, slots=True)
@@ -203,7 +204,7 @@ def _records(rec: Records) -> bytes:
 
 
 _ACTIONS = {"start": 1, "abort": 2}
-_ABORTS = {"": 0, "rtl": 1, "land": 2, "hold": 3}
+_ABORTS = {"": 0, AbortAction.RTL: 1, AbortAction.LAND: 2, AbortAction.HOLD: 3}
 
 
 def encode_body(body: Body) -> tuple[Kind | None, bytes]:

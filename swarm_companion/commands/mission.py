@@ -7,6 +7,10 @@ import math
 import sys
 import time
 
+from companion.mission import AbortAction
+
+ABORTS = [a.value for a in AbortAction]
+
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("action", choices=["start", "abort", "status"])
@@ -21,7 +25,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--action",
         dest="abort_action",
-        choices=["rtl", "land", "hold"],
+        choices=ABORTS,
         default="rtl",
         help="what `abort` makes the drones do (default rtl)",
     )
