@@ -509,16 +509,12 @@ class Simulation:
             "port": port,
             "mission": f"sim-{self.o.seed}",
             "scheme": self.o.bus_scheme,
-        }
-        if "state_dir" in {f.name for f in dataclasses.fields(BusConfig)}:
-            bus["state_dir"] = str(
+            "state_dir": str(
                 (self.out / "state" / f"d{i + 1}").resolve()
-            )  # this run's, not the user's
+            ),  # this run's, not the user's
+        }
         safety: dict = {"peer_stale_s": 10.0}
-        if (
-            "gcs_failsafe_timeout_s" in {f.name for f in dataclasses.fields(SafetySection)}
-            and self.swarm is not None
-        ):
+        if self.swarm is not None:
             # the companion's heartbeats are 1 s apart in wall time, `speedup` s in the mock's
             # time: its GCS failsafe needs a grace of a few of them (ArduPilot allows 120 s)
             default = SafetySection().gcs_failsafe_timeout_s
