@@ -185,3 +185,17 @@ def upload(
             gcs.mav.mission_item_send(
                 1, 1, req.seq, frame, cmd, 0, 1, p1, 0, 0, 0, lat, lon, alt, 0
             )
+
+
+def until(pred, timeout: float = 15.0) -> bool:
+    """Poll ``pred`` (wall clock, bounded) until it holds; its last value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not pred():
+        time.sleep(0.01)
+    return pred()
+
+
+def airborne(gcs: Client, swarm, alt: float) -> None:
+    """Take off with ``gcs`` and wait until vehicle 0 of ``swarm`` is at ``alt``."""
+    gcs.takeoff(alt)
+    assert until(lambda: swarm.state(0).alt_rel >= alt - 0.1)

@@ -14,21 +14,14 @@ import time
 import pytest
 
 from sitl_harness.mock_autopilot import COPTER_MODES, MockSwarm
-from tests.mavlink.mockclient import HOME, Client, M, ground_m, offset
+from tests.mavlink import mockclient
+from tests.mavlink.mockclient import HOME, Client, M, ground_m, offset, until
 
 pytestmark = pytest.mark.timeout(60)
 
 
-def until(pred, timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and not pred():
-        time.sleep(0.01)
-    return pred()
-
-
 def airborne(gcs: Client, swarm: MockSwarm, alt: float = 10.0) -> None:
-    gcs.takeoff(alt)
-    assert until(lambda: swarm.state(0).alt_rel >= alt - 0.1)
+    mockclient.airborne(gcs, swarm, alt)
 
 
 def no_heartbeat_stream(gcs: Client) -> None:

@@ -10,21 +10,14 @@ import time
 import pytest
 
 from sitl_harness.mock_autopilot import MockSwarm
-from tests.mavlink.mockclient import HOME, SPEEDUP, Client, M, ground_m, offset, upload  # noqa: F401
+from tests.mavlink import mockclient
+from tests.mavlink.mockclient import HOME, SPEEDUP, Client, M, ground_m, offset, until, upload  # noqa: F401
 
 pytestmark = pytest.mark.timeout(60)
 
 
-def until(pred, timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and not pred():
-        time.sleep(0.02)
-    return pred()
-
-
 def airborne(gcs: Client, swarm: MockSwarm, alt: float = 5.0) -> None:
-    gcs.takeoff(alt)
-    assert until(lambda: swarm.state(0).alt_rel >= alt - 0.1)
+    mockclient.airborne(gcs, swarm, alt)
 
 
 def test_set_home_then_rtl_goes_to_the_new_home(gcs, swarm):

@@ -11,18 +11,11 @@ import time
 import pytest
 
 from sitl_harness.mock_autopilot import MockSwarm, Warmup
-from tests.mavlink.mockclient import HOME, SPEEDUP, Client, M
+from tests.mavlink.mockclient import HOME, SPEEDUP, Client, M, until
 
 pytestmark = pytest.mark.timeout(60)
 
 EKF_NAV = M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_POS_HORIZ_ABS | M.EKF_PRED_POS_HORIZ_ABS
-
-
-def until(pred, timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and not pred():
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture
