@@ -975,6 +975,11 @@ class Companion:
             link_age_s=float(self.ap.heartbeat_age),
             found=len(self.smap.found) if self.smap else 0,
             visited=len(self.smap.visited) if self.smap else 0,
+            target=self.target,
+            lat=_finite(tel.lat, math.nan),
+            lon=_finite(tel.lon, math.nan),
+            alt_rel=_finite(tel.alt_rel, math.nan),
+            heading_deg=math.degrees(tel.yaw) % 360.0 if math.isfinite(tel.yaw) else math.nan,
         )
 
     async def _perception_loop(self) -> None:

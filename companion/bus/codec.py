@@ -17,10 +17,12 @@ Bodies, by kind (a cell is u16 row, u16 col; 0xFFFF, 0xFFFF means "none")::
     BIRTH    (empty)                                             retained presence: online
     WILL     (empty)                                             last will: offline
     COMMAND  str target ("" = all), u8 action, u8 abort action, u64 not after (us, HLC; 0 = none),
-             u32 n, n bytes mission TOML
+             u64 start at (us, HLC; 0 = at once), u32 n, n bytes mission TOML
     TRACK    u16 n, n x cell                                     cells the sender stood on when it
                                                                  marked its visits (retained)
-    STATUS   str state, str mode, cell, f32 battery %, f32 link age s, u16 found, u16 visited
+    STATUS   str state, str mode, cell, f32 battery %, f32 link age s, u16 found, u16 visited,
+             target cell, i32 lat * 1e7, i32 lon * 1e7 (INT32_MIN: unknown), f32 alt_rel m,
+             f32 heading deg (NaN: unknown)
 
     point = cell, u16 confidence * 65535, u64 stamp, str finder
     visit = cell, u64 stamp, str by
@@ -126,6 +128,8 @@ class Command:
 
     ``not_after_us``: the HLC stamp after which a start must not be obeyed (0: only the
     receiver's own ``max_command_age_s`` bounds it). Aborts ignore it: they never expire.
+    ``start_at_us``: the HLC stamp at which the swarm enters coverage together (a start
+    only; 0: each drone as soon as it is ready).
     """
 
     action: str
@@ -133,6 +137,7 @@ class Command:
     abort_action: str = ""
     target: str = ""  # "" = every drone
     not_after_us: int = 0
+    start_at_us: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,6 +159,11 @@ class Status:
     link_age_s: float = math.nan
     found: int = 0
     visited: int = 0
+    target: Cell | None = None  # the cell the drone is flying to (its committed target)
+    lat: float = math.nan  # degrees, WGS84; NaN while unknown
+    lon: float = math.nan
+    alt_rel: float = math.nan  # metres above home
+    heading_deg: float = math.nan  # clockwise from north, [0, 360)
 
 
 Body = State | Records | Snapshot | Digest | Empty | Command | Status | Track
@@ -178,6 +188,22 @@ def _cell(c: Cell | None) -> bytes:
     if not (0 <= r < NONE16 and 0 <= k < NONE16):
         raise ValueError(f"cell {c} out of codec range")
     return struct.pack("<HH", r, k)
+
+
+_NO_DEG7 = -(2**31)  # INT32_MIN: an unknown latitude / longitude
+
+
+def _deg7(deg: float, limit: float) -> int:
+    """Degrees as int32 1e-7 degrees (MAVLink's convention); NaN -> INT32_MIN."""
+    if not math.isfinite(deg):
+        return _NO_DEG7
+    if abs(deg) > limit:
+        raise ValueError(f"{deg} degrees is out of range")
+    return round(deg * 1e7)
+
+
+def _from_deg7(v: int) -> float:
+    return math.nan if v == _NO_DEG7 else v / 1e7
 
 
 def _str(s: str) -> bytes:
@@ -227,7 +253,7 @@ def encode_body(body: Body) -> tuple[Kind | None, bytes]:
             return Kind.DIGEST, b"".join(out)
         case Empty():
             return None, b""
-        case Command(action, mission, abort_action, target, not_after_us):
+        case Command(action, mission, abort_action, target, not_after_us, start_at_us):
             text = mission.encode()
             if len(text) > MAX_MISSION_BYTES:
                 raise ValueError(
@@ -236,7 +262,12 @@ def encode_body(body: Body) -> tuple[Kind | None, bytes]:
             return Kind.COMMAND, (
                 _str(target)
                 + struct.pack(
-                    "<BBQI", _ACTIONS[action], _ABORTS[abort_action], not_after_us, len(text)
+                    "<BBQQI",
+                    _ACTIONS[action],
+                    _ABORTS[abort_action],
+                    not_after_us,
+                    start_at_us,
+                    len(text),
                 )
                 + text
             )
@@ -255,6 +286,14 @@ def encode_body(body: Body) -> tuple[Kind | None, bytes]:
                     body.link_age_s,
                     min(body.found, 0xFFFF),
                     min(body.visited, 0xFFFF),
+                )
+                + _cell(body.target)
+                + struct.pack(
+                    "<iiff",
+                    _deg7(body.lat, 90.0),
+                    _deg7(body.lon, 180.0),
+                    body.alt_rel,
+                    body.heading_deg,
                 )
             )
     raise TypeError(f"cannot encode {type(body).__name__}")
@@ -379,7 +418,7 @@ def decode_body(kind: Kind, frame: bytes, start: int, end: int | None = None) ->
             target = rd.str()
             if target and not valid_id(target):
                 raise DecodeError("malformed", "bad command target")
-            action, abort, not_after, n = rd.unpack("<BBQI")
+            action, abort, not_after, start_at, n = rd.unpack("<BBQQI")
             if action not in _INV_ACTIONS or abort not in _INV_ABORTS or n > MAX_MISSION_BYTES:
                 raise DecodeError("malformed", "bad command")
             if (action == 2) != (abort != 0):
@@ -388,7 +427,9 @@ def decode_body(kind: Kind, frame: bytes, start: int, end: int | None = None) ->
                 text = rd.take(n).decode()
             except UnicodeDecodeError as exc:
                 raise DecodeError("malformed", "mission is not UTF-8") from exc
-            body = Command(_INV_ACTIONS[action], text, _INV_ABORTS[abort], target, not_after)
+            body = Command(
+                _INV_ACTIONS[action], text, _INV_ABORTS[abort], target, not_after, start_at
+            )
         case Kind.TRACK:
             (n,) = rd.unpack("<H")
             if n > MAX_TRACK:
@@ -397,7 +438,16 @@ def decode_body(kind: Kind, frame: bytes, start: int, end: int | None = None) ->
         case Kind.STATUS:
             state, mode, cell = rd.str(), rd.str(), rd.cell(optional=True)
             battery, age, found, visited = rd.unpack("<ffHH")
-            body = Status(state, mode, cell, battery, age, found, visited)
+            target = rd.cell(optional=True)
+            lat7, lon7, alt, heading = rd.unpack("<iiff")
+            lat, lon = _from_deg7(lat7), _from_deg7(lon7)
+            if not (math.isnan(lat) or abs(lat) <= 90.0) or not (
+                math.isnan(lon) or abs(lon) <= 180.0
+            ):
+                raise DecodeError("malformed", "position out of range")
+            body = Status(
+                state, mode, cell, battery, age, found, visited, target, lat, lon, alt, heading
+            )
     if rd.pos != rd.end:
         raise DecodeError("malformed", f"{rd.end - rd.pos} trailing bytes")
     return body
@@ -416,8 +466,8 @@ def cells_of(body: Body) -> list[Cell]:
                 + [s.target for _, s in agents if s.target]
                 + cells_of(records)
             )
-        case Status(cell=cell):
-            return [cell] if cell is not None else []
+        case Status(cell=cell, target=target):
+            return [c for c in (cell, target) if c is not None]
         case Track(cells):
             return list(cells)
     return []

@@ -75,6 +75,7 @@ bodies = st.one_of(
                 st.just(""),
                 st.just("") | idents,
                 st.integers(0, 2**64 - 1),
+                st.integers(0, 2**64 - 1),
             ),
             st.builds(
                 Command,
@@ -98,6 +99,11 @@ bodies = st.one_of(
             st.floats(0, 1e4, width=32),
             st.integers(0, 0xFFFF),
             st.integers(0, 0xFFFF),
+            st.none() | cells,
+            st.integers(-900_000_000, 900_000_000).map(lambda v: v / 1e7),
+            st.integers(-1_800_000_000, 1_800_000_000).map(lambda v: v / 1e7),
+            st.floats(-100, 1000, width=32),
+            st.floats(0, 360, width=32, exclude_max=True),
         ),
     ),
 )
@@ -116,6 +122,21 @@ def test_roundtrip_every_kind(kind_body, sender, stamp_us):
     head, back = roundtrip(kind, sender, stamp_us, body)
     assert (head.kind, head.sender, head.stamp_us) == (kind, sender, stamp_us)
     assert back == body
+
+
+def test_status_unknown_position_stays_unknown():
+    head, back = roundtrip(Kind.STATUS, "d1", 1, Status("idle"))
+    assert back.target is None
+    assert all(math.isnan(v) for v in (back.lat, back.lon, back.alt_rel, back.heading_deg))
+
+
+def test_status_position_out_of_range_is_malformed():
+    frame = bytearray(encode(Kind.STATUS, "d1", 1, Status("idle", lat=45.0, lon=7.0)))
+    # the latitude field sits 16 bytes from the end (lat, lon, alt, heading)
+    frame[-16:-12] = (95 * 10**7).to_bytes(4, "little", signed=True)
+    head = decode_header(bytes(frame))
+    with pytest.raises(DecodeError):
+        decode_body(head.kind, bytes(frame), head.size)
 
 
 @settings(max_examples=500, deadline=None)
