@@ -11,7 +11,8 @@ A reference is one of
 model files are refused here, with one line); :meth:`PolicyRef.make` builds the policy,
 and :meth:`PolicyRef.for_grid` also checks that it serves the mission's grid, so a
 ``ddqn:10x10`` given for a 12 x 12 mission is refused when the mission is loaded, not at
-the first decision in flight. Torch is imported only for a DDQN reference.
+the first decision in flight. A DDQN on the CPU (the default) is evaluated with numpy
+(:mod:`models.ddqn_numpy`): torch is imported only for another ``device``.
 """
 
 from __future__ import annotations
@@ -41,15 +42,23 @@ class PolicyRef:
         return self.text
 
     def make(self, **options: object) -> Policy:
-        """The policy object (a baseline takes ``options``; a DDQN ``device``)."""
+        """The policy object (a baseline takes ``options``; a DDQN ``device``: "cpu", the
+        default, is the torch-free numpy network, any other device the torch one)."""
         if self.kind == "baseline":
             try:
                 return make_baseline(self.name, **options)
             except WorldError as exc:
                 raise ModelError(str(exc)) from None
+        device = str(options.pop("device", "cpu"))
+        if options:
+            raise ModelError(f"a DDQN policy takes no options {sorted(options)}")
+        if device == "cpu":  # the numpy forward pass: no torch in the process
+            from models.ddqn_numpy import load_numpy_policy
+
+            return load_numpy_policy(self.name, symmetries=self.symmetries)
         from models.ddqn import load_policy
 
-        return load_policy(self.name, symmetries=self.symmetries, **options)  # type: ignore[arg-type]
+        return load_policy(self.name, device=device, symmetries=self.symmetries)
 
     def for_grid(self, rows: int, cols: int, **options: object) -> Policy:
         """The policy, checked to serve a ``rows`` x ``cols`` grid (ModelError if not)."""
