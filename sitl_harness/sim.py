@@ -7,11 +7,14 @@ It starts, on loopback:
 * one simulated downward camera per drone, rendered from the vehicle's true pose over a
   synthetic disaster scene and served as MJPEG over HTTP (the companion reads it with
   OpenCV VideoCapture, as it would a real camera);
-* an MQTT broker (embedded amqtt, or an external one with ``--broker``);
+* an MQTT broker (embedded: a real mosquitto when one is installed, else amqtt in-process,
+  see companion.bus.broker; or an external one with ``--broker``); the report says which;
 * one companion service per drone, each its own process (`swarm-companion run`), as on
   real drones;
 
-then sends `mission start` as the operator would, watches the drones' status reports,
+then sends one `mission start` with a start time, as the operator would (every drone takes
+off, waits at its altitude, and the swarm enters coverage together), watches the drones'
+status reports (the spread of their coverage-entry times goes into the report),
 and writes a report: completion time (steps and seconds), the max-min bound and the exact
 optimum on the discovered points, points found against the scene's truth, bytes on the
 bus, a trajectory plot like the paper's Fig. 2, and every drone's telemetry log.
@@ -97,6 +100,11 @@ class SimOptions:
     settle_s: float = (
         20.0  # simulated s a vehicle left armed outside RTL/LAND is given to start a failsafe
     )
+    start_in_s: float | None = None  # wall s from the start to the start time (None: start_lead)
+    broker_kind: str = "auto"  # embedded broker: auto (mosquitto if installed), mosquitto, amqtt
+    # called once the bus is up: on_bus(bus_config, mission_text) (`sim --web`: the operator
+    # web view attaches to the sim's bus; it must return quickly and not raise)
+    on_bus: object | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass
@@ -144,6 +152,12 @@ class SimReport:
     armable_after_s: float | None = (
         None  # simulated s after boot when the last vehicle became armable
     )
+    broker: str = ""  # which broker carried the bus
+    start_in_s: float | None = None  # the start's lead: start sent -> start time (wall s)
+    cover_entry_s: dict = field(
+        default_factory=dict
+    )  # per drone: first cover:* status, s after the start time (its status stamp)
+    cover_entry_spread_s: float | None = None  # last minus first coverage entry
     error: str = ""  # the simulation itself failed (one line; traceback in sim-error.txt)
     write_error: str = ""  # report.json could not be written
 
@@ -165,7 +179,9 @@ class SimReport:
             f"  coverage phase: {f(self.cover_steps)} steps, {f(self.cover_seconds, '{:.1f}')} s "
             f"(max-min bound {f(self.maxmin_bound)}, tighter bound {f(self.tight_bound)}, "
             f"exact optimum {f(self.optimum)}; ratio to optimum {ratio})",
-            f"  mission: {self.mission_seconds:.1f} s wall",
+            f"  mission: {self.mission_seconds:.1f} s wall; broker {self.broker or '-'}",
+            f"  start: one command, start time {f(self.start_in_s, '+{:.1f}')} s; coverage "
+            f"entered by {len(self.cover_entry_s)} drones, spread {f(self.cover_entry_spread_s, '{:.2f}')} s",
             f"  bus: {self.bus_messages} messages, {self.bus_bytes} bytes "
             f"({self.bus_bytes_per_s_per_drone:.0f} B/s per drone)",
             f"  waypoints outside the area: {self.waypoint_violations}",
@@ -181,6 +197,7 @@ class SimReport:
         if self.write_error:
             lines.append(f"  error: {self.write_error}")
         lines.append(f"  output: {self.out} (report.json, trajectories.png, tlogs/, logs/)")
+        lines.append(f"  replay on a map: swarm-companion operator --web --replay {self.out}")
         return "\n".join(lines)
 
 
@@ -208,6 +225,9 @@ class Simulation:
         self.cameras: list = []
         self.swarm = None
         self.broker = None
+        self.broker_desc = ""
+        self.start_sent = None  # operator.StartSent of the mission start
+        self.cover_entry: dict[str, float] = {}  # drone -> stamp (s) of its first cover:* status
         self.relays: list[MavlinkRelay] = []
         self.grid = None
         self.mission = None
@@ -491,12 +511,15 @@ class Simulation:
     async def start_broker(self) -> tuple[str, int]:
         if self.o.broker:
             host, _, port = self.o.broker.rpartition(":")
+            self.broker_desc = f"external {self.o.broker}"
+            log.info("broker", extra={"broker": self.broker_desc})
             return host or "127.0.0.1", int(port)
         from companion.bus import EmbeddedBroker
 
-        port = free_port()
-        self.broker = await EmbeddedBroker("127.0.0.1", port).start()
-        return "127.0.0.1", port
+        self.broker = await EmbeddedBroker("127.0.0.1", 0, kind=self.o.broker_kind).start()
+        self.broker_desc = self.broker.describe()
+        log.info("broker", extra={"broker": self.broker_desc})
+        return "127.0.0.1", self.broker.port
 
     def drone_config(self, i: int, endpoint: str, host: str, port: int):
         """Drone `i`'s service configuration, as a ServiceConfig object."""
@@ -617,6 +640,8 @@ class Simulation:
         for i, cfg in enumerate(configs):
             self.spawn(f"d{i + 1}", cfg)
         bus = BusConfig(host=host, port=port, mission=f"sim-{self.o.seed}")
+        if callable(self.o.on_bus):
+            self.o.on_bus(bus, mission_text)
         op = OperatorClient(bus)
         await op.__aenter__()
         tasks = [
@@ -628,11 +653,16 @@ class Simulation:
             tasks.append(asyncio.create_task(self._collect(op)))
             await self._wait(lambda: len(self.statuses) >= self.o.drones, 120.0, "companions ready")
             await self._wait_armable()
-            await op.start(mission_text)
+            lead = self.start_lead()
+            self.start_sent = await op.start(mission_text, start_in=lead)
             self.t_start = time.time()
-            log.info("mission started", extra={"drones": self.o.drones})
+            log.info("mission started", extra={"drones": self.o.drones, "start_in_s": lead})
             tasks.append(asyncio.create_task(self._faults(op, self.t_start)))
-            tasks.append(asyncio.create_task(self._resend_start(op, mission_text)))
+            tasks.append(
+                asyncio.create_task(
+                    self._resend_start(op, mission_text, self.start_sent.start_at_us)
+                )
+            )
             deadline = self.t_start + self.o.timeout_s
             self.reason = f"timeout ({self.o.timeout_s:.0f} s)"
             while time.time() < deadline:
@@ -749,19 +779,32 @@ class Simulation:
                 )
             await asyncio.sleep(0.2)
 
-    async def _resend_start(self, op, mission_text: str) -> None:
+    def start_lead(self) -> float:
+        """Wall seconds from the start to the start time: ``start_in_s``, or enough for
+        preflight (~20 simulated s) and the climb of the highest layer at 2 m/s, plus 2 s
+        and 0.1 s a drone for the companions' work on a loaded machine."""
+        if self.o.start_in_s is not None:
+            return self.o.start_in_s
+        top = max(d.cover_alt for d in self.mission.drones)
+        return round((20.0 + top / 2.0) / self.o.speedup + 2.0 + 0.1 * self.o.drones, 1)
+
+    async def _resend_start(self, op, mission_text: str, start_at_us: int) -> None:
         """Commands are not retained: a drone whose subscription came up just after the start
-        missed it. Re-send it to each drone still reporting idle (to that drone only)."""
+        missed it. Re-send it to each drone still reporting idle (to that drone only), with
+        the same start time (a late drone enters coverage at once, planning with the
+        others' state as it is)."""
         for _ in range(10):
             await asyncio.sleep(2.0)
             for drone, rep in list(self.statuses.items()):
                 if rep.status.state == "idle":
                     log.info("start re-sent", extra={"drone": drone})
-                    await op.start(mission_text, drones=drone)
+                    await op.start(mission_text, drones=drone, start_at_us=start_at_us)
 
     async def _collect(self, op) -> None:
         async for rep in op.status():
             self.statuses[rep.drone] = rep
+            if rep.status.state.startswith("cover") and self.start_sent is not None:
+                self.cover_entry.setdefault(rep.drone, rep.stamp)
 
     async def _tap(self, host: str, port: int, prefix: str) -> None:
         """Count every payload on the mission's topics (what the bus carried)."""
@@ -833,12 +876,9 @@ class Simulation:
                 self.statuses.pop(victim, None)
             elif kind == "broker" and self.broker is not None:
                 log.warning("fault: restarting the broker")
-                port = self.broker.port
                 await self.broker.stop()
                 await asyncio.sleep(1.0)
-                from companion.bus import EmbeddedBroker
-
-                self.broker = await EmbeddedBroker("127.0.0.1", port).start()
+                await self.broker.start()  # the same kind, on the same port
             elif kind == "abort":
                 log.warning("operator abort")
                 self.abort_sent = time.time()
@@ -874,7 +914,7 @@ class Simulation:
         for relay in self.relays:
             relay.stop()
         if self.broker is not None:
-            await self.broker.stop()
+            await self.broker.close()
 
     # ------------------------------------------------------------------ report
     def _events(self) -> list[dict]:
@@ -1083,7 +1123,29 @@ class Simulation:
             armable_after_s=max(self.armable_at.values())
             if len(self.armable_at) == self.o.drones
             else None,
+            **self._start_figures(),
         )
+
+    def _start_figures(self) -> dict:
+        """The start's lead, and when each drone entered coverage (its first cover:* status,
+        s after the start time), for the report."""
+        from companion.bus.clock import to_s
+
+        sent = self.start_sent
+        if sent is None:
+            return {"broker": self.broker_desc}
+        at = to_s(sent.start_at_us or sent.stamp_us)
+        entry = {d: round(t - at, 3) for d, t in sorted(self.cover_entry.items())}
+        return {
+            "broker": self.broker_desc,
+            "start_in_s": round(to_s(sent.start_at_us - sent.stamp_us), 3)
+            if sent.start_at_us
+            else 0.0,
+            "cover_entry_s": entry,
+            "cover_entry_spread_s": round(max(entry.values()) - min(entry.values()), 3)
+            if entry
+            else None,
+        }
 
     def plot(self, report: SimReport) -> None:
         import matplotlib

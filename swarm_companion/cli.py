@@ -33,6 +33,10 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
         "swarm_companion.commands.mission",
         "operator: mission start <file> | abort | status",
     ),
+    ("operator", None): (
+        "swarm_companion.commands.operator",
+        "operator: the swarm on a live map in the browser (--web), or a finished run (--replay)",
+    ),
     ("plot", None): (
         "swarm_companion.commands.plot",
         "plot an episode (paper Fig. 2) or completion vs bounds",

@@ -66,6 +66,17 @@ def configure(p: argparse.ArgumentParser) -> None:
         default=0.0,
         help="grid rotation, degrees clockwise from north (default 0)",
     )
+    p.add_argument(
+        "--web",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        metavar="HOST:PORT",
+        help="serve the operator's web view of the running sim (default 127.0.0.1:8765)",
+    )
+    from swarm_companion.commands.operator import add_web_options
+
+    add_web_options(p, "web-")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,10 +141,18 @@ def run(args: argparse.Namespace) -> int:
         cold=args.cold,
         rotation=args.rotation,
     )
+    web = None
+    if args.web is not None:
+        from swarm_companion.commands.operator import serve_for_sim
+
+        web, opts.on_bus = serve_for_sim(args.web, args)
     try:
         report = run_simulation(opts)
     except (RuntimeError, TimeoutError) as exc:
         raise MissionError(str(exc)) from None
+    finally:
+        if web is not None:
+            web.stop()
     print(json.dumps(asdict(report), indent=2, default=list) if args.json else report.text())
     if report.write_error:
         print(f"swarm-companion sim: {report.write_error}", file=sys.stderr)
