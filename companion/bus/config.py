@@ -70,6 +70,9 @@ class BusConfig:
     flush_timeout_s: float = setting(
         5.0, ge=0.0
     )  # close(), commands: wait this long at most for the broker to confirm them
+    liveness_s: float = setting(
+        10.0, gt=0.0
+    )  # own frames not back from the broker this long (or 3 x its lag): reconnect
     reconnect_min_s: float = setting(0.1, gt=0.0)
     reconnect_max_s: float = setting(5.0, gt=0.0)
 

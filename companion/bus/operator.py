@@ -6,7 +6,11 @@ with the operator key (keyring id ``operator``) and published with QoS 1 on
 Status reports are signed by each drone and verified here with the drones' keys.
 
 A START carries ``not_after`` = its stamp + ``ttl_s`` (default ``max_command_age_s``) and
-is refused by drones once older than that; before sealing one the client waits (up to
+is refused by drones once older than that. ``start_in`` (seconds) gives it a start time,
+``start_at_us`` = its stamp + the lead: every drone takes off, waits at its cover
+altitude (status ``ready``) and enters coverage at that HLC time, so the swarm starts
+together; a start re-sent to a drone that missed it passes the same ``start_at_us``.
+``start_progress`` says who confirmed a start and who is ready, from the status reports; before sealing one the client waits (up to
 ``SYNC_S``) to hear a drone's retained status or presence, whose stamp pulls its hybrid
 logical clock up to the swarm's, so a start from a laptop whose clock is behind is not
 taken for a stale one. An ABORT is sealed at once and never expires.
@@ -37,6 +41,8 @@ from companion.errors import ConfigError, MissionError
 log = logging.getLogger("companion.bus")
 
 SYNC_S = 1.0  # a start waits at most this long to hear the swarm's clock first
+#: States of a drone that accepted a start (the part before ":"), in their order.
+STARTED_STATES = ("preflight", "takeoff", "ready", "cover")
 
 
 @dataclass(frozen=True)
@@ -46,6 +52,42 @@ class StatusReport:
     drone: str
     stamp: float
     status: Status
+
+
+@dataclass(frozen=True)
+class StartSent:
+    """A start as the broker confirmed it: its stamp and its start time (HLC microseconds;
+    start_at_us 0: each drone enters coverage as soon as it is ready)."""
+
+    stamp_us: int
+    start_at_us: int
+
+
+def is_ready(state: str) -> bool:
+    """A drone at its cover altitude waiting for the start time, or already covering."""
+    return state == "ready" or state.startswith("cover")
+
+
+def start_progress(
+    latest: dict[str, StatusReport], drones: list[str], since_us: int
+) -> tuple[list[str], list[str], dict[str, str]]:
+    """(confirmed, ready, not ready: drone -> its state) of `drones` after a start stamped
+    `since_us`: confirmed = its latest status, reported after the start, is one of
+    STARTED_STATES; ready = that status is ``ready`` or ``cover:*``."""
+    confirmed, ready, waiting = [], [], {}
+    for d in drones:
+        rep = latest.get(d)
+        fresh = rep is not None and to_us(rep.stamp) >= since_us
+        state = rep.status.state if fresh else ""
+        if state.split(":")[0] in STARTED_STATES:
+            confirmed.append(d)
+        if is_ready(state):
+            ready.append(d)
+        else:
+            waiting[d] = state or (
+                f"{rep.status.state} (no report since the start)" if rep else "never heard"
+            )
+    return confirmed, ready, waiting
 
 
 def check_mission_text(text: str) -> None:
@@ -89,6 +131,9 @@ class OperatorClient(Connection):
             (command_topic(p), 1),
         ]
 
+    def hears_own(self, topic: str) -> bool:
+        return topic == command_topic(self.cfg.prefix)
+
     def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
         where = parse_topic(self.cfg.prefix, topic)
         if where == (OPERATOR, "command"):
@@ -112,7 +157,9 @@ class OperatorClient(Connection):
         else:
             self.online[head.sender] = head.kind == Kind.BIRTH
 
-    async def _command(self, cmd: Command, ttl_s: float | None = None) -> None:
+    async def _command(
+        self, cmd: Command, ttl_s: float | None = None, start_in: float | None = None
+    ) -> StartSent:
         self.ensure_started()
         if not await self.wait_connected(self.cfg.connect_timeout_s):
             raise MissionError(
@@ -128,9 +175,11 @@ class OperatorClient(Connection):
                 log.info("no drone heard before the start: stamped with this machine's clock")
             stamp = self.clock.now_us()
             cmd = dataclasses.replace(cmd, not_after_us=stamp + to_us(ttl_s))
-            frame = self.sealer.seal(Kind.COMMAND, cmd, stamp_us=stamp)
+            if start_in is not None:
+                cmd = dataclasses.replace(cmd, start_at_us=stamp + to_us(start_in))
         else:
-            frame = self.sealer.seal(Kind.COMMAND, cmd)
+            stamp = self.clock.now_us()
+        frame = self.sealer.seal(Kind.COMMAND, cmd, stamp_us=stamp)
         out = Outgoing(command_topic(self.cfg.prefix), frame, 1, False, Kind.COMMAND)
         # Wait for the broker to hand the command back, so that a client that disconnects
         # right after (the CLI) does not lose it: amqtt drops what it has acknowledged but
@@ -143,18 +192,42 @@ class OperatorClient(Connection):
                 "command not confirmed by the broker",
                 extra={"action": cmd.action, "wait_s": self.cfg.flush_timeout_s},
             )
-        log.info("command sent", extra={"action": cmd.action, "target": cmd.target or "all"})
+        log.info(
+            "command sent",
+            extra={
+                "action": cmd.action,
+                "target": cmd.target or "all",
+                "confirmed": bool(confirmed),
+                "start_at_us": cmd.start_at_us,
+            },
+        )
+        return StartSent(stamp, cmd.start_at_us)
 
-    async def start(self, mission_toml: str, drones: str = "", ttl_s: float | None = None) -> None:
+    async def start(
+        self,
+        mission_toml: str,
+        drones: str = "",
+        ttl_s: float | None = None,
+        start_in: float | None = None,
+        start_at_us: int = 0,
+    ) -> StartSent:
         """Start the mission described by `mission_toml` on every drone (or drone `drones`).
 
         Drones refuse the start once it is `ttl_s` old (default ``max_command_age_s``).
+        `start_in` seconds: the swarm enters coverage together, that long after the
+        start's stamp; `start_at_us`: at this HLC time (a re-sent start passes the first
+        one's); neither: each drone as soon as it is ready.
         """
         check_mission_text(mission_toml)
         ttl = self.cfg.max_command_age_s if ttl_s is None else ttl_s
         if not ttl > 0:
             raise ConfigError("the start's ttl must be > 0 s")
-        await self._command(Command("start", mission=mission_toml, target=drones), ttl_s=ttl)
+        if start_in is not None and not (start_in >= 0 and start_in < 3600):
+            raise ConfigError(f"the start's lead time must be in [0, 3600) s, got {start_in!r}")
+        if start_in is not None and start_at_us:
+            raise ConfigError("give a start either a lead time or a start time, not both")
+        cmd = Command("start", mission=mission_toml, target=drones, start_at_us=start_at_us)
+        return await self._command(cmd, ttl_s=ttl, start_in=start_in)
 
     async def abort(self, action: str = "rtl", drones: str = "") -> None:
         """Abort: return to launch (rtl), land, or hold position."""

@@ -8,6 +8,15 @@ every (re)connect means: publish the retained birth message and own state, flush
 unsent deltas, and publish a digest that asks every peer for theirs, so anything missed
 while disconnected (or lost with a restarted broker) is repaired.
 
+Liveness watchdog: a broker can accept a connection and then stay silent towards it (an
+amqtt restarted under load left a drone connected but deaf). Every client here hears the
+frames it publishes on its own subscribed topics, so while connected a watchdog checks
+that what it published comes back: a frame not back within ``liveness_bound()``
+(``liveness_s``, or 3 x the broker's measured lag if larger) ends the connection, and the
+supervisor reconnects and resynchronises as after any other loss. A client that has
+published nothing for that long sends a probe (``probe()``: a drone re-publishes its
+presence), so an idle drone waiting for the start is not deaf unnoticed either.
+
 Sessions are clean (MQTT 3.1.1 clean_session): nothing is queued for a drone by the
 broker while it is away; the digest exchange after reconnecting does that job for
 every kind of gap, including a broker restart that loses all sessions.
@@ -31,7 +40,7 @@ from companion.bus.config import BusConfig
 from companion.bus.security import Counters
 from companion.bus.shared_map import Cell, SharedMap
 from companion.bus.state import StateStore
-from companion.bus.sync import Inbound, Outgoing, Replicator
+from companion.bus.sync import Inbound, Outgoing, Replicator, drone_topic
 
 log = logging.getLogger("companion.bus")
 
@@ -61,6 +70,9 @@ class Connection:
         self._rng = random.Random()
         self._send_lock = asyncio.Lock()
         self._echoes: dict[bytes, asyncio.Future[None]] = {}  # payload -> its echo arrived
+        self._unechoed_since: float | None = None  # monotonic: oldest own frame not back yet
+        self._own_heard = 0.0  # monotonic: an own frame last came back (or we connected)
+        self.deaf_reconnects = 0  # connections the liveness watchdog ended
 
     # ---- hooks ------------------------------------------------------------------------
     def subscriptions(self) -> list[tuple[str, int]]:
@@ -77,6 +89,19 @@ class Connection:
 
     async def background(self) -> None:
         """Runs while connected; cancelled on disconnect."""
+
+    def hears_own(self, topic: str) -> bool:
+        """Whether a frame this client publishes on `topic` comes back to it (the liveness
+        watchdog waits for those)."""
+        return False
+
+    async def probe(self) -> None:
+        """Publish something that comes back (``hears_own``), for the watchdog of a client
+        that has been quiet; default: nothing (such a client is not watched while quiet)."""
+
+    def liveness_bound(self) -> float:
+        """Seconds an own frame may take to come back before the link counts as deaf."""
+        return self.cfg.liveness_s
 
     # ---- lifecycle ----------------------------------------------------------------------
     async def __aenter__(self) -> Connection:
@@ -178,17 +203,21 @@ class Connection:
                             "connects": self.connects,
                         },
                     )
+                    self._unechoed_since, self._own_heard = None, time.monotonic()
                     await self.on_connect()
                     self.connected.set()
                     bg = asyncio.create_task(self.background())
+                    reader = asyncio.create_task(self._read(client))
+                    dog = asyncio.create_task(self._watchdog())
                     try:
-                        async for msg in client.messages:
-                            payload = msg.payload
-                            if not isinstance(payload, bytes | bytearray):
-                                payload = b"" if payload is None else str(payload).encode()
-                            self._dispatch(msg.topic.value, bytes(payload), bool(msg.retain))
+                        await asyncio.wait({reader, dog}, return_when=asyncio.FIRST_COMPLETED)
+                        if dog.done():
+                            self.deaf_reconnects += 1
+                            raise aiomqtt.MqttError(dog.result())
+                        reader.result()  # its MqttError, if that is how it ended
                     finally:
-                        bg.cancel()
+                        for task in (bg, reader, dog):
+                            task.cancel()
             except MqttConnectError as exc:
                 self.last_error = str(exc)
                 if getattr(exc.rc, "value", exc.rc) in REFUSED_FOR_GOOD:
@@ -215,7 +244,33 @@ class Connection:
             attempt += 1
             await asyncio.sleep(delay)
 
+    async def _read(self, client: aiomqtt.Client) -> None:
+        async for msg in client.messages:
+            payload = msg.payload
+            if not isinstance(payload, bytes | bytearray):
+                payload = b"" if payload is None else str(payload).encode()
+            self._dispatch(msg.topic.value, bytes(payload), bool(msg.retain))
+
+    async def _watchdog(self) -> str:
+        """Returns (ending the connection) once an own frame has not come back in time."""
+        while True:
+            bound = self.liveness_bound()
+            await asyncio.sleep(min(1.0, bound / 4))
+            now = time.monotonic()
+            since = self._unechoed_since
+            if since is not None and now - since > bound:
+                log.warning(
+                    "bus deaf: own frames not back from the broker, reconnecting",
+                    extra={"client": self.client_id, "waited_s": round(now - since, 2)},
+                )
+                return f"no own frame back from the broker in {bound:.1f} s"
+            if since is None and now - self._own_heard > bound:
+                await self.probe()
+                self._own_heard = now  # probe again after another bound, if it went nowhere
+
     def _dispatch(self, topic: str, payload: bytes, retained: bool) -> None:
+        if not retained and self.hears_own(topic):
+            self._unechoed_since, self._own_heard = None, time.monotonic()
         echo = self._echoes.pop(payload, None)
         if echo is not None and not echo.done():
             echo.set_result(None)
@@ -244,6 +299,8 @@ class Connection:
                 return 0
             tasks = []
             for out in outs:
+                if self._unechoed_since is None and self.hears_own(out.topic):
+                    self._unechoed_since = time.monotonic()
                 task = asyncio.ensure_future(
                     client.publish(out.topic, out.payload, qos=out.qos, retain=out.retain)
                 )
@@ -315,6 +372,8 @@ class PeerBus(Connection):
             store = StateStore(path) if path is not None else None
         self.replicator = Replicator(cfg, drone_id, smap, store=store)
         self.replicator.on_merge = self._merged
+        self._own_prefix = drone_topic(cfg.prefix, drone_id, "")
+        self._leaves = {t.rpartition("/")[2] for t, _ in self.replicator.subscriptions()}
         self.changed = asyncio.Event()  # set whenever a remote message changed the map
         self._commands: asyncio.Queue[Command | None] = asyncio.Queue()
 
@@ -336,6 +395,17 @@ class PeerBus(Connection):
     def counters(self) -> Counters:
         """Incoming payload counters (received, accepted, and one per reject reason)."""
         return self.replicator.counters
+
+    def hears_own(self, topic: str) -> bool:
+        return topic.startswith(self._own_prefix) and topic.rpartition("/")[2] in self._leaves
+
+    async def probe(self) -> None:
+        """Re-publish the retained presence (what the broker holds already)."""
+        r = self.replicator
+        await self.publish([r.will() if r.offline else r.birth()])
+
+    def liveness_bound(self) -> float:
+        return max(self.cfg.liveness_s, 3 * self.replicator.lag)
 
     def now(self) -> float:
         """The bus's "now": the map clock's physical time (the wall clock without its

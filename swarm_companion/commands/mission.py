@@ -10,6 +10,10 @@ import time
 from companion.mission import AbortAction
 
 ABORTS = [a.value for a in AbortAction]
+START_IN_S = 30.0  # default lead time of a start: preflight, arming and take-off to cover altitude
+STATUS_WAIT_S = 3.0  # `status` listens this long by default
+WAIT_READY_S = 60.0  # `start --wait` without a start time: wait this long for every drone
+CONFIRM_S = 3.0  # `start` without --wait: reports who confirmed after at most this long
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -31,7 +35,24 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--watch", action="store_true", help="`status`: refresh until Ctrl-C")
     p.add_argument(
-        "--wait", type=float, default=3.0, help="`status`: seconds to listen (default 3)"
+        "--start-in",
+        type=float,
+        default=START_IN_S,
+        metavar="SECONDS",
+        help="`start`: the swarm enters coverage together this long after the start "
+        f"(bus clock; default {START_IN_S:g}; 0: each drone as soon as it is airborne)",
+    )
+    p.add_argument(
+        "--wait",
+        type=float,
+        nargs="?",
+        const=-1.0,
+        default=None,
+        metavar="SECONDS",
+        help=f"`status`: seconds to listen (default {STATUS_WAIT_S:g}); `start`: wait until "
+        "every drone is ready, at most SECONDS (alone: until the start time; put it after "
+        "the mission file), naming the "
+        "ones that are not (exit status 1 then)",
     )
 
 
@@ -77,7 +98,39 @@ def render_table(reports: dict, now: float) -> str:
     width = 30
     frac = visited / found if found else 0.0
     bar = "#" * round(frac * width) + "." * (width - round(frac * width))
+    from companion.bus.operator import is_ready
+
+    ready = sorted(d for d, rep in reports.items() if is_ready(rep.status.state))
+    waiting = sorted(set(reports) - set(ready))
+    lines.append(
+        f"ready {len(ready)}/{len(reports)}"
+        + (f"; not ready: {' '.join(waiting)}" if waiting else "")
+    )
     lines.append(f"coverage [{bar}] {visited}/{found} points visited")
+    return "\n".join(lines)
+
+
+def render_start(
+    sent, drones: list[str], confirmed: list[str], ready: list[str], waiting: dict, now_s: float
+) -> str:
+    """Who confirmed a start, who is ready, who is not (and in which state)."""
+    from companion.bus.clock import to_s
+
+    n = len(drones)
+    if sent.start_at_us:
+        at = to_s(sent.start_at_us)
+        when = time.strftime("%H:%M:%S", time.gmtime(at))
+        left = at - now_s
+        lines = [
+            f"the swarm enters coverage at {when} UTC (bus clock), "
+            + (f"in {left:.0f} s" if left >= 0 else f"{-left:.0f} s ago")
+        ]
+    else:
+        lines = ["no start time: each drone enters coverage as soon as it is ready"]
+    lines.append(f"confirmed {len(confirmed)}/{n}: {' '.join(confirmed) or '-'}")
+    lines.append(f"ready {len(ready)}/{n}: {' '.join(ready) or '-'}")
+    if waiting:
+        lines.append("not ready: " + ", ".join(f"{d} ({why})" for d, why in waiting.items()))
     return "\n".join(lines)
 
 
@@ -89,7 +142,10 @@ def run(args: argparse.Namespace) -> int:
     from geo.schema import Rule, check_args
     from swarm_companion.errors import UsageError
 
-    check_args(args, {"wait": (float, Rule(ge=0.0))}, error=UsageError)
+    rules = {"start_in": (float, Rule(ge=0.0, lt=3600.0))}
+    if args.wait is not None and args.wait != -1.0:
+        rules["wait"] = (float, Rule(ge=0.0))
+    check_args(args, rules, error=UsageError)
     cfg = bus_config(args)
     if args.action == "start":
         if not args.mission_file:
@@ -104,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
             mission.drone(args.drone)  # GeoError (exit 2) for a drone the mission does not have
         text = mission.to_toml()
         check_mission_text(text)
+        drones = [args.drone] if args.drone else list(mission.drone_ids)
 
     async def main() -> int:
         async with OperatorClient(cfg) as op:
@@ -113,9 +170,7 @@ def run(args: argparse.Namespace) -> int:
                     or f"no broker at {cfg.host}:{cfg.port} ({op.last_error or 'timeout'})"
                 )
             if args.action == "start":
-                await op.start(text, drones=args.drone)
-                print(f"mission start sent to {args.drone or 'all drones'} on {cfg.prefix}")
-                return 0
+                return await start(op, text, drones)
             if args.action == "abort":
                 await op.abort(args.abort_action, drones=args.drone)
                 print(
@@ -123,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
                 )
                 return 0
             reports: dict = {}
-            deadline = time.time() + args.wait
+            wait = STATUS_WAIT_S if args.wait is None or args.wait < 0 else args.wait
+            deadline = time.time() + wait
 
             async def collect() -> None:
                 async for rep in op.status():
@@ -145,5 +201,35 @@ def run(args: argparse.Namespace) -> int:
             if not args.watch:
                 print(render_table(reports, time.time()))
             return 0 if reports else 1
+
+    async def start(op, text: str, drones: list[str]) -> int:
+        """Send the start, then say who confirmed and who is ready (with --wait: until all
+        are ready or the timeout; exit status 1 if some are not)."""
+        from companion.bus.clock import to_s
+        from companion.bus.operator import start_progress
+
+        sent = await op.start(text, drones=args.drone, start_in=args.start_in or None)
+        print(f"mission start sent to {args.drone or 'all drones'} on {cfg.prefix}")
+        if args.wait is None:
+            deadline = time.monotonic() + CONFIRM_S
+        elif args.wait < 0:  # --wait alone: until the start time (none: WAIT_READY_S)
+            left = to_s(sent.start_at_us) - op.clock.now() if sent.start_at_us else WAIT_READY_S
+            deadline = time.monotonic() + max(0.0, left)
+        else:
+            deadline = time.monotonic() + args.wait
+        while True:
+            confirmed, ready, waiting = start_progress(op.latest, drones, sent.stamp_us)
+            done = not waiting if args.wait is not None else len(confirmed) == len(drones)
+            if done or time.monotonic() >= deadline:
+                break
+            await asyncio.sleep(0.2)
+        print(render_start(sent, drones, confirmed, ready, waiting, op.clock.now()))
+        if args.wait is not None and waiting:
+            print(
+                f"not ready: {', '.join(waiting)}",
+                file=sys.stderr,
+            )
+            return 1
+        return 0
 
     return asyncio.run(main())

@@ -21,7 +21,7 @@ KEYS = Keyring.generate(["d1", "operator"])
 
 @contextlib.asynccontextmanager
 async def slow_amqtt(per_message_s: float = 0.05):
-    async with EmbeddedBroker() as broker:
+    async with EmbeddedBroker(kind="amqtt") as broker:
         inner = broker._broker
         handle = inner._handle_message_delivery
 

@@ -71,3 +71,84 @@ def test_status_table_shows_drones_and_progress():
     assert lines[2].split()[:5] == ["d1", "cover:cover", "GUIDED", "3,4", "87"]
     assert lines[3].split()[:4] == ["d2", "landed", "LAND", "-"]
     assert lines[-1].endswith("3/4 points visited")
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["mission", "start", "m.toml", "--start-in", "-1"], "--start-in"),
+        (["mission", "start", "m.toml", "--start-in", "nan"], "--start-in"),
+        (["mission", "status", "--wait", "-5"], "--wait"),
+    ],
+)
+def test_bad_start_options_exit_2_with_one_line(argv, needle, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "\n" not in err and "Traceback" not in err
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("ready", [True, False])
+async def test_mission_start_wait_names_who_is_ready(tmp_path, ready):
+    """`mission start FILE --start-in S --wait T` against a real Mosquitto and one drone's
+    bus: the drone confirms (takeoff) and is ready, or stays in takeoff (exit status 1,
+    named)."""
+    import asyncio
+
+    from companion.bus import BusConfig, PeerBus, SharedMap
+    from tests.brokers import Mosquitto, have_mosquitto
+
+    if not have_mosquitto():
+        pytest.skip("mosquitto not installed")
+    with Mosquitto(tmp_path) as mq:
+        cfg = BusConfig(port=mq.port, mission="clistart", persist_state=False)
+        async with PeerBus(cfg, "uav2", SharedMap(8, 8, owner="uav2")) as bus:
+            assert await bus.wait_connected(5)
+
+            async def drone() -> None:
+                async for cmd in bus.commands():
+                    assert cmd.action == "start" and cmd.start_at_us > 0
+                    await bus.publish_status(status_of("takeoff"))
+                    await asyncio.sleep(0.3)
+                    if ready:
+                        await bus.publish_status(status_of("ready"))
+
+            task = asyncio.create_task(drone())
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable,
+                "-m",
+                "swarm_companion.cli",
+                "mission",
+                "start",
+                str(ROOT / "examples" / "missions" / "amatrice.toml"),
+                "--port",
+                str(mq.port),
+                "--mission-id",
+                "clistart",
+                "--drone",
+                "uav2",
+                "--start-in",
+                "20",
+                "--wait",
+                "4",
+                stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.PIPE,
+                cwd=ROOT,
+            )
+            out, err = await asyncio.wait_for(proc.communicate(), 60)
+            task.cancel()
+    out, err = out.decode(), err.decode()
+    assert "the swarm enters coverage at" in out, out + err
+    assert "confirmed 1/1: uav2" in out, out + err
+    if ready:
+        assert proc.returncode == 0, out + err
+        assert "ready 1/1: uav2" in out
+    else:
+        assert proc.returncode == 1, out + err
+        assert "not ready: uav2 (takeoff)" in out and "not ready: uav2" in err
+
+
+def status_of(state: str):
+    from companion.bus.codec import Status
+
+    return Status(state, "GUIDED", None, 90.0, 0.1, 0, 0)
