@@ -7,8 +7,8 @@ process, while this process samples every companion's memory (VmRSS / VmHWM from
 * the coverage steps against the exact optimum on the points (or the subset-3 bound
   where the optimum is out of reach: more than 12 points), and the run's verdict;
 * the spread of the drones' coverage start times (first to last "coverage phase");
-* how long the start took to be confirmed: operator start sent -> each drone's
-  "preflight" log line (max and p50 over the drones);
+* how long the start took to be accepted: operator start sent -> each drone's state
+  machine leaving idle on it ("mission state", event "start"; max and p50 over the drones);
 * decision latency p50 / p99 over every "waypoint" log line of every drone;
 * bus bytes (peer traffic vs operator status + commands) and bytes per drone;
 * CPU seconds and peak RSS per companion, and of the harness process (mock autopilots,
@@ -58,7 +58,11 @@ MATRIX: dict[str, tuple[dict, range]] = {
 }
 POLICIES = ("auto", "bottleneck")
 OPERATOR_KINDS = ("drones/status", "ops/command")  # the rest of the bus is peer traffic
-START_CONFIRMED = ("preflight",)  # the companion's log line once it accepted a start
+
+
+def _accepted_start(e: dict) -> bool:
+    """The companion's log line once it accepted a start: its state machine left idle."""
+    return e.get("msg") == "mission state" and e.get("event") == "start"
 
 
 @dataclass
@@ -200,7 +204,7 @@ def summarise(row: Row, report: dict, t_start: float | None, out: Path) -> None:
     if t_start is not None:
         confirm: dict[str, float] = {}
         for e in ev:
-            if e.get("msg") in START_CONFIRMED and e.get("ts", 0) >= t_start:
+            if _accepted_start(e) and e.get("ts", 0) >= t_start:
                 confirm.setdefault(e["drone"], e["ts"] - t_start)
         row.confirmed = len(confirm)
         if confirm:
@@ -216,22 +220,26 @@ def summarise(row: Row, report: dict, t_start: float | None, out: Path) -> None:
             row.bus_peer_bytes += size
 
 
+def _folder(config: str, seed: int, policy: str) -> str:
+    return f"{config}-s{seed}-{policy.replace('/', '_')}"
+
+
 def run_one(
     config: str, seed: int, policy: str, opts: dict, root: Path, timeout: float, speedup: float
 ) -> Row:
     """One mission in a worker process; every failure is the row's error."""
-    out = root / f"{config}-s{seed}-{policy}"
-    row = Row(config, seed, policy, opts["drones"], out=str(out))
+    out = root / _folder(config, seed, policy)
     out.mkdir(parents=True, exist_ok=True)
     sim_opts = dict(
         opts, seed=seed, policy=policy, out=str(out), speedup=speedup, timeout_s=timeout, plot=False
     )
-    result = out / "bench-result.json"
-    result.unlink(missing_ok=True)
+    for stale in ("bench-result.json", "bench-sampled.json", "report.json"):
+        (out / stale).unlink(missing_ok=True)
     t0 = time.time()
+    error = ""
     with open(out / "sim.log", "wb") as log:
         proc = subprocess.Popen(
-            [sys.executable, __file__, "--worker", json.dumps(sim_opts), str(result)],
+            [sys.executable, __file__, "--worker", json.dumps(sim_opts), str(out)],
             stdout=log,
             stderr=subprocess.STDOUT,
             env=dict(os.environ, OMP_NUM_THREADS="1"),
@@ -244,9 +252,7 @@ def run_one(
         while proc.poll() is None:
             sampler.sample()
             if time.time() > hard and not interrupted:
-                row.error = (
-                    f"worker still running {timeout + 180:.0f} s after its start: interrupted"
-                )
+                error = f"worker still running {timeout + 180:.0f} s after its start: interrupted"
                 os.killpg(proc.pid, signal.SIGINT)  # the sim stops its companions and reports
                 interrupted, hard = True, time.time() + 60.0
             elif time.time() > hard:
@@ -257,34 +263,73 @@ def run_one(
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         sampler.kill_companions()  # none is left unless the worker died without stopping them
-    row.wall_s = round(time.time() - t0, 1)
+    sampled = {
+        "wall_s": round(time.time() - t0, 1),
+        "returncode": proc.returncode,
+        "error": error,
+        "peak_kb": sampler.peak_kb,
+        "cpu_s": sampler.cpu,
+        "harness_peak_kb": sampler.harness_peak_kb,
+        "harness_cpu_s": sampler.harness_cpu,
+    }
+    (out / "bench-sampled.json").write_text(json.dumps(sampled, indent=1))
+    return row_from_folder(config, seed, policy, opts["drones"], out)
+
+
+def _read_json(path: Path) -> dict | None:
     try:
-        res = json.loads(result.read_text())
+        return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
-        res = None
+        return None
+
+
+def row_from_folder(config: str, seed: int, policy: str, drones: int, out: Path) -> Row:
+    """The row of a run from what its folder holds (the worker's result, the sim's report,
+    the companions' logs, the sampled memory and CPU): what --rescan recomputes."""
+    row = Row(config, seed, policy, drones, out=str(out))
+    sampled = _read_json(out / "bench-sampled.json") or {}
+    res = _read_json(out / "bench-result.json")
+    row.wall_s = sampled.get("wall_s", 0.0)
+    row.error = sampled.get("error", "")
     if res is None:
         tail = (out / "sim.log").read_text(errors="replace").strip().splitlines()[-1:]
-        row.error = row.error or f"worker exit status {proc.returncode}: {' '.join(tail)[:300]}"
-        row.reason = row.reason or "no report"
-        with contextlib.suppress(OSError, json.JSONDecodeError):
-            summarise(row, json.loads((out / "report.json").read_text()), None, out)
+        row.error = row.error or (
+            f"worker exit status {sampled.get('returncode')}: {' '.join(tail)[:300]}"
+        )
+        row.reason = "no report"
+        report = _read_json(out / "report.json")
+        if report is not None:
+            summarise(row, report, None, out)
     else:
         row.error = row.error or res.get("error", "")
         summarise(row, res["report"], res.get("t_start"), out)
-    peaks = list(sampler.peak_kb.values())
+    peaks = list(sampled.get("peak_kb", {}).values())
     if peaks:
         row.rss_mb_per_companion = round(statistics.mean(peaks) / 1024, 1)
         row.rss_mb_max = round(max(peaks) / 1024, 1)
-    cpu = res["report"].get("cpu_s") if res else None
-    cpu = cpu or sampler.cpu
+    cpu = (res or {}).get("report", {}).get("cpu_s") or sampled.get("cpu_s")
     if cpu:
         row.cpu_s_per_companion = round(statistics.mean(cpu.values()), 2)
-    row.harness_cpu_s = sampler.harness_cpu and round(sampler.harness_cpu, 1)
-    row.harness_rss_mb = round(sampler.harness_peak_kb / 1024, 1) or None
+    if sampled.get("harness_cpu_s") is not None:
+        row.harness_cpu_s = round(sampled["harness_cpu_s"], 1)
+    row.harness_rss_mb = round(sampled.get("harness_peak_kb", 0) / 1024, 1) or None
     return row
 
 
-def worker(opts_json: str, result: str) -> int:
+def rescan(root: Path) -> list[Row]:
+    """Rows of every run folder under `root` (``<config>-s<seed>-<policy>``)."""
+    import re
+
+    rows = []
+    for out in sorted(root.iterdir()):
+        m = re.fullmatch(r"(\w+)-s(\d+)-(.+)", out.name)
+        if m and m.group(1) in MATRIX and out.is_dir():
+            config, seed, policy = m.group(1), int(m.group(2)), m.group(3)
+            rows.append(row_from_folder(config, seed, policy, MATRIX[config][0]["drones"], out))
+    return rows
+
+
+def worker(opts_json: str, out_dir: str) -> int:
     """In the worker process: fly the mission, write the report and the start time."""
     import asyncio
     import logging
@@ -301,7 +346,7 @@ def worker(opts_json: str, result: str) -> int:
         out["error"] = f"{type(exc).__name__}: {exc}"
         out["report"] = asdict(sim.report_) if sim.report_ is not None else {}
     out["t_start"] = sim.t_start
-    Path(result).write_text(json.dumps(out, default=list))
+    (Path(out_dir) / "bench-result.json").write_text(json.dumps(out, default=list))
     return 0
 
 
@@ -387,6 +432,11 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=900.0, help="wall s per run (default 900)")
     ap.add_argument("--out", default="runs/bench-live", help="run folders go here")
     ap.add_argument("--json", help="write every row and the summary here")
+    ap.add_argument(
+        "--rescan",
+        action="store_true",
+        help="fly nothing: recompute the rows of every run folder already under --out",
+    )
     a = ap.parse_args()
     configs = [c.strip() for c in a.only.split(",") if c.strip()]
     unknown = [c for c in configs if c not in MATRIX]
@@ -404,9 +454,9 @@ def main() -> int:
                 raise SystemExit(f"bench_live: --policies: {exc}") from None
     seeds = parse_seeds(a.seeds) if a.seeds else None
     root = Path(a.out)
-    rows: list[Row] = []
+    rows: list[Row] = rescan(root) if a.rescan else []
     load0 = os.getloadavg()
-    for config in configs:
+    for config in configs if not a.rescan else ():
         opts, default_seeds = MATRIX[config]
         for seed in seeds if seeds is not None else default_seeds:
             for policy in policies:
