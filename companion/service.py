@@ -57,6 +57,7 @@ from geo.grid import Cell
 log = logging.getLogger("companion.service")
 
 STATUS_PERIOD_S = 1.0  # own state to the peers, status report to the operator
+SUPERVISE_PERIOD_S = 0.05  # the vehicle's reports checked this often, pushed updates or none
 RETRY_BASE_S = 0.5  # a failed goto is retried after 0.5, 1, 2, 4, 8 s ...
 RETRY_MAX_S = 8.0
 ARM_RETRY_MAX_S = (
@@ -100,6 +101,25 @@ class PoseHistory:
             key=lambda j: abs(self._stamps[j] - stamp),
         )
         return self._poses[best] if abs(self._stamps[best] - stamp) <= max_gap else None
+
+
+class Wake(asyncio.Event):
+    """An Event that remembers when it was first set since it was last cleared: the
+    planner's trigger (target reached, a peer's change), from which the decision latency
+    is measured. ``set(at)`` takes the trigger's own stamp (time.monotonic())."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.since: float | None = None
+
+    def set(self, at: float | None = None) -> None:
+        if self.since is None:
+            self.since = time.monotonic() if at is None else at
+        super().set()
+
+    def clear(self) -> None:
+        self.since = None
+        super().clear()
 
 
 class Companion:
@@ -149,6 +169,10 @@ class Companion:
         self._prearm: tuple[float, str] | None = None  # the latest pre-arm message (stamp, text)
         self._last_error = ""  # of the last autopilot command that failed
         self.released_at: float | None = None
+        self.wake = Wake()  # the planner decides when this is set (or at the slow tick)
+        self._at_target = False
+        self._state_changed = asyncio.Event()  # own cell or target changed: tell the peers now
+        self._pipeline = None  # perception weights, loaded and checked at start-up (run)
 
     # ------------------------------------------------------------------ set-up
     def _use_mission(self, mission, fresh: bool = False) -> None:
@@ -229,6 +253,10 @@ class Companion:
             self.mission = load_mission_for(self.cfg, self.cfg.path(self.cfg.drone.mission))
         if self.mission is not None:
             self._use_mission(self.mission)
+        from companion.perception import perception_needed, pipeline_for
+
+        if perception_needed(self.cfg, self.mission):  # bad weights: ConfigError before takeoff
+            self._pipeline = await asyncio.to_thread(pipeline_for, self.cfg)
         a = self.cfg.autopilot
         while not self.stop.is_set():
             try:
@@ -264,6 +292,7 @@ class Companion:
         if self.smap is None:
             self.smap = SharedMap(1, 1, owner=self.me)  # resized when a mission arrives
         self.bus = PeerBus(self.cfg.bus, self.me, self.smap)
+        self.bus.changed = self.wake  # a peer's state or the map changed: decide on it at once
         async with self.bus:
             self._tasks = [
                 self._spawn(name, coro)
@@ -332,17 +361,36 @@ class Companion:
 
     # ------------------------------------------------------------------ loops
     async def _telemetry_loop(self) -> None:
+        """Consumes the autopilot's pushed snapshots (``telemetry_updates``) as they come;
+        supervision runs every SUPERVISE_PERIOD_S whatever comes, so a silent autopilot is
+        still found out (its heartbeat and position go stale)."""
+        updates = aiter(self.ap.telemetry_updates())
+        pending: asyncio.Future | None = None
+        checked, fresh = -math.inf, False
+        try:
+            while True:
+                pending = pending or asyncio.ensure_future(anext(updates))
+                done, _ = await asyncio.wait({pending}, timeout=SUPERVISE_PERIOD_S)
+                if done:
+                    tel, pending = pending.result(), None
+                else:
+                    tel = self.ap.telemetry  # nothing new: supervise what we have
+                now = time.monotonic()
+                if now - checked >= SUPERVISE_PERIOD_S:
+                    checked = now
+                    await self._supervise(tel, now)
+                    fresh = await self._check_link(now)
+                if fresh:
+                    await self._on_telemetry(tel)
+        finally:
+            if pending is not None:
+                pending.cancel()
+
+    async def _on_telemetry(self, tel) -> None:
+        """One fresh snapshot: pose history, own cell, visits, target reached, battery, landed."""
         from geo import Pose
 
-        while True:
-            await asyncio.sleep(0.05)
-            tel = self.ap.telemetry
-            now = time.monotonic()
-            await self._supervise(tel, now)
-            if not await self._check_link(now):
-                continue
-            if not tel.has_position or self.grid is None:
-                continue
+        if tel.has_position and self.grid is not None:
             if math.isfinite(tel.alt_rel):
                 self.poses.add(
                     tel.position_stamp or tel.stamp,
@@ -355,20 +403,34 @@ class Companion:
                         _finite(tel.yaw),
                     ),
                 )
-            cell = self.grid.to_cell(tel.lat, tel.lon)
-            if cell is not None:
+            self._on_position(tel)
+        await self._check_battery(tel)
+        await self._check_landed(tel)
+
+    def _on_position(self, tel) -> None:
+        """The own cell (a new one goes to the peers at once, with any visit), and the
+        planner woken the moment the target is reached (or there is none to fly to)."""
+        cell = self.grid.to_cell(tel.lat, tel.lon)
+        if cell is not None:
+            if cell != self.cell:
                 self.cell = cell
-                if (
-                    self.sm.state == State.COVER
-                    and self.phase == "cover"
-                    and not self._released
-                    and cell in self.smap.unvisited()
-                ):
-                    if self.smap.mark_visited(cell, self.me):
-                        self.cover.visited_by_me.append(cell)
-                        log.info("point visited", extra={"drone": self.me, "cell": cell})
-            await self._check_battery(tel)
-            await self._check_landed(tel)
+                self._state_changed.set()
+            if (
+                self.sm.state == State.COVER
+                and self.phase == "cover"
+                and not self._released
+                and cell in self.smap.unvisited()
+            ):
+                if self.smap.mark_visited(cell, self.me):
+                    self.cover.visited_by_me.append(cell)
+                    log.info("point visited", extra={"drone": self.me, "cell": cell})
+        if self.sm.state != State.COVER:
+            self._at_target = False
+            return
+        at = self.target is None or self._reached(tel, self.target)
+        if at and not self._at_target:
+            self.wake.set(tel.position_stamp or tel.stamp)
+        self._at_target = at
 
     # ------------------------------------------------------------------ supervision
     async def _supervise(self, tel, now: float) -> None:
@@ -773,6 +835,7 @@ class Companion:
     def _begin_cover(self) -> None:
         self.phase = "cover"
         self.target = None
+        self.wake.set()  # the coverage phase starts now, not at the next tick
         log.info(
             "survey done",
             extra={"drone": self.me, "cell": self.cell, "points": len(self.smap.unvisited())},
@@ -794,8 +857,14 @@ class Companion:
         return (int(cells[k][0]), int(cells[k][1]))
 
     async def _planner_loop(self) -> None:
+        """Decides when woken (the telemetry shows the target reached, a peer's state or the
+        map changed, the coverage began) and at the slow ``planner.tick_s`` otherwise (bus
+        checks, retries, a survey barrier)."""
         while True:
-            await asyncio.sleep(self.cfg.planner.tick_s)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.wake.wait(), self.cfg.planner.tick_s)
+            trigger = self.wake.since
+            self.wake.clear()
             self._check_bus()
             if (
                 self.sm.state != State.COVER
@@ -838,8 +907,12 @@ class Companion:
             if decision.reason == "policy":
                 self.cover.moves += 1
             self.target = decision.cell
-            # decision latency: from the telemetry that showed the target reached to the goto sent
-            latency = time.monotonic() - (tel.position_stamp or tel.stamp)
+            self._at_target = False
+            self._state_changed.set()
+            # decision latency: from the trigger (the telemetry that showed the target
+            # reached, or a peer's change) to the goto sent; on the slow tick, from the
+            # telemetry the decision was made on
+            latency = time.monotonic() - (trigger or tel.position_stamp or tel.stamp)
             log.info(
                 "waypoint",
                 extra={
@@ -949,11 +1022,19 @@ class Companion:
         self.stop.set()
 
     async def _status_loop(self) -> None:
+        """The own state to the peers when the cell or target changes (with the map's
+        deltas: a visit travels with the move onto its cell) and every STATUS_PERIOD_S;
+        the status report to the operator every STATUS_PERIOD_S."""
+        next_status = 0.0
         while True:
-            await asyncio.sleep(STATUS_PERIOD_S)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._state_changed.wait(), STATUS_PERIOD_S)
+            self._state_changed.clear()
             if self.grid is not None and self.cell is not None and not self._released:
                 await self.bus.publish_state(self.cell, self.target)
-            await self._publish_status()
+            if time.monotonic() >= next_status:
+                next_status = time.monotonic() + STATUS_PERIOD_S
+                await self._publish_status()
 
     async def _publish_status(self) -> None:
         tel = self.ap.telemetry
@@ -990,7 +1071,9 @@ class Companion:
             return
         from companion.perception import Perception
 
-        perception = Perception(source, self._camera(), self.grid, self.poses.at)
+        perception = Perception(
+            source, self._camera(), self.grid, self.poses.at, pipeline=self._pipeline
+        )
         async for ip in perception.points():
             if ip.cell is None or ip.confidence < self.cfg.camera.min_confidence:
                 continue
