@@ -119,8 +119,17 @@ def _cpu_s(pid: int) -> float | None:
     return None
 
 
+def _config_of(pid: int) -> str | None:
+    """The --config of a companion process (None: not one, or gone)."""
+    with contextlib.suppress(OSError, IndexError, ValueError):
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if b"swarm_companion.cli" in argv and b"run" in argv:
+            return argv[argv.index(b"--config") + 1].decode()
+    return None
+
+
 def _children(ppid: int) -> dict[int, str]:
-    """pid -> drone id of the companion processes whose parent is `ppid`."""
+    """pid -> --config of the companion processes whose parent is `ppid`."""
     out = {}
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -128,10 +137,9 @@ def _children(ppid: int) -> dict[int, str]:
         with contextlib.suppress(OSError, IndexError):
             if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) != ppid:
                 continue
-            argv = (d / "cmdline").read_bytes().split(b"\0")
-            if b"swarm_companion.cli" in argv and b"run" in argv:
-                config = argv[argv.index(b"--config") + 1].decode()
-                out[int(d.name)] = Path(config).stem
+            config = _config_of(int(d.name))
+            if config is not None:
+                out[int(d.name)] = config
     return out
 
 
@@ -148,7 +156,8 @@ class Sampler:
 
     def sample(self) -> None:
         self.drones.update(_children(self.worker))
-        for pid, drone in self.drones.items():
+        for pid, config in self.drones.items():
+            drone = Path(config).stem
             st = _proc_status(pid)
             if st:
                 self.peak_kb[drone] = max(self.peak_kb.get(drone, 0), st.get("VmHWM", 0))
@@ -162,9 +171,12 @@ class Sampler:
             self.harness_cpu = cpu
 
     def kill_companions(self) -> None:
-        for pid in self.drones:
-            with contextlib.suppress(OSError):
-                os.killpg(pid, signal.SIGKILL)
+        """Kill the companions still running (checked by their command line: a pid that
+        has exited may have been reused)."""
+        for pid, config in self.drones.items():
+            if _config_of(pid) == config:
+                with contextlib.suppress(OSError):
+                    os.killpg(pid, signal.SIGKILL)
 
 
 # ---------------------------------------------------------------------------- a run
@@ -247,22 +259,14 @@ def run_one(
         )
     sampler = Sampler(proc.pid)
     hard = t0 + timeout + 180.0  # the sim's own timeout, then its stop and report
-    interrupted = False
     try:
-        while proc.poll() is None:
+        while proc.poll() is None and time.time() < hard:
             sampler.sample()
-            if time.time() > hard and not interrupted:
-                error = f"worker still running {timeout + 180:.0f} s after its start: interrupted"
-                os.killpg(proc.pid, signal.SIGINT)  # the sim stops its companions and reports
-                interrupted, hard = True, time.time() + 60.0
-            elif time.time() > hard:
-                os.killpg(proc.pid, signal.SIGKILL)
             time.sleep(1.0)
-    finally:
         if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        sampler.kill_companions()  # none is left unless the worker died without stopping them
+            error = f"worker still running {timeout + 180:.0f} s after its start: stopped"
+    finally:
+        _stop(proc, sampler)
     sampled = {
         "wall_s": round(time.time() - t0, 1),
         "returncode": proc.returncode,
@@ -274,6 +278,21 @@ def run_one(
     }
     (out / "bench-sampled.json").write_text(json.dumps(sampled, indent=1))
     return row_from_folder(config, seed, policy, opts["drones"], out)
+
+
+def _stop(proc: subprocess.Popen, sampler: Sampler) -> None:
+    """The worker, asked to stop (SIGINT: the sim stops its companions and reports), then
+    killed after 30 s; companions left behind are killed too (each is its own session)."""
+    if proc.poll() is None:
+        with contextlib.suppress(OSError):
+            os.killpg(proc.pid, signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(30.0)
+    if proc.poll() is None:
+        with contextlib.suppress(OSError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    sampler.kill_companions()
 
 
 def _read_json(path: Path) -> dict | None:
@@ -415,9 +434,14 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt  # so that a run in flight is stopped (run_one's finally)
+
+
 def main() -> int:
     if len(sys.argv) == 4 and sys.argv[1] == "--worker":
         return worker(sys.argv[2], sys.argv[3])
+    signal.signal(signal.SIGTERM, _interrupt)
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
