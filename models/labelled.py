@@ -21,8 +21,9 @@ Formats (``FORMAT`` in :data:`FORMATS`):
 * ``xbd``: xView2 / xBD label JSON, one file per image, or a folder of them
   (``features.xy``: ``wkt`` ``POLYGON ((x y, ...))`` or ``MULTIPOLYGON`` in pixels,
   ``properties.feature_type`` (only ``building`` is kept) and ``properties.subtype``;
-  ``metadata``: ``img_name``, ``width``, ``height``, ``gsd`` in metres per pixel, used as
-  the image's scale). Images default to the ``images`` folder beside the ``labels``
+  ``metadata``: ``img_name``, ``width``, ``height``; the image's scale is
+  ``pan_resolution``, else ``gsd``, in metres per pixel: xBD's RGB tiles are pan-sharpened
+  and its ``gsd`` is the 4x coarser multispectral one). Images default to the ``images`` folder beside the ``labels``
   folder (the xBD layout), else the labels' folder.
 
 Classes. A label (lower-cased) maps through :data:`DEFAULT_CLASSES` (VIA's aliases and the
@@ -57,6 +58,7 @@ from models.labels import GtBox
 
 FORMATS = ("via", "coco", "xbd")
 TARGETS = ("healthy", "damaged", "ignore", "skip")
+MANIFEST = "MANIFEST.json"  # provenance of labelled images (LabelledSet.provenance)
 
 #: xView2 / xBD damage subtypes -> target class (see the module docstring).
 XBD_SUBTYPES: dict[str, str] = {
@@ -221,7 +223,24 @@ class LabelledSet:
             "skipped": dict(self.skipped),
             "mpp": self.mpp,
             "camera": self.camera,
+            **({"provenance": prov} if (prov := self.provenance()) else {}),
         }
+
+    def provenance(self) -> list[dict[str, Any]]:
+        """Where each image came from: the entries of the nearest ``MANIFEST.json`` (in the
+        labels' folder or up to three folders above) whose ``image`` is one of the set's
+        images (data/real/MANIFEST.json: repository, commit, path, licence)."""
+        base = self.path if self.path.is_dir() else self.path.parent
+        for folder in [base, *list(base.parents)[:3]]:
+            manifest = folder / MANIFEST
+            if manifest.is_file():
+                try:
+                    entries = json.loads(manifest.read_text()).get("images", [])
+                except (OSError, ValueError, AttributeError):
+                    raise ModelError(f"{manifest}: not a readable manifest") from None
+                names = {i.filename for i in self.images}
+                return [e for e in entries if isinstance(e, dict) and e.get("image") in names]
+        return []
 
 
 # ---------------------------------------------------------------- helpers
@@ -464,7 +483,10 @@ def _xbd_image(path: Path, doc: Any, classes: Mapping[str, str], skipped: Counte
             skipped[f"class:{props.get('subtype')}"] += 1
             continue
         regions.append((parts, target))
-    return _image(name, regions, _positive(meta.get("gsd")), _size(meta))
+    # xBD's RGB tiles are pan-sharpened: their pixel is the panchromatic resolution
+    # (`pan_resolution`, ~0.5 m); `gsd` is the multispectral one, about 4x coarser.
+    mpp = _positive(meta.get("pan_resolution")) or _positive(meta.get("gsd"))
+    return _image(name, regions, mpp, _size(meta))
 
 
 def parse_xbd(path: Path, classes: Mapping[str, str]) -> tuple[list[LabelledImage], Counter]:

@@ -127,6 +127,7 @@ def train_detector(
     progress: bool = True,
     model_mpp: float | None = None,
     damaged_p: float | str = "auto",
+    jitter: float = 0.0,
 ) -> tuple[Detector, dict]:
     """Train a :class:`Detector` on the frames of ``sequences``; returns (model, stats).
 
@@ -143,7 +144,13 @@ def train_detector(
 
     Class balance, by sampling: with probability ``damaged_p`` a crop is placed around a
     damaged building drawn at random (``"auto"``: 0.5 when damaged buildings are under
-    25 % of the boxes, else 0, plain random crops)."""
+    25 % of the boxes, else 0, plain random crops).
+
+    ``jitter`` > 0 (photometric and geometric augmentation, for real imagery): each crop's
+    brightness and then each colour channel are scaled by factors in [1 - jitter, 1 + jitter],
+    a little Gaussian noise is added, and square crops are transposed half the time (with
+    the flips: all eight orientations of a nadir view). 0 (the default) keeps the flips
+    only, as the shipped weights were trained."""
     from models.detector import GENERATED_MPP
     from models.tiling import resample
 
@@ -221,11 +228,20 @@ def train_detector(
                 if rng.random() < 0.5:
                     x = x.flip(-2)
                     b[:, 1] = ch - b[:, 1] - b[:, 3]
+                if jitter and cw == ch and rng.random() < 0.5:
+                    x = x.transpose(-1, -2)
+                    b = b[:, [1, 0, 3, 2]]
                 xs.append(x)
                 b, keep, ignore = crop_gt(b, vis, cw, ch)
                 tg.append(make_targets(b, classes[keep], (cw, ch), (cw, ch), ignore))
             targets = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
-            out = model(torch.stack(xs).float().div_(255.0).sub_(0.5))  # as preprocess()
+            x = torch.stack(xs).float().div_(255.0)
+            if jitter:
+                bright = [rng.uniform(1 - jitter, 1 + jitter) for _ in range(batch)]
+                gain = [[v * rng.uniform(1 - jitter, 1 + jitter) for _ in range(3)] for v in bright]
+                x = x * torch.tensor(gain).view(batch, 3, 1, 1)
+                x = x.add_(torch.randn_like(x).mul_(rng.uniform(0, 0.02))).clamp_(0, 1)
+            out = model(x.sub_(0.5))  # as preprocess()
             loss, last = detection_loss(out, targets)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -247,6 +263,7 @@ def train_detector(
             "damaged_crop_p": p_damaged,
             "damaged_share": round(damaged_share, 4),
         },
+        "jitter": jitter,
         "wall_s": round(time.perf_counter() - t0, 1),
         "final_loss": last,
     }

@@ -44,7 +44,11 @@ LABELS: dict[str, int] = {
     "collapse": 4,
     "rubble": 5,
     "car": 6,
+    "water": 7,
 }
+
+#: How a damaged building can look (``SceneStyle.damage``; ``_finish_building``).
+DAMAGE_KINDS: tuple[str, ...] = ("collapse", "partial", "debris", "burn", "flood")
 
 #: Roof colours (BGR), shared by healthy and damaged buildings.
 ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
@@ -58,6 +62,46 @@ ROOF_PALETTE: tuple[tuple[int, int, int], ...] = (
     (92, 122, 96),  # green metal
     (78, 110, 140),  # brown
 )
+
+#: More roofs for varied scenes (``SceneStyle``): asphalt shingles, metal, faded tiles.
+VARIED_ROOF_PALETTE: tuple[tuple[int, int, int], ...] = ROOF_PALETTE + (
+    (70, 72, 76),  # dark asphalt shingles
+    (118, 120, 124),  # grey shingles
+    (88, 100, 112),  # weathered brown shingles
+    (178, 180, 182),  # light grey metal
+    (60, 60, 140),  # red metal
+    (120, 150, 170),  # tan
+    (190, 196, 200),  # off-white membrane
+    (40, 44, 48),  # tar
+)
+
+
+@dataclass(frozen=True)
+class SceneStyle:
+    """Opt-in variety of a scene (``generate_scene(style=...)``; None: the legacy look).
+
+    ``damage``: weights of the damage kinds (DAMAGE_KINDS order) a damaged building is
+    drawn with; ``flood``: share of the open ground under flood water (buildings damaged
+    by ``flood`` stand in it whatever the share); ``trees``: tree density factor;
+    ``roofs``: the roof palette; ``ground_tint``: per-scene random tint of soil and grass;
+    ``area_per_building``: the density aimed at (m^2 per building).
+    """
+
+    damage: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)
+    flood: float = 0.0
+    trees: float = 1.0
+    roofs: tuple[tuple[int, int, int], ...] = VARIED_ROOF_PALETTE
+    ground_tint: bool = True
+    area_per_building: float = 1100.0  # m^2: the density aimed at when n_buildings is None
+
+    def __post_init__(self) -> None:
+        if len(self.damage) != len(DAMAGE_KINDS) or min(self.damage) < 0 or sum(self.damage) <= 0:
+            raise HarnessError(f"scene style: damage needs {len(DAMAGE_KINDS)} weights >= 0")
+        if not 0.0 <= self.flood < 1.0 or self.trees < 0 or not self.area_per_building > 0:
+            raise HarnessError(
+                "scene style: flood must be in [0, 1), trees >= 0, area_per_building > 0"
+            )
+
 
 #: Bumped whenever the same seed draws a different scene (recorded in sequence metadata).
 GENERATOR_VERSION = 8
@@ -344,12 +388,21 @@ class _Painter:
         flat[full] = px + a * (col - px)
 
 
-def _draw_ground(p: _Painter) -> None:
-    """Bare soil, dry and green grass in large patches, with a fine grain."""
+def _draw_ground(p: _Painter, tint: bool = False) -> None:
+    """Bare soil, dry and green grass in large patches, with a fine grain (``tint``: the
+    three colours shifted and scaled at random for the scene)."""
     rng, h, w, g = p.rng, p.h, p.w, p.gsd
     soil = np.array([96, 128, 158], np.float32)
     dry = np.array([92, 150, 160], np.float32)
     grass = np.array([64, 124, 96], np.float32)
+    if tint:
+        # one brightness for the scene, small hue shifts per colour: soils and grasses of
+        # other places and seasons, never a colour the ground does not have
+        bright = rng.uniform(0.7, 1.25)
+        soil, dry, grass = (
+            np.clip(c * bright * rng.uniform(0.92, 1.08, 3), 20, 235).astype(np.float32)
+            for c in (soil, dry, grass)
+        )
     # the colour patches are smooth: mix them at quarter resolution, then upsample
     qh, qw = max(2, h // 4), max(2, w // 4)
     m1 = np.clip(_noise(rng, (qh, qw), 10 / g, 3) * 1.6 + 0.5, 0, 1)[..., None]
@@ -434,12 +487,17 @@ def _draw_cars(p: _Painter, roads: list[_Road]) -> None:
 
 
 def _draw_vegetation(
-    p: _Painter, occupied: np.ndarray, occ_scale: float, shadow_dir: np.ndarray, tan_elev: float
+    p: _Painter,
+    occupied: np.ndarray,
+    occ_scale: float,
+    shadow_dir: np.ndarray,
+    tan_elev: float,
+    density: float = 1.0,
 ) -> None:
     """Trees and bushes as lumpy dark-green crowns with soft shadows."""
     rng, h, w, g = p.rng, p.h, p.w, p.gsd
     w_m, h_m = w * g, h * g
-    n_clusters = int(w_m * h_m / 2500) + 2
+    n_clusters = int(w_m * h_m / 2500 * density) + 2
     crowns = np.zeros((h, w), np.uint8)
     shadows = np.zeros((h, w), np.uint8)
     tone = np.zeros((h, w), np.float32)
@@ -645,14 +703,19 @@ def _draw_building(
     shadow_dir: np.ndarray,
     tan_elev: float,
     sun_dir: np.ndarray,
+    kind: str = "collapse",
 ) -> None:
     rng = p.rng
     damaged = b.cls == "damaged"
     centre = np.array(b.centre)
     if rng.random() < 0.35:  # as likely for either class: clutter is not a damage cue
         _draw_yard(p, b, theta)
-    outline = _ragged(rng, b.footprint, 0.8, 0.45) if damaged else b.footprint
-    height = b.height * (rng.uniform(0.35, 0.8) if damaged else 1.0)
+    broken = damaged and kind in ("collapse", "burn")
+    outline = _ragged(rng, b.footprint, 0.8, 0.45) if broken else b.footprint
+    if damaged and kind == "burn":
+        height = b.height * 0.08  # only wall stubs cast a shadow
+    else:
+        height = b.height * (rng.uniform(0.35, 0.8) if broken else 1.0)
     # cast shadow (accumulated; applied to the ground before the roofs are drawn)
     shadow = _shadow_polys(p, outline, shadow_dir * height / tan_elev)
     sx0, sy0, sx1, sy1 = sroi = p.roi(b.footprint, 1.0 + height / tan_elev)
@@ -669,145 +732,310 @@ def _draw_building(
     roof_col = np.zeros((y1 - y0, x1 - x0, 3), np.float32)
     roof_col[tight[1] - y0 : tight[3] - y0, tight[0] - x0 : tight[2] - x0] = tight_col
     roof_mask = p.mask([p.poly(outline)], roi)
-    p.pending.append((roi, roof_col, roof_mask, b, outline, damaged))
+    p.pending.append((roi, roof_col, roof_mask, b, outline, damaged, kind))
 
 
-def _finish_building(p: _Painter, roi, roof_col, roof_mask, b: Building, outline, damaged) -> None:
-    """Draw the roof (and for damaged buildings: collapse, cracks, rubble, dust) into the ROI."""
-    rng, g = p.rng, p.gsd
+def _finish_building(
+    p: _Painter, roi, roof_col, roof_mask, b: Building, outline, damaged, kind: str = "collapse"
+) -> None:
+    """Draw the roof (and for damaged buildings the damage of ``kind``, DAMAGE_KINDS) into
+    the ROI. ``collapse`` (the earthquake look, the legacy scene's only kind): debris apron,
+    ragged roof, collapsed voids, a tilted slab, cracks, rubble, dust. ``partial``: the
+    roof stands with a hole or two (rafters showing), a few pieces, maybe a tarp.
+    ``debris``: the roof stands, strewn with and surrounded by debris. ``burn``: no roof,
+    an ash-grey floor with charred remains and a scorched ring. ``flood``: an intact roof
+    standing in flood water (the water is drawn with the ground, ``_draw_water``)."""
+    rng = p.rng
     x0, y0, x1, y1 = roi
-    hh, ww = roof_mask.shape
     lab = p.labels[y0:y1, x0:x1]
-    if not damaged:
+    if kind == "burn" and damaged:
+        _burn(p, roi, b, outline)
+        return
+    if not damaged or kind == "flood":
         p.blend(roi, roof_mask, roof_col)
         lab[roof_mask > 127] = LABELS["roof"]
+        if damaged:  # a little drift around the walls
+            d = _Damage(p, roi, roof_col, roof_mask, b)
+            d.pieces(int(d.scale * rng.uniform(1, 4)), (0.1, 0.4), spread=3.0)
         return
-
-    fp = b.footprint
-    centre = np.array(b.centre)
-    area = abs(_polygon_area(fp))
-    scale = math.sqrt(area)
-    rubble_tex = _noise(rng, (hh, ww), 0.25 / g, 2)
-    debris_cols = np.array(
-        [
-            roof_col[roof_mask > 127].mean(axis=0) if (roof_mask > 127).any() else (120, 120, 120),
-            (140, 140, 138),
-            (150, 160, 168),
-            (62, 64, 68),
-            (100, 115, 130),
-        ],
-        np.float32,
-    )
-
-    # 1) debris apron: an irregular rubble field hugging the footprint, outside and under it
-    # (the window reaches 10 m out: debris up to 7 m, the dust veil's tail)
-    apron_r = rng.uniform(1.0, 3.0)
-    k = max(1, int(round(apron_r / g)))
-    dil = cv2.dilate(
-        p.mask([p.poly(fp)], roi),
-        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)),
-    )
-    irregular = (_noise(rng, (hh, ww), 1.2 / g, 2) > rng.uniform(-0.25, 0.05)).astype(
-        np.uint8
-    ) * 255
-    apron = cv2.bitwise_and(dil, irregular)
-    apron = cv2.GaussianBlur(apron, (0, 0), 0.15 / g)
-    under_trees = lab == LABELS["vegetation"]  # debris lies under the crowns, unseen
-    apron[under_trees] = 0
-    apron_col = debris_cols[1] * 0.5 + debris_cols[4] * 0.5
-    p.blend(roi, apron, apron_col, 0.85, rubble_tex * 0.35)
-    lab[apron > 127] = LABELS["rubble"]
-
-    # 2) the remaining roof, ragged outline, possibly with a collapsed wing cut away
+    d = _Damage(p, roi, roof_col, roof_mask, b)
+    if kind == "collapse":
+        d.apron(rng.uniform(1.0, 3.0))
+        p.blend(roi, roof_mask, roof_col)
+        lab[roof_mask > 127] = LABELS["roof"]
+        d.voids(rng.integers(1, 4), (0.3, 0.55), corners=0.5)
+        if rng.random() < 0.6:
+            d.slab()
+        d.cracks()
+        d.pieces(int(d.scale * rng.uniform(12, 22)), (0.15, 0.9))
+        d.haze()
+        return
+    if kind == "debris" and rng.random() < 0.7:
+        d.apron(rng.uniform(0.5, 2.0))
     p.blend(roi, roof_mask, roof_col)
     lab[roof_mask > 127] = LABELS["roof"]
+    if rng.random() < 0.35:
+        d.tarp()
+    if kind == "partial":
+        d.voids(rng.integers(1, 3), (0.18, 0.35), corners=0.3, rafters=True)
+        d.pieces(int(d.scale * rng.uniform(3, 8)), (0.15, 0.6))
+    else:  # debris
+        if rng.random() < 0.5:
+            d.slab()
+        d.pieces(int(d.scale * rng.uniform(18, 34)), (0.1, 0.8), on_roof=0.35)
 
-    # 3) collapsed sections: dark voids filled with rubble, clipped to the footprint
-    fp_mask = p.mask([p.poly(fp)], roi)
-    n_voids = rng.integers(1, 4)
-    voids = np.zeros((hh, ww), np.uint8)
-    for _ in range(n_voids):
-        corner = fp[rng.integers(len(fp))]
-        # half the voids eat a corner (breaking the outline), half open up inside
-        anchor = (
-            corner if rng.random() < 0.5 else centre + (corner - centre) * rng.uniform(0.1, 0.7)
+
+class _Damage:
+    """The steps of drawing a damaged building into its window (``_finish_building``)."""
+
+    def __init__(self, p: _Painter, roi, roof_col, roof_mask, b: Building):
+        self.p, self.roi, self.roof_col, self.roof_mask, self.b = p, roi, roof_col, roof_mask, b
+        rng, g = p.rng, p.gsd
+        x0, y0, x1, y1 = roi
+        self.hh, self.ww = roof_mask.shape
+        self.lab = p.labels[y0:y1, x0:x1]
+        self.fp = b.footprint
+        self.centre = np.array(b.centre)
+        self.scale = math.sqrt(abs(_polygon_area(self.fp)))
+        self.rubble_tex = _noise(rng, (self.hh, self.ww), 0.25 / g, 2)
+        self.debris_cols = np.array(
+            [
+                roof_col[roof_mask > 127].mean(axis=0)
+                if (roof_mask > 127).any()
+                else (120, 120, 120),
+                (140, 140, 138),
+                (150, 160, 168),
+                (62, 64, 68),
+                (100, 115, 130),
+            ],
+            np.float32,
         )
-        blob = _blob(rng, anchor, scale * rng.uniform(0.3, 0.55))
-        voids = cv2.bitwise_or(voids, p.mask([p.poly(blob)], roi))
-    voids = cv2.bitwise_and(voids, fp_mask)
-    void_col = np.array([52, 56, 62], np.float32) * rng.uniform(0.8, 1.2)
-    p.blend(roi, voids, void_col, 1.0, rubble_tex * 0.6)
-    lab[voids > 127] = LABELS["collapse"]
+        self.fp_mask = None
+        self.dil = None
+        self.apron_mask = np.zeros((self.hh, self.ww), np.uint8)
+        self.under_trees = self.lab == LABELS["vegetation"]  # debris lies under the crowns
+        self.void_mask = np.zeros((self.hh, self.ww), np.uint8)
 
-    # 4) a tilted slab: part of the roof shaded differently, split by a crack
-    if rng.random() < 0.6:
-        cut = _blob(rng, fp[rng.integers(len(fp))], scale * 0.5, 8)
-        slab = cv2.bitwise_and(p.mask([p.poly(cut)], roi), roof_mask)
-        slab = cv2.bitwise_and(slab, cv2.bitwise_not(voids))
-        x_sl = roof_col * rng.choice([0.7, 1.25])
-        p.blend(roi, slab, np.clip(x_sl, 0, 255))
+    def footprint_mask(self) -> np.ndarray:
+        if self.fp_mask is None:
+            self.fp_mask = self.p.mask([self.p.poly(self.fp)], self.roi)
+        return self.fp_mask
 
-    # 5) cracks
-    cracks = np.zeros((hh, ww), np.uint8)
-    for _ in range(rng.integers(2, 6)):
-        q = np.array(b.centre) + rng.normal(0, scale * 0.25, 2)
-        ang = rng.uniform(0, 2 * np.pi)
-        pts = [q]
-        for _ in range(rng.integers(4, 10)):
-            ang += rng.normal(0, 0.5)
-            q = q + np.array([math.cos(ang), math.sin(ang)]) * rng.uniform(0.5, 1.5)
-            pts.append(q)
-        poly = p.poly(np.array(pts)) - np.array([x0, y0]) * _ONE
-        cv2.polylines(cracks, [poly], False, 255, max(1, int(round(0.12 / g))), cv2.LINE_AA, _SHIFT)
-    cracks = cv2.bitwise_and(cracks, roof_mask)
-    p.blend(roi, cracks, (35, 35, 38), 0.9)
+    def apron(self, apron_r: float) -> None:
+        """An irregular rubble field hugging the footprint, outside and under it (the
+        window reaches 10 m out: debris up to 7 m, the dust veil's tail)."""
+        p, rng, g = self.p, self.p.rng, self.p.gsd
+        k = max(1, int(round(apron_r / g)))
+        self.dil = cv2.dilate(
+            p.mask([p.poly(self.fp)], self.roi),
+            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)),
+        )
+        irregular = (_noise(rng, (self.hh, self.ww), 1.2 / g, 2) > rng.uniform(-0.25, 0.05)).astype(
+            np.uint8
+        ) * 255
+        apron = cv2.bitwise_and(self.dil, irregular)
+        apron = cv2.GaussianBlur(apron, (0, 0), 0.15 / g)
+        apron[self.under_trees] = 0
+        apron_col = self.debris_cols[1] * 0.5 + self.debris_cols[4] * 0.5
+        p.blend(self.roi, apron, apron_col, 0.85, self.rubble_tex * 0.35)
+        self.lab[apron > 127] = LABELS["rubble"]
+        self.apron_mask = apron
 
-    # 6) rubble pieces strewn around (and on) the footprint, densest at the walls
-    n_pieces = int(scale * rng.uniform(12, 22))
-    idx = rng.integers(len(fp), size=n_pieces)
-    t = rng.random(n_pieces)[:, None]
-    on_edge = fp[idx] + (fp[(idx + 1) % len(fp)] - fp[idx]) * t
-    outward = on_edge - np.array(b.centre)
-    outward /= np.linalg.norm(outward, axis=1, keepdims=True) + 1e-9
-    dist = rng.exponential(1.6, n_pieces) - 0.6
-    dist = np.clip(dist, -2.0, 7.0)
-    pos = on_edge + outward * dist[:, None] + rng.normal(0, 0.4, (n_pieces, 2))
-    pieces = np.zeros((hh, ww), np.uint8)
-    piece_img = np.zeros((hh, ww, 3), np.float32)
-    # compact six-sided chunks, all drawn from the generator at once
-    size = rng.uniform(0.15, 0.9, n_pieces) * np.where(dist < 1, 1.3, 1.0)
-    ang = np.sort(rng.uniform(0, 2 * np.pi, (n_pieces, 6)), axis=1)
-    rad = size[:, None] * rng.uniform(0.6, 1.1, (n_pieces, 6))
-    pts = pos[:, None, :] + np.stack([np.cos(ang) * rad, np.sin(ang) * rad], axis=2)
-    polys = p.poly(pts.reshape(-1, 2)).reshape(n_pieces, 6, 2) - np.array([x0, y0]) * _ONE
-    cols = debris_cols[rng.integers(len(debris_cols), size=n_pieces)] * rng.uniform(
-        0.65, 1.05, (n_pieces, 1)
-    )
-    for poly, col in zip(polys, cols.tolist(), strict=True):
-        cv2.fillPoly(piece_img, [poly], col, cv2.LINE_AA, _SHIFT)
-        cv2.fillPoly(pieces, [poly], 255, cv2.LINE_AA, _SHIFT)
-    # every chunk casts a small shadow: the piece mask shifted along the sun's shadow
-    sd = p.shadow_dir * 0.15 / g
-    cast = cv2.warpAffine(pieces, np.float32([[1, 0, sd[0]], [0, 1, -sd[1]]]), (ww, hh))
-    p.blend(roi, cv2.subtract(cast, pieces), (0, 0, 0), 0.45)  # darken by up to 45 %
-    pieces[under_trees] = 0
-    p.blend(roi, pieces, piece_img, 1.0, rubble_tex * 0.15)
-    lab[(pieces > 127) & (lab != LABELS["roof"]) & (lab != LABELS["collapse"])] = LABELS["rubble"]
-    # debris on the ground lies in the shadows cast there (the ground got them already)
-    on_ground = ((apron > 0) | (pieces > 0)) & (roof_mask == 0) & (fp_mask == 0)
-    shade = p.soft_shadow[y0:y1, x0:x1][on_ground]
-    view = p.img[y0:y1, x0:x1]
-    view[on_ground] *= (1.0 - 0.55 * shade)[:, None]
+    def voids(
+        self, n_voids: int, radius: tuple[float, float], corners: float, rafters: bool = False
+    ) -> None:
+        """Collapsed sections: dark voids full of rubble (or with rafters showing), clipped
+        to the footprint; a share ``corners`` of them eats a corner (breaks the outline)."""
+        p, rng = self.p, self.p.rng
+        fp, centre = self.fp, self.centre
+        fp_mask = self.footprint_mask()
+        voids = np.zeros((self.hh, self.ww), np.uint8)
+        for _ in range(n_voids):
+            corner = fp[rng.integers(len(fp))]
+            anchor = (
+                corner
+                if rng.random() < corners
+                else centre + (corner - centre) * rng.uniform(0.1, 0.7)
+            )
+            blob = _blob(rng, anchor, self.scale * rng.uniform(*radius))
+            voids = cv2.bitwise_or(voids, p.mask([p.poly(blob)], self.roi))
+        voids = cv2.bitwise_and(voids, fp_mask)
+        void_col = np.array([52, 56, 62], np.float32) * rng.uniform(0.8, 1.2)
+        p.blend(self.roi, voids, void_col, 1.0, self.rubble_tex * 0.6)
+        self.lab[voids > 127] = LABELS["collapse"]
+        if rafters:  # the roof's timbers across the hole
+            lines = np.zeros_like(voids)
+            step = max(2, int(round(rng.uniform(0.5, 0.9) / p.gsd)))
+            width = max(1, int(round(0.12 / p.gsd)))
+            vert = rng.random() < 0.5
+            for k in range(0, self.ww if vert else self.hh, step):
+                a, b = ((k, 0), (k, self.hh)) if vert else ((0, k), (self.ww, k))
+                cv2.line(lines, a, b, 255, width)
+            p.blend(self.roi, cv2.bitwise_and(lines, voids), self.debris_cols[0] * 0.8, 0.9)
+        self.void_mask = cv2.bitwise_or(self.void_mask, voids)
 
-    # 7) dust haze: a soft light veil over and around the building
-    # (blurred at quarter resolution: it is smooth, and a 3 m blur at full size is costly)
-    small = cv2.resize(dil, (max(1, ww // 4), max(1, hh // 4)), interpolation=cv2.INTER_AREA)
-    small = cv2.GaussianBlur(
-        small.astype(np.float32) / 255.0, (0, 0), rng.uniform(1.5, 3.5) / g / 4
-    )
-    small *= rng.uniform(0.15, 0.35) * (0.7 + 0.3 * (_noise(rng, small.shape, 0.5 / g, 2) + 1))
-    haze = cv2.resize(np.clip(small, 0, 0.5) * 255, (ww, hh), interpolation=cv2.INTER_LINEAR)
-    p.blend(roi, haze.astype(np.uint8), (172, 186, 198))
+    def slab(self) -> None:
+        """A tilted slab: part of the roof shaded differently."""
+        p, rng = self.p, self.p.rng
+        cut = _blob(rng, self.fp[rng.integers(len(self.fp))], self.scale * 0.5, 8)
+        slab = cv2.bitwise_and(p.mask([p.poly(cut)], self.roi), self.roof_mask)
+        slab = cv2.bitwise_and(slab, cv2.bitwise_not(self.void_mask))
+        x_sl = self.roof_col * rng.choice([0.7, 1.25])
+        p.blend(self.roi, slab, np.clip(x_sl, 0, 255))
+
+    def cracks(self) -> None:
+        p, rng, g = self.p, self.p.rng, self.p.gsd
+        x0, y0 = self.roi[0], self.roi[1]
+        cracks = np.zeros((self.hh, self.ww), np.uint8)
+        for _ in range(rng.integers(2, 6)):
+            q = self.centre + rng.normal(0, self.scale * 0.25, 2)
+            ang = rng.uniform(0, 2 * np.pi)
+            pts = [q]
+            for _ in range(rng.integers(4, 10)):
+                ang += rng.normal(0, 0.5)
+                q = q + np.array([math.cos(ang), math.sin(ang)]) * rng.uniform(0.5, 1.5)
+                pts.append(q)
+            poly = p.poly(np.array(pts)) - np.array([x0, y0]) * _ONE
+            cv2.polylines(
+                cracks, [poly], False, 255, max(1, int(round(0.12 / g))), cv2.LINE_AA, _SHIFT
+            )
+        cracks = cv2.bitwise_and(cracks, self.roof_mask)
+        p.blend(self.roi, cracks, (35, 35, 38), 0.9)
+
+    def tarp(self) -> None:
+        """A blue tarpaulin over part of the roof (the usual emergency repair)."""
+        p, rng = self.p, self.p.rng
+        blob = _blob(rng, self.centre + rng.normal(0, self.scale * 0.15, 2), self.scale * 0.3, 6)
+        m = cv2.bitwise_and(p.mask([p.poly(blob)], self.roi), self.roof_mask)
+        col = np.array([175, 115, 40], np.float32) * rng.uniform(0.75, 1.15)
+        p.blend(self.roi, m, col, 0.95, self.rubble_tex * 0.1)
+
+    def pieces(
+        self,
+        n_pieces: int,
+        size_m: tuple[float, float],
+        on_roof: float = 0.0,
+        spread: float = 1.6,
+    ) -> None:
+        """Rubble pieces strewn around (and on) the footprint, densest at the walls; a share
+        ``on_roof`` of them lies on the roof."""
+        p, rng, g = self.p, self.p.rng, self.p.gsd
+        x0, y0, x1, y1 = self.roi
+        fp, hh, ww, lab = self.fp, self.hh, self.ww, self.lab
+        n_pieces = max(1, n_pieces)
+        idx = rng.integers(len(fp), size=n_pieces)
+        t = rng.random(n_pieces)[:, None]
+        on_edge = fp[idx] + (fp[(idx + 1) % len(fp)] - fp[idx]) * t
+        outward = on_edge - self.centre
+        outward /= np.linalg.norm(outward, axis=1, keepdims=True) + 1e-9
+        dist = rng.exponential(spread, n_pieces) - 0.6
+        dist = np.clip(dist, -2.0, 7.0)
+        if on_roof:
+            inside = rng.random(n_pieces) < on_roof
+            dist[inside] = -rng.uniform(0.3, 0.5, int(inside.sum())) * self.scale
+        pos = on_edge + outward * dist[:, None] + rng.normal(0, 0.4, (n_pieces, 2))
+        pieces = np.zeros((hh, ww), np.uint8)
+        piece_img = np.zeros((hh, ww, 3), np.float32)
+        # compact six-sided chunks, all drawn from the generator at once
+        size = rng.uniform(*size_m, n_pieces) * np.where(dist < 1, 1.3, 1.0)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, (n_pieces, 6)), axis=1)
+        rad = size[:, None] * rng.uniform(0.6, 1.1, (n_pieces, 6))
+        pts = pos[:, None, :] + np.stack([np.cos(ang) * rad, np.sin(ang) * rad], axis=2)
+        polys = p.poly(pts.reshape(-1, 2)).reshape(n_pieces, 6, 2) - np.array([x0, y0]) * _ONE
+        cols = self.debris_cols[rng.integers(len(self.debris_cols), size=n_pieces)] * rng.uniform(
+            0.65, 1.05, (n_pieces, 1)
+        )
+        for poly, col in zip(polys, cols.tolist(), strict=True):
+            cv2.fillPoly(piece_img, [poly], col, cv2.LINE_AA, _SHIFT)
+            cv2.fillPoly(pieces, [poly], 255, cv2.LINE_AA, _SHIFT)
+        # every chunk casts a small shadow: the piece mask shifted along the sun's shadow
+        sd = p.shadow_dir * 0.15 / g
+        cast = cv2.warpAffine(pieces, np.float32([[1, 0, sd[0]], [0, 1, -sd[1]]]), (ww, hh))
+        p.blend(self.roi, cv2.subtract(cast, pieces), (0, 0, 0), 0.45)  # darken by up to 45 %
+        pieces[self.under_trees] = 0
+        p.blend(self.roi, pieces, piece_img, 1.0, self.rubble_tex * 0.15)
+        lab[(pieces > 127) & (lab != LABELS["roof"]) & (lab != LABELS["collapse"])] = LABELS[
+            "rubble"
+        ]
+        # debris on the ground lies in the shadows cast there (the ground got them already)
+        on_ground = (
+            ((self.apron_mask > 0) | (pieces > 0))
+            & (self.roof_mask == 0)
+            & (self.footprint_mask() == 0)
+        )
+        shade = p.soft_shadow[y0:y1, x0:x1][on_ground]
+        view = p.img[y0:y1, x0:x1]
+        view[on_ground] *= (1.0 - 0.55 * shade)[:, None]
+
+    def haze(self) -> None:
+        """A soft light dust veil over and around the building (blurred at quarter
+        resolution: it is smooth, and a 3 m blur at full size is costly)."""
+        p, rng, g = self.p, self.p.rng, self.p.gsd
+        hh, ww = self.hh, self.ww
+        small = cv2.resize(
+            self.dil, (max(1, ww // 4), max(1, hh // 4)), interpolation=cv2.INTER_AREA
+        )
+        small = cv2.GaussianBlur(
+            small.astype(np.float32) / 255.0, (0, 0), rng.uniform(1.5, 3.5) / g / 4
+        )
+        small *= rng.uniform(0.15, 0.35) * (0.7 + 0.3 * (_noise(rng, small.shape, 0.5 / g, 2) + 1))
+        haze = cv2.resize(np.clip(small, 0, 0.5) * 255, (ww, hh), interpolation=cv2.INTER_LINEAR)
+        p.blend(self.roi, haze.astype(np.uint8), (172, 186, 198))
+
+
+def _burn(p: _Painter, roi, b: Building, outline: np.ndarray) -> None:
+    """A burnt-out building: no roof; an ash floor, grey to white, mottled with charred
+    black remains, inside a ragged outline, and a scorched ring on the ground around it."""
+    rng, g = p.rng, p.gsd
+    x0, y0, x1, y1 = roi
+    lab = p.labels[y0:y1, x0:x1]
+    floor = p.mask([p.poly(outline)], roi)
+    hh, ww = floor.shape
+    k = max(1, int(round(rng.uniform(0.8, 2.5) / g)))
+    ring = cv2.dilate(floor, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
+    ring = cv2.GaussianBlur(ring, (0, 0), max(0.5, k / 2))
+    mottle = _noise(rng, (hh, ww), 0.8 / g, 3)
+    p.blend(roi, ring, (38, 40, 44), rng.uniform(0.35, 0.7), mottle * 0.3)
+    ash = np.array([168, 172, 176], np.float32) * rng.uniform(0.7, 1.15)
+    p.blend(roi, floor, ash, 1.0, mottle * 0.45)
+    char = ((_noise(rng, (hh, ww), 0.5 / g, 2) > rng.uniform(0.2, 0.45)) * 255).astype(np.uint8)
+    p.blend(roi, cv2.bitwise_and(char, floor), (30, 30, 32), 0.85)
+    lab[floor > 127] = LABELS["collapse"]
+    lab[(ring > 127) & (floor <= 127) & (lab == LABELS["ground"])] = LABELS["rubble"]
+
+
+def _draw_water(p: _Painter, share: float, around: list[np.ndarray], dry: list[np.ndarray]) -> None:
+    """Flood water: a share ``share`` of the open ground (smooth noise above a quantile) and
+    a pool around each flooded building (``around``: footprints), never reaching the
+    buildings in ``dry`` (footprints plus 2 m). Muddy brown to green-grey, nearly flat."""
+    rng, h, w, g = p.rng, p.h, p.w, p.gsd
+    qh, qw = max(2, h // 4), max(2, w // 4)
+    water = np.zeros((qh, qw), np.uint8)
+    if share > 0:
+        n = _noise(rng, (qh, qw), 30 / g / 4, 3)
+        water[n > np.quantile(n, 1.0 - share)] = 255
+    q = 0.25
+
+    def qpoly(pts):
+        x, y = p.px(pts[:, 0], pts[:, 1])
+        return np.round(np.stack([(x + 0.5) * q - 0.5, (y + 0.5) * q - 0.5], 1) * _ONE).astype(
+            np.int32
+        )
+
+    for fp in around:
+        c = fp.mean(axis=0)
+        r = math.sqrt(abs(_polygon_area(fp))) * rng.uniform(1.0, 2.2)
+        cv2.fillPoly(water, [qpoly(_blob(rng, c, r, 14, (0.7, 1.3)))], 255, cv2.LINE_AA, _SHIFT)
+    keep_dry = np.zeros_like(water)
+    for fp in dry:
+        cv2.fillPoly(keep_dry, [qpoly(fp)], 255, cv2.LINE_AA, _SHIFT)
+    keep_dry = cv2.dilate(keep_dry, np.ones((3, 3), np.uint8), iterations=max(1, int(2.0 / g * q)))
+    water[keep_dry > 0] = 0
+    water = cv2.resize(cv2.GaussianBlur(water, (0, 0), 1.0), (w, h), interpolation=cv2.INTER_LINEAR)
+    col = np.array([(70, 104, 126), (84, 112, 110), (64, 86, 96)][rng.integers(3)], np.float32)
+    tex = _noise(rng, (h, w), 6 / g, 2) * 0.08
+    p.blend((0, 0, w, h), water, col * rng.uniform(0.8, 1.15), 0.95, tex)
+    p.labels[water > 127] = LABELS["water"]
 
 
 def generate_scene(
@@ -817,6 +1045,7 @@ def generate_scene(
     centre: tuple[float, float] = DEFAULT_CENTRE,
     n_buildings: int | None = None,
     damaged_fraction: float = 0.4,
+    style: SceneStyle | None = None,
 ) -> Scene:
     """Draw a post-earthquake scene (see the module docstring).
 
@@ -829,6 +1058,9 @@ def generate_scene(
             (one per ~1100 m^2). Fewer are placed when they do not fit (with a warning
             when ``n_buildings`` was given).
         damaged_fraction: share of buildings that are damaged (rounded to a count).
+        style: None draws the legacy earthquake town (the same scene per seed as ever);
+            a :class:`SceneStyle` adds damage kinds, flood water, more roofs and trees, a
+            ground tint (the sim and the MOT sequences keep None).
     """
     w_m, h_m = float(size_m[0]), float(size_m[1])
     if not (gsd > 0 and w_m > 0 and h_m > 0):
@@ -873,7 +1105,8 @@ def generate_scene(
             int(round((r.width + 4.0) / occ_scale)),
         )
 
-    target = n_buildings if n_buildings is not None else int(w_m * h_m / 1100)
+    per_building = 1100.0 if style is None else style.area_per_building
+    target = n_buildings if n_buildings is not None else int(w_m * h_m / per_building)
     n_damaged = int(round(target * damaged_fraction))
     # damaged buildings (they need more room) are placed first, so their count holds
     # whenever they fit; ids are shuffled afterwards
@@ -950,13 +1183,29 @@ def generate_scene(
     buildings = [replace(buildings[k], id=i + 1) for i, k in enumerate(order)]
     thetas = [thetas[k] for k in order]
 
-    _draw_ground(p)
+    kinds = ["collapse"] * len(buildings)
+    if style is not None:
+        weights = np.array(style.damage, np.float64) / sum(style.damage)
+        kinds = [
+            str(rng.choice(DAMAGE_KINDS, p=weights)) if b.cls == "damaged" else "healthy"
+            for b in buildings
+        ]
+    _draw_ground(p, tint=style is not None and style.ground_tint)
     _draw_roads(p, roads)
-    _draw_vegetation(p, occupied, occ_scale, shadow_dir, tan_elev)
-    palette = np.array(ROOF_PALETTE, np.float32)
-    for b, theta in zip(buildings, thetas, strict=True):
-        colour = palette[rng.integers(len(palette))] * rng.uniform(0.85, 1.15)
-        _draw_building(p, b, theta, colour, shadow_dir, tan_elev, sun_dir)
+    if style is not None and (style.flood > 0 or "flood" in kinds):
+        flooded = [b.footprint for b, k in zip(buildings, kinds, strict=True) if k == "flood"]
+        dry = [b.footprint for b, k in zip(buildings, kinds, strict=True) if k != "flood"]
+        _draw_water(p, style.flood, flooded, dry)
+    _draw_vegetation(
+        p, occupied, occ_scale, shadow_dir, tan_elev, 1.0 if style is None else style.trees
+    )
+    palette = np.array(ROOF_PALETTE if style is None else style.roofs, np.float32)
+    spread = (0.85, 1.15) if style is None else (0.7, 1.3)
+    for b, theta, kind in zip(buildings, thetas, kinds, strict=True):
+        colour = palette[rng.integers(len(palette))] * rng.uniform(*spread)
+        if style is not None:  # per-roof hue drift: no two roofs of a palette colour alike
+            colour = np.clip(colour + rng.normal(0, 8, 3), 15, 245)
+        _draw_building(p, b, theta, colour, shadow_dir, tan_elev, sun_dir, kind)
     _draw_cars(p, roads)
     # shadows darken everything drawn so far (ground, roads, trees); roofs come after
     p.soft_shadow = cv2.GaussianBlur(p.shadow, (0, 0), max(0.5, 0.12 / gsd))
@@ -983,3 +1232,51 @@ def generate_scene(
         sun_azimuth=float(sun_az),
         sun_elevation=float(sun_el),
     )
+
+
+@dataclass(frozen=True)
+class SensorEffects:
+    """What a real camera or satellite does to an orthophoto (``apply_sensor``): exposure
+    (gain) and gamma, a colour cast (per-channel gains), haze (a veil towards light grey),
+    Gaussian blur (sigma in pixels), Gaussian noise (sigma in grey levels), JPEG quality
+    (None: none)."""
+
+    gain: float = 1.0
+    gamma: float = 1.0
+    cast: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    haze: float = 0.0
+    blur: float = 0.0
+    noise: float = 0.0
+    jpeg: int | None = None
+
+    @staticmethod
+    def random(rng: np.random.Generator) -> SensorEffects:
+        """Effects drawn at random within what real imagery shows."""
+        return SensorEffects(
+            gain=float(rng.uniform(0.7, 1.3)),
+            gamma=float(rng.uniform(0.8, 1.25)),
+            cast=tuple(float(v) for v in rng.uniform(0.88, 1.12, 3)),
+            haze=float(rng.uniform(0.0, 0.25) if rng.random() < 0.5 else 0.0),
+            blur=float(rng.uniform(0.0, 1.2)),
+            noise=float(rng.uniform(0.0, 6.0)),
+            jpeg=int(rng.integers(35, 95)) if rng.random() < 0.7 else None,
+        )
+
+
+def apply_sensor(image: np.ndarray, fx: SensorEffects, rng: np.random.Generator) -> np.ndarray:
+    """The BGR uint8 image as the sensor ``fx`` delivers it (a new array)."""
+    img = image.astype(np.float32) / 255.0
+    img = np.clip(img * np.float32(fx.gain) * np.asarray(fx.cast, np.float32), 0, 1)
+    img = img ** np.float32(fx.gamma)
+    if fx.haze:
+        img = img * np.float32(1 - fx.haze) + np.float32(0.75 * fx.haze)
+    if fx.blur > 0.05:
+        img = cv2.GaussianBlur(img, (0, 0), fx.blur)
+    img = img * 255.0
+    if fx.noise:
+        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(fx.noise)
+    out = cv2.convertScaleAbs(img)
+    if fx.jpeg is not None:
+        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(fx.jpeg)])
+        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return out

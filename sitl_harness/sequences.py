@@ -516,3 +516,100 @@ def make_sequences(
                 )
                 bar.update(1)
     return out
+
+
+def make_stills(
+    seeds: Iterable[int],
+    size_m: tuple[float, float] = (120.0, 120.0),
+    gsd: tuple[float, float] = (0.05, 0.5),
+    damaged: tuple[float, float] = (0.03, 0.2),
+    progress: bool = True,
+) -> list:
+    """Varied generated orthophotos as labelled stills (``models.labelled.LabelledFrame``:
+    image, boxes, footprint polygons, metres per pixel), one per seed: the detector's
+    training data for real imagery, next to the flown sequences.
+
+    Per seed, drawn from ``numpy.random.default_rng(seed)``: a :class:`SceneStyle`
+    (weights of the damage kinds, flood water on no ground or up to a third of it, tree
+    density), a damaged share in ``damaged`` (a realistic few to 20 %), a ground sample
+    distance log-uniform in ``gsd``, a density of one building per 600-1100 m^2 (the scene is drawn at it, but not finer than 0.1 m/px:
+    finer stills are upsampled from 0.1), and :class:`SensorEffects` (exposure, gamma,
+    colour cast, haze, blur, noise, JPEG)."""
+    from tqdm import tqdm
+
+    from models.labelled import LabelledFrame
+    from sitl_harness.scene import DAMAGE_KINDS, SceneStyle, SensorEffects, apply_sensor
+
+    seeds = list(seeds)
+    out = []
+    for seed in tqdm(seeds, desc="generate stills", disable=not progress, leave=False):
+        rng = np.random.default_rng([seed, 0x5717])
+        style = SceneStyle(
+            damage=tuple(float(v) for v in rng.uniform(0.05, 1.0, len(DAMAGE_KINDS))),
+            flood=0.0 if rng.random() < 0.6 else float(rng.uniform(0.05, 0.35)),
+            trees=float(rng.uniform(0.4, 2.5)),
+            area_per_building=float(rng.uniform(600, 1100)),
+        )
+        target = float(np.exp(rng.uniform(np.log(gsd[0]), np.log(gsd[1]))))
+        draw = max(target, 0.1)
+        scene = generate_scene(
+            seed,
+            size_m=size_m,
+            gsd=draw,
+            damaged_fraction=float(rng.uniform(*damaged)),
+            style=style,
+        )
+        image, k = scene.image, draw / target
+        if k != 1.0:
+            h, w = image.shape[:2]
+            image = cv2.resize(image, (round(w * k), round(h * k)), interpolation=cv2.INTER_LINEAR)
+            k = image.shape[1] / w
+        image = apply_sensor(image, SensorEffects.random(rng), rng)
+        gt, polygons = [], []
+        for b in scene.buildings:
+            x, y = scene.local_to_pixel(b.footprint[:, 0], b.footprint[:, 1])
+            poly = np.stack([(x + 0.5) * k - 0.5, (y + 0.5) * k - 0.5], axis=1)
+            (x0, y0), (x1, y1) = poly.min(axis=0), poly.max(axis=0)
+            gt.append(GtBox(b.id, b.cls, float(x0), float(y0), float(x1 - x0), float(y1 - y0)))
+            polygons.append([poly])
+        out.append(LabelledFrame(seed, image, gt, polygons, draw / k, f"still-{seed}"))
+    return out
+
+
+def write_stills_coco(stills: list, root: str | Path, jpeg_quality: int = 92) -> Path:
+    """Write stills (``make_stills``) as a COCO data set: ``root/images/still-<seed>.jpg``
+    and ``root/labels.json`` (polygon segmentations, categories healthy / damaged, each
+    image's metres per pixel as ``mpp``), readable by ``train detector --data coco:...``.
+    Returns the labels file."""
+    root = Path(root)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    cats = {"healthy": 1, "damaged": 2}
+    images, anns = [], []
+    for i, f in enumerate(stills, 1):
+        name = f"{f.name}.jpg"
+        cv2.imwrite(str(root / "images" / name), f.image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        h, w = f.image.shape[:2]
+        images.append({"id": i, "file_name": name, "width": w, "height": h, "mpp": f.mpp})
+        for g, parts in zip(f.gt, f.polygons, strict=True):
+            anns.append(
+                {
+                    "id": len(anns) + 1,
+                    "image_id": i,
+                    "category_id": cats[g.cls],
+                    "bbox": [g.x, g.y, g.w, g.h],
+                    "segmentation": [np.round(p, 2).reshape(-1).tolist() for p in parts],
+                    "iscrowd": 0,
+                }
+            )
+    out = root / "labels.json"
+    out.write_text(
+        json.dumps(
+            {
+                "images": images,
+                "annotations": anns,
+                "categories": [{"id": v, "name": k} for k, v in cats.items()],
+                "info": {"generator": "sitl_harness.sequences.make_stills"},
+            }
+        )
+    )
+    return out

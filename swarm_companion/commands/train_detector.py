@@ -59,6 +59,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "(0.5 when damaged buildings are under 25%% of the labels; default auto)",
     )
     parser.add_argument(
+        "--jitter",
+        type=float,
+        default=0.0,
+        help="with --data: photometric augmentation strength (brightness and colour "
+        "factors in [1-J, 1+J], noise, transposed square crops; default 0: flips only)",
+    )
+    parser.add_argument(
         "--threshold-rule",
         choices=["iou50", "centre_in_polygon"],
         default="iou50",
@@ -321,6 +328,8 @@ def run_labelled(args: argparse.Namespace) -> int:
         raise UsageError(f"--crop must be WxH within 1024x1024, got {args.crop!r}") from None
     if args.steps < 0 or args.batch < 1 or args.frames < 1 or args.threads < 1:
         raise UsageError("--steps must be >= 0, --batch, --frames and --threads >= 1")
+    if not 0 <= args.jitter < 1:
+        raise UsageError(f"--jitter must be in [0, 1), got {args.jitter}")
     finite_positive("--model-mpp", args.model_mpp)
     args.out = args.out or DEFAULT_OUT_LABELLED
     tile, overlap, max_det = inference_settings(args)
@@ -376,6 +385,7 @@ def run_labelled(args: argparse.Namespace) -> int:
                 model=model,
                 model_mpp=mpp,
                 damaged_p=balance,
+                jitter=args.jitter,
             )
         except ValueError as exc:
             raise UsageError(f"train detector: {exc}") from None
