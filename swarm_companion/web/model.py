@@ -147,7 +147,7 @@ class LiveView:
         d = self.drone(ident)
         if d.online != online:
             self.note(
-                f"{ident}: {'online' if online else 'offline (last will)'}",
+                f"{ident}: {'joined the bus' if online else 'left the bus (goodbye or last will)'}",
                 "info" if online else "warn",
                 ident,
             )
@@ -165,7 +165,11 @@ class LiveView:
                         "find",
                         p.finder,
                     )
-                self.found[cell] = {"by": p.finder, "t": round(p.stamp, 3), "conf": round(p.confidence, 3)}
+                self.found[cell] = {
+                    "by": p.finder,
+                    "t": round(p.stamp, 3),
+                    "conf": round(p.confidence, 3),
+                }
                 changed = True
         for cell, v in visited:
             cur = self.visited.get(cell)

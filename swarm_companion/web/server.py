@@ -272,7 +272,7 @@ class WebServer:
                 self.view.bus = {
                     "connected": connected,
                     "accepted": c.accepted,
-                    "rejected": c.received - c.accepted - c.own,
+                    "rejected": c.dropped,
                 }
             self._refresh_progress(loop)
             if not self._streams:

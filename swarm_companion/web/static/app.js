@@ -134,7 +134,7 @@
     S.drawnAt = Date.now();
     for (const f of S.onDrawn) f(S);
   }
-  const stale = (d) => d.online === false || d.age == null || d.age > 5;
+  const stale = (d) => d.age == null || d.age > 5; // no status report for 5 s
   function loop() { if (S.dirty) draw(); requestAnimationFrame(loop); }
 
   // ---- panels -------------------------------------------------------------------------
@@ -152,7 +152,7 @@
       const btn = control ? `<button type="button" class="danger abort-one" data-drone="${esc(d.id)}">abort</button>` : "";
       return `<tr data-drone="${esc(d.id)}"><td><span class="swatch" style="background:${colour(i)}"></span>${esc(d.id)}</td>` +
         `<td class="${st}">${esc(d.state)}${d.mode ? " · " + esc(d.mode) : ""}</td><td>${fmt(d.alt)}</td><td class="${batt}">${fmt(d.battery)}</td>` +
-        `<td class="${link}">${fmt(d.link_age, 1)}</td><td class="${age}">${d.online === false ? "offline" : fmt(d.age, 1)}</td><td>${cells}</td><td>${btn}</td></tr>`;
+        `<td class="${link}">${fmt(d.link_age, 1)}</td><td class="${age}">${fmt(d.age, 1)}${d.online === false ? " · left bus" : ""}</td><td>${cells}</td><td>${btn}</td></tr>`;
     });
     $("drones").tBodies[0].innerHTML = rows.join("");
     $("drone-count").textContent = `(${S.drones.length})`;
@@ -172,10 +172,15 @@
     if (pr.cover_steps != null) text += ` · flown ${pr.cover_steps} steps`;
     $("progress-text").textContent = text;
     const conn = $("conn");
-    if (S.replay) { conn.textContent = "replay"; conn.className = "badge"; }
+    if (S.replay) {
+      const rep = S.replay.report || {};
+      conn.textContent = rep.ok == null ? "run: no report" : rep.ok ? "run OK" : "run FAILED";
+      conn.className = "badge " + (rep.ok ? "ok" : "bad");
+      conn.title = rep.reason || "";
+    }
     else {
       const ok = S.connected && S.bus.connected;
-      conn.textContent = !S.connected ? "server lost" : S.bus.connected ? `bus ok · ${S.bus.rejected || 0} rejected` : "bus down";
+      conn.textContent = !S.connected ? "server lost" : S.bus.connected ? `bus ok · ${S.bus.rejected || 0} dropped` : "bus down";
       conn.className = "badge " + (ok ? "ok" : "bad");
     }
   }
