@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs everything the test suite needs on a fresh machine, then checks and runs it:
 # ruff (lint and format), the layer contracts (import-linter), mypy on geo/ and world/, then pytest.
-# Debian packages (mosquitto) via apt-get when missing and we are root. Python packages at
+# Debian packages (mosquitto, chromium) via apt-get when missing and we are root. Python packages at
 # the exact versions of constraints.txt, into the active Python (CI: a fresh venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,6 +12,14 @@ if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
   else
     echo "test.sh: mosquitto is not installed and we are not root (apt-get install mosquitto)" >&2
     exit 1
+  fi
+fi
+# chromium: the operator web view's browser tests (tests/web) drive a real headless one
+if ! command -v chromium >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  else
+    echo "test.sh: chromium is not installed and we are not root: the browser tests will skip (apt-get install chromium)" >&2
   fi
 fi
 
