@@ -4,6 +4,39 @@ from __future__ import annotations
 
 import argparse
 
+#: The most drones `sim` flies: the broker carries them (an embedded mosquitto confirms a
+#: start in < 0.3 s at 100 drones, bench/bench_broker.py), sysids and 3 m altitude layers
+#: stay sane (30 .. 327 m); below it, the machine's memory decides (companion_mib).
+MAX_DRONES = 100
+#: Resident memory of one companion process, MiB, measured in the live sim (peak, at 20
+#: drones / 32 x 32: docs/BENCHMARKS.md), with and without the perception stack.
+COMPANION_MIB = {True: 330, False: 260}
+
+
+def available_mib() -> float | None:
+    """MemAvailable of this machine (Linux), MiB; None when it cannot be read."""
+    try:
+        for line in open("/proc/meminfo"):  # noqa: SIM115 - a tiny read
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def drones_problem(n: int, perception: bool, available: float | None) -> str | None:
+    """Why `sim --drones n` cannot run here (one line), or None."""
+    if not 1 <= n <= MAX_DRONES:
+        return f"--drones must be in 1..{MAX_DRONES}, got {n}"
+    need = n * COMPANION_MIB[perception]
+    if available is not None and need > 0.9 * available:
+        return (
+            f"--drones {n}: the companions need about {need / 1024:.1f} GiB "
+            f"({COMPANION_MIB[perception]} MiB each{'' if perception else ', no perception'}), "
+            f"this machine has {available / 1024:.1f} GiB available"
+        )
+    return None
+
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--drones", type=int, default=5, help="number of drones (default 5)")
@@ -88,8 +121,9 @@ def run(args: argparse.Namespace) -> int:
     from sitl_harness.sim import SimOptions, run_simulation
     from swarm_companion.errors import UsageError
 
-    if args.drones < 1 or args.drones > 50:
-        raise UsageError(f"--drones must be in 1..50, got {args.drones}")
+    problem = drones_problem(args.drones, not args.no_perception, available_mib())
+    if problem:
+        raise UsageError(problem)
     if args.grid < 2 or args.grid > 64:
         raise UsageError(f"--grid must be in 2..64, got {args.grid}")
     from geo.schema import Rule, check_args

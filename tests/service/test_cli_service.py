@@ -30,7 +30,8 @@ def test_example_config_and_mission_load():
         ),
         (["mission", "start"], "needs a mission file"),
         (["mission", "start", "/nonexistent.toml"], "cannot read"),
-        (["sim", "--drones", "0"], "--drones must be in 1..50"),
+        (["sim", "--drones", "0"], "--drones must be in 1..100"),
+        (["sim", "--drones", "101"], "--drones must be in 1..100, got 101"),
         (["sim", "--broker", "nohost"], "HOST:PORT"),
     ],
 )
@@ -152,3 +153,15 @@ def status_of(state: str):
     from companion.bus.codec import Status
 
     return Status(state, "GUIDED", None, 90.0, 0.1, 0, 0)
+
+
+def test_sim_drone_count_is_checked_against_the_machine_memory():
+    from swarm_companion.commands.sim import COMPANION_MIB, MAX_DRONES, drones_problem
+
+    assert drones_problem(MAX_DRONES, False, None) is None  # memory unknown: the cap alone
+    assert drones_problem(50, True, 64 * 1024) is None
+    small = 8 * COMPANION_MIB[False]  # room for 7 companions (a 10 % margin)
+    assert drones_problem(7, False, small) is None
+    msg = drones_problem(8, False, small)
+    assert msg.startswith("--drones 8: the companions need about") and "available" in msg
+    assert "\n" not in msg
