@@ -200,14 +200,18 @@ def load_metadata(name_or_path: str) -> dict[str, Any]:
 
 # ------------------------------------------------------------------ the network
 def _conv3x3_relu(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """ReLU(conv2d(x, w, b, padding=1)) for x (B, C, H, W), w (O, C, 3, 3): one matmul."""
+    """ReLU(conv2d(x, w, b, padding=1)) for x (B, C, H, W), w (O, C, 3, 3): the nine shifted
+    copies of the zero-padded input side by side (C x 9 rows, as w's layout), one matmul."""
     bsz, c, h, wd = x.shape
-    padded = np.pad(x, ((0, 0), (0, 0), (1, 1), (1, 1)))
-    win = np.lib.stride_tricks.sliding_window_view(padded, (3, 3), axis=(2, 3))  # B C H W 3 3
-    cols = win.transpose(0, 2, 3, 1, 4, 5).reshape(bsz * h * wd, c * 9)
-    out = cols @ w.reshape(w.shape[0], -1).T + b
-    out = out.reshape(bsz, h, wd, -1).transpose(0, 3, 1, 2)
-    return np.maximum(out, 0.0, out=np.ascontiguousarray(out))
+    padded = np.zeros((bsz, c, h + 2, wd + 2), dtype=np.float32)
+    padded[:, :, 1:-1, 1:-1] = x
+    cols = np.empty((bsz, c, 9, h, wd), dtype=np.float32)
+    for i in range(3):
+        for j in range(3):
+            cols[:, :, 3 * i + j] = padded[:, :, i : i + h, j : j + wd]
+    out = w.reshape(w.shape[0], -1) @ cols.reshape(bsz, c * 9, h * wd)  # (B, O, H W)
+    out += b[:, None]
+    return np.maximum(out, 0.0, out=out).reshape(bsz, -1, h, wd)
 
 
 def _maxpool(x: np.ndarray, k: int) -> np.ndarray:
