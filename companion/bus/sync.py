@@ -6,7 +6,8 @@ drive many replicators in-process through the very same code.
 
 Precise near, coarse far, deltas instead of maps (scheme "delta"):
 
-* each tick: the drone's own cell and target (STATE, ~46 bytes); the entries it adds
+* each tick where the drone's cell or target changed (else the heartbeat, every
+  ``stale_timeout_s / 2.5``): its own cell and target (STATE, ~46 bytes); the entries it adds
   (finds, visits) go out as EVENTS at the next poll (every 50 ms in PeerBus), not only
   at the next tick;
 * every ``digest_period_s`` if the drone's points changed since its last digest, and
@@ -358,15 +359,17 @@ class Replicator:
         """A status report for the operator."""
         return self._out(Kind.STATUS, status)
 
-    def tick(self, now: float) -> list[Outgoing]:
-        """What to send this planner tick."""
+    def tick(self, now: float, state: bool = True) -> list[Outgoing]:
+        """What to send this planner tick (``state=False``: the own cell and target did
+        not change, so no STATE unless the drone is back from a goodbye; the heartbeat
+        in `poll` still goes out when due. The naive scheme sends its snapshot anyway)."""
         back = [self.birth()] if self.offline else []
         self.offline = False
         if self.cfg.scheme == "naive":
             return back + self._track_due() + [self.snapshot()]
         self._now = now
         out = back
-        if self.me in self.smap.agents:
+        if self.me in self.smap.agents and (state or back):
             out.append(self.state())
         return out + self.events() + self.poll(now)
 

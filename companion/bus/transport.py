@@ -14,8 +14,9 @@ frames it publishes on its own subscribed topics, so while connected a watchdog 
 that what it published comes back: a frame not back within ``liveness_bound()``
 (``liveness_s``, or 3 x the broker's measured lag if larger) ends the connection, and the
 supervisor reconnects and resynchronises as after any other loss. A client that has
-published nothing for that long sends a probe (``probe()``: a drone re-publishes its
-presence), so an idle drone waiting for the start is not deaf unnoticed either.
+published nothing for that long sends a probe (``probe()``: a drone publishes a random
+nonce on its own ``ping`` topic, which only it subscribes to, so peers never see it), so
+an idle drone waiting for the start is not deaf unnoticed either.
 
 Sessions are clean (MQTT 3.1.1 clean_session): nothing is queued for a drone by the
 broker while it is away; the digest exchange after reconnecting does that job for
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import random
 import ssl
 import time
@@ -35,7 +37,7 @@ from typing import Any
 import aiomqtt
 from aiomqtt.exceptions import MqttConnectError
 
-from companion.bus.codec import Command, Status
+from companion.bus.codec import Command, Kind, Status
 from companion.bus.config import BusConfig
 from companion.bus.security import Counters
 from companion.bus.shared_map import Cell, SharedMap
@@ -268,9 +270,13 @@ class Connection:
                 await self.probe()
                 self._own_heard = now  # probe again after another bound, if it went nowhere
 
+    def _own_frame_back(self) -> None:
+        """One of our frames came back: the link hears us."""
+        self._unechoed_since, self._own_heard = None, time.monotonic()
+
     def _dispatch(self, topic: str, payload: bytes, retained: bool) -> None:
         if not retained and self.hears_own(topic):
-            self._unechoed_since, self._own_heard = None, time.monotonic()
+            self._own_frame_back()
         echo = self._echoes.pop(payload, None)
         if echo is not None and not echo.done():
             echo.set_result(None)
@@ -334,16 +340,21 @@ class Connection:
 
         True once it came back: the broker has then dealt with everything this client
         published before it (a broker handles one client's publishes in order). False if
-        it was published but did not come back in time, None if it could not be published.
+        it did not come back in time (also when its acknowledgement timed out: the frame
+        may still be on its way), None if there was no link to publish it on.
         This is the flush before a disconnect: amqtt, for one, drops the publishes it has
         read (and even acknowledged) but not yet handled when the DISCONNECT arrives.
         """
         echo: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._echoes[out.payload] = echo
+        t0 = time.monotonic()
         try:
-            if not await self.publish([out]):
-                return None
-            await asyncio.wait_for(echo, timeout)
+            if not await self.publish([out]) and not echo.done():
+                # handed over but not acknowledged in time (a starved loop, a slow broker):
+                # the frame may still be on its way; only a client without a link gives up
+                if self._client is None:
+                    return None
+            await asyncio.wait_for(echo, max(0.0, timeout - (time.monotonic() - t0)))
             return True
         except TimeoutError:
             return False
@@ -373,6 +384,8 @@ class PeerBus(Connection):
         self.replicator = Replicator(cfg, drone_id, smap, store=store)
         self.replicator.on_merge = self._merged
         self._own_prefix = drone_topic(cfg.prefix, drone_id, "")
+        self._ping = drone_topic(cfg.prefix, drone_id, "ping")  # the watchdog's probes
+        self._nonce = b""
         self._leaves = {t.rpartition("/")[2] for t, _ in self.replicator.subscriptions()}
         self.changed = asyncio.Event()  # set whenever a remote message changed the map
         self._commands: asyncio.Queue[Command | None] = asyncio.Queue()
@@ -400,9 +413,9 @@ class PeerBus(Connection):
         return topic.startswith(self._own_prefix) and topic.rpartition("/")[2] in self._leaves
 
     async def probe(self) -> None:
-        """Re-publish the retained presence (what the broker holds already)."""
-        r = self.replicator
-        await self.publish([r.will() if r.offline else r.birth()])
+        """A random nonce on the own ping topic (QoS 0, 8 bytes; no peer subscribes)."""
+        self._nonce = os.urandom(8)
+        await self.publish([Outgoing(self._ping, self._nonce, 0, False, Kind.STATUS)])
 
     def liveness_bound(self) -> float:
         return max(self.cfg.liveness_s, 3 * self.replicator.lag)
@@ -414,7 +427,7 @@ class PeerBus(Connection):
 
     # ---- hooks --------------------------------------------------------------------------
     def subscriptions(self) -> list[tuple[str, int]]:
-        return self.replicator.subscriptions()
+        return self.replicator.subscriptions() + [(self._ping, 0)]
 
     def will(self) -> aiomqtt.Will:
         w = self.replicator.will()
@@ -424,6 +437,10 @@ class PeerBus(Connection):
         await self.publish(self.replicator.resync(self.now()))
 
     def on_message(self, topic: str, payload: bytes, retained: bool) -> None:
+        if topic == self._ping:  # our probe (anything else there is nobody's business)
+            if payload == self._nonce:
+                self._own_frame_back()
+            return
         m = self.replicator.receive(topic, payload, retained, self.now())
         if m is not None and isinstance(m.body, Command) and m.body.target in ("", self.drone_id):
             log.info("operator command", extra={"drone": self.drone_id, "action": m.body.action})
@@ -480,12 +497,18 @@ class PeerBus(Connection):
     ) -> int:
         """One planner tick: record own cell/target (if given) and send state + deltas.
 
-        Without arguments the map's current own entry is re-sent. Returns the number of
-        frames published (0 while disconnected: deltas are kept and sent after reconnect).
+        Without arguments the map's current own entry is re-sent; with them, the STATE
+        goes out only when the cell or target changed (scheme delta: the heartbeat in
+        ``Replicator.poll`` keeps an unchanged drone alive at its peers). Returns the
+        number of frames published (0 while disconnected: deltas are kept and sent after
+        reconnect).
         """
+        moved = True
         if cell is not None:
+            own = self.smap.agents.get(self.drone_id)
+            moved = own is None or (own.cell, own.target) != (cell, target)
             self.smap.set_agent(self.drone_id, cell, target, stamp)
-        return await self.publish(self.replicator.tick(self.now()))
+        return await self.publish(self.replicator.tick(self.now(), state=moved))
 
     async def publish_status(self, status: Status | None = None, **fields: Any) -> int:
         """Send a status report for the operator: a codec.Status or its fields as keywords."""

@@ -334,3 +334,27 @@ def test_authentic_hostile_frames_are_counted_never_raise(body, leaf, stamp, dat
     assert counted >= 1
     if m is None or isinstance(body, Command):
         assert net.maps["d0"].content() == before
+
+
+def test_unchanged_state_is_not_resent_each_tick_but_kept_alive_by_the_heartbeat():
+    """Scheme delta: a tick whose cell and target did not change sends no STATE; the
+    heartbeat does, every stale_timeout_s / 2.5; a drone back from its goodbye does at once."""
+    net = Net(1, stale_timeout_s=5.0)
+    rep, sm = net.reps["d0"], net.maps["d0"]
+    sm.set_agent("d0", (1, 1), (2, 2))
+
+    def states(outs):
+        return [o for o in outs if o.kind == Kind.STATE]
+
+    assert len(states(rep.tick(net.now))) == 1
+    net.now += 1.0
+    assert states(rep.tick(net.now, state=False)) == []
+    net.now += 1.0  # 2 s = 5 / 2.5 since the last STATE: the heartbeat is due
+    assert len(states(rep.tick(net.now, state=False))) == 1
+    rep.goodbye()
+    net.now += 0.1
+    back = rep.tick(net.now, state=False)
+    assert [o.kind for o in back][:2] == [Kind.BIRTH, Kind.STATE]
+    naive = Net(1, scheme="naive")
+    naive.maps["d0"].set_agent("d0", (1, 1))
+    assert [o.kind for o in naive.reps["d0"].tick(naive.now, state=False)] == [Kind.SNAPSHOT]
