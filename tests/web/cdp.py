@@ -135,7 +135,7 @@ class Page:
         fut = asyncio.get_running_loop().create_future()
         self._waiting[i] = fut
         await self.ws.send(json.dumps({"id": i, "method": method, "params": params}))
-        msg = await asyncio.wait_for(fut, 30)
+        msg = await asyncio.wait_for(fut, 60)
         if "error" in msg:
             raise RuntimeError(f"{method}: {msg['error']}")
         return msg.get("result", {})

@@ -7,14 +7,15 @@
   const S = {
     cfg: null, mission: null, drones: [], tracks: {}, points: [], log: [], lastSeq: 0,
     progress: {}, bus: {}, t: 0, frames: 0, view: null, replay: null, rt: 0, playing: false,
-    tiles: new Map(), onDrawn: [], dirty: true, connected: false,
+    tiles: new Map(), tileLoads: 0, onDrawn: [], dirty: true, connected: false,
   };
   window.swarmView = S; // for the tests and the benchmark: state and draw hooks
 
   // ---- projection: Web Mercator world units [0, 1) ----------------------------------
   const mx = (lon) => (lon + 180) / 360;
   const my = (lat) => (1 - Math.asinh(Math.tan(lat * Math.PI / 180)) / Math.PI) / 2;
-  const canvas = $("map"), ctx = canvas.getContext("2d");
+  const canvas = $("map");
+  let ctx = canvas.getContext("2d");
   function px(lat, lon) {
     const v = S.view, w = canvas.width, h = canvas.height;
     return [w / 2 + (mx(lon) - v.x) * v.s, h / 2 + (my(lat) - v.y) * v.s];
@@ -49,7 +50,7 @@
   }
 
   // ---- drawing ------------------------------------------------------------------------
-  const colour = (i) => `hsl(${(i * 137.5) % 360}, 70%, 42%)`;
+  const colour = (i, a = 1) => `hsla(${(i * 137.5) % 360}, 70%, 42%, ${a})`;
   function drawTiles() {
     if (!S.cfg || !S.cfg.tiles) return;
     const v = S.view, z = Math.max(0, Math.min(20, Math.round(Math.log2(v.s / 256))));
@@ -61,7 +62,7 @@
         const url = S.cfg.tiles.replace("{z}", z).replace("{x}", ((tx % n) + n) % n).replace("{y}", ty);
         let img = S.tiles.get(url);
         if (!img) {
-          img = new Image(); img.onload = () => { S.dirty = true; }; img.src = url;
+          img = new Image(); img.onload = () => { S.tileLoads++; S.dirty = true; }; img.src = url;
           S.tiles.set(url, img);
           if (S.tiles.size > 400) S.tiles.delete(S.tiles.keys().next().value);
         }
@@ -77,13 +78,20 @@
     ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]); ctx.lineTo(d[0], d[1]); ctx.lineTo(e[0], e[1]); ctx.closePath();
   }
   function centre(m, cell) { return px(...cellLatLon(m, cell[0] + 0.5, cell[1] + 0.5)); }
-  function draw() {
-    S.dirty = false;
-    ctx.setTransform(1, 0, 0, 1, 0, 0);
-    ctx.clearRect(0, 0, canvas.width, canvas.height);
-    if (!S.view) fit();
-    if (!S.view) return;
-    const dpr = window.devicePixelRatio || 1, m = S.mission;
+  // The basemap, grid, no-go cells and area outline change only with the view or the
+  // mission: drawn once into an offscreen canvas, copied each frame.
+  const layer = document.createElement("canvas");
+  function staticLayer(dpr, m) {
+    const key = [S.view.x, S.view.y, S.view.s, canvas.width, canvas.height, m && m.id, m && m.rows, S.tileLoads].join();
+    if (S.layerKey === key) return layer;
+    S.layerKey = key;
+    layer.width = canvas.width; layer.height = canvas.height;
+    const main = ctx;
+    ctx = layer.getContext("2d");
+    try { drawStatic(dpr, m); } finally { ctx = main; }
+    return layer;
+  }
+  function drawStatic(dpr, m) {
     drawTiles();
     if (m) {
       ctx.lineWidth = 1 * dpr; ctx.strokeStyle = "rgba(60,70,90,.28)";
@@ -97,6 +105,18 @@
       for (const ring of m.rings) {
         ctx.beginPath(); ring.forEach((p, i) => { const q = px(p[0], p[1]); i ? ctx.lineTo(...q) : ctx.moveTo(...q); }); ctx.stroke();
       }
+    }
+  }
+  function draw() {
+    const t0 = performance.now();
+    S.dirty = false;
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.clearRect(0, 0, canvas.width, canvas.height);
+    if (!S.view) fit();
+    if (!S.view) return;
+    const dpr = window.devicePixelRatio || 1, m = S.mission;
+    ctx.drawImage(staticLayer(dpr, m), 0, 0);
+    if (m) {
       const rad = Math.max(3 * dpr, Math.min(12 * dpr, m.cell_size * S.view.s / 40075000 / 3));
       for (const p of S.points) {
         const [x, y] = centre(m, p.cell);
@@ -108,9 +128,15 @@
     S.drones.forEach((d, i) => {
       const tr = S.tracks[d.id];
       if (tr && tr.length > 1) {
-        ctx.strokeStyle = colour(i); ctx.globalAlpha = 0.55; ctx.lineWidth = 1.5 * dpr; ctx.beginPath();
-        tr.forEach((p, k) => { const q = px(p[1], p[2]); k ? ctx.lineTo(...q) : ctx.moveTo(...q); });
-        ctx.stroke(); ctx.globalAlpha = 1;
+        const v = S.view, w2 = canvas.width / 2, h2 = canvas.height / 2;
+        ctx.strokeStyle = colour(i, 0.55); ctx.lineWidth = 1.5 * dpr; ctx.beginPath();
+        for (let k = 0; k < tr.length; k++) {
+          const p = tr[k];
+          if (p.x === undefined) { p.x = mx(p[2]); p.y = my(p[1]); } // projected once
+          const X = w2 + (p.x - v.x) * v.s, Y = h2 + (p.y - v.y) * v.s;
+          k ? ctx.lineTo(X, Y) : ctx.moveTo(X, Y);
+        }
+        ctx.stroke();
       }
     });
     S.drones.forEach((d, i) => {
@@ -132,6 +158,7 @@
     const mpp = 40075000 * Math.cos((S.mission ? S.mission.origin[0] : 0) * Math.PI / 180) / S.view.s * dpr;
     $("scale").textContent = `${(mpp * 100).toFixed(0)} m / 100 px`;
     S.drawnAt = Date.now();
+    S.drawMs = performance.now() - t0;
     for (const f of S.onDrawn) f(S);
   }
   const stale = (d) => d.age == null || d.age > 5; // no status report for 5 s
@@ -141,26 +168,43 @@
   const esc = (s) => String(s == null ? "-" : s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
   const fmt = (x, n = 0) => (x == null ? "-" : Number(x).toFixed(n));
   const when = (t) => (t == null ? "-" : new Date(t * 1000).toISOString().slice(11, 19));
-  function panels() {
-    const control = S.cfg && S.cfg.control;
-    const rows = S.drones.map((d, i) => {
-      const batt = d.battery == null ? "" : d.battery < 20 ? "bad" : d.battery < 35 ? "warn" : "";
-      const link = d.link_age == null ? "" : d.link_age > 3 ? "bad" : d.link_age > 1 ? "warn" : "";
-      const age = stale(d) ? "bad" : "";
-      const st = String(d.state || "").startsWith("failed") ? "bad" : "";
-      const cells = `${d.cell ? d.cell.join(",") : "-"} → ${d.target ? d.target.join(",") : "-"}`;
-      const btn = control ? `<button type="button" class="danger abort-one" data-drone="${esc(d.id)}">abort</button>` : "";
-      return `<tr data-drone="${esc(d.id)}"><td><span class="swatch" style="background:${colour(i)}"></span>${esc(d.id)}</td>` +
-        `<td class="${st}">${esc(d.state)}${d.mode ? " · " + esc(d.mode) : ""}</td><td>${fmt(d.alt)}</td><td class="${batt}">${fmt(d.battery)}</td>` +
-        `<td class="${link}">${fmt(d.link_age, 1)}</td><td class="${age}">${fmt(d.age, 1)}${d.online === false ? " · left bus" : ""}</td><td>${cells}</td><td>${btn}</td></tr>`;
-    });
-    $("drones").tBodies[0].innerHTML = rows.join("");
-    $("drone-count").textContent = `(${S.drones.length})`;
+  function pointsTable() {
     $("points").tBodies[0].innerHTML = S.points.map((p) =>
       `<tr><td>${p.cell.join(",")}</td><td>${esc(p.by)}</td><td>${when(p.t)}</td><td>${fmt(p.conf, 2)}</td>` +
       `<td>${p.visited_by ? esc(p.visited_by) + " " + when(p.visited_t) : "-"}</td></tr>`).join("");
-    $("point-count").textContent = `(${S.points.filter((p) => p.visited_by).length}/${S.points.length} visited)`;
+  }
+  function panels() {
+    // rows are updated in place (not rebuilt), so a click on a row's button always lands
+    const control = S.cfg && S.cfg.control, body = $("drones").tBodies[0];
+    const rows = S.rows || (S.rows = new Map());
+    S.drones.forEach((d, i) => {
+      let tr = rows.get(d.id);
+      if (!tr) {
+        tr = document.createElement("tr"); tr.dataset.drone = d.id;
+        for (let k = 0; k < 8; k++) tr.appendChild(document.createElement("td"));
+        tr.cells[0].innerHTML = `<span class="swatch" style="background:${colour(i)}"></span>${esc(d.id)}`;
+        if (control) tr.cells[7].innerHTML = `<button type="button" class="danger abort-one" data-drone="${esc(d.id)}">abort</button>`;
+        rows.set(d.id, tr); body.appendChild(tr);
+      }
+      const cells = [
+        null,
+        [`${d.state || "-"}${d.mode ? " · " + d.mode : ""}`, String(d.state || "").startsWith("failed") ? "bad" : ""],
+        [fmt(d.alt), ""],
+        [fmt(d.battery), d.battery == null ? "" : d.battery < 20 ? "bad" : d.battery < 35 ? "warn" : ""],
+        [fmt(d.link_age, 1), d.link_age == null ? "" : d.link_age > 3 ? "bad" : d.link_age > 1 ? "warn" : ""],
+        [`${fmt(d.age, 1)}${d.online === false ? " · left bus" : ""}`, stale(d) ? "bad" : ""],
+        [`${d.cell ? d.cell.join(",") : "-"} → ${d.target ? d.target.join(",") : "-"}`, ""],
+      ];
+      for (let k = 1; k < cells.length; k++) {
+        const td = tr.cells[k];
+        if (td.textContent !== cells[k][0]) td.textContent = cells[k][0];
+        if (td.className !== cells[k][1]) td.className = cells[k][1];
+      }
+    });
+    $("drone-count").textContent = `(${S.drones.length})`;
+    if (S.pointsShown !== S.points) { S.pointsShown = S.points; pointsTable(); }
     const pr = S.progress || {}, found = Math.max(pr.found || 0, S.points.length), visited = Math.max(pr.visited || 0, S.points.filter((p) => p.visited_by).length);
+    $("point-count").textContent = `(${S.points.filter((p) => p.visited_by).length}/${S.points.length} visited)`;
     $("progress-bar").style.width = `${found ? (100 * visited) / found : 0}%`;
     let text = `${visited} of ${found} points visited`;
     if (pr.optimum != null) text += ` · exact optimum ${pr.optimum} steps`;
