@@ -3,8 +3,12 @@
 ::
 
     idle --start--> preflight --ready--> takeoff --airborne--> cover --complete--> returning --landed--> landed
-                        |                                        |
-                        +--fail--> failed                        +--low_battery--> returning
+                        |                    |                   ^  |
+                        +--fail--> failed    +--climbed--> ready-+  +--low_battery--> returning
+                                                     (--go-->, at the start time)
+
+    ready: airborne at the cover altitude, holding for a coordinated start (the operator's
+    start_at_us); it enters the coverage when the bus clock reaches the start time.
 
     abort (from any state): -> returning (rtl), landing (land) or holding (hold)
     landing --landed--> landed
@@ -34,6 +38,7 @@ class State(StrEnum):
     IDLE = "idle"
     PREFLIGHT = "preflight"
     TAKEOFF = "takeoff"
+    READY = "ready"  # airborne at the cover altitude, waiting for the swarm's start time
     COVER = "cover"
     RETURNING = "returning"
     LANDING = "landing"
@@ -68,6 +73,9 @@ TRANSITIONS: dict[tuple[State, str], State] = {
     (State.PREFLIGHT, "ready"): State.TAKEOFF,
     (State.PREFLIGHT, "fail"): State.FAILED,
     (State.TAKEOFF, "airborne"): State.COVER,
+    (State.TAKEOFF, "climbed"): State.READY,
+    (State.READY, "go"): State.COVER,
+    (State.READY, "low_battery"): State.RETURNING,
     (State.TAKEOFF, "fail"): State.FAILED,
     (State.COVER, "complete"): State.RETURNING,
     (State.COVER, "low_battery"): State.RETURNING,
@@ -80,12 +88,26 @@ TRANSITIONS: dict[tuple[State, str], State] = {
     (State.PREFLIGHT, "preempt"): State.PREEMPTED,
     (State.PREFLIGHT, "failsafe"): State.FAILSAFE,
 }
-for _flying in (State.TAKEOFF, State.COVER, State.HOLDING, State.RETURNING, State.LANDING):
+for _flying in (
+    State.TAKEOFF,
+    State.READY,
+    State.COVER,
+    State.HOLDING,
+    State.RETURNING,
+    State.LANDING,
+):
     TRANSITIONS[(_flying, "preempt")] = State.PREEMPTED
     TRANSITIONS[(_flying, "failsafe")] = State.FAILSAFE
     TRANSITIONS[(_flying, "fail")] = State.FAILED
 
-AIRBORNE = {State.TAKEOFF, State.COVER, State.RETURNING, State.LANDING, State.HOLDING}
+AIRBORNE = {
+    State.TAKEOFF,
+    State.READY,
+    State.COVER,
+    State.RETURNING,
+    State.LANDING,
+    State.HOLDING,
+}
 # states in which the service commands nothing (an operator abort may still, if the vehicle flies)
 HANDS_OFF = {State.IDLE, State.LANDED, State.FAILED, State.PREEMPTED, State.FAILSAFE}
 

@@ -169,6 +169,7 @@ class Companion:
         self._prearm: tuple[float, str] | None = None  # the latest pre-arm message (stamp, text)
         self._last_error = ""  # of the last autopilot command that failed
         self.released_at: float | None = None
+        self._start_at_us = 0  # the swarm's coordinated start (HLC us); 0: enter when airborne
         self.wake = Wake()  # the planner decides when this is set (or at the slow tick)
         self._at_target = False
         self._state_changed = asyncio.Event()  # own cell or target changed: tell the peers now
@@ -449,7 +450,7 @@ class Companion:
                     "autopilot says",
                     extra={"drone": self.me, "text": t.text, "severity": t.severity},
                 )
-        supervising = self.sm.state in (State.TAKEOFF, State.COVER, State.HOLDING)
+        supervising = self.sm.state in (State.TAKEOFF, State.READY, State.COVER, State.HOLDING)
         findings = self.sup.check(
             tel, self.ap.link_ok, self.ap.heartbeat_age, texts, now, supervising
         )
@@ -554,7 +555,7 @@ class Companion:
             math.isfinite(tel.battery_pct)
             and tel.battery_pct < low
             and self.sm.can("low_battery")
-            and self.sm.state in (State.COVER, State.TAKEOFF, State.HOLDING)
+            and self.sm.state in (State.COVER, State.TAKEOFF, State.READY, State.HOLDING)
         ):
             self.sm.fire("low_battery", f"battery {tel.battery_pct:.0f}% < {low:.0f}%")
             await self._release()
@@ -586,7 +587,7 @@ class Companion:
         async for cmd in self.bus.commands():
             try:
                 if cmd.action == "start":
-                    await self._start(cmd.mission)
+                    await self._start(cmd.mission, cmd.start_at_us)
                 elif cmd.action == "abort":
                     await self._abort(
                         cmd.abort_action or self.cfg.safety.abort_action, "operator abort"
@@ -597,7 +598,10 @@ class Companion:
                     extra={"drone": self.me, "action": cmd.action, "error": str(exc)},
                 )
 
-    async def _start(self, mission_text: str) -> None:
+    async def _start(self, mission_text: str, start_at_us: int = 0) -> None:
+        """Start a mission: take off, climb to the cover altitude and enter the coverage;
+        with ``start_at_us`` (an HLC time, the swarm's coordinated start) hold there in
+        ``ready`` until the bus clock reaches it."""
         mission = self.mission
         if mission_text:
             from companion.config import load_mission_for
@@ -624,6 +628,7 @@ class Companion:
         ):  # every mission after the first starts from a clean planner and map
             self._use_mission(mission, fresh=True)
         self._new_run()
+        self._start_at_us = start_at_us
         self._starts += 1
         self.sm.fire("start", "operator start")
         self._takeoff = self._spawn("takeoff", self._fly_to_cover())
@@ -647,8 +652,12 @@ class Companion:
                 self._speed_sent = None  # a takeoff starts at the autopilot's own speeds
                 await self.ap.takeoff(self.altitude)
             await self.ap.wait_for(lambda t: t.alt_rel >= 0.9 * self.altitude, 120.0)
-            if self.sm.state == State.TAKEOFF:
-                self.sm.fire("airborne")
+            if self.sm.state == State.TAKEOFF and self._start_at_us:
+                self.sm.fire("climbed", "at the cover altitude, waiting for the start time")
+                await self._publish_status()  # the operator sees who is ready
+                await self._wait_start()
+            if self.sm.state in (State.TAKEOFF, State.READY):
+                self.sm.fire("airborne" if self.sm.state == State.TAKEOFF else "go")
                 if self.phase == "cover":
                     self._begin_cover()
         except asyncio.CancelledError:
@@ -674,6 +683,23 @@ class Companion:
                 self.sm.fire("fail", reason)
             else:
                 await self._abort(self.cfg.safety.abort_action, f"takeoff failed: {reason}")
+
+    async def _wait_start(self) -> None:
+        """Hold until the bus clock (the HLC that stamps and checks every bus message) reaches
+        the start time, or the state leaves ``ready`` (an abort, a fault). At once when the
+        start time has passed: a late drone joins the others as they are."""
+        clock = self.smap.clock
+        while self.sm.state == State.READY and (left := self._start_at_us - clock.peek_us()) > 0:
+            await asyncio.sleep(min(left / 1e6, 0.25))  # re-read: peers' stamps may advance it
+        start_at_us = self._start_at_us
+        log.info(
+            "start time reached",
+            extra={
+                "drone": self.me,
+                "state": str(self.sm.state),
+                "late_ms": round((clock.peek_us() - start_at_us) / 1e3, 1),
+            },
+        )
 
     async def _preflight(self) -> None:
         """Arming as a ground station does: wait for a fix, home and the autopilot's position
@@ -1001,7 +1027,7 @@ class Companion:
         self._bus_down_since = self._bus_down_since or now
         if (
             now - self._bus_down_since > self.cfg.safety.bus_timeout_s
-            and self.sm.state == State.COVER
+            and self.sm.state in (State.COVER, State.READY)
             and self.cfg.safety.bus_lost_action == "rtl"
         ):
             log.warning("bus lost: returning", extra={"drone": self.me})
