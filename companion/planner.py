@@ -184,11 +184,22 @@ def nearest_free_cell(rows: int, cols: int, nogo: np.ndarray | None, cell: Cell)
 
 
 def canonical_agents(
-    cells: Mapping[str, Cell | None], own_id: str, own_cell: Cell
+    cells: Mapping[str, Cell | None],
+    own_id: str,
+    own_cell: Cell,
+    targets: Mapping[str, Cell | None] | None = None,
 ) -> tuple[list[Cell], int]:
     """Every known drone's cell in sorted-id order, with this drone's own (fresh) cell;
-    returns (cells, index of this drone)."""
+    returns (cells, index of this drone).
+
+    Shared intents: a peer's committed target (``targets``, from its published state)
+    stands for its cell, as that is where it will be when this decision takes effect (a
+    target is one move away); so the joint plan every drone computes counts each peer
+    where it is going, and two drones do not chase one point unless the plan says so."""
     merged = {d: tuple(c) for d, c in cells.items() if c is not None}
+    for d, t in (targets or {}).items():
+        if d in merged and t is not None:
+            merged[d] = tuple(t)
     merged[own_id] = tuple(own_cell)
     ids = sorted(merged)
     return [merged[d] for d in ids], ids.index(own_id)

@@ -994,7 +994,9 @@ class Companion:
                 "coverage phase",
                 extra={"drone": self.me, "cell": self.cell, "points": len(self.smap.unvisited())},
             )
-        agents, me = canonical_agents(self.smap.agent_cells(), self.me, self.cell)
+        agents, me = canonical_agents(
+            self.smap.agent_cells(), self.me, self.cell, self.smap.claimed_targets()
+        )
         return self.planner.decide(agents, me, self.smap.unvisited(), allow_survey=False)
 
     def _survey_barrier(self) -> bool:
