@@ -10,6 +10,7 @@ and visited, warnings) and report.json (the verdict, the bounds and the optimum)
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 from swarm_companion.errors import UsageError
@@ -27,6 +28,49 @@ def _tlog_drone(path: Path, sysids: dict[int, str]) -> tuple[str, int | None]:
     return stem, None
 
 
+# The three messages a replay needs, decoded here (pymavlink decodes every message of the
+# log, ~30x slower): wire layouts of the MAVLink common set, fields sorted by size.
+GLOBAL_POSITION_INT, HEARTBEAT, SYS_STATUS = 33, 0, 1
+_LAYOUT = {
+    GLOBAL_POSITION_INT: struct.Struct("<IiiiihhhH"),
+    HEARTBEAT: struct.Struct("<IBBBBB"),
+    SYS_STATUS: struct.Struct("<IIIHHhHHHHHHb"),
+}
+MAV_AUTOPILOT_INVALID = 8
+
+
+def scan_tlog(data: bytes):
+    """(t, sysid, msgid, fields) of the wanted messages of a tlog: records of an 8-byte
+    big-endian microsecond timestamp and one MAVLink 1 or 2 frame. A record that does not
+    parse is skipped by scanning to the next plausible one."""
+    i, n, last = 0, len(data), None
+    while i + 8 + 8 <= n:
+        t = int.from_bytes(data[i : i + 8], "big") / 1e6
+        j = i + 8
+        magic = data[j]
+        if last is not None and not last - 3600 <= t <= last + 86400:
+            i += 1  # not a timestamp of this log: lost sync, look for the next record
+            continue
+        if magic == 0xFD and j + 10 <= n and data[j + 2] <= 1:
+            size, flags = data[j + 1], data[j + 2]
+            sysid, msgid = data[j + 5], int.from_bytes(data[j + 7 : j + 10], "little")
+            body, end = j + 10, j + 10 + size + 2 + (13 if flags & 1 else 0)
+        elif magic == 0xFE and j + 6 <= n:
+            size, sysid, msgid = data[j + 1], data[j + 3], data[j + 5]
+            body, end = j + 6, j + 6 + size + 2
+        else:
+            i += 1  # lost sync: look for the next record
+            continue
+        if end > n:
+            break
+        last = t
+        layout = _LAYOUT.get(msgid)
+        if layout is not None:
+            payload = data[body : body + size][: layout.size].ljust(layout.size, b"\0")
+            yield t, sysid, msgid, layout.unpack(payload)
+        i = end
+
+
 def read_tlog(path: Path, sysid: int | None) -> dict:
     """Track [t, lat, lon, alt_rel, heading], modes [t, mode] and battery [t, %] of one
     vehicle (messages from other systems in the log, the companion's, are skipped)."""
@@ -35,31 +79,23 @@ def read_tlog(path: Path, sysid: int | None) -> dict:
     track: list = []
     modes: list = []
     battery: list = []
-    conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
-    try:
-        while True:
-            msg = conn.recv_match(type=["GLOBAL_POSITION_INT", "HEARTBEAT", "SYS_STATUS"])
-            if msg is None:
-                break
-            if sysid is not None and msg.get_srcSystem() != sysid:
+    for t, src, msgid, f in scan_tlog(path.read_bytes()):
+        if sysid is not None and src != sysid:
+            continue
+        t = round(t, 3)
+        if msgid == GLOBAL_POSITION_INT:
+            if track and t - track[-1][0] < SAMPLE_S:
                 continue
-            t, kind = round(msg._timestamp, 3), msg.get_type()
-            if kind == "GLOBAL_POSITION_INT":
-                if track and t - track[-1][0] < SAMPLE_S:
-                    continue
-                hdg = None if msg.hdg == 65535 else msg.hdg / 100.0
-                track.append(
-                    [t, msg.lat / 1e7, msg.lon / 1e7, round(msg.relative_alt / 1000, 1), hdg]
-                )
-            elif kind == "HEARTBEAT" and msg.autopilot != mavutil.mavlink.MAV_AUTOPILOT_INVALID:
-                mode = mavutil.mode_string_v10(msg)
-                if not modes or modes[-1][1] != mode:
-                    modes.append([t, mode])
-            elif kind == "SYS_STATUS" and msg.battery_remaining >= 0:
-                if not battery or battery[-1][1] != msg.battery_remaining:
-                    battery.append([t, msg.battery_remaining])
-    finally:
-        conn.close()
+            hdg = None if f[8] == 65535 else f[8] / 100.0
+            track.append([t, f[1] / 1e7, f[2] / 1e7, round(f[4] / 1000, 1), hdg])
+        elif msgid == HEARTBEAT and f[2] != MAV_AUTOPILOT_INVALID:
+            names = mavutil.mode_mapping_bynumber(f[1]) or {}
+            mode = names.get(f[0], f"mode {f[0]}")
+            if not modes or modes[-1][1] != mode:
+                modes.append([t, mode])
+        elif msgid == SYS_STATUS and f[12] >= 0:
+            if not battery or battery[-1][1] != f[12]:
+                battery.append([t, f[12]])
     return {"track": track, "modes": modes, "battery": battery}
 
 
