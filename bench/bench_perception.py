@@ -1,10 +1,15 @@
 """Benchmark: detection + DAN tracking frames per second at 640 x 480, and peak memory.
 
     python bench/bench_perception.py [--frames 200] [--threads 1] [--tracker dan|sort]
+        [--width 640 --height 480] [--squash]
 
 Frames come from a generated sequence (rendered before timing starts, so the renderer
-is not measured). Timed: preprocess (resize) + detector + DAN features + tracker update
-per frame, one frame at a time as the runtime does. Prints FPS, per-stage milliseconds
+is not measured) flown at 40 m by a camera of ``--width`` x ``--height`` pixels across 70
+degrees. Timed: what the runtime (companion.perception.Perception) does per frame, one
+frame at a time: the frame's metres per pixel from the camera and the pose
+(``frame_mpp``), resampling to the model's scale and tiling (models.tiling.detect),
+detector + DAN features, tracker update. ``--squash``: the frame as a whole squashed to
+the network input instead (the runtime before issue 15; the generated-sequence path). Prints FPS, per-stage milliseconds
 (median / p95) and peak resident memory (whole process, and its growth from just before
 the models were loaded). On a shared machine the wall-clock FPS depends on the load
 (printed); the process CPU time per frame does much less, so it is printed too.
@@ -33,28 +38,37 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--tracker", choices=["dan", "sort"], default="dan")
     ap.add_argument("--seed", type=int, default=1010)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--squash", action="store_true", help="squash frames to the network input")
     args = ap.parse_args()
 
     import numpy as np
 
+    from geo import Camera
     from sitl_harness.sequences import make_sequences
 
-    seq = make_sequences([args.seed], args.frames, ("normal",), progress=False, drop_prob=0.0)[0]
+    camera = Camera.from_fov(args.width, args.height, 70.0)
+    seq = make_sequences(
+        [args.seed], args.frames, ("normal",), progress=False, drop_prob=0.0, camera=camera
+    )[0]
     images = [f.image for f in seq.frames]
-    assert images[0].shape == (480, 640, 3)
+    assert images[0].shape == (args.height, args.width, 3)
     base = rss_peak_mib()
 
-    from companion.perception import Pipeline
+    from companion.perception import Pipeline, frame_mpp
+
+    mpps = [None if args.squash else frame_mpp(camera, f.pose, args.width) for f in seq.frames]
 
     pipe = Pipeline(tracker=args.tracker, threads=args.threads)
-    for img in images[:5]:  # warm-up, then a fresh tracker
-        pipe.step(img)
+    for img, mpp in zip(images[:5], mpps, strict=False):  # warm-up, then a fresh tracker
+        pipe.step(img, mpp)
     pipe.tracker = pipe.make_tracker(args.tracker)
     det_ms, trk_ms, n_det = [], [], []
     t0, c0 = time.perf_counter(), time.process_time()
-    for img in images:
+    for img, mpp in zip(images, mpps, strict=True):
         a = time.perf_counter()
-        dets, feats = pipe.detect(img)
+        dets, feats = pipe.detect(img, mpp)
         b = time.perf_counter()
         pipe.tracker.update(dets, feats)
         c = time.perf_counter()
@@ -69,8 +83,13 @@ def main() -> int:
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
         f"torch threads {args.threads}, load average {os.getloadavg()[0]:.1f}"
     )
+    scale = (
+        f"squashed to {pipe.input_size[0]}x{pipe.input_size[1]}"
+        if args.squash
+        else f"resampled from {np.median(mpps):.4f} to the model's {pipe.mpp:.4f} m/px and tiled"
+    )
     print(
-        f"frames: {len(images)} at 640x480 (network input {pipe.input_size[0]}x{pipe.input_size[1]}), "
+        f"frames: {len(images)} at {args.width}x{args.height} ({scale}), "
         f"tracker {args.tracker}, mean detections/frame {np.mean(n_det):.1f}"
     )
     print(f"FPS (detect + track, wall clock): {len(images) / wall:.1f}")

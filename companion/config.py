@@ -58,6 +58,27 @@ class CameraSection(_Section):
     )  # extra filter on top of the detector's calibrated threshold and track confirmation
 
 
+WEIGHTS_MAX_BYTES = 1 << 30  # a weights file named in [perception] is at most this big
+
+
+@dataclass(frozen=True)
+class PerceptionSection(_Section):
+    """The detector and DAN weights and settings (companion.perception.pipeline_for): loaded
+    and checked at start-up, before takeoff (docs/perception.md, "Deploy your own weights")."""
+
+    section: ClassVar[str] = "perception"
+    detector: str | None = setting(
+        None, file=True, max_bytes=WEIGHTS_MAX_BYTES
+    )  # detector weights (.pt, its .json beside it); unset: the shipped ones
+    dan: str | None = setting(
+        None, file=True, max_bytes=WEIGHTS_MAX_BYTES
+    )  # DAN weights trained on that detector's backbone; unset: the shipped ones
+    threshold: float | None = setting(
+        None, gt=0.0, lt=1.0
+    )  # detection threshold; unset: the one stored with the detector
+    max_detections: int = setting(1000, ge=1)  # per camera frame
+
+
 @dataclass(frozen=True)
 class PlannerSection(_Section):
     section: ClassVar[str] = "planner"
@@ -105,6 +126,7 @@ class ServiceConfig:
     )  # the [autopilot] table: see companion.autopilot
     bus: BusConfig = field(default_factory=BusConfig)  # the [bus] table: see companion.bus.config
     camera: CameraSection = field(default_factory=CameraSection)
+    perception: PerceptionSection = field(default_factory=PerceptionSection)
     planner: PlannerSection = field(default_factory=PlannerSection)
     safety: SafetySection = field(default_factory=SafetySection)
     base_dir: str = "."

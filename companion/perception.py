@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -54,8 +55,12 @@ class InterestPoint:
 class Pipeline:
     """Detector + DAN features + tracker on one frame at a time.
 
+    ``detector_path`` / ``dan_path``: weights (None: the shipped ones); the DAN must have
+    been trained on this detector's backbone. ``threshold``: in (0, 1) (None: the one stored
+    with the detector). Bad or mismatched weights: one ModelError line, here, not at the
+    first frame. ``max_detections``: per frame (``models.detector.MAX_DETECTIONS``).
     ``tracker``: "dan" (default) or "sort" (the baseline, same detections). ``threads``:
-    torch intra-op threads (process-wide); 1 by default: one frame at 320 x 240 is too small
+    torch intra-op threads (process-wide); 1 by default: one camera frame is too small
     a job to split, and on a busy CPU a second thread costs far more than it gains
     (docs/BENCHMARKS.md, Perception). None leaves torch's setting alone."""
 
@@ -66,21 +71,38 @@ class Pipeline:
         tracker: str = "dan",
         threshold: float | None = None,
         threads: int | None = 1,
+        max_detections: int | None = None,
         **tracker_kw,
     ) -> None:
         import torch
 
-        from models.dan import load_dan
-        from models.detector import load_detector
+        from models.dan import check_dan_detector, load_dan
+        from models.detector import (
+            MAX_DETECTIONS,
+            WEIGHTS_DIR,
+            check_threshold,
+            load_detector,
+            model_mpp,
+        )
+        from models.errors import ModelError
 
         if threads:
             torch.set_num_threads(threads)
+        detector_path = Path(detector_path) if detector_path else WEIGHTS_DIR / "detector.pt"
+        dan_path = Path(dan_path) if dan_path else WEIGHTS_DIR / "dan.pt"
         self.detector, self.detector_meta = load_detector(detector_path)
+        self.dan, self.dan_meta = load_dan(dan_path)
+        check_dan_detector(self.dan_meta, dan_path, self.detector, detector_path)
         self.input_size = tuple(self.detector_meta["input_size"])
-        self.threshold = float(
+        self.mpp = model_mpp(self.detector_meta)  # the scale the network works at
+        if threshold is None and "threshold" not in self.detector_meta:
+            raise ModelError(f"{detector_path}: stores no threshold: give one")
+        self.threshold = check_threshold(
             threshold if threshold is not None else self.detector_meta["threshold"]
         )
-        self.dan, self.dan_meta = load_dan(dan_path)
+        self.max_detections = MAX_DETECTIONS if max_detections is None else max_detections
+        if not (isinstance(self.max_detections, int) and self.max_detections >= 1):
+            raise ModelError(f"max_detections must be an integer >= 1, got {max_detections!r}")
         self.tracker = self.make_tracker(tracker, **tracker_kw)
 
     def make_tracker(self, kind: str = "dan", **kw):
@@ -94,26 +116,69 @@ class Pipeline:
             return SortTracker(**{**self.dan_meta.get("sort", {}), **kw})
         raise ValueError(f"unknown tracker {kind!r} (dan or sort)")
 
-    def detect(self, image: np.ndarray):
-        """(Detections, DAN features (N, D)) of one BGR frame."""
+    def detect(self, image: np.ndarray, mpp: float | None = None):
+        """(Detections in the frame's pixels, DAN features (N, D)) of one BGR frame of any
+        size at ``mpp`` metres per pixel: resampled to the model's scale and tiled
+        (``models.tiling.detect``, as ``eval detector`` does). ``mpp`` None: the frame as a
+        whole squashed to the model's ``input_size`` (the generated sequences' frames)."""
         import torch
 
-        from models.dan import DAN
-        from models.detector import decode, preprocess
+        from models.tiling import detect
 
-        h, w = image.shape[:2]
+        dets = detect(
+            self.detector,
+            image,
+            mpp,
+            self.detector_meta,
+            self.threshold,
+            self.max_detections,
+            features=True,
+        )
         with torch.inference_mode():
-            out = self.detector(preprocess(image, self.input_size))
-            dets = decode(out, [(w, h)], self.input_size, self.threshold)[0]
-            scale = np.array([self.input_size[0] / w, self.input_size[1] / h], np.float32)
-            centres = torch.from_numpy(dets.centres * scale)
-            feats = self.dan.embed(DAN.sample(out["features"], centres, self.input_size))
+            feats = self.dan.embed(torch.from_numpy(dets.features))
         return dets, feats
 
-    def step(self, image: np.ndarray):
-        """Detect and track one frame; returns the confirmed tracks matched in it."""
-        dets, feats = self.detect(image)
+    def step(self, image: np.ndarray, mpp: float | None = None):
+        """Detect and track one frame (``detect``); returns the confirmed tracks matched in it."""
+        dets, feats = self.detect(image, mpp)
         return self.tracker.update(dets, feats)
+
+
+def frame_mpp(camera, pose, width: int) -> float | None:
+    """Metres per pixel of a frame ``width`` pixels wide taken by ``camera`` (geo.Camera) at
+    ``pose`` (geo.Pose): the nadir ground sample distance at the image centre at the pose's
+    height (``Camera.gsd``), scaled when the stream is not at the calibration's width. None
+    when the pose is unknown or not above the ground."""
+    if pose is None or not (math.isfinite(pose.height) and pose.height > 0):
+        return None
+    return camera.gsd(pose.height) * camera.width / width
+
+
+def pipeline_for(cfg) -> Pipeline:
+    """The Pipeline a drone's config (companion.config.ServiceConfig) names in
+    ``[perception]``, loaded and checked: bad or mismatched weights are one ConfigError
+    ``perception: ...`` (exit status 2), raised before takeoff."""
+    from companion.errors import ConfigError
+    from models.errors import ModelError
+
+    p = cfg.perception
+    try:
+        return Pipeline(p.detector, p.dan, threshold=p.threshold, max_detections=p.max_detections)
+    except ModelError as exc:
+        raise ConfigError(f"perception: {exc}") from None
+
+
+def perception_needed(cfg, mission=None) -> bool:
+    """Whether a drone with config ``cfg`` (and ``mission``, when known) loads perception
+    weights at start-up: it has a camera (``camera.source``, or a video for it in the
+    mission) or its config names weights or settings in ``[perception]``."""
+    from companion.config import PerceptionSection
+
+    if cfg.camera.source or cfg.perception != PerceptionSection():
+        return True
+    if mission is None or cfg.drone.id not in mission.drone_ids:
+        return False
+    return bool(mission.drone(cfg.drone.id).video)
 
 
 @dataclass
@@ -266,6 +331,7 @@ class Perception:
         self._stall_s = stall_s
         self._backoff_s = backoff_s
         self._geo: dict[int, _Geo] = {}
+        self._mpp: float | None = None  # metres per pixel of the last frame with a pose
 
     async def points(self) -> AsyncIterator[InterestPoint]:
         """Interest points as they are found; ends only when a file source ends."""
@@ -297,7 +363,9 @@ class Perception:
         if item is None:
             return None
         frame, stamp = item
-        tracks = self.pipeline.step(frame)
+        mpp = frame_mpp(self.camera, self.pose_at(stamp), frame.shape[1])
+        self._mpp = mpp = self._mpp if mpp is None else mpp  # no pose: the last known scale
+        tracks = self.pipeline.step(frame, mpp)
         self.stats.processed += 1
         return self.geolocate(tracks, frame.shape[1], frame.shape[0], stamp)
 

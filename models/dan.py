@@ -29,7 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.detector import WEIGHTS_DIR, load_meta
+from models.detector import WEIGHTS_DIR, backbone_fingerprint, load_detector, read_checkpoint
+from models.errors import ModelError
 
 
 class DAN(nn.Module):
@@ -142,11 +143,60 @@ def dan_loss(
 
 
 def load_dan(path: str | Path | None = None) -> tuple[DAN, dict]:
-    """Load the DAN head (default: the shipped models/weights/dan.pt) in eval mode."""
+    """Load the DAN head (default: the shipped models/weights/dan.pt) in eval mode; a file
+    that is not DAN weights of its metadata's architecture is one ModelError line."""
     path = Path(path) if path else WEIGHTS_DIR / "dan.pt"
-    meta = load_meta(path)
-    a = meta["arch"]
-    model = DAN(tuple(a["channels"]), a["part_dim"], a["feat_dim"], a["hidden"])
-    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    state, meta = read_checkpoint(path, "DAN")
+    try:
+        a = meta["arch"]
+        model = DAN(tuple(int(c) for c in a["channels"]), a["part_dim"], a["feat_dim"], a["hidden"])
+    except (KeyError, TypeError, ValueError):
+        raise ModelError(
+            f"{path}: not a DAN checkpoint (its metadata has no arch.channels, part_dim, "
+            "feat_dim and hidden)"
+        ) from None
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, TypeError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ModelError(f"{path}: not a DAN checkpoint of its metadata's arch ({first})") from None
     model.eval()
     return model, meta
+
+
+def check_dan_detector(dan_meta: dict, dan_path: str | Path, detector, detector_path: str | Path):
+    """ModelError unless the DAN was trained on this detector's backbone (its features are
+    the backbone's: a DAN on another backbone would track on meaningless features).
+
+    The DAN's metadata says which: ``detector_backbone`` (``backbone_fingerprint``), else
+    the ``detector`` weights file it names, when that file is still there."""
+    channels = tuple(detector.backbone.channels)
+    if tuple(dan_meta["arch"]["channels"]) != channels:
+        raise ModelError(
+            f"{dan_path}: DAN for backbone channels {tuple(dan_meta['arch']['channels'])}, "
+            f"detector {detector_path} has {channels}: retrain it "
+            f"(swarm-companion train dan --detector {detector_path})"
+        )
+    mine = backbone_fingerprint(detector)
+    theirs = dan_meta.get("detector_backbone")
+    named = dan_meta.get("detector")
+    if theirs is None and named:
+        p = Path(named)
+        if p.is_file():
+            if p.resolve() == Path(detector_path).resolve():
+                return
+            try:
+                theirs = backbone_fingerprint(load_detector(p)[0])
+            except ModelError:
+                theirs = None
+    if theirs is None:
+        raise ModelError(
+            f"{dan_path}: cannot tell which detector this DAN was trained on (its metadata has "
+            f"no detector_backbone and names {named or 'no'} detector file that is here): "
+            f"retrain it (swarm-companion train dan --detector {detector_path})"
+        )
+    if theirs != mine:
+        raise ModelError(
+            f"{dan_path}: DAN trained on another detector backbone ({named or theirs}), not "
+            f"{detector_path}'s: retrain it (swarm-companion train dan --detector {detector_path})"
+        )

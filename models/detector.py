@@ -20,6 +20,7 @@ Boxes are (x, y, w, h) in frame pixels, (x, y) the top-left corner (MOT-challeng
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -29,6 +30,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from models.errors import ModelError
 
 CLASSES: tuple[str, str] = ("healthy", "damaged")
 STRIDE = 4  # heatmap stride relative to the network input
@@ -124,6 +127,9 @@ class Detections:
     classes: np.ndarray  # int index into CLASSES
     class_probs: np.ndarray  # (N, len(CLASSES)) per-class peak heights
     centres: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # (N, 2) u, v
+    # (N, sum of backbone channels): the backbone maps sampled at the centres, for the DAN
+    # (models.tiling.detect(..., features=True)); None when not asked for
+    features: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.scores)
@@ -310,11 +316,82 @@ def load_meta(path: str | Path) -> dict:
     return json.loads(Path(path).with_suffix(".json").read_text())
 
 
+def read_checkpoint(path: str | Path, what: str) -> tuple[dict, dict]:
+    """(state_dict, metadata) of the ``what`` weights at ``path`` (the .pt file, its .json
+    beside it); a missing or unreadable file is one ModelError line naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{what} weights not found: {path}")
+    meta_path = path.with_suffix(".json")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise ModelError(
+            f"{path}: not {what} weights: no metadata {meta_path.name} beside it"
+        ) from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ModelError(
+            f"{path}: not {what} weights: cannot read {meta_path.name} ({exc})"
+        ) from None
+    if not isinstance(meta, dict):
+        raise ModelError(f"{path}: not {what} weights: {meta_path.name} is not a JSON object")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same one-line error
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ModelError(f"{path}: not {what} weights: cannot read it ({first})") from None
+    if not isinstance(state, dict):
+        raise ModelError(f"{path}: not {what} weights: not a state_dict")
+    return state, meta
+
+
+def check_threshold(value, name: str = "threshold") -> float:
+    """A detection threshold: a number in (0, 1) (ModelError otherwise)."""
+    if not (isinstance(value, int | float) and not isinstance(value, bool) and 0 < value < 1):
+        raise ModelError(f"{name} must be a number in (0, 1), got {value!r}")
+    return float(value)
+
+
 def load_detector(path: str | Path | None = None) -> tuple[Detector, dict]:
-    """Load a detector (default: the shipped models/weights/detector.pt) in eval mode."""
+    """Load a detector (default: the shipped models/weights/detector.pt) in eval mode.
+
+    Checked: the file and its metadata are there, the metadata describes a detector
+    (``arch.widths``, ``arch.neck``, ``input_size``; a ``threshold`` in (0, 1) and a
+    positive ``mpp`` if any) and the weights fit that architecture. Any problem: one ModelError line."""
     path = Path(path) if path else WEIGHTS_DIR / "detector.pt"
-    meta = load_meta(path)
-    model = Detector(tuple(meta["arch"]["widths"]), meta["arch"]["neck"])
-    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    state, meta = read_checkpoint(path, "detector")
+    try:
+        arch = meta["arch"]
+        widths, neck = tuple(int(w) for w in arch["widths"]), int(arch["neck"])
+        if len(widths) != 4 or len(meta["input_size"]) != 2:
+            raise ValueError
+    except (KeyError, TypeError, ValueError):
+        raise ModelError(
+            f"{path}: not a detector checkpoint (its metadata has no arch.widths, arch.neck "
+            "and input_size)"
+        ) from None
+    if "threshold" in meta:
+        check_threshold(meta["threshold"], f"{path}: stored threshold")
+    mpp = meta.get("mpp")
+    if mpp is not None and not (isinstance(mpp, int | float) and math.isfinite(mpp) and mpp > 0):
+        raise ModelError(f"{path}: metadata mpp must be a positive number, got {mpp!r}")
+    model = Detector(widths, neck)
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, TypeError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ModelError(
+            f"{path}: not a detector checkpoint of its metadata's arch ({first})"
+        ) from None
     model.eval()
     return model, meta
+
+
+def backbone_fingerprint(model: Detector) -> str:
+    """A short hash of the backbone's weights and statistics: what a DAN trained on it reads
+    (``detector_backbone`` in the DAN's metadata)."""
+    h = hashlib.sha256()
+    for name, t in sorted(model.backbone.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]

@@ -116,17 +116,7 @@ class RawDetections:
     centres: np.ndarray
     cut: np.ndarray
     size: tuple[int, int]  # (w, h) of the image
-
-
-def _empty_raw(size: tuple[int, int], n_cls: int = 2) -> RawDetections:
-    return RawDetections(
-        np.zeros((0, 4), np.float32),
-        np.zeros(0, np.float32),
-        np.zeros((0, n_cls), np.float32),
-        np.zeros((0, 2), np.float32),
-        np.zeros(0, bool),
-        size,
-    )
+    features: np.ndarray | None = None  # (N, C) backbone samples at the centres, if asked for
 
 
 @torch.inference_mode()
@@ -139,22 +129,29 @@ def detect_raw(
     overlap: int = DEFAULT_OVERLAP,
     floor: float = RAW_FLOOR,
     batch: int = 4,
+    features: bool = False,
 ) -> RawDetections:
     """The network's peaks on ``image`` (BGR uint8, any size) at ``mpp`` metres per pixel
-    (None: squash the frame to the model's ``input_size``, the generated frames' path)."""
+    (None: squash the frame to the model's ``input_size``, the generated frames' path).
+    ``features``: also sample the backbone maps at each peak, in the tile it came from
+    (``models.dan.DAN.sample``: what the DAN embeds), from the same network pass."""
     h, w = image.shape[:2]
     if mpp is None:
         input_size = tuple(meta.get("input_size", (320, 240)))
-        det = decode(
-            model(preprocess(image, input_size)),
-            [(w, h)],
-            input_size,
-            floor,
-            max_objects=10**9,
-            nms_overlap=None,
-        )[0]
+        out = model(preprocess(image, input_size))
+        det = decode(out, [(w, h)], input_size, floor, max_objects=10**9, nms_overlap=None)[0]
+        feats = None
+        if features:
+            scale = np.array([input_size[0] / w, input_size[1] / h], np.float32)
+            feats = _sample(out["features"], 0, det.centres * scale, input_size)
         return RawDetections(
-            det.boxes, det.scores, det.class_probs, det.centres, np.zeros(len(det), bool), (w, h)
+            det.boxes,
+            det.scores,
+            det.class_probs,
+            det.centres,
+            np.zeros(len(det), bool),
+            (w, h),
+            feats,
         )
     if tile[0] < PAD_MULTIPLE or tile[1] < PAD_MULTIPLE or not 0 <= overlap < min(tile):
         raise ModelError(
@@ -170,11 +167,13 @@ def detect_raw(
         crops = [_pad(small[y0 : y0 + th, x0 : x0 + tw]) for x0, y0, tw, th in chunk]
         ph, pw = crops[0].shape[:2]
         x = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+        out = model(x)
         dets = decode(
-            model(x), [(pw, ph)] * len(crops), (pw, ph), floor, max_objects=10**9, nms_overlap=None
+            out, [(pw, ph)] * len(crops), (pw, ph), floor, max_objects=10**9, nms_overlap=None
         )
-        for (x0, y0, tw, th), det in zip(chunk, dets, strict=True):
+        for j, ((x0, y0, tw, th), det) in enumerate(zip(chunk, dets, strict=True)):
             inside = (det.centres[:, 0] < tw) & (det.centres[:, 1] < th)  # not in the padding
+            feats = _sample(out["features"], j, det.centres[inside], (pw, ph)) if features else None
             boxes = clip_boxes(det.boxes[inside], 0, 0, tw, th)
             e = 1.0  # a box within a pixel of an inner tile edge is cut there
             cut = (
@@ -186,15 +185,24 @@ def detect_raw(
             boxes[:, 0] += x0
             boxes[:, 1] += y0
             centres = det.centres[inside] + np.array([x0, y0], np.float32)
-            parts.append((boxes, det.scores[inside], det.class_probs[inside], centres, cut))
-    if not parts:
-        return _empty_raw((w, h))
-    boxes, scores, probs, centres, cut = (np.concatenate(p) for p in zip(*parts, strict=True))
+            parts.append((boxes, det.scores[inside], det.class_probs[inside], centres, cut, feats))
+    boxes, scores, probs, centres, cut = (
+        np.concatenate(p) for p in list(zip(*parts, strict=True))[:5]
+    )
+    feats = np.concatenate([p[5] for p in parts]) if features else None
     # back to image pixels
     boxes = boxes / np.array([sx, sy, sx, sy], np.float32)
     centres = centres / np.array([sx, sy], np.float32)
     boxes = clip_boxes(boxes, 0, 0, w, h)
-    return RawDetections(boxes, scores, probs, centres, cut, (w, h))
+    return RawDetections(boxes, scores, probs, centres, cut, (w, h), feats)
+
+
+def _sample(feature_maps: list, j: int, centres: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Image ``j``'s backbone maps sampled at ``centres`` (network-input pixels of ``size``)."""
+    from models.dan import DAN
+
+    maps = [fm[j : j + 1] for fm in feature_maps]
+    return DAN.sample(maps, torch.from_numpy(np.ascontiguousarray(centres)), size).numpy()
 
 
 def merge(
@@ -226,6 +234,7 @@ def finish(
         classes=probs.argmax(1).astype(np.int64) if len(keep) else np.zeros(0, np.int64),
         class_probs=probs,
         centres=raw.centres[keep],
+        features=None if raw.features is None else raw.features[keep],
     )
 
 
@@ -238,9 +247,12 @@ def detect(
     max_detections: int = MAX_DETECTIONS,
     tile: tuple[int, int] = DEFAULT_TILE,
     overlap: int = DEFAULT_OVERLAP,
+    features: bool = False,
 ) -> Detections:
     """Detections on an image of any size (see the module docstring); ``threshold``
-    default: the one stored in ``meta``."""
+    default: the one stored in ``meta``. ``features``: with the backbone samples the DAN
+    embeds (``Detections.features``), from the same network pass."""
     threshold = float(meta.get("threshold", 0.3) if threshold is None else threshold)
-    raw = detect_raw(model, image, mpp, meta, tile, overlap, floor=min(threshold, RAW_FLOOR))
+    floor = threshold if features else min(threshold, RAW_FLOOR)  # sample only what is kept
+    raw = detect_raw(model, image, mpp, meta, tile, overlap, floor=floor, features=features)
     return finish(raw, threshold, max_detections)

@@ -83,6 +83,9 @@ class SimOptions:
     damaged: int = 5
     buildings: int | None = None
     perception: bool = True  # False: hand the scene's damaged cells to the drones as known points
+    detector: str = ""  # detector weights for the drones' [perception] ("": the shipped ones)
+    dan: str = ""  # DAN weights for the drones' [perception] ("": the shipped ones)
+    threshold: float | None = None  # detection threshold (None: the one stored with the detector)
     centre: tuple[float, float] = DEFAULT_CENTRE
     plot: bool = True
     kill_drone_at: float | None = None  # fault: SIGKILL one companion this many seconds into cover
@@ -525,7 +528,13 @@ class Simulation:
         """Drone `i`'s service configuration, as a ServiceConfig object."""
         from companion.autopilot import LinkConfig
         from companion.bus.config import BusConfig
-        from companion.config import DroneSection, PlannerSection, SafetySection, ServiceConfig
+        from companion.config import (
+            DroneSection,
+            PerceptionSection,
+            PlannerSection,
+            SafetySection,
+            ServiceConfig,
+        )
 
         bus = {
             "host": host,
@@ -550,6 +559,11 @@ class Simulation:
                 policy=self.policy, tick_s=round(max(0.05, 0.5 / self.o.speedup), 3)
             ),
             safety=SafetySection(**safety),
+            perception=PerceptionSection(
+                detector=str(Path(self.o.detector).resolve()) if self.o.detector else None,
+                dan=str(Path(self.o.dan).resolve()) if self.o.dan else None,
+                threshold=self.o.threshold,
+            ),
         )
 
     def write_configs(self, endpoints: list[str], host: str, port: int) -> list[Path]:

@@ -29,7 +29,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--config",
         "-c",
         type=Path,
-        help="a drone's drone.toml: check as `run` with it would (its drone id, bus.summary_k)",
+        help="a drone's drone.toml: check as `run` with it would (its drone id, bus.summary_k, "
+        "its perception weights)",
     )
     il = sub.add_parser("inline", help="print a self-contained copy (area inlined) to stdout")
     il.add_argument("file", type=Path, help="mission TOML")
@@ -62,8 +63,13 @@ def _load(path: Path, config: Path | None = None):
 
     if config is not None:
         from companion.config import load_config, load_mission_for
+        from companion.perception import perception_needed, pipeline_for
 
-        return load_mission_for(load_config(config), path)
+        cfg = load_config(config)
+        mission = load_mission_for(cfg, path)
+        if perception_needed(cfg, mission):  # the weights `run` would load and check
+            pipeline_for(cfg)
+        return mission
     try:
         return load_mission(path)
     except GeoError as exc:

@@ -82,6 +82,21 @@ def configure(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="give the drones the scene's damaged cells as known points instead of finding them",
     )
+    p.add_argument(
+        "--detector", default="", metavar="PATH", help="detector weights (default: shipped)"
+    )
+    p.add_argument(
+        "--dan",
+        default="",
+        metavar="PATH",
+        help="DAN weights trained on that detector (default: shipped)",
+    )
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="detection threshold in (0, 1) (default: the one stored with the detector)",
+    )
     p.add_argument("--out", default="", help="output folder (default runs/sim-<time>)")
     p.add_argument(
         "--timeout", type=float, default=900.0, help="wall seconds before giving up (default 900)"
@@ -137,9 +152,16 @@ def run(args: argparse.Namespace) -> int:
             "cell_size": positive,
             "timeout": positive,
             "rotation": (float, Rule(gt=-360.0, lt=360.0)),
+            "threshold": (float | None, Rule(gt=0.0, lt=1.0)),
         },
         error=UsageError,
     )
+    if args.detector or args.dan or args.threshold is not None:
+        from companion.perception import Pipeline
+
+        # the weights the drones will load, checked before anything starts: bad or
+        # mismatched ones are a ModelError, one line, exit 2
+        Pipeline(args.detector or None, args.dan or None, threshold=args.threshold)
     if args.policy != "auto":  # the reference the drones will parse, checked before anything starts
         from models.registry import parse_policy
 
@@ -172,6 +194,9 @@ def run(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
         damaged=args.damaged,
         perception=not args.no_perception,
+        detector=args.detector,
+        dan=args.dan,
+        threshold=args.threshold,
         cold=args.cold,
         rotation=args.rotation,
     )

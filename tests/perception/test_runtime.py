@@ -32,7 +32,7 @@ class SlowPipeline:
     def __init__(self) -> None:
         self.calls = 0
 
-    def step(self, image):
+    def step(self, image, mpp=None):
         self.calls += 1
         time.sleep(0.05)
         return []
