@@ -35,7 +35,9 @@ class Browser:
     def __init__(self, width: int = 1400, height: int = 900) -> None:
         self.size = (width, height)
         self.proc: subprocess.Popen | None = None
-        self._profile = tempfile.TemporaryDirectory(prefix="web-test-chromium-")
+        self._profile = tempfile.TemporaryDirectory(
+            prefix="web-test-chromium-", ignore_cleanup_errors=True
+        )
         self.page: Page | None = None
 
     async def __aenter__(self) -> Page:
