@@ -15,8 +15,8 @@ POST /api/abort             {"action": "rtl"|"land"|"hold", "drone": ""}: contro
 
 Rules: read-only unless ``control``; the bus credentials and keys stay here (the page
 only ever talks to this server); bound to 127.0.0.1 unless told otherwise, and then only
-with a token (``check_binding``), which every request must carry (``?token=`` or
-``Authorization: Bearer``). Without a token the Host header must name a loopback
+with a token (``check_binding``), which every API request must carry (``?token=`` or
+``Authorization: Bearer``; the page passes on the one in its own URL). Without a token the Host header must name a loopback
 address (no DNS rebinding); a POST must be JSON and, when it has an Origin, come from
 this server's own origin (no cross-site requests). Bad requests are counted and dropped.
 """
@@ -335,14 +335,15 @@ class WebServer:
                 await writer.wait_closed()
 
     def _authorize(self, req: Request) -> None:
-        if self.token:
+        # the page and its assets hold no data: only the API needs the token
+        if self.token and req.path.startswith("/api/"):
             supplied = req.query.get("token", "")
             auth = req.headers.get("authorization", "")
             if auth.lower().startswith("bearer "):
                 supplied = auth[7:].strip()
             if not hmac.compare_digest(supplied.encode(), self.token.encode()):
                 raise HttpError(401, "a valid token is required", "unauthorized")
-        else:
+        elif not self.token:
             host = urlsplit("//" + req.headers.get("host", "")).hostname or ""
             if not is_loopback(host):
                 raise HttpError(403, "this server answers only to a loopback Host", "unauthorized")

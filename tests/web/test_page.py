@@ -1,6 +1,7 @@
 """The page in headless Chromium without a swarm: read-only by default (no controls), the
-map drawn offline from the mission alone, and a basemap from a local tile server when
-`--tiles` names one (the only requests besides the server's own)."""
+map drawn offline from the mission alone, a basemap from a local tile server when
+`--tiles` names one (the only requests besides the server's own), and a token in the
+page's URL carried to the API."""
 
 from __future__ import annotations
 
@@ -41,11 +42,17 @@ async def test_read_only_page_draws_the_mission_offline_and_tiles_from_a_local_s
     requests: list[str] = []
     tiles = await tile_server(requests)
     port = tiles.sockets[0].getsockname()[1]
-    srv = WebServer("127.0.0.1", 0, tiles=f"http://127.0.0.1:{port}/{{z}}/{{x}}/{{y}}.png")
+    srv = WebServer(  # with a token: the page passes the one in its URL to the API
+        "127.0.0.1",
+        0,
+        token="a-token-for-the-page-test",
+        tiles=f"http://127.0.0.1:{port}/{{z}}/{{x}}/{{y}}.png",
+    )
     await srv.start()
     srv.view.set_mission(loads_mission(MISSION, source="m.toml", files=False))
     try:
         async with Browser() as page:
+            assert "?token=" in srv.url
             await page.goto(srv.url)
             await page.wait_for("swarmView.mission && swarmView.mission.id === 'web-test'")
             assert await page.eval("document.getElementById('controls').hidden")

@@ -81,7 +81,8 @@ async def test_token_refused_and_accepted():
     try:
         assert (await request(srv.port))[0] == 401
         assert (await request(srv.port, path="/api/config?token=wrong-token-xyz"))[0] == 401
-        assert (await request(srv.port, path="/?token=nope"))[0] == 401
+        assert (await request(srv.port, path="/api/stream"))[0] == 401
+        assert (await request(srv.port, path="/"))[0] == 200  # the page holds no data
         status, doc = await request(srv.port, path=f"/api/config?token={TOKEN}")
         assert status == 200 and doc["mode"] == "live" and doc["control"] is False
         bearer = {"Authorization": f"Bearer {TOKEN}"}
