@@ -102,7 +102,7 @@ class LiveView:
         ] = {}  # drone -> (found, visited) of its digest
         self.progress: dict = {}
         self._progress_key: tuple | None = None
-        self.bus = {"connected": False, "rejected": 0, "accepted": 0}
+        self.bus = {"attached": False, "connected": False, "rejected": 0, "accepted": 0}
 
     # ---- inputs -------------------------------------------------------------------------
     def set_mission(self, mission) -> None:

@@ -270,6 +270,7 @@ class WebServer:
                     )
                 c = self.op.counters
                 self.view.bus = {
+                    "attached": True,
                     "connected": connected,
                     "accepted": c.accepted,
                     "rejected": c.dropped,

@@ -118,6 +118,7 @@ class Page:
         page = cls(ws)
         await page.send("Runtime.enable")
         await page.send("Page.enable")
+        await page.send("Log.enable")
         return page
 
     async def _read(self) -> None:
@@ -128,6 +129,12 @@ class Page:
                 fut.set_result(msg)
             elif msg.get("method") == "Runtime.exceptionThrown":
                 self.errors.append(json.dumps(msg["params"]["exceptionDetails"])[:500])
+            elif (
+                msg.get("method") == "Log.entryAdded" and msg["params"]["entry"]["level"] == "error"
+            ):
+                self.errors.append(
+                    msg["params"]["entry"].get("text", "")[:500]
+                )  # CSP, failed loads
             elif msg.get("method") == "Runtime.consoleAPICalled":
                 args = msg["params"].get("args", [])
                 self.console.append(" ".join(str(a.get("value", "")) for a in args))

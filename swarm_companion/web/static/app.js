@@ -182,7 +182,9 @@
       if (!tr) {
         tr = document.createElement("tr"); tr.dataset.drone = d.id;
         for (let k = 0; k < 8; k++) tr.appendChild(document.createElement("td"));
-        tr.cells[0].innerHTML = `<span class="swatch" style="background:${colour(i)}"></span>${esc(d.id)}`;
+        const sw = document.createElement("span"); // styled through the CSSOM: the CSP forbids inline style attributes
+        sw.className = "swatch"; sw.style.background = colour(i);
+        tr.cells[0].append(sw, d.id);
         if (control) tr.cells[7].innerHTML = `<button type="button" class="danger abort-one" data-drone="${esc(d.id)}">abort</button>`;
         rows.set(d.id, tr); body.appendChild(tr);
       }
@@ -224,7 +226,7 @@
     }
     else {
       const ok = S.connected && S.bus.connected;
-      conn.textContent = !S.connected ? "server lost" : S.bus.connected ? `bus ok · ${S.bus.rejected || 0} dropped` : "bus down";
+      conn.textContent = !S.connected ? "server lost" : S.bus.connected ? `bus ok · ${S.bus.rejected || 0} dropped` : S.bus.attached === false ? "no bus" : "bus down";
       conn.className = "badge " + (ok ? "ok" : "bad");
     }
   }
