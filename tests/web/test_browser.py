@@ -85,6 +85,9 @@ async def test_live_sim_page_shows_the_swarm_refuses_bad_input_and_aborts(
             assert srv.counters["commands"] == sent  # nothing sent ...
             assert await page.eval("swarmView.mission.id") == "sim-7"  # ... nothing changed
             await page.screenshot(artefacts / "2-bad-mission.png")
+            # the browser logs the refused check (HTTP 400) as a failed load; nothing else
+            assert len(page.errors) == 1 and "status of 400" in page.errors[0], page.errors
+            page.errors.clear()
             # drones move on the map: tracks of distinct positions, drawn after they arrived
             await page.wait_for(
                 "Object.values(swarmView.tracks).filter(t => t.length > 3).length === 2",
