@@ -56,7 +56,12 @@ from geo.grid import Cell
 
 log = logging.getLogger("companion.service")
 
-STATUS_PERIOD_S = 1.0  # own state to the peers, status report to the operator
+STATUS_PERIOD_S = 1.0  # own state to the peers at least this often (a keep-alive)
+# the operator's status report: on a change, at most every STATUS_MIN_S, else a heartbeat
+STATUS_MIN_S = 0.5
+STATUS_HEARTBEAT_S = 5.0
+STATUS_CHECK_S = 0.25  # how often movement and heading are compared with the last report
+STATUS_TURN_DEG = 10.0  # a heading change this large is a change (a quarter cell moved, too)
 SUPERVISE_PERIOD_S = 0.05  # the vehicle's reports checked this often, pushed updates or none
 RETRY_BASE_S = 0.5  # a failed goto is retried after 0.5, 1, 2, 4, 8 s ...
 RETRY_MAX_S = 8.0
@@ -170,6 +175,7 @@ class Companion:
         self._last_error = ""  # of the last autopilot command that failed
         self.released_at: float | None = None
         self._start_at_us = 0  # the swarm's coordinated start (HLC us); 0: enter when airborne
+        self._status_sent: tuple | None = None  # (when, _status_key, lat, lon, heading) last sent
         self.wake = Wake()  # the planner decides when this is set (or at the slow tick)
         self._at_target = False
         self._state_changed = asyncio.Event()  # own cell or target changed: tell the peers now
@@ -1052,32 +1058,80 @@ class Companion:
     async def _status_loop(self) -> None:
         """The own state to the peers when the cell or target changes (with the map's
         deltas: a visit travels with the move onto its cell) and every STATUS_PERIOD_S;
-        the status report to the operator every STATUS_PERIOD_S."""
-        next_status = 0.0
+        the status report to the operator when it changed (``_status_due``)."""
+        next_state = 0.0
         while True:
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._state_changed.wait(), STATUS_PERIOD_S)
-            self._state_changed.clear()
-            if self.grid is not None and self.cell is not None and not self._released:
-                await self.bus.publish_state(self.cell, self.target)
-            if time.monotonic() >= next_status:
-                next_status = time.monotonic() + STATUS_PERIOD_S
+                await asyncio.wait_for(self._state_changed.wait(), STATUS_CHECK_S)
+            now = time.monotonic()
+            if self._state_changed.is_set() or now >= next_state:
+                self._state_changed.clear()
+                next_state = now + STATUS_PERIOD_S
+                if self.grid is not None and self.cell is not None and not self._released:
+                    await self.bus.publish_state(self.cell, self.target)
+            if self._status_due(now):
                 await self._publish_status()
 
-    async def _publish_status(self) -> None:
-        tel = self.ap.telemetry
+    def _status_state(self) -> str:
         state = str(self.sm.state)
         if self.sm.state == State.COVER:
-            state = f"cover:{self.phase}"
-        elif self.note and self.sm.state in (
+            return f"cover:{self.phase}"
+        if self.note and self.sm.state in (
             State.PREFLIGHT,
             State.FAILED,
             State.PREEMPTED,
             State.FAILSAFE,
         ):
-            state = f"{state}: {self.note}"[:160]  # why: pre-arm messages, the fault, the error
+            return f"{state}: {self.note}"[:160]  # why: pre-arm messages, the fault, the error
+        return state
+
+    def _status_key(self, tel) -> tuple:
+        """The discrete fields of the status report: any change is reported."""
+        return (
+            self._status_state(),
+            tel.mode,
+            self.cell,
+            self.target,
+            len(self.smap.found) if self.smap else 0,
+            len(self.smap.visited) if self.smap else 0,
+            int(tel.battery_pct) if math.isfinite(tel.battery_pct) else None,
+        )
+
+    def _status_due(self, now: float) -> bool:
+        """A status report is due: a discrete field changed, or the drone moved a quarter
+        cell or turned STATUS_TURN_DEG since the last one (at most every STATUS_MIN_S);
+        otherwise a heartbeat every STATUS_HEARTBEAT_S. (State changes that matter, such as
+        ``landed``, are sent at once by their own code, whatever this says.)"""
+        last = self._status_sent
+        if last is None:
+            return True
+        at, key, lat, lon, heading = last
+        if now - at >= STATUS_HEARTBEAT_S:
+            return True
+        if now - at < STATUS_MIN_S:
+            return False
+        tel = self.ap.telemetry
+        if self._status_key(tel) != key:
+            return True
+        quarter = (self.grid.cell_size if self.grid is not None else 20.0) / 4
+        if math.isfinite(tel.lat) and math.isfinite(lat):
+            from companion.autopilot.base import distance_m
+
+            if distance_m(lat, lon, tel.lat, tel.lon) >= quarter:
+                return True
+        if math.isfinite(tel.yaw) and math.isfinite(heading):
+            turn = abs((math.degrees(tel.yaw) - heading + 180.0) % 360.0 - 180.0)
+            if turn >= STATUS_TURN_DEG:
+                return True
+        return False
+
+    async def _publish_status(self) -> None:
+        tel = self.ap.telemetry
+        heading = math.degrees(tel.yaw) % 360.0 if math.isfinite(tel.yaw) else math.nan
+        lat, lon = _finite(tel.lat, math.nan), _finite(tel.lon, math.nan)
+        self._status_sent = (time.monotonic(), self._status_key(tel), lat, lon, heading)
         await self.bus.publish_status(
-            state=state,
+            state=self._status_state(),
             mode=tel.mode,
             cell=self.cell,
             battery_pct=_finite(tel.battery_pct, math.nan),
@@ -1085,10 +1139,10 @@ class Companion:
             found=len(self.smap.found) if self.smap else 0,
             visited=len(self.smap.visited) if self.smap else 0,
             target=self.target,
-            lat=_finite(tel.lat, math.nan),
-            lon=_finite(tel.lon, math.nan),
+            lat=lat,
+            lon=lon,
             alt_rel=_finite(tel.alt_rel, math.nan),
-            heading_deg=math.degrees(tel.yaw) % 360.0 if math.isfinite(tel.yaw) else math.nan,
+            heading_deg=heading,
         )
 
     async def _perception_loop(self) -> None:
