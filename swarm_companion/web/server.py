@@ -400,7 +400,9 @@ class WebServer:
             raise HttpError(400, "choose a mission file (TOML)")
         if not isinstance(name, str):
             raise HttpError(400, "the file name must be a string")
-        k = self.cfg.summary_k if self.cfg is not None else 4
+        from geo.limits import DEFAULT_SUMMARY_K
+
+        k = self.cfg.summary_k if self.cfg is not None else DEFAULT_SUMMARY_K
         try:
             # files=False: a file chosen in a browser has no folder here; area.file must be inlined
             return loads_mission(text, source=name[:80], files=False, summary_k=k)
