@@ -161,7 +161,7 @@
     S.drawMs = performance.now() - t0;
     for (const f of S.onDrawn) f(S);
   }
-  const stale = (d) => d.age == null || d.age > 5; // no status report for 5 s
+  const stale = (d) => d.age == null || d.age > 12; // drones report on change and at least every 5 s
   function loop() { if (S.dirty) draw(); requestAnimationFrame(loop); }
 
   // ---- panels -------------------------------------------------------------------------
