@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from geo.grid import Cell
-from world.core import ACTIONS, CoverageBatch, WorldSpec, manhattan, move
+from world.core import ACTIONS, CoverageBatch, WorldSpec, cell_distances, manhattan, move
+from world.policies import bottleneck_assignment
 
 
 class UnsafeTarget(ValueError):
@@ -35,7 +36,8 @@ class Waypoint:
 
 @dataclass(frozen=True)
 class Decision:
-    """The next cell to fly to, and why: ``policy`` (an action), ``survey`` or ``hold``."""
+    """The next cell to fly to, and why: ``policy`` (an action), ``survey``, ``hold`` (nothing
+    left to do) or ``spare`` (more drones than points: this one is not needed now, it stays)."""
 
     cell: Cell
     reason: str
@@ -111,12 +113,33 @@ class Planner:
         own = cells[me]
         points = sorted({(int(r), int(c)) for r, c in unvisited} - {own})
         if points:
-            action = self.act(cells, me, points)
+            active = self.active(cells, points)
+            if me not in active:
+                return Decision(own, "spare")
+            action = self.act([cells[i] for i in active], active.index(me), points)
             return Decision(self._apply(own, action), "policy", action)
         nxt = self.survey_step(own) if allow_survey else None
         if nxt is not None:
             return Decision(nxt, "survey")
         return Decision(own, "hold")
+
+    def active(self, agents: list[Cell], points: list[Cell]) -> list[int]:
+        """The drones that plan, by index into ``agents`` (the same on every drone: it is a
+        function of the canonical state). With no more drones than points, all of them.
+        With more, a larger swarm must not be slower than its best sub-swarm, and extra
+        agents only crowd the policy's episode: the active drones are those of a bottleneck
+        matching of drones to points (the fewest moves for the farthest point, each point
+        its own drone) and, for each point, its nearest drone; the others are spare and
+        stay where they are. Re-chosen at every decision, so a point found (or a drone
+        lost) changes the choice."""
+        if len(agents) <= len(points):
+            return list(range(len(agents)))
+        cost = cell_distances(
+            self.rows, self.cols, np.array(agents), np.array(points), self.nogo
+        )  # (A, P)
+        matched, _ = bottleneck_assignment(cost)
+        nearest = cost.argmin(0)  # ties: the first in the canonical order
+        return sorted({int(i) for i in matched} | {int(i) for i in nearest})
 
     def act(self, agents: list[Cell], me: int, points: list[Cell]) -> int:
         """Ask the policy for agent ``me``'s action in the episode (agents, unvisited points)."""

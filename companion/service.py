@@ -925,8 +925,8 @@ class Companion:
                 await self._release()
                 await self._command("rtl")
                 continue
-            if decision.cell == self.target or (decision.reason == "hold"):
-                continue
+            if decision.cell == self.target or decision.reason in ("hold", "spare"):
+                continue  # spare: more drones than points, this one stays where it is
             try:
                 wp = waypoint_for(self.grid, decision.cell, self.altitude)
             except UnsafeTarget as exc:
