@@ -5,8 +5,6 @@ takeoff: `run` start-up and `mission-file check --config` exit 2 with one line."
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -167,22 +165,18 @@ def test_mission_file_check_with_config_refuses_bad_weights(weights, tmp_path, c
     assert code == 0, err
 
 
-def test_run_refuses_bad_weights_at_start_up_exit_2_one_line(weights, tmp_path):
-    """Before connecting to the autopilot (there is none: a good config would wait for it)."""
+@pytest.mark.timeout(300)
+def test_run_refuses_bad_weights_at_start_up_exit_2_one_line(weights, tmp_path, capsys):
+    """Before connecting to the autopilot (there is none: past the check, `run` would wait
+    for it until the timeout)."""
     cfg = tmp_path / "drone.toml"
     cfg.write_text(
         '[autopilot]\nurl = "udpout:127.0.0.1:9"\n'
         f'[perception]\ndetector = "{weights["shipped_dan"]}"\n'
     )
-    p = subprocess.run(
-        [sys.executable, "-m", "swarm_companion.cli", "run", "--config", str(cfg)],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
-    lines = p.stderr.strip().splitlines()
-    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    code, err = run_cli(["run", "--config", str(cfg)], capsys)
+    lines = err.splitlines()
+    assert code == 2 and len(lines) == 1, err
     assert (
         lines[0].startswith("swarm-companion: error: perception: ") and "not a detector" in lines[0]
     )
