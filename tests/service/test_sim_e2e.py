@@ -3,6 +3,7 @@ companion process per drone). Slow-ish (~30-60 s each) but the real thing."""
 
 import pytest
 
+from companion.bus.broker import find_mosquitto
 from sitl_harness.sim import SimOptions, Simulation
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
@@ -22,6 +23,11 @@ async def test_mission_with_known_points_completes_and_visits_every_point(tmp_pa
     assert rep.waypoint_violations == 0
     assert (tmp_path / "run" / "tlogs").is_dir() and any((tmp_path / "run" / "tlogs").iterdir())
     assert rep.bus_bytes > 0
+    # one start with a start time; every drone's coverage entry is in the report
+    assert rep.start_in_s is not None and rep.start_in_s > 0, rep.text()
+    assert sorted(rep.cover_entry_s) == sorted(rep.final_states), rep.text()
+    assert rep.cover_entry_spread_s is not None and rep.cover_entry_spread_s >= 0
+    assert rep.broker.startswith("mosquitto" if find_mosquitto() else "amqtt"), rep.broker
 
 
 async def test_operator_abort_returns_every_drone(tmp_path):
@@ -51,9 +57,22 @@ async def test_killed_companion_its_points_are_taken_by_the_others(tmp_path):
     assert all(not v["armed"] and v["on_ground"] for v in rep.vehicles.values()), rep.text()
 
 
-async def test_broker_restart_mid_mission_still_completes(tmp_path):
-    rep = await fly(tmp_path, perception=False, policy="insertion", seed=6, restart_broker_at=2.0)
+@pytest.mark.parametrize("broker_kind", ["auto", "amqtt"])
+async def test_broker_restart_mid_mission_still_completes(tmp_path, broker_kind):
+    """The embedded broker (mosquitto when installed; amqtt, which once left a drone
+    connected but deaf after its restart: the transport's liveness watchdog reconnects
+    it) is restarted on its port 2 s into the coverage; every drone reconnects."""
+    rep = await fly(
+        tmp_path,
+        perception=False,
+        policy="insertion",
+        seed=6,
+        restart_broker_at=2.0,
+        broker_kind=broker_kind,
+    )
     assert rep.ok, rep.text()
+    used = "mosquitto" if broker_kind == "auto" and find_mosquitto() else "amqtt"
+    assert rep.broker.startswith(used), rep.broker
 
 
 async def test_default_mission_finds_points_with_perception_and_visits_them(tmp_path):
