@@ -6,11 +6,12 @@ import argparse
 
 #: The most drones `sim` flies: the broker carries them (an embedded mosquitto confirms a
 #: start in < 0.3 s at 100 drones, bench/bench_broker.py), sysids and 3 m altitude layers
-#: stay sane (30 .. 327 m); below it, the machine's memory decides (companion_mib).
+#: stay sane (30 .. 327 m); below it, the machine's memory decides (COMPANION_MIB).
 MAX_DRONES = 100
-#: Resident memory of one companion process, MiB, measured in the live sim (peak, at 20
-#: drones / 32 x 32: docs/BENCHMARKS.md), with and without the perception stack.
-COMPANION_MIB = {True: 330, False: 260}
+#: Resident memory of one companion process, MiB, with and without the perception stack:
+#: the peaks measured in the live sim (VmHWM 378 / 115 MiB, 3 drones, DDQN policy;
+#: docs/BENCHMARKS.md), the latter with room for larger grids.
+COMPANION_MIB = {True: 380, False: 150}
 
 
 def available_mib() -> float | None:
