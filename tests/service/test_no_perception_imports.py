@@ -1,5 +1,7 @@
 """A companion without a camera source does not load the perception stack (issue 16):
-checked in a fresh interpreter, whose sys.modules tells what was imported."""
+checked in a fresh interpreter, whose sys.modules tells what was imported. (The
+start-up check ``companion.perception.perception_needed`` lives in that module, which
+imports numpy only; the stack is OpenCV, torch and the detector/DAN models.)"""
 
 import json
 import subprocess
@@ -13,6 +15,7 @@ import asyncio, dataclasses, json, sys
 import swarm_companion.cli  # the entry point of `swarm-companion run`
 import companion.autopilot.pymavlink_backend, companion.bus, companion.supervisor
 from companion.config import ServiceConfig, load_mission_for
+from companion.perception import perception_needed
 from companion.service import Companion
 from tests.service.fault_rig import mission_toml
 
@@ -25,11 +28,12 @@ cfg = dataclasses.replace(
 mission = load_mission_for(cfg, text=mission_toml(), source="test", files=False)
 comp = Companion(cfg, mission)
 comp._use_mission(mission)  # grid, policy, survey routes, shared map
+assert not perception_needed(cfg, mission)  # what run() checks before loading weights
 asyncio.run(comp._perception_loop())  # no camera source: returns at once
 if sys.argv[1:] == ["--with-perception"]:
-    import companion.perception  # the control: the check sees it when it is there
+    import models.detector  # the control: the check sees the stack when it is there
 print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in ("cv2", "torch")
-                        or m.startswith("companion.perception"))))
+                        or m in ("models.detector", "models.dan", "models.tiling"))))
 """
 
 
@@ -39,7 +43,7 @@ def loaded(*args: str) -> list[str]:
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=300,  # a loaded 2-core box: torch alone takes a while to import
         check=True,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -50,4 +54,5 @@ def test_a_companion_without_a_camera_does_not_import_the_perception_stack():
 
 
 def test_the_check_sees_the_perception_stack_when_it_is_loaded():
-    assert "companion.perception" in loaded("--with-perception")
+    mods = loaded("--with-perception")
+    assert "models.detector" in mods and "torch" in mods
