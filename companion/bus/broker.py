@@ -96,8 +96,7 @@ class EmbeddedBroker:
     async def _start_mosquitto(self, binary: str) -> None:
         if not self.port:
             self.port = _free_port(self.host)
-        if self._dir is None:
-            self._dir = Path(tempfile.mkdtemp(prefix="swarm-mosquitto-"))
+        self._dir = Path(tempfile.mkdtemp(prefix="swarm-mosquitto-"))  # removed by stop()
         conf = self._dir / "mosquitto.conf"
         conf.write_text(
             "\n".join(
@@ -153,7 +152,8 @@ class EmbeddedBroker:
         self.kind_used = "amqtt"
 
     async def stop(self) -> None:
-        """Shut the broker down (clients see a disconnect); mosquitto is killed."""
+        """Shut the broker down (clients see a disconnect); mosquitto is killed and its
+        generated configuration removed."""
         if self._broker is not None:
             await self._broker.shutdown()
             self._broker = None
@@ -162,13 +162,13 @@ class EmbeddedBroker:
                 self._proc.kill()
             await asyncio.to_thread(self._proc.wait)
             self._proc = None
-
-    async def close(self) -> None:
-        """Stop, and remove the generated configuration."""
-        await self.stop()
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)
             self._dir = None
+
+    async def close(self) -> None:
+        """The same as stop()."""
+        await self.stop()
 
     async def __aenter__(self) -> EmbeddedBroker:
         return await self.start()
