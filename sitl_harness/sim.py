@@ -653,7 +653,9 @@ class Simulation:
         configs = self.write_configs(endpoints, host, port)
         for i, cfg in enumerate(configs):
             self.spawn(f"d{i + 1}", cfg)
-        bus = BusConfig(host=host, port=port, mission=f"sim-{self.o.seed}")
+        # keepalive 30 s: the simulation's own loop (operator, tap, tracks) is starved on a
+        # loaded machine, and a broker that misses its pings drops the operator
+        bus = BusConfig(host=host, port=port, mission=f"sim-{self.o.seed}", keepalive_s=30)
         if callable(self.o.on_bus):
             self.o.on_bus(bus, mission_text)
         op = OperatorClient(bus)
