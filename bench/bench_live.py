@@ -6,7 +6,9 @@ process, while this process samples every companion's memory (VmRSS / VmHWM from
 
 * the coverage steps against the exact optimum on the points (or the subset-3 bound
   where the optimum is out of reach: more than 12 points), and the run's verdict;
-* the spread of the drones' coverage start times (first to last "coverage phase");
+* the spread of the drones' coverage start: the sim's own (first cover:* status of each
+  drone, "entry") and first to last "coverage phase" log line ("phase": with perception
+  on, the end of each drone's survey);
 * how long the start took to be accepted: operator start sent -> each drone's state
   machine leaving idle on it ("mission state", event "start"; max and p50 over the drones);
 * decision latency p50 / p99 over every "waypoint" log line of every drone;
@@ -81,7 +83,9 @@ class Row:
     tight_bound: int | None = None
     ratio: float | None = None  # cover steps / (optimum, else subset-3 bound)
     ratio_to: str = ""  # "optimum" or "bound"
-    start_spread_s: float | None = None
+    start_spread_s: float | None = None  # from the companions' "coverage phase" lines
+    cover_entry_spread_s: float | None = None  # the sim's own figure (first cover:* status)
+    broker: str = ""  # which broker carried the bus (the sim's report, when it says)
     confirm_max_s: float | None = None
     confirm_p50_s: float | None = None
     confirmed: int = 0
@@ -209,6 +213,8 @@ def summarise(row: Row, report: dict, t_start: float | None, out: Path) -> None:
     ref, row.ratio_to = (row.optimum, "optimum") if row.optimum else (row.tight_bound, "bound")
     if row.cover_steps is not None and ref:
         row.ratio = round(row.cover_steps / ref, 3)
+    row.cover_entry_spread_s = report.get("cover_entry_spread_s")
+    row.broker = str(report.get("broker", ""))
     ev = _events(out)
     starts = {e["drone"]: e["ts"] for e in ev if e.get("msg") == "coverage phase"}
     if starts:
@@ -376,7 +382,7 @@ def _f(x, fmt="{:.2f}") -> str:
 
 def table(rows: list[Row]) -> str:
     head = (
-        "| run | policy | ok | steps / ref | ratio | start spread s | confirm max s | "
+        "| run | policy | ok | steps / ref | ratio | start spread s (entry / phase) | start accepted s | "
         "latency p50 / p99 ms | peer / operator kB | CPU s / companion | RSS MB / companion | "
         "harness CPU s / RSS MB | wall s |"
     )
@@ -387,7 +393,7 @@ def table(rows: list[Row]) -> str:
             f"| {r.config} s{r.seed} | {r.policy_used or r.policy} | "
             f"{'yes' if r.ok else 'NO: ' + (r.error or r.reason)[:60]} | "
             f"{_f(r.cover_steps, '{}')} / {_f(ref, '{}')}{'' if r.ratio_to == 'optimum' else ' (bound)'} | "
-            f"{_f(r.ratio, '{:.3f}')} | {_f(r.start_spread_s, '{:.1f}')} | "
+            f"{_f(r.ratio, '{:.3f}')} | {_f(r.cover_entry_spread_s)} / {_f(r.start_spread_s, '{:.1f}')} | "
             f"{_f(r.confirm_max_s)} ({r.confirmed}/{r.drones}) | "
             f"{_f(r.latency_p50_ms, '{:.0f}')} / {_f(r.latency_p99_ms, '{:.0f}')} | "
             f"{r.bus_peer_bytes / 1e3:.0f} / {r.bus_operator_bytes / 1e3:.0f} | "
