@@ -486,21 +486,28 @@ def main() -> int:
     root = Path(a.out)
     rows: list[Row] = rescan(root) if a.rescan else []
     load0 = os.getloadavg()
-    for config in configs if not a.rescan else ():
-        opts, default_seeds = MATRIX[config]
-        for seed in seeds if seeds is not None else default_seeds:
-            for policy in policies:
-                row = run_one(config, seed, policy, opts, root, a.timeout, a.speedup)
-                rows.append(row)
-                print(
-                    f"{config} seed {seed} {row.policy_used or policy}: "
-                    f"{'ok' if row.ok else 'FAILED'} ratio {_f(row.ratio, '{:.3f}')} "
-                    f"({row.ratio_to}) p99 {_f(row.latency_p99_ms, '{:.0f}')} ms, "
-                    f"RSS {_f(row.rss_mb_per_companion, '{:.0f}')} MB, {row.wall_s:.0f} s"
-                    + (f" [{row.error or row.reason}]" if not row.ok else ""),
-                    file=sys.stderr,
-                    flush=True,
-                )
+    todo = [
+        (config, seed, policy)
+        for config in (configs if not a.rescan else ())
+        for seed in (seeds if seeds is not None else MATRIX[config][1])
+        for policy in policies
+    ]
+    try:
+        for config, seed, policy in todo:
+            opts = MATRIX[config][0]
+            row = run_one(config, seed, policy, opts, root, a.timeout, a.speedup)
+            rows.append(row)
+            print(
+                f"{config} seed {seed} {row.policy_used or policy}: "
+                f"{'ok' if row.ok else 'FAILED'} ratio {_f(row.ratio, '{:.3f}')} "
+                f"({row.ratio_to}) p99 {_f(row.latency_p99_ms, '{:.0f}')} ms, "
+                f"RSS {_f(row.rss_mb_per_companion, '{:.0f}')} MB, {row.wall_s:.0f} s"
+                + (f" [{row.error or row.reason}]" if not row.ok else ""),
+                file=sys.stderr,
+                flush=True,
+            )
+    except KeyboardInterrupt:  # the run in flight was stopped; the finished ones are reported
+        print(f"bench_live: interrupted after {len(rows)} of {len(todo)} runs", file=sys.stderr)
     print(table(rows))
     summ = summary(rows)
     print()
