@@ -327,7 +327,9 @@ def row_from_folder(config: str, seed: int, policy: str, drones: int, out: Path)
             summarise(row, report, None, out)
     else:
         row.error = row.error or res.get("error", "")
-        summarise(row, res["report"], res.get("t_start"), out)
+        # the start's own stamp where the sim has one: its t_start is taken once the broker
+        # confirmed the start, after the quickest drones may have accepted it
+        summarise(row, res["report"], res.get("t_sent") or res.get("t_start"), out)
     peaks = list(sampled.get("peak_kb", {}).values())
     if peaks:
         row.rss_mb_per_companion = round(statistics.mean(peaks) / 1024, 1)
@@ -371,6 +373,8 @@ def worker(opts_json: str, out_dir: str) -> int:
         out["error"] = f"{type(exc).__name__}: {exc}"
         out["report"] = asdict(sim.report_) if sim.report_ is not None else {}
     out["t_start"] = sim.t_start
+    sent = getattr(sim, "start_sent", None)  # the start's own stamp (HLC, wall-clock based)
+    out["t_sent"] = sent.stamp_us / 1e6 if sent is not None else None
     (Path(out_dir) / "bench-result.json").write_text(json.dumps(out, default=list))
     return 0
 
