@@ -9,7 +9,12 @@ degrees. Timed: what the runtime (companion.perception.Perception) does per fram
 frame at a time: the frame's metres per pixel from the camera and the pose
 (``frame_mpp``), resampling to the model's scale and tiling (models.tiling.detect),
 detector + DAN features, tracker update. ``--squash``: the frame as a whole squashed to
-the network input instead (the runtime before issue 15; the generated-sequence path). Prints FPS, per-stage milliseconds
+the network input instead (the runtime before issue 15; the generated-sequence path).
+
+``--altitudes 30,36,42`` measures accuracy instead of speed: on held-out scenes
+1005-1007, 6 random nadir 640 x 480 frames per altitude each, the recall and precision
+(IoU 0.5, ground truth >= half visible) and the damaged buildings found with the right
+class, squashed against at the model's scale. Prints FPS, per-stage milliseconds
 (median / p95) and peak resident memory (whole process, and its growth from just before
 the models were loaded). On a shared machine the wall-clock FPS depends on the load
 (printed); the process CPU time per frame does much less, so it is printed too.
@@ -41,7 +46,10 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--squash", action="store_true", help="squash frames to the network input")
+    ap.add_argument("--altitudes", default="", help="accuracy per altitude (m), e.g. 30,36,42")
     args = ap.parse_args()
+    if args.altitudes:
+        return accuracy([float(a) for a in args.altitudes.split(",")])
 
     import numpy as np
 
@@ -100,6 +108,56 @@ def main() -> int:
     print(f"detect+features ms: median {np.median(det_ms):.1f} p95 {np.percentile(det_ms, 95):.1f}")
     print(f"track ms:           median {np.median(trk_ms):.2f} p95 {np.percentile(trk_ms, 95):.2f}")
     print(f"peak RSS: {peak:.0f} MiB (growth from models + inference: {peak - base:.0f} MiB)")
+    return 0
+
+
+def accuracy(altitudes: list[float]) -> int:
+    """Recall / precision / damaged found per altitude, squashed vs at the model's scale."""
+    import numpy as np
+
+    from companion.perception import Pipeline, frame_mpp
+    from geo import Camera, Pose
+    from models.sort import iou
+    from sitl_harness.camera import SimCamera
+    from sitl_harness.scene import generate_scene
+
+    pipe = Pipeline(threads=1)
+    cam = Camera.from_fov(640, 480, 70.0)
+    rng = np.random.default_rng(0)
+    # (mode, altitude) -> [gt, gt found, detections, detections on gt, damaged found]
+    res: dict = {}
+    damaged: dict = {}
+    for seed in (1005, 1006, 1007):
+        scene = generate_scene(seed)
+        sim = SimCamera(scene, cam, seed=seed, drop_prob=0.0)
+        for alt in altitudes:
+            for _ in range(6):
+                lat, lon = scene.to_latlon(*rng.uniform(-60, 60, 2))
+                yaw = float(rng.uniform(0, 6.28))
+                f = sim.render(Pose(float(lat), float(lon), alt, 0.0, 0.0, yaw))
+                gt = [b for b in f.gt if b.visibility >= 0.5]
+                gb = np.array([(b.x, b.y, b.w, b.h) for b in gt], np.float32).reshape(-1, 4)
+                dmg = np.array([b.cls == "damaged" for b in gt], bool)
+                damaged[alt] = damaged.get(alt, 0) + int(dmg.sum())
+                for mode, mpp in (("squashed", None), ("at scale", frame_mpp(cam, f.pose, 640))):
+                    d, _ = pipe.detect(f.image, mpp)
+                    r = res.setdefault((mode, alt), [0, 0, 0, 0, 0])
+                    r[0] += len(gb)
+                    r[2] += len(d)
+                    if len(gb) and len(d):
+                        m = iou(gb, d.boxes)
+                        hit = m.max(1) >= 0.5
+                        r[1] += int(hit.sum())
+                        r[3] += int((m.max(0) >= 0.5).sum())
+                        r[4] += int((dmg & hit & (d.classes[m.argmax(1)] == 1)).sum())
+    print("altitude m | mode | recall | precision | damaged found (right class)")
+    for alt in altitudes:
+        for mode in ("squashed", "at scale"):
+            r = res[(mode, alt)]
+            print(
+                f"{alt:.0f} | {mode} | {r[1] / max(r[0], 1):.3f} | {r[3] / max(r[2], 1):.3f} "
+                f"| {r[4]}/{damaged[alt]}"
+            )
     return 0
 
 

@@ -14,6 +14,13 @@ p.stats                           # frames, dropped, fps, camera_errors, ...
   video file is read at its nominal frame rate like a camera and ends the stream at EOF.
 * Inference runs in a worker thread (``asyncio.to_thread``): the event loop never waits
   on the network.
+* Each frame is detected at the model's scale: its metres per pixel (``frame_mpp``: the
+  camera model at the pose's height; without a pose, the last known) resample it to the
+  model's ``mpp`` and large frames are tiled (``models.tiling.detect``, as ``eval
+  detector`` does); boxes come back in the frame's pixels, at most ``max_detections``.
+* The weights (``pipeline_for(cfg)``: drone.toml's ``[perception]``) are loaded and
+  checked when the service starts, before takeoff; bad or mismatched ones are one
+  ConfigError line.
 * A confirmed track whose voted class is ``damaged``, that has ``emit_hits`` hits and
   whose box does not touch the frame edge is geolocated with ``camera.pixel_to_ground`` at the pose ``pose_at(frame_stamp)`` (frame
   stamps are ``time.monotonic()`` at capture, the clock of the autopilot telemetry). Its

@@ -40,7 +40,7 @@ def test_full_file(tmp_path):
         ('[planner]\nsurvey = "no"\n', "planner.survey: must be true or false, got a string 'no'"),
         (
             "[nonsense]\n",
-            "nonsense: unknown key (allowed: drone, autopilot, bus, camera, planner, safety)",
+            "nonsense: unknown key (allowed: drone, autopilot, bus, camera, perception, planner, safety)",
         ),
         ("bus = 3\n", "bus: must be a table, got int"),
         ('[bus]\nhots = "x"\n', "bus.hots: unknown key (allowed: host, port,"),
