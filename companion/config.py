@@ -87,6 +87,9 @@ class PlannerSection(_Section):
     )  # a shipped DDQN ("ddqn:10x10") or a baseline name
     tick_s: float = setting(0.2, gt=0.0)
     survey: bool = True  # fly a survey of the drone's band while no point is known
+    # spare drones (companion.planner.Planner.active) once there are this many drones per
+    # unvisited point; 0: every drone plans (the default: see docs/service.md)
+    spare_factor: float = setting(0.0, ge=0.0)
 
 
 @dataclass(frozen=True)

@@ -74,9 +74,16 @@ class Planner:
     """
 
     def __init__(
-        self, rows: int, cols: int, nogo: np.ndarray | None, policy, survey: Sequence[Cell] = ()
+        self,
+        rows: int,
+        cols: int,
+        nogo: np.ndarray | None,
+        policy,
+        survey: Sequence[Cell] = (),
+        spare_factor: float = 0.0,
     ):
         self.rows, self.cols = rows, cols
+        self.spare_factor = spare_factor  # config planner.spare_factor; 0: no spare drones
         self.nogo = None if nogo is None or not np.any(nogo) else np.asarray(nogo, dtype=bool)
         self.policy = policy
         self.survey = list(survey)
@@ -125,14 +132,15 @@ class Planner:
 
     def active(self, agents: list[Cell], points: list[Cell]) -> list[int]:
         """The drones that plan, by index into ``agents`` (the same on every drone: it is a
-        function of the canonical state). With no more drones than points, all of them.
-        With more, a larger swarm must not be slower than its best sub-swarm, and extra
+        function of the canonical state). All of them unless ``spare_factor`` is set and
+        there are at least that many drones per point: then, as a larger swarm must not be
+        slower than its best sub-swarm, and extra
         agents only crowd the policy's episode: the active drones are those of a bottleneck
         matching of drones to points (the fewest moves for the farthest point, each point
         its own drone) and, for each point, its nearest drone; the others are spare and
         stay where they are. Re-chosen at every decision, so a point found (or a drone
         lost) changes the choice."""
-        if len(agents) <= len(points):
+        if not self.spare_factor or len(agents) < self.spare_factor * len(points):
             return list(range(len(agents)))
         cost = cell_distances(
             self.rows, self.cols, np.array(agents), np.array(points), self.nogo

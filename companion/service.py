@@ -203,7 +203,14 @@ class Companion:
             d: survey_route(self.grid.rows, self.grid.cols, nogo, i, len(ids), swath)
             for i, d in enumerate(ids)
         }
-        self.planner = Planner(self.grid.rows, self.grid.cols, nogo, policy, self.routes[self.me])
+        self.planner = Planner(
+            self.grid.rows,
+            self.grid.cols,
+            nogo,
+            policy,
+            self.routes[self.me],
+            spare_factor=self.cfg.planner.spare_factor,
+        )
         known = mission.interest_cells()
         self.phase = "cover" if (known or not self.cfg.planner.survey) else "survey"
         if (
