@@ -289,6 +289,7 @@ def run_one(
 def _stop(proc: subprocess.Popen, sampler: Sampler) -> None:
     """The worker, asked to stop (SIGINT: the sim stops its companions and reports), then
     killed after 30 s; companions left behind are killed too (each is its own session)."""
+    sampler.drones.update(_children(proc.pid))  # those spawned since the last sample
     if proc.poll() is None:
         with contextlib.suppress(OSError):
             os.killpg(proc.pid, signal.SIGINT)
