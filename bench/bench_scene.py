@@ -3,7 +3,8 @@
     python bench/bench_scene.py                 # the figures in docs/BENCHMARKS.md
     python bench/bench_scene.py --repeats 2     # a quicker run
 
-Figures: ``generate_scene`` of a 200 m x 200 m scene at 0.1 m/px (2000 x 2000 px);
+Figures: ``generate_scene`` of a 200 m x 200 m scene at 0.1 m/px (2000 x 2000 px), the
+legacy look and a varied one (``SceneStyle``); ``make_stills`` per still;
 ``SimCamera.render`` of a 640 x 480 frame at 40 m (clean; all effects while flying at
 8 m/s and turning at 0.6 rad/s; a calibrated camera with lens distortion);
 ``generate_sequence`` (100 frames, scene included) in frames per second; and MJPEG frames
@@ -34,8 +35,8 @@ import cv2  # noqa: E402
 from geo import Camera, Pose  # noqa: E402
 from sitl_harness.camera import SimCamera  # noqa: E402
 from sitl_harness.mjpeg import MjpegServer  # noqa: E402
-from sitl_harness.scene import generate_scene  # noqa: E402
-from sitl_harness.sequences import generate_sequence  # noqa: E402
+from sitl_harness.scene import SceneStyle, generate_scene  # noqa: E402
+from sitl_harness.sequences import generate_sequence, make_stills  # noqa: E402
 
 
 def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float, float]:
@@ -73,6 +74,18 @@ def main() -> int:
     row(
         "generate_scene 200 m x 200 m @ 0.1 m/px",
         timed(lambda: generate_scene(7), max(2, args.repeats // 2)),
+    )
+    row(
+        "generate_scene 200 m x 200 m @ 0.1 m/px, SceneStyle(flood=0.2), 20 % damaged",
+        timed(
+            lambda: generate_scene(7, damaged_fraction=0.2, style=SceneStyle(flood=0.2)),
+            max(2, args.repeats // 2),
+        ),
+    )
+    row(
+        "make_stills, one 120 m x 120 m still (0.05-0.5 m/px, sensor effects; per still)",
+        timed(lambda: make_stills(range(5000, 5004), progress=False), 1),
+        4,
     )
 
     scene = generate_scene(7)

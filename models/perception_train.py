@@ -20,6 +20,8 @@ nothing).
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import logging
 import math
 import random
@@ -100,6 +102,11 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, disable=not enabled, dynamic_ncols=True, leave=False)
 
 
+def _pick(rng: random.Random, cum: list[int]) -> int:
+    """An index drawn with probability proportional to the steps of ``cum`` (cumulative)."""
+    return bisect.bisect_right(cum, rng.random() * cum[-1])
+
+
 def damaged_crop_share(data: list, damaged_p: float | str) -> tuple[float, float]:
     """(share of damaged among the training boxes, probability of a crop centred on a
     damaged building): ``"auto"`` balances (0.5) when damaged buildings are rare (< 25 %)."""
@@ -141,6 +148,10 @@ def train_detector(
     The crop's ground truth follows the camera's rule for the frame edge (:func:`crop_gt`):
     boxes clipped to the crop, the barely visible ones (and ignore regions, visibility 0)
     ignored.
+
+    A plain crop's frame is drawn in proportion to its area (after resampling) when the
+    frames differ in size: a large labelled image gives as many crops as the stills or
+    generated frames of the same total area (frames of one size: uniformly, as before).
 
     Class balance, by sampling: with probability ``damaged_p`` a crop is placed around a
     damaged building drawn at random (``"auto"``: 0.5 when damaged buildings are under
@@ -196,6 +207,10 @@ def train_detector(
         for k, d in enumerate(data)
         for j in np.flatnonzero((d[2] == dmg) & (d[3] >= TRAIN_VISIBILITY))
     ]
+    # frames of different sizes (labelled images, stills, generated frames mixed): a plain
+    # crop's frame is drawn in proportion to its area, so every pixel is as likely
+    areas = [d[0].shape[1] * d[0].shape[2] for d in data]
+    cum = list(itertools.accumulate(areas)) if len(set(areas)) > 1 else None
     model = model or Detector()
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=1e-5)
@@ -216,7 +231,8 @@ def train_detector(
                     ox = int(np.clip(cx - rng.uniform(0.15, 0.85) * cw, 0, x.shape[2] - cw))
                     oy = int(np.clip(cy - rng.uniform(0.15, 0.85) * ch, 0, x.shape[1] - ch))
                 else:
-                    x, boxes, classes, vis = data[rng.randrange(len(data))]
+                    k = rng.randrange(len(data)) if cum is None else _pick(rng, cum)
+                    x, boxes, classes, vis = data[k]
                     ox, oy = rng.randrange(x.shape[2] - cw + 1), rng.randrange(x.shape[1] - ch + 1)
                 b = boxes.copy()
                 x = x[:, oy : oy + ch, ox : ox + cw]
@@ -264,6 +280,7 @@ def train_detector(
             "damaged_share": round(damaged_share, 4),
         },
         "jitter": jitter,
+        "sampling": "uniform over frames" if cum is None else "frame area",
         "wall_s": round(time.perf_counter() - t0, 1),
         "final_loss": last,
     }
