@@ -304,6 +304,7 @@ class DDQNPolicy:
         self.name = name if symmetries == 1 else f"{name}@{symmetries}"
         self.cfg = net.cfg
         self.obs_spec = net.cfg.obs_spec
+        self.net: Any  # a NumpyQNet, or a torch QNet on self.device
         if isinstance(net, NumpyQNet):
             self.device = None
             self.net = net
