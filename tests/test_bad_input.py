@@ -309,10 +309,21 @@ def test_mission_start_sends_the_self_contained_copy_from_anywhere(monkeypatch, 
         async def wait_connected(self, timeout):
             return True
 
-        async def start(self, text, drones=""):
+        latest: dict = {}  # no drone answers: the CLI says who confirmed (nobody)
+
+        class clock:
+            @staticmethod
+            def now():
+                return 0.0
+
+        async def start(self, text, drones="", start_in=None):
+            from companion.bus.operator import StartSent
+
             sent.append(text)
+            return StartSent(stamp_us=1, start_at_us=0)
 
     monkeypatch.setattr(companion.bus, "OperatorClient", FakeOperator)
+    monkeypatch.setattr("swarm_companion.commands.mission.CONFIRM_S", 0.0)
     monkeypatch.chdir(ROOT)
     assert main(["mission", "start", "examples/missions/amatrice.toml"]) == 0
     monkeypatch.chdir(tmp_path)
