@@ -180,6 +180,8 @@ class Companion:
         self._at_target = False
         self._state_changed = asyncio.Event()  # own cell or target changed: tell the peers now
         self._pipeline = None  # perception weights, loaded and checked at start-up (run)
+        self._weights: asyncio.Future | None = None  # their loading, alongside the connect
+        self._fatal: ConfigError | None = None  # bad weights found after the bus came up
 
     # ------------------------------------------------------------------ set-up
     def _use_mission(self, mission, fresh: bool = False) -> None:
@@ -269,25 +271,20 @@ class Companion:
             self._use_mission(self.mission)
         from companion.perception import perception_needed, pipeline_for
 
-        if perception_needed(self.cfg, self.mission):  # bad weights: ConfigError before takeoff
-            self._pipeline = await asyncio.to_thread(pipeline_for, self.cfg)
-        a = self.cfg.autopilot
-        while not self.stop.is_set():
-            try:
-                self.ap = await a.connect()
-                break
-            except ValueError as exc:
-                raise ConfigError(f"autopilot: {exc}") from None
-            except Exception as exc:  # noqa: BLE001 - keep trying: the autopilot may boot later
-                log.warning(
-                    "autopilot not reachable, retrying", extra={"url": a.url, "error": str(exc)}
-                )
-                with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(self.stop.wait(), 2.0)
+        if perception_needed(self.cfg, self.mission):
+            # loaded while the autopilot and the bus connect (seconds of torch on a slow
+            # companion); bad weights are one ConfigError, always before any takeoff
+            self._weights = asyncio.ensure_future(asyncio.to_thread(pipeline_for, self.cfg))
+        try:
+            self.ap = await self._connect_autopilot()
+        finally:
+            if self.ap is None and self._weights is not None:
+                self._weights.cancel()
         if self.ap is None:
             return 0
         log.info(
-            "autopilot connected", extra={"drone": self.me, "url": a.url, "sysid": self.ap.sysid}
+            "autopilot connected",
+            extra={"drone": self.me, "url": self.cfg.autopilot.url, "sysid": self.ap.sysid},
         )
         fl = getattr(self.ap, "flavour", None)
         if (
@@ -298,7 +295,58 @@ class Companion:
             await self._run_with_bus()
         finally:
             await self._shutdown()
+        if self._fatal is not None:
+            raise self._fatal
         return self.exit_code
+
+    async def _connect_autopilot(self):
+        """The autopilot link, retried until it answers (it may boot later); weights that
+        fail to load meanwhile stop the start-up with their ConfigError."""
+        a = self.cfg.autopilot
+        while not self.stop.is_set():
+            attempt = asyncio.ensure_future(a.connect())
+            try:
+                while not attempt.done():
+                    waits = {attempt}
+                    if self._weights is not None and not self._weights.done():
+                        waits.add(self._weights)
+                    await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+                    self._weights_loaded()
+                return attempt.result()
+            except ConfigError:
+                raise
+            except ValueError as exc:
+                raise ConfigError(f"autopilot: {exc}") from None
+            except Exception as exc:  # noqa: BLE001 - keep trying: the autopilot may boot later
+                log.warning(
+                    "autopilot not reachable, retrying", extra={"url": a.url, "error": str(exc)}
+                )
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(self.stop.wait(), 2.0)
+            finally:
+                attempt.cancel()
+        return None
+
+    def _weights_loaded(self) -> bool:
+        """True once the perception weights are loaded (or none are needed); ConfigError if
+        they were refused."""
+        if self._weights is None or self._pipeline is not None:
+            return True
+        if not self._weights.done():
+            return False
+        self._pipeline = self._weights.result()
+        return True
+
+    async def _await_weights(self) -> None:
+        """Bad weights found once the bus is up: the service stops with their ConfigError
+        (exit status 2, one line); no start is obeyed before the weights are loaded."""
+        assert self._weights is not None
+        try:
+            self._pipeline = await asyncio.shield(self._weights)
+        except ConfigError as exc:
+            log.error("perception weights refused", extra={"drone": self.me, "error": str(exc)})
+            self._fatal = exc
+            self.stop.set()
 
     async def _run_with_bus(self) -> None:
         from companion.bus import PeerBus, SharedMap
@@ -308,6 +356,8 @@ class Companion:
         self.bus = PeerBus(self.cfg.bus, self.me, self.smap)
         self.bus.changed = self.wake  # a peer's state or the map changed: decide on it at once
         async with self.bus:
+            if not self._weights_loaded():
+                self._spawn("weights", self._await_weights())
             self._tasks = [
                 self._spawn(name, coro)
                 for name, coro in (
@@ -659,6 +709,11 @@ class Companion:
 
     async def _fly_to_cover(self) -> None:
         try:
+            if not self._weights_loaded():  # still loading (a slow companion): no takeoff before
+                self.note = "loading the perception weights"
+                await asyncio.shield(self._weights)
+                self._weights_loaded()
+                self.note = ""
             await self._preflight()
             async with self._action_lock:
                 self.sm.fire("ready", "preflight passed")
@@ -1158,6 +1213,9 @@ class Companion:
         source = self.cfg.camera.source or self.mission.drone(self.me).video
         if not source:
             return
+        if self._weights is not None:
+            with contextlib.suppress(ConfigError):  # refused: _await_weights stops the service
+                self._pipeline = await asyncio.shield(self._weights)
         from companion.perception import Perception
 
         perception = Perception(
