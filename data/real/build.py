@@ -145,7 +145,9 @@ def main(argv: list[str] | None = None) -> int:
             folder = args.out / "xbd" / split
             (folder / "images").mkdir(parents=True, exist_ok=True)
             (folder / "labels").mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(folder / "images" / f"{name}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+            cv2.imwrite(
+                str(folder / "images" / f"{name}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 90]
+            )
             meta = label["metadata"]
             meta.update(img_name=f"{name}.jpg", height=y1 - y0, width=image.shape[1])
             (folder / "labels" / f"{name}.json").write_text(json.dumps(label))
@@ -163,8 +165,16 @@ def main(argv: list[str] | None = None) -> int:
                     "mpp": meta.get("pan_resolution"),
                     "rows": [y0, y1],
                     "buildings": subtypes,
-                    "source_image": {"repository": img_repo, "commit": img_commit, "path": img_path},
-                    "source_label": {"repository": lab_repo, "commit": lab_commit, "path": lab_path},
+                    "source_image": {
+                        "repository": img_repo,
+                        "commit": img_commit,
+                        "path": img_path,
+                    },
+                    "source_label": {
+                        "repository": lab_repo,
+                        "commit": lab_commit,
+                        "path": lab_path,
+                    },
                     "licence": LICENCE,
                     "changes": "rows cut, polygons clipped, PNG -> JPEG q90",
                 }
