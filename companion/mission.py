@@ -34,6 +34,11 @@ from enum import StrEnum
 log = logging.getLogger("companion.mission")
 
 
+#: The operator's default lead time of a start (CLI and web view): preflight, arming and the
+#: climb to cover altitude, after which the swarm enters coverage together.
+START_IN_S = 30.0
+
+
 class State(StrEnum):
     IDLE = "idle"
     PREFLIGHT = "preflight"

@@ -7,10 +7,9 @@ import math
 import sys
 import time
 
-from companion.mission import AbortAction
+from companion.mission import START_IN_S, AbortAction
 
 ABORTS = [a.value for a in AbortAction]
-START_IN_S = 30.0  # default lead time of a start: preflight, arming and take-off to cover altitude
 STATUS_WAIT_S = 3.0  # `status` listens this long by default
 WAIT_READY_S = 60.0  # `start --wait` without a start time: wait this long for every drone
 CONFIRM_S = 3.0  # `start` without --wait: reports who confirmed after at most this long

@@ -426,7 +426,10 @@ class WebServer:
                 mission = self._mission(doc)
                 if drone:
                     mission.drone(drone)
-                await self.op.start(mission.to_toml(), drones=drone)
+                from companion.mission import START_IN_S
+
+                # the CLI's default: the swarm enters coverage together
+                await self.op.start(mission.to_toml(), drones=drone, start_in=START_IN_S)
                 self.view.set_mission(mission)
                 text = f"start of mission {mission.id} sent to {who}"
             else:
