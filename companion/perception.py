@@ -18,6 +18,8 @@ p.stats                           # frames, dropped, fps, camera_errors, ...
   camera model at the pose's height; without a pose, the last known) resample it to the
   model's ``mpp`` and large frames are tiled (``models.tiling.detect``, as ``eval
   detector`` does); boxes come back in the frame's pixels, at most ``max_detections``.
+  A frame no coarser than the model's scale when squashed whole (``Pipeline.fits_whole``,
+  ``SCALE_BAND``) is detected whole, as the network was trained.
 * The weights (``pipeline_for(cfg)``: drone.toml's ``[perception]``) are loaded and
   checked when the service starts, before takeoff; bad or mismatched ones are one
   ConfigError line.
@@ -44,6 +46,11 @@ from pathlib import Path
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+#: A frame whose whole-frame squash is at most this factor coarser than the model's metres per
+#: pixel is detected whole (the shipped detector learnt the harness camera's frames so, at every
+#: height up to 56 m); resampling those too cost the simulation false cells and CPU.
+SCALE_BAND = 1.4
 
 
 @dataclass(frozen=True)
@@ -132,6 +139,8 @@ class Pipeline:
 
         from models.tiling import detect
 
+        if mpp is not None and self.fits_whole(image.shape[1], image.shape[0], mpp):
+            mpp = None  # within the scales the model was trained on as whole frames
         dets = detect(
             self.detector,
             image,
@@ -144,6 +153,18 @@ class Pipeline:
         with torch.inference_mode():
             feats = self.dan.embed(torch.from_numpy(dets.features))
         return dets, feats
+
+    def fits_whole(self, width: int, height: int, mpp: float) -> bool:
+        """Whether a ``width`` x ``height`` frame at ``mpp`` is detected as a whole, squashed
+        to ``input_size`` (the path the network was trained on with the generated camera's
+        frames at every flight height): same aspect ratio, and the squashed frame no coarser
+        than ``SCALE_BAND`` times the model's scale. A frame that covers less ground than the
+        model's input (low, climbing) stays whole: resampled it would shrink below one input
+        and only add false boxes. Coarser or other frames are resampled and tiled."""
+        w_in, h_in = self.input_size
+        if abs(width * h_in - height * w_in) > 0.02 * height * w_in:
+            return False
+        return mpp * width / w_in / self.mpp <= SCALE_BAND
 
     def step(self, image: np.ndarray, mpp: float | None = None):
         """Detect and track one frame (``detect``); returns the confirmed tracks matched in it."""

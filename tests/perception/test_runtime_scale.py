@@ -61,20 +61,23 @@ def test_perception_hands_each_frame_its_scale_and_keeps_the_last_without_a_pose
 
 
 def test_simulation_frame_detects_as_the_squashed_frame_did(pipeline, frames):
-    """640 x 480 at 40 m is exactly the shipped model's scale halved: the tiled path gives
-    the old runtime's detections and DAN features."""
+    """640 x 480 up to 56 m is within the scales the shipped model learnt whole
+    (SCALE_BAND): detected whole, exactly as the old runtime did; coarser, tiled."""
+    assert pipeline.fits_whole(640, 480, CAM.gsd(40.0))
+    assert pipeline.fits_whole(640, 480, CAM.gsd(30.0))
+    assert pipeline.fits_whole(640, 480, CAM.gsd(5.0))  # climbing: less ground than one input
+    assert not pipeline.fits_whole(640, 480, CAM.gsd(120.0))  # 3x the model's scale
+    assert not pipeline.fits_whole(1920, 1440, CAM.gsd(40.0))  # a big sharp frame: tiled
+    assert not pipeline.fits_whole(640, 360, CAM.gsd(40.0))  # another aspect ratio
     n = 0
     for f in frames[::6]:
         mpp = frame_mpp(CAM, f.pose, 640)
-        tiled, tf = pipeline.detect(f.image, mpp)
+        at_scale, af = pipeline.detect(f.image, mpp)
         whole, wf = pipeline.detect(f.image, None)
-        assert len(tiled) == len(whole)
-        n += len(tiled)
-        # the tiled boxes are clipped to the frame, the squashed ones were not
-        whole_clipped = np.clip(whole.boxes[:, :2], 0, None)
-        assert np.abs(tiled.boxes[:, :2] - whole_clipped).max(initial=0) < 1.0
-        assert np.array_equal(tiled.classes, whole.classes)
-        assert torch.allclose(tf, wf, atol=1e-4)
+        assert np.array_equal(at_scale.boxes, whole.boxes)
+        assert np.array_equal(at_scale.classes, whole.classes)
+        assert torch.equal(af, wf)
+        n += len(whole)
     assert n >= 10
 
 
