@@ -10,21 +10,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from swarm_companion.errors import UsageError
 from swarm_companion.web.replay import load_run, read_tlog
+from tests.web.conftest import small_mission
 
-MISSION = """
-[mission]
-id = "replay-test"
-[area]
-polygon = [[42.6280, 13.2890], [42.6280, 13.2905], [42.6291, 13.2905], [42.6291, 13.2890]]
-[grid]
-cell_size = 20.0
-[altitudes]
-transit = 40.0
-cover = 30.0
-[[drones]]
-id = "d1"
-sysid = 1
-"""
+MISSION = small_mission("replay-test", ["d1"])
 
 
 class _Buf:

@@ -19,6 +19,7 @@ from companion.bus.sync import command_topic, drone_topic
 from swarm_companion.cli import main
 from swarm_companion.errors import UsageError
 from swarm_companion.web.server import READ_ONLY, WebServer, check_binding, parse_listen
+from tests.web.conftest import small_mission
 
 TOKEN = "correct-horse-battery"
 
@@ -148,21 +149,7 @@ def test_mission_check_explains_a_bad_mission_in_one_line(tmp_path):
 
 
 # ---- the bus side: a real broker ---------------------------------------------------------
-MISSION = """
-[mission]
-id = "web-test"
-[area]
-polygon = [[42.6280, 13.2890], [42.6280, 13.2905], [42.6291, 13.2905], [42.6291, 13.2890]]
-[grid]
-cell_size = 20.0
-[altitudes]
-transit = 40.0
-cover = 30.0
-[[drones]]
-id = "d1"
-[[drones]]
-id = "d2"
-"""
+MISSION = small_mission("web-test", ["d1", "d2"])
 
 
 async def publish(port: int, topic: str, frame: bytes, retain: bool = False) -> None:
