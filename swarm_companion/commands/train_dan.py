@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     from companion.perception import Pipeline
     from companion.perception_eval import evaluate
-    from models.detector import WEIGHTS_DIR, load_detector, save
+    from models.detector import WEIGHTS_DIR, backbone_fingerprint, load_detector, save
     from models.perception_train import train_dan
     from sitl_harness.sequences import make_sequences
 
@@ -93,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
             "hidden": model.estimator[0].out_features,
         },
         "detector": str(args.detector or WEIGHTS_DIR / "detector.pt"),
+        # what the runtime checks the deployed detector against (models.dan.check_dan_detector)
+        "detector_backbone": backbone_fingerprint(detector),
         "tracker": TRACKER,
         "sort": SORT,
         "data": {

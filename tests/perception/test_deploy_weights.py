@@ -218,3 +218,25 @@ def test_sim_passes_the_weights_into_the_drones_configs(weights, tmp_path):
     p = pipeline_for(cfg)
     assert p.threshold == 0.4
     assert load_detector(cfg.perception.detector)[1]["threshold"] == 0.5
+
+
+@pytest.mark.timeout(600)
+def test_train_dan_records_the_backbone_it_was_trained_on(tmp_path, capsys):
+    """A DAN trained by `train dan` names its detector backbone, so the deployment check
+    matches it without the detector file its metadata names."""
+    import json
+
+    from companion.perception import Pipeline
+    from models.detector import WEIGHTS_DIR, backbone_fingerprint, load_detector
+
+    out = tmp_path / "dan.pt"
+    argv = ["train", "dan", "--seeds", "0", "--frames", "6", "--steps", "2", "--pairs", "2"]
+    argv += ["--eval-seeds", "1000", "--eval-frames", "3", "--threads", "1", "--out", str(out)]
+    code, err = run_cli(argv, capsys)
+    assert code == 0, err
+    meta = json.loads(out.with_suffix(".json").read_text())
+    shipped = backbone_fingerprint(load_detector(WEIGHTS_DIR / "detector.pt")[0])
+    assert meta["detector_backbone"] == shipped
+    meta["detector"] = str(tmp_path / "gone.pt")  # only the fingerprint is left to match on
+    out.with_suffix(".json").write_text(json.dumps(meta))
+    assert Pipeline(dan_path=out).dan_meta["detector_backbone"] == shipped
