@@ -124,7 +124,8 @@ class FaultRig:
         self.swarm = MockSwarm(
             1, HOME, speedup=self.speedup, homes=[HOME], warmup=self.warmup, params=self.params
         ).start()
-        self.bus = BusConfig(port=self.mq.port, mission="faults")
+        # the bus state (replay windows, clock) in the test's own folder, never the user's
+        self.bus = BusConfig(port=self.mq.port, mission="faults", state_dir=str(self.dir / "state"))
         cfg = ServiceConfig(base_dir=str(self.dir), bus=self.bus, safety=self.safety)
         cfg = dataclasses.replace(
             cfg,
