@@ -292,42 +292,28 @@ class MissionProtocol:
         else:
             item = self.items[seq]
         current = int(seq == self.current)
-        if as_int:
-            out = self._mav.mission_item_int_encode(
-                src[0],
-                src[1],
-                seq,
-                item.frame,
-                item.command,
-                current,
-                item.autocontinue,
-                item.param1,
-                item.param2,
-                item.param3,
-                item.param4,
-                item.x,
-                item.y,
-                item.z,
-                0,
-            )
-        else:
-            out = self._mav.mission_item_encode(
-                src[0],
-                src[1],
-                seq,
-                item.frame,
-                item.command,
-                current,
-                item.autocontinue,
-                item.param1,
-                item.param2,
-                item.param3,
-                item.param4,
-                item.lat,
-                item.lon,
-                item.z,
-                0,
-            )
+        encode, x, y = (
+            (self._mav.mission_item_int_encode, item.x, item.y)
+            if as_int
+            else (self._mav.mission_item_encode, item.lat, item.lon)
+        )
+        out = encode(
+            src[0],
+            src[1],
+            seq,
+            item.frame,
+            item.command,
+            current,
+            item.autocontinue,
+            item.param1,
+            item.param2,
+            item.param3,
+            item.param4,
+            x,
+            y,
+            item.z,
+            0,
+        )
         self._send(out, peer)
 
     def poll(self) -> None:
