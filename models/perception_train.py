@@ -27,6 +27,7 @@ import math
 import random
 import time
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -120,6 +121,17 @@ def damaged_crop_share(data: list, damaged_p: float | str) -> tuple[float, float
     if not 0 <= p <= 1:
         raise ValueError(f"damaged_p must be in [0, 1] or 'auto', got {damaged_p!r}")
     return share, (p if nd else 0.0)
+
+
+def colour_jitter(x: torch.Tensor, rng: random.Random, jitter: float) -> torch.Tensor:
+    """Photometric augmentation of a batch ``x`` (B, 3, H, W) in [0, 1]: each image's
+    brightness and then each colour channel scaled by factors in [1 - jitter, 1 + jitter],
+    plus a little Gaussian noise (torch's generator); a new tensor, clamped to [0, 1]."""
+    n = x.shape[0]
+    bright = [rng.uniform(1 - jitter, 1 + jitter) for _ in range(n)]
+    gain = [[v * rng.uniform(1 - jitter, 1 + jitter) for _ in range(3)] for v in bright]
+    x = x * torch.tensor(gain).view(n, 3, 1, 1)
+    return x.add_(torch.randn_like(x).mul_(rng.uniform(0, 0.02))).clamp_(0, 1)
 
 
 def train_detector(
@@ -253,10 +265,7 @@ def train_detector(
             targets = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
             x = torch.stack(xs).float().div_(255.0)
             if jitter:
-                bright = [rng.uniform(1 - jitter, 1 + jitter) for _ in range(batch)]
-                gain = [[v * rng.uniform(1 - jitter, 1 + jitter) for _ in range(3)] for v in bright]
-                x = x * torch.tensor(gain).view(batch, 3, 1, 1)
-                x = x.add_(torch.randn_like(x).mul_(rng.uniform(0, 0.02))).clamp_(0, 1)
+                x = colour_jitter(x, rng, jitter)
             out = model(x.sub_(0.5))  # as preprocess()
             loss, last = detection_loss(out, targets)
             opt.zero_grad(set_to_none=True)
@@ -328,6 +337,153 @@ def sample_gt_features(
     return out
 
 
+@dataclass(frozen=True)
+class StillMotion:
+    """The camera motion between the two views of a still (:func:`still_pairs`): a shift of
+    up to ``shift`` of the view's size along each axis, a zoom in [1 - ``scale``, 1 +
+    ``scale``], a rotation of up to ``rotate`` degrees, about the view's centre; each object
+    is left out of one of the two views with probability ``drop`` (occluded, missed)."""
+
+    shift: float = 0.2
+    scale: float = 0.1
+    rotate: float = 10.0
+    drop: float = 0.15
+
+
+@dataclass
+class View:
+    """One view of a still: ``image`` BGR uint8 at the network's input size and scale,
+    ``gt`` the objects in it (ids: the still's), ``matrix`` the 2 x 3 affine map from the
+    still's pixels (resampled to the model's scale) to the view's."""
+
+    image: np.ndarray
+    gt: list
+    matrix: np.ndarray
+
+
+def _outlines(frame, sx: float, sy: float) -> list[np.ndarray]:
+    """Per ground-truth box of ``frame``, its outline points (K, 2) scaled by (sx, sy): the
+    labelled polygon when the frame has one per box, else the box's corners."""
+    polygons = getattr(frame, "polygons", None) or []
+    out = []
+    for i, g in enumerate(frame.gt):
+        if len(polygons) == len(frame.gt) and polygons[i]:
+            pts = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in polygons[i]])
+        else:
+            pts = np.array([[g.x, g.y], [g.x + g.w, g.y], [g.x + g.w, g.y + g.h], [g.x, g.y + g.h]])
+        out.append(pts * (sx, sy))
+    return out
+
+
+def _similarity(angle: float, zoom: float, centre, target) -> np.ndarray:
+    """3 x 3 map rotating by ``angle`` (radians) and zooming by ``zoom`` about ``centre``,
+    which lands on ``target``."""
+    c, s = math.cos(angle) * zoom, math.sin(angle) * zoom
+    m = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    m[:2, 2] = np.asarray(target, float) - m[:2, :2] @ np.asarray(centre, float)
+    return m
+
+
+def _view(image, matrix, outlines, frame, size: tuple[int, int]) -> View:
+    """The view of ``image`` through ``matrix`` (3 x 3) and its ground truth: outlines mapped
+    into the view, their boxes clipped at its edge by the camera's rule (:func:`crop_gt`;
+    visibility = the share of the box left, kept when >= TRAIN_VISIBILITY)."""
+    import cv2
+
+    from models.labels import GtBox
+
+    w, h = size
+    img = cv2.warpAffine(image, matrix[:2], (w, h), flags=cv2.INTER_LINEAR)
+    if not outlines:
+        return View(img, [], matrix[:2])
+    corners = [pts @ matrix[:2, :2].T + matrix[:2, 2] for pts in outlines]
+    boxes = np.array([[*p.min(0), *(p.max(0) - p.min(0))] for p in corners], np.float32)
+    vis = np.array([g.visibility for g in frame.gt], np.float32)
+    clipped, keep, _ = crop_gt(boxes, vis, w, h)
+    share = clipped[:, 2] * clipped[:, 3] / np.maximum(boxes[keep, 2] * boxes[keep, 3], 1e-6)
+    seen = vis[keep] * np.minimum(share, 1.0)
+    gts = [g for g, k in zip(frame.gt, keep, strict=True) if k]
+    gt = [
+        GtBox(g.id, g.cls, *(float(v) for v in b), float(v))
+        for g, b, v in zip(gts, clipped, seen, strict=True)
+    ]
+    return View(img, gt, matrix[:2])
+
+
+def _jitter_image(image: np.ndarray, rng: random.Random, jitter: float) -> np.ndarray:
+    """:func:`colour_jitter` on one BGR uint8 image."""
+    x = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).float().div_(255.0)
+    x = colour_jitter(x[None], rng, jitter)[0]
+    return x.mul_(255.0).round_().byte().numpy().transpose(1, 2, 0).copy()
+
+
+def still_pairs(
+    stills,
+    n_pairs: int,
+    input_size: tuple[int, int] = (320, 240),
+    model_mpp: float | None = None,
+    seed: int = 0,
+    motion: StillMotion | None = None,
+    jitter: float = 0.0,
+) -> list[tuple[View, View]]:
+    """Training pairs for the DAN from labelled stills, the "static image" training of
+    CenterTrack / FairMOT: ``n_pairs`` pairs of views per still.
+
+    ``stills``: a labelled data set (``models.labelled.LabelledSet``), frames or a list of
+    them. Each still is resampled to the model's ``model_mpp`` (default ``GENERATED_MPP``;
+    a still without ``mpp`` is taken at its pixels). View A is an ``input_size`` window of
+    it at a random place and heading (a window holding at least one object when one of ten
+    draws finds it); view B is view A moved by a random :class:`StillMotion` (shift, zoom,
+    rotation about the centre). Boxes follow the outlines (the labelled polygons when there
+    are, else the box corners) through each view's map and are clipped at the view's edge
+    (:func:`crop_gt`); an object's id is the same in both views; each object in both views
+    is left out of one of them with probability ``motion.drop``, so a pair has objects to
+    associate and objects without a partner (leaving, occluded). With ``jitter`` > 0 each
+    view gets its own :func:`colour_jitter`."""
+    from models.detector import GENERATED_MPP
+    from models.tiling import resample
+
+    motion = motion or StillMotion()
+    model_mpp = model_mpp or GENERATED_MPP
+    rng = random.Random(seed)
+    w, h = input_size
+    centre = np.array([w / 2, h / 2])
+    out = []
+    for f in _frames(stills):
+        mpp = getattr(f, "mpp", None)
+        image, sx, sy = (f.image, 1.0, 1.0) if mpp is None else resample(f.image, mpp / model_mpp)
+        outlines = _outlines(f, sx, sy)
+        ih, iw = image.shape[:2]
+        r = math.hypot(w, h) / 2  # the window's reach from its centre, whatever its heading
+        lo = np.minimum([r, r], [iw / 2, ih / 2])
+        hi = np.maximum([iw - r, ih - r], [iw / 2, ih / 2])
+        for _ in range(n_pairs):
+            for _ in range(10):
+                at = [rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1])]
+                a = _similarity(rng.uniform(-math.pi, math.pi), 1.0, at, centre)
+                view_a = _view(image, a, outlines, f, input_size)
+                if view_a.gt:
+                    break
+            m = _similarity(
+                math.radians(rng.uniform(-motion.rotate, motion.rotate)),
+                rng.uniform(1 - motion.scale, 1 + motion.scale),
+                centre,
+                centre
+                + [rng.uniform(-1, 1) * motion.shift * w, rng.uniform(-1, 1) * motion.shift * h],
+            )
+            view_b = _view(image, m @ a, outlines, f, input_size)
+            both = {g.id for g in view_a.gt} & {g.id for g in view_b.gt}
+            gone = {i for i in sorted(both) if rng.random() < motion.drop}
+            from_a = {i for i in sorted(gone) if rng.random() < 0.5}
+            view_a.gt = [g for g in view_a.gt if g.id not in from_a]
+            view_b.gt = [g for g in view_b.gt if g.id not in gone - from_a]
+            if jitter:
+                view_a.image = _jitter_image(view_a.image, rng, jitter)
+                view_b.image = _jitter_image(view_b.image, rng, jitter)
+            out.append((view_a, view_b))
+    return out
+
+
 def train_dan(
     detector: Detector,
     sequences: Sequence,
@@ -339,8 +495,20 @@ def train_dan(
     seed: int = 0,
     model: DAN | None = None,
     progress: bool = True,
+    stills=None,
+    pairs_per_still: int = 16,
+    still_share: float | None = None,
+    model_mpp: float | None = None,
+    motion: StillMotion | None = None,
+    jitter: float = 0.0,
 ) -> tuple[DAN, dict]:
-    """Train the DAN head on frame pairs 1..``max_gap`` frames apart (backbone frozen)."""
+    """Train the DAN head on frame pairs 1..``max_gap`` frames apart (backbone frozen).
+
+    ``stills`` (labelled data sets or frames, optional) add ``pairs_per_still`` view pairs
+    per still (:func:`still_pairs`, at the model's ``model_mpp``, ``motion``, ``jitter``),
+    each one more two-frame sequence for the same loop. A step's pair comes from a still
+    with probability ``still_share`` when there are both (None: every sequence and view
+    pair alike)."""
     rng = random.Random(seed)
     torch.manual_seed(seed)
     t0 = time.perf_counter()
@@ -352,8 +520,16 @@ def train_dan(
         )
         if len(rows) > 1
     ]
+    n_seq = len(table)
+    if stills is not None:
+        views = still_pairs(stills, pairs_per_still, input_size, model_mpp, seed, motion, jitter)
+        rows = sample_gt_features(detector, views, input_size, seed=seed, progress=progress)
+        table += [r for r in rows if len(r) > 1]
     if not table:
-        raise ValueError("no sequence with two usable frames to train the DAN on")
+        raise ValueError("no sequence or still with two usable frames to train the DAN on")
+    if still_share is not None and not 0 <= still_share <= 1:
+        raise ValueError(f"still_share must be in [0, 1], got {still_share}")
+    mixed = still_share is not None and 0 < n_seq < len(table)
     model = model or DAN(detector.backbone.channels)
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -365,7 +541,12 @@ def train_dan(
         for step in range(steps):
             losses, parts = [], []
             for _ in range(pairs):
-                rows = table[rng.randrange(len(table))]
+                if not mixed:
+                    rows = table[rng.randrange(len(table))]
+                elif rng.random() < still_share:
+                    rows = table[rng.randrange(n_seq, len(table))]
+                else:
+                    rows = table[rng.randrange(n_seq)]
                 i = rng.randrange(len(rows) - 1)
                 # pairs up to max_gap frames apart in the original sequence
                 js = [j for j in range(i + 1, len(rows)) if rows[j][0] - rows[i][0] <= max_gap]
@@ -402,7 +583,12 @@ def train_dan(
         "pairs_per_step": pairs,
         "max_gap": max_gap,
         "lr": lr,
-        "sequences": len(table),
+        "sequences": n_seq,
+        **(
+            {"still_pairs": len(table) - n_seq, "still_share": still_share if mixed else None}
+            if stills is not None
+            else {}
+        ),
         "wall_s": round(time.perf_counter() - t0, 1),
         "final_loss": last,
     }

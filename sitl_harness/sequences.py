@@ -30,7 +30,7 @@ import json
 import logging
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +40,7 @@ import numpy as np
 from geo import Pose
 from sitl_harness.camera import Frame, GtBox, SimCamera, camera_size, default_camera
 from sitl_harness.errors import HarnessError
-from sitl_harness.scene import GENERATOR_VERSION, Scene, generate_scene
+from sitl_harness.scene import DAMAGE_KINDS, GENERATOR_VERSION, Scene, SceneStyle, generate_scene
 
 log = logging.getLogger(__name__)
 
@@ -257,6 +257,7 @@ def generate_sequence(
     jpeg_quality: int | None = 80,
     min_visibility: float = 0.5,
     scene_kwargs: dict[str, Any] | None = None,
+    style: int | None = None,
     progress: bool = False,
 ) -> Sequence:
     """Fly over a scene and render a sequence (see the module docstring).
@@ -269,7 +270,10 @@ def generate_sequence(
         speed: cruise ground speed in m/s.
         yaw_rate: maximum yaw rate in rad/s; default from ``mode``.
         mode: "normal", "low_fps" or "fast_turn" (see MODES).
-        scene: fly over this scene instead of ``generate_scene(seed, **scene_kwargs)``.
+        scene: fly over this scene instead of ``sequence_scene(seed, style, **scene_kwargs)``
+            (one drawn that way: ``style`` is then only recorded).
+        style: None, the plain scene (as ever); a style seed: a varied scene and sensor look
+            (:func:`sequence_scene`), recorded in ``meta["style"]`` and the name (``-s<style>``).
         camera: a geo.Camera; default 640x480 with a 70 degree horizontal field of view.
         leg_m: (min, max) length of the straight legs in metres; default from ``mode``.
         free_yaw: swing the nose independently of the course; default from ``mode``.
@@ -287,7 +291,7 @@ def generate_sequence(
         raise HarnessError(
             "sequence: n_frames >= 1, fps > 0, altitude > 0, speed >= 0 and yaw_rate > 0 are required"
         )
-    scene = scene if scene is not None else generate_scene(seed, **(scene_kwargs or {}))
+    scene = scene if scene is not None else sequence_scene(seed, style, **(scene_kwargs or {}))
     camera = camera if camera is not None else default_camera()
     sim = SimCamera(
         scene,
@@ -323,9 +327,10 @@ def generate_sequence(
         "drop_prob": drop_prob,
         "scene_seed": scene.seed,
         "generator_version": GENERATOR_VERSION,
+        **({"style": style} if style is not None else {}),
     }
     return Sequence(
-        name=f"SYN-{seed:04d}-{mode}",
+        name=f"SYN-{seed:04d}-{mode}" + ("" if style is None else f"-s{style}"),
         frames=frames,
         fps=fps,
         width=w,
@@ -482,20 +487,52 @@ def read_mot(path: str | Path) -> Sequence:
     )
 
 
+def random_style(rng: np.random.Generator) -> SceneStyle:
+    """A :class:`SceneStyle` drawn from ``rng``: weights of the damage kinds, flood water on
+    no ground (60 %) or up to a third of it, tree density, building density (the varied
+    stills' and styled sequences' looks)."""
+    return SceneStyle(
+        damage=tuple(float(v) for v in rng.uniform(0.05, 1.0, len(DAMAGE_KINDS))),
+        flood=0.0 if rng.random() < 0.6 else float(rng.uniform(0.05, 0.35)),
+        trees=float(rng.uniform(0.4, 2.5)),
+        area_per_building=float(rng.uniform(600, 1100)),
+    )
+
+
+def sequence_scene(seed: int, style: int | None = None, **scene_kwargs) -> Scene:
+    """The scene a sequence of ``seed`` flies over. ``style`` None: ``generate_scene(seed,
+    **scene_kwargs)``, the plain legacy town (bit for bit as ever). A style seed >= 0: a
+    varied town, with the look drawn from ``(seed, style)`` (so every sequence seed looks
+    different and another style seed gives the same seed another look): a
+    :func:`random_style` scene, and the sensor's colour of :class:`SensorEffects` (gain,
+    gamma, colour cast, haze, blur) applied to its orthophoto; noise and JPEG stay the
+    flight camera's own, per frame."""
+    from sitl_harness.scene import SensorEffects, apply_sensor
+
+    if style is None:
+        return generate_scene(seed, **scene_kwargs)
+    if style < 0:
+        raise HarnessError(f"sequence: style seed must be >= 0, got {style}")
+    rng = np.random.default_rng([seed, style, 0x5E9])
+    look, fx = random_style(rng), SensorEffects.random(rng)
+    scene = generate_scene(seed, style=look, **scene_kwargs)
+    image = apply_sensor(scene.image, replace(fx, noise=0.0, jpeg=None), rng)
+    return replace(scene, image=image, _levels={}, _proj=None)
+
+
 def make_sequences(
     seeds: Iterable[int],
     n_frames: int,
     modes: tuple[str, ...] | list[str] = ("normal",),
     progress: bool = True,
+    style: int | None = None,
     **kw,
 ) -> list:
     """Generated sequences, one per seed and mode (the training and evaluation data of
-    models.perception_train); the modes of a
-    seed fly over the same scene. Ground truth down to visibility 0 is kept, so that
-    training and evaluation can choose their own cut."""
+    models.perception_train); the modes of a seed fly over the same scene
+    (:func:`sequence_scene`, ``style`` None: the plain one). Ground truth down to visibility
+    0 is kept, so that training and evaluation can choose their own cut."""
     from tqdm import tqdm
-
-    from sitl_harness.scene import generate_scene
 
     seeds = list(seeds)
     out = []
@@ -507,11 +544,17 @@ def make_sequences(
         leave=False,
     ) as bar:
         for seed in seeds:
-            scene = generate_scene(seed)
+            scene = sequence_scene(seed, style)
             for mode in modes:
                 out.append(
                     generate_sequence(
-                        seed, n_frames, mode=mode, scene=scene, min_visibility=0.0, **kw
+                        seed,
+                        n_frames,
+                        mode=mode,
+                        scene=scene,
+                        style=style,
+                        min_visibility=0.0,
+                        **kw,
                     )
                 )
                 bar.update(1)
@@ -538,18 +581,13 @@ def make_stills(
     from tqdm import tqdm
 
     from models.labelled import LabelledFrame
-    from sitl_harness.scene import DAMAGE_KINDS, SceneStyle, SensorEffects, apply_sensor
+    from sitl_harness.scene import SensorEffects, apply_sensor
 
     seeds = list(seeds)
     out = []
     for seed in tqdm(seeds, desc="generate stills", disable=not progress, leave=False):
         rng = np.random.default_rng([seed, 0x5717])
-        style = SceneStyle(
-            damage=tuple(float(v) for v in rng.uniform(0.05, 1.0, len(DAMAGE_KINDS))),
-            flood=0.0 if rng.random() < 0.6 else float(rng.uniform(0.05, 0.35)),
-            trees=float(rng.uniform(0.4, 2.5)),
-            area_per_building=float(rng.uniform(600, 1100)),
-        )
+        style = random_style(rng)
         target = float(np.exp(rng.uniform(np.log(gsd[0]), np.log(gsd[1]))))
         draw = max(target, 0.1)
         scene = generate_scene(

@@ -50,6 +50,32 @@ def parse_seeds(text: str) -> list[int]:
 MODES = ("normal", "low_fps", "fast_turn")
 
 
+def parse_style(text: str | None) -> int | None:
+    """``--style``: None or "none" (the plain legacy scenes), "varied" (style seed 0) or a
+    style seed >= 0 (sitl_harness.sequences.sequence_scene)."""
+    if text is None or text.strip().lower() == "none":
+        return None
+    if text.strip().lower() == "varied":
+        return 0
+    try:
+        value = int(text)
+        if value < 0:
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"--style must be none, varied or a seed >= 0, got {text!r}") from None
+    return value
+
+
+def add_style_argument(parser: argparse.ArgumentParser, what: str = "") -> None:
+    parser.add_argument(
+        "--style",
+        default=None,
+        metavar="none|varied|SEED",
+        help=f"scene style and sensor look drawn per sequence seed{' ' + what if what else ''}: "
+        "none (default: the plain scenes), varied (style seed 0) or a style seed",
+    )
+
+
 def training_seeds(*metas: dict) -> set[int]:
     """Every seed the weights' metadata says they were trained on."""
     return {int(s) for m in metas for s in m.get("data", {}).get("seeds", [])}
@@ -80,6 +106,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=20.0,
         help="coverage grid cell size in metres for interest points (default 20)",
     )
+    add_style_argument(parser)
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
 
@@ -93,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
     if not modes or any(m not in MODES for m in modes):
         raise UsageError(f"--modes: choose from {', '.join(MODES)}")
     seeds = parse_seeds(args.seeds)
+    style = parse_style(args.style)
     from sitl_harness.sequences import make_sequences
 
     pipeline = load_pipeline(args.detector, args.dan, args.threads)
@@ -104,8 +132,9 @@ def run(args: argparse.Namespace) -> int:
         )
     from companion.perception_eval import evaluate
 
-    result = evaluate(pipeline, make_sequences(seeds, args.frames, modes), cell_size=args.cell_size)
-    result.update(seeds=seeds, frames_per_sequence=args.frames)
+    sequences = make_sequences(seeds, args.frames, modes, style=style)
+    result = evaluate(pipeline, sequences, cell_size=args.cell_size)
+    result.update(seeds=seeds, frames_per_sequence=args.frames, style=style)
     print(json.dumps(result, indent=2) if args.json else format_table(result))
     return 0
 
@@ -140,5 +169,6 @@ def format_table(result: dict) -> str:
         lines.append(f"  {'metric':24s} {'DAN':>10s} {'SORT':>10s}")
         for key in keys:
             lines.append(f"  {key:24s} {str(per['dan'][key]):>10s} {str(per['sort'][key]):>10s}")
-    lines.append(f"seeds {result.get('seeds')}  wall {result['wall_s']} s")
+    style = "" if result.get("style") is None else f"  style {result['style']}"
+    lines.append(f"seeds {result.get('seeds')}{style}  wall {result['wall_s']} s")
     return "\n".join(lines)

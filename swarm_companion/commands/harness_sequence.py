@@ -2,7 +2,9 @@
 
 One directory per seed under ``--out`` (``SYN-<seed>-<mode>/`` with img1/, gt/gt.txt,
 seqinfo.ini, poses.csv, buildings.json; see sitl_harness.sequences). The scene of a seed
-is ``generate_scene(seed, size_m=--scene-size)``, so the modes of one seed fly over the same town.
+is ``generate_scene(seed, size_m=--scene-size)``, so the modes of one seed fly over the same town;
+``--style varied|SEED`` draws a varied town and sensor look per seed instead
+(``sitl_harness.sequences.sequence_scene``; directories ``SYN-<seed>-<mode>-s<style>/``).
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from swarm_companion.errors import UsageError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from swarm_companion.commands.eval_perception import add_style_argument
+
     parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     parser.add_argument(
         "--count", type=int, default=1, help="number of sequences, seeds SEED.. (default 1)"
@@ -44,6 +48,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--drop-prob", type=float, default=0.02, help="dropped-frame probability (default 0.02)"
     )
     parser.add_argument("--out", default="runs/mot", help="output folder (default runs/mot)")
+    add_style_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from geo import Camera
-    from sitl_harness.scene import generate_scene
     from sitl_harness.sequences import generate_sequence, write_mot
+    from swarm_companion.commands.eval_perception import parse_style
     from swarm_companion.commands.harness_scene import pair
 
     try:
@@ -66,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         )
     camera = Camera.from_fov(w, h, args.hfov)
     scene_size = pair(args.scene_size, "--scene-size")
+    style = parse_style(args.style)
     out = Path(args.out)
     for seed in tqdm(
         range(args.seed, args.seed + args.count),
@@ -83,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
             camera=camera,
             drop_prob=args.drop_prob,
             progress=True,
-            scene=generate_scene(seed, size_m=scene_size),
+            scene_kwargs={"size_m": scene_size},
+            style=style,
         )
         path = write_mot(seq, out)
         boxes = sum(len(f.gt) for f in seq.frames)
