@@ -10,7 +10,11 @@ It starts, on loopback:
 * an MQTT broker (embedded: a real mosquitto when one is installed, else amqtt in-process,
   see companion.bus.broker; or an external one with ``--broker``); the report says which;
 * one companion service per drone, each its own process (`swarm-companion run`), as on
-  real drones;
+  real drones, started below the simulation's priority when there are many of them
+  (companion_nice_for: none at 5 drones, 10 nice levels at 50, 13 at 100; see
+  lower_priority): a real autopilot and a real broker run on their own hardware, so the
+  companions' CPU load must not starve the simulated vehicles, the broker and the
+  operator, which share this machine with them;
 
 then sends one `mission start` with a start time, as the operator would (every drone takes
 off, waits at its altitude, and the swarm enters coverage together), watches the drones'
@@ -105,6 +109,9 @@ class SimOptions:
     )
     start_in_s: float | None = None  # wall s from the start to the start time (None: start_lead)
     broker_kind: str = "auto"  # embedded broker: auto (mosquitto if installed), mosquitto, amqtt
+    # nice levels the companion processes run below the simulation (vehicles, broker,
+    # operator): None = companion_nice_for(drones); 0 = the same priority
+    companion_nice: int | None = None
     # called once the bus is up: on_bus(bus_config, mission_text) (`sim --web`: the operator
     # web view attaches to the sim's bus; it must return quickly and not raise)
     on_bus: object | None = field(default=None, repr=False, compare=False)
@@ -161,6 +168,7 @@ class SimReport:
         default_factory=dict
     )  # per drone: first cover:* status, s after the start time (its status stamp)
     cover_entry_spread_s: float | None = None  # last minus first coverage entry
+    companion_nice: int | None = None  # nice levels the companions ran below the simulation
     error: str = ""  # the simulation itself failed (one line; traceback in sim-error.txt)
     write_error: str = ""  # report.json could not be written
 
@@ -219,6 +227,52 @@ def default_policy(rows: int, cols: int) -> str:
     return "bottleneck"
 
 
+def _autogroup_nice(pid: int | str = "self") -> int | None:
+    """The nice value of a process's autogroup, None where the kernel has none."""
+    try:
+        return int(Path(f"/proc/{pid}/autogroup").read_text().split()[-1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+#: How many of the simulation's own scheduler shares the companions weigh together, at most.
+COMPANION_SHARES = 5.0
+
+
+def companion_nice_for(drones: int) -> int:
+    """Nice levels below the simulation that keep `drones` companions together at about
+    COMPANION_SHARES times the simulation's CPU weight (the kernel's weight falls about
+    1.25x a nice level): 0 up to 5 drones, 10 at 50, 13 at 100. One process serving every
+    vehicle against 50 companions at the same priority got 1/51 of the CPU and its
+    vehicles missed their commands (docs/BENCHMARKS.md, "Live swarm")."""
+    if drones <= COMPANION_SHARES:
+        return 0
+    return min(19, round(math.log(drones / COMPANION_SHARES, 1.25)))
+
+
+def lower_priority(pid: int, increment: int) -> str | None:
+    """Run process `pid` (a child just started in a session of its own) `increment` nice
+    levels below this process; returns why it could not (one line), or None.
+
+    Both the process's nice and its session's autogroup nice are raised: with Linux's
+    autogroup scheduling (the default, /proc/sys/kernel/sched_autogroup_enabled) the CPU
+    is shared between sessions first and a nice value counts only inside its session, so
+    50 companions in 50 sessions at any nice got 50 shares against the simulation's one
+    (bench A/B in docs/BENCHMARKS.md, "Live swarm": nice alone did not help)."""
+    if increment <= 0:
+        return None
+    try:
+        os.setpriority(
+            os.PRIO_PROCESS, pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + increment)
+        )
+        own = _autogroup_nice()
+        if own is not None:
+            Path(f"/proc/{pid}/autogroup").write_text(str(min(19, own + increment)))
+    except OSError as exc:
+        return f"cannot lower the priority of process {pid}: {exc.strerror or exc}"
+    return None
+
+
 class Simulation:
     def __init__(self, opts: SimOptions) -> None:
         self.o = opts
@@ -250,6 +304,7 @@ class Simulation:
         self.report_: SimReport | None = None
         self.warnings: list[str] = []
         self.armable_at: dict[str, float] = {}  # drone -> simulated s after boot when first armable
+        self.companion_nice: int | None = None  # set by build()
 
     # ------------------------------------------------------------------ scenario
     def build(self) -> None:
@@ -260,6 +315,15 @@ class Simulation:
             raise HarnessError("need >= 1 drone, a grid of >= 2 cells and a positive cell size")
         if o.speedup <= 0 or o.camera_fps <= 0:
             raise HarnessError("speedup and camera fps must be positive")
+        if o.companion_nice is not None and not (
+            isinstance(o.companion_nice, int) and 0 <= o.companion_nice <= 19
+        ):
+            raise HarnessError(
+                f"companion_nice must be an integer in 0..19, got {o.companion_nice!r}"
+            )
+        self.companion_nice = (
+            companion_nice_for(o.drones) if o.companion_nice is None else o.companion_nice
+        )
         if not (math.isfinite(o.rotation) and -360.0 < o.rotation < 360.0):
             raise HarnessError(
                 f"rotation must be a finite number of degrees in (-360, 360), got {o.rotation!r}"
@@ -596,6 +660,13 @@ class Simulation:
             env=env,
             start_new_session=True,
         )
+        # set at once, from here (a preexec_fn is not safe in this threaded process): the
+        # child is still importing, and the threads it starts later inherit its nice
+        problem = lower_priority(self.procs[drone].pid, self.companion_nice or 0)
+        if problem is not None:
+            log.warning(
+                "companion at the simulation's priority", extra={"drone": drone, "error": problem}
+            )
 
     # ------------------------------------------------------------------ running
     async def run(self) -> SimReport:
@@ -1139,6 +1210,7 @@ class Simulation:
             armable_after_s=max(self.armable_at.values())
             if len(self.armable_at) == self.o.drones
             else None,
+            companion_nice=self.companion_nice,
             **self._start_figures(),
         )
 
