@@ -14,7 +14,12 @@ process, while this process samples every companion's memory (VmRSS / VmHWM from
 * decision latency p50 / p99 over every "waypoint" log line of every drone;
 * bus bytes (peer traffic vs operator status + commands) and bytes per drone;
 * CPU seconds and peak RSS per companion, and of the harness process (mock autopilots,
-  embedded broker, operator, cameras).
+  embedded broker, operator, cameras);
+* the companions' link health: "link lost" lines (no heartbeat from the autopilot for 3 s)
+  and stream requests (SET_MESSAGE_INTERVAL) refused or timed out, summed over the drones;
+* the nice levels the companions ran below the harness (the sim's companion_nice_for) and
+  the machine's 1-minute load average over the run (mean and max of the samples), since
+  other work on the machine shares its cores.
 
 The matrix (the issue's), each with DDQN (``auto``: the shipped DDQN for the grid) and
 ``bottleneck`` side by side:
@@ -100,6 +105,11 @@ class Row:
     rss_mb_max: float | None = None
     harness_cpu_s: float | None = None
     harness_rss_mb: float | None = None
+    link_lost: int = 0  # "link lost" lines, all drones
+    streams_refused: int = 0  # SET_MESSAGE_INTERVAL refused or timed out, all drones
+    companion_nice: int | None = None
+    load_mean: float | None = None  # the machine's 1-min load average over the run
+    load_max: float | None = None
     wall_s: float = 0.0
     out: str = ""
 
@@ -157,8 +167,10 @@ class Sampler:
         self.cpu: dict[str, float] = {}
         self.harness_peak_kb = 0
         self.harness_cpu: float | None = None
+        self.load: list[float] = []  # 1-min load average, one a sample
 
     def sample(self) -> None:
+        self.load.append(os.getloadavg()[0])
         self.drones.update(_children(self.worker))
         for pid, config in self.drones.items():
             drone = Path(config).stem
@@ -230,6 +242,11 @@ def summarise(row: Row, report: dict, t_start: float | None, out: Path) -> None:
             row.confirm_p50_s = round(statistics.median(confirm.values()), 3)
     lat = [e["latency_ms"] for e in ev if e.get("msg") == "waypoint" and "latency_ms" in e]
     row.latency_p50_ms, row.latency_p99_ms, row.latency_n = _pct(lat, 50), _pct(lat, 99), len(lat)
+    row.link_lost = sum(1 for e in ev if e.get("msg") == "link lost")
+    row.streams_refused = sum(
+        1 for e in ev if str(e.get("msg", "")).startswith("SET_MESSAGE_INTERVAL refused")
+    )
+    row.companion_nice = report.get("companion_nice")
     row.bus_by_kind = report.get("bus_by_kind") or {}
     for kind, (_, size) in row.bus_by_kind.items():
         if kind in OPERATOR_KINDS:
@@ -281,6 +298,7 @@ def run_one(
         "cpu_s": sampler.cpu,
         "harness_peak_kb": sampler.harness_peak_kb,
         "harness_cpu_s": sampler.harness_cpu,
+        "load": [round(x, 2) for x in sampler.load],
     }
     (out / "bench-sampled.json").write_text(json.dumps(sampled, indent=1))
     return row_from_folder(config, seed, policy, opts["drones"], out)
@@ -341,6 +359,9 @@ def row_from_folder(config: str, seed: int, policy: str, drones: int, out: Path)
     if sampled.get("harness_cpu_s") is not None:
         row.harness_cpu_s = round(sampled["harness_cpu_s"], 1)
     row.harness_rss_mb = round(sampled.get("harness_peak_kb", 0) / 1024, 1) or None
+    if sampled.get("load"):
+        row.load_mean = round(statistics.mean(sampled["load"]), 1)
+        row.load_max = round(max(sampled["load"]), 1)
     return row
 
 
@@ -389,9 +410,9 @@ def table(rows: list[Row]) -> str:
     head = (
         "| run | policy | ok | steps / ref | ratio | start spread s (entry / phase) | start accepted s | "
         "latency p50 / p99 ms | peer / operator kB | CPU s / companion | RSS MB / companion | "
-        "harness CPU s / RSS MB | wall s |"
+        "harness CPU s / RSS MB | link lost / streams refused | nice | load mean / max | wall s |"
     )
-    lines = [head, "|" + "---|" * 13]
+    lines = [head, "|" + "---|" * 16]
     for r in rows:
         ref = r.optimum if r.ratio_to == "optimum" else r.tight_bound
         lines.append(
@@ -403,7 +424,9 @@ def table(rows: list[Row]) -> str:
             f"{_f(r.latency_p50_ms, '{:.0f}')} / {_f(r.latency_p99_ms, '{:.0f}')} | "
             f"{r.bus_peer_bytes / 1e3:.0f} / {r.bus_operator_bytes / 1e3:.0f} | "
             f"{_f(r.cpu_s_per_companion, '{:.1f}')} | {_f(r.rss_mb_per_companion, '{:.0f}')} | "
-            f"{_f(r.harness_cpu_s, '{:.0f}')} / {_f(r.harness_rss_mb, '{:.0f}')} | {r.wall_s:.0f} |"
+            f"{_f(r.harness_cpu_s, '{:.0f}')} / {_f(r.harness_rss_mb, '{:.0f}')} | "
+            f"{r.link_lost} / {r.streams_refused} | {_f(r.companion_nice, '{}')} | "
+            f"{_f(r.load_mean, '{:.1f}')} / {_f(r.load_max, '{:.1f}')} | {r.wall_s:.0f} |"
         )
     return "\n".join(lines)
 

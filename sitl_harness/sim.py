@@ -738,7 +738,11 @@ class Simulation:
         try:
             # the operator's session; closed below, where a failed close is a warning, not a lost run
             tasks.append(asyncio.create_task(self._collect(op)))
-            await self._wait(lambda: len(self.statuses) >= self.o.drones, 120.0, "companions ready")
+            await self._wait(
+                lambda: len(self.statuses) >= self.o.drones,
+                self.ready_timeout(),
+                "companions ready",
+            )
             await self._wait_armable()
             lead = self.start_lead()
             self.start_sent = await op.start(mission_text, start_in=lead)
@@ -865,6 +869,12 @@ class Simulation:
                     f"companion {dead[0]} exited early (see {self.out}/logs/{dead[0]}.jsonl)"
                 )
             await asyncio.sleep(0.2)
+
+    def ready_timeout(self) -> float:
+        """Wall s to wait for every companion's first status: 120 s, or 5 CPU-s a companion
+        over this machine's cores where that is more (each needs ~4 CPU-s to start: its
+        imports and policy; 50 drones on 2 cores did not report within 120 s)."""
+        return max(120.0, 5.0 * self.o.drones / (os.cpu_count() or 1))
 
     def start_lead(self) -> float:
         """Wall seconds from the start to the start time: ``start_in_s``, or enough for

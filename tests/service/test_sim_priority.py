@@ -112,3 +112,13 @@ async def test_companions_fly_below_the_simulations_priority_and_land(tmp_path):
     for nice, group in seen.values():
         assert nice == min(19, own + 4)
         assert own_group is None or group == min(19, own_group + 4)
+
+
+def test_the_wait_for_the_companions_first_status_grows_with_the_swarm(tmp_path, monkeypatch):
+    """Every companion needs a few CPU-s to start: 100 of them on 2 cores take longer
+    than the 5-drone default's 120 s."""
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    small = Simulation(SimOptions(out=str(tmp_path / "a")))
+    big = Simulation(SimOptions(out=str(tmp_path / "b"), drones=100))
+    assert small.ready_timeout() == 120.0
+    assert big.ready_timeout() == 250.0
