@@ -10,7 +10,8 @@ process, while this process samples every companion's memory (VmRSS / VmHWM from
   drone, "entry") and first to last "coverage phase" log line ("phase": with perception
   on, the end of each drone's survey);
 * how long the start took to be accepted: operator start sent -> each drone's state
-  machine leaving idle on it ("mission state", event "start"; max and p50 over the drones);
+  machine leaving idle on it ("mission state", event "start"; max and p50 over the drones),
+  and to be received (its "operator command" line, action start: the bus's part of it);
 * decision latency p50 / p99 over every "waypoint" log line of every drone;
 * bus bytes (peer traffic vs operator status + commands) and bytes per drone;
 * CPU seconds and peak RSS per companion, and of the harness process (mock autopilots,
@@ -67,6 +68,11 @@ POLICIES = ("auto", "bottleneck")
 OPERATOR_KINDS = ("drones/status", "ops/command")  # the rest of the bus is peer traffic
 
 
+def _received_start(e: dict) -> bool:
+    """The companion's log line once a start reached it over the bus."""
+    return e.get("msg") == "operator command" and e.get("action") == "start"
+
+
 def _accepted_start(e: dict) -> bool:
     """The companion's log line once it accepted a start: its state machine left idle."""
     return e.get("msg") == "mission state" and e.get("event") == "start"
@@ -94,6 +100,8 @@ class Row:
     confirm_max_s: float | None = None
     confirm_p50_s: float | None = None
     confirmed: int = 0
+    received_max_s: float | None = None  # start sent -> its "operator command" line, max
+    received: int = 0
     latency_p50_ms: float | None = None
     latency_p99_ms: float | None = None
     latency_n: int = 0
@@ -233,9 +241,15 @@ def summarise(row: Row, report: dict, t_start: float | None, out: Path) -> None:
         row.start_spread_s = round(max(starts.values()) - min(starts.values()), 2)
     if t_start is not None:
         confirm: dict[str, float] = {}
+        received: dict[str, float] = {}
         for e in ev:
-            if _accepted_start(e) and e.get("ts", 0) >= t_start:
-                confirm.setdefault(e["drone"], e["ts"] - t_start)
+            if e.get("ts", 0) >= t_start:
+                for seen, is_it in ((confirm, _accepted_start), (received, _received_start)):
+                    if is_it(e):
+                        seen.setdefault(e["drone"], e["ts"] - t_start)
+        row.received = len(received)
+        if received:
+            row.received_max_s = round(max(received.values()), 3)
         row.confirmed = len(confirm)
         if confirm:
             row.confirm_max_s = round(max(confirm.values()), 3)
@@ -408,7 +422,8 @@ def _f(x, fmt="{:.2f}") -> str:
 
 def table(rows: list[Row]) -> str:
     head = (
-        "| run | policy | ok | steps / ref | ratio | start spread s (entry / phase) | start accepted s | "
+        "| run | policy | ok | steps / ref | ratio | start spread s (entry / phase) | "
+        "start received / accepted s | "
         "latency p50 / p99 ms | peer / operator kB | CPU s / companion | RSS MB / companion | "
         "harness CPU s / RSS MB | link lost / streams refused | nice | load mean / max | wall s |"
     )
@@ -420,7 +435,7 @@ def table(rows: list[Row]) -> str:
             f"{'yes' if r.ok else 'NO: ' + (r.error or r.reason)[:60]} | "
             f"{_f(r.cover_steps, '{}')} / {_f(ref, '{}')}{'' if r.ratio_to == 'optimum' else ' (bound)'} | "
             f"{_f(r.ratio, '{:.3f}')} | {_f(r.cover_entry_spread_s)} / {_f(r.start_spread_s, '{:.1f}')} | "
-            f"{_f(r.confirm_max_s)} ({r.confirmed}/{r.drones}) | "
+            f"{_f(r.received_max_s)} / {_f(r.confirm_max_s)} ({r.confirmed}/{r.drones}) | "
             f"{_f(r.latency_p50_ms, '{:.0f}')} / {_f(r.latency_p99_ms, '{:.0f}')} | "
             f"{r.bus_peer_bytes / 1e3:.0f} / {r.bus_operator_bytes / 1e3:.0f} | "
             f"{_f(r.cpu_s_per_companion, '{:.1f}')} | {_f(r.rss_mb_per_companion, '{:.0f}')} | "
