@@ -255,6 +255,15 @@ def transform_cells(
     return np.stack((c, r) if t else (r, c), axis=-1)
 
 
+def _transform_maps(maps: np.ndarray, sym: tuple[bool, bool, bool]) -> np.ndarray:
+    """Observer-centred maps (B, C, H, W) as seen in the grid moved by ``sym`` (as
+    :func:`transform_cells` moves cells: the flips, then the transpose)."""
+    t, fr, fc = sym
+    maps = maps[:, :, ::-1] if fr else maps
+    maps = maps[:, :, :, ::-1] if fc else maps
+    return maps.transpose(0, 1, 3, 2) if t else maps
+
+
 def symmetric_actions(sym: tuple[bool, bool, bool]) -> np.ndarray:
     """(4,): for each action, the action that makes the same move in the transformed grid
     (read off a 3 x 3 grid, whose centre every symmetry keeps)."""
@@ -279,6 +288,18 @@ def observe_symmetric(
         raise WorldError(
             f"{count} symmetries transpose the {rows} x {cols} grid: that needs an observation extent"
         )
+    if spec.downsample == 1:
+        # the maps are centred on the observer (odd sizes) and every block of a glimpse
+        # or crop is centred too, so a copy's maps are the identity's maps flipped and
+        # transposed, exactly (every value is a count, or the same count over s * s):
+        # one build instead of one per grid shape
+        local, glob = observe(batch, spec)
+        syms = SYMMETRIES[:count]
+        return (
+            np.concatenate([_transform_maps(local, sym) for sym in syms]),
+            np.concatenate([_transform_maps(glob, sym) for sym in syms]),
+        )
+    # pooled maps (downsample > 1) are padded on the far side: not symmetric, built per copy
     parts = []
     for transposed in (False, True):  # one build per grid shape, its copies as one batch
         syms = [sym for sym in SYMMETRIES[:count] if sym[0] == transposed]
