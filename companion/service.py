@@ -1004,9 +1004,11 @@ class Companion:
             self._at_target = False
             self._state_changed.set()
             # decision latency: from the trigger (the telemetry that showed the target
-            # reached, or a peer's change) to the goto sent; on the slow tick, from the
-            # telemetry the decision was made on
-            latency = time.monotonic() - (trigger or tel.position_stamp or tel.stamp)
+            # reached, or a peer's change) to the goto written to the link (not to the
+            # vehicle's confirmation; where the backend does not say, to now); on the slow
+            # tick, from the telemetry the decision was made on
+            sent = getattr(self.ap, "goto_sent_at", None) or time.monotonic()
+            latency = sent - (trigger or tel.position_stamp or tel.stamp)
             log.info(
                 "waypoint",
                 extra={

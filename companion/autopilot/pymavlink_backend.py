@@ -95,6 +95,9 @@ class PymavlinkAutopilot:
             None  # does the vehicle send POSITION_TARGET_GLOBAL_INT?
         )
         self._background: set[asyncio.Task] = set()
+        # time.monotonic() at which the last goto's target was written to the link (the
+        # companion's decision latency ends there, not at the vehicle's confirmation)
+        self.goto_sent_at: float | None = None
         link.add_handler(self.tracker.apply)
         link.on_state = self._on_link_state
 
@@ -408,6 +411,7 @@ class PymavlinkAutopilot:
                 round(lon * 1e7),
                 self._home_amsl("goto") + alt_rel,
             )
+            self.goto_sent_at = time.monotonic() - res.rtt_s  # the acknowledged (last) send
             return GotoResult(lat, lon, alt_rel, True, "command_ack", res.attempts, res.rtt_s)
         return await self._goto_position_target(lat, lon, alt_rel)
 
@@ -464,6 +468,7 @@ class PymavlinkAutopilot:
                     0,
                     0,
                 )
+                self.goto_sent_at = time.monotonic()
                 if self._echo_supported is False and not self.tracker.position_target_seen:
                     return GotoResult(lat, lon, alt_rel, False, "sent", 1, None)
                 request_echo()
