@@ -295,13 +295,16 @@ def run_one(
             start_new_session=True,
         )
     sampler = Sampler(proc.pid)
-    hard = t0 + timeout + 180.0  # the sim's own timeout, then its stop and report
+    from sitl_harness.sim import SimOptions, Simulation
+
+    # the sim's wait for its companions, its own timeout, then its stop and report
+    hard = t0 + Simulation(SimOptions(**sim_opts)).ready_timeout() + timeout + 180.0
     try:
         while proc.poll() is None and time.time() < hard:
             sampler.sample()
             time.sleep(1.0)
         if proc.poll() is None:
-            error = f"worker still running {timeout + 180:.0f} s after its start: stopped"
+            error = f"worker still running {hard - t0:.0f} s after its start: stopped"
     finally:
         _stop(proc, sampler)
     sampled = {

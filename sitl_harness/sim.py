@@ -871,10 +871,11 @@ class Simulation:
             await asyncio.sleep(0.2)
 
     def ready_timeout(self) -> float:
-        """Wall s to wait for every companion's first status: 120 s, or 5 CPU-s a companion
-        over this machine's cores where that is more (each needs ~4 CPU-s to start: its
-        imports and policy; 50 drones on 2 cores did not report within 120 s)."""
-        return max(120.0, 5.0 * self.o.drones / (os.cpu_count() or 1))
+        """Wall s to wait for every companion's first status: 120 s, or 12 s a companion
+        over this machine's cores where that is more. Each needs ~4 CPU-s to start (its
+        imports and policy) and they start together, so the first reports only when most
+        have: 50 drones on 2 shared cores had 3 of 50 on the bus after 125 s."""
+        return max(120.0, 12.0 * self.o.drones / (os.cpu_count() or 1))
 
     def start_lead(self) -> float:
         """Wall seconds from the start to the start time: ``start_in_s``, or enough for

@@ -121,4 +121,4 @@ def test_the_wait_for_the_companions_first_status_grows_with_the_swarm(tmp_path,
     small = Simulation(SimOptions(out=str(tmp_path / "a")))
     big = Simulation(SimOptions(out=str(tmp_path / "b"), drones=100))
     assert small.ready_timeout() == 120.0
-    assert big.ready_timeout() == 250.0
+    assert big.ready_timeout() == 600.0
