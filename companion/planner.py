@@ -12,6 +12,7 @@ mission area ever leaves this module.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -58,12 +59,21 @@ def waypoint_for(grid, cell: Cell, alt_rel: float) -> Waypoint:
         raise UnsafeTarget(f"cell ({r}, {c}) is off the {grid.rows} x {grid.cols} grid")
     if bool(grid.nogo[r, c]):
         raise UnsafeTarget(f"cell ({r}, {c}) is a no-go cell")
-    lat, lon = grid.cell_center(r, c)
-    if not grid.contains(lat, lon):
+    lat, lon, inside = _centre(grid, r, c)
+    if not inside:
         raise UnsafeTarget(f"centre of cell ({r}, {c}) is outside the mission area")
     if not (np.isfinite(alt_rel) and 0.0 < alt_rel < 1000.0):
         raise UnsafeTarget(f"altitude {alt_rel!r} m is not a sane flight altitude")
     return Waypoint(lat, lon, float(alt_rel), (r, c))
+
+
+@functools.lru_cache(maxsize=8192)
+def _centre(grid, r: int, c: int) -> tuple[float, float, bool]:
+    """(lat, lon) of the centre of cell (r, c) and whether it lies inside the mission area:
+    geometry of the grid (a mission's grid does not change; a new mission has a new one),
+    worked out once per cell, as it costs two projections and a polygon test."""
+    lat, lon = grid.cell_center(r, c)
+    return lat, lon, grid.contains(lat, lon)
 
 
 class Planner:
