@@ -12,6 +12,9 @@ and ``gt`` (boxes with ``id``, ``cls`` in CLASSES, ``x``, ``y``, ``w``, ``h``,
 * :func:`train_dan`: backbone frozen; raw backbone features are sampled once at every
   ground-truth centre (plus a few jittered centres, mimicking detection noise), then the
   DAN head trains on frame pairs 1..``max_gap`` frames apart with the four DAN losses.
+  Labelled stills add pairs of views (:func:`still_pairs`: the second view moved by a
+  random shift / zoom / rotation, some objects left out of one view), each one more
+  two-frame sequence for the same loop.
 * :func:`evaluate_detector`: precision / recall / class accuracy at IoU 0.5.
 
 Both loops show a tqdm bar on stderr; Ctrl-C propagates (the CLI exits 130 and saves
@@ -523,8 +526,8 @@ def train_dan(
     n_seq = len(table)
     if stills is not None:
         views = still_pairs(stills, pairs_per_still, input_size, model_mpp, seed, motion, jitter)
-        rows = sample_gt_features(detector, views, input_size, seed=seed, progress=progress)
-        table += [r for r in rows if len(r) > 1]
+        sampled = sample_gt_features(detector, views, input_size, seed=seed, progress=progress)
+        table += [r for r in sampled if len(r) > 1]
     if not table:
         raise ValueError("no sequence or still with two usable frames to train the DAN on")
     if still_share is not None and not 0 <= still_share <= 1:
@@ -543,7 +546,7 @@ def train_dan(
             for _ in range(pairs):
                 if not mixed:
                     rows = table[rng.randrange(len(table))]
-                elif rng.random() < still_share:
+                elif rng.random() < float(still_share or 0):
                     rows = table[rng.randrange(n_seq, len(table))]
                 else:
                     rows = table[rng.randrange(n_seq)]

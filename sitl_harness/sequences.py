@@ -10,6 +10,11 @@ Modes (``mode=``) set the defaults of the flight: ``"normal"``; ``"low_fps"`` (2
 objects move far between frames); ``"fast_turn"`` (short legs, and the nose swings to a new
 heading every 1-3 s at up to 2 rad/s: the view rotates fast). Any argument given explicitly overrides the mode.
 
+Scenes (``sequence_scene``): by default the plain legacy town of ``generate_scene(seed)``;
+``style=S`` (a style seed, opt-in) draws a varied town instead (a random ``SceneStyle``:
+damage kinds, flood, roofs, trees, density) with a sensor look (``SensorEffects`` colour,
+haze, blur), both drawn from ``(seed, S)``; the flight is the same either way.
+
 ``write_mot(seq, root)`` writes a MOT-challenge directory::
 
     root/<name>/seqinfo.ini         [Sequence] name, imDir, frameRate, seqLength, imWidth, imHeight, imExt
