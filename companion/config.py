@@ -56,6 +56,10 @@ class CameraSection(_Section):
     min_confidence: float = setting(
         0.0, ge=0.0, le=1.0
     )  # extra filter on top of the detector's calibrated threshold and track confirmation
+    delay_s: float = setting(
+        0.0, ge=0.0, le=2.0
+    )  # latency from exposure to the frame's arrival (the start value when estimate_delay)
+    estimate_delay: bool = True  # refine delay_s online from the static buildings in view
 
 
 WEIGHTS_MAX_BYTES = 1 << 30  # a weights file named in [perception] is at most this big
@@ -77,6 +81,8 @@ class PerceptionSection(_Section):
         None, gt=0.0, lt=1.0
     )  # detection threshold; unset: the one stored with the detector
     max_detections: int = setting(1000, ge=1)  # per camera frame
+    # a point this close (m) to a found point's cell is that point's building (0: off)
+    merge_m: float = setting(5.0, ge=0.0)
 
 
 @dataclass(frozen=True)

@@ -24,10 +24,19 @@ p.stats                           # frames, dropped, fps, camera_errors, ...
   checked when the service starts, before takeoff; bad or mismatched ones are one
   ConfigError line.
 * A confirmed track whose voted class is ``damaged``, that has ``emit_hits`` hits and
-  whose box does not touch the frame edge is geolocated with ``camera.pixel_to_ground`` at the pose ``pose_at(frame_stamp)`` (frame
-  stamps are ``time.monotonic()`` at capture, the clock of the autopilot telemetry). Its
-  position is the running mean of the per-frame estimates; it is emitted once, and
-  again (same ``track_id``) when the number of estimates behind it has quadrupled.
+  whose box does not touch the frame edge is geolocated with ``camera.pixel_to_ground`` at
+  the pose ``pose_at(stamp - delay)``: frame stamps are ``time.monotonic()`` when the frame
+  arrived (the clock of the autopilot telemetry), and ``delay`` is the camera's latency,
+  exposure to arrival (``[camera] delay_s``). Its position is the mean of its per-frame
+  estimates (the last ``TRACK_SAMPLES``). It is emitted once it is settled
+  (``settle_samples`` sightings) or has gone out of view before that, and again (same
+  ``track_id``) when the number of estimates behind it has quadrupled. While the delay
+  is being estimated and has not been yet, a first emission waits up to ``HOLD_S``.
+* The delay is refined online (``estimate_delay``, :class:`DelayEstimator`): buildings do
+  not move, so the delay is the one at which each building's per-frame geolocations agree;
+  a wrong one smears them along every change of the drone's velocity. A camera's latency
+  is rarely known (an MJPEG or RTSP stream through OpenCV carries no exposure time), and
+  at 5 m/s every 0.2 s of it misplaces a building by a metre.
 
 :class:`Pipeline` is the frame -> tracks step alone (used by evaluation and benchmarks).
 """
@@ -39,13 +48,23 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+#: Per track, the newest per-frame geolocations its position is the mean of.
+TRACK_SAMPLES = 64
+#: A damaged track's sightings are forgotten this long (s) after its last one.
+FORGET_S = 120.0
+#: With the delay estimated online, the longest a first emission waits for the estimate (s).
+HOLD_S = 10.0
+#: The camera delay the online estimate may reach, seconds (exposure to arrival).
+MAX_DELAY_S = 2.0
 
 #: A frame whose whole-frame squash is at most this factor coarser than the model's metres per
 #: pixel is detected whole (the shipped detector learnt the harness camera's frames so, at every
@@ -221,6 +240,7 @@ class PerceptionStats:
     no_pose: int = 0  # geolocations skipped: pose_at returned None
     points: int = 0  # interest points emitted (updates included)
     fps: float = 0.0
+    delay_s: float = 0.0  # camera delay in use (estimated online when enabled)
 
 
 def _open(source: str | int, timeout_ms: int):
@@ -325,10 +345,93 @@ class FrameReader(threading.Thread):
 
 @dataclass
 class _Geo:
-    lat_sum: float = 0.0
-    lon_sum: float = 0.0
-    n: int = 0
-    emitted_at: int = 0
+    """One track's per-frame sightings: (frame stamp, u, v in camera-model pixels)."""
+
+    samples: deque = field(default_factory=lambda: deque(maxlen=TRACK_SAMPLES))
+    seen: int = 0  # sightings in all
+    emitted_at: int = 0  # ``seen`` at the last emission
+    last: float = 0.0  # stamp of the last sighting
+    confidence: float = 0.0  # the track's at the last sighting
+    ready: float | None = None  # stamp of the first sighting with ``emit_hits`` hits
+
+
+class DelayEstimator:
+    """The camera's delay (exposure -> frame arrival), estimated from static buildings.
+
+    Every sighting of a tracked building (any class) is kept (the newest ``window``). A
+    building is one ground point, so at the true delay its sightings' geolocations agree;
+    at a wrong one each is off by the drone's velocity times the error. ``update()`` takes
+    Gauss-Newton steps on the spread of each building's geolocations about their mean, the
+    derivative with respect to the delay by finite difference: where the velocity did not
+    change while a building was in view the delay is not observable (every sighting moves
+    alike) and such tracks do not move the estimate; ``excitation`` (m^2/s^2) measures how
+    much change there was, and below ``min_excitation`` the estimate stays as it is.
+    Geolocations that stay far apart at any delay (a track that switched buildings) are
+    left out. Ground points are compared in a local east/north frame (equirectangular about
+    the first pose: only differences of a few metres matter here)."""
+
+    EPS_S = 0.05  # finite-difference step of the derivative
+    OUTLIER_M = 15.0  # a track whose sightings spread more than this is left out
+
+    def __init__(
+        self,
+        camera,
+        pose_at: Callable[[float], object | None],
+        delay_s: float = 0.0,
+        window: int = 400,
+        min_excitation: float = 20.0,
+    ) -> None:
+        self.camera = camera
+        self.pose_at = pose_at
+        self.delay_s = float(delay_s)
+        self.min_excitation = min_excitation
+        self.excitation = 0.0
+        self.calibrated = False  # an update has had enough excitation
+        self._sightings: deque[tuple[int, float, float, float]] = deque(maxlen=window)
+        self._ref: tuple[float, float] | None = None
+
+    def add(self, track_id: int, stamp: float, u: float, v: float) -> None:
+        self._sightings.append((track_id, stamp, u, v))
+
+    def _grounds(self, stamps: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(N, 2) east/north metres of the sightings' ground points at the poses of
+        ``stamps``; NaN where the pose is unknown or the ray misses the ground."""
+        lat, lon = self.camera.pixels_to_ground_at(u, v, [self.pose_at(float(t)) for t in stamps])
+        if self._ref is None:
+            ok = np.isfinite(lat)
+            if not ok.any():
+                return np.full((len(stamps), 2), np.nan)
+            self._ref = (float(lat[ok][0]), math.cos(math.radians(float(lat[ok][0]))))
+        m = 6_371_000.0 * math.pi / 180.0
+        return np.stack([lon * self._ref[1] * m, (lat - self._ref[0]) * m], 1)
+
+    def update(self, steps: int = 3) -> bool:
+        """Re-estimate from the sightings kept; True when the delay changed."""
+        if len(self._sightings) < 3:
+            return False
+        tid, stamp, u, v = (np.array(c) for c in zip(*self._sightings, strict=True))
+        old = delay = self.delay_s
+        for _ in range(steps):
+            g = self._grounds(stamp - delay, u, v)
+            d = (self._grounds(stamp - delay - self.EPS_S, u, v) - g) / self.EPS_S
+            num = den = 0.0
+            for t in np.unique(tid):
+                ok = (tid == t) & np.isfinite(g).all(1) & np.isfinite(d).all(1)
+                if ok.sum() < 3:
+                    continue
+                r = g[ok] - g[ok].mean(0)
+                if math.sqrt(float((r * r).sum(1).mean())) > self.OUTLIER_M:
+                    continue
+                j = d[ok] - d[ok].mean(0)
+                num += float((r * j).sum())
+                den += float((j * j).sum())
+            self.excitation = den
+            if den < self.min_excitation:
+                break
+            self.calibrated = True
+            delay = min(max(delay - num / den, 0.0), MAX_DELAY_S)
+        self.delay_s = delay
+        return abs(delay - old) > 1e-3
 
 
 class Perception:
@@ -346,8 +449,12 @@ class Perception:
         pose_at: Callable[[float], object | None],
         pipeline: Pipeline | None = None,
         emit_hits: int = 3,
+        settle_samples: int = 6,
         stall_s: float = 5.0,
         backoff_s: tuple[float, float] = (0.5, 8.0),
+        delay_s: float = 0.0,
+        estimate_delay: bool = False,
+        estimate_every: int = 4,
     ) -> None:
         self.source = str(source)
         self.camera = camera
@@ -355,11 +462,17 @@ class Perception:
         self.pose_at = pose_at
         self.pipeline = pipeline
         self.emit_hits = emit_hits
+        self.settle_samples = settle_samples
         self.stats = PerceptionStats()
         self._stall_s = stall_s
         self._backoff_s = backoff_s
         self._geo: dict[int, _Geo] = {}
         self._mpp: float | None = None  # metres per pixel of the last frame with a pose
+        self.delay = DelayEstimator(camera, pose_at, delay_s) if estimate_delay else None
+        self.delay_s = float(delay_s)
+        self.stats.delay_s = self.delay_s
+        self._estimate_every = estimate_every
+        self._frames_geolocated = 0
 
     async def points(self) -> AsyncIterator[InterestPoint]:
         """Interest points as they are found; ends only when a file source ends."""
@@ -372,7 +485,10 @@ class Perception:
             while True:
                 result = await asyncio.to_thread(self._work, reader)
                 if result is None:
-                    if reader.ended:
+                    if reader.ended:  # the file's end: what is in view now is out of view
+                        for ip in self.geolocate([], 1, 1, math.inf):
+                            self.stats.points += 1
+                            yield ip
                         return
                     continue
                 now = time.monotonic()
@@ -391,7 +507,7 @@ class Perception:
         if item is None:
             return None
         frame, stamp = item
-        mpp = frame_mpp(self.camera, self.pose_at(stamp), frame.shape[1])
+        mpp = frame_mpp(self.camera, self.pose_at(stamp - self.delay_s), frame.shape[1])
         self._mpp = mpp = self._mpp if mpp is None else mpp  # no pose: the last known scale
         tracks = self.pipeline.step(frame, mpp)
         self.stats.processed += 1
@@ -399,45 +515,112 @@ class Perception:
 
     def positions(self) -> dict[int, tuple[float, float]]:
         """Track id -> the (lat, lon) estimate of every track geolocated so far."""
-        return {tid: (g.lat_sum / g.n, g.lon_sum / g.n) for tid, g in self._geo.items()}
+        out = {}
+        for tid, g in self._geo.items():
+            at = self._position(g)
+            if at is not None:
+                out[tid] = at
+        return out
+
+    def _position(self, g: _Geo) -> tuple[float, float] | None:
+        """The mean of a track's per-frame geolocations at the current delay."""
+        stamp, u, v = np.array(g.samples, float).T
+        poses = [self.pose_at(t - self.delay_s) for t in stamp]
+        lat, lon = self.camera.pixels_to_ground_at(u, v, poses)
+        ok = np.isfinite(lat)
+        return (float(lat[ok].mean()), float(lon[ok].mean())) if ok.any() else None
 
     def geolocate(self, tracks, width: int, height: int, stamp: float) -> list[InterestPoint]:
-        """Update the per-track position estimates from one frame's reported tracks (the
-        frame was ``width`` x ``height``, taken at ``stamp``); the points to emit now."""
+        """Record one frame's reported tracks (the frame was ``width`` x ``height``,
+        arrived at ``stamp``); the points to emit now."""
         from models.detector import CLASSES
 
         damaged = CLASSES.index("damaged")
-        todo = [
-            t
-            for t in tracks
-            if t.cls == damaged and t.hits >= self.emit_hits and _inside(t.box, width, height)
-        ]
-        if not todo:
-            return []
-        pose = self.pose_at(stamp)
-        if pose is None:
+        seen = [t for t in tracks if _inside(t.box, width, height)]
+        if seen and self.pose_at(stamp - self.delay_s) is None:
             self.stats.no_pose += 1
-            return []
+            seen = []
         sx, sy = _camera_scale(self.camera, width, height)
-        out = []
-        for t in todo:
+        for t in seen:
             u, v = t.centre
-            ground = self.camera.pixel_to_ground(u * sx, v * sy, pose)
-            if ground is None:
+            u, v = u * sx, v * sy
+            if self.delay is not None:
+                self.delay.add(t.id, stamp, u, v)
+            if t.cls == damaged:
+                g = self._geo.setdefault(t.id, _Geo())
+                g.samples.append((stamp, u, v))
+                g.seen += 1
+                g.last = stamp
+                g.confidence = float(t.confidence)
+                if g.ready is None and t.hits >= self.emit_hits:
+                    g.ready = stamp
+        self._frames_geolocated += 1
+        if self.delay is not None and self._frames_geolocated % self._estimate_every == 0:
+            self._update_delay()
+        # before the delay is known a first estimate can be a cell off: wait for it a while
+        hold = self.delay is not None and not self.delay.calibrated
+        out = []
+        for tid, g in list(self._geo.items()):
+            if g.ready is None:
                 continue
-            g = self._geo.setdefault(t.id, _Geo())
-            g.lat_sum += ground[0]
-            g.lon_sum += ground[1]
-            g.n += 1
-            if g.emitted_at == 0 or g.n >= 4 * g.emitted_at:
-                g.emitted_at = g.n
-                lat, lon = g.lat_sum / g.n, g.lon_sum / g.n
-                out.append(
-                    InterestPoint(
-                        lat, lon, self.grid.to_cell(lat, lon), round(t.confidence, 4), t.id, stamp
-                    )
+            if g.emitted_at:
+                due = g.last == stamp and g.seen >= 4 * g.emitted_at  # an update
+            else:  # settled, or out of view before it settled
+                due = g.seen >= self.settle_samples or g.last < stamp
+                due = due and not (hold and stamp - g.ready < HOLD_S)
+            if not due:
+                if stamp - g.last > FORGET_S:
+                    del self._geo[tid]
+                continue
+            at = self._position(g)
+            if at is None:
+                continue
+            g.emitted_at = g.seen
+            lat, lon = at
+            out.append(
+                InterestPoint(
+                    lat, lon, self.grid.to_cell(lat, lon), round(g.confidence, 4), tid, g.last
                 )
+            )
         return out
+
+    def _update_delay(self) -> None:
+        assert self.delay is not None
+        before = self.delay_s
+        self.delay.update()
+        self.delay_s = self.stats.delay_s = self.delay.delay_s
+        if abs(self.delay_s - before) >= 0.05:
+            log.info(
+                "camera delay estimated",
+                extra={
+                    "delay_s": round(self.delay_s, 3),
+                    "was_s": round(before, 3),
+                    "excitation": round(self.delay.excitation, 1),
+                },
+            )
+
+
+def same_building(grid, lat: float, lon: float, found, margin_m: float):
+    """The cell of ``found`` (cells holding points already) next to the cell of (lat, lon)
+    whose edge is within ``margin_m`` metres of it, or None: a building near a cell border
+    is found on either side of it (two drones, two estimates a metre or two apart), and a
+    drone visiting either cell sees it."""
+    if margin_m <= 0:
+        return None
+    x, y = (float(a) for a in grid.to_grid_xy(lat, lon))
+    s = grid.cell_size
+    r0, c0 = math.floor(y / s), math.floor(x / s)
+    best = None
+    for r in (r0 - 1, r0, r0 + 1):
+        for c in (c0 - 1, c0, c0 + 1):
+            if (r, c) == (r0, c0) or (r, c) not in found:
+                continue
+            dx = max(c * s - x, 0.0, x - (c + 1) * s)
+            dy = max(r * s - y, 0.0, y - (r + 1) * s)
+            d = math.hypot(dx, dy)
+            if d <= margin_m and (best is None or d < best[0]):
+                best = (d, (r, c))
+    return None if best is None else best[1]
 
 
 def _inside(box, width: int, height: int, margin: float = 2.0) -> bool:

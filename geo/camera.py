@@ -39,18 +39,18 @@ _BODY_FROM_CAM_NADIR = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1
 _GROUND_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
 
 
-def rotation_ned_from_body(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """3x3 rotation taking body FRD vectors to NED (ZYX Euler angles, radians)."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
+def rotation_ned_from_body(roll, pitch, yaw) -> np.ndarray:
+    """3x3 rotation taking body FRD vectors to NED (ZYX Euler angles, radians); arrays of
+    angles give a (..., 3, 3) stack."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    rows = (
+        (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+        (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+        (-sp, cp * sr, cp * cr),
     )
+    return np.stack([np.stack(np.broadcast_arrays(*r), axis=-1) for r in rows], axis=-2)
 
 
 @dataclass(frozen=True)
@@ -209,7 +209,7 @@ class Camera:
         """Camera-to-world rotation and the camera centre in world NED (ground at d = 0)."""
         R_nb = rotation_ned_from_body(roll, pitch, yaw)
         c = R_nb @ np.asarray(self.offset_m)
-        c[2] -= height
+        c[..., 2] -= height
         return R_nb @ self._body_from_cam, c
 
     def _world_rays(self, u, v, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -219,20 +219,21 @@ class Camera:
         xd = (np.asarray(u, dtype=float) - K[0, 2] - K[0, 1] * yd) / K[0, 0]
         x, y = self.undistort(xd, yd)
         return (
-            R[0, 0] * x + R[0, 1] * y + R[0, 2],
-            R[1, 0] * x + R[1, 1] * y + R[1, 2],
-            R[2, 0] * x + R[2, 1] * y + R[2, 2],
+            R[..., 0, 0] * x + R[..., 0, 1] * y + R[..., 0, 2],
+            R[..., 1, 0] * x + R[..., 1, 1] * y + R[..., 1, 2],
+            R[..., 2, 0] * x + R[..., 2, 1] * y + R[..., 2, 2],
         )
 
     def pixels_to_offsets(self, u, v, roll, pitch, yaw, height) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised ``pixel_to_offset``: (east, north) arrays, NaN where the ray misses."""
+        """Vectorised ``pixel_to_offset``: (east, north) arrays, NaN where the ray misses.
+        The attitude and height may be arrays too (one pose per pixel, broadcast)."""
         R, c = self._rotation_and_centre(roll, pitch, yaw, height)
         dn, de, dd = self._world_rays(u, v, R)
-        h = -c[2]  # camera height above the ground
+        h = -c[..., 2]  # camera height above the ground
         hit = (dd > _EPS) & (h > 0)
         with np.errstate(divide="ignore", invalid="ignore"):
             t = np.where(hit, h / np.where(hit, dd, 1.0), np.nan)
-        return c[1] + t * de, c[0] + t * dn
+        return c[..., 1] + t * de, c[..., 0] + t * dn
 
     def pixel_to_offset(
         self, u: float, v: float, roll: float, pitch: float, yaw: float, height: float
@@ -292,6 +293,23 @@ class Camera:
             lat[ok], lon[ok] = la, lo
         shape = np.broadcast(np.asarray(u), np.asarray(v)).shape
         return lat.reshape(shape), lon.reshape(shape)
+
+    def pixels_to_ground_at(self, u, v, poses) -> tuple[np.ndarray, np.ndarray]:
+        """``pixels_to_ground`` with one pose per pixel: ``poses`` a sequence of Pose (None
+        for unknown) as long as ``u`` and ``v``; (lats, lons), NaN where unknown or missed."""
+        a = np.array(
+            [(p.lat, p.lon, p.height, p.roll, p.pitch, p.yaw) if p is not None else (np.nan,) * 6
+             for p in poses], float,
+        ).reshape(-1, 6)  # fmt: skip
+        e, n = self.pixels_to_offsets(u, v, a[:, 3], a[:, 4], a[:, 5], a[:, 2])
+        lat = np.full(e.shape, np.nan)
+        lon = np.full(e.shape, np.nan)
+        ok = ~np.isnan(e)
+        if ok.any():
+            az = np.degrees(np.arctan2(e[ok], n[ok]))
+            lo, la, _ = _GEOD.fwd(a[ok, 1], a[ok, 0], az, np.hypot(e[ok], n[ok]))
+            lat[ok], lon[ok] = la, lo
+        return lat, lon
 
     def pixel_to_ground(self, u: float, v: float, pose: Pose) -> tuple[float, float] | None:
         """(lat, lon) of the flat-ground point seen at pixel (u, v); None when the ray

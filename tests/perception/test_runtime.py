@@ -128,24 +128,24 @@ def test_geolocation_rules():
     grid = grid_around(37.0, 37.0)
     p = Perception("unused", cam, grid, lambda s: pose)
     centre_box = [300, 220, 40, 40]  # centre pixel (320, 240): right below the drone
-    out = p.geolocate(
-        [
-            _track(1, centre_box),
-            _track(2, centre_box, cls=0),
-            _track(3, centre_box, hits=1),
-            _track(4, [0, 100, 50, 50]),
-        ],
-        640,
-        480,
-        1.0,
-    )
+    tracks = [
+        _track(1, centre_box),
+        _track(2, centre_box, cls=0),
+        _track(3, centre_box, hits=1),
+        _track(4, [0, 100, 50, 50]),
+    ]
+    assert p.geolocate(tracks, 640, 480, 1.0) == []  # not settled yet: one sighting
+    out = p.geolocate([], 640, 480, 1.25)  # out of view before it settled: emitted now
     assert [ip.track_id for ip in out] == [1]  # healthy, too young, cut by the edge: no
     ip = out[0]
     assert isinstance(ip, InterestPoint) and ip.cell == grid.to_cell(ip.lat, ip.lon)
+    assert ip.stamp == 1.0  # its last sighting
     assert math.isclose(ip.lat, 37.0, abs_tol=1e-6) and math.isclose(ip.lon, 37.0, abs_tol=1e-6)
-    # emitted once; again (an update) only when the estimate rests on 4x the observations
-    counts = [len(p.geolocate([_track(1, centre_box)], 640, 480, 2.0)) for _ in range(6)]
-    assert counts == [0, 0, 1, 0, 0, 0]
+    # a track in view: emitted once settled (6 sightings); again (an update) only when the
+    # estimate rests on 4x the sightings
+    counts = [len(p.geolocate([_track(7, centre_box)], 640, 480, 2.0 + k)) for k in range(25)]
+    assert [k for k, n in enumerate(counts) if n] == [5, 23]
+    assert p.geolocate([], 640, 480, 30.0) == []  # emitted already: nothing when it goes
     p.pose_at = lambda s: None
     assert p.geolocate([_track(5, centre_box)], 640, 480, 3.0) == [] and p.stats.no_pose == 1
 
