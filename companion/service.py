@@ -85,7 +85,11 @@ class CoverStats:
 
 
 class PoseHistory:
-    """Recent camera poses by monotonic stamp, for geolocating frames taken a moment ago."""
+    """Recent camera poses by monotonic stamp, for geolocating frames taken a moment ago.
+
+    ``at(stamp)`` interpolates linearly between the two poses around ``stamp`` (yaw the
+    short way round), or returns the nearest one when ``stamp`` is outside the history but
+    within ``max_gap`` seconds of it; None beyond that."""
 
     def __init__(self, maxlen: int = 600) -> None:
         self._stamps: deque[float] = deque(maxlen=maxlen)
@@ -101,11 +105,29 @@ class PoseHistory:
         if not self._stamps:
             return None
         i = bisect.bisect_left(self._stamps, stamp)
-        best = min(
-            (j for j in (i - 1, i) if 0 <= j < len(self._stamps)),
-            key=lambda j: abs(self._stamps[j] - stamp),
-        )
-        return self._poses[best] if abs(self._stamps[best] - stamp) <= max_gap else None
+        if 0 < i < len(self._stamps):
+            t0, t1 = self._stamps[i - 1], self._stamps[i]
+            if t1 - t0 <= max_gap:
+                return _lerp_pose(self._poses[i - 1], self._poses[i], (stamp - t0) / (t1 - t0))
+        j = min(i, len(self._stamps) - 1)
+        return self._poses[j] if abs(self._stamps[j] - stamp) <= max_gap else None
+
+
+def _lerp_pose(a, b, f: float):
+    from geo import Pose
+
+    def lerp(x: float, y: float) -> float:
+        return x + (y - x) * f
+
+    dyaw = (b.yaw - a.yaw + math.pi) % (2 * math.pi) - math.pi
+    return Pose(
+        lerp(a.lat, b.lat),
+        lerp(a.lon, b.lon),
+        lerp(a.height, b.height),
+        lerp(a.roll, b.roll),
+        lerp(a.pitch, b.pitch),
+        a.yaw + dyaw * f,
+    )
 
 
 class Wake(asyncio.Event):
@@ -1218,10 +1240,16 @@ class Companion:
         if self._weights is not None:
             with contextlib.suppress(ConfigError):  # refused: _await_weights stops the service
                 self._pipeline = await asyncio.shield(self._weights)
-        from companion.perception import Perception
+        from companion.perception import Perception, same_building
 
         perception = Perception(
-            source, self._camera(), self.grid, self.poses.at, pipeline=self._pipeline
+            source,
+            self._camera(),
+            self.grid,
+            self.poses.at,
+            pipeline=self._pipeline,
+            delay_s=self.cfg.camera.delay_s,
+            estimate_delay=self.cfg.camera.estimate_delay,
         )
         async for ip in perception.points():
             if ip.cell is None or ip.confidence < self.cfg.camera.min_confidence:
@@ -1230,6 +1258,21 @@ class Companion:
                 continue  # taking off or returning home: not looking for points
             if self.grid.nogo[ip.cell]:
                 continue
+            if ip.cell not in self.smap.found:
+                near = same_building(
+                    self.grid, ip.lat, ip.lon, self.smap.found, self.cfg.perception.merge_m
+                )
+                if near is not None:
+                    log.info(
+                        "point merged",
+                        extra={
+                            "drone": self.me,
+                            "cell": ip.cell,
+                            "into": near,
+                            "track": ip.track_id,
+                        },
+                    )
+                    continue
             if self.smap.add_point(ip.cell, ip.confidence, self.me):
                 log.info(
                     "point found",
@@ -1238,6 +1281,8 @@ class Companion:
                         "cell": ip.cell,
                         "confidence": round(ip.confidence, 2),
                         "track": ip.track_id,
+                        "lat": round(ip.lat, 7),
+                        "lon": round(ip.lon, 7),
                     },
                 )
 
