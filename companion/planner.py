@@ -67,6 +67,13 @@ def waypoint_for(grid, cell: Cell, alt_rel: float) -> Waypoint:
     return Waypoint(lat, lon, float(alt_rel), (r, c))
 
 
+def cell_centre(grid, cell: Cell) -> tuple[float, float]:
+    """(lat, lon) of the centre of a cell of ``grid`` (GeoError off the grid), worked out
+    once per cell."""
+    lat, lon, _ = _centre(grid, int(cell[0]), int(cell[1]))
+    return lat, lon
+
+
 @functools.lru_cache(maxsize=8192)
 def _centre(grid, r: int, c: int) -> tuple[float, float, bool]:
     """(lat, lon) of the centre of cell (r, c) and whether it lies inside the mission area:

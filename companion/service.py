@@ -43,7 +43,14 @@ from dataclasses import dataclass, field
 from companion.config import ServiceConfig
 from companion.errors import ConfigError, MissionError
 from companion.mission import AbortAction, MissionStateMachine, State, TransitionError
-from companion.planner import Planner, UnsafeTarget, canonical_agents, survey_route, waypoint_for
+from companion.planner import (
+    Planner,
+    UnsafeTarget,
+    canonical_agents,
+    cell_centre,
+    survey_route,
+    waypoint_for,
+)
 from companion.supervisor import (
     EKF_PRED_POS_HORIZ_ABS,
     REACTIONS,
@@ -992,8 +999,12 @@ class Companion:
             tel = self.ap.telemetry
             if self.target is not None and not self._reached(tel, self.target):
                 continue
+            if self.target is not None and not self._at_target:
+                # reached, seen here before the telemetry loop said so: the trigger is the
+                # telemetry that shows it (its receipt), not whatever woke the planner
+                trigger = tel.position_stamp or tel.stamp
             if self.cell is None or (
-                self.grid.to_cell(tel.lat, tel.lon) is None and self.target is None
+                self.target is None and self.grid.to_cell(tel.lat, tel.lon) is None
             ):
                 from companion.planner import Decision
 
@@ -1105,7 +1116,7 @@ class Companion:
         return not pending
 
     def _reached(self, tel, cell: Cell) -> bool:
-        lat, lon = self.grid.cell_center(*cell)
+        lat, lon = cell_centre(self.grid, cell)  # cached: this runs on every snapshot
         e0, n0 = self.grid.to_local(lat, lon)
         e1, n1 = self.grid.to_local(tel.lat, tel.lon)
         return math.hypot(e1 - e0, n1 - n0) <= self.mission.acceptance_radius
