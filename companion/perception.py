@@ -396,7 +396,9 @@ class DelayEstimator:
     def _grounds(self, stamps: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """(N, 2) east/north metres of the sightings' ground points at the poses of
         ``stamps``; NaN where the pose is unknown or the ray misses the ground."""
-        lat, lon = self.camera.pixels_to_ground_at(u, v, [self.pose_at(float(t)) for t in stamps])
+        frames, which = np.unique(stamps, return_inverse=True)  # a frame's sightings share it
+        poses = [self.pose_at(float(t)) for t in frames]
+        lat, lon = self.camera.pixels_to_ground_at(u, v, [poses[i] for i in which])
         if self._ref is None:
             ok = np.isfinite(lat)
             if not ok.any():
@@ -410,21 +412,19 @@ class DelayEstimator:
         if len(self._sightings) < 3:
             return False
         tid, stamp, u, v = (np.array(c) for c in zip(*self._sightings, strict=True))
+        track = np.unique(tid, return_inverse=True)[1].ravel()
         old = delay = self.delay_s
         for _ in range(steps):
             g = self._grounds(stamp - delay, u, v)
             d = (self._grounds(stamp - delay - self.EPS_S, u, v) - g) / self.EPS_S
-            num = den = 0.0
-            for t in np.unique(tid):
-                ok = (tid == t) & np.isfinite(g).all(1) & np.isfinite(d).all(1)
-                if ok.sum() < 3:
-                    continue
-                r = g[ok] - g[ok].mean(0)
-                if math.sqrt(float((r * r).sum(1).mean())) > self.OUTLIER_M:
-                    continue
-                j = d[ok] - d[ok].mean(0)
-                num += float((r * j).sum())
-                den += float((j * j).sum())
+            ok = np.isfinite(g).all(1) & np.isfinite(d).all(1)
+            k = track[ok]
+            r, j = g[ok] - _group_mean(k, g[ok])[k], d[ok] - _group_mean(k, d[ok])[k]
+            n = np.bincount(k)
+            rms = np.sqrt(np.bincount(k, (r * r).sum(1)) / np.maximum(n, 1))
+            use = ((n >= 3) & (rms <= self.OUTLIER_M))[k]
+            num = float((r[use] * j[use]).sum())
+            den = float((j[use] * j[use]).sum())
             self.excitation = den
             if den < self.min_excitation:
                 break
@@ -454,7 +454,7 @@ class Perception:
         backoff_s: tuple[float, float] = (0.5, 8.0),
         delay_s: float = 0.0,
         estimate_delay: bool = False,
-        estimate_every: int = 4,
+        estimate_every: int = 6,
     ) -> None:
         self.source = str(source)
         self.camera = camera
@@ -598,6 +598,12 @@ class Perception:
                     "excitation": round(self.delay.excitation, 1),
                 },
             )
+
+
+def _group_mean(k: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Per group the mean row of ``x`` ((N, 2)), groups numbered ``k`` (0..G-1)."""
+    n = np.maximum(np.bincount(k), 1)[:, None]
+    return np.stack([np.bincount(k, x[:, 0]), np.bincount(k, x[:, 1])], 1) / n
 
 
 def same_building(grid, lat: float, lon: float, found, margin_m: float):
