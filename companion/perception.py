@@ -606,11 +606,15 @@ def _group_mean(k: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.stack([np.bincount(k, x[:, 0]), np.bincount(k, x[:, 1])], 1) / n
 
 
-def same_building(grid, lat: float, lon: float, found, margin_m: float):
-    """The cell of ``found`` (cells holding points already) next to the cell of (lat, lon)
-    whose edge is within ``margin_m`` metres of it, or None: a building near a cell border
-    is found on either side of it (two drones, two estimates a metre or two apart), and a
-    drone visiting either cell sees it."""
+def same_building(grid, lat: float, lon: float, found, margin_m: float, seen=()):
+    """The cell of the building a new point at (lat, lon) already is, or None.
+
+    ``found``: cells holding points already; ``seen``: (lat, lon, cell) of points this drone
+    geolocated itself. A building near a cell border is found on either side of it (two
+    drones, two estimates a metre or two apart; one drone, two tracks of one building): a
+    point is that building when it is within ``margin_m`` of the edge of a found neighbour
+    cell, or within twice that of a point of ``seen`` (buildings do not overlap, so two
+    damaged ones are rarely that close). A drone visiting either cell sees it."""
     if margin_m <= 0:
         return None
     x, y = (float(a) for a in grid.to_grid_xy(lat, lon))
@@ -626,6 +630,11 @@ def same_building(grid, lat: float, lon: float, found, margin_m: float):
             d = math.hypot(dx, dy)
             if d <= margin_m and (best is None or d < best[0]):
                 best = (d, (r, c))
+    for plat, plon, cell in seen:
+        px, py = (float(a) for a in grid.to_grid_xy(plat, plon))
+        d = math.hypot(px - x, py - y) / 2
+        if cell != (r0, c0) and d <= margin_m and (best is None or d < best[0]):
+            best = (d, cell)
     return None if best is None else best[1]
 
 

@@ -91,6 +91,10 @@ class CoverStats:
     visited_by_me: list[Cell] = field(default_factory=list)
 
 
+#: Own geolocated points remembered for merging a building's second track into its first.
+SEEN_POINTS = 256
+
+
 class PoseHistory:
     """Recent camera poses by monotonic stamp, for geolocating frames taken a moment ago.
 
@@ -1262,6 +1266,7 @@ class Companion:
             delay_s=self.cfg.camera.delay_s,
             estimate_delay=self.cfg.camera.estimate_delay,
         )
+        seen: list[tuple[float, float, tuple[int, int]]] = []  # own points: lat, lon, cell
         async for ip in perception.points():
             if ip.cell is None or ip.confidence < self.cfg.camera.min_confidence:
                 continue
@@ -1271,7 +1276,7 @@ class Companion:
                 continue
             if ip.cell not in self.smap.found:
                 near = same_building(
-                    self.grid, ip.lat, ip.lon, self.smap.found, self.cfg.perception.merge_m
+                    self.grid, ip.lat, ip.lon, self.smap.found, self.cfg.perception.merge_m, seen
                 )
                 if near is not None:
                     log.info(
@@ -1284,6 +1289,8 @@ class Companion:
                         },
                     )
                     continue
+            seen.append((ip.lat, ip.lon, ip.cell))
+            del seen[:-SEEN_POINTS]
             if self.smap.add_point(ip.cell, ip.confidence, self.me):
                 log.info(
                     "point found",

@@ -177,3 +177,20 @@ def test_a_first_point_waits_for_the_delay_estimate_a_while():
     stamps = [k * 0.5 for k in range(int(2 * HOLD_S) + 2)]
     emitted = [t for t in stamps if p.geolocate([track], 640, 480, t)]
     assert emitted == [HOLD_S] and not p.delay.calibrated
+
+
+def test_a_second_track_of_a_building_is_merged_into_the_first():
+    from companion.perception import same_building
+    from geo.grid import CoverageGrid
+
+    grid = CoverageGrid.from_origin(LAT0, LON0, 10, 10, 20.0)
+
+    def at(x: float, y: float) -> tuple[float, float]:
+        lat, lon = grid.from_grid_xy(x, y)
+        return float(lat), float(lon)
+
+    seen = [(*at(57.0, 45.0), (2, 2))]  # own earlier point, cell (2, 2)
+    found = {(2, 2): None}
+    assert same_building(grid, *at(66.0, 45.0), found, 5.0) is None  # 6 m from the edge
+    assert same_building(grid, *at(66.0, 45.0), found, 5.0, seen) == (2, 2)  # 9 m: its twin
+    assert same_building(grid, *at(69.0, 45.0), found, 5.0, seen) is None  # 12 m: another
