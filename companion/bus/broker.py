@@ -24,6 +24,7 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -54,6 +55,15 @@ def _accepts(host: str, port: int) -> bool:
             return True
     except OSError:
         return False
+
+
+def _die_with_us() -> list[str]:
+    """A command prefix that ends the child with SIGTERM when this process dies, even by
+    SIGKILL (Linux's parent-death signal, through util-linux ``setpriv``): an embedded
+    broker never outlives its simulation. Started from the event loop's thread, which
+    lives as long as the process. Empty where there is no ``setpriv``."""
+    setpriv = shutil.which("setpriv") if sys.platform == "linux" else None
+    return [setpriv, "--pdeathsig", "TERM", "--"] if setpriv else []
 
 
 class EmbeddedBroker:
@@ -116,7 +126,7 @@ class EmbeddedBroker:
             )
         )
         self._proc = subprocess.Popen(
-            [binary, "-c", str(conf)],
+            [*_die_with_us(), binary, "-c", str(conf)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             start_new_session=True,  # a Ctrl-C to the simulation is not the broker's

@@ -69,3 +69,49 @@ async def test_mosquitto_restarts_on_its_port_and_is_gone_after_close(until):
 def test_unknown_kind_is_one_clear_error():
     with pytest.raises(ConfigError, match="broker kind must be one of auto, mosquitto, amqtt"):
         EmbeddedBroker(kind="rabbit")
+
+
+def test_embedded_mosquitto_does_not_outlive_a_killed_simulation(tmp_path):
+    """SIGKILL of the process that started it (no stop(), no clean-up of any kind): the
+    broker goes with it (parent-death signal), never left listening as an orphan."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from companion.bus.broker import _die_with_us
+
+    if find_mosquitto() is None or not _die_with_us():
+        pytest.skip("needs mosquitto and setpriv (Linux)")
+    code = (
+        "import asyncio, sys, time\n"
+        "from companion.bus import EmbeddedBroker\n"
+        "async def main():\n"
+        "    b = await EmbeddedBroker(kind='mosquitto').start()\n"
+        "    print(b._proc.pid, flush=True)\n"
+        "    time.sleep(60)\n"
+        "asyncio.run(main())\n"
+    )
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        broker_pid = int(child.stdout.readline())
+        os.kill(broker_pid, 0)  # running
+        child.send_signal(signal.SIGKILL)
+        child.wait(10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                os.kill(broker_pid, 0)
+            except ProcessLookupError:
+                break
+            with open(f"/proc/{broker_pid}/stat") as f:  # reaped by init, or a zombie of it
+                if f.read().split()[2] == "Z":
+                    break
+            time.sleep(0.05)
+        else:
+            os.kill(broker_pid, signal.SIGKILL)
+            pytest.fail("the broker outlived the process that started it")
+    finally:
+        if child.poll() is None:
+            child.kill()
