@@ -514,10 +514,11 @@ class Perception:
         return self.geolocate(tracks, frame.shape[1], frame.shape[0], stamp)
 
     def positions(self) -> dict[int, tuple[float, float]]:
-        """Track id -> the (lat, lon) estimate of every track geolocated so far."""
+        """Track id -> the (lat, lon) estimate of every track geolocated so far (every
+        damaged track with ``emit_hits`` hits, emitted yet or not)."""
         out = {}
         for tid, g in self._geo.items():
-            at = self._position(g)
+            at = self._position(g) if g.ready is not None else None
             if at is not None:
                 out[tid] = at
         return out
