@@ -59,8 +59,8 @@ log = logging.getLogger(__name__)
 
 #: Per track, the newest per-frame geolocations its position is the mean of.
 TRACK_SAMPLES = 64
-#: A damaged track's sightings are forgotten this long (s) after its last one.
-FORGET_S = 120.0
+#: Damaged tracks remembered (their sightings); beyond, the longest unseen are forgotten.
+TRACKS_KEPT = 2048
 #: With the delay estimated online, the longest a first emission waits for the estimate (s).
 HOLD_S = 10.0
 #: The camera delay the online estimate may reach, seconds (exposure to arrival).
@@ -570,8 +570,6 @@ class Perception:
                 due = g.seen >= self.settle_samples or g.last < stamp
                 due = due and not (hold and stamp - g.ready < HOLD_S)
             if not due:
-                if stamp - g.last > FORGET_S:
-                    del self._geo[tid]
                 continue
             at = self._position(g)
             if at is None:
@@ -583,6 +581,9 @@ class Perception:
                     lat, lon, self.grid.to_cell(lat, lon), round(g.confidence, 4), tid, g.last
                 )
             )
+        if len(self._geo) > TRACKS_KEPT:  # forget the longest unseen
+            for tid in sorted(self._geo, key=lambda k: self._geo[k].last)[: TRACKS_KEPT // 4]:
+                del self._geo[tid]
         return out
 
     def _update_delay(self) -> None:
