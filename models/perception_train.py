@@ -599,6 +599,47 @@ def train_dan(
     return model, stats
 
 
+@torch.no_grad()
+def still_association(
+    detector: Detector,
+    dans: Sequence[DAN],
+    stills,
+    n_pairs: int = 64,
+    input_size: tuple[int, int] = (320, 240),
+    model_mpp: float | None = None,
+    seed: int = 123,
+    jitter: float = 0.2,
+) -> list[dict[str, float]]:
+    """Appearance-only association accuracy of each DAN on view pairs of ``stills``
+    (:func:`still_pairs`; the exact centres, no motion gate): per object of view A, is the
+    argmax of the DAN's forward row (the objects of view B plus the "leave" column) its
+    truth? Returns per DAN: objects, accuracy, objects with a partner, their accuracy."""
+    torch.manual_seed(seed)
+    pairs = still_pairs(stills, n_pairs, input_size, model_mpp, seed, jitter=jitter)
+    rows = sample_gt_features(detector, pairs, input_size, seed=seed, progress=False)
+    out = []
+    for dan in dans:
+        hits, partnered = [], []
+        for (_, ids1, r1), (_, ids2, r2) in (r for r in rows if len(r) == 2):
+            if len(ids1) and len(ids2):
+                a1, _ = dan.extended(dan.affinity(dan.embed(r1[0]), dan.embed(r2[0])))
+                target = match_matrix(ids1, ids2)[:-1]
+                hits.extend(a1.argmax(1).numpy() == target.argmax(1))
+                partnered.extend(target[:, :-1].sum(1) > 0)
+        hit, has = np.array(hits, bool), np.array(partnered, bool)
+        out.append(
+            {
+                "objects": int(len(hit)),
+                "accuracy": round(float(hit.mean()), 4) if len(hit) else float("nan"),
+                "with_partner": int(has.sum()),
+                "accuracy_with_partner": round(float(hit[has].mean()), 4)
+                if has.any()
+                else float("nan"),
+            }
+        )
+    return out
+
+
 def ignored_boxes(frame) -> np.ndarray:
     """Boxes (N, 4) of ground truth too little visible to be scored (cut by the frame edge)."""
     return np.array(

@@ -130,6 +130,25 @@ def test_train_dan_on_stills_alone_and_mixed(coco):
         train_dan(det, [], stills=[], **kw)
 
 
+def test_still_association_scores_each_dan(coco):
+    """A DAN that always says "leave" is right exactly on the objects without a partner."""
+    from models.dan import DAN
+    from models.perception_train import still_association
+
+    path, _ = coco
+    data = load_labelled(f"coco:{path}")
+    det = Detector().eval()
+    flat = DAN(det.backbone.channels).eval()
+    with torch.no_grad():
+        torch.nn.init.zeros_(flat.estimator[-1].weight)  # affinity logit = the bias ...
+        torch.nn.init.zeros_(flat.estimator[-1].bias)  # ... = 0 for every pair
+        flat.extra.fill_(5.0)  # and "leave" always wins
+    (r,) = still_association(det, [flat], data, 4, (160, 120), model_mpp=GSD, seed=0)
+    assert r["objects"] > r["with_partner"] > 0
+    assert r["accuracy_with_partner"] == 0
+    assert r["accuracy"] == round(1 - r["with_partner"] / r["objects"], 4)
+
+
 def run_cli(argv, capsys):
     code = cli.main(argv)
     return code, capsys.readouterr().err.strip()
