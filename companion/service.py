@@ -993,6 +993,8 @@ class Companion:
             trigger = self.wake.since
             self.wake.clear()
             self._check_bus()
+            if self.phase == "survey" and self.smap is not None:
+                self._note_survey_ends()
             if (
                 self.sm.state != State.COVER
                 or self._released
@@ -1106,16 +1108,23 @@ class Companion:
         )
         return self.planner.decide(agents, me, self.smap.unvisited(), allow_survey=False)
 
+    def _note_survey_ends(self) -> None:
+        """Peers seen at the end of their survey route have flown it. Noted on every wake
+        and tick of the survey, not only when this drone's own route is done: a peer that
+        finished first may have moved on by then (and this drone then waited for it until
+        the end of the mission)."""
+        for d, state in self.smap.live_agents().items():
+            route = self.routes.get(d)
+            if route and state.cell == tuple(route[-1]):
+                self.survey_finished.add(d)
+
     def _survey_barrier(self) -> bool:
         """True once every live peer has flown its survey route (stale peers don't count)."""
         self.smap.stale(
             self.smap.clock.physical(), self.cfg.safety.peer_stale_s
         )  # the bus's clock: no wall steps
+        self._note_survey_ends()
         live = self.smap.live_agents()
-        for d, state in live.items():
-            route = self.routes.get(d)
-            if route and state.cell == tuple(route[-1]):
-                self.survey_finished.add(d)
         pending = [d for d in self.routes if d not in self.survey_finished and d in live]
         return not pending
 
