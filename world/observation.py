@@ -294,10 +294,10 @@ def observe_symmetric(
         # transposed, exactly (every value is a count, or the same count over s * s):
         # one build instead of one per grid shape
         local, glob = observe(batch, spec)
-        syms = SYMMETRIES[:count]
+        first = SYMMETRIES[:count]
         return (
-            np.concatenate([_transform_maps(local, sym) for sym in syms]),
-            np.concatenate([_transform_maps(glob, sym) for sym in syms]),
+            np.concatenate([_transform_maps(local, sym) for sym in first]),
+            np.concatenate([_transform_maps(glob, sym) for sym in first]),
         )
     # pooled maps (downsample > 1) are padded on the far side: not symmetric, built per copy
     parts = []
