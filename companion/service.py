@@ -59,6 +59,7 @@ from companion.supervisor import (
     Supervisor,
     is_prearm_text,
 )
+from geo import Pose
 from geo.grid import Cell
 
 log = logging.getLogger("companion.service")
@@ -125,8 +126,6 @@ class PoseHistory:
 
 
 def _lerp_pose(a, b, f: float):
-    from geo import Pose
-
     def lerp(x: float, y: float) -> float:
         return x + (y - x) * f
 
@@ -485,8 +484,6 @@ class Companion:
 
     async def _on_telemetry(self, tel) -> None:
         """One fresh snapshot: pose history, own cell, visits, target reached, battery, landed."""
-        from geo import Pose
-
         if tel.has_position and self.grid is not None:
             if math.isfinite(tel.alt_rel):
                 self.poses.add(
